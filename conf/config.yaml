@@ -1,0 +1,31 @@
+# evsim's top-level config. Choose groups on the command line:
+#   python -m evsim mechanism=uncontrolled scenario=workplace_day scenario.n_sessions=1000
+defaults:
+  - evsim_schema
+  - scenario: paper
+  - mechanism: lagrangian_mpc
+  - _self_
+
+seed: 0
+
+market:
+  horizon: latest_departure   # paper method 2; "fixed" = method 1 with horizon_slots
+  horizon_slots: 96           # H for "fixed"; an upper bound for "latest_departure"
+  pi_c_per_kwh: 1000.0        # penalty of unmet energy (soft energy constraint)
+  initial_price_c_per_kwh: 16.0
+  on_solver_failure: fallback # fallback (documented, counted) | stop (clear error)
+
+output:
+  figures: true
+  progress: auto              # auto (bar on a terminal) | always | never
+  ev_slots: true              # write ev_slots.parquet (one row per charging EV and slot)
+
+hydra:
+  job:
+    name: evsim
+    chdir: false
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}

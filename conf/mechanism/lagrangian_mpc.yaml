@@ -1,0 +1,10 @@
+# The paper's Lagrangian dual-decomposition MPC with real-time prices (docs/mechanisms.md).
+_target_: mechanisms.lagrangian_mpc.LagrangianMPC
+price_rule: newton        # newton (default): dual Newton | bb: Barzilai-Borwein | fixed: paper gradient step
+step_size: 0.01           # gamma of the fixed rule [(c/kWh)/kW]
+tol_kw: 0.001             # stop when max |P_l - sum p| <= tol_kw
+max_iter: 2000            # price rounds per slot at most
+warm_start: shift         # shift: previous price vector shifted one slot | paper: all = previous price
+price_floor_c_per_kwh: auto  # auto: 0 for fixed (the paper's projection), none otherwise | a number | null
+bb_memory: 10             # non-monotone line-search memory of the bb rule
+record_iterations: true   # write iterations.parquet

@@ -1,0 +1,21 @@
+# Real sessions of the Caltech ACN garage (ACN-Data, bundled May-Aug 2019).
+name: acn_caltech
+source: acn
+path: null            # null: the bundled file; or any ACN-Data export with the same columns
+date: "2019-07-01"
+n_days: 1
+duration_h: ${evsim_mul:24,${.n_days}}
+start_hour: 0
+timezone: US/Pacific
+dt_h: 0.25
+n_plugs: null         # null: the site's real number of plugs (distinct station_id)
+ev:
+  p_max_kw: 6.6
+  eta: 1.0
+  w: 10.0
+dso:
+  a_c_per_kw2h: 0.06
+  b_c_per_kwh: 0.9
+  p_l_max_kw: 150.0
+storage:
+  enabled: false

@@ -1,0 +1,32 @@
+# The paper's base case (Table "Load Area Simulation Scenario 3"): 20 EVs, 12 h in 48 slots
+# of 15 min, p in [0, 22] kW, w = 10, C = 0.06 g^2 + 0.9 g, P_l_max = 100 kW, storage +-100 kW,
+# x0 = x_ref = 100 kWh. Arrival, dwell and request distributions are evsim's (the paper gives none).
+name: paper
+source: paper
+dt_h: 0.25
+duration_h: 12
+start_hour: 7
+n_sessions: 20
+n_plugs: null
+arrival_window_h: [0.0, 8.0]
+dwell_h: [2.0, 6.0]
+energy_kwh: [5.0, 25.0]
+ev:
+  p_max_kw: 22.0
+  p_min_kw: 0.0
+  eta: 1.0
+  w: 10.0
+dso:
+  a_c_per_kw2h: 0.06
+  b_c_per_kwh: 0.9
+  p_l_min_kw: 0.0
+  p_l_max_kw: 100.0
+storage:
+  enabled: true
+  capacity_kwh: 200.0
+  x0_kwh: 100.0
+  x_ref_kwh: 100.0
+  p_min_kw: -100.0
+  p_max_kw: 100.0
+  delta: 1.0
+  rho: 1.0

@@ -1,0 +1,23 @@
+# A 24 h workplace day from the ElaadNL statistics: arrivals per quarter hour, connection
+# times and energy per session by inverse transform; a mix of charger powers.
+name: workplace_day
+source: elaad
+profile: workplace
+dt_h: 0.25
+duration_h: 24
+start_hour: 0
+n_sessions: 200
+n_plugs: null
+ev:
+  p_max_kw: 11.0
+  p_max_choices_kw: [3.7, 7.4, 11.0, 22.0]
+  p_max_weights: [0.15, 0.45, 0.3, 0.1]
+  eta: 1.0
+  w: 10.0
+dso:
+  a_c_per_kw2h: 0.06
+  b_c_per_kwh: 0.9
+  p_l_max_kw: null
+  p_l_max_kw_per_session: 2.0   # station limit = 2 kW x sessions of the day
+storage:
+  enabled: false

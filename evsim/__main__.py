@@ -1,0 +1,47 @@
+"""``python -m evsim [overrides]``: Hydra entry point, a thin wrapper around `evsim.app.run`."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
+from evsim.errors import EvsimError
+
+
+def _remove_if_empty_run(run_dir: Path) -> None:
+    """A run that failed before writing results leaves no directory behind (only Hydra's files)."""
+    leftovers = {p.name for p in run_dir.iterdir()} - {".hydra", "evsim.log", "__main__.log", "INCOMPLETE"}
+    if not leftovers and "multirun" not in run_dir.parts:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    from evsim.app import run
+    from evsim.errors import ConfigError, DataError
+
+    out = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        res = run(cfg, out)
+    except (ConfigError, DataError) as exc:
+        _remove_if_empty_run(out)
+        print(f"evsim: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except EvsimError as exc:
+        print(f"evsim: error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
+    s = res.summary
+    print(f"evsim: {s['mechanism']} on {s['scenario']}: peak load {s['peak_load_kw']:.1f} kW, "
+          f"delivered {s['energy_delivered_kwh']:.1f}/{s['energy_requested_kwh']:.1f} kWh, "
+          f"price {s['price_mean_c_per_kwh']:.2f} c/kWh (std {s['price_std_c_per_kwh']:.2f}), "
+          f"slots not converged {s['slots_not_converged']} -> {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,165 @@
+"""The EV fleet's best response to a price vector, for all active EVs at once.
+
+EV i, given prices ``lambda``, solves::
+
+    max  sum_{tau < window_i} w_i log(1 + p_tau) - lambda_tau p_tau  -  pi u
+    s.t. p_min <= p_tau <= p_max,   eta dt sum_tau p_tau + u = e,   u >= 0
+
+Its KKT conditions give the water-filling curve ``p_tau(nu) = clip(w / (lambda_tau + nu) - 1,
+p_min, p_max)`` (``p_max`` where ``lambda_tau + nu <= w / (1 + p_max)``) with one scalar ``nu``
+per EV, ``nu >= nu_min = -pi eta dt``. The delivered energy ``E(nu)`` is non-increasing in
+``nu``: if ``E(nu_min) <= e`` the EV takes ``nu = nu_min`` and reports ``u = e - E(nu_min)``
+exactly; otherwise ``E(nu) = e`` has a root, found for every EV at once by Newton steps kept
+inside a shrinking bracket (bisection where Newton would leave it) until the energy is met to
+``energy_tol_kwh`` or the bracket collapses to machine precision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evsim.market import SlotProblem
+
+__all__ = ["FleetResponse", "fleet_best_response", "curve_at"]
+
+_MAX_ROOT_ITER = 200
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FleetResponse:
+    p_kw: np.ndarray  # (n, H) curves, 0 outside each window
+    u_kwh: np.ndarray  # (n,) unmet energy
+    nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
+    value: float  # sum of the EVs' local objectives at their optimum
+    root_iterations: int
+    sens: np.ndarray | None = None  # (n, H) -dp/dlambda at fixed nu, on free entries, else 0
+    binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
+
+
+def curve_at(lam: np.ndarray, nu: np.ndarray, w: np.ndarray, p_min: np.ndarray, p_max: np.ndarray,
+             mask: np.ndarray) -> np.ndarray:
+    """Water-filling curves ``clip(w / (lam + nu) - 1, p_min, p_max)`` on each EV's window."""
+    q = lam[None, :] + nu[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = w[:, None] / q - 1.0
+    p = np.where(q * (1.0 + p_max[:, None]) <= w[:, None], p_max[:, None], p)
+    p = np.minimum(np.maximum(p, p_min[:, None]), p_max[:, None])
+    return np.where(mask, p, 0.0)
+
+
+def _energy_and_slope(lam, nu, w, p_min, p_max, mask, c):
+    q = lam[None, :] + nu[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = w[:, None] / q - 1.0
+        slope_terms = -w[:, None] / (q * q)
+    at_max = q * (1.0 + p_max[:, None]) <= w[:, None]
+    p = np.where(at_max, p_max[:, None], np.minimum(np.maximum(raw, p_min[:, None]), p_max[:, None]))
+    free = mask & ~at_max & (raw > p_min[:, None]) & (raw < p_max[:, None])
+    p = np.where(mask, p, 0.0)
+    energy = c * p.sum(axis=1)
+    slope = c * np.where(free, slope_terms, 0.0).sum(axis=1)
+    return energy, slope, p
+
+
+def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,
+                        energy_tol_kwh: float = 1e-11, sensitivities: bool = False) -> FleetResponse:
+    """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``).
+
+    ``nu0`` warm-starts the root search (the previous iteration's multipliers). With
+    ``sensitivities`` the response also carries each curve's local price sensitivity
+    ``s_tau = w / (lambda_tau + nu)^2 = (1 + p_tau)^2 / w`` on its free entries, from which the
+    curve's Jacobian is ``dp/dlambda = -(diag(s) - s s' / sum(s))`` for an EV whose energy
+    constraint binds, and ``-diag(s)`` for one that reports unmet energy.
+    """
+    n, H = problem.n_ev, problem.horizon
+    lam = np.asarray(lam, dtype=np.float64)
+    mask = problem.mask
+    w, p_min, p_max, e = problem.w, problem.p_min_kw, problem.p_max_kw, problem.e_kwh
+    c = problem.eta * problem.dt_h
+    nu = np.full(n, np.inf)
+    p = np.zeros((n, H))
+    u = np.zeros(n)
+    iters = 0
+    active = (e > 0) & (problem.window > 0)
+    u[(e > 0) & (problem.window == 0)] = e[(e > 0) & (problem.window == 0)]
+    if np.any(active):
+        idx = np.flatnonzero(active)
+        lam_b = lam
+        wi, lo_p, hi_p, mi, ci, ei = w[idx], p_min[idx], p_max[idx], mask[idx], c[idx], e[idx]
+        nu_min = -problem.pi_c_per_kwh * ci
+        e_max, _, p_at_min = _energy_and_slope(lam_b, nu_min, wi, lo_p, hi_p, mi, ci)
+        short = e_max <= ei  # even the highest willingness cannot meet the request
+        nu_i = nu_min.copy()
+        p_i = p_at_min
+        u_i = np.where(short, ei - e_max, 0.0)
+        todo = np.flatnonzero(~short)
+        if todo.size:
+            r_nu, r_p, iters = _solve_roots(lam_b, wi[todo], lo_p[todo], hi_p[todo], mi[todo], ci[todo],
+                                            ei[todo], nu_min[todo],
+                                            None if nu0 is None else np.asarray(nu0)[idx[todo]],
+                                            energy_tol_kwh)
+            nu_i[todo] = r_nu
+            p_i[todo] = r_p
+        nu[idx], p[idx], u[idx] = nu_i, p_i, u_i
+    value = float(np.sum(np.where(mask, w[:, None] * np.log1p(p) - lam[None, :] * p, 0.0))
+                  - problem.pi_c_per_kwh * np.sum(u))
+    sens = binding = None
+    if sensitivities:
+        free = mask & (p > p_min[:, None]) & (p < p_max[:, None]) & np.isfinite(nu)[:, None]
+        sens = np.where(free, (1.0 + p) ** 2 / w[:, None], 0.0)
+        binding = np.isfinite(nu) & (u <= 0.0)
+    return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=value, root_iterations=iters, sens=sens, binding=binding)
+
+
+def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
+    """Safeguarded Newton on ``E(nu) = e`` for each row; ``E(nu_lo) > e`` holds for every row."""
+    H = lam.shape[0]
+    # Upper end of the bracket: every p at p_min there, so E(nu_hi) = c p_min window <= e.
+    lam_in = np.where(mask, lam[None, :], np.inf)
+    nu_hi = np.max(np.where(mask, w[:, None] / (1.0 + p_min[:, None]) - lam[None, :], -np.inf), axis=1)
+    nu_hi = np.maximum(nu_hi, nu_lo)
+    lo, hi = nu_lo.copy(), nu_hi.copy()
+    if nu0 is not None:
+        nu = np.where(np.isfinite(nu0), nu0, np.nan)
+    else:
+        nu = np.full(w.shape, np.nan)
+    missing = ~np.isfinite(nu) | (nu <= lo) | (nu >= hi)
+    if np.any(missing):  # guess: every slot of the window free at the mean price
+        window = mask.sum(axis=1)
+        lam_mean = np.where(mask, lam_in, 0.0).sum(axis=1) / np.maximum(window, 1)
+        guess = w / (e / (c * np.maximum(window, 1)) + 1.0) - lam_mean
+        guess = np.where((guess > lo) & (guess < hi), guess, 0.5 * (lo + hi))
+        nu = np.where(missing, guess, nu)
+    tol_row = tol * np.maximum(1.0, e)
+    out_nu = np.empty_like(nu)
+    out_p = np.zeros((w.shape[0], H))
+    rows = np.arange(w.shape[0])
+    it = 0
+    while rows.size and it < _MAX_ROOT_ITER:
+        it += 1
+        energy, slope, p = _energy_and_slope(lam, nu, w, p_min, p_max, mask, c)
+        err = energy - e
+        done = (np.abs(err) <= tol_row) | (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(nu)))
+        if np.any(done):
+            out_nu[rows[done]] = nu[done]
+            out_p[rows[done]] = p[done]
+            keep = ~done
+            rows = rows[keep]
+            w, p_min, p_max, mask, c, e = w[keep], p_min[keep], p_max[keep], mask[keep], c[keep], e[keep]
+            nu, lo, hi, err, slope, tol_row = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], tol_row[keep]
+            if not rows.size:
+                break
+        above = err > 0  # too much energy: the root lies at larger nu
+        lo = np.where(above, nu, lo)
+        hi = np.where(above, hi, nu)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            newton = nu - err / slope
+        bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
+        nu = np.where(bad, 0.5 * (lo + hi), newton)
+    if rows.size:  # bracket exhausted without meeting the tolerance: take the last iterate
+        energy, slope, p = _energy_and_slope(lam, nu, w, p_min, p_max, mask, c)
+        out_nu[rows] = nu
+        out_p[rows] = p
+    return out_nu, out_p, it

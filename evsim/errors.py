@@ -1,0 +1,36 @@
+"""Exception hierarchy: every error evsim raises on purpose derives from `EvsimError`."""
+
+from __future__ import annotations
+
+
+class EvsimError(Exception):
+    """Base class of all evsim errors."""
+
+
+class ConfigError(EvsimError, ValueError):
+    """A configuration value is invalid; the message names the key, the value and what is allowed."""
+
+
+class DataError(EvsimError, ValueError):
+    """An input data file is malformed; the message names the file, the row and the column."""
+
+
+class ProblemError(EvsimError, ValueError):
+    """A `SlotProblem` or `SlotDecision` is inconsistent (shapes, bounds)."""
+
+
+class SolverError(EvsimError, RuntimeError):
+    """A solver did not return a solution; carries the status, the slot and the problem size."""
+
+    def __init__(self, message: str, *, status: str = "", slot: int | None = None, n_ev: int | None = None):
+        ctx = []
+        if slot is not None:
+            ctx.append(f"slot {slot}")
+        if n_ev is not None:
+            ctx.append(f"{n_ev} EVs")
+        if status:
+            ctx.append(f"status {status}")
+        super().__init__(message + (f" ({', '.join(ctx)})" if ctx else ""))
+        self.status = status
+        self.slot = slot
+        self.n_ev = n_ev

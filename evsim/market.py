@@ -1,0 +1,329 @@
+"""The seam between the world and the market mechanisms.
+
+At every slot boundary the world builds one `SlotProblem` (the active EVs as rows of arrays,
+the DSO and storage state, the previous price vector), hands it to ``mechanism.clear`` and
+applies the returned `SlotDecision`. A mechanism never sees SimPy, so it can be tested with a
+hand-made problem and no simulator at all.
+
+Sign convention (stated once, here): ``p_kw > 0`` is power drawn from the station by an EV;
+``p_s_kw > 0`` is the storage *discharging* into the station; the DSO's net generation is
+``g = P_l - P_s``. Prices are in euro cents per kWh.
+
+The slot problem (see ``docs/formulation.md``), horizon ``tau = 0..H-1``::
+
+    maximise  sum_i sum_tau U_i(p_i,tau) - sum_tau (a g_tau^2 + b_tau g_tau)
+              - rho sum_tau (x_tau - x_ref)^2 - pi sum_i u_i
+    s.t.      p_min_i <= p_i,tau <= p_max_i  for tau < window_i, else p_i,tau = 0
+              eta_i dt sum_tau p_i,tau + u_i = e_i,  u_i >= 0
+              sum_i p_i,tau = P_l,tau                     (multiplier: the price lambda_tau)
+              P_l_min <= P_l <= P_l_max,  g_min <= P_l - P_s
+              P_s_min <= P_s <= P_s_max,  x_tau = x_0 - delta dt sum_{j<=tau} P_s,j in [0, capacity]
+
+with ``U_i(p) = w_i log(1 + p)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from evsim.errors import ProblemError
+
+__all__ = [
+    "StorageState",
+    "SlotProblem",
+    "SlotDiagnostics",
+    "SlotDecision",
+    "Mechanism",
+    "Plan",
+    "objective",
+    "storage_trajectory",
+]
+
+_F = np.float64
+
+
+def _frozen_array(value: Any, dtype=_F) -> np.ndarray:
+    arr = np.array(value, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StorageState:
+    """The DSO's storage unit as the market sees it at one slot boundary.
+
+    Parameters
+    ----------
+    x_kwh : state of charge now [kWh]
+    x_ref_kwh : reference state of charge [kWh]
+    capacity_kwh : usable capacity [kWh]; ``0 <= x <= capacity``
+    p_min_kw, p_max_kw : power limits [kW]; ``p > 0`` discharges into the station
+    delta : efficiency factor of ``x_tau = x_0 - delta * dt * sum P_s`` [-]
+    rho : penalty weight of ``(x - x_ref)^2`` [c/kWh^2 per slot]
+    """
+
+    x_kwh: float
+    x_ref_kwh: float
+    capacity_kwh: float
+    p_min_kw: float
+    p_max_kw: float
+    delta: float = 1.0
+    rho: float = 1.0
+
+    def __post_init__(self) -> None:
+        errors = []
+        if not self.capacity_kwh > 0:
+            errors.append(f"capacity_kwh ({self.capacity_kwh}) must be > 0")
+        if not (0 <= self.x_kwh <= self.capacity_kwh * (1 + 1e-12) + 1e-9):
+            errors.append(f"x_kwh ({self.x_kwh}) must be in [0, capacity_kwh={self.capacity_kwh}]")
+        if not self.p_min_kw <= 0 <= self.p_max_kw:
+            errors.append(f"p_min_kw ({self.p_min_kw}) <= 0 <= p_max_kw ({self.p_max_kw}) must hold")
+        if not self.delta > 0:
+            errors.append(f"delta ({self.delta}) must be > 0")
+        if not self.rho >= 0:
+            errors.append(f"rho ({self.rho}) must be >= 0")
+        if errors:
+            raise ProblemError("invalid storage state: " + "; ".join(errors))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SlotProblem:
+    """One MPC step: everything a mechanism may know at slot ``slot``.
+
+    EV arrays have one row per active EV (``n_ev`` rows); DSO arrays have ``horizon`` entries.
+
+    Parameters
+    ----------
+    slot : index of the slot being cleared
+    dt_h : slot length [h]
+    horizon : number of slots planned, ``H >= 1``
+    ev_id : stable identifier of each EV (session index) [-]
+    e_kwh : energy still requested [kWh]
+    p_max_kw, p_min_kw : charging power limits [kW]
+    eta : charging efficiency ``1 - xi`` in (0, 1]
+    w : utility weight of ``U(p) = w log(1 + p)`` [c/h]
+    window : slots the EV may still draw in, ``0 <= window <= H``
+    a_c_per_kw2h : DSO quadratic cost coefficient ``a`` of ``C(g) = a g^2 + b g``
+    b_c_per_kwh : DSO linear cost ``b_tau`` over the horizon [c/kWh]
+    p_l_min_kw, p_l_max_kw : station limits over the horizon [kW]
+    g_min_kw : lower bound of net generation (0: no export; ``-inf``: export allowed) [kW]
+    storage : storage state, or None when there is none
+    pi_c_per_kwh : penalty of unmet energy [c/kWh]
+    prev_price_c_per_kwh : the previous slot's price vector (its first entry is the
+        previous slot's real-time price) [c/kWh]
+    """
+
+    slot: int
+    dt_h: float
+    horizon: int
+    ev_id: np.ndarray
+    e_kwh: np.ndarray
+    p_max_kw: np.ndarray
+    p_min_kw: np.ndarray
+    eta: np.ndarray
+    w: np.ndarray
+    window: np.ndarray
+    a_c_per_kw2h: float
+    b_c_per_kwh: np.ndarray
+    p_l_min_kw: np.ndarray
+    p_l_max_kw: np.ndarray
+    g_min_kw: float = 0.0
+    storage: StorageState | None = None
+    pi_c_per_kwh: float = 1000.0
+    prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([16.0]))
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        H = int(self.horizon)
+        set_(self, "horizon", H)
+        set_(self, "slot", int(self.slot))
+        set_(self, "dt_h", float(self.dt_h))
+        set_(self, "ev_id", _frozen_array(self.ev_id, np.int64).reshape(-1))
+        for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w"):
+            set_(self, name, _frozen_array(getattr(self, name)).reshape(-1))
+        set_(self, "window", _frozen_array(self.window, np.int64).reshape(-1))
+        for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
+            arr = np.asarray(getattr(self, name), dtype=_F)
+            if arr.ndim == 0:
+                arr = np.full(max(H, 0), float(arr))
+            set_(self, name, _frozen_array(arr))
+        prev = np.atleast_1d(np.asarray(self.prev_price_c_per_kwh, dtype=_F))
+        set_(self, "prev_price_c_per_kwh", _frozen_array(prev))
+        set_(self, "a_c_per_kw2h", float(self.a_c_per_kw2h))
+        set_(self, "g_min_kw", float(self.g_min_kw))
+        set_(self, "pi_c_per_kwh", float(self.pi_c_per_kwh))
+        self._check()
+
+    def _check(self) -> None:
+        errors: list[str] = []
+        H, n = self.horizon, self.ev_id.shape[0]
+        if H < 1:
+            errors.append(f"horizon ({H}) must be >= 1")
+        if not self.dt_h > 0:
+            errors.append(f"dt_h ({self.dt_h}) must be > 0")
+        for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window"):
+            if getattr(self, name).shape != (n,):
+                errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({n},) = (n_ev,)")
+        for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
+            if getattr(self, name).shape != (H,):
+                errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({H},) = (horizon,)")
+        if self.prev_price_c_per_kwh.size < 1:
+            errors.append("prev_price_c_per_kwh must have at least one entry")
+        if errors:  # shape errors first: value checks below need consistent shapes
+            raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
+        for name, arr in (("e_kwh", self.e_kwh), ("p_max_kw", self.p_max_kw), ("p_min_kw", self.p_min_kw),
+                          ("eta", self.eta), ("w", self.w), ("b_c_per_kwh", self.b_c_per_kwh)):
+            if not np.all(np.isfinite(arr)):
+                errors.append(f"{name} has non-finite entries at rows {np.flatnonzero(~np.isfinite(arr))[:5].tolist()}")
+        if errors:
+            raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
+        checks = (
+            (self.e_kwh >= 0, "e_kwh must be >= 0"),
+            (self.p_max_kw > 0, "p_max_kw must be > 0"),
+            (self.p_min_kw >= 0, "p_min_kw must be >= 0"),
+            (self.p_min_kw <= self.p_max_kw, "p_min_kw must be <= p_max_kw"),
+            ((self.eta > 0) & (self.eta <= 1), "eta must be in (0, 1]"),
+            (self.w > 0, "w must be > 0"),
+            ((self.window >= 0) & (self.window <= H), f"window must be in [0, horizon={H}]"),
+            (self.p_min_kw * self.eta * self.dt_h * self.window <= self.e_kwh * (1 + 1e-12) + 1e-12,
+             "p_min_kw * eta * dt_h * window must not exceed e_kwh (the request would be infeasible)"),
+        )
+        for ok, msg in checks:
+            bad = np.flatnonzero(~ok)
+            if bad.size:
+                errors.append(f"{msg}: ev_id {self.ev_id[bad[:5]].tolist()}")
+        if not self.a_c_per_kw2h > 0:
+            errors.append(f"a_c_per_kw2h ({self.a_c_per_kw2h}) must be > 0")
+        if np.any(self.p_l_min_kw > self.p_l_max_kw):
+            errors.append("p_l_min_kw must be <= p_l_max_kw at every tau")
+        if not self.pi_c_per_kwh > 0:
+            errors.append(f"pi_c_per_kwh ({self.pi_c_per_kwh}) must be > 0")
+        if np.unique(self.ev_id).size != n:
+            errors.append("ev_id must be unique")
+        if errors:
+            raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
+
+    @property
+    def n_ev(self) -> int:
+        """Number of active EVs."""
+        return int(self.ev_id.shape[0])
+
+    @property
+    def mask(self) -> np.ndarray:
+        """``(n_ev, H)`` booleans: EV i may draw at tau (``tau < window_i``)."""
+        return np.arange(self.horizon)[None, :] < self.window[:, None]
+
+    @property
+    def has_storage(self) -> bool:
+        return self.storage is not None
+
+    def replace(self, **changes: Any) -> "SlotProblem":
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(slots=True)
+class SlotDiagnostics:
+    """What a mechanism reports about how it cleared one slot."""
+
+    iterations: int = 0
+    residual_kw: float = 0.0
+    converged: bool = True
+    wall_s: float = 0.0
+    messages: int = 0
+    floats: int = 0
+    status: str = "ok"
+    fallback: bool = False
+    note: str = ""
+    residual_trace_kw: np.ndarray | None = None
+    price_change_trace: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Plan:
+    """A full-horizon plan: EV curves, station load, storage power, unmet energy."""
+
+    p_kw: np.ndarray  # (n_ev, H)
+    p_l_kw: np.ndarray  # (H,)
+    p_s_kw: np.ndarray  # (H,)
+    u_kwh: np.ndarray  # (n_ev,)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SlotDecision:
+    """What the world applies for one slot.
+
+    Parameters
+    ----------
+    p_kw : setpoint of each active EV for this slot, in the problem's row order [kW]
+    p_s_kw : storage power for this slot (> 0 discharges) [kW]
+    price_c_per_kwh : price vector over the horizon; entry 0 is this slot's real-time price
+    enforce_station_limit : False only for mechanisms that ignore the station limit
+        (``uncontrolled``); the world then measures the violation instead
+    plan : the full-horizon plan, when the mechanism has one
+    diagnostics : how the slot was cleared
+    """
+
+    p_kw: np.ndarray
+    p_s_kw: float
+    price_c_per_kwh: np.ndarray
+    enforce_station_limit: bool = True
+    plan: Plan | None = None
+    diagnostics: SlotDiagnostics = field(default_factory=SlotDiagnostics)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p_kw", _frozen_array(self.p_kw).reshape(-1))
+        object.__setattr__(self, "p_s_kw", float(self.p_s_kw))
+        object.__setattr__(self, "price_c_per_kwh", _frozen_array(np.atleast_1d(self.price_c_per_kwh)))
+
+    def check_against(self, problem: SlotProblem) -> None:
+        """Raise `ProblemError` if the decision does not fit the problem it answers."""
+        errors = []
+        if self.p_kw.shape != (problem.n_ev,):
+            errors.append(f"p_kw has shape {self.p_kw.shape}, expected ({problem.n_ev},)")
+        if not np.all(np.isfinite(self.p_kw)):
+            errors.append("p_kw has non-finite entries")
+        if not np.isfinite(self.p_s_kw):
+            errors.append(f"p_s_kw ({self.p_s_kw}) is not finite")
+        if self.price_c_per_kwh.size < 1 or not np.all(np.isfinite(self.price_c_per_kwh)):
+            errors.append("price_c_per_kwh must be a non-empty finite vector")
+        if errors:
+            raise ProblemError(f"slot {problem.slot}: invalid SlotDecision: " + "; ".join(errors))
+
+
+@runtime_checkable
+class Mechanism(Protocol):
+    """A market mechanism: clears one slot at a time.
+
+    Mechanisms that need the whole scenario in advance (perfect foresight) may also define
+    ``prepare(scenario)``, called once before the first slot.
+    """
+
+    name: str
+
+    def clear(self, problem: SlotProblem) -> SlotDecision: ...
+
+
+def storage_trajectory(problem: SlotProblem, p_s_kw: np.ndarray) -> np.ndarray:
+    """State of charge after each slot of the horizon, ``x_tau = x_0 - delta dt sum_{j<=tau} P_s,j``."""
+    st = problem.storage
+    if st is None:
+        return np.zeros_like(np.asarray(p_s_kw, dtype=_F))
+    return st.x_kwh - st.delta * problem.dt_h * np.cumsum(p_s_kw)
+
+
+def objective(problem: SlotProblem, plan: Plan) -> float:
+    """The slot problem's objective (social welfare of the plan, with penalties) [c per h-rate]."""
+    p = np.where(problem.mask, plan.p_kw, 0.0)
+    utility = float(np.sum(problem.w[:, None] * np.log1p(np.maximum(p, 0.0)) * problem.mask))
+    g = plan.p_l_kw - plan.p_s_kw
+    cost = float(np.sum(problem.a_c_per_kw2h * g**2 + problem.b_c_per_kwh * g))
+    penalty = problem.pi_c_per_kwh * float(np.sum(plan.u_kwh))
+    if problem.storage is not None:
+        x = storage_trajectory(problem, plan.p_s_kw)
+        penalty += problem.storage.rho * float(np.sum((x - problem.storage.x_ref_kwh) ** 2))
+    return utility - cost - penalty

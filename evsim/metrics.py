@@ -1,0 +1,87 @@
+"""The summary metrics of one run, computed from its frames (pure functions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["summarise", "WALL_TIME_KEYS"]
+
+WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
+                  "mechanism_time_per_slot_ms_max")
+
+
+def _f(x) -> float:
+    x = float(x)
+    return x if np.isfinite(x) else float("nan")
+
+
+def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame, *, dt_h: float,
+              pi_c_per_kwh: float, has_storage: bool, counts: dict[str, int],
+              treatments: dict[str, int]) -> dict:
+    """Metrics of a run: sessions, energy, load, grid, price, money, storage, welfare, solver."""
+    load = slots["load_kw"].to_numpy()
+    grid = slots["grid_kw"].to_numpy()
+    price = slots["price_c_per_kwh"].to_numpy()
+    limit = slots["station_limit_kw"].to_numpy()
+    requested = float(sessions["requested_kwh"].sum())
+    delivered = float(sessions["delivered_kwh"].sum())
+    unmet = float(sessions["unmet_kwh"].sum())
+    status = sessions["status"]
+    peak = float(load.max()) if load.size else 0.0
+    mean = float(load.mean()) if load.size else 0.0
+    over = load - limit
+    soc = slots["storage_soc_kwh"].to_numpy()
+    utility = float(slots["utility_c"].sum())
+    dso_rate = float(slots["dso_cost_c"].sum())
+    storage_pen = float(slots["storage_penalty_c"].sum())
+    iters = slots["iterations"].to_numpy()
+    mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
+    summary = {
+        "sessions_arrived": int(len(sessions)),
+        "sessions_served": int(np.sum(sessions["plug_in_min"].to_numpy() >= 0)),
+        "sessions_rejected": int(np.sum(status == "rejected")),
+        "sessions_left_queue": int(np.sum(status == "left_queue")),
+        "sessions_plugged_at_end": int(np.sum(status == "plugged_at_end")),
+        "sessions_fully_charged": int(np.sum(sessions["unmet_kwh"].to_numpy() <= 1e-6)),
+        "energy_requested_kwh": requested,
+        "energy_delivered_kwh": delivered,
+        "energy_unmet_kwh": unmet,
+        "delivered_fraction": delivered / requested if requested > 0 else 1.0,
+        "peak_load_kw": peak,
+        "mean_load_kw": mean,
+        "load_factor": mean / peak if peak > 0 else 0.0,
+        "slots_over_limit": int(np.sum(over > 1e-6 * np.maximum(1.0, limit))),
+        "max_over_limit_kw": float(max(over.max(initial=0.0), 0.0)),
+        "peak_grid_kw": float(grid.max()) if grid.size else 0.0,
+        "min_grid_kw": float(grid.min()) if grid.size else 0.0,
+        "price_mean_c_per_kwh": _f(np.mean(price)),
+        "price_std_c_per_kwh": _f(np.std(price)),
+        "price_min_c_per_kwh": _f(np.min(price)),
+        "price_max_c_per_kwh": _f(np.max(price)),
+        "paid_by_drivers_eur": float(sessions["paid_c"].sum()) / 100.0,
+        "dso_cost_eur": dso_rate * dt_h / 100.0,
+        "storage_throughput_kwh": float(np.sum(np.abs(slots["storage_kw"].to_numpy())) * dt_h) if has_storage else 0.0,
+        "storage_soc_min_kwh": _f(np.nanmin(soc)) if has_storage else float("nan"),
+        "storage_soc_max_kwh": _f(np.nanmax(soc)) if has_storage else float("nan"),
+        "utility_total": utility,
+        "dso_cost_total": dso_rate,
+        "storage_penalty_total": storage_pen,
+        "unmet_penalty_total": pi_c_per_kwh * unmet,
+        "social_welfare": utility - dso_rate - storage_pen - pi_c_per_kwh * unmet,
+        "slots": int(len(slots)),
+        "slots_not_converged": int(np.sum(~slots["converged"].to_numpy())),
+        "slots_fallback": int(np.sum(slots["fallback"].to_numpy())),
+        "iterations_median": float(np.median(iters)) if iters.size else 0.0,
+        "iterations_max": int(iters.max()) if iters.size else 0,
+        "iterations_total": int(iters.sum()),
+        "residual_max_kw": _f(np.nanmax(slots["residual_kw"].to_numpy())) if len(slots) else 0.0,
+        "messages_total": int(slots["messages"].sum()),
+        "floats_total": int(slots["floats"].sum()),
+        "mechanism_time_s": float(mech_ms.sum() / 1e3),
+        "mechanism_time_per_slot_ms_median": float(np.median(mech_ms)) if mech_ms.size else 0.0,
+        "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
+    }
+    summary["counts"] = {k: int(v) for k, v in sorted(counts.items())}
+    summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
+    return summary

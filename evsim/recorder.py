@@ -1,0 +1,161 @@
+"""Collects what happens in a run into preallocated arrays, then tidy pandas frames.
+
+Frames (column names carry units):
+
+- ``slots``: one row per slot (load, storage, grid, price, limits, diagnostics);
+- ``sessions``: one row per session (times, request, delivered, unmet, status, payment);
+- ``iterations``: one row per price iteration of an iterative mechanism;
+- ``ev_slots``: one row per (slot, session) with a non-zero setpoint.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from evsim.market import SlotDecision, SlotProblem
+
+if TYPE_CHECKING:  # pragma: no cover
+    from evsim.scenario import Scenario
+    from evsim.world import World
+
+__all__ = ["Recorder"]
+
+
+class Recorder:
+    def __init__(self, scenario: "Scenario", keep_ev_slots: bool = True):
+        n = scenario.n_slots
+        self.sc = scenario
+        self.counts: defaultdict[str, int] = defaultdict(int)
+        self.keep_ev_slots = keep_ev_slots
+        f = lambda: np.full(n, np.nan)  # noqa: E731
+        i = lambda: np.zeros(n, dtype=np.int64)  # noqa: E731
+        self.s = {
+            "load_kw": f(), "storage_kw": f(), "grid_kw": f(), "price_c_per_kwh": f(),
+            "dso_marginal_cost_c_per_kwh": f(), "storage_soc_kwh": f(), "station_limit_kw": f(),
+            "b_c_per_kwh": f(), "energy_delivered_kwh": f(), "utility_c": f(), "dso_cost_c": f(),
+            "storage_penalty_c": f(), "residual_kw": f(), "wall_s": f(), "mechanism_wall_s": f(),
+            "planned_load_kw": f(),
+        }
+        self.si = {"n_active": i(), "n_plugged": i(), "horizon_slots": i(), "iterations": i(),
+                   "messages": i(), "floats": i()}
+        self.sb = {"converged": np.ones(n, dtype=bool), "fallback": np.zeros(n, dtype=bool),
+                   "over_limit": np.zeros(n, dtype=bool)}
+        self.status = np.array([""] * n, dtype=object)
+        self._iters: list[pd.DataFrame] = []
+        self._ev: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.sessions: pd.DataFrame | None = None
+        self.paid_c = np.zeros(scenario.n_sessions)
+
+    def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
+                    p_avg_kw: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
+                    x_kwh: float, price: float, wall_s: float, n_plugged: int) -> None:
+        sc = self.sc
+        s, si, sb = self.s, self.si, self.sb
+        g = load_kw - p_s_kw
+        b = float(problem.b_c_per_kwh[0])
+        a = sc.a_c_per_kw2h
+        s["load_kw"][k] = load_kw
+        s["storage_kw"][k] = p_s_kw
+        s["grid_kw"][k] = g
+        s["price_c_per_kwh"][k] = price
+        s["dso_marginal_cost_c_per_kwh"][k] = 2 * a * g + b
+        s["storage_soc_kwh"][k] = x_kwh if sc.storage is not None else np.nan
+        s["station_limit_kw"][k] = sc.p_l_max_kw
+        s["b_c_per_kwh"][k] = b
+        s["energy_delivered_kwh"][k] = float(energy_kwh.sum())
+        # welfare terms of the realised slot, in the slot problem's units (rates per slot)
+        s["utility_c"][k] = float(np.sum(problem.w * np.log1p(p_avg_kw)))  # rows are problem.ev_id
+        self.paid_c[rows] += p_avg_kw * sc.dt_h * price
+        s["dso_cost_c"][k] = a * g * g + b * g
+        s["storage_penalty_c"][k] = (sc.storage.rho * (x_kwh - sc.storage.x_ref_kwh) ** 2
+                                     if sc.storage is not None else 0.0)
+        d = decision.diagnostics
+        s["residual_kw"][k] = d.residual_kw
+        s["mechanism_wall_s"][k] = d.wall_s
+        s["wall_s"][k] = wall_s
+        s["planned_load_kw"][k] = float(decision.p_kw.sum())
+        si["n_active"][k] = problem.n_ev
+        si["n_plugged"][k] = n_plugged
+        si["horizon_slots"][k] = problem.horizon
+        si["iterations"][k] = d.iterations
+        si["messages"][k] = d.messages
+        si["floats"][k] = d.floats
+        sb["converged"][k] = d.converged
+        sb["fallback"][k] = d.fallback
+        sb["over_limit"][k] = load_kw > sc.p_l_max_kw * (1 + 1e-9) + 1e-9
+        self.status[k] = d.status
+        if d.fallback:
+            self.counts["slots_fallback"] += 1
+        if not d.converged:
+            self.counts["slots_not_converged"] += 1
+        if d.residual_trace_kw is not None and len(d.residual_trace_kw):
+            r = np.asarray(d.residual_trace_kw, dtype=float)
+            dp = (np.asarray(d.price_change_trace, dtype=float) if d.price_change_trace is not None
+                  else np.full(r.size, np.nan))
+            self._iters.append(pd.DataFrame({
+                "slot": np.full(r.size, k, dtype=np.int64), "iteration": np.arange(1, r.size + 1, dtype=np.int64),
+                "residual_kw": r, "max_price_change_c_per_kwh": dp}))
+        if self.keep_ev_slots:
+            nz = p_avg_kw > 0
+            self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), rows[nz], p_avg_kw[nz],
+                             energy_kwh[nz], np.full(int(nz.sum()), price)))
+
+    def finish_sessions(self, world: "World") -> None:
+        from evsim.world import STATUS
+        sc = self.sc
+        ses = sc.sessions
+        paid = self.paid_c
+        status = np.array([STATUS[int(x)] for x in world.status], dtype=object)
+        end = sc.n_slots * sc.dt_min
+        still = (status == "plugged")
+        status = np.where(still, "plugged_at_end", status)
+        status = np.where(status == "departed", "served", status)
+        delivered = world.delivered
+        self.sessions = pd.DataFrame({
+            "session_id": ses["session_id"].to_numpy(),
+            "arrival_min": world.arrival, "departure_min": world.departure,
+            "announced_departure_min": world.announced,
+            "plug_in_min": world.plug_in,
+            "p_max_kw": world.p_max, "eta": world.eta, "w": world.w,
+            "requested_kwh": world.request, "delivered_kwh": delivered,
+            "unmet_kwh": np.maximum(world.request - delivered, 0.0),
+            "paid_c": paid, "status": status.astype(str),
+        })
+        self.sessions.index.name = "ev_id"
+        self.end_min = end
+
+    # ---------------------------------------------------------------- frames
+    def slots_frame(self) -> pd.DataFrame:
+        sc = self.sc
+        k = np.arange(sc.n_slots, dtype=np.int64)
+        df = pd.DataFrame({"slot": k, "t_min": k * sc.dt_min})
+        if sc.start is not None:
+            df["time"] = (sc.start + pd.to_timedelta(df["t_min"], unit="min")).dt.tz_localize(None) \
+                if getattr(sc.start, "tzinfo", None) is not None else sc.start + pd.to_timedelta(df["t_min"], unit="min")
+        for src in (self.s, self.si, self.sb):
+            for name, arr in src.items():
+                df[name] = arr
+        df["status"] = self.status.astype(str)
+        return df
+
+    def iterations_frame(self) -> pd.DataFrame:
+        if not self._iters:
+            return pd.DataFrame({"slot": pd.Series([], dtype=np.int64), "iteration": pd.Series([], dtype=np.int64),
+                                 "residual_kw": pd.Series([], dtype=float),
+                                 "max_price_change_c_per_kwh": pd.Series([], dtype=float)})
+        return pd.concat(self._iters, ignore_index=True)
+
+    def ev_slots_frame(self) -> pd.DataFrame:
+        if not self._ev:
+            cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float}
+            return pd.DataFrame({c: pd.Series([], dtype=t) for c, t in cols.items()})
+        parts = list(zip(*self._ev))
+        return pd.DataFrame({
+            "slot": np.concatenate(parts[0]), "ev_id": np.concatenate(parts[1]).astype(np.int64),
+            "p_kw": np.concatenate(parts[2]), "energy_kwh": np.concatenate(parts[3]),
+            "price_c_per_kwh": np.concatenate(parts[4]),
+        })

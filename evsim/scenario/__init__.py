@@ -1,0 +1,141 @@
+"""Scenarios: the sessions table, the station, the DSO and its storage, and the price series.
+
+`build_scenario(cfg, rng)` turns the ``scenario`` config group into a frozen `Scenario`; every
+random draw comes from the one `numpy.random.Generator` it is given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import numpy as np
+import pandas as pd
+
+from evsim.errors import ConfigError
+from evsim.market import StorageState
+from evsim.scenario.prices import load_price_file, slot_prices
+from evsim.scenario.synthetic import draw_p_max, elaad_sessions, paper_sessions
+from evsim.scenario.traces import ACN_BUNDLED, load_acn, load_trace
+
+__all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
+
+SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
+                   "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w")
+_PAD_SLOTS_H = 48  # price entries kept past the end of the run for long MPC horizons [h]
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """Everything the world needs to run, fixed before the first event.
+
+    ``sessions`` has one row per session (`SESSION_COLUMNS`), times in integer minutes from the
+    start of the run, sorted by arrival. ``b_c_per_kwh`` covers the run and a margin past it.
+    """
+
+    name: str
+    dt_min: int
+    n_slots: int
+    sessions: pd.DataFrame
+    n_plugs: int
+    on_plugs_full: str
+    a_c_per_kw2h: float
+    b_c_per_kwh: np.ndarray
+    p_l_min_kw: float
+    p_l_max_kw: float
+    g_min_kw: float
+    storage: StorageState | None
+    start: pd.Timestamp | None = None
+    treatments: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def dt_h(self) -> float:
+        return self.dt_min / 60.0
+
+    @property
+    def n_sessions(self) -> int:
+        return len(self.sessions)
+
+    def b_over(self, slot: int, horizon: int) -> np.ndarray:
+        """``b_tau`` for slots ``slot .. slot + horizon - 1`` (the last entry held past the data)."""
+        idx = np.minimum(np.arange(slot, slot + horizon), self.b_c_per_kwh.size - 1)
+        return self.b_c_per_kwh[idx]
+
+
+def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
+    s = sessions.copy()
+    s["p_min_kw"] = float(ev_cfg.p_min_kw)
+    s["eta"] = float(ev_cfg.eta)
+    s["w"] = float(ev_cfg.w)
+    s = s[list(SESSION_COLUMNS)]
+    return s.reset_index(drop=True)
+
+
+def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
+    """Build the `Scenario` described by the (validated) ``scenario`` config node."""
+    dt_min = int(round(cfg.dt_h * 60))
+    n_slots = int(round(cfg.duration_h / cfg.dt_h))
+    duration_min = n_slots * dt_min
+    treatments: dict[str, int] = {}
+    start: pd.Timestamp | None = None
+    if cfg.source == "paper":
+        sessions = paper_sessions(cfg, rng)
+        n_plugs_default = len(sessions)
+    elif cfg.source == "elaad":
+        sessions = elaad_sessions(cfg, rng)
+        n_plugs_default = len(sessions)
+    elif cfg.source == "acn":
+        path = cfg.path or ACN_BUNDLED.get(cfg.name)
+        if path is None:
+            raise ConfigError(f"scenario.path=None is invalid: give the path of an ACN-Data CSV "
+                              f"(bundled: {', '.join(ACN_BUNDLED)})")
+        # p_max per session is drawn after loading, so the draw count is known
+        sessions, treatments, start, n_plugs_default = load_acn(
+            path, cfg.date, cfg.n_days, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw))
+        if cfg.ev.p_max_choices_kw:
+            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
+    elif cfg.source == "trace":
+        start = None
+        if cfg.date:
+            start = (pd.Timestamp(cfg.date) + pd.Timedelta(hours=cfg.start_hour)).tz_localize(cfg.timezone)
+        sessions, start = load_trace(cfg.path, start, float(cfg.ev.p_max_kw))
+        if cfg.ev.p_max_choices_kw and "p_max_kw" not in pd.read_csv(cfg.path, nrows=0).columns:
+            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
+        n_plugs_default = len(sessions)
+    else:  # validate() has checked the source already
+        raise ConfigError(f"scenario.source={cfg.source!r} is invalid")
+
+    late = sessions["arrival_min"].to_numpy() >= duration_min
+    if late.any():
+        treatments["sessions_arriving_after_end_dropped"] = int(late.sum())
+        sessions = sessions.loc[~late].reset_index(drop=True)
+    if len(sessions) == 0:
+        raise ConfigError(f"scenario {cfg.name!r}: no session arrives during the run "
+                          f"({cfg.duration_h} h); check scenario.date / duration_h")
+    treatments["sessions_still_plugged_at_end"] = int(np.sum(sessions["departure_min"].to_numpy() > duration_min))
+    sessions = _complete(sessions, cfg.ev)
+
+    d = cfg.dso
+    n_b = n_slots + int(_PAD_SLOTS_H * 60 // dt_min)
+    if d.price_series:
+        series = load_price_file(d.price_series)
+        b, filled = slot_prices(series, d.price_date, d.price_tz, cfg.start_hour, dt_min, n_b)
+        b = b * float(d.price_scale) + float(d.price_offset_c_per_kwh)
+        treatments["price_hours_filled_from_previous"] = filled
+    else:
+        b = np.full(n_b, float(d.b_c_per_kwh))
+    p_l_max = (float(d.p_l_max_kw_per_session) * len(sessions) if d.p_l_max_kw_per_session is not None
+               else float(d.p_l_max_kw))
+    if d.p_l_min_kw > p_l_max:
+        raise ConfigError(f"scenario.dso.p_l_min_kw={d.p_l_min_kw} is invalid: must be <= the station limit {p_l_max}")
+    st = cfg.storage
+    storage = None
+    if st.enabled:
+        storage = StorageState(x_kwh=float(st.x0_kwh), x_ref_kwh=float(st.x_ref_kwh),
+                               capacity_kwh=float(st.capacity_kwh), p_min_kw=float(st.p_min_kw),
+                               p_max_kw=float(st.p_max_kw), delta=float(st.delta), rho=float(st.rho))
+    n_plugs = int(cfg.n_plugs) if cfg.n_plugs is not None else int(n_plugs_default)
+    return Scenario(
+        name=str(cfg.name), dt_min=dt_min, n_slots=n_slots, sessions=sessions, n_plugs=n_plugs,
+        on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=float(d.a_c_per_kw2h), b_c_per_kwh=b,
+        p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
+        g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, start=start, treatments=treatments,
+    )

@@ -1,0 +1,102 @@
+"""Seeded session generators: the paper's base case and ElaadNL-based realistic days.
+
+Every generator takes a `numpy.random.Generator` and returns a sessions frame with the columns
+of `evsim.scenario.SESSION_COLUMNS`; times are integer minutes from the start of the run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evsim.errors import ConfigError, DataError
+
+__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max"]
+
+_DATA = Path(__file__).resolve().parent.parent / "data"
+
+
+def draw_p_max(rng: np.random.Generator, n: int, ev_cfg) -> np.ndarray:
+    """Charger power of each session: ``ev.p_max_kw``, or a draw from ``ev.p_max_choices_kw``."""
+    choices = list(ev_cfg.p_max_choices_kw)
+    if not choices:
+        return np.full(n, float(ev_cfg.p_max_kw))
+    weights = np.asarray(ev_cfg.p_max_weights, dtype=float)
+    return rng.choice(np.asarray(choices, dtype=float), size=n, p=weights / weights.sum())
+
+
+def paper_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
+    """The paper's base case: random arrivals and departures over a half day.
+
+    Arrival ~ U(arrival_window_h), dwell ~ U(dwell_h) cut at the end of the run,
+    request ~ U(energy_kwh). The paper gives no distribution; these are evsim's defaults.
+    """
+    n = int(cfg.n_sessions)
+    end = int(round(cfg.duration_h * 60))
+    lo, hi = (float(x) * 60 for x in cfg.arrival_window_h)
+    arrival = np.floor(rng.uniform(lo, hi, n)).astype(np.int64)
+    dwell = rng.uniform(*(float(x) * 60 for x in cfg.dwell_h), n)
+    departure = np.minimum(arrival + np.maximum(np.round(dwell), 1).astype(np.int64), end)
+    departure = np.maximum(departure, arrival + 1)
+    energy = rng.uniform(*(float(x) for x in cfg.energy_kwh), n)
+    return _frame(arrival, departure, departure, energy, draw_p_max(rng, n, cfg.ev))
+
+
+def _read_elaad(name: str) -> pd.DataFrame:
+    path = _DATA / name
+    df = pd.read_csv(path, encoding="utf-8-sig")
+    return df
+
+
+def elaad_tables(profile: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arrival percent per quarter hour [96], connection-time quantiles [101], energy quantiles [101])."""
+    arr = _read_elaad("distribution-of-arrival.csv")
+    conn = _read_elaad("distribution-of-connection-time.csv")
+    energy = _read_elaad("distribution-of-energy-demand.csv")
+    profiles = [c for c in arr.columns[1:]]
+    if profile not in profiles:
+        raise ConfigError(f"scenario.profile={profile!r} is invalid: allowed: {', '.join(profiles)}")
+    a = arr[profile].to_numpy(dtype=float)
+    if a.shape != (96,) or np.any(a < 0):
+        raise DataError("distribution-of-arrival.csv: expected 96 non-negative quarter-hour rows")
+    return a, conn[profile].to_numpy(dtype=float), energy[profile].to_numpy(dtype=float)
+
+
+def _sample_exceedance(table: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Inverse transform of a table whose row k is the value that k percent of sessions exceed."""
+    k = np.arange(table.size, dtype=float) * (100.0 / (table.size - 1))
+    # value exceeded with probability k/100: quantile level 1 - k/100; u is a uniform quantile
+    return np.interp(100.0 * (1.0 - u), k, table)
+
+
+def elaad_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
+    """A day of ``n_sessions`` sessions from the ElaadNL statistics of ``cfg.profile``.
+
+    Arrival: quarter hour drawn from the arrival distribution, then uniform minute within it,
+    counted from ``start_hour``; connection time and energy by inverse transform of their
+    (independent) distributions. Announced departure = actual departure.
+    """
+    n = int(cfg.n_sessions)
+    arr_pct, conn, energy = elaad_tables(cfg.profile)
+    quarter = rng.choice(96, size=n, p=arr_pct / arr_pct.sum())
+    clock_min = quarter * 15 + rng.integers(0, 15, size=n)
+    arrival = (clock_min - int(round(cfg.start_hour * 60))) % (24 * 60)
+    dwell_h = _sample_exceedance(conn, rng.uniform(size=n))
+    departure = arrival + np.maximum(np.round(dwell_h * 60), 1).astype(np.int64)
+    e = np.maximum(_sample_exceedance(energy, rng.uniform(size=n)), 0.1)
+    return _frame(arrival.astype(np.int64), departure, departure, e, draw_p_max(rng, n, cfg.ev))
+
+
+def _frame(arrival, departure, announced, energy, p_max) -> pd.DataFrame:
+    order = np.argsort(arrival, kind="stable")
+    n = len(arrival)
+    return pd.DataFrame({
+        "session_id": [f"s{i:06d}" for i in range(n)],
+        "arrival_min": np.asarray(arrival, dtype=np.int64)[order],
+        "departure_min": np.asarray(departure, dtype=np.int64)[order],
+        "announced_departure_min": np.asarray(announced, dtype=np.int64)[order],
+        "energy_kwh": np.asarray(energy, dtype=float)[order],
+        "p_max_kw": np.asarray(p_max, dtype=float)[order],
+    })

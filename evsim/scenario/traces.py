@@ -1,0 +1,185 @@
+"""Real session traces: ACN-Data exports and the user's own CSV files.
+
+Both loaders check every row and raise `DataError` naming the file, the row (as a line number
+of the file, header = line 1) and the column. Real data sets contain known oddities; those are
+kept and counted in ``treatments`` (reported in the run's summary), never repaired in silence.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evsim.errors import DataError
+
+__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace"]
+
+_DATA = Path(__file__).resolve().parent.parent / "data"
+ACN_BUNDLED = {
+    "acn_caltech": _DATA / "caltech_2019-05-01_2019-08-31.csv.gz",
+    "acn_jpl": _DATA / "jpl_2019-05-01_2019-08-31.csv.gz",
+}
+ACN_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "estimated_departure", "station_id")
+TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional: session_id, announced_departure, p_max_kw
+
+
+def _read(path: Path) -> pd.DataFrame:
+    if not path.is_file():
+        raise DataError(f"trace file {str(path)!r} does not exist")
+    try:
+        return pd.read_csv(path, dtype=str, keep_default_na=False)
+    except Exception as exc:  # pandas raises several parser error types
+        raise DataError(f"{path}: cannot be read as CSV: {exc}") from exc
+
+
+def _require(df: pd.DataFrame, cols, path: Path) -> None:
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise DataError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+
+
+def _times(df: pd.DataFrame, col: str, path: Path) -> pd.Series:
+    raw = df[col]
+    ts = pd.to_datetime(raw, utc=True, errors="coerce", format="ISO8601")
+    bad = np.flatnonzero(ts.isna().to_numpy())
+    if bad.size:
+        r = int(bad[0])
+        raise DataError(f"{path}: row {r + 2}, column {col!r}: cannot parse {raw.iloc[r]!r} as a time")
+    return ts
+
+
+def _floats(df: pd.DataFrame, col: str, path: Path, *, min_value: float | None = None,
+            strict: bool = False) -> np.ndarray:
+    raw = df[col]
+    v = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        r = int(bad[0])
+        raise DataError(f"{path}: row {r + 2}, column {col!r}: {raw.iloc[r]!r} is not a finite number")
+    if min_value is not None:
+        bad = np.flatnonzero(v <= min_value if strict else v < min_value)
+        if bad.size:
+            r = int(bad[0])
+            op = ">" if strict else ">="
+            raise DataError(f"{path}: row {r + 2}, column {col!r}: {v[r]} must be {op} {min_value}")
+    return v
+
+
+def _check_order(arr_min: np.ndarray, dep_min: np.ndarray, path: Path, dep_col: str) -> None:
+    bad = np.flatnonzero(dep_min <= arr_min)
+    if bad.size:
+        r = int(bad[0])
+        raise DataError(f"{path}: row {r + 2}, column {dep_col!r}: departure is not after arrival")
+
+
+def _minutes(ts: pd.Series, start: pd.Timestamp) -> np.ndarray:
+    return np.floor((ts - start).dt.total_seconds().to_numpy() / 60.0).astype(np.int64)
+
+
+def load_acn(path: str | Path, date: str, n_days: int, start_hour: float, tz: str, duration_min: int,
+             p_max_kw: np.ndarray | float) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
+    """Sessions of an ACN-Data export that arrive in the run's window.
+
+    Announced departure = ``estimated_departure``, actual departure = ``departure``, request =
+    ``requested_energy (kWh)``. Returns (sessions, treatments, local start time, plugs at the site).
+    """
+    path = Path(path)
+    df = _read(path)
+    _require(df, ACN_COLUMNS, path)
+    arrival = _times(df, "arrival", path)
+    departure = _times(df, "departure", path)
+    estimate = _times(df, "estimated_departure", path)
+    energy = _floats(df, "requested_energy (kWh)", path, min_value=0.0)
+    _check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
+    try:
+        day = pd.Timestamp(date)
+    except ValueError as exc:
+        raise DataError(f"scenario.date={date!r} is not a date (YYYY-MM-DD)") from exc
+    start = (day + pd.Timedelta(hours=start_hour)).tz_localize(tz, nonexistent="shift_forward", ambiguous=True)
+    end = start + pd.Timedelta(minutes=duration_min)
+    local_arrival = arrival.dt.tz_convert(tz)
+    first, last = local_arrival.min(), local_arrival.max()
+    sel = (local_arrival >= start) & (local_arrival < end)
+    if not sel.any():
+        raise DataError(f"{path}: no session arrives between {start} and {end} "
+                        f"(the file covers {first.date()} to {last.date()}); choose another scenario.date")
+    n_plugs = int(df["station_id"].nunique())
+    sub = np.flatnonzero(sel.to_numpy())
+    arr_min = _minutes(arrival.iloc[sub], start)
+    dep_min = _minutes(departure.iloc[sub], start)
+    est_min = _minutes(estimate.iloc[sub], start)
+    dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute
+    est_bad = est_min <= arr_min
+    announced = np.where(est_bad, dep_min, est_min)
+    e = energy[sub]
+    p_max = np.broadcast_to(np.asarray(p_max_kw, dtype=float), e.shape)
+    treatments = {
+        "acn_estimate_not_after_arrival_used_departure": int(est_bad.sum()),
+        "acn_departed_before_estimate": int(np.sum(dep_min < announced)),
+        "acn_departed_after_estimate": int(np.sum(dep_min > announced)),
+        "acn_request_exceeds_announced_stay": int(np.sum(e > p_max * (announced - arr_min) / 60.0)),
+        "acn_request_unclaimed": int(np.sum(df["claimed"].iloc[sub].astype(str).str.lower() != "true"))
+        if "claimed" in df.columns else 0,
+    }
+    ids = df["session_id"].iloc[sub].to_numpy() if "session_id" in df.columns else [f"acn{i}" for i in sub]
+    sessions = pd.DataFrame({
+        "session_id": np.asarray(ids, dtype=str),
+        "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
+        "energy_kwh": e, "p_max_kw": p_max.copy(),
+    }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
+    return sessions, treatments, start, n_plugs
+
+
+def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: np.ndarray | float
+               ) -> tuple[pd.DataFrame, pd.Timestamp | None]:
+    """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional
+    ``session_id``, ``announced_departure``, ``p_max_kw``).
+
+    Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
+    counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
+    """
+    path = Path(path).expanduser()
+    df = _read(path)
+    _require(df, TRACE_COLUMNS, path)
+    if len(df) == 0:
+        raise DataError(f"{path}: the trace has no sessions")
+    numeric = pd.to_numeric(df["arrival"], errors="coerce").notna().all()
+    cols = ["arrival", "departure"] + (["announced_departure"] if "announced_departure" in df.columns else [])
+    mins: dict[str, np.ndarray] = {}
+    if numeric:
+        for col in cols:
+            v = _floats(df, col, path, min_value=0.0)
+            mins[col] = np.floor(v).astype(np.int64)
+    else:
+        ts = {col: _times(df, col, path) for col in cols}
+        if start is None:
+            start = ts["arrival"].min().floor("D")
+        elif start.tzinfo is None:
+            start = start.tz_localize("UTC")
+        for col in cols:
+            mins[col] = _minutes(ts[col], start)
+        bad = np.flatnonzero(mins["arrival"] < 0)
+        if bad.size:
+            r = int(bad[0])
+            raise DataError(f"{path}: row {r + 2}, column 'arrival': arrives before the start of the run ({start})")
+    _check_order(mins["arrival"], mins["departure"], path, "departure")
+    announced = mins.get("announced_departure", mins["departure"])
+    if "announced_departure" in mins:
+        _check_order(mins["arrival"], announced, path, "announced_departure")
+    energy = _floats(df, "energy_kwh", path, min_value=0.0)
+    if "p_max_kw" in df.columns:
+        p_max = _floats(df, "p_max_kw", path, min_value=0.0, strict=True)
+    else:
+        p_max = np.broadcast_to(np.asarray(default_p_max_kw, dtype=float), energy.shape).copy()
+    ids = df["session_id"].astype(str).to_numpy() if "session_id" in df.columns else \
+        np.array([f"t{i:06d}" for i in range(len(df))])
+    if pd.Index(ids).has_duplicates:
+        r = int(np.flatnonzero(pd.Index(ids).duplicated())[0])
+        raise DataError(f"{path}: row {r + 2}, column 'session_id': duplicate id {ids[r]!r}")
+    sessions = pd.DataFrame({
+        "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
+        "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max,
+    }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
+    return sessions, start

@@ -1,0 +1,256 @@
+"""The welfare problem solved by one planner with full information.
+
+Variables: every EV's power in the slots of its window, its unmet energy ``u``, the station
+load ``P_l`` and (with storage) the storage power ``P_s``::
+
+    min  - sum w_i log(1 + p_i,tau) + sum_tau (a g_tau^2 + b_tau g_tau)
+         + rho sum_tau (x_tau - x_ref)^2 + pi sum_i u_i,        g = P_l - P_s
+    s.t. eta_i dt sum_tau p_i,tau + u_i = e_i                    (energy, one row per EV)
+         sum_i p_i,tau - P_l,tau = 0                             (balance; multiplier = price)
+         g_tau >= g_min,  0 <= x_0 - delta dt sum_{j<=tau} P_s,j <= capacity
+         p_min <= p <= p_max, u >= 0, P_l_min <= P_l <= P_l_max, P_s_min <= P_s <= P_s_max
+
+The log utility is handled exactly by sequential quadratic programming: at the current point
+``p`` the utility is replaced by its second-order expansion (curvature ``w / (1 + p)^2``), the
+QP is solved with PIQP's ``SparseSolver`` (pattern fixed, only values updated), and a line
+search on the true objective takes the step. Every iterate after the first is feasible, and at
+the fixed point the QP's multipliers are the true problem's: the balance multipliers are the
+prices ``lambda_tau = 2 a g_tau + b_tau`` (+ storage terms).
+
+The windows are general (``start_i <= tau < end_i``), so the same code solves one MPC slot
+problem (``start = 0``) and the whole day with perfect foresight.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+import scipy.sparse as sp
+
+from evsim.errors import ProblemError, SolverError
+from evsim.market import SlotProblem, StorageState
+from evsim.solvers.piqp_qp import _STATUS, SolverStatus
+
+__all__ = ["WelfareProblem", "WelfareSolution", "solve_welfare", "from_slot_problem"]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WelfareProblem:
+    dt_h: float
+    horizon: int
+    e_kwh: np.ndarray
+    p_min_kw: np.ndarray
+    p_max_kw: np.ndarray
+    eta: np.ndarray
+    w: np.ndarray
+    start: np.ndarray  # first slot of each EV's window
+    end: np.ndarray  # one past its last slot
+    a: float
+    b: np.ndarray  # (H,)
+    p_l_min_kw: np.ndarray
+    p_l_max_kw: np.ndarray
+    g_min_kw: float
+    storage: StorageState | None
+    pi: float
+    slot: int = 0
+
+    @property
+    def n_ev(self) -> int:
+        return int(self.e_kwh.shape[0])
+
+    @property
+    def mask(self) -> np.ndarray:
+        tau = np.arange(self.horizon)[None, :]
+        return (tau >= self.start[:, None]) & (tau < self.end[:, None])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WelfareSolution:
+    p_kw: np.ndarray  # (n, H)
+    u_kwh: np.ndarray
+    p_l_kw: np.ndarray
+    p_s_kw: np.ndarray
+    price: np.ndarray  # balance multipliers [c/kWh]
+    nu: np.ndarray  # energy multipliers
+    objective: float  # welfare (maximisation sense)
+    iterations: int
+    qp_iterations: int
+    balance_residual_kw: float
+    converged: bool
+
+
+def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
+    n = problem.n_ev
+    return WelfareProblem(
+        dt_h=problem.dt_h, horizon=problem.horizon, e_kwh=problem.e_kwh, p_min_kw=problem.p_min_kw,
+        p_max_kw=problem.p_max_kw, eta=problem.eta, w=problem.w, start=np.zeros(n, dtype=np.int64),
+        end=problem.window.astype(np.int64), a=problem.a_c_per_kw2h, b=problem.b_c_per_kwh,
+        p_l_min_kw=problem.p_l_min_kw, p_l_max_kw=problem.p_l_max_kw, g_min_kw=problem.g_min_kw,
+        storage=problem.storage, pi=problem.pi_c_per_kwh, slot=problem.slot,
+    )
+
+
+class _Structure:
+    """Index maps and constant matrices of the QP; only the utility's curvature changes."""
+
+    def __init__(self, wp: WelfareProblem):
+        n, H = wp.n_ev, wp.horizon
+        self.wp = wp
+        rows, cols = np.nonzero(wp.mask)
+        self.ev_of, self.tau_of = rows, cols
+        m = rows.size
+        self.m = m
+        st = wp.storage
+        self.ns = H if st is not None else 0
+        self.i_u = m
+        self.i_l = m + n
+        self.i_s = m + n + H
+        self.nz = m + n + H + self.ns
+        dt = wp.dt_h
+        # equality rows: n energy rows, then H balance rows
+        e_rows = np.concatenate([rows, np.arange(n)])
+        e_cols = np.concatenate([np.arange(m), self.i_u + np.arange(n)])
+        e_vals = np.concatenate([wp.eta[rows] * dt, np.ones(n)])
+        b_rows = n + np.concatenate([cols, np.arange(H)])
+        b_cols = np.concatenate([np.arange(m), self.i_l + np.arange(H)])
+        b_vals = np.concatenate([np.ones(m), -np.ones(H)])
+        self.A = sp.csc_matrix((np.concatenate([e_vals, b_vals]),
+                                (np.concatenate([e_rows, b_rows]), np.concatenate([e_cols, b_cols]))),
+                               shape=(n + H, self.nz))
+        self.beq = np.concatenate([wp.e_kwh, np.zeros(H)])
+        # constant part of the Hessian (upper triangle) and linear term
+        I = sp.identity(H, format="coo")
+        blocks_r, blocks_c, blocks_v = [], [], []
+
+        def add(mat, r0, c0):
+            mat = sp.coo_matrix(mat)
+            blocks_r.append(mat.row + r0)
+            blocks_c.append(mat.col + c0)
+            blocks_v.append(mat.data)
+
+        add(2 * wp.a * I, self.i_l, self.i_l)
+        c = np.zeros(self.nz)
+        c[self.i_u:self.i_u + n] = wp.pi
+        c[self.i_l:self.i_l + H] = wp.b
+        g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
+        h_l = [np.full(H, wp.g_min_kw)]
+        h_u = [np.full(H, np.inf)]
+        if st is not None:
+            K = st.delta * dt * np.tril(np.ones((H, H)))
+            add(-2 * wp.a * I, self.i_l, self.i_s)
+            add(np.triu(2 * wp.a * np.eye(H) + 2 * st.rho * (K.T @ K)), self.i_s, self.i_s)
+            c[self.i_s:] = -wp.b - 2 * st.rho * (st.x_kwh - st.x_ref_kwh) * K.sum(axis=0)
+            g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), -sp.identity(H)]),
+                      sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(K)])]
+            h_l.append(np.full(H, st.x_kwh - st.capacity_kwh))
+            h_u.append(np.full(H, st.x_kwh))
+        self.G = sp.vstack(g_rows, format="csc")
+        self.h_l, self.h_u = np.concatenate(h_l), np.concatenate(h_u)
+        # utility curvature on the diagonal of the p block comes first, so its values are a prefix
+        self.P_r = np.concatenate([np.arange(m)] + blocks_r)
+        self.P_c = np.concatenate([np.arange(m)] + blocks_c)
+        self.P_const = np.concatenate(blocks_v) if blocks_v else np.zeros(0)
+        self.c_const = c
+        lo = np.concatenate([wp.p_min_kw[rows], np.zeros(n), wp.p_l_min_kw,
+                             np.full(self.ns, st.p_min_kw if st is not None else 0.0)])
+        hi = np.concatenate([wp.p_max_kw[rows], np.full(n, np.inf), wp.p_l_max_kw,
+                             np.full(self.ns, st.p_max_kw if st is not None else 0.0)])
+        self.x_l, self.x_u = lo, hi
+        self.w_m = wp.w[rows]
+
+    def P(self, p: np.ndarray) -> sp.csc_matrix:
+        h = self.w_m / (1.0 + p) ** 2
+        data = np.concatenate([h, self.P_const])
+        mat = sp.csc_matrix((data, (self.P_r, self.P_c)), shape=(self.nz, self.nz))
+        return mat
+
+    def c(self, p: np.ndarray) -> np.ndarray:
+        h = self.w_m / (1.0 + p) ** 2
+        c = self.c_const.copy()
+        c[:self.m] = -self.w_m / (1.0 + p) - h * p
+        return c
+
+    def objective(self, z: np.ndarray) -> float:
+        """Welfare (maximisation sense) of a full variable vector."""
+        wp = self.wp
+        p = z[:self.m]
+        u = z[self.i_u:self.i_u + wp.n_ev]
+        p_l = z[self.i_l:self.i_l + wp.horizon]
+        p_s = z[self.i_s:] if self.ns else np.zeros(wp.horizon)
+        g = p_l - p_s
+        val = float(np.sum(self.w_m * np.log1p(np.maximum(p, -1 + 1e-300)))) - float(np.sum(wp.a * g * g + wp.b * g))
+        val -= wp.pi * float(np.sum(u))
+        st = wp.storage
+        if st is not None:
+            x = st.x_kwh - st.delta * wp.dt_h * np.cumsum(p_s)
+            val -= st.rho * float(np.sum((x - st.x_ref_kwh) ** 2))
+        return val
+
+
+def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, eps_abs: float = 1e-9,
+                  eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
+    """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP."""
+    n, H = wp.n_ev, wp.horizon
+    if H < 1:
+        raise ProblemError("horizon must be >= 1")
+    s = _Structure(wp)
+    # start: each EV spreads its request evenly over its window (curvature point only)
+    win = np.maximum(wp.end - wp.start, 1)
+    p = np.clip(wp.e_kwh / (wp.eta * wp.dt_h * win), wp.p_min_kw, wp.p_max_kw)[s.ev_of]
+    solver = piqp.SparseSolver()
+    solver.settings.eps_abs = eps_abs
+    solver.settings.eps_rel = eps_rel
+    solver.settings.max_iter = qp_max_iter
+    solver.settings.verbose = False
+    P0 = s.P(p)
+    solver.setup(P=P0, c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
+    z = None
+    f = -np.inf
+    qp_iters = 0
+    converged = False
+    it = 0
+    y = np.zeros(n + H)
+    for it in range(1, max_iter + 1):
+        if it > 1:
+            solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))
+        status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
+        qp_iters += int(solver.result.info.iter)
+        if status is not SolverStatus.SOLVED:
+            raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
+                              status=status.value, slot=wp.slot, n_ev=n)
+        z_qp = np.array(solver.result.x)
+        y = np.array(solver.result.y)
+        if z is None:
+            z, f = z_qp, s.objective(z_qp)
+            continue
+        d = z_qp - z
+        step = float(np.max(np.abs(d[:s.m]), initial=0.0))
+        scale = 1.0 + float(np.max(np.abs(z), initial=0.0))
+        if step <= tol * scale:
+            z = z_qp
+            converged = True
+            break
+        t = 1.0
+        while True:  # backtracking on the true (concave) welfare along the feasible segment
+            z_t = z + t * d
+            f_t = s.objective(z_t)
+            if f_t >= f - 1e-14 * max(1.0, abs(f)) or t < 1e-6:
+                break
+            t *= 0.5
+        z, f = z_t, f_t
+        if t == 1.0 and step <= 1e3 * tol * scale:
+            # the QP's optimum was accepted whole and barely moved: one more solve makes it exact
+            continue
+    p = z[:s.m]
+    P = np.zeros((n, H))
+    P[s.ev_of, s.tau_of] = p
+    p_l = z[s.i_l:s.i_l + H].copy()
+    p_s = z[s.i_s:].copy() if s.ns else np.zeros(H)
+    res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
+    return WelfareSolution(
+        p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
+        nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp_iters,
+        balance_residual_kw=res, converged=converged,
+    )

@@ -1,0 +1,161 @@
+"""PIQP behind a small typed wrapper: keyword arguments only, shapes checked, status mapped.
+
+PIQP solves ``min 1/2 x'Px + c'x  s.t.  A x = b,  h_l <= G x <= h_u,  x_l <= x <= x_u`` and
+reports multipliers with the convention ``P x + c + A'y + G'(z_u - z_l) + (z_bu - z_bl) = 0``.
+Only the upper triangle of ``P`` is read, so the wrapper passes ``triu(P)``. Wrong shapes make
+PIQP segfault on ``solve()``, so every shape is checked before ``setup()``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+import scipy.sparse as sp
+
+from evsim.errors import ProblemError, SolverError
+
+__all__ = ["SolverStatus", "QP", "QPResult", "DenseQP", "solve_sparse"]
+
+
+class SolverStatus(enum.Enum):
+    SOLVED = "solved"
+    MAX_ITER = "max_iter_reached"
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    DUAL_INFEASIBLE = "dual_infeasible"
+    NUMERICS = "numerics"
+    UNSOLVED = "unsolved"
+    INVALID_SETTINGS = "invalid_settings"
+
+
+_STATUS = {
+    piqp.PIQP_SOLVED: SolverStatus.SOLVED,
+    piqp.PIQP_MAX_ITER_REACHED: SolverStatus.MAX_ITER,
+    piqp.PIQP_PRIMAL_INFEASIBLE: SolverStatus.PRIMAL_INFEASIBLE,
+    piqp.PIQP_DUAL_INFEASIBLE: SolverStatus.DUAL_INFEASIBLE,
+    piqp.PIQP_NUMERICS: SolverStatus.NUMERICS,
+    piqp.PIQP_UNSOLVED: SolverStatus.UNSOLVED,
+    piqp.PIQP_INVALID_SETTINGS: SolverStatus.INVALID_SETTINGS,
+}
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class QP:
+    """A QP in PIQP's names. ``P`` may be dense or scipy-sparse; None means absent."""
+
+    P: object
+    c: np.ndarray
+    A: object = None
+    b: np.ndarray | None = None
+    G: object = None
+    h_l: np.ndarray | None = None
+    h_u: np.ndarray | None = None
+    x_l: np.ndarray | None = None
+    x_u: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return int(np.shape(self.c)[0])
+
+    def check(self) -> None:
+        n = self.n
+        errs = []
+        if tuple(self.P.shape) != (n, n):
+            errs.append(f"P is {self.P.shape}, expected ({n}, {n})")
+        for mat, vecs, name in ((self.A, (self.b,), "A"), (self.G, (self.h_l, self.h_u), "G")):
+            if mat is None:
+                continue
+            if mat.shape[1] != n:
+                errs.append(f"{name} has {mat.shape[1]} columns, expected {n}")
+            for v in vecs:
+                if v is None or np.shape(v) != (mat.shape[0],):
+                    errs.append(f"a bound of {name} has shape {np.shape(v)}, expected ({mat.shape[0]},)")
+        for name in ("x_l", "x_u"):
+            v = getattr(self, name)
+            if v is not None and np.shape(v) != (n,):
+                errs.append(f"{name} has shape {np.shape(v)}, expected ({n},)")
+        if errs:
+            raise ProblemError("QP shapes do not match: " + "; ".join(errs))
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class QPResult:
+    status: SolverStatus
+    x: np.ndarray
+    y: np.ndarray
+    z_l: np.ndarray
+    z_u: np.ndarray
+    iterations: int
+    primal_res: float
+    dual_res: float
+    duality_gap: float
+
+    def is_optimal(self, eps: float = 1e-6) -> bool:
+        return (self.status is SolverStatus.SOLVED and self.primal_res <= eps
+                and self.dual_res <= eps)
+
+
+def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int) -> None:
+    solver.settings.eps_abs = eps_abs
+    solver.settings.eps_rel = eps_rel
+    solver.settings.max_iter = max_iter
+    solver.settings.verbose = False
+
+
+def _result(solver, status) -> QPResult:
+    r = solver.result
+    return QPResult(
+        status=_STATUS.get(status, SolverStatus.UNSOLVED),
+        x=np.array(r.x), y=np.array(r.y), z_l=np.array(r.z_l), z_u=np.array(r.z_u),
+        iterations=int(r.info.iter), primal_res=float(r.info.primal_res),
+        dual_res=float(r.info.dual_res), duality_gap=float(r.info.duality_gap),
+    )
+
+
+def _vec(v):
+    return None if v is None else np.ascontiguousarray(v, dtype=np.float64)
+
+
+class DenseQP:
+    """A dense QP set up once; only the linear term ``c`` changes between solves."""
+
+    def __init__(self, qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250):
+        qp.check()
+        self._solver = piqp.DenseSolver()
+        _settings(self._solver, eps_abs, eps_rel, max_iter)
+        dense = lambda m: None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))  # noqa: E731
+        self._solver.setup(
+            P=np.asfortranarray(np.triu(np.asarray(qp.P, dtype=np.float64))), c=_vec(qp.c),
+            A=dense(qp.A), b=_vec(qp.b), G=dense(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u),
+            x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
+        )
+        self.n = qp.n
+
+    def solve(self, c: np.ndarray | None = None) -> QPResult:
+        if c is not None:
+            if np.shape(c) != (self.n,):
+                raise ProblemError(f"c has shape {np.shape(c)}, expected ({self.n},)")
+            self._solver.update(c=_vec(c))
+        return _result(self._solver, self._solver.solve())
+
+
+def solve_sparse(qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,
+                 context: str = "", slot: int | None = None, n_ev: int | None = None,
+                 raise_on_failure: bool = True) -> QPResult:
+    """Set up and solve one sparse QP; a non-solved status raises `SolverError` with context."""
+    qp.check()
+    solver = piqp.SparseSolver()
+    _settings(solver, eps_abs, eps_rel, max_iter)
+    csc = lambda m: None if m is None else sp.csc_matrix(m, dtype=np.float64)  # noqa: E731
+    solver.setup(
+        P=sp.triu(sp.csc_matrix(qp.P, dtype=np.float64), format="csc"), c=_vec(qp.c),
+        A=csc(qp.A), b=_vec(qp.b), G=csc(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u),
+        x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
+    )
+    res = _result(solver, solver.solve())
+    if raise_on_failure and res.status is not SolverStatus.SOLVED:
+        raise SolverError(f"PIQP did not solve {context or 'the QP'} ({qp.n} variables)",
+                          status=res.status.value, slot=slot, n_ev=n_ev)
+    return res

@@ -1,0 +1,297 @@
+"""The SimPy world: EV processes, the station's plugs, the storage, the DSO and the market clock.
+
+Simulated time is an integer number of minutes. Events at the same instant run in fixed
+phases: departures, then arrivals, then the market clock, so that the clock sees every EV that
+arrives at a slot boundary and an arrival finds the plug that a departure at the same instant
+has freed. EV processes own events only; their state lives in arrays indexed by session row.
+
+At each slot boundary ``k`` the market clock
+
+1. integrates slot ``k - 1`` exactly: an EV that left at ``t_leave`` inside the slot receives
+   ``eta * p * (t_leave - t_k-1) / 60`` kWh; the storage follows its setpoint, reduced when an
+   early departure would have turned its discharge into export;
+2. builds the `SlotProblem` of slot ``k`` from the plugged EVs with energy left to charge;
+3. calls ``mechanism.clear`` and applies the `SlotDecision` after physical checks (power limits,
+   request, station limit, storage power and state-of-charge limits), counting each clip.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import simpy
+from simpy.events import Event
+
+from evsim.errors import EvsimError, ProblemError, SolverError
+from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
+from evsim.recorder import Recorder
+from evsim.scenario import Scenario
+
+__all__ = ["World", "PhaseTimeout", "PHASE_DEPART", "PHASE_ARRIVE", "PHASE_MARKET",
+           "fallback_decision", "STATUS"]
+
+PHASE_DEPART, PHASE_ARRIVE, PHASE_MARKET = 0, 1, 2
+# session status codes
+PENDING, QUEUED, PLUGGED, DEPARTED, REJECTED, LEFT_QUEUE = range(6)
+STATUS = {PENDING: "pending", QUEUED: "queued", PLUGGED: "plugged", DEPARTED: "departed",
+          REJECTED: "rejected", LEFT_QUEUE: "left_queue"}
+_TOL_KW = 1e-7
+
+
+class PhaseTimeout(Event):
+    """A timeout that fires in a given phase among the events of the same instant."""
+
+    def __init__(self, env: simpy.Environment, delay: int, phase: int):
+        if delay < 0:
+            raise ProblemError(f"negative delay {delay}")
+        super().__init__(env)
+        self._ok = True
+        self._value = None
+        env.schedule(self, phase, delay)
+
+
+@dataclass
+class _Applied:
+    p_kw: np.ndarray  # setpoints of the rows in `rows`
+    rows: np.ndarray
+    p_s_kw: float
+    price: float
+    decision: SlotDecision
+    problem: SlotProblem
+    wall_s: float
+
+
+def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
+    """The documented fallback when a mechanism fails: every EV at the most it can take, scaled
+    down to the station limit, storage idle, price = DSO marginal cost of the load."""
+    p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
+    p = np.where(problem.window > 0, p, 0.0)
+    total = p.sum()
+    limit = problem.p_l_max_kw[0]
+    if total > limit > 0:
+        p = p * (limit / total)
+    elif limit <= 0:
+        p = np.zeros_like(p)
+    g = p.sum()
+    price = 2 * problem.a_c_per_kw2h * g + problem.b_c_per_kwh[0]
+    diag = SlotDiagnostics(converged=False, fallback=True, status="fallback", note=reason)
+    return SlotDecision(p_kw=p, p_s_kw=0.0, price_c_per_kwh=np.full(problem.horizon, price),
+                        diagnostics=diag)
+
+
+class _Progress:
+    def __init__(self, total: int, mode: str):
+        self.total = total
+        self.on = mode == "always" or (mode == "auto" and sys.stderr.isatty())
+        self._last = -1
+
+    def update(self, k: int) -> None:
+        if not self.on:
+            return
+        pct = int(100 * k / max(self.total, 1))
+        if pct != self._last:
+            self._last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\revsim [{bar:<25}] {k}/{self.total} slots")
+            sys.stderr.flush()
+        if k >= self.total:
+            sys.stderr.write("\n")
+
+
+class World:
+    """One simulated run of a scenario under a mechanism."""
+
+    def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
+                 horizon: str = "latest_departure", horizon_slots: int = 96,
+                 pi_c_per_kwh: float = 1000.0, initial_price_c_per_kwh: float = 16.0,
+                 on_solver_failure: str = "fallback", progress: str = "never"):
+        self.sc = scenario
+        self.mechanism = mechanism
+        self.rec = recorder
+        self.horizon_mode = horizon
+        self.horizon_slots = int(horizon_slots)
+        self.pi = float(pi_c_per_kwh)
+        self.on_failure = on_solver_failure
+        self.progress = _Progress(scenario.n_slots, progress)
+        s = scenario.sessions
+        n = len(s)
+        self.arrival = s["arrival_min"].to_numpy(np.int64)
+        self.departure = s["departure_min"].to_numpy(np.int64)
+        self.announced = s["announced_departure_min"].to_numpy(np.int64)
+        self.depart_slot = self.announced // scenario.dt_min
+        self.request = s["energy_kwh"].to_numpy(float)
+        self.p_max = s["p_max_kw"].to_numpy(float)
+        self.p_min = s["p_min_kw"].to_numpy(float)
+        self.eta = s["eta"].to_numpy(float)
+        self.w = s["w"].to_numpy(float)
+        self.remaining = self.request.copy()
+        self.delivered = np.zeros(n)
+        self.status = np.full(n, PENDING, dtype=np.int8)
+        self.plug_in = np.full(n, -1, dtype=np.int64)
+        self.leave = np.full(n, -1, dtype=np.int64)
+        self.x_kwh = scenario.storage.x_kwh if scenario.storage is not None else 0.0
+        self.prev_price = np.array([float(initial_price_c_per_kwh)])
+        self.free_plugs = scenario.n_plugs
+        self.queue: list[int] = []
+        self.env = simpy.Environment()
+        self._applied: _Applied | None = None
+
+    # ---------------------------------------------------------------- EV processes
+    def _ev(self, i: int):
+        env = self.env
+        yield PhaseTimeout(env, int(self.arrival[i]), PHASE_ARRIVE)
+        if self.free_plugs > 0:
+            self._plug(i)
+        elif self.sc.on_plugs_full == "queue":
+            self.status[i] = QUEUED
+            self.queue.append(i)
+        else:
+            self.status[i] = REJECTED
+            return
+        yield PhaseTimeout(env, int(self.departure[i] - env.now), PHASE_DEPART)
+        self.leave[i] = env.now
+        if self.status[i] == QUEUED:
+            self.queue.remove(i)
+            self.status[i] = LEFT_QUEUE
+            return
+        self.status[i] = DEPARTED
+        self.free_plugs += 1
+        while self.queue and self.free_plugs > 0:
+            self._plug(self.queue.pop(0))
+
+    def _plug(self, i: int) -> None:
+        self.free_plugs -= 1
+        self.status[i] = PLUGGED
+        self.plug_in[i] = self.env.now
+
+    # ---------------------------------------------------------------- market clock
+    def _clock(self):
+        env, sc = self.env, self.sc
+        for k in range(sc.n_slots + 1):
+            delay = k * sc.dt_min - env.now
+            yield PhaseTimeout(env, delay, PHASE_MARKET)
+            if k > 0:
+                self._integrate(k - 1)
+            self.progress.update(k)
+            if k == sc.n_slots:
+                return
+            self._clear(k)
+
+    def _problem(self, k: int) -> tuple[SlotProblem, np.ndarray]:
+        sc = self.sc
+        rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
+        rel = self.depart_slot[rows] - k
+        if self.horizon_mode == "fixed":
+            H = self.horizon_slots
+        else:
+            H = int(min(max(1, rel.max(initial=1)), self.horizon_slots))
+        window = np.clip(rel, 0, H)
+        e = self.remaining[rows]
+        eta = self.eta[rows]
+        # p_min cannot force more energy than requested: it is lowered where it would
+        p_min = np.minimum(self.p_min[rows], e / np.maximum(eta * sc.dt_h * np.maximum(window, 1), 1e-300))
+        storage = None
+        if sc.storage is not None:
+            st = sc.storage
+            storage = StorageState(x_kwh=min(max(self.x_kwh, 0.0), st.capacity_kwh), x_ref_kwh=st.x_ref_kwh,
+                                   capacity_kwh=st.capacity_kwh, p_min_kw=st.p_min_kw,
+                                   p_max_kw=st.p_max_kw, delta=st.delta, rho=st.rho)
+        problem = SlotProblem(
+            slot=k, dt_h=sc.dt_h, horizon=H, ev_id=rows, e_kwh=e, p_max_kw=self.p_max[rows],
+            p_min_kw=p_min, eta=eta, w=self.w[rows], window=window, a_c_per_kw2h=sc.a_c_per_kw2h,
+            b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
+            p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
+            pi_c_per_kwh=self.pi, prev_price_c_per_kwh=self.prev_price,
+        )
+        return problem, rows
+
+    def _clear(self, k: int) -> None:
+        problem, rows = self._problem(k)
+        t0 = time.perf_counter()
+        try:
+            decision = self.mechanism.clear(problem)
+            decision.check_against(problem)
+        except (SolverError, ProblemError) as exc:
+            if self.on_failure == "stop":
+                raise SolverError(f"mechanism {getattr(self.mechanism, 'name', '?')} failed: {exc}",
+                                  slot=k, n_ev=problem.n_ev) from exc
+            decision = fallback_decision(problem, f"{type(exc).__name__}: {exc}")
+        wall = time.perf_counter() - t0
+        diag = decision.diagnostics
+        if not diag.converged and not diag.fallback and self.on_failure == "stop":
+            raise SolverError(f"mechanism {getattr(self.mechanism, 'name', '?')} did not converge "
+                              f"(residual {diag.residual_kw:.3g} kW after {diag.iterations} iterations)",
+                              status="not_converged", slot=k, n_ev=problem.n_ev)
+        sc = self.sc
+        p = np.asarray(decision.p_kw, dtype=float).copy()
+        counts = self.rec.counts
+        neg = p < -_TOL_KW
+        over = p > problem.p_max_kw + _TOL_KW
+        if neg.any() or over.any():
+            counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
+        p = np.clip(p, 0.0, problem.p_max_kw)
+        full = problem.e_kwh / (problem.eta * sc.dt_h)
+        overfill = p > full * (1 + 1e-9) + _TOL_KW
+        counts["setpoints_clipped_to_request"] += int(overfill.sum())
+        p = np.minimum(p, full)
+        limit = sc.p_l_max_kw
+        total = p.sum()
+        if decision.enforce_station_limit and total > limit + 1e-6 * max(1.0, limit):
+            counts["slots_station_limit_enforced_by_world"] += 1
+            p *= limit / total
+        p_s = decision.p_s_kw
+        if sc.storage is not None:
+            st = sc.storage
+            lo = max(st.p_min_kw, (self.x_kwh - st.capacity_kwh) / (st.delta * sc.dt_h))
+            hi = min(st.p_max_kw, self.x_kwh / (st.delta * sc.dt_h), p.sum() - sc.g_min_kw)
+            hi = max(hi, lo)
+            if p_s < lo - _TOL_KW or p_s > hi + _TOL_KW:
+                counts["storage_setpoints_clipped"] += 1
+            p_s = float(min(max(p_s, lo), hi))
+        else:
+            p_s = 0.0
+        self.prev_price = np.asarray(decision.price_c_per_kwh, dtype=float)
+        self._applied = _Applied(p_kw=p, rows=rows, p_s_kw=p_s, price=float(self.prev_price[0]),
+                                 decision=decision, problem=problem, wall_s=wall)
+
+    def _integrate(self, k: int) -> None:
+        a = self._applied
+        sc = self.sc
+        t0, t1 = k * sc.dt_min, (k + 1) * sc.dt_min
+        rows = a.rows
+        leave = self.leave[rows]
+        end = np.where((leave >= 0) & (leave < t1), leave, t1)
+        frac = (end - t0) / sc.dt_min
+        p_avg = a.p_kw * frac  # average power over the slot [kW]
+        energy = self.eta[rows] * p_avg * sc.dt_h
+        self.delivered[rows] += energy
+        self.remaining[rows] = np.maximum(self.remaining[rows] - energy, 0.0)
+        load = float(p_avg.sum())
+        p_s = a.p_s_kw
+        if sc.storage is not None:
+            if load - p_s < sc.g_min_kw - _TOL_KW:  # departures mid-slot: do not export
+                self.rec.counts["storage_reduced_after_early_departures"] += 1
+                p_s = load - sc.g_min_kw
+            self.x_kwh = self.x_kwh - sc.storage.delta * sc.dt_h * p_s
+            self.x_kwh = min(max(self.x_kwh, 0.0), sc.storage.capacity_kwh)
+        self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_avg_kw=p_avg, energy_kwh=energy,
+                             load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=a.price, wall_s=a.wall_s,
+                             n_plugged=int(np.sum(self.status == PLUGGED)))
+
+    # ---------------------------------------------------------------- run
+    def run(self) -> Recorder:
+        prepare = getattr(self.mechanism, "prepare", None)
+        if callable(prepare):
+            prepare(self.sc)
+        for i in range(len(self.arrival)):
+            self.env.process(self._ev(i))
+        clock = self.env.process(self._clock())
+        try:
+            self.env.run(until=clock)
+        except EvsimError:
+            raise
+        self.rec.finish_sessions(self)
+        return self.rec

@@ -1,0 +1,303 @@
+"""The paper's mechanism: Lagrangian dual decomposition of the slot problem, cleared by an
+aggregator that iterates on a real-time price vector (Di Giorgio et al., Section V).
+
+Each iteration is one market round: the aggregator broadcasts ``lambda`` (H floats) to every
+EV and to the DSO; each EV answers its best-response curve (`evsim.agents.ev`), the DSO its
+offer ``P_l`` and storage plan (`evsim.agents.dso`); the aggregator updates the prices from the
+imbalance ``r = P_l - sum_i p_i`` (the gradient of the dual function D). It stops when
+``max_tau |r_tau| <= tol_kw`` or after ``max_iter`` rounds.
+
+Price rules (``price_rule``):
+
+- ``fixed``: the paper's projected gradient, ``lambda <- max(lambda - step_size * r, floor)``;
+- ``newton`` (default): a projected Newton step on the dual with a line search on D. Besides
+  its curve, each EV reports the curve's price sensitivity (one more float per slot of its
+  window) and the DSO its offer's Jacobian; the aggregator sums them into the dual Hessian
+  ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). No step to tune,
+  and a handful of rounds per slot from 1 EV to 10,000 (docs/mechanisms.md has measurements).
+- ``bb``: spectral projected gradient, Barzilai-Borwein steps with a non-monotone line search
+  on D (Birgin, Martinez & Raydan 2000): curves only, no tuning, but many more rounds.
+
+Warm start (``warm_start``): ``paper`` sets every price to the previous slot's real-time price;
+``shift`` uses the previous slot's price vector shifted by one slot (its last entry repeated).
+
+If a slot does not converge the station still draws only what the EVs draw, clipped to the
+station limit; the slot is flagged (``converged = False``) and counted in the summary.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from evsim.agents.dso import DsoAgent
+from evsim.agents.ev import fleet_best_response
+from evsim.errors import ConfigError
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+
+__all__ = ["LagrangianMPC", "warm_start_prices"]
+
+PRICE_RULES = ("newton", "bb", "fixed")
+WARM_STARTS = ("shift", "paper")
+
+
+def warm_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
+    """Initial price vector of the slot's price loop."""
+    prev = problem.prev_price_c_per_kwh
+    H = problem.horizon
+    if mode == "paper" or prev.size < 2:
+        return np.full(H, float(prev[0]))
+    shifted = prev[1:]
+    if shifted.size >= H:
+        return shifted[:H].copy()
+    return np.concatenate([shifted, np.full(H - shifted.size, shifted[-1])])
+
+
+class LagrangianMPC:
+    """Aggregator of the decomposed market (see the module docstring for the parameters)."""
+
+    name = "lagrangian_mpc"
+
+    def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
+                 max_iter: int = 2000, warm_start: str = "shift", price_floor_c_per_kwh: float | str | None = "auto",
+                 bb_memory: int = 10, record_iterations: bool = True):
+        if price_rule not in PRICE_RULES:
+            raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
+        if warm_start not in WARM_STARTS:
+            raise ConfigError(f"mechanism.warm_start={warm_start!r} is invalid: allowed: {', '.join(WARM_STARTS)}")
+        if not (isinstance(step_size, (int, float)) and step_size > 0):
+            raise ConfigError(f"mechanism.step_size={step_size!r} is invalid: must be > 0")
+        if not (isinstance(tol_kw, (int, float)) and tol_kw > 0):
+            raise ConfigError(f"mechanism.tol_kw={tol_kw!r} is invalid: must be > 0")
+        if not (isinstance(max_iter, int) and max_iter >= 1):
+            raise ConfigError(f"mechanism.max_iter={max_iter!r} is invalid: must be an integer >= 1")
+        if not (isinstance(bb_memory, int) and bb_memory >= 1):
+            raise ConfigError(f"mechanism.bb_memory={bb_memory!r} is invalid: must be an integer >= 1")
+        if not (price_floor_c_per_kwh is None or price_floor_c_per_kwh == "auto"
+                or isinstance(price_floor_c_per_kwh, (int, float))):
+            raise ConfigError(f"mechanism.price_floor_c_per_kwh={price_floor_c_per_kwh!r} is invalid: "
+                              "a number, 'auto' (0 for the fixed rule, none otherwise) or null (no floor)")
+        self.price_rule = price_rule
+        self.step_size = float(step_size)
+        self.tol_kw = float(tol_kw)
+        self.max_iter = int(max_iter)
+        self.warm_start = warm_start
+        self.price_floor = price_floor_c_per_kwh
+        self.bb_memory = int(bb_memory)
+        self.record_iterations = bool(record_iterations)
+        self._alpha: float | None = None  # the last BB step, carried to the next slot
+
+    def _floor(self, problem: SlotProblem) -> float:
+        if self.price_floor is None:
+            return -np.inf
+        if self.price_floor == "auto":  # the paper projects its gradient step on lambda >= 0
+            return 0.0 if self.price_rule == "fixed" else -np.inf
+        return float(self.price_floor)
+
+    def clear(self, problem: SlotProblem) -> SlotDecision:
+        t0 = time.perf_counter()
+        n, H = problem.n_ev, problem.horizon
+        floor = self._floor(problem)
+        dso = DsoAgent(problem)
+        window_floats = int(problem.window.sum())
+        state = {"nu": None, "evals": 0}
+        residuals: list[float] = []
+        changes: list[float] = []
+
+        derivs = self.price_rule == "newton"
+
+        def evaluate(lam: np.ndarray):
+            fleet = fleet_best_response(problem, lam, nu0=state["nu"], sensitivities=derivs)
+            state["nu"] = fleet.nu
+            offer = dso.respond(lam, jacobian=derivs)
+            r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
+            state["evals"] += 1
+            return fleet, offer, r, fleet.value + offer.value
+
+        lam = np.maximum(warm_start_prices(problem, self.warm_start), floor)
+        fleet, offer, r, D = evaluate(lam)
+        residuals.append(float(np.abs(r).max()))
+        changes.append(0.0)
+        converged = residuals[-1] <= self.tol_kw
+        if self.price_rule == "fixed":
+            while not converged and state["evals"] < self.max_iter:
+                new = np.maximum(lam - self.step_size * r, floor)
+                changes.append(float(np.abs(new - lam).max()))
+                lam = new
+                fleet, offer, r, D = evaluate(lam)
+                residuals.append(float(np.abs(r).max()))
+                converged = residuals[-1] <= self.tol_kw
+        elif self.price_rule == "newton":
+            lam, fleet, offer, r, converged = self._newton(problem, lam, fleet, offer, r, D, floor, evaluate,
+                                                           residuals, changes, converged, state)
+        else:
+            lam, fleet, offer, r, converged = self._spg(problem, lam, fleet, offer, r, D, floor, evaluate,
+                                                        residuals, changes, converged, state)
+        p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
+        total = p0.sum()
+        limit = problem.p_l_max_kw[0]
+        note = ""
+        if not converged and total > limit:
+            p0 *= limit / total  # never more than the station may draw, even unbalanced
+            note = f"EV setpoints scaled by {limit / total:.4f} to the station limit"
+        iters = state["evals"]
+        diag = SlotDiagnostics(
+            iterations=iters, residual_kw=residuals[-1], converged=bool(converged),
+            wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
+            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)),
+            status="converged" if converged else "max_iter", note=note,
+            residual_trace_kw=np.asarray(residuals) if self.record_iterations else None,
+            price_change_trace=np.asarray(changes) if self.record_iterations else None,
+        )
+        plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
+        return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
+                            diagnostics=diag)
+
+    def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:
+        """Floats sent per round beyond prices and curves: values (bb, newton), sensitivities
+        and the DSO's Jacobian (newton)."""
+        n, H = problem.n_ev, problem.horizon
+        if self.price_rule == "bb":
+            return n + 1
+        if self.price_rule == "newton":
+            return n + 1 + window_floats + n + (H * H if problem.storage is not None else H)
+        return 0
+
+    @staticmethod
+    def _hessian(fleet, offer) -> np.ndarray:
+        """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports."""
+        s = fleet.sens
+        H = s.shape[1]
+        jac = offer.jacobian
+        Hm = np.array(jac, dtype=float) if jac.ndim == 2 else np.diag(jac)
+        Hm[np.diag_indices(H)] += s.sum(axis=0)
+        b = fleet.binding
+        if np.any(b):
+            sb = s[b]
+            S = sb.sum(axis=1)
+            ok = S > 0
+            V = sb[ok] / np.sqrt(S[ok])[:, None]
+            Hm -= V.T @ V
+        return Hm
+
+    @staticmethod
+    def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
+        """A box that contains an optimal price vector: no EV pays more than its utility's
+        slope plus the unmet-energy penalty, and the DSO's marginal cost is bounded on its range."""
+        st = problem.storage
+        g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
+        ev_max = float(np.max(problem.pi_c_per_kwh * problem.eta * problem.dt_h + problem.w, initial=0.0))
+        rho_term = 2.0 * st.rho * st.capacity_kwh * problem.horizon if st else 0.0
+        hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + rho_term + 1.0
+        lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
+                                               - problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0)) * problem.dt_h
+                                               - rho_term - 1.0)
+        return lo, hi
+
+    def _newton(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
+        """Projected Newton on the dual, with a line minimisation along the Newton direction.
+
+        The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
+        is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
+        regula falsi until ``|phi'(t)| <= 0.1 |phi'(0)|``. Near the optimum the full step passes
+        at once. Slots where no agent responds to its price (every EV at a power limit, the DSO
+        at a station limit) have no curvature; there the direction is the gradient, scaled by the
+        expansion. Prices stay in `price_box`, which contains an optimal price vector.
+        """
+        H = problem.horizon
+        lo, hi = self.price_box(problem, floor)
+        mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
+        alpha = np.full(H, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        while not converged and state["evals"] < self.max_iter:
+            Hm = self._hessian(fleet, offer)
+            Hm = 0.5 * (Hm + Hm.T)
+            diag = np.diag(Hm)
+            scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+            held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
+            flat = (diag <= 1e-9 * scale) & ~held
+            curved = ~flat & ~held
+            d = np.zeros(H)
+            if np.any(curved):
+                idx = np.flatnonzero(curved)
+                sub = Hm[np.ix_(idx, idx)] + mu_rel * scale * np.eye(idx.size)
+                try:
+                    d[idx] = -np.linalg.solve(sub, r[idx])
+                except np.linalg.LinAlgError:
+                    d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
+            d[flat] = -alpha[flat] * r[flat]
+            r_before = r
+            slope0 = float(r @ d)
+            if not slope0 < 0:
+                break
+            t_lo, s_lo = 0.0, slope0
+            t_hi, s_hi = None, None
+            t = 1.0
+            best = None
+            for _ in range(60):
+                trial = np.clip(lam + t * d, lo, hi)
+                f_t, o_t, r_t, D_t = evaluate(trial)
+                residuals.append(float(np.abs(r_t).max()))
+                changes.append(float(np.abs(trial - lam).max()))
+                slope = float(r_t @ d)
+                best = (trial, f_t, o_t, r_t, D_t)
+                if (abs(slope) <= 0.1 * abs(slope0) or residuals[-1] <= self.tol_kw
+                        or state["evals"] >= self.max_iter):
+                    break
+                if slope < 0:
+                    t_lo, s_lo = t, slope
+                    if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
+                        break  # against the price box: no further to go along d
+                else:
+                    t_hi, s_hi = t, slope
+                if t_hi is None:
+                    t *= 4.0
+                else:  # regula falsi on the monotone phi'
+                    t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
+                    if not (t_lo < t < t_hi):
+                        t = 0.5 * (t_lo + t_hi)
+            lam, fleet, offer, r, D = best
+            converged = residuals[-1] <= self.tol_kw
+            # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
+            # further next time; one that overshot comes back with a quarter of the step
+            same = np.sign(r) == np.sign(r_before)
+            alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
+            alpha = np.clip(alpha, 1e-12, hi - lo)
+            # damping follows the step the line search kept: long steps that had to be cut
+            # back mean the local model is poor (kinks ahead), full steps that it is good
+            mu_rel = max(mu_rel * 0.1, 1e-12) if 0.5 <= t <= 2.0 else min(mu_rel * 10.0 / max(min(t, 1.0), 1e-3), 1.0) if t < 0.5 else mu_rel
+        return lam, fleet, offer, r, converged
+
+    def _spg(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
+        """Spectral projected gradient on the dual: min D(lambda) s.t. lambda >= floor."""
+        gamma = 1e-4
+        a_min, a_max = 1e-10, 1e10
+        alpha = self._alpha if self._alpha is not None else 2.0 * problem.a_c_per_kw2h
+        history = [D]
+        while not converged and state["evals"] < self.max_iter:
+            d = np.maximum(lam - alpha * r, floor) - lam
+            gd = float(r @ d)
+            if gd >= 0:  # projected step is no descent direction: at a (numerically) optimal point
+                break
+            f_ref = max(history[-self.bb_memory:])
+            t = 1.0
+            while True:
+                trial = lam + t * d
+                f_t, o_t, r_t, D_t = evaluate(trial)
+                residuals.append(float(np.abs(r_t).max()))
+                changes.append(float(np.abs(trial - lam).max()))
+                if D_t <= f_ref + gamma * t * gd or state["evals"] >= self.max_iter or residuals[-1] <= self.tol_kw:
+                    break
+                # safeguarded quadratic interpolation of the step
+                denom = 2.0 * (D_t - D - t * gd)
+                t_new = -gd * t * t / denom if denom > 0 else 0.5 * t
+                t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+            s = trial - lam
+            y = r_t - r
+            sy = float(s @ y)
+            alpha = float(np.clip(float(s @ s) / sy, a_min, a_max)) if sy > 0 else a_max
+            lam, fleet, offer, r, D = trial, f_t, o_t, r_t, D_t
+            history.append(D)
+            converged = residuals[-1] <= self.tol_kw
+        self._alpha = alpha
+        return lam, fleet, offer, r, converged
