@@ -35,7 +35,7 @@ class DsoResponse:
 class DsoAgent:
     """Answers price vectors for one slot problem (the QP is built once, in the constructor)."""
 
-    def __init__(self, problem: SlotProblem, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10):
+    def __init__(self, problem: SlotProblem, *, eps_abs: float = 1e-11, eps_rel: float = 1e-12):
         self.problem = problem
         H = problem.horizon
         self.lo = np.maximum(problem.p_l_min_kw, problem.g_min_kw)
@@ -58,7 +58,7 @@ class DsoAgent:
         c = np.concatenate([problem.b_c_per_kwh, self._c_s])
         self._P, self._G, self._h_l, self._h_u, self._x_l, self._x_u = P, G, h_l, h_u, x_l, x_u
         self.qp = DenseQP(QP(P=P, c=c, G=G, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u),
-                          eps_abs=eps_abs, eps_rel=eps_rel)
+                          eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
 
     def respond(self, lam: np.ndarray, jacobian: bool = False) -> DsoResponse:
         """The offer for prices ``lam``; with ``jacobian`` also ``dP_l/dlambda`` at that point

@@ -189,6 +189,24 @@ class _Structure:
         return val
 
 
+def _new_solver(eps_abs, eps_rel, max_iter):
+    solver = piqp.SparseSolver()
+    solver.settings.eps_abs = eps_abs
+    solver.settings.eps_rel = eps_rel
+    solver.settings.max_iter = max_iter
+    solver.settings.verbose = False
+    # Every welfare problem is feasible by construction (u absorbs any request) and bounded
+    # (strictly concave utility, bounded powers): an infeasibility "certificate" can only be a
+    # numerical artefact, seen on well-posed instances. Make the detection practically inert.
+    solver.settings.eps_primal_inf = 1e-30
+    solver.settings.eps_dual_inf = 1e-30
+    # the objective is large (the unmet-energy penalty) next to the curves' marginal terms:
+    # PIQP's default duality-gap test would stop while prices are still off by ~1e-4
+    solver.settings.eps_duality_gap_abs = eps_abs
+    solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
+    return solver
+
+
 def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, eps_abs: float = 1e-9,
                   eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
     """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP."""
@@ -199,11 +217,7 @@ def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, 
     # start: each EV spreads its request evenly over its window (curvature point only)
     win = np.maximum(wp.end - wp.start, 1)
     p = np.clip(wp.e_kwh / (wp.eta * wp.dt_h * win), wp.p_min_kw, wp.p_max_kw)[s.ev_of]
-    solver = piqp.SparseSolver()
-    solver.settings.eps_abs = eps_abs
-    solver.settings.eps_rel = eps_rel
-    solver.settings.max_iter = qp_max_iter
-    solver.settings.verbose = False
+    solver = _new_solver(eps_abs, eps_rel, qp_max_iter)
     P0 = s.P(p)
     solver.setup(P=P0, c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
     z = None
@@ -214,7 +228,7 @@ def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, 
     y = np.zeros(n + H)
     for it in range(1, max_iter + 1):
         if it > 1:
-            solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))
+            solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
         status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
         qp_iters += int(solver.result.info.iter)
         if status is not SolverStatus.SOLVED:

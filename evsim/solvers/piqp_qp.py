@@ -97,11 +97,20 @@ class QPResult:
                 and self.dual_res <= eps)
 
 
-def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int) -> None:
+def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int, assume_feasible: bool = False) -> None:
     solver.settings.eps_abs = eps_abs
     solver.settings.eps_rel = eps_rel
     solver.settings.max_iter = max_iter
     solver.settings.verbose = False
+    # objectives dominated by large penalty terms: the default duality-gap test (1e-9 relative)
+    # stops while the small marginal terms are still off, so it is tied to eps_abs / eps_rel
+    solver.settings.eps_duality_gap_abs = eps_abs
+    solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
+    if assume_feasible:
+        # a problem feasible and bounded by construction: an infeasibility "certificate" can
+        # only be a numerical artefact (seen on well-posed instances), so detection is made inert
+        solver.settings.eps_primal_inf = 1e-30
+        solver.settings.eps_dual_inf = 1e-30
 
 
 def _result(solver, status) -> QPResult:
@@ -121,10 +130,11 @@ def _vec(v):
 class DenseQP:
     """A dense QP set up once; only the linear term ``c`` changes between solves."""
 
-    def __init__(self, qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250):
+    def __init__(self, qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,
+                 assume_feasible: bool = False):
         qp.check()
         self._solver = piqp.DenseSolver()
-        _settings(self._solver, eps_abs, eps_rel, max_iter)
+        _settings(self._solver, eps_abs, eps_rel, max_iter, assume_feasible)
         dense = lambda m: None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))  # noqa: E731
         self._solver.setup(
             P=np.asfortranarray(np.triu(np.asarray(qp.P, dtype=np.float64))), c=_vec(qp.c),
