@@ -41,6 +41,7 @@ class Centralised:
             # each EV sends its window, request and limits once; the planner sends back a curve
             floats=int(6 * n + 2 * problem.window.sum() + 4 * H),
             status="optimal" if sol.converged else "sqp_max_iter",
+            note=f"{sol.retries} QP step(s) retried with 100x looser tolerances" if sol.retries else "",
         )
         plan = Plan(p_kw=sol.p_kw, p_l_kw=sol.p_l_kw, p_s_kw=sol.p_s_kw, u_kwh=sol.u_kwh)
         p0 = sol.p_kw[:, 0] if n else np.zeros(0)

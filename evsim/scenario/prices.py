@@ -54,7 +54,7 @@ def load_price_file(path_or_name: str) -> pd.Series:
     dup = np.flatnonzero(ts.duplicated().to_numpy())
     if dup.size:
         raise DataError(f"{path}: row {int(dup[0]) + 2}, column 'utc_start': duplicate timestamp {ts.iloc[dup[0]]}")
-    order = np.diff(ts.to_numpy().astype("datetime64[s]").astype(np.int64))
+    order = np.diff(ts.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy().astype("datetime64[s]").astype(np.int64))
     if np.any(order <= 0):
         r = int(np.flatnonzero(order <= 0)[0]) + 1
         raise DataError(f"{path}: row {r + 2}, column 'utc_start': timestamps must be increasing ({ts.iloc[r]} after {ts.iloc[r - 1]})")

@@ -79,6 +79,7 @@ class WelfareSolution:
     qp_iterations: int
     balance_residual_kw: float
     converged: bool
+    retries: int = 0  # QP steps solved again with 100x looser tolerances after a stall
 
 
 def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
@@ -189,7 +190,7 @@ class _Structure:
         return val
 
 
-def _new_solver(eps_abs, eps_rel, max_iter):
+def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
     solver = piqp.SparseSolver()
     solver.settings.eps_abs = eps_abs
     solver.settings.eps_rel = eps_rel
@@ -202,8 +203,9 @@ def _new_solver(eps_abs, eps_rel, max_iter):
     solver.settings.eps_dual_inf = 1e-30
     # the objective is large (the unmet-energy penalty) next to the curves' marginal terms:
     # PIQP's default duality-gap test would stop while prices are still off by ~1e-4
-    solver.settings.eps_duality_gap_abs = eps_abs
-    solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
+    if not gap_default:
+        solver.settings.eps_duality_gap_abs = eps_abs
+        solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
     return solver
 
 
@@ -225,12 +227,21 @@ def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, 
     qp_iters = 0
     converged = False
     it = 0
+    retries = 0
     y = np.zeros(n + H)
     for it in range(1, max_iter + 1):
         if it > 1:
             solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
         status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
         qp_iters += int(solver.result.info.iter)
+        if status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
+            # tight tolerances can stall the interior point: retry this step 100x looser
+            solver = _new_solver(eps_abs * 100, eps_rel * 100, qp_max_iter, gap_default=True)
+            zp = z[:s.m] if z is not None else p
+            solver.setup(P=s.P(zp), c=s.c(zp), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
+            status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
+            qp_iters += int(solver.result.info.iter)
+            retries += 1
         if status is not SolverStatus.SOLVED:
             raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
                               status=status.value, slot=wp.slot, n_ev=n)
@@ -266,5 +277,5 @@ def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, 
     return WelfareSolution(
         p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
         nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp_iters,
-        balance_residual_kw=res, converged=converged,
+        balance_residual_kw=res, converged=converged, retries=retries,
     )

@@ -136,19 +136,32 @@ class DenseQP:
         self._solver = piqp.DenseSolver()
         _settings(self._solver, eps_abs, eps_rel, max_iter, assume_feasible)
         dense = lambda m: None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))  # noqa: E731
-        self._solver.setup(
+        self._data = dict(
             P=np.asfortranarray(np.triu(np.asarray(qp.P, dtype=np.float64))), c=_vec(qp.c),
             A=dense(qp.A), b=_vec(qp.b), G=dense(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u),
             x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
         )
+        self._solver.setup(**self._data)
+        self._c = self._data["c"]
+        self._eps = (eps_abs, eps_rel, max_iter, assume_feasible)
+        self.retries = 0
         self.n = qp.n
 
     def solve(self, c: np.ndarray | None = None) -> QPResult:
+        """Solve (with a new linear term); a stalled solve is retried once 100x looser."""
         if c is not None:
             if np.shape(c) != (self.n,):
                 raise ProblemError(f"c has shape {np.shape(c)}, expected ({self.n},)")
-            self._solver.update(c=_vec(c))
-        return _result(self._solver, self._solver.solve())
+            self._c = _vec(c)
+            self._solver.update(c=self._c)
+        res = _result(self._solver, self._solver.solve())
+        if res.status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
+            loose = piqp.DenseSolver()
+            _settings(loose, self._eps[0] * 100, self._eps[1] * 100, self._eps[2], self._eps[3])
+            loose.setup(**{**self._data, "c": self._c})
+            res = _result(loose, loose.solve())
+            self.retries += 1
+        return res
 
 
 def solve_sparse(qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,

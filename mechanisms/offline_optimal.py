@@ -1,0 +1,78 @@
+"""Perfect-foresight offline optimum: the whole run's welfare problem solved once.
+
+Through ``prepare(scenario)`` it sees every session in advance (arrival, *actual* departure,
+request, limits) and the whole price series; at the first slot it solves one welfare problem
+over the run (`evsim.solvers.central`, each EV's window from the slot boundary after its
+arrival to the last slot it stays in whole), and then the world plays the plan. It is the upper
+bound of welfare for online mechanisms on the same scenario and seed (it assumes every session
+gets a plug, so with too few plugs the bound is loose).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from evsim.errors import ConfigError, EvsimError
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.solvers.central import WelfareProblem, solve_welfare
+
+__all__ = ["OfflineOptimal"]
+
+
+class OfflineOptimal:
+    name = "offline_optimal"
+
+    def __init__(self, tol: float = 1e-9, max_iter: int = 60):
+        if not (isinstance(tol, (int, float)) and tol > 0):
+            raise ConfigError(f"mechanism.tol={tol!r} is invalid: must be > 0")
+        if not (isinstance(max_iter, int) and max_iter >= 1):
+            raise ConfigError(f"mechanism.max_iter={max_iter!r} is invalid: must be an integer >= 1")
+        self.tol, self.max_iter = float(tol), int(max_iter)
+        self._scenario = None
+        self._sol = None
+        self.solve_s = 0.0
+
+    def prepare(self, scenario) -> None:
+        self._scenario = scenario
+        self._sol = None
+
+    def _solve(self, pi: float) -> None:
+        sc = self._scenario
+        s = sc.sessions
+        dt = sc.dt_min
+        start = -(-s["arrival_min"].to_numpy() // dt)  # next boundary at or after arrival
+        end = np.minimum(s["departure_min"].to_numpy() // dt, sc.n_slots)
+        end = np.maximum(end, start)
+        H = sc.n_slots
+        wp = WelfareProblem(
+            dt_h=sc.dt_h, horizon=H, e_kwh=s["energy_kwh"].to_numpy(float), p_min_kw=np.zeros(len(s)),
+            p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),
+            start=start.astype(np.int64), end=end.astype(np.int64), a=sc.a_c_per_kw2h, b=sc.b_over(0, H),
+            p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
+            storage=sc.storage, pi=pi, slot=0,
+        )
+        t0 = time.perf_counter()
+        self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)
+        self.solve_s = time.perf_counter() - t0
+
+    def clear(self, problem: SlotProblem) -> SlotDecision:
+        if self._scenario is None:
+            raise EvsimError("offline_optimal needs prepare(scenario) before the first slot")
+        t0 = time.perf_counter()
+        first = self._sol is None
+        if first:
+            self._solve(problem.pi_c_per_kwh)
+        sol = self._sol
+        k = problem.slot
+        H = problem.horizon
+        idx = np.minimum(np.arange(k, k + H), sol.price.size - 1)
+        p = sol.p_kw[problem.ev_id, k] if problem.n_ev else np.zeros(0)
+        diag = SlotDiagnostics(iterations=sol.iterations if first else 0, residual_kw=sol.balance_residual_kw,
+                               converged=sol.converged, wall_s=time.perf_counter() - t0,
+                               status="optimal" if sol.converged else "sqp_max_iter")
+        plan = Plan(p_kw=sol.p_kw[problem.ev_id][:, idx] if problem.n_ev else np.zeros((0, H)),
+                    p_l_kw=sol.p_l_kw[idx], p_s_kw=sol.p_s_kw[idx], u_kwh=np.zeros(problem.n_ev))
+        return SlotDecision(p_kw=p, p_s_kw=float(sol.p_s_kw[k]), price_c_per_kwh=sol.price[idx], plan=plan,
+                            diagnostics=diag)

@@ -1,0 +1,50 @@
+"""Bad configuration values: one clear error naming the key, the value and what is allowed."""
+
+import pytest
+
+from evsim.app import run
+from evsim.errors import ConfigError
+
+BAD = [
+    (["scenario.ev.p_max_kw=0"], "scenario.ev.p_max_kw=0"),
+    (["scenario.ev.p_max_kw=-3"], "scenario.ev.p_max_kw=-3"),
+    (["scenario.dso.p_l_max_kw=-1"], "scenario.dso.p_l_max_kw"),
+    (["scenario.dt_h=0.3333"], "whole number of minutes"),
+    (["scenario.dt_h=0"], "scenario.dt_h=0"),
+    (["scenario.dso.p_l_min_kw=200"], "scenario.dso.p_l_min_kw=200"),
+    (["scenario.ev.eta=1.5"], "scenario.ev.eta=1.5.*\\(0, 1\\]"),
+    (["scenario.ev.eta=0"], "scenario.ev.eta=0"),
+    (["scenario.storage.x0_kwh=300"], "scenario.storage.x0_kwh=300"),
+    (["scenario.storage.x0_kwh=-1"], "scenario.storage.x0_kwh=-1"),
+    (["scenario.n_sessions=0"], "scenario.n_sessions=0.*0 sessions"),
+    (["market.horizon_slots=0"], "market.horizon_slots=0"),
+    (["scenario.duration_h=0.1"], "scenario.duration_h"),
+    (["scenario.on_plugs_full=wait"], "scenario.on_plugs_full='wait'"),
+    (["market.on_solver_failure=retry"], "market.on_solver_failure='retry'"),
+    (["scenario.source=csv"], "scenario.source='csv'"),
+    (["mechanism.price_rule=magic"], "mechanism.price_rule='magic'"),
+    (["mechanism.tol_kw=-1"], "mechanism.tol_kw=-1"),
+]
+
+
+@pytest.mark.parametrize("overrides,match", BAD)
+def test_bad_values_raise_config_error_and_write_nothing(compose, tmp_path, overrides, match):
+    cfg = compose(*overrides)
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match=match):
+        run(cfg, out)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_unknown_group_option_is_a_composition_error(compose):
+    from hydra.errors import ConfigCompositionException, MissingConfigException
+    with pytest.raises((ConfigCompositionException, MissingConfigException)):
+        compose("mechanism=nope")
+    with pytest.raises((ConfigCompositionException, MissingConfigException)):
+        compose("scenario=nope")
+
+
+def test_typo_in_a_key_is_rejected_by_the_schema(compose):
+    from hydra.errors import ConfigCompositionException
+    with pytest.raises(ConfigCompositionException):
+        compose("scenario.ev.p_maxx_kw=3")

@@ -1,0 +1,93 @@
+"""End-to-end: every mechanism config through Hydra's compose API, and the CLI itself."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evsim.app import run
+from evsim.market import Mechanism
+from evsim.results import load
+from tests.conftest import CONF, ROOT, TINY
+
+MECHANISMS = sorted(p.stem for p in (CONF / "mechanism").glob("*.yaml"))
+
+
+def test_all_known_mechanisms_have_configs():
+    assert {"uncontrolled", "lagrangian_mpc", "centralised", "offline_optimal"} <= set(MECHANISMS)
+
+
+@pytest.mark.parametrize("mechanism", MECHANISMS)
+@pytest.mark.parametrize("storage", [True, False])
+def test_every_mechanism_runs_end_to_end(compose, tmp_path, mechanism, storage):
+    cfg = compose(f"mechanism={mechanism}", *TINY, f"scenario.storage.enabled={storage}", "output.figures=true")
+    res = run(cfg, tmp_path)
+    for name in ("slots", "sessions", "iterations", "ev_slots", "timings"):
+        assert (tmp_path / f"{name}.parquet").is_file()
+    assert (tmp_path / "summary.json").is_file() and not (tmp_path / "INCOMPLETE").exists()
+    assert {"load.png", "price.png"} <= {p.name for p in (tmp_path / "figures").glob("*.png")}
+    back = load(tmp_path)
+    pd.testing.assert_frame_equal(back.slots, res.slots)
+    s = res.summary
+    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    assert s["energy_delivered_kwh"] == pytest.approx(res.ev_slots["energy_kwh"].sum())
+    assert len(res.slots) == 16
+    if mechanism != "uncontrolled":
+        assert s["slots_over_limit"] == 0
+        assert s["slots_not_converged"] == 0
+
+
+def test_mechanism_configs_instantiate(compose):
+    from evsim.app import make_mechanism
+    for m in MECHANISMS:
+        assert isinstance(make_mechanism(compose(f"mechanism={m}").mechanism), Mechanism)
+
+
+def test_lagrangian_and_centralised_give_the_same_trajectories(compose, tmp_path):
+    runs = {m: run(compose(f"mechanism={m}", "output.figures=false", "mechanism.tol_kw=1e-6")
+                   if m == "lagrangian_mpc" else compose(f"mechanism={m}", "output.figures=false"),
+                   tmp_path / m, write=False) for m in ("lagrangian_mpc", "centralised")}
+    a, b = runs["lagrangian_mpc"].slots, runs["centralised"].slots
+    for col in ("load_kw", "storage_kw", "storage_soc_kwh"):
+        assert np.allclose(a[col], b[col], atol=1e-3), col
+    busy = a["n_active"] > 0
+    assert np.allclose(a.loc[busy, "price_c_per_kwh"], b.loc[busy, "price_c_per_kwh"], atol=1e-3)
+
+
+def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path):
+    welfare = {}
+    for m in ("offline_optimal", "lagrangian_mpc", "centralised", "uncontrolled"):
+        res = run(compose(f"mechanism={m}", "output.figures=false"), tmp_path / m, write=False)
+        welfare[m] = res.summary["social_welfare"]
+    for m in ("lagrangian_mpc", "centralised", "uncontrolled"):
+        assert welfare["offline_optimal"] >= welfare[m] - 1e-6 * abs(welfare[m]), (m, welfare)
+
+
+def _cli(*args, cwd=ROOT):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "evsim", *args], cwd=cwd, capture_output=True, text=True, env=env,
+                          timeout=300)
+
+
+def test_cli_help_and_cfg():
+    r = _cli("--help")
+    assert r.returncode == 0 and "mechanism" in r.stdout
+    r = _cli("--cfg", "job", "mechanism=uncontrolled")
+    assert r.returncode == 0 and "Uncontrolled" in r.stdout
+
+
+def test_cli_run_and_bad_value(tmp_path):
+    out = tmp_path / "run"
+    r = _cli("mechanism=uncontrolled", "scenario=paper", f"hydra.run.dir={out}", "output.figures=false")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text())["mechanism"] == "uncontrolled"
+    bad = tmp_path / "bad"
+    r = _cli("scenario.ev.p_max_kw=-1", f"hydra.run.dir={bad}")
+    assert r.returncode != 0
+    assert "scenario.ev.p_max_kw=-1" in r.stderr and "Traceback" not in r.stderr
+    assert not bad.exists()
