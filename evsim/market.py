@@ -41,7 +41,6 @@ __all__ = [
     "Plan",
     "objective",
     "storage_trajectory",
-    "canonical_prices",
 ]
 
 _F = np.float64
@@ -329,21 +328,3 @@ def objective(problem: SlotProblem, plan: Plan) -> float:
         penalty += problem.storage.rho * float(np.sum((x - problem.storage.x_ref_kwh) ** 2))
     return utility - cost - penalty
 
-
-def canonical_prices(problem: SlotProblem, lam: np.ndarray, p_l_kw: np.ndarray, p_s_kw: np.ndarray,
-                     tol_kw: float = 1e-6) -> np.ndarray:
-    """One price where the balance multiplier is not unique.
-
-    Where the station load sits at its lower limit (typically: no EV draws in that slot), any
-    price up to the DSO's marginal cost ``2 a g + b`` clears the slot (the EVs there are at
-    ``p_min`` and stay so at a higher price). evsim reports the top of that interval, the
-    marginal cost, so that prices are comparable across mechanisms and price rules. With
-    storage the top of the interval also depends on the storage's marginal value, so prices
-    are returned unchanged (a slot where the station draws nothing then has no unique price).
-    """
-    lam = np.array(lam, dtype=float, copy=True)
-    if problem.storage is not None:
-        return lam
-    mc = 2.0 * problem.a_c_per_kw2h * (p_l_kw - p_s_kw) + problem.b_c_per_kwh
-    at_floor = p_l_kw <= np.maximum(problem.p_l_min_kw, problem.g_min_kw) + tol_kw
-    return np.where(at_floor & (lam < mc), mc, lam)

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from evsim.errors import ConfigError
-from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem, canonical_prices
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.solvers.central import from_slot_problem, solve_welfare
 
 __all__ = ["Centralised"]
@@ -45,6 +45,5 @@ class Centralised:
         )
         plan = Plan(p_kw=sol.p_kw, p_l_kw=sol.p_l_kw, p_s_kw=sol.p_s_kw, u_kwh=sol.u_kwh)
         p0 = sol.p_kw[:, 0] if n else np.zeros(0)
-        prices = canonical_prices(problem, sol.price, sol.p_l_kw, sol.p_s_kw)
-        return SlotDecision(p_kw=p0, p_s_kw=float(sol.p_s_kw[0]), price_c_per_kwh=prices, plan=plan,
+        return SlotDecision(p_kw=p0, p_s_kw=float(sol.p_s_kw[0]), price_c_per_kwh=sol.price, plan=plan,
                             diagnostics=diag)

@@ -34,7 +34,7 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import fleet_best_response
 from evsim.errors import ConfigError
-from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem, canonical_prices
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 
 __all__ = ["LagrangianMPC", "warm_start_prices"]
 
@@ -151,8 +151,7 @@ class LagrangianMPC:
             price_change_trace=np.asarray(changes) if self.record_iterations else None,
         )
         plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
-        prices = canonical_prices(problem, lam, offer.p_l_kw, offer.p_s_kw)
-        return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=prices, plan=plan,
+        return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
                             diagnostics=diag)
 
     def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:

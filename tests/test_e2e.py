@@ -91,3 +91,12 @@ def test_cli_run_and_bad_value(tmp_path):
     assert r.returncode != 0
     assert "scenario.ev.p_max_kw=-1" in r.stderr and "Traceback" not in r.stderr
     assert not bad.exists()
+
+
+def test_paper_scenario_converges_with_every_price_rule(compose, tmp_path):
+    for rule in ("newton", "bb", "fixed"):  # fixed: the paper's projected gradient, step 0.01
+        for storage in (True, False):
+            res = run(compose(f"mechanism.price_rule={rule}", f"scenario.storage.enabled={storage}",
+                              "output.figures=false"), tmp_path, write=False)
+            assert res.summary["slots_not_converged"] == 0, (rule, storage)
+            assert res.summary["slots_over_limit"] == 0

@@ -183,7 +183,8 @@ class World:
     def _problem(self, k: int) -> tuple[SlotProblem, np.ndarray]:
         sc = self.sc
         rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
-        rel = self.depart_slot[rows] - k
+        # the run's end is a hard horizon: nothing can be planned past the last slot
+        rel = np.minimum(self.depart_slot[rows], sc.n_slots) - k
         if self.horizon_mode == "fixed":
             H = self.horizon_slots
         else:
@@ -277,8 +278,14 @@ class World:
                 p_s = load - sc.g_min_kw
             self.x_kwh = self.x_kwh - sc.storage.delta * sc.dt_h * p_s
             self.x_kwh = min(max(self.x_kwh, 0.0), sc.storage.capacity_kwh)
+        price = a.price
+        if load <= max(sc.p_l_min_kw, sc.g_min_kw) + 1e-6:
+            # the station drew nothing: any price up to the DSO's marginal cost clears the slot,
+            # and the mechanism's multiplier there is arbitrary; report the marginal cost
+            price = 2.0 * sc.a_c_per_kw2h * (load - p_s) + float(a.problem.b_c_per_kwh[0])
+            self.rec.counts["slots_price_set_to_marginal_cost"] += 1
         self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_avg_kw=p_avg, energy_kwh=energy,
-                             load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=a.price, wall_s=a.wall_s,
+                             load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
                              n_plugged=int(np.sum(self.status == PLUGGED)))
 
     # ---------------------------------------------------------------- run

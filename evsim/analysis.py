@@ -1,0 +1,221 @@
+"""Many runs -> one DataFrame; comparison tables and figures; regret against the offline optimum.
+
+- `load_sweep(dir)`: one row per run directory found below ``dir`` (a Hydra multirun folder, or
+  any folder of run directories), with its overrides as columns, its ``status`` (``complete``,
+  ``incomplete`` or ``failed``, never dropped) and every summary metric.
+- `load_slots(dir)`: the per-slot frames of all complete runs, tidy, keyed by ``run``.
+- `compare(frame)`: mean and spread over seeds, per mechanism and scenario (and any other
+  swept key).
+- `regret(online_dir, offline_dir)`: welfare lost against ``offline_optimal`` on the same
+  scenario and seed.
+
+``python -m evsim.analysis DIR`` prints the comparison table, lists runs that did not finish,
+and writes ``DIR/analysis/comparison.{csv,md}`` and comparison figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from evsim.errors import EvsimError
+from evsim.results import INCOMPLETE, is_complete
+
+__all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
+
+METRICS = ("peak_load_kw", "energy_unmet_kwh", "delivered_fraction", "price_std_c_per_kwh",
+           "price_mean_c_per_kwh", "social_welfare", "slots_over_limit", "slots_not_converged",
+           "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
+FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",
+           "price_std_c_per_kwh": "price volatility (std) [c/kWh]", "social_welfare": "social welfare",
+           "mechanism_time_per_slot_ms_median": "solve time per slot [ms]"}
+
+
+def find_runs(root: str | Path) -> list[Path]:
+    """Run directories below ``root``: folders with Hydra's ``.hydra/`` or an evsim result file."""
+    root = Path(root)
+    if not root.is_dir():
+        raise EvsimError(f"{root} is not a directory")
+    found = set()
+    for marker in ("summary.json", INCOMPLETE, ".hydra"):
+        for p in root.rglob(marker):
+            d = p.parent
+            if "analysis" not in d.parts:
+                found.add(d)
+    return sorted(found, key=lambda p: (len(p.parts), str(p)))
+
+
+def _overrides(run_dir: Path) -> dict:
+    f = run_dir / ".hydra" / "overrides.yaml"
+    out: dict = {}
+    if f.is_file():
+        for item in yaml.safe_load(f.read_text()) or []:
+            key, _, value = str(item).partition("=")
+            key = key.lstrip("+~")
+            if key.startswith("hydra.") or key.startswith("hydra/"):
+                continue
+            try:
+                out[key] = yaml.safe_load(value)
+            except yaml.YAMLError:
+                out[key] = value
+    return out
+
+
+def _status(run_dir: Path) -> tuple[str, str]:
+    if is_complete(run_dir):
+        return "complete", ""
+    marker = run_dir / INCOMPLETE
+    if marker.exists():
+        reason = marker.read_text().strip()
+        return ("failed" if reason.startswith("failed") else "incomplete"), reason
+    return "incomplete", "no summary.json (the run never finished or was killed before writing)"
+
+
+def _flat(summary: dict) -> dict:
+    row = {}
+    for k, v in summary.items():
+        if isinstance(v, dict):
+            for kk, vv in v.items():
+                row[f"{k}.{kk}"] = vv
+        else:
+            row[k] = v
+    return row
+
+
+def load_sweep(root: str | Path) -> pd.DataFrame:
+    """One row per run below ``root``: ``run``, ``status``, ``reason``, overrides, metrics."""
+    rows = []
+    for d in find_runs(root):
+        status, reason = _status(d)
+        row = {"run": str(d.relative_to(root)) if d != Path(root) else ".", "status": status, "reason": reason}
+        row.update(_overrides(d))
+        if status == "complete":
+            row.update(_flat(json.loads((d / "summary.json").read_text())))
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    if len(df) == 0:
+        raise EvsimError(f"no run directory found below {root}")
+    return df
+
+
+def load_slots(root: str | Path) -> pd.DataFrame:
+    """The ``slots`` frames of all complete runs below ``root``, with ``run`` and override columns."""
+    parts = []
+    for d in find_runs(root):
+        if _status(d)[0] != "complete":
+            continue
+        s = pd.read_parquet(d / "slots.parquet")
+        s.insert(0, "run", str(d.relative_to(root)) if d != Path(root) else ".")
+        for k, v in _overrides(d).items():
+            s[k] = v if not isinstance(v, (list, dict)) else str(v)
+        parts.append(s)
+    if not parts:
+        raise EvsimError(f"no complete run below {root}")
+    return pd.concat(parts, ignore_index=True)
+
+
+def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
+    """Mean and std of each metric over seeds, grouped by every other swept key."""
+    done = frame[frame["status"] == "complete"]
+    skip = {"run", "status", "reason", "seed"}
+    keys = [c for c in ("mechanism", "scenario") if c in done.columns]
+    swept = [c for c in frame.columns if c not in skip and c not in keys and "." in c
+             and not c.startswith(("counts.", "data_treatments.")) and done[c].nunique(dropna=False) > 1]
+    keys += swept
+    present = [m for m in metrics if m in done.columns]
+    g = done.groupby(keys, dropna=False)[present]
+    table = g.agg(["mean", "std"])
+    table.columns = [f"{m}_{s}" for m, s in table.columns]
+    table.insert(0, "runs", g.size())
+    return table.reset_index()
+
+
+def regret(online_dir: str | Path, offline_dir: str | Path) -> dict:
+    """Welfare an online run lost against the offline optimum of the same scenario and seed."""
+    a, b = Path(online_dir), Path(offline_dir)
+    for d in (a, b):
+        if not is_complete(d):
+            raise EvsimError(f"{d} is not a complete run")
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    if sb.get("mechanism") != "offline_optimal":
+        raise EvsimError(f"{b} is a {sb.get('mechanism')} run, not offline_optimal")
+    ca, cb = (yaml.safe_load((d / ".hydra" / "config.yaml").read_text()) if (d / ".hydra" / "config.yaml").exists()
+              else None for d in (a, b))
+    if sa.get("seed") != sb.get("seed") or (ca and cb and ca.get("scenario") != cb.get("scenario")):
+        raise EvsimError(f"{a} and {b} are not the same scenario and seed")
+    gap = sb["social_welfare"] - sa["social_welfare"]
+    return {"online": sa["mechanism"], "welfare_online": sa["social_welfare"],
+            "welfare_offline": sb["social_welfare"], "regret": gap,
+            "regret_relative": gap / abs(sb["social_welfare"]) if sb["social_welfare"] else float("nan")}
+
+
+def _figures(table: pd.DataFrame, out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from evsim.plots import save_figure
+    paths = []
+    label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c != "runs"]
+    labels = table[label_cols].astype(str).agg(" / ".join, axis=1) if label_cols else table.index.astype(str)
+    for metric, title in FIGURES.items():
+        if f"{metric}_mean" not in table.columns:
+            continue
+        fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(table) + 2), 3.2))
+        ax.bar(range(len(table)), table[f"{metric}_mean"], yerr=table[f"{metric}_std"].fillna(0), capsize=3)
+        ax.set_xticks(range(len(table)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(title)
+        ax.grid(alpha=0.3, axis="y")
+        paths.append(save_figure(fig, out / f"{metric}.png"))
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m evsim.analysis", description=__doc__.split("\n")[0])
+    ap.add_argument("root", help="a multirun directory, or any folder of run directories")
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+    root = Path(args.root)
+    try:
+        frame = load_sweep(root)
+    except EvsimError as exc:
+        print(f"evsim.analysis: error: {exc}", file=sys.stderr)
+        return 2
+    bad = frame[frame["status"] != "complete"]
+    out = root / "analysis"
+    out.mkdir(exist_ok=True)
+    print(f"{len(frame)} runs below {root}: {int((frame['status'] == 'complete').sum())} complete, "
+          f"{len(bad)} failed or incomplete")
+    for _, r in bad.iterrows():
+        print(f"  {r['status'].upper()}: {r['run']}: {r['reason']}")
+    if len(bad) == len(frame):
+        return 1
+    table = compare(frame)
+    with pd.option_context("display.width", 200, "display.max_columns", 40):
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    table.to_csv(out / "comparison.csv", index=False)
+    (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n"
+                                       if _has_tabulate() else table.to_string(index=False) + "\n")
+    frame.to_csv(out / "runs.csv", index=False)
+    if not args.no_figures:
+        _figures(table, out)
+    print(f"wrote {out}")
+    return 0 if bad.empty else 1
+
+
+def _has_tabulate() -> bool:
+    try:
+        import tabulate  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
