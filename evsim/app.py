@@ -44,6 +44,9 @@ def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
 def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     """Simulate the configured scenario under the configured mechanism and write its results."""
     t_start = time.perf_counter()
+    if cfg.get("experiment") is not None and cfg.experiment.get("name"):
+        from evsim.experiments import run_experiment
+        return run_experiment(cfg, Path(out_dir))
     validate(cfg)
     seed = int(cfg.seed)
     rng_scenario, rng_mechanism = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))

@@ -72,9 +72,9 @@ class ScenarioConfig:
     n_plugs: Optional[int] = None
     on_plugs_full: str = "reject"
     # paper generator
-    arrival_window_h: list[float] = field(default_factory=lambda: [0.0, 8.0])
+    arrival_window_h: list[float] = field(default_factory=lambda: [0.0, 6.0])
     dwell_h: list[float] = field(default_factory=lambda: [2.0, 6.0])
-    energy_kwh: list[float] = field(default_factory=lambda: [5.0, 25.0])
+    energy_kwh: list[float] = field(default_factory=lambda: [10.0, 30.0])
     # ElaadNL generator
     profile: str = "workplace"
     # real traces
@@ -110,6 +110,7 @@ class EvsimConfig:
     mechanism: Any = None
     market: MarketConfig = field(default_factory=MarketConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    experiment: Any = None  # a preset of conf/experiment/ (python -m evsim +experiment=NAME)
 
 
 def register_schemas() -> None:

@@ -8,9 +8,9 @@ duration_h: 12
 start_hour: 7
 n_sessions: 20
 n_plugs: null
-arrival_window_h: [0.0, 8.0]
+arrival_window_h: [0.0, 6.0]
 dwell_h: [2.0, 6.0]
-energy_kwh: [5.0, 25.0]
+energy_kwh: [10.0, 30.0]
 ev:
   p_max_kw: 22.0
   p_min_kw: 0.0

@@ -1,0 +1,22 @@
+# @package _global_
+# Reproduce the paper's figures and claims, and the real-time-pricing extension:
+#   python -m evsim +experiment=paper_figures
+defaults:
+  - override /scenario: paper
+
+experiment:
+  name: paper_figures
+  docs_dir: docs                 # regenerate docs/paper_reproduction.md and docs/figures/ (null: run dir only)
+  rho_sweep: [0.01, 0.1, 1.0]
+  energy_scale_sweep: [0.5, 1.0, 1.5]
+  real_day:
+    scenario: acn_caltech
+    date: "2019-07-01"           # a Monday
+    duration_h: 24
+    price_series: nl_day_ahead_2023
+    price_date: "2023-07-03"     # a Monday
+    price_tz: Europe/Amsterdam
+    mechanisms: [uncontrolled, lagrangian_mpc, centralised]
+
+output:
+  figures: false
