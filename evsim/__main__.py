@@ -8,6 +8,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
@@ -25,16 +26,22 @@ def _remove_if_empty_run(run_dir: Path) -> None:
 def main(cfg: DictConfig) -> None:
     from evsim.app import run
     from evsim.errors import ConfigError, DataError
+    from evsim.results import mark_incomplete
 
-    out = Path(HydraConfig.get().runtime.output_dir)
+    hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir)
+    multirun = hc.mode == RunMode.MULTIRUN
     try:
         res = run(cfg, out)
-    except (ConfigError, DataError) as exc:
-        _remove_if_empty_run(out)
-        print(f"evsim: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
     except EvsimError as exc:
         print(f"evsim: error: {exc}", file=sys.stderr)
+        if multirun:
+            # one failed job must not abort the sweep: it is marked, and evsim.analysis reports it
+            mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
+            return
+        if isinstance(exc, (ConfigError, DataError)):
+            _remove_if_empty_run(out)
+            raise SystemExit(2) from None
         raise SystemExit(1) from None
     s = res.summary
     print(f"evsim: {s['mechanism']} on {s['scenario']}: peak load {s['peak_load_kw']:.1f} kW, "

@@ -155,6 +155,19 @@ def regret(online_dir: str | Path, offline_dir: str | Path) -> dict:
             "regret_relative": gap / abs(sb["social_welfare"]) if sb["social_welfare"] else float("nan")}
 
 
+def _display(table: pd.DataFrame, metrics=("peak_load_kw", "energy_unmet_kwh", "price_std_c_per_kwh",
+                                             "social_welfare", "slots_not_converged",
+                                             "mechanism_time_per_slot_ms_median")) -> pd.DataFrame:
+    """A narrow view for the terminal: 'mean +- std' for the main metrics."""
+    keys = [c for c in table.columns if not c.endswith(("_mean", "_std"))]
+    out = table[keys].copy()
+    for m in metrics:
+        if f"{m}_mean" in table:
+            mean, std = table[f"{m}_mean"], table[f"{m}_std"].fillna(0.0)
+            out[m] = [f"{a:.4g} +- {b:.2g}" for a, b in zip(mean, std)]
+    return out
+
+
 def _figures(table: pd.DataFrame, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
@@ -197,8 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(bad) == len(frame):
         return 1
     table = compare(frame)
-    with pd.option_context("display.width", 200, "display.max_columns", 40):
-        print(table.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    print(_display(table).to_string(index=False))
     table.to_csv(out / "comparison.csv", index=False)
     (out / "comparison.md").write_text(table.to_markdown(index=False, floatfmt=".4g") + "\n"
                                        if _has_tabulate() else table.to_string(index=False) + "\n")

@@ -1,0 +1,52 @@
+"""Multirun sweeps through the CLI, with the basic and the joblib launchers, then the analysis."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from evsim.analysis import compare, load_sweep
+from tests.conftest import ROOT
+
+SHORT = ["scenario.n_sessions=30", "scenario.duration_h=12", "scenario.start_hour=6", "output.progress=never"]
+
+
+def _multirun(tmp_path, *args):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    r = subprocess.run([sys.executable, "-m", "evsim", "-m", *args, f"hydra.sweep.dir={tmp_path}"], cwd=ROOT,
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return load_sweep(tmp_path)
+
+
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_compare_mechanisms_preset(tmp_path, launcher):
+    extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
+    frame = _multirun(tmp_path, "+experiment=compare_mechanisms", "seed=0,1", *SHORT, *extra)
+    assert len(frame) == 6 and (frame["status"] == "complete").all()
+    table = compare(frame)
+    assert set(table["mechanism"]) == {"uncontrolled", "lagrangian_mpc", "centralised"}
+    assert (table["runs"] == 2).all()
+    lag = frame[frame["mechanism"] == "lagrangian_mpc"].sort_values("seed")
+    cen = frame[frame["mechanism"] == "centralised"].sort_values("seed")
+    assert lag["peak_load_kw"].to_numpy() == pytest.approx(cen["peak_load_kw"].to_numpy(), abs=1e-3)
+
+
+def test_joblib_is_deterministic(tmp_path):
+    a = _multirun(tmp_path / "a", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT, "hydra/launcher=joblib")
+    b = _multirun(tmp_path / "b", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT)
+    cols = ["seed", "peak_load_kw", "social_welfare", "price_std_c_per_kwh"]
+    assert a.sort_values("seed")[cols].reset_index(drop=True).equals(b.sort_values("seed")[cols].reset_index(drop=True))
+
+
+def test_a_failing_job_does_not_abort_the_sweep(tmp_path):
+    frame = _multirun(tmp_path, "mechanism=uncontrolled", "scenario.ev.eta=0.9,1.5", *SHORT)
+    assert sorted(frame["status"]) == ["complete", "failed"]
+    assert frame.loc[frame["status"] == "failed", "reason"].str.contains("scenario.ev.eta").all()
+
+
+@pytest.mark.parametrize("preset", ["scaling", "storage_sensitivity"])
+def test_presets_compose(compose, preset):
+    cfg = compose(f"+experiment={preset}")
+    assert cfg.output.figures is False
