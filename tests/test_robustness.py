@@ -1,0 +1,203 @@
+"""Robustness: properties over random inputs, solver faults, interrupted runs."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from evsim.analysis import load_sweep
+from evsim.app import run
+from evsim.errors import SolverError
+from evsim.market import Plan, objective
+from evsim.recorder import Recorder
+from evsim.testing import random_slot_problem
+from evsim.world import World
+from mechanisms.centralised import Centralised
+from mechanisms.lagrangian_mpc import LagrangianMPC
+from mechanisms.offline_optimal import OfflineOptimal
+from mechanisms.uncontrolled import Uncontrolled
+from tests.conftest import ROOT
+from tests.kkt import check_primal
+from tests.test_world import make_scenario
+
+PROPS = settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+
+
+@st.composite
+def slot_problems(draw):
+    n = draw(st.integers(0, 40))
+    H = draw(st.integers(1, 24))
+    return random_slot_problem(np.random.default_rng(draw(st.integers(0, 2**31))), n, H,
+                               storage=draw(st.booleans()), station_limit=draw(st.sampled_from(["loose", "binding", "tight"])),
+                               infeasible_fraction=draw(st.sampled_from([0.0, 0.3, 1.0])))
+
+
+@PROPS
+@given(slot_problems())
+def test_decomposition_equals_centralised_on_random_problems(pb):
+    lag = LagrangianMPC(tol_kw=1e-6).clear(pb)
+    cen = Centralised().clear(pb)
+    assert lag.diagnostics.converged
+    balanced = Plan(p_kw=lag.plan.p_kw, p_l_kw=lag.plan.p_kw.sum(axis=0), p_s_kw=lag.plan.p_s_kw, u_kwh=lag.plan.u_kwh)
+    check_primal(pb, balanced)
+    check_primal(pb, cen.plan)
+    w_c, w_l = objective(pb, cen.plan), objective(pb, lag.plan)
+    assert abs(w_c - w_l) <= 1e-6 * abs(w_c) + 1e-6 * pb.horizon * (1 + np.abs(cen.price_c_per_kwh).max())
+
+
+@st.composite
+def session_tables(draw):
+    n = draw(st.integers(1, 12))
+    arrival = np.array(draw(st.lists(st.integers(0, 150), min_size=n, max_size=n)))
+    stay = np.array(draw(st.lists(st.integers(1, 200), min_size=n, max_size=n)))
+    early = np.array(draw(st.lists(st.integers(-60, 60), min_size=n, max_size=n)))  # announced vs actual
+    energy = np.array(draw(st.lists(st.floats(0.0, 60.0), min_size=n, max_size=n)))
+    p_max = np.array(draw(st.lists(st.sampled_from([3.7, 11.0, 22.0]), min_size=n, max_size=n)))
+    order = np.argsort(arrival, kind="stable")
+    dep = arrival + stay
+    return dict(arrival_min=arrival[order], departure_min=dep[order],
+                announced_departure_min=np.maximum(dep + early, arrival + 1)[order],
+                energy_kwh=energy[order], p_max_kw=p_max[order],
+                plugs=draw(st.integers(1, n)), on_full=draw(st.sampled_from(["reject", "queue"])),
+                limit=draw(st.sampled_from([5.0, 30.0, 500.0])), storage=draw(st.booleans()))
+
+
+MECHS = [Uncontrolled, lambda: LagrangianMPC(tol_kw=1e-4), Centralised, OfflineOptimal]
+
+
+@PROPS
+@given(session_tables(), st.sampled_from(range(len(MECHS))))
+def test_world_invariants_for_every_mechanism(t, m):
+    from evsim.market import StorageState
+    sc = make_scenario({k: t[k] for k in ("arrival_min", "departure_min", "announced_departure_min", "energy_kwh",
+                                          "p_max_kw")}, n_slots=16, n_plugs=t["plugs"], on_full=t["on_full"],
+                       limit=t["limit"])
+    if t["storage"]:
+        import dataclasses
+        sc = dataclasses.replace(sc, storage=StorageState(50.0, 50.0, 100.0, -40.0, 40.0))
+    rec = Recorder(sc)
+    World(sc, MECHS[m](), rec).run()
+    s, ev, slots = rec.sessions, rec.ev_slots_frame(), rec.slots_frame()
+    assert np.allclose(s["delivered_kwh"] + s["unmet_kwh"], s["requested_kwh"])
+    assert (s["delivered_kwh"] <= s["requested_kwh"] + 1e-9).all()
+    merged = ev.merge(s.reset_index(), on="ev_id")
+    assert (merged["p_kw"] <= merged["p_max_kw"] + 1e-9).all()
+    t0 = merged["slot"] * 15
+    assert (t0 >= merged["plug_in_min"] - 14).all() and (t0 < merged["departure_min"]).all()
+    plugged = slots["n_plugged"].to_numpy()
+    assert (plugged <= t["plugs"]).all()
+    if m != 0:  # every mechanism but uncontrolled respects the station limit
+        assert (slots["load_kw"] <= t["limit"] + 1e-6).all()
+    if t["storage"]:
+        assert slots["storage_soc_kwh"].between(-1e-9, 100 + 1e-9).all()
+        assert (slots["grid_kw"] >= -1e-6).all()
+
+
+class Broken:
+    """A mechanism whose solver fails at slot 3."""
+    name = "broken"
+
+    def __init__(self):
+        self.inner = LagrangianMPC()
+
+    def clear(self, problem):
+        if problem.slot == 3:
+            raise SolverError("injected fault", status="numerics", slot=problem.slot, n_ev=problem.n_ev)
+        return self.inner.clear(problem)
+
+
+def _sessions():
+    return make_scenario({"arrival_min": [0, 10, 20], "departure_min": [200, 220, 230], "energy_kwh": [20.0, 30.0, 10.0]},
+                         n_slots=12, limit=15.0)
+
+
+def test_solver_fault_falls_back_and_is_counted():
+    rec = Recorder(_sessions())
+    World(_sessions(), Broken(), rec, on_solver_failure="fallback").run()
+    slots = rec.slots_frame()
+    assert slots["fallback"].tolist() == [k == 3 for k in range(12)]
+    assert rec.counts["slots_fallback"] == 1
+    assert slots.loc[3, "load_kw"] <= 15.0 + 1e-9  # the fallback still respects the station limit
+
+
+def test_solver_fault_stops_with_a_clear_error():
+    with pytest.raises(SolverError, match=r"slot 3"):
+        World(_sessions(), Broken(), Recorder(_sessions()), on_solver_failure="stop").run()
+
+
+def test_non_convergence_stops_with_a_clear_error_when_asked():
+    mech = LagrangianMPC(price_rule="fixed", step_size=1e-6, max_iter=2)
+    with pytest.raises(SolverError, match=r"did not converge.*slot"):
+        World(_sessions(), mech, Recorder(_sessions()), on_solver_failure="stop").run()
+    rec = Recorder(_sessions())
+    World(_sessions(), mech, rec, on_solver_failure="fallback").run()
+    assert rec.counts["slots_not_converged"] > 0
+
+
+def test_failed_run_leaves_a_marked_directory(compose, tmp_path, monkeypatch):
+    import mechanisms.lagrangian_mpc as lm
+
+    def boom(self, problem):
+        raise RuntimeError("boom")
+    monkeypatch.setattr(lm.LagrangianMPC, "clear", boom)
+    with pytest.raises(RuntimeError):
+        run(compose("output.figures=false"), tmp_path)
+    assert (tmp_path / "INCOMPLETE").read_text().startswith("failed: RuntimeError: boom")
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_killed_run_is_marked_incomplete(tmp_path):
+    out = tmp_path / "job"
+    env = dict(os.environ, MPLBACKEND="Agg")
+    proc = subprocess.Popen([sys.executable, "-m", "evsim", "scenario=workplace_day", "scenario.n_sessions=3000",
+                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not (out / "INCOMPLETE").exists():
+            assert time.time() < deadline and proc.poll() is None, "run did not start"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the run finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
+    frame = load_sweep(tmp_path)
+    assert frame["status"].tolist() == ["incomplete"]
+
+
+def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
+    import mechanisms.lagrangian_mpc as lm
+    orig = lm.LagrangianMPC.clear
+
+    def interrupt(self, problem):
+        if problem.slot == 5:
+            raise KeyboardInterrupt
+        return orig(self, problem)
+    monkeypatch.setattr(lm.LagrangianMPC, "clear", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run(compose("output.figures=false"), tmp_path)
+    assert "KeyboardInterrupt" in (tmp_path / "INCOMPLETE").read_text()
+
+
+def test_infeasible_requests_are_unmet_not_errors(compose, tmp_path):
+    # requests far above what 22 kW can deliver in the stay, and a fleet above the station limit
+    for mech in ("uncontrolled", "lagrangian_mpc", "centralised", "offline_optimal"):
+        res = run(compose(f"mechanism={mech}", "scenario.energy_kwh=[150,200]", "scenario.dso.p_l_max_kw=30",
+                          "output.figures=false"), tmp_path / mech, write=False)
+        s = res.summary
+        assert s["energy_unmet_kwh"] > 0
+        assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+        assert (res.sessions["unmet_kwh"] >= 0).all()
+        assert s["slots_not_converged"] == 0, mech
