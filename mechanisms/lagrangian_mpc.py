@@ -101,15 +101,16 @@ class LagrangianMPC:
         floor = self._floor(problem)
         dso = DsoAgent(problem)
         window_floats = int(problem.window.sum())
-        state = {"nu": None, "evals": 0}
+        state = {"nu": None, "lam": None, "evals": 0}
         residuals: list[float] = []
         changes: list[float] = []
 
         derivs = self.price_rule == "newton"
 
         def evaluate(lam: np.ndarray):
-            fleet = fleet_best_response(problem, lam, nu0=state["nu"], sensitivities=derivs)
-            state["nu"] = fleet.nu
+            fleet = fleet_best_response(problem, lam, nu0=state["nu"], lam0=state["lam"], sensitivities=derivs,
+                                        value=self.price_rule == "bb")
+            state["nu"], state["lam"] = fleet.nu, lam
             offer = dso.respond(lam, jacobian=derivs)
             r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
             state["evals"] += 1
@@ -138,9 +139,10 @@ class LagrangianMPC:
         total = p0.sum()
         limit = problem.p_l_max_kw[0]
         note = ""
-        if not converged and total > limit:
-            p0 *= limit / total  # never more than the station may draw, even unbalanced
-            note = f"EV setpoints scaled by {limit / total:.4f} to the station limit"
+        if total > limit:
+            # never more than the station may draw: unbalanced, or within tol_kw of a binding limit
+            p0 *= limit / total
+            note = f"EV setpoints scaled by {limit / total:.6f} to the station limit"
         iters = state["evals"]
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=residuals[-1], converged=bool(converged),
@@ -161,7 +163,9 @@ class LagrangianMPC:
         if self.price_rule == "bb":
             return n + 1
         if self.price_rule == "newton":
-            return n + 1 + window_floats + n + (H * H if problem.storage is not None else H)
+            # values, sensitivities and binding flags from EVs; the DSO's Jacobian (and marginal
+            # cost without storage)
+            return n + 1 + window_floats + n + (H * H if problem.storage is not None else 2 * H)
         return 0
 
     @staticmethod
@@ -226,6 +230,13 @@ class LagrangianMPC:
                 except np.linalg.LinAlgError:
                     d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
             d[flat] = -alpha[flat] * r[flat]
+            if problem.storage is None:
+                # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
+                # sits at a station limit because of it) jumps to that marginal cost, where the DSO
+                # starts to respond; exact for the closed-form DSO, so only without storage
+                mc = 2.0 * problem.a_c_per_kw2h * offer.p_l_kw + problem.b_c_per_kwh
+                jump = flat & (((r < 0) & (lam < mc)) | ((r > 0) & (lam > mc)))
+                d[jump] = mc[jump] - lam[jump]
             r_before = r
             slope0 = float(r @ d)
             if not slope0 < 0:

@@ -149,3 +149,18 @@ def test_bad_mechanism_parameters(kwargs, key):
     from evsim.errors import ConfigError
     with pytest.raises(ConfigError, match=key):
         LagrangianMPC(**kwargs)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fleet_energy_is_exact_to_1e9_kwh(seed):
+    from evsim.agents.ev import fleet_best_response
+    rng = np.random.default_rng(seed)
+    pb = random_slot_problem(rng, 500, 96, storage=False, infeasible_fraction=0.3)
+    first = fleet_best_response(pb, rng.uniform(0, 40, 96))
+    for lam in (rng.uniform(0, 40, 96), rng.uniform(200, 300, 96), np.full(96, 16.0)):
+        r = fleet_best_response(pb, lam, nu0=first.nu, lam0=lam * 0.9)
+        delivered = pb.eta * pb.dt_h * r.p_kw.sum(axis=1)
+        assert np.abs(delivered + r.u_kwh - pb.e_kwh).max() <= 1e-9
+        assert (r.u_kwh >= 0).all()
+        short = r.u_kwh > 0  # an EV with unmet energy is at its highest willingness to pay
+        assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short] * pb.dt_h)

@@ -32,7 +32,7 @@ class FleetResponse:
     p_kw: np.ndarray  # (n, H) curves, 0 outside each window
     u_kwh: np.ndarray  # (n,) unmet energy
     nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
-    value: float  # sum of the EVs' local objectives at their optimum
+    value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
     root_iterations: int
     sens: np.ndarray | None = None  # (n, H) -dp/dlambda at fixed nu, on free entries, else 0
     binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
@@ -64,10 +64,14 @@ def _energy_and_slope(lam, nu, w, p_min, p_max, mask, c):
 
 
 def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,
-                        energy_tol_kwh: float = 1e-11, sensitivities: bool = False) -> FleetResponse:
+                        energy_tol_kwh: float = 1e-11, sensitivities: bool = False,
+                        lam0: np.ndarray | None = None, value: bool = True) -> FleetResponse:
     """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``).
 
-    ``nu0`` warm-starts the root search (the previous iteration's multipliers). With
+    ``nu0`` warm-starts the root search (the previous iteration's multipliers, found at prices
+    ``lam0``): the water level ``lambda + nu`` moves little when prices move, so each EV starts
+    from ``nu0 - mean(lam - lam0)`` over its window. ``value=False`` skips the local objective
+    (a log per entry) when the caller does not need it. With
     ``sensitivities`` the response also carries each curve's local price sensitivity
     ``s_tau = w / (lambda_tau + nu)^2 = (1 + p_tau)^2 / w`` on its free entries, from which the
     curve's Jacobian is ``dp/dlambda = -(diag(s) - s s' / sum(s))`` for an EV whose energy
@@ -96,31 +100,44 @@ def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray |
         u_i = np.where(short, ei - e_max, 0.0)
         todo = np.flatnonzero(~short)
         if todo.size:
+            start = None
+            if nu0 is not None:
+                start = np.asarray(nu0, dtype=np.float64)[idx[todo]]
+                if lam0 is not None:  # windows are prefixes: mean price change from a prefix sum
+                    csum = np.concatenate([[0.0], np.cumsum(lam - np.asarray(lam0, dtype=np.float64))])
+                    win = problem.window[idx[todo]]
+                    start = start - csum[win] / np.maximum(win, 1)
             r_nu, r_p, iters = _solve_roots(lam_b, wi[todo], lo_p[todo], hi_p[todo], mi[todo], ci[todo],
-                                            ei[todo], nu_min[todo],
-                                            None if nu0 is None else np.asarray(nu0)[idx[todo]],
-                                            energy_tol_kwh)
+                                            ei[todo], nu_min[todo], start, energy_tol_kwh)
             nu_i[todo] = r_nu
             p_i[todo] = r_p
         nu[idx], p[idx], u[idx] = nu_i, p_i, u_i
-    value = float(np.sum(np.where(mask, w[:, None] * np.log1p(p) - lam[None, :] * p, 0.0))
-                  - problem.pi_c_per_kwh * np.sum(u))
+    val = float("nan")
+    if value:
+        val = float(np.sum(np.where(mask, w[:, None] * np.log1p(p) - lam[None, :] * p, 0.0))
+                    - problem.pi_c_per_kwh * np.sum(u))
     sens = binding = None
     if sensitivities:
         free = mask & (p > p_min[:, None]) & (p < p_max[:, None]) & np.isfinite(nu)[:, None]
         sens = np.where(free, (1.0 + p) ** 2 / w[:, None], 0.0)
         binding = np.isfinite(nu) & (u <= 0.0)
-    return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=value, root_iterations=iters, sens=sens, binding=binding)
+    return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=iters, sens=sens, binding=binding)
 
 
 def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
-    """Safeguarded Newton on ``E(nu) = e`` for each row; ``E(nu_lo) > e`` holds for every row."""
+    """Safeguarded Newton on ``E(nu) = e`` for each row; ``E(nu_lo) > e`` holds for every row.
+
+    Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``. A Newton step that
+    leaves the bracket (a kink of E) is replaced by a regula-falsi step on the bracket, with
+    the Illinois modification so that a stale end cannot stall it: superlinear either way.
+    """
     H = lam.shape[0]
     # Upper end of the bracket: every p at p_min there, so E(nu_hi) = c p_min window <= e.
-    lam_in = np.where(mask, lam[None, :], np.inf)
     nu_hi = np.max(np.where(mask, w[:, None] / (1.0 + p_min[:, None]) - lam[None, :], -np.inf), axis=1)
     nu_hi = np.maximum(nu_hi, nu_lo)
     lo, hi = nu_lo.copy(), nu_hi.copy()
+    f_lo = _energy_and_slope(lam, lo, w, p_min, p_max, mask, c)[0] - e  # > 0
+    f_hi = c * p_min * mask.sum(axis=1) - e  # <= 0
     if nu0 is not None:
         nu = np.where(np.isfinite(nu0), nu0, np.nan)
     else:
@@ -128,14 +145,15 @@ def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
     missing = ~np.isfinite(nu) | (nu <= lo) | (nu >= hi)
     if np.any(missing):  # guess: every slot of the window free at the mean price
         window = mask.sum(axis=1)
-        lam_mean = np.where(mask, lam_in, 0.0).sum(axis=1) / np.maximum(window, 1)
+        lam_mean = np.where(mask, lam[None, :], 0.0).sum(axis=1) / np.maximum(window, 1)
         guess = w / (e / (c * np.maximum(window, 1)) + 1.0) - lam_mean
         guess = np.where((guess > lo) & (guess < hi), guess, 0.5 * (lo + hi))
         nu = np.where(missing, guess, nu)
-    tol_row = tol * np.maximum(1.0, e)
+    tol_row = np.minimum(tol * np.maximum(1.0, e), 5e-10)  # the energy constraint holds to 1e-9 kWh
     out_nu = np.empty_like(nu)
     out_p = np.zeros((w.shape[0], H))
     rows = np.arange(w.shape[0])
+    side = np.zeros(w.shape[0], dtype=np.int8)  # which end moved last (Illinois)
     it = 0
     while rows.size and it < _MAX_ROOT_ITER:
         it += 1
@@ -149,15 +167,24 @@ def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
             rows = rows[keep]
             w, p_min, p_max, mask, c, e = w[keep], p_min[keep], p_max[keep], mask[keep], c[keep], e[keep]
             nu, lo, hi, err, slope, tol_row = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], tol_row[keep]
+            f_lo, f_hi, side = f_lo[keep], f_hi[keep], side[keep]
             if not rows.size:
                 break
         above = err > 0  # too much energy: the root lies at larger nu
+        # Illinois: halve the function value kept at the end that did not move twice in a row
+        f_hi = np.where(above & (side == 1), 0.5 * f_hi, f_hi)
+        f_lo = np.where(~above & (side == -1), 0.5 * f_lo, f_lo)
         lo = np.where(above, nu, lo)
+        f_lo = np.where(above, err, f_lo)
         hi = np.where(above, hi, nu)
+        f_hi = np.where(above, f_hi, err)
+        side = np.where(above, 1, -1).astype(np.int8)
         with np.errstate(divide="ignore", invalid="ignore"):
             newton = nu - err / slope
+            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
         bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
-        nu = np.where(bad, 0.5 * (lo + hi), newton)
+        falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
+        nu = np.where(bad, falsi, newton)
     if rows.size:  # bracket exhausted without meeting the tolerance: take the last iterate
         energy, slope, p = _energy_and_slope(lam, nu, w, p_min, p_max, mask, c)
         out_nu[rows] = nu

@@ -240,8 +240,9 @@ class World:
         p = np.minimum(p, full)
         limit = sc.p_l_max_kw
         total = p.sum()
-        if decision.enforce_station_limit and total > limit + 1e-6 * max(1.0, limit):
-            counts["slots_station_limit_enforced_by_world"] += 1
+        if decision.enforce_station_limit and total > limit:
+            if total > limit * (1 + 1e-9) + 1e-9:  # more than rounding: the mechanism overdrew
+                counts["slots_station_limit_enforced_by_world"] += 1
             p *= limit / total
         p_s = decision.p_s_kw
         if sc.storage is not None:

@@ -1,0 +1,206 @@
+"""evsim's benchmark suite: ``make bench`` (or ``python -m benchmarks.run``).
+
+Prints a table and writes it to ``benchmarks/results/bench.md`` and ``bench.csv``, with the
+median and spread (min-max) over repeats, the targets, and the versions and machine. Cases:
+
+1. slot clearing on random `SlotProblem`s (H = 96): ``lagrangian_mpc`` (time, rounds, residual)
+   and ``centralised`` (time) on the same problems, their ratio and welfare gap;
+2. full runs, the whole ``python -m evsim ...`` process as a user runs it: wall time and peak RSS;
+3. scaling: the fitted exponent of slot-clearing time against the number of active EVs.
+
+``--smoke`` runs tiny cases once (CI checks that the suite works, never its timings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results"
+
+
+def _versions() -> dict:
+    import numpy
+    import pandas
+    import piqp
+    import scipy
+    import simpy
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"python": platform.python_version(), "numpy": numpy.__version__, "scipy": scipy.__version__,
+            "pandas": pandas.__version__, "piqp": piqp.__version__, "simpy": simpy.__version__,
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {cpu}"}
+
+
+def _stats(xs):
+    xs = np.asarray(xs, dtype=float)
+    return float(np.median(xs)), float(xs.min()), float(xs.max())
+
+
+def slot_clearing(sizes, repeats, storage, with_central_max):
+    from evsim.market import objective
+    from evsim.testing import random_slot_problem
+    from mechanisms.centralised import Centralised
+    from mechanisms.lagrangian_mpc import LagrangianMPC
+    rows = []
+    for n in sizes:
+        t_l, t_c, rounds, resid, gaps = [], [], [], [], []
+        for seed in range(repeats):
+            pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=storage)
+            t0 = time.perf_counter()
+            d = LagrangianMPC().clear(pb)
+            t_l.append(time.perf_counter() - t0)
+            rounds.append(d.diagnostics.iterations)
+            resid.append(d.diagnostics.residual_kw)
+            if n <= with_central_max:
+                t0 = time.perf_counter()
+                c = Centralised().clear(pb)
+                t_c.append(time.perf_counter() - t0)
+                wc = objective(pb, c.plan)
+                gaps.append(abs(wc - objective(pb, d.plan)) / abs(wc))
+        ml = _stats(t_l)
+        row = {"case": f"slot clearing, {n} EVs, H=96{', storage' if storage else ''}", "n_ev": n, "storage": storage,
+               "lagrangian_ms": ml[0] * 1e3, "lagrangian_ms_min": ml[1] * 1e3, "lagrangian_ms_max": ml[2] * 1e3,
+               "rounds": float(np.median(rounds)), "residual_kw": float(np.max(resid))}
+        if t_c:
+            mc = _stats(t_c)
+            row.update(centralised_ms=mc[0] * 1e3, centralised_ms_min=mc[1] * 1e3, centralised_ms_max=mc[2] * 1e3,
+                       ratio=mc[0] / ml[0], welfare_gap_rel=float(np.max(gaps)))
+        rows.append(row)
+        print(_fmt_slot(row), flush=True)
+    return rows
+
+
+def _fmt_slot(r):
+    c = (f"centralised {r['centralised_ms']:.0f} ms [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}], "
+         f"ratio {r['ratio']:.1f}, welfare gap {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "centralised not run"
+    return (f"{r['case']}: lagrangian {r['lagrangian_ms']:.1f} ms [{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}], "
+            f"{r['rounds']:.0f} rounds, residual {r['residual_kw']:.1e} kW; {c}")
+
+
+def full_run(args, repeats):
+    """Wall time and peak RSS of ``python -m evsim <args>`` (the whole process)."""
+    walls, rss = [], []
+    for _ in range(repeats):
+        env = dict(os.environ, MPLBACKEND="Agg")
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "evsim", *args, "hydra.run.dir=" + str(OUT / "tmp_run"),
+                                 "output.progress=never"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(proc.pid, 0)
+        walls.append(time.perf_counter() - t0)
+        rss.append(usage.ru_maxrss / 1024.0)
+        if status != 0:
+            raise RuntimeError(f"python -m evsim {' '.join(args)} failed: {proc.stderr.read().decode()[-500:]}")
+    w = _stats(walls)
+    return {"case": "python -m evsim " + " ".join(args), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
+            "peak_rss_mb": max(rss)}
+
+
+TARGETS = [
+    ("lagrangian_mpc, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "lagrangian_ms", 20.0, "ms"),
+    ("lagrangian_mpc, 10,000 active EVs, H = 96", "slot clearing, 10000 EVs, H=96", "lagrangian_ms", 200.0, "ms"),
+    ("centralised, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "centralised_ms", 1000.0, "ms"),
+    ("python -m evsim (paper, figures)", "python -m evsim", "wall_s", 4.0, "s"),
+    ("workplace_day, 10,000 sessions, lagrangian_mpc", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=lagrangian_mpc", "wall_s", 60.0, "s"),
+    ("  peak RSS of the same", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=lagrangian_mpc", "peak_rss_mb", 2048.0, "MB"),
+    ("workplace_day, 10,000 sessions, uncontrolled", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=uncontrolled", "wall_s", 10.0, "s"),
+    ("price rounds per slot, paper case, median", "paper rounds", "rounds", 25.0, "rounds"),
+]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split("\n")[0])
+    ap.add_argument("--smoke", action="store_true", help="tiny cases once: checks the suite runs")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    reps = 1 if args.smoke else args.repeats
+    sizes = [10, 50] if args.smoke else [10, 100, 1000, 10000]
+    print("== slot clearing (random SlotProblems, cold start at 16 c/kWh) ==", flush=True)
+    slot_rows = slot_clearing(sizes, reps, storage=False, with_central_max=50 if args.smoke else 1000)
+    slot_rows += slot_clearing([20] if args.smoke else [100, 1000], reps, storage=True,
+                               with_central_max=50 if args.smoke else 1000)
+    print("== full runs (whole process) ==", flush=True)
+    cases = ([["scenario.duration_h=3", "scenario.arrival_window_h=[0,2]", "scenario.dwell_h=[1,2]"]] if args.smoke else
+             [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
+              ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=lagrangian_mpc"],
+              ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=uncontrolled"],
+              ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=lagrangian_mpc"]])
+    run_rows = []
+    for c in cases:
+        r = full_run(c, 1 if (args.smoke or "scenario.n_sessions=10000" in c) else reps)
+        run_rows.append(r)
+        print(f"{r['case']}: {r['wall_s']:.2f} s [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}], peak RSS {r['peak_rss_mb']:.0f} MB",
+              flush=True)
+    import json
+    paper_summary = json.loads((OUT / "tmp_run" / "summary.json").read_text()) if args.smoke else None
+    if not args.smoke:
+        full_run([], 1)
+        paper_summary = json.loads((OUT / "tmp_run" / "summary.json").read_text())
+    rounds = paper_summary["iterations_median"]
+    # scaling exponent of lagrangian time against n (no storage)
+    pts = [(r["n_ev"], r["lagrangian_ms"]) for r in slot_rows if not r["storage"] and r["n_ev"] >= 10]
+    x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    exponent = float(np.polyfit(x, y, 1)[0]) if len(pts) >= 2 else float("nan")
+    print(f"== scaling: lagrangian_mpc time ~ n^{exponent:.2f} ==")
+
+    by_case = {r["case"]: r for r in slot_rows + run_rows}
+    by_case["paper rounds"] = {"rounds": rounds}
+    lines = ["| target | measured | target | met |", "| --- | --- | --- | --- |"]
+    for label, case, key, target, unit in TARGETS:
+        r = by_case.get(case)
+        if r is None or key not in r:
+            lines.append(f"| {label} | not run | <= {target:g} {unit} | - |")
+            continue
+        v = r[key]
+        lines.append(f"| {label} | {v:.3g} {unit} | <= {target:g} {unit} | {'yes' if v <= target else 'NO'} |")
+    ver = _versions()
+    md = ["# evsim benchmark", "", "Machine and versions: " + ", ".join(f"{k} {v}" for k, v in ver.items()), "",
+          "## Targets", "", *lines, "", "## Slot clearing (median [min-max] over seeds)", "",
+          "| case | lagrangian [ms] | rounds | residual [kW] | centralised [ms] | ratio | welfare gap |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in slot_rows:
+        cen = (f"{r['centralised_ms']:.0f} [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}] | "
+               f"{r['ratio']:.1f} | {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "- | - | -"
+        md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} [{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
+                  f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
+    md += ["", "## Full runs (whole process)", "", "| command | wall [s] | peak RSS [MB] |", "| --- | --- | --- |"]
+    for r in run_rows:
+        md.append(f"| `{r['case']}` | {r['wall_s']:.2f} [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}] | {r['peak_rss_mb']:.0f} |")
+    md += ["", f"Scaling: lagrangian_mpc slot-clearing time grows as n^{exponent:.2f} (fit over 10 to "
+           f"{max(p[0] for p in pts)} EVs, no storage).", f"Paper case: median {rounds:g} price rounds per slot.", ""]
+    text = "\n".join(md)
+    print(text)
+    name = "bench_smoke" if args.smoke else "bench"
+    (out / f"{name}.md").write_text(text)
+    with open(out / f"{name}.csv", "w", newline="") as fh:
+        keys = sorted({k for r in slot_rows + run_rows for k in r})
+        wr = csv.DictWriter(fh, fieldnames=keys)
+        wr.writeheader()
+        for r in slot_rows + run_rows:
+            wr.writerow(r)
+    import shutil
+    shutil.rmtree(OUT / "tmp_run", ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

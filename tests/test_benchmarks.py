@@ -1,0 +1,10 @@
+"""The benchmark suite runs (smoke cases only: CI never checks timings)."""
+
+from benchmarks.run import main
+
+
+def test_benchmark_smoke(tmp_path):
+    assert main(["--smoke", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "bench_smoke.md").read_text()
+    assert "| target | measured | target | met |" in text
+    assert (tmp_path / "bench_smoke.csv").read_text().count("\n") >= 4
