@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test,parallel,bench]"
+	$(PY) -m pip install --quiet -e ".[test,parallel,slurm,bench]"
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -108,7 +108,7 @@ def full_run(args, repeats):
         if status != 0:
             raise RuntimeError(f"python -m evsim {' '.join(args)} failed: {proc.stderr.read().decode()[-500:]}")
     w = _stats(walls)
-    return {"case": "python -m evsim " + " ".join(args), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
+    return {"case": " ".join(["python -m evsim", *args]), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
             "peak_rss_mb": max(rss)}
 
 

@@ -33,6 +33,13 @@ def test_compare_mechanisms_preset(tmp_path, launcher):
     assert lag["peak_load_kw"].to_numpy() == pytest.approx(cen["peak_load_kw"].to_numpy(), abs=1e-3)
 
 
+def test_submitit_local_launcher(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    frame = _multirun(tmp_path, "mechanism=uncontrolled,lagrangian_mpc", *SHORT, "hydra/launcher=submitit_local",
+                      "hydra.launcher.timeout_min=10")
+    assert len(frame) == 2 and (frame["status"] == "complete").all()
+
+
 def test_joblib_is_deterministic(tmp_path):
     a = _multirun(tmp_path / "a", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT, "hydra/launcher=joblib")
     b = _multirun(tmp_path / "b", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT)
