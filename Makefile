@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test test-all bench figures clean
+.PHONY: run test test-all test-ray bench figures clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,16 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
 
+# The Ray launcher pins cloudpickle<3, so it lives in its own venv (about 400 MB).
+.venv-ray/.installed: pyproject.toml
+	$(PYTHON) -m venv .venv-ray
+	.venv-ray/bin/python -m pip install --quiet --upgrade pip
+	.venv-ray/bin/python -m pip install --quiet -e ".[test,parallel,ray]"
+	touch .venv-ray/.installed
+
+test-ray: .venv-ray/.installed
+	.venv-ray/bin/python -m pytest -q -m ray $(ARGS)
+
 bench: $(STAMP)
 	$(PY) -m benchmarks.run $(ARGS)
 
@@ -28,4 +38,4 @@ figures: $(STAMP)
 	$(PY) -m evsim +experiment=paper_figures
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .venv-ray .pytest_cache

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from evsim.config import validate
 from evsim.errors import ConfigError
@@ -87,7 +87,3 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     else:
         summary["wall_time_s"] = time.perf_counter() - t_start
     return results
-
-
-def config_to_yaml(cfg: DictConfig) -> str:
-    return OmegaConf.to_yaml(cfg, resolve=True)

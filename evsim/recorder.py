@@ -110,7 +110,6 @@ class Recorder:
         ses = sc.sessions
         paid = self.paid_c
         status = np.array([STATUS[int(x)] for x in world.status], dtype=object)
-        end = sc.n_slots * sc.dt_min
         still = (status == "plugged")
         status = np.where(still, "plugged_at_end", status)
         status = np.where(status == "departed", "served", status)
@@ -126,7 +125,6 @@ class Recorder:
             "paid_c": paid, "status": status.astype(str),
         })
         self.sessions.index.name = "ev_id"
-        self.end_min = end
 
     # ---------------------------------------------------------------- frames
     def slots_frame(self) -> pd.DataFrame:

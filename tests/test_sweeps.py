@@ -57,3 +57,16 @@ def test_a_failing_job_does_not_abort_the_sweep(tmp_path):
 def test_presets_compose(compose, preset):
     cfg = compose(f"+experiment={preset}")
     assert cfg.output.figures is False
+
+
+@pytest.mark.ray
+def test_ray_launcher_on_a_local_instance(tmp_path):
+    """Run by `make test-ray` in its own venv (Ray pins cloudpickle<3); skipped elsewhere."""
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher")
+    frame = _multirun(tmp_path, "mechanism=uncontrolled,lagrangian_mpc", "seed=0", *SHORT, "hydra/launcher=ray",
+                      "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false")
+    assert len(frame) == 2 and (frame["status"] == "complete").all()
+    basic = _multirun(tmp_path / "basic", "mechanism=uncontrolled,lagrangian_mpc", "seed=0", *SHORT)
+    cols = ["mechanism", "peak_load_kw", "social_welfare"]
+    assert frame.sort_values("mechanism")[cols].reset_index(drop=True).equals(
+        basic.sort_values("mechanism")[cols].reset_index(drop=True))

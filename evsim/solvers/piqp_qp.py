@@ -13,11 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-import scipy.sparse as sp
 
-from evsim.errors import ProblemError, SolverError
+from evsim.errors import ProblemError
 
-__all__ = ["SolverStatus", "QP", "QPResult", "DenseQP", "solve_sparse"]
+__all__ = ["SolverStatus", "QP", "QPResult", "DenseQP"]
 
 
 class SolverStatus(enum.Enum):
@@ -162,23 +161,3 @@ class DenseQP:
             res = _result(loose, loose.solve())
             self.retries += 1
         return res
-
-
-def solve_sparse(qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,
-                 context: str = "", slot: int | None = None, n_ev: int | None = None,
-                 raise_on_failure: bool = True) -> QPResult:
-    """Set up and solve one sparse QP; a non-solved status raises `SolverError` with context."""
-    qp.check()
-    solver = piqp.SparseSolver()
-    _settings(solver, eps_abs, eps_rel, max_iter)
-    csc = lambda m: None if m is None else sp.csc_matrix(m, dtype=np.float64)  # noqa: E731
-    solver.setup(
-        P=sp.triu(sp.csc_matrix(qp.P, dtype=np.float64), format="csc"), c=_vec(qp.c),
-        A=csc(qp.A), b=_vec(qp.b), G=csc(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u),
-        x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
-    )
-    res = _result(solver, solver.solve())
-    if raise_on_failure and res.status is not SolverStatus.SOLVED:
-        raise SolverError(f"PIQP did not solve {context or 'the QP'} ({qp.n} variables)",
-                          status=res.status.value, slot=slot, n_ev=n_ev)
-    return res

@@ -25,7 +25,7 @@ import numpy as np
 import simpy
 from simpy.events import Event
 
-from evsim.errors import EvsimError, ProblemError, SolverError
+from evsim.errors import ProblemError, SolverError
 from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -297,9 +297,6 @@ class World:
         for i in range(len(self.arrival)):
             self.env.process(self._ev(i))
         clock = self.env.process(self._clock())
-        try:
-            self.env.run(until=clock)
-        except EvsimError:
-            raise
+        self.env.run(until=clock)
         self.rec.finish_sessions(self)
         return self.rec
