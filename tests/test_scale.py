@@ -1,0 +1,41 @@
+"""Scale tests (``-m slow``; ``make test-all`` runs them): large fleets, same physics and optimum."""
+
+import numpy as np
+import pytest
+
+from evsim.app import run
+from evsim.market import objective
+from evsim.testing import random_slot_problem
+from mechanisms.centralised import Centralised
+from mechanisms.lagrangian_mpc import LagrangianMPC
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("storage", [False, True])
+def test_decomposition_matches_centralised_at_1000_evs(storage):
+    pb = random_slot_problem(np.random.default_rng(11), 1000, 96, storage=storage, station_limit="binding")
+    lag = LagrangianMPC(tol_kw=1e-5).clear(pb)
+    cen = Centralised().clear(pb)
+    assert lag.diagnostics.converged
+    w_c, w_l = objective(pb, cen.plan), objective(pb, lag.plan)
+    assert abs(w_c - w_l) <= 1e-6 * abs(w_c)
+    assert np.allclose(lag.p_kw, cen.p_kw, atol=1e-2)
+
+
+def test_newton_rule_at_10000_evs():
+    pb = random_slot_problem(np.random.default_rng(12), 10000, 96, storage=False)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 100
+    delivered = pb.eta * pb.dt_h * d.plan.p_kw.sum(axis=1)
+    assert np.abs(delivered + d.plan.u_kwh - pb.e_kwh).max() <= 1e-9
+
+
+def test_a_10000_session_day(compose, tmp_path):
+    res = run(compose("scenario=workplace_day", "scenario.n_sessions=10000", "output.figures=false",
+                      "output.progress=never"), tmp_path, write=False)
+    s = res.summary
+    assert s["sessions_arrived"] == 10000
+    assert s["slots_not_converged"] == 0 and s["slots_over_limit"] == 0
+    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    assert res.ev_slots["energy_kwh"].sum() == pytest.approx(s["energy_delivered_kwh"])
