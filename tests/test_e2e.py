@@ -99,3 +99,21 @@ def test_paper_scenario_converges_with_every_price_rule(compose, tmp_path):
                               "output.figures=false"), tmp_path, write=False)
             assert res.summary["slots_not_converged"] == 0, (rule, storage)
             assert res.summary["slots_over_limit"] == 0
+
+
+@pytest.mark.parametrize("scenario", ["acn_jpl", "trace"])
+def test_real_and_user_traces_run_end_to_end(compose, tmp_path, scenario):
+    extra = []
+    if scenario == "trace":
+        csv = tmp_path / "my.csv"
+        csv.write_text("session_id,arrival,departure,energy_kwh,p_max_kw\n"
+                       "a,2024-03-04T08:05:00Z,2024-03-04T12:00:00Z,12,7.4\n"
+                       "b,2024-03-04T09:00:00Z,2024-03-04T17:30:00Z,30,11\n")
+        extra = [f"scenario.path={csv}", "scenario.date=2024-03-04"]
+    res = run(compose(f"scenario={scenario}", *extra, "output.figures=false", "output.progress=never",
+                      "market.horizon=fixed", "market.horizon_slots=48"), tmp_path / "run")
+    s = res.summary
+    assert s["sessions_arrived"] >= 2 and s["slots_not_converged"] == 0 and s["slots_over_limit"] == 0
+    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    if scenario == "trace":
+        assert res.sessions["delivered_kwh"].tolist() == pytest.approx([12.0, 30.0])
