@@ -157,15 +157,14 @@ class LagrangianMPC:
                             diagnostics=diag)
 
     def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:
-        """Floats sent per round beyond prices and curves: values (bb, newton), sensitivities
-        and the DSO's Jacobian (newton)."""
+        """Floats sent per round beyond prices and curves: the agents' objective values (bb);
+        the EVs' sensitivities and binding flags and the DSO's Jacobian (plus its marginal cost
+        without storage) (newton)."""
         n, H = problem.n_ev, problem.horizon
         if self.price_rule == "bb":
             return n + 1
         if self.price_rule == "newton":
-            # values, sensitivities and binding flags from EVs; the DSO's Jacobian (and marginal
-            # cost without storage)
-            return n + 1 + window_floats + n + (H * H if problem.storage is not None else 2 * H)
+            return window_floats + n + (H * H if problem.storage is not None else 2 * H)
         return 0
 
     @staticmethod
