@@ -93,7 +93,20 @@ def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray |
         lam_b = lam
         wi, lo_p, hi_p, mi, ci, ei = w[idx], p_min[idx], p_max[idx], mask[idx], c[idx], e[idx]
         nu_min = -problem.pi_c_per_kwh * ci
-        e_max, _, p_at_min = _energy_and_slope(lam_b, nu_min, wi, lo_p, hi_p, mi, ci)
+        # Windows are prefixes of the horizon, so per-window price extremes are prefix extremes.
+        win = problem.window[idx]
+        lam_max = np.maximum.accumulate(lam)[win - 1]
+        lam_min = np.minimum.accumulate(lam)[win - 1]
+        # At nu_min an EV whose dearest slot still leaves it at p_max takes p_max everywhere:
+        # its energy is c p_max window, no pass over its curve needed.
+        all_max = (lam_max + nu_min) * (1.0 + hi_p) <= wi
+        e_max = ci * hi_p * win
+        p_at_min = np.where(mi, hi_p[:, None], 0.0)
+        some = np.flatnonzero(~all_max)
+        if some.size:
+            e_s, _, p_s = _energy_and_slope(lam_b, nu_min[some], wi[some], lo_p[some], hi_p[some], mi[some], ci[some])
+            e_max[some] = e_s
+            p_at_min[some] = p_s
         short = e_max <= ei  # even the highest willingness cannot meet the request
         nu_i = nu_min.copy()
         p_i = p_at_min
@@ -107,8 +120,11 @@ def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray |
                     csum = np.concatenate([[0.0], np.cumsum(lam - np.asarray(lam0, dtype=np.float64))])
                     win = problem.window[idx[todo]]
                     start = start - csum[win] / np.maximum(win, 1)
+            # upper end of the bracket: every p at p_min, reached at w/(1+p_min) - min price
+            nu_top = np.maximum(wi[todo] / (1.0 + lo_p[todo]) - lam_min[todo], nu_min[todo])
             r_nu, r_p, iters = _solve_roots(lam_b, wi[todo], lo_p[todo], hi_p[todo], mi[todo], ci[todo],
-                                            ei[todo], nu_min[todo], start, energy_tol_kwh)
+                                            ei[todo], nu_min[todo], start, energy_tol_kwh,
+                                            e_lo=e_max[todo], nu_hi=nu_top)
             nu_i[todo] = r_nu
             p_i[todo] = r_p
         nu[idx], p[idx], u[idx] = nu_i, p_i, u_i
@@ -124,7 +140,7 @@ def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray |
     return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=iters, sens=sens, binding=binding)
 
 
-def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
+def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol, e_lo=None, nu_hi=None):
     """Safeguarded Newton on ``E(nu) = e`` for each row; ``E(nu_lo) > e`` holds for every row.
 
     Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``. A Newton step that
@@ -132,11 +148,13 @@ def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol):
     the Illinois modification so that a stale end cannot stall it: superlinear either way.
     """
     H = lam.shape[0]
-    # Upper end of the bracket: every p at p_min there, so E(nu_hi) = c p_min window <= e.
-    nu_hi = np.max(np.where(mask, w[:, None] / (1.0 + p_min[:, None]) - lam[None, :], -np.inf), axis=1)
-    nu_hi = np.maximum(nu_hi, nu_lo)
-    lo, hi = nu_lo.copy(), nu_hi.copy()
-    f_lo = _energy_and_slope(lam, lo, w, p_min, p_max, mask, c)[0] - e  # > 0
+    if nu_hi is None:  # upper end of the bracket: every p at p_min there, E(nu_hi) = c p_min window <= e
+        nu_hi = np.max(np.where(mask, w[:, None] / (1.0 + p_min[:, None]) - lam[None, :], -np.inf), axis=1)
+        nu_hi = np.maximum(nu_hi, nu_lo)
+    lo, hi = nu_lo.copy(), np.array(nu_hi, dtype=np.float64)
+    if e_lo is None:
+        e_lo = _energy_and_slope(lam, lo, w, p_min, p_max, mask, c)[0]
+    f_lo = e_lo - e  # > 0
     f_hi = c * p_min * mask.sum(axis=1) - e  # <= 0
     if nu0 is not None:
         nu = np.where(np.isfinite(nu0), nu0, np.nan)
