@@ -60,9 +60,11 @@ def _overrides(run_dir: Path) -> dict:
             if key.startswith("hydra.") or key.startswith("hydra/"):
                 continue
             try:
-                out[key] = yaml.safe_load(value)
+                parsed = yaml.safe_load(value)
             except yaml.YAMLError:
-                out[key] = value
+                parsed = value
+            # lists and mappings stay text, so that swept values can be grouped on
+            out[key] = value if isinstance(parsed, (list, dict)) else parsed
     return out
 
 
@@ -112,7 +114,7 @@ def load_slots(root: str | Path) -> pd.DataFrame:
         s = pd.read_parquet(d / "slots.parquet")
         s.insert(0, "run", str(d.relative_to(root)) if d != Path(root) else ".")
         for k, v in _overrides(d).items():
-            s[k] = v if not isinstance(v, (list, dict)) else str(v)
+            s[k] = v
         parts.append(s)
     if not parts:
         raise EvsimError(f"no complete run below {root}")

@@ -53,10 +53,18 @@ def test_a_failing_job_does_not_abort_the_sweep(tmp_path):
     assert frame.loc[frame["status"] == "failed", "reason"].str.contains("scenario.ev.eta").all()
 
 
-@pytest.mark.parametrize("preset", ["scaling", "storage_sensitivity"])
-def test_presets_compose(compose, preset):
-    cfg = compose(f"+experiment={preset}")
-    assert cfg.output.figures is False
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("preset,short,jobs", [
+    ("scaling", ["scenario.n_sessions=20,40", "scenario.duration_h=12", "scenario.start_hour=6"], 4),
+    ("storage_sensitivity", ["scenario.storage.capacity_kwh=100,400", "seed=0", "scenario.duration_h=6",
+                             "scenario.arrival_window_h=[0,3]"], 4),
+])
+def test_presets_run_shortened(tmp_path, preset, short, jobs, launcher):
+    extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
+    frame = _multirun(tmp_path, f"+experiment={preset}", *short, "output.progress=never", *extra)
+    assert len(frame) == jobs and (frame["status"] == "complete").all()
+    table = compare(frame)
+    assert table["runs"].sum() == jobs
 
 
 @pytest.mark.ray
