@@ -66,7 +66,7 @@ def _hours(s):
     return s["t_min"].to_numpy() / 60.0
 
 
-def _fig_paper(no_storage_unc, no_storage, storage, out: Path) -> list[Path]:
+def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float, dt_h: float) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -113,8 +113,9 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path) -> list[Path]:
     axes[0].step(_hours(b), b["storage_kw"], where="post", label="storage power $P_s$ (> 0 discharges)")
     axes[0].set_ylabel("power [kW]")
     axes[0].legend(fontsize=8)
-    axes[1].plot(_hours(b) + 0.25, b["storage_soc_kwh"], marker=".")
-    axes[1].axhline(float(storage.summary.get("storage_x_ref_kwh", 100.0)), ls=":", color="k", label="$x_{ref}$")
+    axes[1].plot(_hours(b) + dt_h, b["storage_soc_kwh"], marker=".", label="state of charge (end of slot)")
+    axes[1].axhline(x_ref_kwh, ls=":", color="k", label="$x_{ref}$")
+    axes[1].legend(fontsize=8)
     axes[1].set_ylabel("storage state [kWh]")
     axes[1].set_xlabel("time [h from start]")
     axes[0].set_title("Fig. 3: net grid power and storage behaviour")
@@ -170,7 +171,7 @@ def paper_figures(cfg: DictConfig, out: Path) -> Results:
                                     {"scenario.storage.enabled": True}),
     }
     figures = _fig_paper(runs["uncontrolled_no_storage"], runs["lagrangian_no_storage"], runs["lagrangian_storage"],
-                         fig_dir)
+                         fig_dir, x_ref_kwh=float(cfg.scenario.storage.x_ref_kwh), dt_h=float(cfg.scenario.dt_h))
     from evsim.plots import plot_convergence, save_figure
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(8, 3.2))
