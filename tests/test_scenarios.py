@@ -47,7 +47,7 @@ def test_workplace_day_follows_the_elaad_statistics(compose):
 
 
 def test_acn_loader_on_the_real_files():
-    s, treat, start, plugs = load_acn(ACN_BUNDLED["acn_caltech"], "2019-07-01", 1, 0, "US/Pacific", 24 * 60, 6.6)
+    s, treat, start, plugs = load_acn(ACN_BUNDLED["acn_caltech"], "2019-07-01", 0, "US/Pacific", 24 * 60, 6.6)
     raw = pd.read_csv(ACN_BUNDLED["acn_caltech"])
     arr = pd.to_datetime(raw["arrival"], utc=True).dt.tz_convert("US/Pacific")
     expected = ((arr >= start) & (arr < start + pd.Timedelta(days=1))).sum()
@@ -58,13 +58,13 @@ def test_acn_loader_on_the_real_files():
     row = raw.loc[arr[(arr >= start)].index[0]]
     first = s.iloc[0]
     assert first["energy_kwh"] == pytest.approx(float(row["requested_energy (kWh)"]))
-    s2, *_ = load_acn(ACN_BUNDLED["acn_jpl"], "2019-06-03", 2, 0, "US/Pacific", 48 * 60, 6.6)
+    s2, *_ = load_acn(ACN_BUNDLED["acn_jpl"], "2019-06-03", 0, "US/Pacific", 48 * 60, 6.6)
     assert len(s2) > len(s)
 
 
 def test_acn_date_outside_the_file():
     with pytest.raises(DataError, match="no session arrives"):
-        load_acn(ACN_BUNDLED["acn_jpl"], "2021-01-01", 1, 0, "US/Pacific", 1440, 6.6)
+        load_acn(ACN_BUNDLED["acn_jpl"], "2021-01-01", 0, "US/Pacific", 1440, 6.6)
 
 
 def write(tmp_path, text, name="t.csv"):

@@ -89,7 +89,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
                               f"(bundled: {', '.join(ACN_BUNDLED)})")
         # p_max per session is drawn after loading, so the draw count is known
         sessions, treatments, start, n_plugs_default = load_acn(
-            path, cfg.date, cfg.n_days, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw))
+            path, cfg.date, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw))
         if cfg.ev.p_max_choices_kw:
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
     elif cfg.source == "trace":

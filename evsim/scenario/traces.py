@@ -78,9 +78,10 @@ def _minutes(ts: pd.Series, start: pd.Timestamp) -> np.ndarray:
     return np.floor((ts - start).dt.total_seconds().to_numpy() / 60.0).astype(np.int64)
 
 
-def load_acn(path: str | Path, date: str, n_days: int, start_hour: float, tz: str, duration_min: int,
+def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
              p_max_kw: np.ndarray | float) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
-    """Sessions of an ACN-Data export that arrive in the run's window.
+    """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
+    ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
 
     Announced departure = ``estimated_departure``, actual departure = ``departure``, request =
     ``requested_energy (kWh)``. Returns (sessions, treatments, local start time, plugs at the site).
