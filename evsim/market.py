@@ -41,6 +41,7 @@ __all__ = [
     "Plan",
     "objective",
     "storage_trajectory",
+    "marginal_cost",
 ]
 
 _F = np.float64
@@ -316,10 +317,16 @@ def storage_trajectory(problem: SlotProblem, p_s_kw: np.ndarray) -> np.ndarray:
     return st.x_kwh - st.delta * problem.dt_h * np.cumsum(p_s_kw)
 
 
+def marginal_cost(a_c_per_kw2h: float, g_kw, b_c_per_kwh):
+    """The DSO's marginal cost ``dC/dg = 2 a g + b`` of net generation ``g`` [c/kWh]."""
+    return 2.0 * a_c_per_kw2h * g_kw + b_c_per_kwh
+
+
 def objective(problem: SlotProblem, plan: Plan) -> float:
     """The slot problem's objective (social welfare of the plan, with penalties) [c per h-rate]."""
-    p = np.where(problem.mask, plan.p_kw, 0.0)
-    utility = float(np.sum(problem.w[:, None] * np.log1p(np.maximum(p, 0.0)) * problem.mask))
+    mask = problem.mask
+    p = np.where(mask, plan.p_kw, 0.0)
+    utility = float(np.sum(problem.w[:, None] * np.log1p(np.maximum(p, 0.0)) * mask))
     g = plan.p_l_kw - plan.p_s_kw
     cost = float(np.sum(problem.a_c_per_kw2h * g**2 + problem.b_c_per_kwh * g))
     penalty = problem.pi_c_per_kwh * float(np.sum(plan.u_kwh))

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from evsim.market import SlotDecision, SlotProblem
+from evsim.market import SlotDecision, SlotProblem, marginal_cost
 
 if TYPE_CHECKING:  # pragma: no cover
     from evsim.scenario import Scenario
@@ -62,7 +62,7 @@ class Recorder:
         s["storage_kw"][k] = p_s_kw
         s["grid_kw"][k] = g
         s["price_c_per_kwh"][k] = price
-        s["dso_marginal_cost_c_per_kwh"][k] = 2 * a * g + b
+        s["dso_marginal_cost_c_per_kwh"][k] = marginal_cost(a, g, b)
         s["storage_soc_kwh"][k] = x_kwh if sc.storage is not None else np.nan
         s["station_limit_kw"][k] = sc.p_l_max_kw
         s["b_c_per_kwh"][k] = b

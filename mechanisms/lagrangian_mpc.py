@@ -34,7 +34,7 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import fleet_best_response
 from evsim.errors import ConfigError
-from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem, marginal_cost
 
 __all__ = ["LagrangianMPC", "warm_start_prices"]
 
@@ -233,7 +233,7 @@ class LagrangianMPC:
                 # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
                 # sits at a station limit because of it) jumps to that marginal cost, where the DSO
                 # starts to respond; exact for the closed-form DSO, so only without storage
-                mc = 2.0 * problem.a_c_per_kw2h * offer.p_l_kw + problem.b_c_per_kwh
+                mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
                 jump = flat & (((r < 0) & (lam < mc)) | ((r > 0) & (lam > mc)))
                 d[jump] = mc[jump] - lam[jump]
             r_before = r

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem, marginal_cost
 
 
 class Uncontrolled:
@@ -21,7 +21,7 @@ class Uncontrolled:
         t0 = time.perf_counter()
         p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
         g = float(p.sum())
-        price = 2.0 * problem.a_c_per_kw2h * g + problem.b_c_per_kwh[0]
+        price = marginal_cost(problem.a_c_per_kw2h, g, problem.b_c_per_kwh[0])
         diag = SlotDiagnostics(iterations=0, residual_kw=0.0, converged=True,
                                wall_s=time.perf_counter() - t0, status="ok")
         return SlotDecision(p_kw=p, p_s_kw=0.0, price_c_per_kwh=np.full(problem.horizon, price),

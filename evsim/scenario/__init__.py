@@ -97,7 +97,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         if cfg.date:
             start = (pd.Timestamp(cfg.date) + pd.Timedelta(hours=cfg.start_hour)).tz_localize(cfg.timezone)
         sessions, start = load_trace(cfg.path, start, float(cfg.ev.p_max_kw))
-        if cfg.ev.p_max_choices_kw and "p_max_kw" not in pd.read_csv(cfg.path, nrows=0).columns:
+        if cfg.ev.p_max_choices_kw and not sessions.attrs.get("p_max_kw_from_file", False):
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
         n_plugs_default = len(sessions)
     else:  # validate() has checked the source already

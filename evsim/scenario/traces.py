@@ -140,6 +140,7 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
 
     Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
     counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
+    ``sessions.attrs["p_max_kw_from_file"]`` tells whether the charger powers came from the file.
     """
     path = Path(path).expanduser()
     df = _read(path)
@@ -183,4 +184,5 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
         "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
         "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max,
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
+    sessions.attrs["p_max_kw_from_file"] = "p_max_kw" in df.columns
     return sessions, start

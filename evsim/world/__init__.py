@@ -26,7 +26,7 @@ import simpy
 from simpy.events import Event
 
 from evsim.errors import ProblemError, SolverError
-from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
+from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState, marginal_cost
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
 
@@ -76,7 +76,7 @@ def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
     elif limit <= 0:
         p = np.zeros_like(p)
     g = p.sum()
-    price = 2 * problem.a_c_per_kw2h * g + problem.b_c_per_kwh[0]
+    price = marginal_cost(problem.a_c_per_kw2h, g, problem.b_c_per_kwh[0])
     diag = SlotDiagnostics(converged=False, fallback=True, status="fallback", note=reason)
     return SlotDecision(p_kw=p, p_s_kw=0.0, price_c_per_kwh=np.full(problem.horizon, price),
                         diagnostics=diag)
@@ -283,7 +283,7 @@ class World:
         if load <= max(sc.p_l_min_kw, sc.g_min_kw) + 1e-6:
             # the station drew nothing: any price up to the DSO's marginal cost clears the slot,
             # and the mechanism's multiplier there is arbitrary; report the marginal cost
-            price = 2.0 * sc.a_c_per_kw2h * (load - p_s) + float(a.problem.b_c_per_kwh[0])
+            price = marginal_cost(sc.a_c_per_kw2h, load - p_s, float(a.problem.b_c_per_kwh[0]))
             self.rec.counts["slots_price_set_to_marginal_cost"] += 1
         self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_avg_kw=p_avg, energy_kwh=energy,
                              load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
