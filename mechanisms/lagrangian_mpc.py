@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from evsim.agents.dso import DsoAgent
-from evsim.agents.ev import fleet_best_response
+from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem, marginal_cost
 
@@ -40,6 +40,8 @@ __all__ = ["LagrangianMPC", "warm_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
 WARM_STARTS = ("shift", "paper")
+# the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
+_LINE_SEARCH_C = 0.7
 
 
 def warm_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
@@ -101,16 +103,15 @@ class LagrangianMPC:
         floor = self._floor(problem)
         dso = DsoAgent(problem)
         window_floats = int(problem.window.sum())
-        state = {"nu": None, "lam": None, "evals": 0}
+        agents = EvFleet(problem)
+        state = {"evals": 0}
         residuals: list[float] = []
         changes: list[float] = []
 
         derivs = self.price_rule == "newton"
 
         def evaluate(lam: np.ndarray):
-            fleet = fleet_best_response(problem, lam, nu0=state["nu"], lam0=state["lam"], sensitivities=derivs,
-                                        value=self.price_rule == "bb")
-            state["nu"], state["lam"] = fleet.nu, lam
+            fleet = agents.respond(lam, sensitivities=derivs, value=self.price_rule == "bb")
             offer = dso.respond(lam, jacobian=derivs)
             r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
             state["evals"] += 1
@@ -211,6 +212,7 @@ class LagrangianMPC:
         H = problem.horizon
         lo, hi = self.price_box(problem, floor)
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
+        t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
         alpha = np.full(H, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
         while not converged and state["evals"] < self.max_iter:
             Hm = self._hessian(fleet, offer)
@@ -242,7 +244,7 @@ class LagrangianMPC:
                 break
             t_lo, s_lo = 0.0, slope0
             t_hi, s_hi = None, None
-            t = 1.0
+            t = t_first
             best = None
             for _ in range(60):
                 trial = np.clip(lam + t * d, lo, hi)
@@ -251,7 +253,7 @@ class LagrangianMPC:
                 changes.append(float(np.abs(trial - lam).max()))
                 slope = float(r_t @ d)
                 best = (trial, f_t, o_t, r_t, D_t)
-                if (abs(slope) <= 0.1 * abs(slope0) or residuals[-1] <= self.tol_kw
+                if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or residuals[-1] <= self.tol_kw
                         or state["evals"] >= self.max_iter):
                     break
                 if slope < 0:
@@ -268,14 +270,19 @@ class LagrangianMPC:
                         t = 0.5 * (t_lo + t_hi)
             lam, fleet, offer, r, D = best
             converged = residuals[-1] <= self.tol_kw
+            t_first = min(1.0, 3.0 * t)
             # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
             # further next time; one that overshot comes back with a quarter of the step
             same = np.sign(r) == np.sign(r_before)
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             # damping follows the step the line search kept: long steps that had to be cut
-            # back mean the local model is poor (kinks ahead), full steps that it is good
-            mu_rel = max(mu_rel * 0.1, 1e-12) if 0.5 <= t <= 2.0 else min(mu_rel * 10.0 / max(min(t, 1.0), 1e-3), 1.0) if t < 0.5 else mu_rel
+            # back mean the local model is poor (kinks ahead), full steps that it is good, and
+            # steps that had to be stretched that it is too damped
+            if t < 0.5:
+                mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
+            else:
+                mu_rel = max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
         return lam, fleet, offer, r, converged
 
     def _spg(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):

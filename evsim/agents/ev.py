@@ -10,8 +10,13 @@ p_min, p_max)`` (``p_max`` where ``lambda_tau + nu <= w / (1 + p_max)``) with on
 per EV, ``nu >= nu_min = -pi eta dt``. The delivered energy ``E(nu)`` is non-increasing in
 ``nu``: if ``E(nu_min) <= e`` the EV takes ``nu = nu_min`` and reports ``u = e - E(nu_min)``
 exactly; otherwise ``E(nu) = e`` has a root, found for every EV at once by Newton steps kept
-inside a shrinking bracket (bisection where Newton would leave it) until the energy is met to
-``energy_tol_kwh`` or the bracket collapses to machine precision.
+inside a shrinking bracket (regula falsi where Newton would leave it) until the energy is met
+to ``energy_tol_kwh`` or the bracket collapses to machine precision.
+
+`EvFleet` holds one slot's fleet and answers price vectors round after round; it remembers each
+EV's multiplier and price sensitivity, so that the next round's root search starts from the
+first-order prediction ``nu - s.(lambda_new - lambda) / sum(s)`` (exact while no curve entry
+crosses a power limit): one or two passes over the curves per round near the equilibrium.
 """
 
 from __future__ import annotations
@@ -22,9 +27,10 @@ import numpy as np
 
 from evsim.market import SlotProblem
 
-__all__ = ["FleetResponse", "fleet_best_response", "curve_at"]
+__all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
+_TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -33,178 +39,198 @@ class FleetResponse:
     u_kwh: np.ndarray  # (n,) unmet energy
     nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
     value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
-    root_iterations: int
+    root_iterations: int  # passes over the curves of the root search (the output pass excluded)
     sens: np.ndarray | None = None  # (n, H) -dp/dlambda at fixed nu, on free entries, else 0
     binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
 
 
-def curve_at(lam: np.ndarray, nu: np.ndarray, w: np.ndarray, p_min: np.ndarray, p_max: np.ndarray,
-             mask: np.ndarray) -> np.ndarray:
-    """Water-filling curves ``clip(w / (lam + nu) - 1, p_min, p_max)`` on each EV's window."""
-    q = lam[None, :] + nu[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p = w[:, None] / q - 1.0
-    p = np.where(q * (1.0 + p_max[:, None]) <= w[:, None], p_max[:, None], p)
-    p = np.minimum(np.maximum(p, p_min[:, None]), p_max[:, None])
-    return np.where(mask, p, 0.0)
+class EvFleet:
+    """The active EVs of one slot problem, answering price vectors (see the module docstring).
 
+    Only EVs with energy to charge and a non-empty window take part; the others report
+    ``p = 0`` and, with a request but no window, ``u = e``.
+    """
 
-def _energy_and_slope(lam, nu, w, p_min, p_max, mask, c):
-    q = lam[None, :] + nu[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        raw = w[:, None] / q - 1.0
-        slope_terms = -w[:, None] / (q * q)
-    at_max = q * (1.0 + p_max[:, None]) <= w[:, None]
-    p = np.where(at_max, p_max[:, None], np.minimum(np.maximum(raw, p_min[:, None]), p_max[:, None]))
-    free = mask & ~at_max & (raw > p_min[:, None]) & (raw < p_max[:, None])
-    p = np.where(mask, p, 0.0)
-    energy = c * p.sum(axis=1)
-    slope = c * np.where(free, slope_terms, 0.0).sum(axis=1)
-    return energy, slope, p
+    def __init__(self, problem: SlotProblem, energy_tol_kwh: float = 1e-11):
+        self.problem = problem
+        n, H = problem.n_ev, problem.horizon
+        e, window = problem.e_kwh, problem.window
+        c = problem.eta * problem.dt_h
+        active = (e > 0) & (window > 0)
+        self._u_idle = np.where((e > 0) & (window == 0), e, 0.0)
+        idx = np.flatnonzero(active)
+        self._idx, self._all = idx, idx.size == n
+        mask = problem.mask[idx]
+        self._mask = mask
+        p_min = problem.p_min_kw[idx]
+        self._w = problem.w[idx][:, None]
+        self._lo1 = (1.0 + p_min)[:, None]
+        self._hi1 = (1.0 + problem.p_max_kw[idx])[:, None]
+        self._c, self._e, self._win = c[idx], e[idx], window[idx]
+        self._nu_min = -problem.pi_c_per_kwh * self._c
+        # outside its window an entry sees an infinite price: R = w / inf = 0, clipped to 1 + p_min
+        self._off = np.where(mask, 0.0, np.inf)
+        self._const = H + (H - self._win) * p_min  # sum_tau clip(R) - const = sum over the window of p
+        self._zero_outside = bool(np.any(p_min > 0))
+        self._e_floor = self._c * p_min * self._win  # energy at p_min everywhere (<= e, checked)
+        self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
+        self._nu = self._lam = self._s = None  # the last answer, for the next warm start
+        self._short = None
+
+    # -- warm start --------------------------------------------------------------------------
+    def _start(self, lam, nu0, lam0):
+        """Initial multipliers: the caller's (shifted by the window's mean price change), the
+        last answer's first-order prediction, or a guess with every entry free."""
+        win = self._win
+        if nu0 is not None:
+            start = np.asarray(nu0, dtype=np.float64)[self._idx]
+            if lam0 is not None:  # windows are prefixes: mean price change from a prefix sum
+                csum = np.concatenate([[0.0], np.cumsum(lam - np.asarray(lam0, dtype=np.float64))])
+                start = start - csum[win] / win
+            return np.where(np.isfinite(start), start, np.nan)
+        if self._nu is None:
+            lam_mean = (np.cumsum(lam)[win - 1]) / win
+            return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - lam_mean
+        d = lam - self._lam
+        S = self._s.sum(axis=1)
+        csum = np.concatenate([[0.0], np.cumsum(d)])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            start = np.where(S > 0, self._nu - (self._s @ d) / S, self._nu - csum[win] / win)
+        return np.where(self._short, self._nu_min, start)
+
+    # -- one answer ----------------------------------------------------------------------------
+    def respond(self, lam: np.ndarray, *, sensitivities: bool = False, value: bool = False,
+                nu0: np.ndarray | None = None, lam0: np.ndarray | None = None) -> FleetResponse:
+        """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``).
+
+        ``nu0`` (one entry per EV of the problem), found at prices ``lam0``, overrides the
+        warm start from the previous answer. With ``sensitivities`` the response also carries
+        each curve's price sensitivity ``s_tau = w / (lambda_tau + nu)^2 = (1 + p_tau)^2 / w`` on
+        its free entries, from which the curve's Jacobian is ``dp/dlambda = -(diag(s) - s s' /
+        sum(s))`` for an EV whose energy constraint binds and ``-diag(s)`` for one that reports
+        unmet energy. ``value`` adds the EVs' summed local objective (a log per entry).
+        """
+        pb = self.problem
+        n, H = pb.n_ev, pb.horizon
+        lam = np.asarray(lam, dtype=np.float64)
+        k = self._idx.size
+        p = np.zeros((n, H))
+        u = self._u_idle.copy()
+        nu = np.full(n, np.inf)
+        sens = np.zeros((n, H)) if sensitivities else None
+        binding = np.zeros(n, dtype=bool) if sensitivities else None
+        passes = 0
+        if k:
+            L = lam[None, :] + self._off
+            nu_k, u_k, passes = self._roots(lam, L, self._start(lam, nu0, lam0))
+            Q = L + nu_k[:, None]
+            np.maximum(Q, _TINY, out=Q)
+            R = np.divide(self._w, Q, out=Q)
+            Rc = np.clip(R, self._lo1, self._hi1)
+            Rc -= 1.0
+            if self._zero_outside:
+                Rc *= self._mask
+            short = u_k > 0
+            s_k = None
+            if sensitivities or nu0 is None:
+                R *= (R > self._lo1) & (R < self._hi1)  # free entries only
+                R *= R
+                R /= self._w
+                s_k = R
+            self._nu, self._lam, self._s, self._short = nu_k, lam, s_k, short
+            if self._all:
+                p, nu = Rc, nu_k
+                u = u_k
+                if sensitivities:
+                    sens, binding = s_k, ~short
+            else:
+                p[self._idx], nu[self._idx], u[self._idx] = Rc, nu_k, u_k
+                if sensitivities:
+                    sens[self._idx], binding[self._idx] = s_k, ~short
+        val = float("nan")
+        if value:
+            val = float(np.sum(pb.w[:, None] * np.log1p(p) - lam[None, :] * p) - pb.pi_c_per_kwh * np.sum(u))
+        return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding)
+
+    def _roots(self, lam, L, start):
+        """Safeguarded Newton on ``E(nu) = e``, every row at once, with ``nu >= nu_min``.
+
+        Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``; ``lo`` starts at
+        ``nu_min`` with ``E(nu_min)`` unknown, ``hi`` at the level where every entry is at
+        ``p_min``. A Newton step below ``lo`` tries ``nu_min`` (the EV may be short); one that
+        leaves the bracket otherwise is a regula-falsi step with the Illinois modification.
+        A row is done when its energy is met to its tolerance, when ``E(nu_min) <= e`` (short:
+        ``u = e - E(nu_min)``) or when its bracket has collapsed to machine precision.
+        """
+        H = lam.shape[0]
+        win = self._win
+        nu_lo = self._nu_min
+        lam_min = np.minimum.accumulate(lam)[win - 1]
+        nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
+        nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
+                      np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
+        nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
+        out_nu = np.empty_like(nu)
+        out_u = np.zeros_like(nu)
+        rows = np.arange(nu.size)
+        Lw, w, lo1, hi1 = L, self._w, self._lo1, self._hi1
+        c, e, const, tol, numin = self._c, self._e, self._const, self._tol, nu_lo
+        lo, hi = nu_lo.copy(), nu_hi.copy()
+        f_lo = np.full(nu.size, np.nan)  # E(lo) - e, unknown until evaluated
+        f_hi = self._e_floor - e
+        side = np.zeros(nu.size, dtype=np.int8)
+        buf = np.empty_like(L)
+        it = 0
+        while rows.size and it < _MAX_ROOT_ITER:
+            it += 1
+            Q = np.add(Lw, nu[:, None], out=buf[:rows.size])
+            np.maximum(Q, _TINY, out=Q)
+            R = np.divide(w, Q, out=Q)
+            Rc = np.clip(R, lo1, hi1)
+            err = c * (Rc.sum(axis=1) - const) - e
+            R *= Rc == R  # free entries only
+            R *= R
+            slope = -c * R.sum(axis=1) / w[:, 0]
+            at_min = nu <= numin
+            short = at_min & (err <= 0)
+            done = ((np.abs(err) <= tol) | short
+                    | (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(nu))))
+            if np.any(done):
+                out_nu[rows[done]] = nu[done]
+                out_u[rows[done]] = np.where(short[done], -err[done], 0.0)
+                keep = ~done
+                rows = rows[keep]
+                if not rows.size:
+                    break
+                nu, lo, hi, err, slope, f_lo, f_hi, side = (nu[keep], lo[keep], hi[keep], err[keep], slope[keep],
+                                                            f_lo[keep], f_hi[keep], side[keep])
+                c, e, const, tol, numin = c[keep], e[keep], const[keep], tol[keep], numin[keep]
+                Lw, w, lo1, hi1 = Lw[keep], w[keep], lo1[keep], hi1[keep]
+            above = err > 0  # too much energy: the root lies at larger nu
+            # Illinois: halve the function value kept at the end that did not move twice in a row
+            f_hi = np.where(above & (side == 1), 0.5 * f_hi, f_hi)
+            f_lo = np.where(~above & (side == -1), 0.5 * f_lo, f_lo)
+            lo = np.where(above, nu, lo)
+            f_lo = np.where(above, err, f_lo)
+            hi = np.where(above, hi, nu)
+            f_hi = np.where(above, f_hi, err)
+            side = np.where(above, 1, -1).astype(np.int8)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                newton = nu - err / slope
+                falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
+            falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
+            try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
+            bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
+            nu = np.where(try_min, numin, np.where(bad, falsi, newton))
+        if rows.size:  # bracket exhausted without meeting the tolerance: take the last iterate
+            out_nu[rows] = nu
+        return out_nu, out_u, it
 
 
 def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,
                         energy_tol_kwh: float = 1e-11, sensitivities: bool = False,
                         lam0: np.ndarray | None = None, value: bool = True) -> FleetResponse:
-    """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``).
-
-    ``nu0`` warm-starts the root search (the previous iteration's multipliers, found at prices
-    ``lam0``): the water level ``lambda + nu`` moves little when prices move, so each EV starts
-    from ``nu0 - mean(lam - lam0)`` over its window. ``value=False`` skips the local objective
-    (a log per entry) when the caller does not need it. With
-    ``sensitivities`` the response also carries each curve's local price sensitivity
-    ``s_tau = w / (lambda_tau + nu)^2 = (1 + p_tau)^2 / w`` on its free entries, from which the
-    curve's Jacobian is ``dp/dlambda = -(diag(s) - s s' / sum(s))`` for an EV whose energy
-    constraint binds, and ``-diag(s)`` for one that reports unmet energy.
-    """
-    n, H = problem.n_ev, problem.horizon
-    lam = np.asarray(lam, dtype=np.float64)
-    mask = problem.mask
-    w, p_min, p_max, e = problem.w, problem.p_min_kw, problem.p_max_kw, problem.e_kwh
-    c = problem.eta * problem.dt_h
-    nu = np.full(n, np.inf)
-    p = np.zeros((n, H))
-    u = np.zeros(n)
-    iters = 0
-    active = (e > 0) & (problem.window > 0)
-    u[(e > 0) & (problem.window == 0)] = e[(e > 0) & (problem.window == 0)]
-    if np.any(active):
-        idx = np.flatnonzero(active)
-        lam_b = lam
-        wi, lo_p, hi_p, mi, ci, ei = w[idx], p_min[idx], p_max[idx], mask[idx], c[idx], e[idx]
-        nu_min = -problem.pi_c_per_kwh * ci
-        # Windows are prefixes of the horizon, so per-window price extremes are prefix extremes.
-        win = problem.window[idx]
-        lam_max = np.maximum.accumulate(lam)[win - 1]
-        lam_min = np.minimum.accumulate(lam)[win - 1]
-        # At nu_min an EV whose dearest slot still leaves it at p_max takes p_max everywhere:
-        # its energy is c p_max window, no pass over its curve needed.
-        all_max = (lam_max + nu_min) * (1.0 + hi_p) <= wi
-        e_max = ci * hi_p * win
-        p_at_min = np.where(mi, hi_p[:, None], 0.0)
-        some = np.flatnonzero(~all_max)
-        if some.size:
-            e_s, _, p_s = _energy_and_slope(lam_b, nu_min[some], wi[some], lo_p[some], hi_p[some], mi[some], ci[some])
-            e_max[some] = e_s
-            p_at_min[some] = p_s
-        short = e_max <= ei  # even the highest willingness cannot meet the request
-        nu_i = nu_min.copy()
-        p_i = p_at_min
-        u_i = np.where(short, ei - e_max, 0.0)
-        todo = np.flatnonzero(~short)
-        if todo.size:
-            start = None
-            if nu0 is not None:
-                start = np.asarray(nu0, dtype=np.float64)[idx[todo]]
-                if lam0 is not None:  # windows are prefixes: mean price change from a prefix sum
-                    csum = np.concatenate([[0.0], np.cumsum(lam - np.asarray(lam0, dtype=np.float64))])
-                    win = problem.window[idx[todo]]
-                    start = start - csum[win] / np.maximum(win, 1)
-            # upper end of the bracket: every p at p_min, reached at w/(1+p_min) - min price
-            nu_top = np.maximum(wi[todo] / (1.0 + lo_p[todo]) - lam_min[todo], nu_min[todo])
-            r_nu, r_p, iters = _solve_roots(lam_b, wi[todo], lo_p[todo], hi_p[todo], mi[todo], ci[todo],
-                                            ei[todo], nu_min[todo], start, energy_tol_kwh,
-                                            e_lo=e_max[todo], nu_hi=nu_top)
-            nu_i[todo] = r_nu
-            p_i[todo] = r_p
-        nu[idx], p[idx], u[idx] = nu_i, p_i, u_i
-    val = float("nan")
-    if value:
-        val = float(np.sum(np.where(mask, w[:, None] * np.log1p(p) - lam[None, :] * p, 0.0))
-                    - problem.pi_c_per_kwh * np.sum(u))
-    sens = binding = None
-    if sensitivities:
-        free = mask & (p > p_min[:, None]) & (p < p_max[:, None]) & np.isfinite(nu)[:, None]
-        sens = np.where(free, (1.0 + p) ** 2 / w[:, None], 0.0)
-        binding = np.isfinite(nu) & (u <= 0.0)
-    return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=iters, sens=sens, binding=binding)
-
-
-def _solve_roots(lam, w, p_min, p_max, mask, c, e, nu_lo, nu0, tol, e_lo=None, nu_hi=None):
-    """Safeguarded Newton on ``E(nu) = e`` for each row; ``E(nu_lo) > e`` holds for every row.
-
-    Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``. A Newton step that
-    leaves the bracket (a kink of E) is replaced by a regula-falsi step on the bracket, with
-    the Illinois modification so that a stale end cannot stall it: superlinear either way.
-    """
-    H = lam.shape[0]
-    if nu_hi is None:  # upper end of the bracket: every p at p_min there, E(nu_hi) = c p_min window <= e
-        nu_hi = np.max(np.where(mask, w[:, None] / (1.0 + p_min[:, None]) - lam[None, :], -np.inf), axis=1)
-        nu_hi = np.maximum(nu_hi, nu_lo)
-    lo, hi = nu_lo.copy(), np.array(nu_hi, dtype=np.float64)
-    if e_lo is None:
-        e_lo = _energy_and_slope(lam, lo, w, p_min, p_max, mask, c)[0]
-    f_lo = e_lo - e  # > 0
-    f_hi = c * p_min * mask.sum(axis=1) - e  # <= 0
-    if nu0 is not None:
-        nu = np.where(np.isfinite(nu0), nu0, np.nan)
-    else:
-        nu = np.full(w.shape, np.nan)
-    missing = ~np.isfinite(nu) | (nu <= lo) | (nu >= hi)
-    if np.any(missing):  # guess: every slot of the window free at the mean price
-        window = mask.sum(axis=1)
-        lam_mean = np.where(mask, lam[None, :], 0.0).sum(axis=1) / np.maximum(window, 1)
-        guess = w / (e / (c * np.maximum(window, 1)) + 1.0) - lam_mean
-        guess = np.where((guess > lo) & (guess < hi), guess, 0.5 * (lo + hi))
-        nu = np.where(missing, guess, nu)
-    tol_row = np.minimum(tol * np.maximum(1.0, e), 5e-10)  # the energy constraint holds to 1e-9 kWh
-    out_nu = np.empty_like(nu)
-    out_p = np.zeros((w.shape[0], H))
-    rows = np.arange(w.shape[0])
-    side = np.zeros(w.shape[0], dtype=np.int8)  # which end moved last (Illinois)
-    it = 0
-    while rows.size and it < _MAX_ROOT_ITER:
-        it += 1
-        energy, slope, p = _energy_and_slope(lam, nu, w, p_min, p_max, mask, c)
-        err = energy - e
-        done = (np.abs(err) <= tol_row) | (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(nu)))
-        if np.any(done):
-            out_nu[rows[done]] = nu[done]
-            out_p[rows[done]] = p[done]
-            keep = ~done
-            rows = rows[keep]
-            w, p_min, p_max, mask, c, e = w[keep], p_min[keep], p_max[keep], mask[keep], c[keep], e[keep]
-            nu, lo, hi, err, slope, tol_row = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], tol_row[keep]
-            f_lo, f_hi, side = f_lo[keep], f_hi[keep], side[keep]
-            if not rows.size:
-                break
-        above = err > 0  # too much energy: the root lies at larger nu
-        # Illinois: halve the function value kept at the end that did not move twice in a row
-        f_hi = np.where(above & (side == 1), 0.5 * f_hi, f_hi)
-        f_lo = np.where(~above & (side == -1), 0.5 * f_lo, f_lo)
-        lo = np.where(above, nu, lo)
-        f_lo = np.where(above, err, f_lo)
-        hi = np.where(above, hi, nu)
-        f_hi = np.where(above, f_hi, err)
-        side = np.where(above, 1, -1).astype(np.int8)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            newton = nu - err / slope
-            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
-        bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
-        falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
-        nu = np.where(bad, falsi, newton)
-    if rows.size:  # bracket exhausted without meeting the tolerance: take the last iterate
-        energy, slope, p = _energy_and_slope(lam, nu, w, p_min, p_max, mask, c)
-        out_nu[rows] = nu
-        out_p[rows] = p
-    return out_nu, out_p, it
+    """One answer of a fresh `EvFleet` (see `EvFleet.respond`); ``nu0``, found at prices
+    ``lam0``, warm-starts the root search."""
+    return EvFleet(problem, energy_tol_kwh).respond(lam, sensitivities=sensitivities, value=value,
+                                                    nu0=nu0, lam0=lam0)
