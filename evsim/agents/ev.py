@@ -121,30 +121,17 @@ class EvFleet:
         binding = np.zeros(n, dtype=bool) if sensitivities else None
         passes = 0
         if k:
-            L = lam[None, :] + self._off
-            nu_k, u_k, passes = self._roots(lam, L, self._start(lam, nu0, lam0))
-            Q = L + nu_k[:, None]
-            np.maximum(Q, _TINY, out=Q)
-            R = np.divide(self._w, Q, out=Q)
-            Rc = np.clip(R, self._lo1, self._hi1)
-            Rc -= 1.0
+            nu_k, u_k, p_k, s_k, passes = self._roots(lam, self._start(lam, nu0, lam0))
             if self._zero_outside:
-                Rc *= self._mask
+                p_k *= self._mask
             short = u_k > 0
-            s_k = None
-            if sensitivities or nu0 is None:
-                R *= (R > self._lo1) & (R < self._hi1)  # free entries only
-                R *= R
-                R /= self._w
-                s_k = R
             self._nu, self._lam, self._s, self._short = nu_k, lam, s_k, short
             if self._all:
-                p, nu = Rc, nu_k
-                u = u_k
+                p, nu, u = p_k, nu_k, u_k
                 if sensitivities:
                     sens, binding = s_k, ~short
             else:
-                p[self._idx], nu[self._idx], u[self._idx] = Rc, nu_k, u_k
+                p[self._idx], nu[self._idx], u[self._idx] = p_k, nu_k, u_k
                 if sensitivities:
                     sens[self._idx], binding[self._idx] = s_k, ~short
         val = float("nan")
@@ -152,7 +139,7 @@ class EvFleet:
             val = float(np.sum(pb.w[:, None] * np.log1p(p) - lam[None, :] * p) - pb.pi_c_per_kwh * np.sum(u))
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding)
 
-    def _roots(self, lam, L, start):
+    def _roots(self, lam, start):
         """Safeguarded Newton on ``E(nu) = e``, every row at once, with ``nu >= nu_min``.
 
         Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``; ``lo`` starts at
@@ -160,7 +147,11 @@ class EvFleet:
         ``p_min``. A Newton step below ``lo`` tries ``nu_min`` (the EV may be short); one that
         leaves the bracket otherwise is a regula-falsi step with the Illinois modification.
         A row is done when its energy is met to its tolerance, when ``E(nu_min) <= e`` (short:
-        ``u = e - E(nu_min)``) or when its bracket has collapsed to machine precision.
+        ``u = e - E(nu_min)``) or when its bracket has collapsed to machine precision; its curve
+        and sensitivities are taken from the pass that finished it.
+
+        Returns ``nu``, ``u``, the curves ``p`` (``p_min`` outside the windows) and the
+        sensitivities ``s`` (``(1 + p)^2 / w`` on free entries, else 0), and the number of passes.
         """
         H = lam.shape[0]
         win = self._win
@@ -170,9 +161,12 @@ class EvFleet:
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
         nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
+        k = nu.size
         out_nu = np.empty_like(nu)
         out_u = np.zeros_like(nu)
-        rows = np.arange(nu.size)
+        out_p = out_s = None
+        L = lam[None, :] + self._off
+        rows = np.arange(k)
         Lw, w, lo1, hi1 = L, self._w, self._lo1, self._hi1
         c, e, const, tol, numin = self._c, self._e, self._const, self._tol, nu_lo
         lo, hi = nu_lo.copy(), nu_hi.copy()
@@ -181,29 +175,43 @@ class EvFleet:
         side = np.zeros(nu.size, dtype=np.int8)
         buf = np.empty_like(L)
         it = 0
-        while rows.size and it < _MAX_ROOT_ITER:
+        while True:
             it += 1
             Q = np.add(Lw, nu[:, None], out=buf[:rows.size])
             np.maximum(Q, _TINY, out=Q)
             R = np.divide(w, Q, out=Q)
             Rc = np.clip(R, lo1, hi1)
-            err = c * (Rc.sum(axis=1) - const) - e
+            F = Rc.sum(axis=1)
+            err = c * (F - const) - e
             R *= Rc == R  # free entries only
+            F_free = R.sum(axis=1)
             R *= R
             slope = -c * R.sum(axis=1) / w[:, 0]
             at_min = nu <= numin
             short = at_min & (err <= 0)
             done = ((np.abs(err) <= tol) | short
                     | (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(nu))))
+            if it == _MAX_ROOT_ITER:  # bracket exhausted without meeting the tolerance: take this iterate
+                done[:] = True
             if np.any(done):
-                out_nu[rows[done]] = nu[done]
-                out_u[rows[done]] = np.where(short[done], -err[done], 0.0)
+                if out_p is None and done.all():  # every row done in the first pass: no copies
+                    Rc -= 1.0
+                    R /= w
+                    out_nu, out_u, out_p, out_s = nu, np.where(short, -err, 0.0), Rc, R
+                    break
+                if out_p is None:
+                    out_p, out_s = np.empty((k, H)), np.empty((k, H))
+                d_rows = rows[done]
+                out_nu[d_rows] = nu[done]
+                out_u[d_rows] = np.where(short[done], -err[done], 0.0)
+                out_p[d_rows] = Rc[done] - 1.0
+                out_s[d_rows] = R[done] / w[done]
                 keep = ~done
                 rows = rows[keep]
                 if not rows.size:
                     break
-                nu, lo, hi, err, slope, f_lo, f_hi, side = (nu[keep], lo[keep], hi[keep], err[keep], slope[keep],
-                                                            f_lo[keep], f_hi[keep], side[keep])
+                nu, lo, hi, err, slope, F_free = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], F_free[keep]
+                f_lo, f_hi, side = f_lo[keep], f_hi[keep], side[keep]
                 c, e, const, tol, numin = c[keep], e[keep], const[keep], tol[keep], numin[keep]
                 Lw, w, lo1, hi1 = Lw[keep], w[keep], lo1[keep], hi1[keep]
             above = err > 0  # too much energy: the root lies at larger nu
@@ -216,15 +224,16 @@ class EvFleet:
             f_hi = np.where(above, f_hi, err)
             side = np.where(above, 1, -1).astype(np.int8)
             with np.errstate(divide="ignore", invalid="ignore"):
-                newton = nu - err / slope
+                # Newton on 1 / F_free, F_free = sum of w / (lambda + nu) over the free entries: exact
+                # for equal prices, as long as no entry crosses a power limit
+                target = F_free - err / c
+                newton = nu - err / slope * np.where(target > 0, F_free / target, 1.0)
                 falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
             falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
             try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
             bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
             nu = np.where(try_min, numin, np.where(bad, falsi, newton))
-        if rows.size:  # bracket exhausted without meeting the tolerance: take the last iterate
-            out_nu[rows] = nu
-        return out_nu, out_u, it
+        return out_nu, out_u, out_p, out_s, it
 
 
 def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,
