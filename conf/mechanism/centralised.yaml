@@ -1,6 +1,7 @@
-# One planner with full information solves each slot problem exactly (SQP + PIQP).
+# One planner with full information solves each slot problem exactly.
 _target_: mechanisms.centralised.Centralised
-tol: 1.0e-9        # SQP stops when the step in p is below tol * (1 + max |z|) [kW]
+solver: auto       # ipm (structured interior point), sqp (SQP + PIQP), auto = ipm without storage, sqp with it
+tol: 1.0e-9        # ipm: residual and complementarity tolerance; sqp: stop when the step in p is below tol * (1 + max |z|) [kW]
 max_iter: 50       # SQP steps at most
-eps_abs: 1.0e-9    # PIQP tolerances
+eps_abs: 1.0e-9    # PIQP tolerances (sqp)
 eps_rel: 1.0e-10

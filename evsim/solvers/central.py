@@ -23,6 +23,7 @@ problem (``start = 0``) and the whole day with perfect foresight.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +34,7 @@ from evsim.errors import ProblemError, SolverError
 from evsim.market import SlotProblem, StorageState
 from evsim.solvers.piqp_qp import _STATUS, SolverStatus
 
-__all__ = ["WelfareProblem", "WelfareSolution", "solve_welfare", "from_slot_problem"]
+__all__ = ["WelfareProblem", "WelfareSolution", "solve_welfare", "from_slot_problem", "METHODS"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -80,6 +81,8 @@ class WelfareSolution:
     balance_residual_kw: float
     converged: bool
     retries: int = 0  # QP steps solved again with 100x looser tolerances after a stall
+    method: str = "sqp"  # "ipm" (evsim.solvers.ipm) or "sqp" (PIQP)
+    note: str = ""  # why the interior-point method was not used, when it was asked for
 
 
 def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
@@ -209,8 +212,33 @@ def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
     return solver
 
 
-def solve_welfare(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 50, eps_abs: float = 1e-9,
-                  eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
+METHODS = ("auto", "ipm", "sqp")
+
+
+def solve_welfare(wp: WelfareProblem, *, method: str = "auto", tol: float = 1e-9, max_iter: int = 50,
+                  eps_abs: float = 1e-9, eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
+    """Maximise welfare exactly.
+
+    ``method``: ``"ipm"``, the structure-exploiting interior-point method of `evsim.solvers.ipm`
+    (``tol`` is its tolerance); ``"sqp"``, SQP with PIQP (below); ``"auto"`` (default), the
+    interior-point method without storage and SQP with it. When the interior-point method cannot
+    be applied or does not converge, SQP solves the problem and ``note`` says why.
+    """
+    if method not in METHODS:
+        raise ProblemError(f"method={method!r} is invalid: allowed: {', '.join(METHODS)}")
+    note = ""
+    if method == "ipm" or (method == "auto" and wp.storage is None):
+        from evsim.solvers.ipm import IpmNotApplicable, solve_welfare_ipm
+        try:
+            return solve_welfare_ipm(wp, tol=tol)
+        except IpmNotApplicable as exc:
+            note = f"interior point not used: {exc}; solved by SQP"
+    sol = _solve_welfare_sqp(wp, tol=tol, max_iter=max_iter, eps_abs=eps_abs, eps_rel=eps_rel, qp_max_iter=qp_max_iter)
+    return dataclasses.replace(sol, note=note) if note else sol
+
+
+def _solve_welfare_sqp(wp: WelfareProblem, *, tol: float, max_iter: int, eps_abs: float, eps_rel: float,
+                       qp_max_iter: int) -> WelfareSolution:
     """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP."""
     n, H = wp.n_ev, wp.horizon
     if H < 1:

@@ -1,0 +1,282 @@
+"""A structure-exploiting primal-dual interior-point method for the welfare problem.
+
+Same problem as `evsim.solvers.central` (its module docstring has the formulation), solved
+directly with the exact log utility instead of by SQP over a generic sparse QP solver. Each
+Newton step of the barrier problem is reduced, without approximation, to one ``H x H``
+symmetric positive-definite system in the balance multipliers (the prices):
+
+- each EV entry ``p_i,tau`` has a diagonal Hessian ``D = w / (1 + p)^2`` + its bound barriers;
+- each EV's energy row couples its own entries only, so its multiplier ``nu_i`` is eliminated
+  in closed form (a diagonal-plus-rank-one block per EV);
+- the DSO and storage variables (``P_l``, ``P_s``, ``2H`` at most) form one small dense block.
+
+The price system is ``S = diag(sum_i 1/D_i) - sum_i v_i v_i' / beta_i + [K2^-1]_ll`` with
+``v_i = c_i / D_i``; it costs one ``(n x H)' (n x H)`` product and a few passes over the
+``n x H`` array per step, so a step at 1,000 EVs and H = 96 takes a few milliseconds where the
+generic sparse factorisation of the same KKT system takes about 17. Steps follow Mehrotra's
+centring rule (an affine predictor sets the barrier target; the factorisations are reused) with
+fraction-to-boundary step lengths; the DSO's inequality rows carry slacks, so the start need
+not be feasible.
+
+The solution is exact to the tolerances below; `evsim.solvers.central.solve_welfare` falls back
+to the SQP path when this method reports that it cannot be applied or did not converge. With
+storage the state-of-charge rows are often degenerate at the optimum (several of them active
+with the storage power at a limit as well); there the method can stall on its dual residual, so
+`solve_welfare` uses it by default only without storage (``method="auto"``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+from evsim.solvers.central import WelfareProblem, WelfareSolution
+
+__all__ = ["solve_welfare_ipm", "IpmNotApplicable"]
+
+_FRACTION = 0.995  # fraction-to-boundary factor
+
+
+class IpmNotApplicable(Exception):
+    """The problem has no interior (a fixed variable) or the method did not converge."""
+
+
+def _dso_blocks(wp: WelfareProblem, empty: np.ndarray):
+    """Hessian ``H2`` and inequality rows ``G z2 >= h`` of the DSO part. In ``empty`` slots (no
+    EV can draw) the balance row alone fixes ``P_l``; its bounds are left out there, since a
+    bound that the balance holds exactly would leave the barrier problem without interior."""
+    H = wp.horizon
+    st = wp.storage
+    a = wp.a
+    I = np.eye(H)
+    rows, rhs = [], []
+
+    def add(mat, h):
+        ok = np.isfinite(h)
+        if np.any(ok):
+            rows.append(mat[ok])
+            rhs.append(h[ok])
+
+    l_min = np.where(empty, -np.inf, np.asarray(wp.p_l_min_kw, dtype=float))
+    l_max = np.where(empty, np.inf, np.asarray(wp.p_l_max_kw, dtype=float))
+    if st is None:
+        H2 = 2.0 * a * I
+        add(I, l_min)
+        add(-I, -l_max)
+        add(I, np.where(empty, -np.inf, wp.g_min_kw))  # g = P_l without storage
+        K = None
+    else:
+        K = st.delta * wp.dt_h * np.tril(np.ones((H, H)))
+        Z = np.zeros((H, H))
+        H2 = np.block([[2 * a * I, -2 * a * I], [-2 * a * I, 2 * a * I + 2 * st.rho * (K.T @ K)]])
+        add(np.hstack([I, Z]), l_min)
+        add(np.hstack([-I, Z]), -l_max)
+        add(np.hstack([I, -I]), np.full(H, wp.g_min_kw))
+        add(np.hstack([Z, I]), np.full(H, st.p_min_kw))
+        add(np.hstack([Z, -I]), np.full(H, -st.p_max_kw))
+        add(np.hstack([Z, -K]), np.full(H, -st.x_kwh))  # x >= 0
+        add(np.hstack([Z, K]), np.full(H, st.x_kwh - st.capacity_kwh))  # x <= capacity
+    G = np.vstack(rows) if rows else np.zeros((0, H2.shape[0]))
+    h = np.concatenate(rhs) if rhs else np.zeros(0)
+    return H2, G, h, K
+
+
+def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
+    """Largest ``t`` with ``x + t dx >= 0`` (x > 0), inf if dx >= 0 everywhere."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(dx < 0, x / -dx, np.inf)
+    return float(np.min(r, initial=np.inf))
+
+
+def _spd_factor(A: np.ndarray):
+    d = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    As = A / d[:, None] / d[None, :]
+    As[np.diag_indices(A.shape[0])] += 1e-14
+    return cho_factor(As), d
+
+
+def _spd_solve(f, b: np.ndarray) -> np.ndarray:
+    fac, d = f
+    dd = d if b.ndim == 1 else d[:, None]
+    return cho_solve(fac, b / dd) / dd
+
+
+def _spd_inverse(A: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite matrix whose diagonal spans many orders of
+    magnitude (active rows near the solution): Cholesky of the unit-diagonal scaled matrix."""
+    return _spd_solve(_spd_factor(A), np.eye(A.shape[0]))
+
+
+def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 150) -> WelfareSolution:
+    """Maximise welfare with the interior-point method; raise `IpmNotApplicable` if it cannot."""
+    n, H = wp.n_ev, wp.horizon
+    dt = wp.dt_h
+    st = wp.storage
+    M = wp.mask
+    win = M.sum(axis=1)
+    c_all = wp.eta * dt
+    e_all, pmin_all, pmax_all = wp.e_kwh, wp.p_min_kw, wp.p_max_kw
+    # EVs without a window, or whose request is exactly what p_min delivers, have no freedom
+    floor_e = c_all * pmin_all * win
+    fixed = (win == 0) | (e_all - floor_e <= 1e-12 * np.maximum(1.0, e_all))
+    act = np.flatnonzero(~fixed)
+    if np.any((pmax_all[act] - pmin_all[act]) <= 1e-9):
+        raise IpmNotApplicable("an EV with p_min = p_max has no interior")
+    if st is not None and not st.p_min_kw < st.p_max_kw:
+        raise IpmNotApplicable("a storage with p_min = p_max has no interior")
+    P_fix = (np.where(M[fixed], pmin_all[fixed, None], 0.0)).sum(axis=0)
+    u_fix = np.maximum(e_all[fixed] - floor_e[fixed], 0.0)
+
+    Mk = M[act].astype(float)
+    k = act.size
+    c, e = c_all[act], e_all[act]
+    w = wp.w[act][:, None]
+    lo, hi = pmin_all[act][:, None], pmax_all[act][:, None]
+    pi = wp.pi
+    H2, G, h, K = _dso_blocks(wp, Mk.sum(axis=0) == 0)
+    nz2 = H2.shape[0]
+    b_lin = np.asarray(wp.b, dtype=float)
+
+    def grad2(z2):
+        if st is None:
+            return 2 * wp.a * z2 + b_lin
+        g = z2[:H] - z2[H:]
+        mc = 2 * wp.a * g + b_lin
+        x = st.x_kwh - K @ z2[H:]
+        return np.concatenate([mc, -mc - 2 * st.rho * (K.T @ (x - st.x_ref_kwh))])
+
+    # -- start: each EV spreads its request, unmet energy and slacks strictly positive ---------
+    width = hi - lo
+    theta = np.clip(((e - c * pmin_all[act] * win[act]) / (c * np.maximum(win[act], 1)))[:, None] / width, 0.05, 0.95)
+    p = (lo + theta * width) * Mk
+    u = np.maximum(e - c * p.sum(axis=1), 0.0) + 0.1 * np.maximum(e, 1e-3)
+    z2 = np.zeros(nz2)
+    z2[:H] = p.sum(axis=0) + P_fix
+    s = np.maximum(G @ z2 - h, 1.0)
+    lam = grad2(z2)[:H].copy()
+    nu = np.zeros(k)
+    mu0 = 10.0
+    zl = mu0 / np.where(Mk > 0, p - lo, 1.0) * Mk
+    zh = mu0 / np.where(Mk > 0, hi - p, 1.0) * Mk
+    zu = np.full(k, mu0) / u
+    zeta = mu0 / s
+    n_compl = 2 * Mk.sum() + k + s.size
+    it = 0
+    converged = False
+    # distances to the bounds are state (1 outside the windows): recomputing them from p would
+    # round a distance of 1e-15 kW at p_max = 22 kW to zero
+    dl = np.where(Mk > 0, p - lo, 1.0)
+    dh = np.where(Mk > 0, hi - p, 1.0)
+    for it in range(1, max_iter + 1):
+        gp = -w / (1.0 + p)
+        r_stat = (gp + c[:, None] * nu[:, None] + lam[None, :] - zl + zh) * Mk
+        r_u = pi + nu - zu
+        g2 = grad2(z2)
+        A_lam = np.concatenate([-lam, np.zeros(nz2 - H)])
+        r_d2 = g2 + A_lam - G.T @ zeta
+        r_e = c * p.sum(axis=1) + u - e
+        r_b = p.sum(axis=0) + P_fix - z2[:H]
+        r_s = G @ z2 - s - h
+        gap = (float(np.sum(dl * zl * Mk) + np.sum(dh * zh * Mk) + u @ zu + s @ zeta)) / max(n_compl, 1)
+        lam_scale = 1.0 + float(np.max(np.abs(lam), initial=0.0))
+        if (gap <= tol and np.max(np.abs(r_stat), initial=0.0) <= tol * lam_scale
+                and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale and np.max(np.abs(r_d2), initial=0.0) <= tol * lam_scale
+                and np.max(np.abs(r_e), initial=0.0) <= tol * (1.0 + float(np.max(e, initial=0.0)))
+                and np.max(np.abs(r_b), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(z2[:H]), initial=0.0)))
+                and np.max(np.abs(r_s), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(h), initial=0.0)))):
+            converged = True
+            break
+        # -- factorise: EV diagonals, the DSO block, the price system ----------------------------
+        D = w / (1.0 + p) ** 2 + zl / dl + zh / dh
+        invD = Mk / D
+        sig_u = zu / u
+        V = c[:, None] * invD
+        beta = c * V.sum(axis=1) + 1.0 / sig_u
+        try:
+            K2m = H2 + G.T @ ((zeta / s)[:, None] * G)
+            # without storage the DSO block is diagonal (its rows are bounds on P_l)
+            K2inv = np.diag(1.0 / np.diag(K2m)) if st is None else _spd_inverse(K2m)
+            Vs = V / np.sqrt(beta)[:, None]
+            S = np.diag(invD.sum(axis=0)) - Vs.T @ Vs + K2inv[:H, :H]
+            S_f = _spd_factor(S)
+        except (LinAlgError, ValueError) as exc:
+            raise IpmNotApplicable(f"the Newton system is not positive definite ({exc})") from exc
+
+        def direction(t_l, t_h, t_u, t_s):
+            """Newton direction for complementarity targets ``dl zl = t_l``, ``dh zh = t_h``,
+            ``u zu = t_u``, ``s zeta = t_s`` (``mu``, or ``mu`` minus the predictor's products)."""
+            rt_p = (gp + c[:, None] * nu[:, None] + lam[None, :] - t_l / dl + t_h / dh) * Mk
+            rt_u = pi + nu - t_u / u
+            rt_2 = g2 + A_lam - G.T @ (t_s / s - (zeta / s) * r_s)
+            rpd = rt_p * invD
+            rho_e = r_e - c * rpd.sum(axis=1) - rt_u / sig_u
+            tmp = K2inv @ rt_2
+            rhs = r_b - rpd.sum(axis=0) + tmp[:H] - V.T @ (rho_e / beta)
+            d_lam = _spd_solve(S_f, rhs)
+            d_nu = (rho_e - V @ d_lam) / beta
+            d_p = -(rt_p + c[:, None] * d_nu[:, None] + d_lam[None, :]) * invD
+            d_u = -(rt_u + d_nu) / sig_u
+            d_z2 = K2inv[:, :H] @ d_lam - tmp
+            d_s = G @ d_z2 + r_s
+            d_zl = (t_l / dl - zl - zl / dl * d_p) * Mk
+            d_zh = (t_h / dh - zh + zh / dh * d_p) * Mk
+            d_zu = t_u / u - zu - zu / u * d_u
+            d_zeta = t_s / s - zeta - zeta / s * d_s
+            return d_lam, d_nu, d_p, d_u, d_z2, d_s, d_zl, d_zh, d_zu, d_zeta
+
+        def steps(d):
+            d_p, d_u, d_s, d_zl, d_zh, d_zu, d_zeta = d[2], d[3], d[5], d[6], d[7], d[8], d[9]
+            a_p = min(_max_step(dl, d_p), _max_step(dh, -d_p), _max_step(u, d_u), _max_step(s, d_s))
+            a_d = min(_max_step(zl, d_zl), _max_step(zh, d_zh), _max_step(zu, d_zu), _max_step(zeta, d_zeta))
+            return min(1.0, a_p), min(1.0, a_d)
+
+        # Mehrotra predictor-corrector: the affine step (mu = 0) sets the centring target and
+        # its second-order products correct the complementarity; one factorisation for both
+        aff = direction(0.0, 0.0, 0.0, 0.0)
+        a_p, a_d = steps(aff)
+        gap_aff = (float(np.sum((dl + a_p * aff[2]) * (zl + a_d * aff[6]))
+                         + np.sum((dh - a_p * aff[2]) * (zh + a_d * aff[7]))
+                         + (u + a_p * aff[3]) @ (zu + a_d * aff[8]) + (s + a_p * aff[5]) @ (zeta + a_d * aff[9]))
+                   ) / max(n_compl, 1)
+        sigma = min(1.0, max(gap_aff / max(gap, 1e-300), 0.0) ** 3)
+        # the barrier target stays above a tenth of the tolerance: slacks far below the rounding
+        # level of G z2 - h (about 1e-13 kWh on the storage rows) would spoil the dual step
+        mu = max(sigma * gap, 0.1 * tol)
+        d = direction(mu - aff[2] * aff[6], mu + aff[2] * aff[7], mu - aff[3] * aff[8], mu - aff[5] * aff[9])
+        a_p, a_d = steps(d)
+        d_lam, d_nu, d_p, d_u, d_z2, d_s, d_zl, d_zh, d_zu, d_zeta = d
+        a_p, a_d = min(1.0, _FRACTION * a_p), min(1.0, _FRACTION * a_d)
+        p = p + a_p * d_p
+        dl = dl + a_p * d_p
+        dh = dh - a_p * d_p
+        u = u + a_p * d_u
+        z2 = z2 + a_p * d_z2
+        s = s + a_p * d_s
+        lam = lam + a_p * d_lam
+        nu = nu + a_p * d_nu
+        zl = zl + a_d * d_zl
+        zh = zh + a_d * d_zh
+        zu = zu + a_d * d_zu
+        zeta = zeta + a_d * d_zeta
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(lam))):
+            raise IpmNotApplicable(f"non-finite iterate at step {it}")
+    if not converged:
+        raise IpmNotApplicable(f"no convergence in {max_iter} steps")
+    P = np.zeros((n, H))
+    P[act] = p
+    P[fixed] = np.where(M[fixed], pmin_all[fixed, None], 0.0)
+    U = np.zeros(n)
+    U[act], U[fixed] = u, u_fix
+    NU = np.full(n, np.nan)
+    NU[act] = nu
+    p_l = z2[:H].copy()
+    p_s = z2[H:].copy() if st is not None else np.zeros(H)
+    g = p_l - p_s
+    val = (float(np.sum(wp.w[:, None] * np.log1p(P) * M)) - float(np.sum(wp.a * g * g + b_lin * g))
+           - pi * float(U.sum()))
+    if st is not None:
+        x = st.x_kwh - st.delta * dt * np.cumsum(p_s)
+        val -= st.rho * float(np.sum((x - st.x_ref_kwh) ** 2))
+    res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
+    return WelfareSolution(p_kw=P, u_kwh=U, p_l_kw=p_l, p_s_kw=p_s, price=lam, nu=NU, objective=val,
+                           iterations=it, qp_iterations=0, balance_residual_kw=res, converged=True, method="ipm")
