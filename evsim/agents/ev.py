@@ -173,14 +173,15 @@ class EvFleet:
         f_lo = np.full(nu.size, np.nan)  # E(lo) - e, unknown until evaluated
         f_hi = self._e_floor - e
         side = np.zeros(nu.size, dtype=np.int8)
-        buf = np.empty_like(L)
+        buf, buf_c = np.empty_like(L), np.empty_like(L)
         it = 0
         while True:
             it += 1
             Q = np.add(Lw, nu[:, None], out=buf[:rows.size])
             np.maximum(Q, _TINY, out=Q)
             R = np.divide(w, Q, out=Q)
-            Rc = np.clip(R, lo1, hi1)
+            Rc = np.maximum(R, lo1, out=buf_c[:rows.size])  # cheaper than np.clip with array bounds
+            np.minimum(Rc, hi1, out=Rc)
             F = Rc.sum(axis=1)
             err = c * (F - const) - e
             R *= Rc == R  # free entries only
