@@ -161,6 +161,10 @@ class EvFleet:
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
         nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
+        # where E(nu_min) turns out above the request (an EV that was short last round and is not
+        # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
+        # at the window's mean price instead
+        guess = self._w[:, 0] / (self._e / (self._c * win) + 1.0) - np.cumsum(lam)[win - 1] / win
         k = nu.size
         out_nu = np.empty_like(nu)
         out_u = np.zeros_like(nu)
@@ -212,7 +216,7 @@ class EvFleet:
                 if not rows.size:
                     break
                 nu, lo, hi, err, slope, F_free = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], F_free[keep]
-                f_lo, f_hi, side = f_lo[keep], f_hi[keep], side[keep]
+                f_lo, f_hi, side, guess, at_min = f_lo[keep], f_hi[keep], side[keep], guess[keep], at_min[keep]
                 c, e, const, tol, numin = c[keep], e[keep], const[keep], tol[keep], numin[keep]
                 Lw, w, lo1, hi1 = Lw[keep], w[keep], lo1[keep], hi1[keep]
             above = err > 0  # too much energy: the root lies at larger nu
@@ -234,6 +238,8 @@ class EvFleet:
             try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
             bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
             nu = np.where(try_min, numin, np.where(bad, falsi, newton))
+            restart = at_min & above & (guess > lo) & (guess < hi)
+            nu = np.where(restart, guess, nu)
         return out_nu, out_u, out_p, out_s, it
 
 
