@@ -3,6 +3,8 @@ and a clean fallback where it does not apply."""
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from evsim.errors import ConfigError, ProblemError
 from evsim.market import SlotProblem
@@ -96,3 +98,25 @@ def test_bad_solver_names():
     pb = random_slot_problem(np.random.default_rng(0), 3, 4, storage=False)
     with pytest.raises(ProblemError, match="method='x'"):
         solve_welfare(from_slot_problem(pb), method="x")
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(0, 30), H=st.integers(1, 24), seed=st.integers(0, 2**31), storage=st.booleans(),
+       limit=st.sampled_from(["loose", "binding", "tight"]), infeasible=st.sampled_from([0.0, 0.3, 1.0]),
+       p_min=st.sampled_from([0.0, 0.5]))
+def test_ipm_equals_sqp_on_random_problems(n, H, seed, storage, limit, infeasible, p_min):
+    pb = random_slot_problem(np.random.default_rng(seed), n, H, storage=storage, station_limit=limit,
+                             infeasible_fraction=infeasible)
+    if p_min:  # a positive minimum power where the request allows it
+        ok = p_min * pb.eta * pb.dt_h * pb.window <= pb.e_kwh
+        pb = pb.replace(p_min_kw=np.where(ok, p_min, 0.0))
+    wp = from_slot_problem(pb)
+    ref = solve_welfare(wp, method="sqp")
+    sol = solve_welfare(wp, method="ipm")  # falls back to SQP, saying why, if it cannot
+    assert abs(sol.objective - ref.objective) <= 1e-8 * max(1.0, abs(ref.objective))
+    assert (sol.method == "ipm") != bool(sol.note)
+    energy = pb.eta * pb.dt_h * sol.p_kw.sum(axis=1) + sol.u_kwh
+    assert np.abs(energy - pb.e_kwh).max(initial=0.0) <= 1e-8
+    assert np.all(sol.u_kwh >= -1e-9)
+    assert np.all(sol.p_kw >= pb.p_min_kw[:, None] * pb.mask - 1e-9)
+    assert np.all(sol.p_kw <= pb.p_max_kw[:, None] + 1e-9)
