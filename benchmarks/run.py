@@ -13,9 +13,13 @@ median and spread (min-max) over repeats, the targets, and the versions and mach
 
 from __future__ import annotations
 
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # as `python -m evsim` does (see there)
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import csv
-import os
 import platform
 import subprocess
 import sys
@@ -44,7 +48,8 @@ def _versions() -> dict:
         pass
     return {"python": platform.python_version(), "numpy": numpy.__version__, "scipy": scipy.__version__,
             "pandas": pandas.__version__, "piqp": piqp.__version__, "simpy": simpy.__version__,
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {cpu}"}
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {cpu}",
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "unset")}
 
 
 def _stats(xs):

@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
+# evsim's dense linear algebra is small (96 x 96 to 192 x 192): on few cores a multi-threaded
+# BLAS spends more time waking its threads than computing (measured 2-4x slower on 2 cores).
+# Before numpy loads; a value set by the user wins.
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import shutil
 import sys
 from pathlib import Path

@@ -3,7 +3,7 @@
 The slot problem of ``docs/formulation.md`` (log utility, soft energy constraint, DSO, storage)
 is solved exactly by `evsim.solvers.central.solve_welfare`: a structure-exploiting interior-point
 method (`evsim.solvers.ipm`, one ``H x H`` price system per step) or sequential quadratic
-programming with PIQP (``solver``: ``auto`` = interior point without storage, SQP with it). The
+programming with PIQP (``solver``: ``ipm``, with SQP where it does not apply, or ``sqp``). The
 prices are the balance constraints' multipliers. This is the reference that `lagrangian_mpc` must
 reach: same problem, same optimum, no price loop.
 """
@@ -25,7 +25,7 @@ class Centralised:
     name = "centralised"
 
     def __init__(self, tol: float = 1e-9, max_iter: int = 50, eps_abs: float = 1e-9, eps_rel: float = 1e-10,
-                 solver: str = "auto"):
+                 solver: str = "ipm"):
         for key, v in (("tol", tol), ("eps_abs", eps_abs), ("eps_rel", eps_rel)):
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ConfigError(f"mechanism.{key}={v!r} is invalid: must be > 0")

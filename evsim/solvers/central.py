@@ -212,22 +212,21 @@ def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
     return solver
 
 
-METHODS = ("auto", "ipm", "sqp")
+METHODS = ("ipm", "sqp")
 
 
-def solve_welfare(wp: WelfareProblem, *, method: str = "auto", tol: float = 1e-9, max_iter: int = 50,
+def solve_welfare(wp: WelfareProblem, *, method: str = "ipm", tol: float = 1e-9, max_iter: int = 50,
                   eps_abs: float = 1e-9, eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
     """Maximise welfare exactly.
 
-    ``method``: ``"ipm"``, the structure-exploiting interior-point method of `evsim.solvers.ipm`
-    (``tol`` is its tolerance); ``"sqp"``, SQP with PIQP (below); ``"auto"`` (default), the
-    interior-point method without storage and SQP with it. When the interior-point method cannot
-    be applied or does not converge, SQP solves the problem and ``note`` says why.
+    ``method``: ``"ipm"`` (default), the structure-exploiting interior-point method of
+    `evsim.solvers.ipm` (``tol`` is its tolerance), and SQP wherever it cannot be applied or does
+    not converge (``note`` then says why); ``"sqp"``, SQP with PIQP only (below).
     """
     if method not in METHODS:
         raise ProblemError(f"method={method!r} is invalid: allowed: {', '.join(METHODS)}")
     note = ""
-    if method == "ipm" or (method == "auto" and wp.storage is None):
+    if method == "ipm":
         from evsim.solvers.ipm import IpmNotApplicable, solve_welfare_ipm
         try:
             return solve_welfare_ipm(wp, tol=tol)

@@ -19,10 +19,12 @@ fraction-to-boundary step lengths; the DSO's inequality rows carry slacks, so th
 not be feasible.
 
 The solution is exact to the tolerances below; `evsim.solvers.central.solve_welfare` falls back
-to the SQP path when this method reports that it cannot be applied or did not converge. With
-storage the state-of-charge rows are often degenerate at the optimum (several of them active
-with the storage power at a limit as well); there the method can stall on its dual residual, so
-`solve_welfare` uses it by default only without storage (``method="auto"``).
+to the SQP path when this method reports that it cannot be applied (an EV whose power is fixed
+while it still has freedom in its request) or did not converge. With storage the state-of-charge
+rows are often degenerate at the optimum (several active at once, their slacks far below the
+rounding level of ``G z2 - h``); the DSO block is therefore factorised on its unit-diagonal
+scaling, solved with one step of iterative refinement, and its dual residual is judged relative
+to the size of its terms.
 """
 
 from __future__ import annotations
@@ -89,8 +91,13 @@ def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
 
 
 def _spd_factor(A: np.ndarray):
+    """Cholesky factor of a symmetric positive-definite matrix whose diagonal spans many orders
+    of magnitude (active rows near the solution), computed on the unit-diagonal scaled matrix.
+    Entries below 1e-150 of the scaled matrix are dropped: they cannot change the factor, and
+    as subnormal numbers inside the factorisation they made it ten times slower."""
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / d[:, None] / d[None, :]
+    As[np.abs(As) < 1e-150] = 0.0
     As[np.diag_indices(A.shape[0])] += 1e-14
     return cho_factor(As), d
 
@@ -99,12 +106,6 @@ def _spd_solve(f, b: np.ndarray) -> np.ndarray:
     fac, d = f
     dd = d if b.ndim == 1 else d[:, None]
     return cho_solve(fac, b / dd) / dd
-
-
-def _spd_inverse(A: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive-definite matrix whose diagonal spans many orders of
-    magnitude (active rows near the solution): Cholesky of the unit-diagonal scaled matrix."""
-    return _spd_solve(_spd_factor(A), np.eye(A.shape[0]))
 
 
 def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 150) -> WelfareSolution:
@@ -172,15 +173,19 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         r_stat = (gp + c[:, None] * nu[:, None] + lam[None, :] - zl + zh) * Mk
         r_u = pi + nu - zu
         g2 = grad2(z2)
+        lam_scale = 1.0 + float(np.max(np.abs(lam), initial=0.0))
         A_lam = np.concatenate([-lam, np.zeros(nz2 - H)])
-        r_d2 = g2 + A_lam - G.T @ zeta
+        Gz_eta = G.T @ zeta
+        r_d2 = g2 + A_lam - Gz_eta
+        # the DSO block's terms reach 1e4 (rho K'(x - x_ref), the state rows' multipliers): its
+        # residual is judged relative to them, as its Newton system is the ill-conditioned one
+        d2_scale = lam_scale + float(np.max(np.abs(g2), initial=0.0)) + float(np.max(np.abs(Gz_eta), initial=0.0))
         r_e = c * p.sum(axis=1) + u - e
         r_b = p.sum(axis=0) + P_fix - z2[:H]
         r_s = G @ z2 - s - h
         gap = (float(np.sum(dl * zl * Mk) + np.sum(dh * zh * Mk) + u @ zu + s @ zeta)) / max(n_compl, 1)
-        lam_scale = 1.0 + float(np.max(np.abs(lam), initial=0.0))
         if (gap <= tol and np.max(np.abs(r_stat), initial=0.0) <= tol * lam_scale
-                and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale and np.max(np.abs(r_d2), initial=0.0) <= tol * lam_scale
+                and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale and np.max(np.abs(r_d2), initial=0.0) <= tol * d2_scale
                 and np.max(np.abs(r_e), initial=0.0) <= tol * (1.0 + float(np.max(e, initial=0.0)))
                 and np.max(np.abs(r_b), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(z2[:H]), initial=0.0)))
                 and np.max(np.abs(r_s), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(h), initial=0.0)))):
@@ -195,7 +200,12 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         try:
             K2m = H2 + G.T @ ((zeta / s)[:, None] * G)
             # without storage the DSO block is diagonal (its rows are bounds on P_l)
-            K2inv = np.diag(1.0 / np.diag(K2m)) if st is None else _spd_inverse(K2m)
+            if st is None:
+                K2f = None
+                K2inv = np.diag(1.0 / np.diag(K2m))
+            else:
+                K2f = _spd_factor(K2m)
+                K2inv = _spd_solve(K2f, np.eye(nz2))
             Vs = V / np.sqrt(beta)[:, None]
             S = np.diag(invD.sum(axis=0)) - Vs.T @ Vs + K2inv[:H, :H]
             S_f = _spd_factor(S)
@@ -210,13 +220,19 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
             rt_2 = g2 + A_lam - G.T @ (t_s / s - (zeta / s) * r_s)
             rpd = rt_p * invD
             rho_e = r_e - c * rpd.sum(axis=1) - rt_u / sig_u
-            tmp = K2inv @ rt_2
+            tmp = K2inv @ rt_2 if K2f is None else _spd_solve(K2f, rt_2)
             rhs = r_b - rpd.sum(axis=0) + tmp[:H] - V.T @ (rho_e / beta)
             d_lam = _spd_solve(S_f, rhs)
             d_nu = (rho_e - V @ d_lam) / beta
             d_p = -(rt_p + c[:, None] * d_nu[:, None] + d_lam[None, :]) * invD
             d_u = -(rt_u + d_nu) / sig_u
-            d_z2 = K2inv[:, :H] @ d_lam - tmp
+            e_lam = np.concatenate([d_lam, np.zeros(nz2 - H)])
+            if K2f is None:
+                d_z2 = K2inv @ e_lam - tmp
+            else:  # solve K2 d_z2 = -(rt_2 - [d_lam; 0]), with one step of iterative refinement
+                rhs2 = e_lam - rt_2
+                d_z2 = _spd_solve(K2f, rhs2)
+                d_z2 += _spd_solve(K2f, rhs2 - K2m @ d_z2)
             d_s = G @ d_z2 + r_s
             d_zl = (t_l / dl - zl - zl / dl * d_p) * Mk
             d_zh = (t_h / dh - zh + zh / dh * d_p) * Mk
@@ -252,6 +268,11 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         u = u + a_p * d_u
         z2 = z2 + a_p * d_z2
         s = s + a_p * d_s
+        # once the rows are satisfied to rounding, take the slacks from G z2 - h itself: a slack far
+        # below the rounding level of r_s would otherwise turn (zeta / s) r_s into noise
+        s_now = G @ z2 - h
+        late = (np.abs(s_now - s) <= 1e-9 * (1.0 + np.abs(h))) & (s_now > 0)
+        s = np.where(late, s_now, s)
         lam = lam + a_p * d_lam
         nu = nu + a_p * d_nu
         zl = zl + a_d * d_zl
