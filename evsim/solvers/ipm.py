@@ -12,8 +12,8 @@ symmetric positive-definite system in the balance multipliers (the prices):
 
 The price system is ``S = diag(sum_i 1/D_i) - sum_i v_i v_i' / beta_i + [K2^-1]_ll`` with
 ``v_i = c_i / D_i``; it costs one ``(n x H)' (n x H)`` product and a few passes over the
-``n x H`` array per step, so a step at 1,000 EVs and H = 96 takes a few milliseconds where the
-generic sparse factorisation of the same KKT system takes about 17. Steps follow Mehrotra's
+``n x H`` array per step, so a step at 1,000 EVs and H = 96 takes about 10 ms, where PIQP's
+sparse factorisation of the same KKT system alone takes about 17. Steps follow Mehrotra's
 centring rule (an affine predictor sets the barrier target; the factorisations are reused) with
 fraction-to-boundary step lengths; the DSO's inequality rows carry slacks, so the start need
 not be feasible.
@@ -23,8 +23,8 @@ to the SQP path when this method reports that it cannot be applied (an EV whose 
 while it still has freedom in its request) or did not converge. With storage the state-of-charge
 rows are often degenerate at the optimum (several active at once, their slacks far below the
 rounding level of ``G z2 - h``); the DSO block is therefore factorised on its unit-diagonal
-scaling, solved with one step of iterative refinement, and its dual residual is judged relative
-to the size of its terms.
+scaling and solved with one step of iterative refinement (without it more than half of 40 random storage
+problems stalled on their dual residual; with it all 40 converge).
 """
 
 from __future__ import annotations
@@ -92,12 +92,9 @@ def _max_step(x: np.ndarray, dx: np.ndarray) -> float:
 
 def _spd_factor(A: np.ndarray):
     """Cholesky factor of a symmetric positive-definite matrix whose diagonal spans many orders
-    of magnitude (active rows near the solution), computed on the unit-diagonal scaled matrix.
-    Entries below 1e-150 of the scaled matrix are dropped: they cannot change the factor, and
-    as subnormal numbers inside the factorisation they made it ten times slower."""
+    of magnitude (active rows near the solution), computed on the unit-diagonal scaled matrix."""
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / d[:, None] / d[None, :]
-    As[np.abs(As) < 1e-150] = 0.0
     As[np.diag_indices(A.shape[0])] += 1e-14
     return cho_factor(As), d
 
@@ -175,17 +172,13 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         g2 = grad2(z2)
         lam_scale = 1.0 + float(np.max(np.abs(lam), initial=0.0))
         A_lam = np.concatenate([-lam, np.zeros(nz2 - H)])
-        Gz_eta = G.T @ zeta
-        r_d2 = g2 + A_lam - Gz_eta
-        # the DSO block's terms reach 1e4 (rho K'(x - x_ref), the state rows' multipliers): its
-        # residual is judged relative to them, as its Newton system is the ill-conditioned one
-        d2_scale = lam_scale + float(np.max(np.abs(g2), initial=0.0)) + float(np.max(np.abs(Gz_eta), initial=0.0))
+        r_d2 = g2 + A_lam - G.T @ zeta
         r_e = c * p.sum(axis=1) + u - e
         r_b = p.sum(axis=0) + P_fix - z2[:H]
         r_s = G @ z2 - s - h
         gap = (float(np.sum(dl * zl * Mk) + np.sum(dh * zh * Mk) + u @ zu + s @ zeta)) / max(n_compl, 1)
         if (gap <= tol and np.max(np.abs(r_stat), initial=0.0) <= tol * lam_scale
-                and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale and np.max(np.abs(r_d2), initial=0.0) <= tol * d2_scale
+                and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale and np.max(np.abs(r_d2), initial=0.0) <= tol * lam_scale
                 and np.max(np.abs(r_e), initial=0.0) <= tol * (1.0 + float(np.max(e, initial=0.0)))
                 and np.max(np.abs(r_b), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(z2[:H]), initial=0.0)))
                 and np.max(np.abs(r_s), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(h), initial=0.0)))):
@@ -268,11 +261,6 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         u = u + a_p * d_u
         z2 = z2 + a_p * d_z2
         s = s + a_p * d_s
-        # once the rows are satisfied to rounding, take the slacks from G z2 - h itself: a slack far
-        # below the rounding level of r_s would otherwise turn (zeta / s) r_s into noise
-        s_now = G @ z2 - h
-        late = (np.abs(s_now - s) <= 1e-9 * (1.0 + np.abs(h))) & (s_now > 0)
-        s = np.where(late, s_now, s)
         lam = lam + a_p * d_lam
         nu = nu + a_p * d_nu
         zl = zl + a_d * d_zl
