@@ -78,6 +78,11 @@ class EvFleet:
         self._short = None
 
     # -- warm start --------------------------------------------------------------------------
+    def _free_guess(self, lam):
+        """The multiplier at which every entry of the window would be free at its mean price."""
+        win = self._win
+        return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - np.cumsum(lam)[win - 1] / win
+
     def _start(self, lam, nu0, lam0):
         """Initial multipliers: the caller's (shifted by the window's mean price change), the
         last answer's first-order prediction, or a guess with every entry free."""
@@ -89,8 +94,7 @@ class EvFleet:
                 start = start - csum[win] / win
             return np.where(np.isfinite(start), start, np.nan)
         if self._nu is None:
-            lam_mean = (np.cumsum(lam)[win - 1]) / win
-            return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - lam_mean
+            return self._free_guess(lam)
         d = lam - self._lam
         S = self._s.sum(axis=1)
         csum = np.concatenate([[0.0], np.cumsum(d)])
@@ -164,7 +168,7 @@ class EvFleet:
         # where E(nu_min) turns out above the request (an EV that was short last round and is not
         # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
         # at the window's mean price instead
-        guess = self._w[:, 0] / (self._e / (self._c * win) + 1.0) - np.cumsum(lam)[win - 1] / win
+        guess = self._free_guess(lam)
         k = nu.size
         out_nu = np.empty_like(nu)
         out_u = np.zeros_like(nu)
