@@ -113,8 +113,19 @@ def full_run(args, repeats):
         if status != 0:
             raise RuntimeError(f"python -m evsim {' '.join(args)} failed: {proc.stderr.read().decode()[-500:]}")
     w = _stats(walls)
-    return {"case": " ".join(["python -m evsim", *args]), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
-            "peak_rss_mb": max(rss)}
+    row = {"case": " ".join(["python -m evsim", *args]), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
+           "peak_rss_mb": max(rss)}
+    # slot clearing as it happens inside the run (warm-started), from the run's own records
+    import pandas as pd
+    slots = pd.read_parquet(OUT / "tmp_run" / "slots.parquet", columns=["slot", "n_active", "iterations"])
+    times = pd.read_parquet(OUT / "tmp_run" / "timings.parquet", columns=["slot", "mechanism_wall_s"])
+    busy = slots.merge(times, on="slot")
+    busy = busy[busy["n_active"] > 0]
+    if len(busy):
+        row.update(peak_active=int(busy["n_active"].max()), slot_ms_median=1e3 * float(busy["mechanism_wall_s"].median()),
+                   slot_ms_max=1e3 * float(busy["mechanism_wall_s"].max()),
+                   slot_rounds_max=int(busy["iterations"].max()))
+    return row
 
 
 TARGETS = [
@@ -187,9 +198,16 @@ def main(argv=None) -> int:
                f"{r['ratio']:.1f} | {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "- | - | -"
         md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} [{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
                   f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
-    md += ["", "## Full runs (whole process)", "", "| command | wall [s] | peak RSS [MB] |", "| --- | --- | --- |"]
+    md += ["", "## Full runs (whole process)", "",
+           "In-run slot clearing: the mechanism's time per slot inside the run (warm-started from the previous "
+           "slot), over the slots with at least one active EV.", "",
+           "| command | wall [s] | peak RSS [MB] | active EVs (peak) | slot [ms] median / max | rounds (max) |",
+           "| --- | --- | --- | --- | --- | --- |"]
     for r in run_rows:
-        md.append(f"| `{r['case']}` | {r['wall_s']:.2f} [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}] | {r['peak_rss_mb']:.0f} |")
+        inrun = (f"{r['peak_active']} | {r['slot_ms_median']:.1f} / {r['slot_ms_max']:.1f} | {r['slot_rounds_max']}"
+                 if "peak_active" in r else "- | - | -")
+        md.append(f"| `{r['case']}` | {r['wall_s']:.2f} [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}] | "
+                  f"{r['peak_rss_mb']:.0f} | {inrun} |")
     md += ["", f"Scaling: lagrangian_mpc slot-clearing time grows as n^{exponent:.2f} (fit over 10 to "
            f"{max(p[0] for p in pts)} EVs, no storage).", f"Paper case: median {rounds:g} price rounds per slot.", ""]
     text = "\n".join(md)
