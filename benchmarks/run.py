@@ -13,20 +13,20 @@ median and spread (min-max) over repeats, the targets, and the versions and mach
 
 from __future__ import annotations
 
-import os
+from evsim import limit_blas_threads
 
-for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # as `python -m evsim` does (see there)
-    os.environ.setdefault(_var, "1")
+limit_blas_threads()  # before numpy loads, as `python -m evsim` does
 
-import argparse
-import csv
-import platform
-import subprocess
-import sys
-import time
-from pathlib import Path
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import os  # noqa: E402
+import platform  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-import numpy as np
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results"

@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
-import os
+from evsim import limit_blas_threads
 
-# evsim's dense linear algebra is small (96 x 96 to 192 x 192): on few cores a multi-threaded
-# BLAS spends more time waking its threads than computing (measured 2-4x slower on 2 cores).
-# Before numpy loads; a value set by the user wins.
-for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+limit_blas_threads()  # before numpy loads (see there)
 
-import shutil
-import sys
-from pathlib import Path
+import shutil  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
-from omegaconf import DictConfig
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.types import RunMode  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
-import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
-from evsim.errors import EvsimError
+import evsim.config  # noqa: E402, F401  (registers the schemas and resolvers before Hydra composes)
+from evsim.errors import EvsimError  # noqa: E402
 
 
 def _remove_if_empty_run(run_dir: Path) -> None:

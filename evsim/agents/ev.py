@@ -118,11 +118,6 @@ class EvFleet:
         n, H = pb.n_ev, pb.horizon
         lam = np.asarray(lam, dtype=np.float64)
         k = self._idx.size
-        p = np.zeros((n, H))
-        u = self._u_idle.copy()
-        nu = np.full(n, np.inf)
-        sens = np.zeros((n, H)) if sensitivities else None
-        binding = np.zeros(n, dtype=bool) if sensitivities else None
         passes = 0
         if k:
             nu_k, u_k, p_k, s_k, passes = self._roots(lam, self._start(lam, nu0, lam0))
@@ -130,11 +125,16 @@ class EvFleet:
                 p_k *= self._mask
             short = u_k > 0
             self._nu, self._lam, self._s, self._short = nu_k, lam, s_k, short
-            if self._all:
-                p, nu, u = p_k, nu_k, u_k
-                if sensitivities:
-                    sens, binding = s_k, ~short
-            else:
+        sens = binding = None
+        if k and self._all:  # every EV takes part: the answer is the search's own arrays
+            p, nu, u = p_k, nu_k, u_k
+            if sensitivities:
+                sens, binding = s_k, ~short
+        else:
+            p, nu, u = np.zeros((n, H)), np.full(n, np.inf), self._u_idle.copy()
+            if sensitivities:
+                sens, binding = np.zeros((n, H)), np.zeros(n, dtype=bool)
+            if k:
                 p[self._idx], nu[self._idx], u[self._idx] = p_k, nu_k, u_k
                 if sensitivities:
                     sens[self._idx], binding[self._idx] = s_k, ~short
