@@ -11,7 +11,6 @@ seed: 0
 market:
   horizon: latest_departure   # paper method 2; "fixed" = method 1 with horizon_slots
   horizon_slots: 96           # H for "fixed"; an upper bound for "latest_departure"
-  pi_c_per_kwh: 1000.0        # penalty of unmet energy (soft energy constraint)
   initial_price_c_per_kwh: 16.0
   on_solver_failure: fallback # fallback (documented, counted) | stop (clear error)
 

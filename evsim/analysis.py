@@ -7,7 +7,8 @@
 - `compare(frame)`: mean and spread over seeds, per mechanism and scenario (and any other
   swept key).
 - `regret(online_dir, offline_dir)`: welfare lost against ``offline_optimal`` on the same
-  scenario and seed.
+  scenario and seed [EUR], and as a share of what the optimum creates over delivering nothing
+  (every requested kWh unmet, valued at ``pi``).
 
 ``python -m evsim.analysis DIR`` prints the comparison table, lists runs that did not finish,
 and writes ``DIR/analysis/comparison.{csv,md}`` and comparison figures.
@@ -29,10 +30,10 @@ from evsim.results import INCOMPLETE, is_complete
 __all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
 
 METRICS = ("peak_load_kw", "energy_unmet_kwh", "delivered_fraction", "price_std_c_per_kwh",
-           "price_mean_c_per_kwh", "social_welfare", "slots_over_limit", "slots_not_converged",
+           "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit", "slots_not_converged",
            "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
 FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",
-           "price_std_c_per_kwh": "price volatility (std) [c/kWh]", "social_welfare": "social welfare",
+           "price_std_c_per_kwh": "price volatility (std) [c/kWh]", "social_welfare_eur": "social welfare [EUR]",
            "mechanism_time_per_slot_ms_median": "solve time per slot [ms]"}
 
 
@@ -150,14 +151,17 @@ def regret(online_dir: str | Path, offline_dir: str | Path) -> dict:
               else None for d in (a, b))
     if sa.get("seed") != sb.get("seed") or (ca and cb and ca.get("scenario") != cb.get("scenario")):
         raise EvsimError(f"{a} and {b} are not the same scenario and seed")
-    gap = sb["social_welfare"] - sa["social_welfare"]
-    return {"online": sa["mechanism"], "welfare_online": sa["social_welfare"],
-            "welfare_offline": sb["social_welfare"], "regret": gap,
-            "regret_relative": gap / abs(sb["social_welfare"]) if sb["social_welfare"] else float("nan")}
+    gap = sb["social_welfare_eur"] - sa["social_welfare_eur"]
+    # the base: what the optimum creates over delivering nothing (every requested kWh unmet, at pi)
+    nothing = -sb["pi_c_per_kwh"] * sb["energy_requested_kwh"] / 100.0
+    base = sb["social_welfare_eur"] - nothing
+    return {"online": sa["mechanism"], "welfare_online_eur": sa["social_welfare_eur"],
+            "welfare_offline_eur": sb["social_welfare_eur"], "welfare_nothing_delivered_eur": nothing,
+            "regret_eur": gap, "regret_relative": gap / base if base > 0 else float("nan")}
 
 
 def _display(table: pd.DataFrame, metrics=("peak_load_kw", "energy_unmet_kwh", "price_std_c_per_kwh",
-                                             "social_welfare", "slots_not_converged",
+                                             "social_welfare_eur", "slots_not_converged",
                                              "mechanism_time_per_slot_ms_median")) -> pd.DataFrame:
     """A narrow view for the terminal: 'mean +- std' for the main metrics."""
     keys = [c for c in table.columns if not c.endswith(("_mean", "_std"))]

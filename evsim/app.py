@@ -60,7 +60,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     m = cfg.market
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
     world = World(scenario, mechanism, recorder, horizon=m.horizon, horizon_slots=m.horizon_slots,
-                  pi_c_per_kwh=m.pi_c_per_kwh, initial_price_c_per_kwh=m.initial_price_c_per_kwh,
+                  initial_price_c_per_kwh=m.initial_price_c_per_kwh,
                   on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:
         world.run()
@@ -71,7 +71,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     slots = recorder.slots_frame()
     timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
     slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
-    summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=m.pi_c_per_kwh,
+    summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
                         has_storage=scenario.storage is not None, counts=dict(recorder.counts),
                         treatments=scenario.treatments)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **summary}

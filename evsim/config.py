@@ -28,6 +28,9 @@ class EvConfig:
     p_min_kw: float = 0.0
     eta: float = 1.0
     w: float = 10.0
+    # what a driver loses per kWh not delivered by departure [c/kWh]: the price of buying it at a
+    # public fast charger (Fastned's standard tariff in NL, BE and DE since Nov 2021: 0.69 EUR/kWh)
+    pi_c_per_kwh: float = 69.0
     # optional mix of charger powers: p_max drawn from these with these weights
     p_max_choices_kw: list[float] = field(default_factory=list)
     p_max_weights: list[float] = field(default_factory=list)
@@ -35,8 +38,10 @@ class EvConfig:
 
 @dataclass
 class DsoConfig:
-    a_c_per_kw2h: float = 0.06
+    # null: scaled with the station, so that its marginal cost at the limit is marginal_cost_at_limit
+    a_c_per_kw2h: Optional[float] = 0.06
     b_c_per_kwh: float = 0.9
+    marginal_cost_at_limit_c_per_kwh: float = 12.9  # the paper's: 2 * 0.06 * 100 + 0.9
     # real-time energy price for b_tau: null, a CSV path, or "nl_day_ahead_2023" (bundled)
     price_series: Optional[str] = None
     price_date: Optional[str] = None
@@ -58,7 +63,7 @@ class StorageConfig:
     p_min_kw: float = -100.0
     p_max_kw: float = 100.0
     delta: float = 1.0
-    rho: float = 1.0
+    rho: float = 4.0  # [c/(kWh^2 h)]; the paper's 1 per 15-min slot
 
 
 @dataclass
@@ -91,7 +96,6 @@ class ScenarioConfig:
 class MarketConfig:
     horizon: str = "latest_departure"  # paper method 2; "fixed" is method 1
     horizon_slots: int = 96
-    pi_c_per_kwh: float = 1000.0
     initial_price_c_per_kwh: float = 16.0
     on_solver_failure: str = "fallback"  # or "stop"
 
@@ -177,6 +181,7 @@ def validate(cfg: DictConfig | dict) -> None:
     if not (0 < ev.eta <= 1):
         raise _fail("scenario.ev.eta", ev.eta, "must be in (0, 1]")
     pos("scenario.ev.w", ev.w)
+    pos("scenario.ev.pi_c_per_kwh", ev.pi_c_per_kwh)
     if len(ev.p_max_choices_kw) != len(ev.p_max_weights):
         raise _fail("scenario.ev.p_max_weights", list(ev.p_max_weights),
                     f"must have one weight per entry of p_max_choices_kw ({len(ev.p_max_choices_kw)})")
@@ -186,7 +191,12 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("scenario.ev.p_max_weights", list(ev.p_max_weights), "must be >= 0 with a positive sum")
 
     d = s.dso
-    pos("scenario.dso.a_c_per_kw2h", d.a_c_per_kw2h)
+    if d.a_c_per_kw2h is not None:
+        pos("scenario.dso.a_c_per_kw2h", d.a_c_per_kw2h)
+    elif not (isinstance(d.marginal_cost_at_limit_c_per_kwh, (int, float))
+              and d.marginal_cost_at_limit_c_per_kwh > d.b_c_per_kwh):
+        raise _fail("scenario.dso.marginal_cost_at_limit_c_per_kwh", d.marginal_cost_at_limit_c_per_kwh,
+                    f"must exceed scenario.dso.b_c_per_kwh={d.b_c_per_kwh} (it sets a_c_per_kw2h=null)")
     if d.price_series is None and not math.isfinite(d.b_c_per_kwh):
         raise _fail("scenario.dso.b_c_per_kwh", d.b_c_per_kwh, "must be finite")
     if d.price_series is not None and not d.price_date:
@@ -220,7 +230,6 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("market.horizon", m.horizon, "allowed: latest_departure (paper method 2), fixed (method 1)")
     if not isinstance(m.horizon_slots, int) or m.horizon_slots < 1:
         raise _fail("market.horizon_slots", m.horizon_slots, "must be an integer >= 1 (a horizon of 0 slots plans nothing)")
-    pos("market.pi_c_per_kwh", m.pi_c_per_kwh)
     pos("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
     if m.on_solver_failure not in ("stop", "fallback"):
         raise _fail("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")

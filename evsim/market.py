@@ -9,17 +9,20 @@ Sign convention (stated once, here): ``p_kw > 0`` is power drawn from the statio
 ``p_s_kw > 0`` is the storage *discharging* into the station; the DSO's net generation is
 ``g = P_l - P_s``. Prices are in euro cents per kWh.
 
-The slot problem (see ``docs/formulation.md``), horizon ``tau = 0..H-1``::
+The slot problem (``docs/formulation.md``; its terms are coded once, in `evsim.formulation`),
+horizon ``tau = 0..H-1``, in money::
 
-    maximise  sum_i sum_tau U_i(p_i,tau) - sum_tau (a g_tau^2 + b_tau g_tau)
-              - rho sum_tau (x_tau - x_ref)^2 - pi sum_i u_i
+    maximise  dt sum_tau [ sum_i f_i,tau U_i(p_i,tau) - (a g_tau^2 + b_tau g_tau)
+                           - rho (x_tau - x_ref)^2 ]  -  pi sum_i u_i
     s.t.      p_min_i <= p_i,tau <= p_max_i  for tau < window_i, else p_i,tau = 0
-              eta_i dt sum_tau p_i,tau + u_i = e_i,  u_i >= 0
+              eta_i dt sum_tau f_i,tau p_i,tau + u_i = e_i,  u_i >= 0
               sum_i p_i,tau = P_l,tau                     (multiplier: the price lambda_tau)
               P_l_min <= P_l <= P_l_max,  g_min <= P_l - P_s
               P_s_min <= P_s <= P_s_max,  x_tau = x_0 - delta dt sum_{j<=tau} P_s,j in [0, capacity]
 
-with ``U_i(p) = w_i log(1 + p)``.
+with ``U_i(p) = w_i log(1 + p)`` [c/h] and ``f_i,tau`` the share of the slot EV i is planned to
+be plugged in: 1, and ``last_fraction_i`` in its window's last slot (an announced departure
+inside a slot). ``p`` is the power while plugged in, so the station limit holds at every instant.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from evsim.errors import ProblemError
+from evsim.formulation import entry_weights, marginal_cost, soc_kwh, welfare_parts
 
 __all__ = [
     "StorageState",
@@ -40,6 +44,7 @@ __all__ = [
     "Mechanism",
     "Plan",
     "objective",
+    "plan_welfare",
     "storage_trajectory",
     "marginal_cost",
 ]
@@ -64,7 +69,7 @@ class StorageState:
     capacity_kwh : usable capacity [kWh]; ``0 <= x <= capacity``
     p_min_kw, p_max_kw : power limits [kW]; ``p > 0`` discharges into the station
     delta : efficiency factor of ``x_tau = x_0 - delta * dt * sum P_s`` [-]
-    rho : penalty weight of ``(x - x_ref)^2`` [c/kWh^2 per slot]
+    rho : penalty rate of ``(x - x_ref)^2`` [c/(kWh^2 h)] (the paper's 1 per 15-min slot is 4)
     """
 
     x_kwh: float
@@ -108,6 +113,8 @@ class SlotProblem:
     eta : charging efficiency ``1 - xi`` in (0, 1]
     w : utility weight of ``U(p) = w log(1 + p)`` [c/h]
     window : slots the EV may still draw in, ``0 <= window <= H``
+    last_fraction : share of the window's last slot the EV is planned to be plugged in, in
+        (0, 1] (its announced departure falls inside that slot); default 1
     a_c_per_kw2h : DSO quadratic cost coefficient ``a`` of ``C(g) = a g^2 + b g``
     b_c_per_kwh : DSO linear cost ``b_tau`` over the horizon [c/kWh]
     p_l_min_kw, p_l_max_kw : station limits over the horizon [kW]
@@ -136,6 +143,7 @@ class SlotProblem:
     storage: StorageState | None = None
     pi_c_per_kwh: float = 1000.0
     prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([16.0]))
+    last_fraction: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -147,6 +155,8 @@ class SlotProblem:
         for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w"):
             set_(self, name, _frozen_array(getattr(self, name)).reshape(-1))
         set_(self, "window", _frozen_array(self.window, np.int64).reshape(-1))
+        frac = np.ones(self.window.shape[0]) if self.last_fraction is None else self.last_fraction
+        set_(self, "last_fraction", _frozen_array(frac).reshape(-1))
         for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
             arr = np.asarray(getattr(self, name), dtype=_F)
             if arr.ndim == 0:
@@ -166,7 +176,7 @@ class SlotProblem:
             errors.append(f"horizon ({H}) must be >= 1")
         if not self.dt_h > 0:
             errors.append(f"dt_h ({self.dt_h}) must be > 0")
-        for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window"):
+        for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window", "last_fraction"):
             if getattr(self, name).shape != (n,):
                 errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({n},) = (n_ev,)")
         for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
@@ -190,8 +200,9 @@ class SlotProblem:
             ((self.eta > 0) & (self.eta <= 1), "eta must be in (0, 1]"),
             (self.w > 0, "w must be > 0"),
             ((self.window >= 0) & (self.window <= H), f"window must be in [0, horizon={H}]"),
-            (self.p_min_kw * self.eta * self.dt_h * self.window <= self.e_kwh * (1 + 1e-12) + 1e-12,
-             "p_min_kw * eta * dt_h * window must not exceed e_kwh (the request would be infeasible)"),
+            ((self.last_fraction > 0) & (self.last_fraction <= 1), "last_fraction must be in (0, 1]"),
+            (self.p_min_kw * self.eta * self.dt_h * self.planned_slots <= self.e_kwh * (1 + 1e-12) + 1e-12,
+             "p_min_kw * eta * dt_h * planned_slots must not exceed e_kwh (the request would be infeasible)"),
         )
         for ok, msg in checks:
             bad = np.flatnonzero(~ok)
@@ -217,6 +228,22 @@ class SlotProblem:
     def mask(self) -> np.ndarray:
         """``(n_ev, H)`` booleans: EV i may draw at tau (``tau < window_i``)."""
         return np.arange(self.horizon)[None, :] < self.window[:, None]
+
+    @property
+    def weights(self) -> np.ndarray:
+        """``(n_ev, H)`` share of each slot each EV is planned to be plugged in (`mask`, with
+        ``last_fraction`` in the window's last slot)."""
+        return entry_weights(self.window, self.last_fraction, self.horizon)
+
+    @property
+    def planned_slots(self) -> np.ndarray:
+        """Slots each EV is planned to be plugged in, ``window - 1 + last_fraction`` (0 without a window)."""
+        return np.where(self.window > 0, self.window - 1 + self.last_fraction, 0.0)
+
+    @property
+    def has_partial_slots(self) -> bool:
+        """Some EV's window ends with a partial slot."""
+        return bool(np.any((self.last_fraction < 1.0) & (self.window > 0)))
 
     @property
     def has_storage(self) -> bool:
@@ -310,28 +337,22 @@ class Mechanism(Protocol):
 
 
 def storage_trajectory(problem: SlotProblem, p_s_kw: np.ndarray) -> np.ndarray:
-    """State of charge after each slot of the horizon, ``x_tau = x_0 - delta dt sum_{j<=tau} P_s,j``."""
+    """State of charge after each slot of the horizon (`evsim.formulation.soc_kwh`)."""
     st = problem.storage
     if st is None:
         return np.zeros_like(np.asarray(p_s_kw, dtype=_F))
-    return st.x_kwh - st.delta * problem.dt_h * np.cumsum(p_s_kw)
-
-
-def marginal_cost(a_c_per_kw2h: float, g_kw, b_c_per_kwh):
-    """The DSO's marginal cost ``dC/dg = 2 a g + b`` of net generation ``g`` [c/kWh]."""
-    return 2.0 * a_c_per_kw2h * g_kw + b_c_per_kwh
+    return soc_kwh(st.x_kwh, st.delta, problem.dt_h, p_s_kw)
 
 
 def objective(problem: SlotProblem, plan: Plan) -> float:
-    """The slot problem's objective (social welfare of the plan, with penalties) [c per h-rate]."""
-    mask = problem.mask
-    p = np.where(mask, plan.p_kw, 0.0)
-    utility = float(np.sum(problem.w[:, None] * np.log1p(np.maximum(p, 0.0)) * mask))
-    g = plan.p_l_kw - plan.p_s_kw
-    cost = float(np.sum(problem.a_c_per_kw2h * g**2 + problem.b_c_per_kwh * g))
-    penalty = problem.pi_c_per_kwh * float(np.sum(plan.u_kwh))
-    if problem.storage is not None:
-        x = storage_trajectory(problem, plan.p_s_kw)
-        penalty += problem.storage.rho * float(np.sum((x - problem.storage.x_ref_kwh) ** 2))
-    return utility - cost - penalty
+    """Welfare of a plan for the slot problem, in euro cents (`evsim.formulation.welfare_parts`)."""
+    return plan_welfare(problem, plan).welfare_c
 
+
+def plan_welfare(problem: SlotProblem, plan: Plan):
+    """The `evsim.formulation.WelfareParts` of a plan [c]."""
+    wt = problem.weights
+    return welfare_parts(dt_h=problem.dt_h, w=problem.w, p_kw=np.where(wt > 0, plan.p_kw, 0.0), weight=wt,
+                         a_c_per_kw2h=problem.a_c_per_kw2h, b_c_per_kwh=problem.b_c_per_kwh,
+                         g_kw=plan.p_l_kw - plan.p_s_kw, pi_c_per_kwh=problem.pi_c_per_kwh, u_kwh=plan.u_kwh,
+                         storage=problem.storage, p_s_kw=plan.p_s_kw)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from evsim.formulation import price_cap
+
 __all__ = ["summarise", "WALL_TIME_KEYS"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
@@ -32,9 +34,15 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
     mean = float(load.mean()) if load.size else 0.0
     over = load - limit
     soc = slots["storage_soc_kwh"].to_numpy()
-    utility = float(slots["utility_c"].sum())
-    dso_rate = float(slots["dso_cost_c"].sum())
-    storage_pen = float(slots["storage_penalty_c"].sum())
+    utility_c = float(slots["utility_c"].sum())
+    dso_c = float(slots["dso_cost_c"].sum())
+    storage_c = float(slots["storage_penalty_c"].sum())
+    unmet_c = pi_c_per_kwh * unmet
+    eta = sessions["eta"].to_numpy(float) if len(sessions) else np.ones(1)
+    w = sessions["w"].to_numpy(float) if len(sessions) else np.zeros(1)
+    # an EV short of energy bids pi * eta + U'(p): at or above pi * eta the penalty sets the price
+    cap = float(np.max(price_cap(pi_c_per_kwh, eta, w)))
+    at_cap = int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - 1e-9)))
     iters = slots["iterations"].to_numpy()
     mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
     summary = {
@@ -59,16 +67,18 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "price_std_c_per_kwh": _f(np.std(price)),
         "price_min_c_per_kwh": _f(np.min(price)),
         "price_max_c_per_kwh": _f(np.max(price)),
+        "pi_c_per_kwh": float(pi_c_per_kwh),
+        "price_cap_c_per_kwh": cap,
+        "slots_at_price_cap": at_cap,
         "paid_by_drivers_eur": float(sessions["paid_c"].sum()) / 100.0,
-        "dso_cost_eur": dso_rate * dt_h / 100.0,
+        "dso_cost_eur": dso_c / 100.0,
         "storage_throughput_kwh": float(np.sum(np.abs(slots["storage_kw"].to_numpy())) * dt_h) if has_storage else 0.0,
         "storage_soc_min_kwh": _f(np.nanmin(soc)) if has_storage else float("nan"),
         "storage_soc_max_kwh": _f(np.nanmax(soc)) if has_storage else float("nan"),
-        "utility_total": utility,
-        "dso_cost_total": dso_rate,
-        "storage_penalty_total": storage_pen,
-        "unmet_penalty_total": pi_c_per_kwh * unmet,
-        "social_welfare": utility - dso_rate - storage_pen - pi_c_per_kwh * unmet,
+        "utility_eur": utility_c / 100.0,
+        "storage_penalty_eur": storage_c / 100.0,
+        "unmet_penalty_eur": unmet_c / 100.0,
+        "social_welfare_eur": (utility_c - dso_c - storage_c - unmet_c) / 100.0,
         "slots": int(len(slots)),
         "slots_not_converged": int(np.sum(~slots["converged"].to_numpy())),
         "slots_fallback": int(np.sum(slots["fallback"].to_numpy())),

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from evsim.market import SlotDecision, SlotProblem, marginal_cost
+from evsim.formulation import dso_cost_rate, marginal_cost, storage_penalty_rate, utility_rate
+from evsim.market import SlotDecision, SlotProblem
 
 if TYPE_CHECKING:  # pragma: no cover
     from evsim.scenario import Scenario
@@ -51,7 +52,7 @@ class Recorder:
         self.paid_c = np.zeros(scenario.n_sessions)
 
     def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
-                    p_avg_kw: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
+                    p_kw: np.ndarray, present: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
                     x_kwh: float, price: float, wall_s: float, n_plugged: int) -> None:
         sc = self.sc
         s, si, sb = self.s, self.si, self.sb
@@ -67,11 +68,14 @@ class Recorder:
         s["station_limit_kw"][k] = sc.p_l_max_kw
         s["b_c_per_kwh"][k] = b
         s["energy_delivered_kwh"][k] = float(energy_kwh.sum())
-        # welfare terms of the realised slot, in the slot problem's units (rates per slot)
-        s["utility_c"][k] = float(np.sum(problem.w * np.log1p(p_avg_kw)))  # rows are problem.ev_id
-        self.paid_c[rows] += p_avg_kw * sc.dt_h * price
-        s["dso_cost_c"][k] = a * g * g + b * g
-        s["storage_penalty_c"][k] = (sc.storage.rho * (x_kwh - sc.storage.x_ref_kwh) ** 2
+        # welfare terms of the realised slot in money [c] (evsim.formulation): each EV's utility
+        # rate for the share of the slot it was there, the DSO's cost of the slot's mean net power
+        dt = sc.dt_h
+        p_avg_kw = p_kw * present
+        s["utility_c"][k] = dt * float(np.sum(utility_rate(problem.w, p_kw, present)))  # rows are problem.ev_id
+        self.paid_c[rows] += p_avg_kw * dt * price
+        s["dso_cost_c"][k] = dt * float(dso_cost_rate(a, g, b))
+        s["storage_penalty_c"][k] = (dt * float(storage_penalty_rate(sc.storage.rho, x_kwh, sc.storage.x_ref_kwh))
                                      if sc.storage is not None else 0.0)
         d = decision.diagnostics
         s["residual_kw"][k] = d.residual_kw

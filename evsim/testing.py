@@ -18,7 +18,8 @@ __all__ = ["random_slot_problem"]
 
 def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, storage: bool = True,
                         station_limit: str = "loose", infeasible_fraction: float = 0.1,
-                        rho: float = 1.0, dt_h: float = 0.25, slot: int = 0) -> SlotProblem:
+                        rho: float = 4.0, dt_h: float = 0.25, slot: int = 0,
+                        partial_fraction: float = 0.0) -> SlotProblem:
     """A random, valid slot problem.
 
     Parameters
@@ -29,13 +30,16 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
         demand) or ``"tight"`` (5 kW per 10 EVs)
     infeasible_fraction : share of EVs whose request exceeds what their window allows
         (the soft energy constraint must absorb it)
-    rho : storage penalty weight
+    rho : storage penalty rate [c/(kWh^2 h)]
+    partial_fraction : share of EVs whose window ends with a partial slot (its fraction uniform
+        in (0, 1)), as an announced departure inside a slot gives
     """
     n, H = int(n_ev), int(horizon)
     window = rng.integers(1, H + 1, size=n) if H > 0 else np.zeros(n, dtype=int)
     p_max = rng.choice([3.7, 7.4, 11.0, 22.0], size=n)
     eta = rng.uniform(0.85, 1.0, size=n)
-    reachable = p_max * eta * dt_h * window
+    frac = np.where(rng.uniform(size=n) < partial_fraction, rng.uniform(0.05, 1.0, size=n), 1.0)
+    reachable = p_max * eta * dt_h * (window - 1 + frac)
     e = rng.uniform(0.05, 0.95, size=n) * reachable
     hard = rng.uniform(size=n) < infeasible_fraction
     e = np.where(hard, reachable * rng.uniform(1.1, 2.0, size=n), e)
@@ -51,5 +55,5 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
     return SlotProblem(
         slot=slot, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max,
         p_min_kw=np.zeros(n), eta=eta, w=w, window=window, a_c_per_kw2h=0.06, b_c_per_kwh=b,
-        p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([16.0]),
+        p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([16.0]), last_fraction=frac,
     )

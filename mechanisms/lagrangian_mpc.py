@@ -5,7 +5,11 @@ Each iteration is one market round: the aggregator broadcasts ``lambda`` (H floa
 EV and to the DSO; each EV answers its best-response curve (`evsim.agents.ev`), the DSO its
 offer ``P_l`` and storage plan (`evsim.agents.dso`); the aggregator updates the prices from the
 imbalance ``r = P_l - sum_i p_i`` (the gradient of the dual function D). It stops when
-``max_tau |r_tau| <= tol_kw`` or after ``max_iter`` rounds.
+``max_tau |r_tau| <= tol_kw`` and the value of the imbalance at the prices, ``sum_tau
+|lambda_tau r_tau|`` (which bounds the dual gap ``D(lambda) - W(plan) = lambda . r``), is at most
+``gap_tol_rel`` of the plan's welfare, or after ``max_iter`` rounds. The kW test alone is not
+enough where the station limit binds: prices there are near the unmet-energy penalty, and 1e-3 kW
+at 1,000 c/kWh left the welfare 1e-6 to 7e-6 (relative) off the optimum.
 
 Price rules (``price_rule``):
 
@@ -34,7 +38,8 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
-from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem, marginal_cost
+from evsim.formulation import marginal_cost, price_cap
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 
 __all__ = ["LagrangianMPC", "warm_start_prices"]
 
@@ -62,7 +67,7 @@ class LagrangianMPC:
     name = "lagrangian_mpc"
 
     def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
-                 max_iter: int = 2000, warm_start: str = "shift", price_floor_c_per_kwh: float | str | None = "auto",
+                 gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift", price_floor_c_per_kwh: float | str | None = "auto",
                  bb_memory: int = 10, record_iterations: bool = True):
         if price_rule not in PRICE_RULES:
             raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
@@ -72,6 +77,8 @@ class LagrangianMPC:
             raise ConfigError(f"mechanism.step_size={step_size!r} is invalid: must be > 0")
         if not (isinstance(tol_kw, (int, float)) and tol_kw > 0):
             raise ConfigError(f"mechanism.tol_kw={tol_kw!r} is invalid: must be > 0")
+        if not (isinstance(gap_tol_rel, (int, float)) and gap_tol_rel > 0):
+            raise ConfigError(f"mechanism.gap_tol_rel={gap_tol_rel!r} is invalid: must be > 0")
         if not (isinstance(max_iter, int) and max_iter >= 1):
             raise ConfigError(f"mechanism.max_iter={max_iter!r} is invalid: must be an integer >= 1")
         if not (isinstance(bb_memory, int) and bb_memory >= 1):
@@ -83,6 +90,7 @@ class LagrangianMPC:
         self.price_rule = price_rule
         self.step_size = float(step_size)
         self.tol_kw = float(tol_kw)
+        self.gap_tol_rel = float(gap_tol_rel)
         self.max_iter = int(max_iter)
         self.warm_start = warm_start
         self.price_floor = price_floor_c_per_kwh
@@ -117,11 +125,24 @@ class LagrangianMPC:
             state["evals"] += 1
             return fleet, offer, r, fleet.value + offer.value
 
+        def done(lam, fleet, offer, r) -> bool:
+            """Balanced to ``tol_kw`` and the imbalance worth at most ``gap_tol_rel`` of welfare."""
+            if not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
+                return False
+            value_gap = float(np.abs(lam * r).sum())
+            if value_gap == 0.0:
+                return True
+            dual = agents.value(lam, fleet.p_kw, fleet.u_kwh) + offer.value  # D(lambda), rate form
+            welfare = dual - float(lam @ r)  # the plan's welfare, rate form
+            # relative to the welfare rate, never to less than 1 c/h (an empty slot's welfare is 0)
+            return value_gap <= self.gap_tol_rel * max(abs(welfare), abs(dual), 1.0)
+
+        state["done"] = done
         lam = np.maximum(warm_start_prices(problem, self.warm_start), floor)
         fleet, offer, r, D = evaluate(lam)
         residuals.append(float(np.abs(r).max()))
         changes.append(0.0)
-        converged = residuals[-1] <= self.tol_kw
+        converged = state["done"](lam, fleet, offer, r)
         if self.price_rule == "fixed":
             while not converged and state["evals"] < self.max_iter:
                 new = np.maximum(lam - self.step_size * r, floor)
@@ -129,7 +150,7 @@ class LagrangianMPC:
                 lam = new
                 fleet, offer, r, D = evaluate(lam)
                 residuals.append(float(np.abs(r).max()))
-                converged = residuals[-1] <= self.tol_kw
+                converged = state["done"](lam, fleet, offer, r)
         elif self.price_rule == "newton":
             lam, fleet, offer, r, converged = self._newton(problem, lam, fleet, offer, r, D, floor, evaluate,
                                                            residuals, changes, converged, state)
@@ -170,33 +191,34 @@ class LagrangianMPC:
 
     @staticmethod
     def _hessian(fleet, offer) -> np.ndarray:
-        """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports."""
+        """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports:
+        ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` for the EVs."""
         s = fleet.sens
         H = s.shape[1]
         jac = offer.jacobian
         Hm = np.array(jac, dtype=float) if jac.ndim == 2 else np.diag(jac)
-        Hm[np.diag_indices(H)] += s.sum(axis=0)
+        Hm[np.diag_indices(H)] += fleet.sens_price
         b = fleet.binding
         if np.any(b):
-            sb = s[b]
-            S = sb.sum(axis=1)
+            S = fleet.sens_energy[b]
             ok = S > 0
-            V = sb[ok] / np.sqrt(S[ok])[:, None]
+            V = s[b][ok] / np.sqrt(S[ok])[:, None]
             Hm -= V.T @ V
         return Hm
 
     @staticmethod
     def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
-        """A box that contains an optimal price vector: no EV pays more than its utility's
-        slope plus the unmet-energy penalty, and the DSO's marginal cost is bounded on its range."""
+        """A box that contains an optimal price vector: no EV pays more than its price cap
+        (`evsim.formulation.price_cap`, divided by its last slot's fraction there), and the DSO's
+        marginal cost is bounded on its range."""
         st = problem.storage
         g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
-        ev_max = float(np.max(problem.pi_c_per_kwh * problem.eta * problem.dt_h + problem.w, initial=0.0))
-        rho_term = 2.0 * st.rho * st.capacity_kwh * problem.horizon if st else 0.0
+        ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
+        pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
+        rho_term = 2.0 * st.rho * st.capacity_kwh * problem.horizon * problem.dt_h if st else 0.0
         hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + rho_term + 1.0
         lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
-                                               - problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0)) * problem.dt_h
-                                               - rho_term - 1.0)
+                                               - pi_eta - rho_term - 1.0)
         return lo, hi
 
     def _newton(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
@@ -204,7 +226,7 @@ class LagrangianMPC:
 
         The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
         is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
-        regula falsi until ``|phi'(t)| <= 0.1 |phi'(0)|``. Near the optimum the full step passes
+        regula falsi until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full step passes
         at once. Slots where no agent responds to its price (every EV at a power limit, the DSO
         at a station limit) have no curvature; there the direction is the gradient, scaled by the
         expansion. Prices stay in `price_box`, which contains an optimal price vector.
@@ -269,7 +291,7 @@ class LagrangianMPC:
                     if not (t_lo < t < t_hi):
                         t = 0.5 * (t_lo + t_hi)
             lam, fleet, offer, r, D = best
-            converged = residuals[-1] <= self.tol_kw
+            converged = state["done"](lam, fleet, offer, r)
             t_first = min(1.0, 3.0 * t)
             # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
             # further next time; one that overshot comes back with a quarter of the step
@@ -315,6 +337,6 @@ class LagrangianMPC:
             alpha = float(np.clip(float(s @ s) / sy, a_min, a_max)) if sy > 0 else a_max
             lam, fleet, offer, r, D = trial, f_t, o_t, r_t, D_t
             history.append(D)
-            converged = residuals[-1] <= self.tol_kw
+            converged = state["done"](lam, fleet, offer, r)
         self._alpha = alpha
         return lam, fleet, offer, r, converged

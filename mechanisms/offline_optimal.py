@@ -3,7 +3,8 @@
 Through ``prepare(scenario)`` it sees every session in advance (arrival, *actual* departure,
 request, limits) and the whole price series; at the first slot it solves one welfare problem
 over the run (`evsim.solvers.central`, each EV's window from the slot boundary after its
-arrival to the last slot it stays in whole), and then the world plays the plan. It is the upper
+arrival to its real departure, the last, partial slot with its fraction, as in
+`evsim.formulation.stay_slots`), and then the world plays the plan. It is the upper
 bound of welfare for online mechanisms on the same scenario and seed (it assumes every session
 gets a plug, so with too few plugs the bound is loose).
 """
@@ -16,6 +17,7 @@ import numpy as np
 
 from evsim.errors import ConfigError, EvsimError
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.formulation import stay_slots
 from evsim.solvers.central import WelfareProblem, solve_welfare
 
 __all__ = ["OfflineOptimal"]
@@ -43,7 +45,8 @@ class OfflineOptimal:
         s = sc.sessions
         dt = sc.dt_min
         start = -(-s["arrival_min"].to_numpy() // dt)  # next boundary at or after arrival
-        end = np.minimum(s["departure_min"].to_numpy() // dt, sc.n_slots)
+        end, frac = stay_slots(s["departure_min"].to_numpy(), dt, sc.n_slots)
+        frac = np.where(end > start, frac, 1.0)
         end = np.maximum(end, start)
         H = sc.n_slots
         wp = WelfareProblem(
@@ -51,7 +54,7 @@ class OfflineOptimal:
             p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),
             start=start.astype(np.int64), end=end.astype(np.int64), a=sc.a_c_per_kw2h, b=sc.b_over(0, H),
             p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
-            storage=sc.storage, pi=pi, slot=0,
+            storage=sc.storage, pi=pi, slot=0, last_fraction=frac,
         )
         t0 = time.perf_counter()
         self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)

@@ -6,13 +6,23 @@ import numpy as np
 from scipy.optimize import minimize
 
 
+def _weights(problem):
+    """Share of each slot each EV is planned for: 1 in its window, last_fraction in its last slot."""
+    f = problem.mask.astype(float)
+    for i in range(problem.n_ev):
+        if problem.window[i] > 0:
+            f[i, problem.window[i] - 1] = problem.last_fraction[i]
+    return f
+
+
 def check_primal(problem, plan, tol=1e-6):
     p, u = plan.p_kw, plan.u_kwh
     m = problem.mask
     assert np.all(p[~m] == 0.0), "charging outside a window"
     assert np.all(p >= problem.p_min_kw[:, None] * m - tol) and np.all(p <= problem.p_max_kw[:, None] + tol)
     assert np.all(u >= -tol)
-    energy = problem.eta * problem.dt_h * p.sum(axis=1) + u
+    f = _weights(problem)
+    energy = problem.eta * problem.dt_h * (f * p).sum(axis=1) + u
     assert np.allclose(energy, problem.e_kwh, atol=1e-9 * max(1, problem.e_kwh.max(initial=1)) + 1e-9)
     assert np.all(plan.p_l_kw <= problem.p_l_max_kw + tol) and np.all(plan.p_l_kw >= problem.p_l_min_kw - tol)
     g = plan.p_l_kw - plan.p_s_kw
@@ -25,19 +35,21 @@ def check_primal(problem, plan, tol=1e-6):
 
 
 def check_ev_kkt(problem, plan, lam, tol=1e-5):
-    """Each EV's curve is optimal for the prices: lambda_tau - w/(1+p_tau) is one constant kappa
-    on free entries, <= kappa at p_max, >= kappa at p_min, and kappa = pi*eta*dt when u > 0."""
-    c = problem.eta * problem.dt_h
+    """Each EV's curve is optimal for the prices: lambda_tau / f_tau - w/(1+p_tau) is one constant
+    kappa on free entries, <= kappa at p_max, >= kappa at p_min, and kappa = pi*eta when u > 0
+    (f: the share of the slot the EV is planned for; docs/formulation.md, the slot problem in
+    money, divided by dt)."""
+    f = _weights(problem)
     for i in range(problem.n_ev):
         k = problem.window[i]
         if k == 0 or problem.e_kwh[i] == 0:
             continue
         p = plan.p_kw[i, :k]
-        gap = lam[:k] - problem.w[i] / (1.0 + p)
+        gap = lam[:k] / f[i, :k] - problem.w[i] / (1.0 + p)
         at_max = p >= problem.p_max_kw[i] - 1e-5
         at_min = p <= problem.p_min_kw[i] + 1e-5  # solver accuracy near a bound
         free = ~at_max & ~at_min
-        cap = problem.pi_c_per_kwh * c[i]
+        cap = problem.pi_c_per_kwh * problem.eta[i]
         scale = tol * (1 + np.abs(lam[:k]).max())
         if free.any():
             kappa = float(np.median(gap[free]))

@@ -37,7 +37,7 @@ def test_load_sweep_and_compare(sweep):
     frame = load_sweep(sweep)
     assert len(frame) == 5
     assert frame["status"].value_counts().to_dict() == {"complete": 4, "incomplete": 1}
-    assert {"mechanism", "seed", "peak_load_kw", "social_welfare"} <= set(frame.columns)
+    assert {"mechanism", "seed", "peak_load_kw", "social_welfare_eur"} <= set(frame.columns)
     assert frame.loc[frame["status"] == "incomplete", "peak_load_kw"].isna().all()
     table = compare(frame)
     assert set(table["mechanism"]) == {"uncontrolled", "lagrangian_mpc"}  # the incomplete one is not mixed in
@@ -69,8 +69,8 @@ def test_regret_against_the_offline_optimum(compose, tmp_path):
         from omegaconf import OmegaConf
         (tmp_path / m / ".hydra" / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     r = regret(tmp_path / "lagrangian_mpc", tmp_path / "offline_optimal")
-    assert r["regret"] >= -1e-6 * abs(r["welfare_offline"])
-    assert regret(tmp_path / "uncontrolled", tmp_path / "offline_optimal")["regret"] >= r["regret"]
+    assert r["regret_eur"] >= -1e-6 * abs(r["welfare_offline_eur"])
+    assert regret(tmp_path / "uncontrolled", tmp_path / "offline_optimal")["regret_eur"] >= r["regret_eur"]
     with pytest.raises(EvsimError, match="not offline_optimal"):
         regret(tmp_path / "offline_optimal", tmp_path / "lagrangian_mpc")
 

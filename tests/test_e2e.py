@@ -62,7 +62,7 @@ def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path):
     welfare = {}
     for m in ("offline_optimal", "lagrangian_mpc", "centralised", "uncontrolled"):
         res = run(compose(f"mechanism={m}", "output.figures=false"), tmp_path / m, write=False)
-        welfare[m] = res.summary["social_welfare"]
+        welfare[m] = res.summary["social_welfare_eur"]
     for m in ("lagrangian_mpc", "centralised", "uncontrolled"):
         assert welfare["offline_optimal"] >= welfare[m] - 1e-6 * abs(welfare[m]), (m, welfare)
 

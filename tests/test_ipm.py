@@ -14,8 +14,9 @@ from evsim.testing import random_slot_problem
 from mechanisms.centralised import Centralised
 
 
-def _occupied(pb):
-    return pb.mask.any(axis=0)
+def _occupied(pb, sol):
+    """Slots where some EV draws: where none does, the price is not unique (every EV at p = 0)."""
+    return pb.mask.any(axis=0) & (sol.p_l_kw > 1e-6)
 
 
 @pytest.mark.parametrize("limit", ["loose", "binding", "tight"])
@@ -28,7 +29,7 @@ def test_ipm_matches_sqp(n, H, seed, limit):
     sqp = solve_welfare(wp, method="sqp")
     assert ipm.method == "ipm" and sqp.method == "sqp"
     assert abs(ipm.objective - sqp.objective) <= 1e-9 * abs(sqp.objective)
-    occ = _occupied(pb)  # where no EV can draw the price is not unique for SQP
+    occ = _occupied(pb, sqp)  # where no EV can draw the price is not unique for SQP
     scale = 1.0 + np.abs(sqp.price[occ]).max(initial=0.0)
     assert np.allclose(ipm.price[occ], sqp.price[occ], atol=1e-5 * scale)
     assert np.allclose(ipm.p_kw, sqp.p_kw, atol=1e-3)

@@ -55,10 +55,10 @@ class TestHandSolvable:
 
     def test_binding_station_limit_price_set_by_the_penalty(self, make):
         d = make().clear(one_ev(2.5, limit=4.0))
-        # the EV gets 4 kW and 1.5 kWh unmet; its price is w/(1+p) + pi*eta*dt = 2 + 250
+        # the EV gets 4 kW and 1.5 kWh unmet; its price is w/(1+p) + pi*eta = 2 + 1000, whatever dt
         assert d.p_kw[0] == pytest.approx(4.0, abs=1e-6)
         assert d.plan.u_kwh[0] == pytest.approx(1.5, abs=1e-6)
-        assert d.price_c_per_kwh[0] == pytest.approx(252.0, abs=1e-4)
+        assert d.price_c_per_kwh[0] == pytest.approx(1002.0, abs=1e-4)
 
     def test_no_ev(self, make):
         pb = SlotProblem(slot=0, dt_h=0.25, horizon=3, ev_id=[], e_kwh=[], p_max_kw=[], p_min_kw=[], eta=[], w=[],
@@ -163,4 +163,4 @@ def test_fleet_energy_is_exact_to_1e9_kwh(seed):
         assert np.abs(delivered + r.u_kwh - pb.e_kwh).max() <= 1e-9
         assert (r.u_kwh >= 0).all()
         short = r.u_kwh > 0  # an EV with unmet energy is at its highest willingness to pay
-        assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short] * pb.dt_h)
+        assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short])  # the price cap, pi * eta

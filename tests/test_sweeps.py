@@ -43,7 +43,7 @@ def test_submitit_local_launcher(tmp_path):
 def test_joblib_is_deterministic(tmp_path):
     a = _multirun(tmp_path / "a", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT, "hydra/launcher=joblib")
     b = _multirun(tmp_path / "b", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT)
-    cols = ["seed", "peak_load_kw", "social_welfare", "price_std_c_per_kwh"]
+    cols = ["seed", "peak_load_kw", "social_welfare_eur", "price_std_c_per_kwh"]
     assert a.sort_values("seed")[cols].reset_index(drop=True).equals(b.sort_values("seed")[cols].reset_index(drop=True))
 
 
@@ -75,6 +75,6 @@ def test_ray_launcher_on_a_local_instance(tmp_path):
                       "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false")
     assert len(frame) == 2 and (frame["status"] == "complete").all()
     basic = _multirun(tmp_path / "basic", "mechanism=uncontrolled,lagrangian_mpc", "seed=0", *SHORT)
-    cols = ["mechanism", "peak_load_kw", "social_welfare"]
+    cols = ["mechanism", "peak_load_kw", "social_welfare_eur"]
     assert frame.sort_values("mechanism")[cols].reset_index(drop=True).equals(
         basic.sort_values("mechanism")[cols].reset_index(drop=True))

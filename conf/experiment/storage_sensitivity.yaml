@@ -12,5 +12,5 @@ hydra:
   sweeper:
     params:
       scenario.storage.capacity_kwh: 100,200,400
-      scenario.storage.rho: 0.1,1.0
+      scenario.storage.rho: 0.4,4.0
       seed: 0,1

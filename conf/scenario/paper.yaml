@@ -1,6 +1,9 @@
 # The paper's base case (Table "Load Area Simulation Scenario 3"): 20 EVs, 12 h in 48 slots
 # of 15 min, p in [0, 22] kW, w = 10, C = 0.06 g^2 + 0.9 g, P_l_max = 100 kW, storage +-100 kW,
 # x0 = x_ref = 100 kWh. Arrival, dwell and request distributions are evsim's (the paper gives none).
+# The paper writes its weights per slot of 15 min; evsim's are rates per hour (docs/formulation.md):
+# its storage weight rho = 1 per slot is 4 c/(kWh^2 h). Its terminal condition e(t_f) = 0 is hard:
+# a large value of unmet energy (1000 c/kWh) stands for it.
 name: paper
 source: paper
 dt_h: 0.25
@@ -16,6 +19,7 @@ ev:
   p_min_kw: 0.0
   eta: 1.0
   w: 10.0
+  pi_c_per_kwh: 1000.0
 dso:
   a_c_per_kw2h: 0.06
   b_c_per_kwh: 0.9
@@ -29,4 +33,4 @@ storage:
   p_min_kw: -100.0
   p_max_kw: 100.0
   delta: 1.0
-  rho: 1.0
+  rho: 4.0             # the paper's rho = 1 per 15-min slot

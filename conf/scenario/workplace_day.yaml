@@ -15,7 +15,7 @@ ev:
   eta: 1.0
   w: 10.0
 dso:
-  a_c_per_kw2h: 0.06
+  a_c_per_kw2h: null            # scaled with the station: marginal cost at the limit 12.9 c/kWh, as the paper's
   b_c_per_kwh: 0.9
   p_l_max_kw: null
   p_l_max_kw_per_session: 2.0   # station limit = 2 kW x sessions of the day

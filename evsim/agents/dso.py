@@ -1,6 +1,6 @@
 """The DSO's (and its storage's) best response to a price vector.
 
-Given prices ``lambda`` the DSO solves::
+Given prices ``lambda`` the DSO solves (rate form, `evsim.formulation`; welfare / dt)::
 
     max  sum_tau lambda_tau P_l,tau - a g_tau^2 - b_tau g_tau - rho sum_tau (x_tau - x_ref)^2
     s.t. P_l_min <= P_l <= P_l_max,  g = P_l - P_s >= g_min,  P_s_min <= P_s <= P_s_max,
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evsim.errors import SolverError
+from evsim.formulation import dso_cost_rate, storage_penalty_rate, storage_qp_blocks
 from evsim.market import SlotProblem, storage_trajectory
 from evsim.solvers.piqp_qp import QP, DenseQP, SolverStatus
 
@@ -40,22 +41,18 @@ class DsoAgent:
         H = problem.horizon
         self.lo = np.maximum(problem.p_l_min_kw, problem.g_min_kw)
         self.qp: DenseQP | None = None
-        self.solves = 0
         if problem.storage is None:
             return
         st = problem.storage
-        a = problem.a_c_per_kw2h
-        K = st.delta * problem.dt_h * np.tril(np.ones((H, H)))
+        blocks = storage_qp_blocks(st, problem.a_c_per_kw2h, problem.b_c_per_kwh, problem.dt_h)
+        K, P, self._c_s = blocks.K, blocks.P, blocks.c_s
         I = np.eye(H)
-        P = 2.0 * np.block([[a * I, -a * I], [-a * I, a * I + st.rho * (K.T @ K)]])
-        dx = st.x_kwh - st.x_ref_kwh
-        self._c_s = -problem.b_c_per_kwh - 2.0 * st.rho * dx * K.sum(axis=0)
         G = np.block([[I, -I], [np.zeros((H, H)), K]])
         h_l = np.concatenate([np.full(H, problem.g_min_kw), np.full(H, st.x_kwh - st.capacity_kwh)])
         h_u = np.concatenate([np.full(H, np.inf), np.full(H, st.x_kwh)])
         x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw)])
         x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw)])
-        c = np.concatenate([problem.b_c_per_kwh, self._c_s])
+        c = np.concatenate([blocks.c_l, self._c_s])
         self._P, self._G, self._h_l, self._h_u, self._x_l, self._x_u = P, G, h_l, h_u, x_l, x_u
         self.qp = DenseQP(QP(P=P, c=c, G=G, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u),
                           eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
@@ -65,10 +62,9 @@ class DsoAgent:
         (diagonal ``1/2a`` on unclipped slots without storage; from the QP's active set with it)."""
         pb = self.problem
         lam = np.asarray(lam, dtype=np.float64)
-        self.solves += 1
         jac = None
         if self.qp is None:
-            raw = (lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h)
+            raw = (lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h)  # marginal cost = lambda
             p_l = np.clip(raw, self.lo, pb.p_l_max_kw)
             p_s = np.zeros_like(p_l)
             if jacobian:
@@ -106,9 +102,8 @@ class DsoAgent:
 
     def value(self, lam: np.ndarray, p_l: np.ndarray, p_s: np.ndarray) -> float:
         pb = self.problem
-        g = p_l - p_s
-        v = float(lam @ p_l - np.sum(pb.a_c_per_kw2h * g * g + pb.b_c_per_kwh * g))
+        v = float(lam @ p_l - np.sum(dso_cost_rate(pb.a_c_per_kw2h, p_l - p_s, pb.b_c_per_kwh)))
         if pb.storage is not None:
             x = storage_trajectory(pb, p_s)
-            v -= pb.storage.rho * float(np.sum((x - pb.storage.x_ref_kwh) ** 2))
+            v -= float(np.sum(storage_penalty_rate(pb.storage.rho, x, pb.storage.x_ref_kwh)))
         return v

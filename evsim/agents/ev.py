@@ -1,13 +1,16 @@
 """The EV fleet's best response to a price vector, for all active EVs at once.
 
-EV i, given prices ``lambda``, solves::
+EV i, given prices ``lambda``, solves (the rate form of `evsim.formulation`: money / dt)::
 
-    max  sum_{tau < window_i} w_i log(1 + p_tau) - lambda_tau p_tau  -  pi u
-    s.t. p_min <= p_tau <= p_max,   eta dt sum_tau p_tau + u = e,   u >= 0
+    max  sum_{tau < window_i} f_tau w_i log(1 + p_tau) - lambda_tau p_tau  -  (pi / dt) u
+    s.t. p_min <= p_tau <= p_max,   eta dt sum_tau f_tau p_tau + u = e,   u >= 0
 
-Its KKT conditions give the water-filling curve ``p_tau(nu) = clip(w / (lambda_tau + nu) - 1,
-p_min, p_max)`` (``p_max`` where ``lambda_tau + nu <= w / (1 + p_max)``) with one scalar ``nu``
-per EV, ``nu >= nu_min = -pi eta dt``. The delivered energy ``E(nu)`` is non-increasing in
+where ``f_tau`` is 1 except in the window's last slot, where it is the share of that slot the EV
+is planned to stay (``last_fraction``). Its KKT conditions give the water-filling curve
+``p_tau(nu) = clip(w / (lambda_tau / f_tau + nu) - 1, p_min, p_max)`` (``p_max`` where
+``lambda_tau / f_tau + nu <= w / (1 + p_max)``) with one scalar ``nu`` per EV,
+``nu >= nu_min = -pi eta``: in a partial last slot the EV pays the station's power for the
+whole slot but gets energy for its share of it. The delivered energy ``E(nu)`` is non-increasing in
 ``nu``: if ``E(nu_min) <= e`` the EV takes ``nu = nu_min`` and reports ``u = e - E(nu_min)``
 exactly; otherwise ``E(nu) = e`` has a root, found for every EV at once by Newton steps kept
 inside a shrinking bracket (regula falsi where Newton would leave it) until the energy is met
@@ -25,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evsim.formulation import unmet_rate, utility_rate
 from evsim.market import SlotProblem
 
 __all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
@@ -40,8 +44,10 @@ class FleetResponse:
     nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
     value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
     root_iterations: int  # passes over the curves of the root search (the output pass excluded)
-    sens: np.ndarray | None = None  # (n, H) -dp/dlambda at fixed nu, on free entries, else 0
+    sens: np.ndarray | None = None  # (n, H) (1 + p)^2 / w = -dp/d(lambda / f) at fixed nu, free entries, else 0
     binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
+    sens_price: np.ndarray | None = None  # (H,) sum_i -dp_i/dlambda at fixed nu: sum_i sens_i / f_i
+    sens_energy: np.ndarray | None = None  # (n,) sum_tau f_tau sens_tau (the rank-one term's norm)
 
 
 class EvFleet:
@@ -67,14 +73,20 @@ class EvFleet:
         self._lo1 = (1.0 + p_min)[:, None]
         self._hi1 = (1.0 + problem.p_max_kw[idx])[:, None]
         self._c, self._e, self._win = c[idx], e[idx], window[idx]
-        self._nu_min = -problem.pi_c_per_kwh * self._c
+        self._pi_rate = unmet_rate(problem.pi_c_per_kwh, problem.dt_h)
+        self._nu_min = -self._pi_rate * self._c  # = -pi eta
+        # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
+        frac = problem.last_fraction[idx]
+        self._last = self._win - 1
+        self._part = np.flatnonzero(frac < 1.0)
+        self._f_part = frac[self._part]
         # outside its window an entry sees an infinite price: R = w / inf = 0, clipped to 1 + p_min
         self._off = np.where(mask, 0.0, np.inf)
         self._const = H + (H - self._win) * p_min  # sum_tau clip(R) - const = sum over the window of p
         self._zero_outside = bool(np.any(p_min > 0))
-        self._e_floor = self._c * p_min * self._win  # energy at p_min everywhere (<= e, checked)
+        self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
-        self._nu = self._lam = self._s = None  # the last answer, for the next warm start
+        self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
         self._short = None
 
     # -- warm start --------------------------------------------------------------------------
@@ -96,7 +108,7 @@ class EvFleet:
         if self._nu is None:
             return self._free_guess(lam)
         d = lam - self._lam
-        S = self._s.sum(axis=1)
+        S = self._S
         csum = np.concatenate([[0.0], np.cumsum(d)])
         with np.errstate(divide="ignore", invalid="ignore"):
             start = np.where(S > 0, self._nu - (self._s @ d) / S, self._nu - csum[win] / win)
@@ -109,10 +121,11 @@ class EvFleet:
 
         ``nu0`` (one entry per EV of the problem), found at prices ``lam0``, overrides the
         warm start from the previous answer. With ``sensitivities`` the response also carries
-        each curve's price sensitivity ``s_tau = w / (lambda_tau + nu)^2 = (1 + p_tau)^2 / w`` on
-        its free entries, from which the curve's Jacobian is ``dp/dlambda = -(diag(s) - s s' /
-        sum(s))`` for an EV whose energy constraint binds and ``-diag(s)`` for one that reports
-        unmet energy. ``value`` adds the EVs' summed local objective (a log per entry).
+        each curve's sensitivity ``s_tau = w / (lambda_tau / f_tau + nu)^2 = (1 + p_tau)^2 / w`` on
+        its free entries, from which the curve's Jacobian is ``dp/dlambda = -(diag(s / f) - s s' /
+        sum(f s))`` for an EV whose energy constraint binds and ``-diag(s / f)`` for one that
+        reports unmet energy (``sens_price`` = the fleet's ``sum_i s_i / f_i``, ``sens_energy`` =
+        each EV's ``sum(f s)``). ``value`` adds the EVs' summed local objective (a log per entry).
         """
         pb = self.problem
         n, H = pb.n_ev, pb.horizon
@@ -124,24 +137,39 @@ class EvFleet:
             if self._zero_outside:
                 p_k *= self._mask
             short = u_k > 0
-            self._nu, self._lam, self._s, self._short = nu_k, lam, s_k, short
-        sens = binding = None
+            S_k = s_k.sum(axis=1)
+            if self._part.size:  # the partial entries count f of their energy
+                S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
+            self._nu, self._lam, self._s, self._S, self._short = nu_k, lam, s_k, S_k, short
+        sens = binding = sens_price = sens_energy = None
+        if sensitivities:
+            sens_price = s_k.sum(axis=0) if k else np.zeros(H)
+            if k and self._part.size:
+                np.add.at(sens_price, self._last[self._part],
+                          (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
             p, nu, u = p_k, nu_k, u_k
             if sensitivities:
-                sens, binding = s_k, ~short
+                sens, binding, sens_energy = s_k, ~short, S_k
         else:
             p, nu, u = np.zeros((n, H)), np.full(n, np.inf), self._u_idle.copy()
             if sensitivities:
-                sens, binding = np.zeros((n, H)), np.zeros(n, dtype=bool)
+                sens, binding, sens_energy = np.zeros((n, H)), np.zeros(n, dtype=bool), np.zeros(n)
             if k:
                 p[self._idx], nu[self._idx], u[self._idx] = p_k, nu_k, u_k
                 if sensitivities:
-                    sens[self._idx], binding[self._idx] = s_k, ~short
+                    sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
         val = float("nan")
         if value:
-            val = float(np.sum(pb.w[:, None] * np.log1p(p) - lam[None, :] * p) - pb.pi_c_per_kwh * np.sum(u))
-        return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding)
+            val = self.value(lam, p, u)
+        return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
+                             sens_price=sens_price, sens_energy=sens_energy)
+
+    def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
+        """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``."""
+        pb = self.problem
+        wt = pb.weights if self.problem.has_partial_slots else None
+        return float(np.sum(utility_rate(pb.w[:, None], p, wt) - lam[None, :] * p) - self._pi_rate * np.sum(u))
 
     def _roots(self, lam, start):
         """Safeguarded Newton on ``E(nu) = e``, every row at once, with ``nu >= nu_min``.
@@ -161,6 +189,9 @@ class EvFleet:
         win = self._win
         nu_lo = self._nu_min
         lam_min = np.minimum.accumulate(lam)[win - 1]
+        part, last = self._part, self._last
+        if part.size:  # the partial entry's price lambda / f may be the window's lowest
+            lam_min[part] = np.minimum(lam_min[part], lam[last[part]] / self._f_part)
         nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
@@ -174,6 +205,13 @@ class EvFleet:
         out_u = np.zeros_like(nu)
         out_p = out_s = None
         L = lam[None, :] + self._off
+        partial = part.size > 0
+        g1 = jl = None
+        if partial:
+            L[part, last[part]] /= self._f_part
+            g1 = np.zeros(k)  # 1 - f: the share of the entry's energy that does not count
+            g1[part] = 1.0 - self._f_part
+            jl = last.copy()
         rows = np.arange(k)
         Lw, w, lo1, hi1 = L, self._w, self._lo1, self._hi1
         c, e, const, tol, numin = self._c, self._e, self._const, self._tol, nu_lo
@@ -191,11 +229,19 @@ class EvFleet:
             Rc = np.maximum(R, lo1, out=buf_c[:rows.size])  # cheaper than np.clip with array bounds
             np.minimum(Rc, hi1, out=Rc)
             F = Rc.sum(axis=1)
+            if partial:
+                ar = np.arange(rows.size)
+                F -= g1 * (Rc[ar, jl] - 1.0)
             err = c * (F - const) - e
             R *= Rc == R  # free entries only
             F_free = R.sum(axis=1)
+            if partial:
+                F_free -= g1 * R[ar, jl]
             R *= R
-            slope = -c * R.sum(axis=1) / w[:, 0]
+            R2 = R.sum(axis=1)
+            if partial:
+                R2 -= g1 * R[ar, jl]
+            slope = -c * R2 / w[:, 0]
             at_min = nu <= numin
             short = at_min & (err <= 0)
             done = ((np.abs(err) <= tol) | short
@@ -223,6 +269,8 @@ class EvFleet:
                 f_lo, f_hi, side, guess, at_min = f_lo[keep], f_hi[keep], side[keep], guess[keep], at_min[keep]
                 c, e, const, tol, numin = c[keep], e[keep], const[keep], tol[keep], numin[keep]
                 Lw, w, lo1, hi1 = Lw[keep], w[keep], lo1[keep], hi1[keep]
+                if partial:
+                    g1, jl = g1[keep], jl[keep]
             above = err > 0  # too much energy: the root lies at larger nu
             # Illinois: halve the function value kept at the end that did not move twice in a row
             f_hi = np.where(above & (side == 1), 0.5 * f_hi, f_hi)
@@ -233,8 +281,8 @@ class EvFleet:
             f_hi = np.where(above, f_hi, err)
             side = np.where(above, 1, -1).astype(np.int8)
             with np.errstate(divide="ignore", invalid="ignore"):
-                # Newton on 1 / F_free, F_free = sum of w / (lambda + nu) over the free entries: exact
-                # for equal prices, as long as no entry crosses a power limit
+                # Newton on 1 / F_free, F_free = sum of f w / (lambda / f + nu) over the free entries:
+                # exact for equal prices and full slots, as long as no entry crosses a power limit
                 target = F_free - err / c
                 newton = nu - err / slope * np.where(target > 0, F_free / target, 1.0)
                 falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)

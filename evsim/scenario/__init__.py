@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from evsim.errors import ConfigError
+from evsim.formulation import scale_dso_cost
 from evsim.market import StorageState
 from evsim.scenario.prices import load_price_file, slot_prices
 from evsim.scenario.synthetic import draw_p_max, elaad_sessions, paper_sessions
@@ -43,6 +44,7 @@ class Scenario:
     p_l_max_kw: float
     g_min_kw: float
     storage: StorageState | None
+    pi_c_per_kwh: float = 69.0
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
 
@@ -133,9 +135,13 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
                                capacity_kwh=float(st.capacity_kwh), p_min_kw=float(st.p_min_kw),
                                p_max_kw=float(st.p_max_kw), delta=float(st.delta), rho=float(st.rho))
     n_plugs = int(cfg.n_plugs) if cfg.n_plugs is not None else int(n_plugs_default)
+    # a station of any size as congested at its limit as the paper's, unless a is given
+    a = (float(d.a_c_per_kw2h) if d.a_c_per_kw2h is not None
+         else scale_dso_cost(p_l_max, float(d.b_c_per_kwh), float(d.marginal_cost_at_limit_c_per_kwh)))
     return Scenario(
         name=str(cfg.name), dt_min=dt_min, n_slots=n_slots, sessions=sessions, n_plugs=n_plugs,
-        on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=float(d.a_c_per_kw2h), b_c_per_kwh=b,
+        on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
-        g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, start=start, treatments=treatments,
+        g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
+        start=start, treatments=treatments,
     )

@@ -1,11 +1,12 @@
 """The welfare problem solved by one planner with full information.
 
 Variables: every EV's power in the slots of its window, its unmet energy ``u``, the station
-load ``P_l`` and (with storage) the storage power ``P_s``::
+load ``P_l`` and (with storage) the storage power ``P_s``. The objective is the rate form of
+`evsim.formulation` (welfare / dt, so that the balance multipliers are prices in c/kWh)::
 
-    min  - sum w_i log(1 + p_i,tau) + sum_tau (a g_tau^2 + b_tau g_tau)
-         + rho sum_tau (x_tau - x_ref)^2 + pi sum_i u_i,        g = P_l - P_s
-    s.t. eta_i dt sum_tau p_i,tau + u_i = e_i                    (energy, one row per EV)
+    min  - sum f_i,tau w_i log(1 + p_i,tau) + sum_tau (a g_tau^2 + b_tau g_tau)
+         + rho sum_tau (x_tau - x_ref)^2 + (pi / dt) sum_i u_i,        g = P_l - P_s
+    s.t. eta_i dt sum_tau f_i,tau p_i,tau + u_i = e_i            (energy, one row per EV)
          sum_i p_i,tau - P_l,tau = 0                             (balance; multiplier = price)
          g_tau >= g_min,  0 <= x_0 - delta dt sum_{j<=tau} P_s,j <= capacity
          p_min <= p <= p_max, u >= 0, P_l_min <= P_l <= P_l_max, P_s_min <= P_s <= P_s_max
@@ -31,6 +32,7 @@ import piqp
 import scipy.sparse as sp
 
 from evsim.errors import ProblemError, SolverError
+from evsim.formulation import entry_weights, storage_qp_blocks, unmet_rate, welfare_parts
 from evsim.market import SlotProblem, StorageState
 from evsim.solvers.piqp_qp import _STATUS, SolverStatus
 
@@ -54,8 +56,9 @@ class WelfareProblem:
     p_l_max_kw: np.ndarray
     g_min_kw: float
     storage: StorageState | None
-    pi: float
+    pi: float  # value of a kWh not delivered [c/kWh]
     slot: int = 0
+    last_fraction: np.ndarray | None = None  # (n,) share of the window's last slot, in (0, 1]; None: 1
 
     @property
     def n_ev(self) -> int:
@@ -66,6 +69,26 @@ class WelfareProblem:
         tau = np.arange(self.horizon)[None, :]
         return (tau >= self.start[:, None]) & (tau < self.end[:, None])
 
+    @property
+    def weights(self) -> np.ndarray:
+        """``(n, H)``: 1 in the window, ``last_fraction`` in its last slot, 0 outside."""
+        if self.last_fraction is None:
+            return self.mask.astype(np.float64)
+        wt = entry_weights(self.end, self.last_fraction, self.horizon)
+        return np.where(np.arange(self.horizon)[None, :] >= self.start[:, None], wt, 0.0)
+
+    @property
+    def pi_rate(self) -> float:
+        """Weight of unmet energy in the rate-form objective, ``pi / dt``."""
+        return unmet_rate(self.pi, self.dt_h)
+
+    def welfare_c(self, p_kw, u_kwh, p_l_kw, p_s_kw) -> float:
+        """Welfare of a full plan [c] (`evsim.formulation.welfare_parts`)."""
+        wt = self.weights
+        return welfare_parts(dt_h=self.dt_h, w=self.w, p_kw=np.where(wt > 0, p_kw, 0.0), weight=wt,
+                             a_c_per_kw2h=self.a, b_c_per_kwh=self.b, g_kw=p_l_kw - p_s_kw, pi_c_per_kwh=self.pi,
+                             u_kwh=u_kwh, storage=self.storage, p_s_kw=p_s_kw).welfare_c
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class WelfareSolution:
@@ -75,7 +98,7 @@ class WelfareSolution:
     p_s_kw: np.ndarray
     price: np.ndarray  # balance multipliers [c/kWh]
     nu: np.ndarray  # energy multipliers
-    objective: float  # welfare (maximisation sense)
+    objective: float  # welfare of the plan [c]
     iterations: int
     qp_iterations: int
     balance_residual_kw: float
@@ -93,6 +116,7 @@ def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
         end=problem.window.astype(np.int64), a=problem.a_c_per_kw2h, b=problem.b_c_per_kwh,
         p_l_min_kw=problem.p_l_min_kw, p_l_max_kw=problem.p_l_max_kw, g_min_kw=problem.g_min_kw,
         storage=problem.storage, pi=problem.pi_c_per_kwh, slot=problem.slot,
+        last_fraction=problem.last_fraction if problem.has_partial_slots else None,
     )
 
 
@@ -104,6 +128,7 @@ class _Structure:
         self.wp = wp
         rows, cols = np.nonzero(wp.mask)
         self.ev_of, self.tau_of = rows, cols
+        self.f_m = wp.weights[rows, cols]  # share of the slot each entry is planned for
         m = rows.size
         self.m = m
         st = wp.storage
@@ -116,7 +141,7 @@ class _Structure:
         # equality rows: n energy rows, then H balance rows
         e_rows = np.concatenate([rows, np.arange(n)])
         e_cols = np.concatenate([np.arange(m), self.i_u + np.arange(n)])
-        e_vals = np.concatenate([wp.eta[rows] * dt, np.ones(n)])
+        e_vals = np.concatenate([wp.eta[rows] * dt * self.f_m, np.ones(n)])
         b_rows = n + np.concatenate([cols, np.arange(H)])
         b_cols = np.concatenate([np.arange(m), self.i_l + np.arange(H)])
         b_vals = np.concatenate([np.ones(m), -np.ones(H)])
@@ -136,16 +161,17 @@ class _Structure:
 
         add(2 * wp.a * I, self.i_l, self.i_l)
         c = np.zeros(self.nz)
-        c[self.i_u:self.i_u + n] = wp.pi
+        c[self.i_u:self.i_u + n] = wp.pi_rate
         c[self.i_l:self.i_l + H] = wp.b
         g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
         h_l = [np.full(H, wp.g_min_kw)]
         h_u = [np.full(H, np.inf)]
         if st is not None:
-            K = st.delta * dt * np.tril(np.ones((H, H)))
-            add(-2 * wp.a * I, self.i_l, self.i_s)
-            add(np.triu(2 * wp.a * np.eye(H) + 2 * st.rho * (K.T @ K)), self.i_s, self.i_s)
-            c[self.i_s:] = -wp.b - 2 * st.rho * (st.x_kwh - st.x_ref_kwh) * K.sum(axis=0)
+            blocks = storage_qp_blocks(st, wp.a, wp.b, dt)
+            K = blocks.K
+            add(blocks.P[:H, H:], self.i_l, self.i_s)
+            add(np.triu(blocks.P[H:, H:]), self.i_s, self.i_s)
+            c[self.i_s:] = blocks.c_s
             g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), -sp.identity(H)]),
                       sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(K)])]
             h_l.append(np.full(H, st.x_kwh - st.capacity_kwh))
@@ -162,7 +188,7 @@ class _Structure:
         hi = np.concatenate([wp.p_max_kw[rows], np.full(n, np.inf), wp.p_l_max_kw,
                              np.full(self.ns, st.p_max_kw if st is not None else 0.0)])
         self.x_l, self.x_u = lo, hi
-        self.w_m = wp.w[rows]
+        self.w_m = wp.w[rows] * self.f_m  # utility weight of each entry
 
     def P(self, p: np.ndarray) -> sp.csc_matrix:
         h = self.w_m / (1.0 + p) ** 2
@@ -177,20 +203,12 @@ class _Structure:
         return c
 
     def objective(self, z: np.ndarray) -> float:
-        """Welfare (maximisation sense) of a full variable vector."""
+        """Welfare of a full variable vector [c] (the line search compares these)."""
         wp = self.wp
-        p = z[:self.m]
-        u = z[self.i_u:self.i_u + wp.n_ev]
-        p_l = z[self.i_l:self.i_l + wp.horizon]
+        P = np.zeros((wp.n_ev, wp.horizon))
+        P[self.ev_of, self.tau_of] = np.maximum(z[:self.m], -1 + 1e-300)
         p_s = z[self.i_s:] if self.ns else np.zeros(wp.horizon)
-        g = p_l - p_s
-        val = float(np.sum(self.w_m * np.log1p(np.maximum(p, -1 + 1e-300)))) - float(np.sum(wp.a * g * g + wp.b * g))
-        val -= wp.pi * float(np.sum(u))
-        st = wp.storage
-        if st is not None:
-            x = st.x_kwh - st.delta * wp.dt_h * np.cumsum(p_s)
-            val -= st.rho * float(np.sum((x - st.x_ref_kwh) ** 2))
-        return val
+        return wp.welfare_c(P, z[self.i_u:self.i_u + wp.n_ev], z[self.i_l:self.i_l + wp.horizon], p_s)
 
 
 def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
+from evsim.formulation import storage_qp_blocks
 from evsim.solvers.central import WelfareProblem, WelfareSolution
 
 __all__ = ["solve_welfare_ipm", "IpmNotApplicable"]
@@ -68,9 +69,9 @@ def _dso_blocks(wp: WelfareProblem, empty: np.ndarray):
         add(I, np.where(empty, -np.inf, wp.g_min_kw))  # g = P_l without storage
         K = None
     else:
-        K = st.delta * wp.dt_h * np.tril(np.ones((H, H)))
+        blocks = storage_qp_blocks(st, a, wp.b, wp.dt_h)
+        K, H2 = blocks.K, blocks.P
         Z = np.zeros((H, H))
-        H2 = np.block([[2 * a * I, -2 * a * I], [-2 * a * I, 2 * a * I + 2 * st.rho * (K.T @ K)]])
         add(np.hstack([I, Z]), l_min)
         add(np.hstack([-I, Z]), -l_max)
         add(np.hstack([I, -I]), np.full(H, wp.g_min_kw))
@@ -111,7 +112,8 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     dt = wp.dt_h
     st = wp.storage
     M = wp.mask
-    win = M.sum(axis=1)
+    Wt = wp.weights  # share of each slot an entry is planned for (1, a fraction in a last slot)
+    win = Wt.sum(axis=1)
     c_all = wp.eta * dt
     e_all, pmin_all, pmax_all = wp.e_kwh, wp.p_min_kw, wp.p_max_kw
     # EVs without a window, or whose request is exactly what p_min delivers, have no freedom
@@ -127,10 +129,11 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
 
     Mk = M[act].astype(float)
     k = act.size
-    c, e = c_all[act], e_all[act]
-    w = wp.w[act][:, None]
+    e = e_all[act]
+    C = c_all[act][:, None] * Wt[act]  # energy per kW of each entry [h]
+    w = wp.w[act][:, None] * np.where(Mk > 0, Wt[act], 1.0)  # utility weight of each entry (masked outside)
     lo, hi = pmin_all[act][:, None], pmax_all[act][:, None]
-    pi = wp.pi
+    pi = wp.pi_rate
     H2, G, h, K = _dso_blocks(wp, Mk.sum(axis=0) == 0)
     nz2 = H2.shape[0]
     b_lin = np.asarray(wp.b, dtype=float)
@@ -145,9 +148,10 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
 
     # -- start: each EV spreads its request, unmet energy and slacks strictly positive ---------
     width = hi - lo
-    theta = np.clip(((e - c * pmin_all[act] * win[act]) / (c * np.maximum(win[act], 1)))[:, None] / width, 0.05, 0.95)
+    c = c_all[act]
+    theta = np.clip(((e - c * pmin_all[act] * win[act]) / (c * np.maximum(win[act], 1e-3)))[:, None] / width, 0.05, 0.95)
     p = (lo + theta * width) * Mk
-    u = np.maximum(e - c * p.sum(axis=1), 0.0) + 0.1 * np.maximum(e, 1e-3)
+    u = np.maximum(e - (C * p).sum(axis=1), 0.0) + 0.1 * np.maximum(e, 1e-3)
     z2 = np.zeros(nz2)
     z2[:H] = p.sum(axis=0) + P_fix
     s = np.maximum(G @ z2 - h, 1.0)
@@ -167,13 +171,13 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     dh = np.where(Mk > 0, hi - p, 1.0)
     for it in range(1, max_iter + 1):
         gp = -w / (1.0 + p)
-        r_stat = (gp + c[:, None] * nu[:, None] + lam[None, :] - zl + zh) * Mk
+        r_stat = (gp + C * nu[:, None] + lam[None, :] - zl + zh) * Mk
         r_u = pi + nu - zu
         g2 = grad2(z2)
         lam_scale = 1.0 + float(np.max(np.abs(lam), initial=0.0))
         A_lam = np.concatenate([-lam, np.zeros(nz2 - H)])
         r_d2 = g2 + A_lam - G.T @ zeta
-        r_e = c * p.sum(axis=1) + u - e
+        r_e = (C * p).sum(axis=1) + u - e
         r_b = p.sum(axis=0) + P_fix - z2[:H]
         r_s = G @ z2 - s - h
         gap = (float(np.sum(dl * zl * Mk) + np.sum(dh * zh * Mk) + u @ zu + s @ zeta)) / max(n_compl, 1)
@@ -188,8 +192,8 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         D = w / (1.0 + p) ** 2 + zl / dl + zh / dh
         invD = Mk / D
         sig_u = zu / u
-        V = c[:, None] * invD
-        beta = c * V.sum(axis=1) + 1.0 / sig_u
+        V = C * invD
+        beta = (C * V).sum(axis=1) + 1.0 / sig_u
         try:
             K2m = H2 + G.T @ ((zeta / s)[:, None] * G)
             # without storage the DSO block is diagonal (its rows are bounds on P_l)
@@ -208,16 +212,16 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
         def direction(t_l, t_h, t_u, t_s):
             """Newton direction for complementarity targets ``dl zl = t_l``, ``dh zh = t_h``,
             ``u zu = t_u``, ``s zeta = t_s`` (``mu``, or ``mu`` minus the predictor's products)."""
-            rt_p = (gp + c[:, None] * nu[:, None] + lam[None, :] - t_l / dl + t_h / dh) * Mk
+            rt_p = (gp + C * nu[:, None] + lam[None, :] - t_l / dl + t_h / dh) * Mk
             rt_u = pi + nu - t_u / u
             rt_2 = g2 + A_lam - G.T @ (t_s / s - (zeta / s) * r_s)
             rpd = rt_p * invD
-            rho_e = r_e - c * rpd.sum(axis=1) - rt_u / sig_u
+            rho_e = r_e - (C * rpd).sum(axis=1) - rt_u / sig_u
             tmp = K2inv @ rt_2 if K2f is None else _spd_solve(K2f, rt_2)
             rhs = r_b - rpd.sum(axis=0) + tmp[:H] - V.T @ (rho_e / beta)
             d_lam = _spd_solve(S_f, rhs)
             d_nu = (rho_e - V @ d_lam) / beta
-            d_p = -(rt_p + c[:, None] * d_nu[:, None] + d_lam[None, :]) * invD
+            d_p = -(rt_p + C * d_nu[:, None] + d_lam[None, :]) * invD
             d_u = -(rt_u + d_nu) / sig_u
             e_lam = np.concatenate([d_lam, np.zeros(nz2 - H)])
             if K2f is None:
@@ -280,12 +284,7 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     NU[act] = nu
     p_l = z2[:H].copy()
     p_s = z2[H:].copy() if st is not None else np.zeros(H)
-    g = p_l - p_s
-    val = (float(np.sum(wp.w[:, None] * np.log1p(P) * M)) - float(np.sum(wp.a * g * g + b_lin * g))
-           - pi * float(U.sum()))
-    if st is not None:
-        x = st.x_kwh - st.delta * dt * np.cumsum(p_s)
-        val -= st.rho * float(np.sum((x - st.x_ref_kwh) ** 2))
+    val = wp.welfare_c(P, U, p_l, p_s)
     res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
     return WelfareSolution(p_kw=P, u_kwh=U, p_l_kw=p_l, p_s_kw=p_s, price=lam, nu=NU, objective=val,
                            iterations=it, qp_iterations=0, balance_residual_kw=res, converged=True, method="ipm")

@@ -8,9 +8,12 @@ has freed. EV processes own events only; their state lives in arrays indexed by 
 At each slot boundary ``k`` the market clock
 
 1. integrates slot ``k - 1`` exactly: an EV that left at ``t_leave`` inside the slot receives
-   ``eta * p * (t_leave - t_k-1) / 60`` kWh; the storage follows its setpoint, reduced when an
-   early departure would have turned its discharge into export;
-2. builds the `SlotProblem` of slot ``k`` from the plugged EVs with energy left to charge;
+   ``eta * p * (t_leave - t_k-1) / 60`` kWh, and no EV more than it still requested (its charger
+   stops); the storage follows its setpoint, reduced when an early departure would have turned
+   its discharge into export;
+2. builds the `SlotProblem` of slot ``k`` from the plugged EVs with energy left to charge, each
+   planned up to its announced departure (`evsim.formulation.stay_slots`: the last, partial slot
+   with its fraction);
 3. calls ``mechanism.clear`` and applies the `SlotDecision` after physical checks (power limits,
    request, station limit, storage power and state-of-charge limits), counting each clip.
 """
@@ -26,7 +29,8 @@ import simpy
 from simpy.events import Event
 
 from evsim.errors import ProblemError, SolverError
-from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState, marginal_cost
+from evsim.formulation import marginal_cost, stay_slots
+from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
 
@@ -106,14 +110,14 @@ class World:
 
     def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
                  horizon: str = "latest_departure", horizon_slots: int = 96,
-                 pi_c_per_kwh: float = 1000.0, initial_price_c_per_kwh: float = 16.0,
+                 initial_price_c_per_kwh: float = 16.0,
                  on_solver_failure: str = "fallback", progress: str = "never"):
         self.sc = scenario
         self.mechanism = mechanism
         self.rec = recorder
         self.horizon_mode = horizon
         self.horizon_slots = int(horizon_slots)
-        self.pi = float(pi_c_per_kwh)
+        self.pi = float(scenario.pi_c_per_kwh)
         self.on_failure = on_solver_failure
         self.progress = _Progress(scenario.n_slots, progress)
         s = scenario.sessions
@@ -121,7 +125,8 @@ class World:
         self.arrival = s["arrival_min"].to_numpy(np.int64)
         self.departure = s["departure_min"].to_numpy(np.int64)
         self.announced = s["announced_departure_min"].to_numpy(np.int64)
-        self.depart_slot = self.announced // scenario.dt_min
+        # planned up to the announced departure: its last, partial slot with its fraction
+        self.end_slot, self.end_fraction = stay_slots(self.announced, scenario.dt_min, scenario.n_slots)
         self.request = s["energy_kwh"].to_numpy(float)
         self.p_max = s["p_max_kw"].to_numpy(float)
         self.p_min = s["p_min_kw"].to_numpy(float)
@@ -184,16 +189,18 @@ class World:
         sc = self.sc
         rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
         # the run's end is a hard horizon: nothing can be planned past the last slot
-        rel = np.minimum(self.depart_slot[rows], sc.n_slots) - k
+        rel = self.end_slot[rows] - k
         if self.horizon_mode == "fixed":
             H = self.horizon_slots
         else:
             H = int(min(max(1, rel.max(initial=1)), self.horizon_slots))
         window = np.clip(rel, 0, H)
+        frac = np.where(rel <= H, self.end_fraction[rows], 1.0)  # a horizon cut ends on a whole slot
         e = self.remaining[rows]
         eta = self.eta[rows]
         # p_min cannot force more energy than requested: it is lowered where it would
-        p_min = np.minimum(self.p_min[rows], e / np.maximum(eta * sc.dt_h * np.maximum(window, 1), 1e-300))
+        planned = np.where(window > 0, window - 1 + frac, 1.0)
+        p_min = np.minimum(self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300))
         storage = None
         if sc.storage is not None:
             st = sc.storage
@@ -205,7 +212,7 @@ class World:
             p_min_kw=p_min, eta=eta, w=self.w[rows], window=window, a_c_per_kw2h=sc.a_c_per_kw2h,
             b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
-            pi_c_per_kwh=self.pi, prev_price_c_per_kwh=self.prev_price,
+            pi_c_per_kwh=self.pi, prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
         )
         return problem, rows
 
@@ -234,7 +241,9 @@ class World:
         if neg.any() or over.any():
             counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
         p = np.clip(p, 0.0, problem.p_max_kw)
-        full = problem.e_kwh / (problem.eta * sc.dt_h)
+        # the power that fills the request in the part of this slot the EV is planned to be there
+        f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
+        full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
         overfill = p > full * (1 + 1e-9) + _TOL_KW
         counts["setpoints_clipped_to_request"] += int(overfill.sum())
         p = np.minimum(p, full)
@@ -267,8 +276,10 @@ class World:
         leave = self.leave[rows]
         end = np.where((leave >= 0) & (leave < t1), leave, t1)
         frac = (end - t0) / sc.dt_min
-        p_avg = a.p_kw * frac  # average power over the slot [kW]
-        energy = self.eta[rows] * p_avg * sc.dt_h
+        # the charger stops once the request is met (an EV that stays past its planned departure)
+        energy = np.minimum(self.eta[rows] * a.p_kw * frac * sc.dt_h, self.remaining[rows])
+        p_avg = energy / (self.eta[rows] * sc.dt_h)  # average power over the slot [kW]
+        frac = np.minimum(frac, p_avg / np.maximum(a.p_kw, 1e-300))  # share of the slot it charged
         self.delivered[rows] += energy
         self.remaining[rows] = np.maximum(self.remaining[rows] - energy, 0.0)
         load = float(p_avg.sum())
@@ -285,7 +296,7 @@ class World:
             # and the mechanism's multiplier there is arbitrary; report the marginal cost
             price = marginal_cost(sc.a_c_per_kw2h, load - p_s, float(a.problem.b_c_per_kwh[0]))
             self.rec.counts["slots_price_set_to_marginal_cost"] += 1
-        self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_avg_kw=p_avg, energy_kwh=energy,
+        self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_kw=a.p_kw, present=frac, energy_kwh=energy,
                              load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
                              n_plugged=int(np.sum(self.status == PLUGGED)))
 

@@ -1,0 +1,170 @@
+"""The slot problem's terms, written once: agents, solvers, the recorder and the metrics call them.
+
+Units (``docs/formulation.md``, "Time" and "The slot problem"): every weight is a rate per hour
+or a value per kWh, never a value per slot. The welfare of a plan over slots of ``dt_h`` hours is
+an amount of money::
+
+    W [c] = dt_h * sum_tau [ sum_i f_i,tau w_i log(1 + p_i,tau)              utility rate [c/h]
+                             - (a g_tau^2 + b_tau g_tau)                     DSO cost rate [c/h]
+                             - rho (x_tau - x_ref)^2 ]                       storage penalty rate [c/h]
+            - pi * sum_i u_i                                                 unmet energy [c]
+
+with ``g = P_l - P_s`` and ``f_i,tau`` the share of slot ``tau`` EV i is planned to be plugged in
+(1, or its announced departure's fraction in its last slot; 0 outside its window). Its energy is
+``eta_i dt_h sum_tau f_i,tau p_i,tau + u_i = e_i``.
+
+Every optimiser in evsim works on the *rate form* ``W / dt_h``: the hourly rates as they stand,
+and the unmet energy weighted by `unmet_rate` ``= pi / dt_h``. Its balance multiplier is then
+the price in c/kWh whatever the slot length, and an EV that cannot get its energy bids at most
+``pi * eta + U'(p)`` (`price_cap`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
+    "unmet_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
+    "welfare_parts", "entry_weights", "stay_slots", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+]
+
+# the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
+MARGINAL_COST_AT_LIMIT_C_PER_KWH = 12.9
+
+
+def utility_rate(w, p_kw, weight=None) -> np.ndarray:
+    """Utility rate of each entry, ``f w log(1 + p)`` [c/h] (``weight`` f: 1 when omitted).
+
+    ``w`` broadcasts against ``p_kw`` (one weight per EV row: pass ``w[:, None]``)."""
+    u = np.asarray(w) * np.log1p(np.maximum(p_kw, 0.0))
+    return u if weight is None else u * weight
+
+
+def dso_cost_rate(a_c_per_kw2h: float, g_kw, b_c_per_kwh):
+    """The DSO's cost rate of net generation, ``C(g) = a g^2 + b g`` [c/h]."""
+    return a_c_per_kw2h * g_kw * g_kw + b_c_per_kwh * g_kw
+
+
+def marginal_cost(a_c_per_kw2h: float, g_kw, b_c_per_kwh):
+    """The DSO's marginal cost ``dC/dg = 2 a g + b`` of net generation ``g`` [c/kWh]."""
+    return 2.0 * a_c_per_kw2h * g_kw + b_c_per_kwh
+
+
+def soc_matrix(delta: float, dt_h: float, horizon: int) -> np.ndarray:
+    """``K`` of ``x = x_0 - K P_s``: ``K[tau, j] = delta dt`` for ``j <= tau`` [h]."""
+    return delta * dt_h * np.tri(horizon)
+
+
+def soc_kwh(x0_kwh: float, delta: float, dt_h: float, p_s_kw) -> np.ndarray:
+    """State of charge after each slot, ``x_tau = x_0 - delta dt sum_{j<=tau} P_s,j`` [kWh]."""
+    return x0_kwh - delta * dt_h * np.cumsum(np.asarray(p_s_kw, dtype=np.float64))
+
+
+def storage_penalty_rate(rho_c_per_kwh2h: float, x_kwh, x_ref_kwh: float):
+    """The storage penalty rate ``rho (x - x_ref)^2`` [c/h]."""
+    return rho_c_per_kwh2h * (np.asarray(x_kwh) - x_ref_kwh) ** 2
+
+
+def unmet_rate(pi_c_per_kwh: float, dt_h: float) -> float:
+    """Weight of unmet energy in the rate form of the objective, ``pi / dt`` [c/(kWh h)]."""
+    return pi_c_per_kwh / dt_h
+
+
+def price_cap(pi_c_per_kwh: float, eta, w):
+    """The highest price an EV bids, ``pi eta + U'(0) = pi eta + w`` [c/kWh]."""
+    return pi_c_per_kwh * np.asarray(eta) + np.asarray(w)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StorageBlocks:
+    """The DSO + storage part of the rate-form objective, as a QP in ``z = [P_l; P_s]``::
+
+        min  1/2 z' P z + (c_l' P_l + c_s' P_s)   (+ constants)
+
+    ``P = 2 [[a I, -a I], [-a I, a I + rho K'K]]``, ``c_l = b``, ``c_s = -b - 2 rho (x_0 - x_ref) K'1``."""
+
+    K: np.ndarray  # (H, H) state-of-charge map [h]
+    P: np.ndarray  # (2H, 2H)
+    c_l: np.ndarray  # (H,)
+    c_s: np.ndarray  # (H,)
+
+
+def storage_qp_blocks(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: float) -> StorageBlocks:
+    """Hessian and linear terms of the DSO's cost and storage penalty in ``[P_l; P_s]``."""
+    b = np.asarray(b_c_per_kwh, dtype=np.float64)
+    H = b.size
+    K = soc_matrix(storage.delta, dt_h, H)
+    a = a_c_per_kw2h
+    I = np.eye(H)
+    P = 2.0 * np.block([[a * I, -a * I], [-a * I, a * I + storage.rho * (K.T @ K)]])
+    c_s = -b - 2.0 * storage.rho * (storage.x_kwh - storage.x_ref_kwh) * K.sum(axis=0)
+    return StorageBlocks(K=K, P=P, c_l=b.copy(), c_s=c_s)
+
+
+def entry_weights(window, last_fraction, horizon: int) -> np.ndarray:
+    """``(n, H)`` share of each slot an EV is planned to be plugged in: 1 inside its window
+    (``tau < window``), its ``last_fraction`` in the window's last slot, 0 outside."""
+    window = np.asarray(window, dtype=np.int64)
+    wt = (np.arange(horizon)[None, :] < window[:, None]).astype(np.float64)
+    rows = np.flatnonzero(window > 0)
+    wt[rows, window[rows] - 1] = np.asarray(last_fraction, dtype=np.float64)[rows]
+    return wt
+
+
+def stay_slots(departure_min, dt_min: int, n_slots: int) -> tuple[np.ndarray, np.ndarray]:
+    """Slots up to a departure: ``end`` (one past the last slot the EV is plugged in for, at most
+    ``n_slots``, the run's end) and the fraction of slot ``end - 1`` it is there, in (0, 1].
+
+    A departure at a slot boundary ends a whole slot; one inside slot ``j`` gives ``end = j + 1``
+    and the fraction ``(departure - j dt) / dt``. Times in integer minutes."""
+    dep = np.asarray(departure_min, dtype=np.int64)
+    ceil = -(-dep // dt_min)
+    end = np.clip(ceil, 0, n_slots)
+    frac = np.where((ceil <= n_slots) & (end > 0), (dep - (end - 1) * dt_min) / dt_min, 1.0)
+    return end, np.clip(frac, 1e-12, 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class WelfareParts:
+    """Welfare of a plan or a run and its parts, in euro cents (``welfare = utility - dso_cost -
+    storage_penalty - unmet_penalty``)."""
+
+    utility_c: float
+    dso_cost_c: float
+    storage_penalty_c: float
+    unmet_penalty_c: float
+
+    @property
+    def welfare_c(self) -> float:
+        return self.utility_c - self.dso_cost_c - self.storage_penalty_c - self.unmet_penalty_c
+
+
+def welfare_parts(*, dt_h: float, w, p_kw, weight, a_c_per_kw2h: float, b_c_per_kwh, g_kw,
+                  pi_c_per_kwh: float, u_kwh, storage=None, p_s_kw=None) -> WelfareParts:
+    """The money of a plan over ``H`` slots: ``p_kw`` ``(n, H)`` with entry weights ``weight``
+    (`entry_weights`), net generation ``g_kw`` ``(H,)``, unmet energy ``u_kwh`` ``(n,)`` and, with
+    ``storage`` (a `evsim.market.StorageState`), the storage power ``p_s_kw`` ``(H,)``."""
+    w = np.asarray(w, dtype=np.float64)
+    utility = dt_h * float(np.sum(utility_rate(w[:, None], p_kw, weight))) if w.size else 0.0
+    dso = dt_h * float(np.sum(dso_cost_rate(a_c_per_kw2h, np.asarray(g_kw, dtype=np.float64), b_c_per_kwh)))
+    pen = 0.0
+    if storage is not None:
+        x = soc_kwh(storage.x_kwh, storage.delta, dt_h, p_s_kw)
+        pen = dt_h * float(np.sum(storage_penalty_rate(storage.rho, x, storage.x_ref_kwh)))
+    return WelfareParts(utility_c=utility, dso_cost_c=dso, storage_penalty_c=pen,
+                        unmet_penalty_c=pi_c_per_kwh * float(np.sum(u_kwh)))
+
+
+def scale_dso_cost(p_l_max_kw: float, b_c_per_kwh: float,
+                   marginal_cost_at_limit_c_per_kwh: float = MARGINAL_COST_AT_LIMIT_C_PER_KWH) -> float:
+    """The quadratic coefficient ``a`` [c/(kW^2 h)] that puts the DSO's marginal cost at the
+    station limit at ``marginal_cost_at_limit`` (the paper's 12.9 c/kWh at 100 kW), so that a
+    station of any size is as congested at its limit as the paper's."""
+    a = (marginal_cost_at_limit_c_per_kwh - b_c_per_kwh) / (2.0 * p_l_max_kw)
+    if not a > 0:
+        raise ValueError(f"marginal cost at the limit ({marginal_cost_at_limit_c_per_kwh} c/kWh) must exceed "
+                         f"b ({b_c_per_kwh} c/kWh)")
+    return a
