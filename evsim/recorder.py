@@ -47,7 +47,7 @@ class Recorder:
                    "over_limit": np.zeros(n, dtype=bool)}
         self.status = np.array([""] * n, dtype=object)
         self._iters: list[pd.DataFrame] = []
-        self._ev: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
 
@@ -106,7 +106,7 @@ class Recorder:
         if self.keep_ev_slots:
             nz = p_avg_kw > 0
             self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), rows[nz], p_avg_kw[nz],
-                             energy_kwh[nz], np.full(int(nz.sum()), price)))
+                             energy_kwh[nz], np.full(int(nz.sum()), price), p_kw[nz]))
 
     def finish_sessions(self, world: "World") -> None:
         from evsim.world import STATUS
@@ -153,11 +153,12 @@ class Recorder:
 
     def ev_slots_frame(self) -> pd.DataFrame:
         if not self._ev:
-            cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float}
+            cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float,
+                    "setpoint_kw": float}
             return pd.DataFrame({c: pd.Series([], dtype=t) for c, t in cols.items()})
         parts = list(zip(*self._ev))
         return pd.DataFrame({
             "slot": np.concatenate(parts[0]), "ev_id": np.concatenate(parts[1]).astype(np.int64),
             "p_kw": np.concatenate(parts[2]), "energy_kwh": np.concatenate(parts[3]),
-            "price_c_per_kwh": np.concatenate(parts[4]),
+            "price_c_per_kwh": np.concatenate(parts[4]), "setpoint_kw": np.concatenate(parts[5]),
         })

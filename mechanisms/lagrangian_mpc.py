@@ -208,17 +208,18 @@ class LagrangianMPC:
 
     @staticmethod
     def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
-        """A box that contains an optimal price vector: no EV pays more than its price cap
-        (`evsim.formulation.price_cap`, divided by its last slot's fraction there), and the DSO's
-        marginal cost is bounded on its range."""
+        """A box that contains an optimal price vector. Where the station draws between its limits
+        the price is the DSO's marginal cost ``2 a g + b``, bounded on the range of ``g``; where it
+        is at its upper limit the price is what the EVs bid for the last kW, at most their price
+        cap (`evsim.formulation.price_cap`); at its lower limit any price up to the marginal cost
+        clears the slot. The storage moves ``g``, not the price, so it adds only its power range."""
         st = problem.storage
         g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
         ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
         pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
-        rho_term = 2.0 * st.rho * st.capacity_kwh * problem.horizon * problem.dt_h if st else 0.0
-        hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + rho_term + 1.0
+        hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + 1.0
         lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
-                                               - pi_eta - rho_term - 1.0)
+                                               - pi_eta - 1.0)
         return lo, hi
 
     def _newton(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
