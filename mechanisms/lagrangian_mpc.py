@@ -7,7 +7,7 @@ offer ``P_l`` and storage plan (`evsim.agents.dso`); the aggregator updates the 
 imbalance ``r = P_l - sum_i p_i`` (the gradient of the dual function D). It stops when
 ``max_tau |r_tau| <= tol_kw`` and the value of the imbalance at the prices, ``sum_tau
 |lambda_tau r_tau|`` (which bounds the dual gap ``D(lambda) - W(plan) = lambda . r``), is at most
-``gap_tol_rel`` of the plan's welfare, or after ``max_iter`` rounds. The kW test alone is not
+``gap_tol_rel`` of the plan's welfare (or 1e-4 c/h), or after ``max_iter`` rounds. The kW test alone is not
 enough where the station limit binds: prices there are near the unmet-energy penalty, and 1e-3 kW
 at 1,000 c/kWh left the welfare 1e-6 to 7e-6 (relative) off the optimum.
 
@@ -47,6 +47,7 @@ PRICE_RULES = ("newton", "bb", "fixed")
 WARM_STARTS = ("shift", "paper")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
+_GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
 
 
 def warm_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
@@ -134,8 +135,9 @@ class LagrangianMPC:
                 return True
             dual = agents.value(lam, fleet.p_kw, fleet.u_kwh) + offer.value  # D(lambda), rate form
             welfare = dual - float(lam @ r)  # the plan's welfare, rate form
-            # relative to the welfare rate, never to less than 1 c/h (an empty slot's welfare is 0)
-            return value_gap <= self.gap_tol_rel * max(abs(welfare), abs(dual), 1.0)
+            # relative to the welfare rate; 1e-4 c/h at least: an empty slot's welfare is about 0,
+            # and the DSO's QP answers P_l to about 1e-7 kW, not exactly 0
+            return value_gap <= max(self.gap_tol_rel * max(abs(welfare), abs(dual)), _GAP_FLOOR_C_PER_H)
 
         state["done"] = done
         lam = np.maximum(warm_start_prices(problem, self.warm_start), floor)
