@@ -9,8 +9,8 @@ defaults:
 seed: 0
 
 market:
-  horizon: latest_departure   # paper method 2; "fixed" = method 1 with horizon_slots
-  horizon_slots: 96           # H for "fixed"; an upper bound for "latest_departure"
+  horizon: latest_departure   # paper method 2; "fixed" = method 1 with horizon_h
+  horizon_h: 24               # H for "fixed"; an upper bound for "latest_departure" [h]
   initial_price_c_per_kwh: 16.0
   on_solver_failure: fallback # fallback (documented, counted) | stop (clear error)
 

@@ -15,6 +15,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from evsim.config import validate
+from evsim.formulation import horizon_slots
 from evsim.errors import ConfigError
 from evsim.market import Mechanism
 from evsim.metrics import summarise
@@ -59,7 +60,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         mark_incomplete(out, "running")
     m = cfg.market
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
-    world = World(scenario, mechanism, recorder, horizon=m.horizon, horizon_slots=m.horizon_slots,
+    world = World(scenario, mechanism, recorder, horizon=m.horizon,
+                  horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
                   initial_price_c_per_kwh=m.initial_price_c_per_kwh,
                   on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:

@@ -95,7 +95,7 @@ class ScenarioConfig:
 @dataclass
 class MarketConfig:
     horizon: str = "latest_departure"  # paper method 2; "fixed" is method 1
-    horizon_slots: int = 96
+    horizon_h: float = 24.0  # H for "fixed"; an upper bound for "latest_departure" [h]
     initial_price_c_per_kwh: float = 16.0
     on_solver_failure: str = "fallback"  # or "stop"
 
@@ -228,8 +228,10 @@ def validate(cfg: DictConfig | dict) -> None:
     m = c.market
     if m.horizon not in ("latest_departure", "fixed"):
         raise _fail("market.horizon", m.horizon, "allowed: latest_departure (paper method 2), fixed (method 1)")
-    if not isinstance(m.horizon_slots, int) or m.horizon_slots < 1:
-        raise _fail("market.horizon_slots", m.horizon_slots, "must be an integer >= 1 (a horizon of 0 slots plans nothing)")
+    if (not isinstance(m.horizon_h, (int, float)) or not math.isfinite(m.horizon_h)
+            or m.horizon_h < s.dt_h * (1 - 1e-9)):
+        raise _fail("market.horizon_h", m.horizon_h,
+                    f"must be a number of hours >= scenario.dt_h={s.dt_h} (a horizon of 0 slots plans nothing)")
     pos("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
     if m.on_solver_failure not in ("stop", "fallback"):
         raise _fail("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")

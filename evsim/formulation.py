@@ -28,7 +28,7 @@ import numpy as np
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
     "unmet_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
-    "welfare_parts", "entry_weights", "stay_slots", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
@@ -112,6 +112,12 @@ def entry_weights(window, last_fraction, horizon: int) -> np.ndarray:
     rows = np.flatnonzero(window > 0)
     wt[rows, window[rows] - 1] = np.asarray(last_fraction, dtype=np.float64)[rows]
     return wt
+
+
+def horizon_slots(horizon_h: float, dt_min: int) -> int:
+    """The number of whole slots of ``dt_min`` minutes in a horizon of ``horizon_h`` hours (>= 1):
+    the horizon is a time, so it covers the same hours at any slot length."""
+    return max(1, int(round(horizon_h * 60.0, 6)) // int(dt_min))
 
 
 def stay_slots(departure_min, dt_min: int, n_slots: int) -> tuple[np.ndarray, np.ndarray]:

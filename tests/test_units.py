@@ -95,7 +95,7 @@ def test_decomposition_with_partial_slots_reaches_the_centralised_optimum(seed):
 
 
 # ---------------------------------------------------------------------- runs through the CLI stack
-JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-06-03", "output.figures=false", "output.progress=never"]
+JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
 
 
 def _dt_runs(compose, tmp_path, mechanism):
@@ -118,6 +118,10 @@ def test_slot_length_invariance_on_a_real_day_with_a_binding_limit(compose, tmp_
     assert pmax[5] == pytest.approx(pmax[15], rel=0.03) and pmax[30] == pytest.approx(pmax[15], rel=0.03)
     delivered = {dt: r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
     assert delivered[5] == pytest.approx(delivered[15], rel=0.03)
+    # what drivers pay per kWh on this day (docs/formulation.md gives the range over other days:
+    # under congestion the MPC's price flips between the cap and the spreading price)
+    paid = {dt: r.summary["paid_by_drivers_eur"] / r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
+    assert paid[5] == pytest.approx(paid[15], rel=0.10) and paid[30] == pytest.approx(paid[15], rel=0.15)
 
 
 def test_payments_per_kwh_are_slot_length_invariant_with_full_information(compose, tmp_path):
