@@ -134,9 +134,59 @@ def _whole(x: float) -> bool:
     return abs(x - round(x)) <= 1e-9 * max(1.0, abs(x))
 
 
+# the keys each scenario source reads; a key of another source that a user changed is an error
+_SOURCE_KEYS = {
+    "paper": {"n_sessions", "arrival_window_h", "dwell_h", "energy_kwh"},
+    "elaad": {"n_sessions", "profile"},
+    "acn": {"path", "date", "n_days", "timezone"},
+    "trace": {"path", "date", "timezone"},
+}
+
+
+def _unknown_keys(node: DictConfig, schema, prefix: str) -> None:
+    """A key the schema does not know (``+scenario.n_sesions=10`` adds one past Hydra's check)."""
+    import dataclasses
+    import difflib
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    for key in node.keys():
+        if key not in fields:
+            near = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f" (did you mean {prefix}{near[0]}?)" if near else ""
+            raise ConfigError(f"{prefix}{key} is not a known key{hint}: allowed: {', '.join(fields)}")
+        sub = fields[key].default_factory if fields[key].default_factory is not dataclasses.MISSING else None
+        if sub is not None and dataclasses.is_dataclass(sub) and isinstance(node[key], DictConfig):
+            _unknown_keys(node[key], sub, f"{prefix}{key}.")
+
+
+def _keys_of_other_sources(s: DictConfig) -> None:
+    """Keys that only another scenario source reads, changed from their default: ignored, so refused."""
+    defaults = ScenarioConfig()
+    mine = _SOURCE_KEYS.get(s.source, set())
+    for key in sorted(set().union(*_SOURCE_KEYS.values()) - mine):
+        value = s.get(key)
+        default = getattr(defaults, key)
+        if (list(value) if isinstance(value, (list, tuple)) or OmegaConf.is_list(value) else value) != default:
+            users = ", ".join(src for src, keys in _SOURCE_KEYS.items() if key in keys)
+            raise _fail(f"scenario.{key}", OmegaConf.to_container(value) if OmegaConf.is_list(value) else value,
+                        f"does not apply to scenario source {s.source!r} (read by: {users})")
+
+
+def _timezone(key: str, value: Any) -> None:
+    from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+    try:
+        ZoneInfo(str(value))
+    except (ZoneInfoNotFoundError, ValueError):
+        raise _fail(key, value, "must be an IANA time zone name, e.g. US/Pacific, Europe/Amsterdam, UTC") from None
+
+
 def validate(cfg: DictConfig | dict) -> None:
     """Check the values of a composed config; raise `ConfigError` at the first bad key."""
     c = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
+    for key, schema in (("scenario", ScenarioConfig), ("market", MarketConfig), ("output", OutputConfig)):
+        if isinstance(c.get(key), DictConfig):
+            _unknown_keys(c[key], schema, f"{key}.")
+    if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:
+        raise _fail("seed", c.seed, "must be an integer >= 0")
     s = c.scenario
 
     def pos(key: str, value: Any, strict: bool = True) -> None:
@@ -172,6 +222,8 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("scenario.path", s.path, "a trace scenario needs the path of a CSV file")
     if s.source == "acn" and not s.date:
         raise _fail("scenario.date", s.date, "an ACN scenario needs a date (YYYY-MM-DD)")
+    _keys_of_other_sources(s)
+    _timezone("scenario.timezone", s.timezone)
 
     ev = s.ev
     pos("scenario.ev.p_max_kw", ev.p_max_kw)
@@ -201,6 +253,7 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("scenario.dso.b_c_per_kwh", d.b_c_per_kwh, "must be finite")
     if d.price_series is not None and not d.price_date:
         raise _fail("scenario.dso.price_date", d.price_date, "a price series needs a date (YYYY-MM-DD)")
+    _timezone("scenario.dso.price_tz", d.price_tz)
     pos("scenario.dso.p_l_min_kw", d.p_l_min_kw, strict=False)
     if d.p_l_max_kw is None and d.p_l_max_kw_per_session is None:
         raise _fail("scenario.dso.p_l_max_kw", None, "give p_l_max_kw or p_l_max_kw_per_session")

@@ -50,6 +50,8 @@ class DsoAgent:
         G = np.block([[I, -I], [np.zeros((H, H)), K]])
         h_l = np.concatenate([np.full(H, problem.g_min_kw), np.full(H, st.x_kwh - st.capacity_kwh)])
         h_u = np.concatenate([np.full(H, np.inf), np.full(H, st.x_kwh)])
+        keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
+        G, h_l, h_u = G[keep], h_l[keep], h_u[keep]
         x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw)])
         x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw)])
         c = np.concatenate([blocks.c_l, self._c_s])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from evsim.errors import DataError
+from evsim.errors import ConfigError, DataError
 
 __all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace"]
 
@@ -106,6 +106,12 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     if not sel.any():
         raise DataError(f"{path}: no session arrives between {start} and {end} "
                         f"(the file covers {first.date()} to {last.date()}); choose another scenario.date")
+    covered_until = last.normalize() + pd.Timedelta(days=1)
+    if end > covered_until:
+        days = max((covered_until - start) // pd.Timedelta(days=1), 0)
+        raise ConfigError(f"scenario.n_days={duration_min // 1440 if duration_min % 1440 == 0 else duration_min / 1440:g} "
+                          f"is invalid: the run ({start.date()} to {(end - pd.Timedelta(minutes=1)).date()}) goes past "
+                          f"the file's last day ({last.date()}, {path.name}): at most {days} day(s) from {start.date()}")
     n_plugs = int(df["station_id"].nunique())
     sub = np.flatnonzero(sel.to_numpy())
     arr_min = _minutes(arrival.iloc[sub], start)

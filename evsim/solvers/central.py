@@ -176,8 +176,10 @@ class _Structure:
                       sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(K)])]
             h_l.append(np.full(H, st.x_kwh - st.capacity_kwh))
             h_u.append(np.full(H, st.x_kwh))
-        self.G = sp.vstack(g_rows, format="csc")
-        self.h_l, self.h_u = np.concatenate(h_l), np.concatenate(h_u)
+        h_l, h_u = np.concatenate(h_l), np.concatenate(h_u)
+        keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
+        self.G = sp.vstack(g_rows, format="csc")[np.flatnonzero(keep)].tocsc()
+        self.h_l, self.h_u = h_l[keep], h_u[keep]
         # utility curvature on the diagonal of the p block comes first, so its values are a prefix
         self.P_r = np.concatenate([np.arange(m)] + blocks_r)
         self.P_c = np.concatenate([np.arange(m)] + blocks_c)
