@@ -6,6 +6,7 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()  # before numpy loads (see there)
 
+import os  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -29,7 +30,7 @@ def _remove_if_empty_run(run_dir: Path) -> None:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from evsim.app import run
-    from evsim.errors import ConfigError, DataError
+    from evsim.errors import ConfigError, DataError, RunInterrupted
     from evsim.results import mark_incomplete
 
     hc = HydraConfig.get()
@@ -37,6 +38,9 @@ def main(cfg: DictConfig) -> None:
     multirun = hc.mode == RunMode.MULTIRUN
     try:
         res = run(cfg, out)
+    except RunInterrupted as exc:
+        print(f"evsim: {exc}", file=sys.stderr)
+        raise SystemExit(143 if exc.signal == "SIGTERM" else 130) from None
     except EvsimError as exc:
         print(f"evsim: error: {exc}", file=sys.stderr)
         if multirun:
@@ -54,5 +58,39 @@ def main(cfg: DictConfig) -> None:
           f"slots not converged {s['slots_not_converged']} -> {out}")
 
 
+def _check_run_dir(argv: list[str]) -> None:
+    """Before Hydra writes into it: an explicit ``hydra.run.dir`` must be creatable and must not
+    hold another run (Hydra would write its ``.hydra/`` over that run's first)."""
+    for arg in argv:
+        if not arg.startswith("hydra.run.dir="):
+            continue
+        out = Path(arg.partition("=")[2])
+        held = [p.name for p in (out / "summary.json", out / "INCOMPLETE", out / "slots.parquet") if p.exists()]
+        if held:
+            _die(f"hydra.run.dir={str(out)!r} is invalid: it already holds a run ({', '.join(held)}); "
+                 "choose another directory or remove that one")
+        parent = out
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            _die(f"hydra.run.dir={str(out)!r} is invalid: {str(parent)!r} is not a directory")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            _die(f"hydra.run.dir={str(out)!r} is invalid: {str(parent)!r} is not writable")
+
+
+def _die(message: str) -> None:
+    print(f"evsim: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def cli() -> None:
+    _check_run_dir(sys.argv[1:])
+    try:
+        main()
+    except KeyboardInterrupt:  # outside the simulation (composing, writing figures)
+        print("evsim: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 if __name__ == "__main__":
-    main()
+    cli()

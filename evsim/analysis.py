@@ -29,7 +29,8 @@ from evsim.results import INCOMPLETE, is_complete
 
 __all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
 
-METRICS = ("peak_load_kw", "energy_unmet_kwh", "delivered_fraction", "price_std_c_per_kwh",
+_NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
+METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction", "price_std_c_per_kwh",
            "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit", "slots_not_converged",
            "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
 FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",
@@ -127,10 +128,17 @@ def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
     done = frame[frame["status"] == "complete"]
     skip = {"run", "status", "reason", "seed"}
     keys = [c for c in ("mechanism", "scenario") if c in done.columns]
+    # study parameters: overrides that differ between runs; output options and summary
+    # sub-fields (counts, data_treatments) do not change what a run computes
     swept = [c for c in frame.columns if c not in skip and c not in keys and "." in c
-             and not c.startswith(("counts.", "data_treatments.")) and done[c].nunique(dropna=False) > 1]
+             and not c.startswith(_NOT_PARAMETERS) and done[c].nunique(dropna=False) > 1]
     keys += swept
     present = [m for m in metrics if m in done.columns]
+    done = done.copy()
+    for c in swept:  # a run that did not override a key ran with its default
+        if done[c].isna().any():
+            col = done[c].astype(object)
+            done[c] = col.where(col.notna(), "(default)").astype(str)
     g = done.groupby(keys, dropna=False)[present]
     table = g.agg(["mean", "std"])
     table.columns = [f"{m}_{s}" for m, s in table.columns]
@@ -160,13 +168,19 @@ def regret(online_dir: str | Path, offline_dir: str | Path) -> dict:
             "regret_eur": gap, "regret_relative": gap / base if base > 0 else float("nan")}
 
 
-def _display(table: pd.DataFrame, metrics=("peak_load_kw", "energy_unmet_kwh", "price_std_c_per_kwh",
-                                             "social_welfare_eur", "slots_not_converged",
-                                             "mechanism_time_per_slot_ms_median")) -> pd.DataFrame:
-    """A narrow view for the terminal: 'mean +- std' for the main metrics."""
+def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh",
+                                             "energy_unmet_kwh", "price_std_c_per_kwh", "social_welfare_eur",
+                                             "slots_not_converged", "mechanism_time_per_slot_ms_median")
+             ) -> pd.DataFrame:
+    """A narrow view for the terminal: 'mean +- std' for the main metrics (the storage's only
+    where some run has one)."""
     keys = [c for c in table.columns if not c.endswith(("_mean", "_std"))]
     out = table[keys].copy()
     for m in metrics:
+        if m == "storage_throughput_kwh" and not (table.get(f"{m}_mean", pd.Series([0.0])) > 0).any():
+            continue
+        if m == "peak_grid_kw" and "storage_throughput_kwh_mean" in table and not (table["storage_throughput_kwh_mean"] > 0).any():
+            continue  # without storage the grid power is the load
         if f"{m}_mean" in table:
             mean, std = table[f"{m}_mean"], table[f"{m}_std"].fillna(0.0)
             out[m] = [f"{a:.4g} +- {b:.2g}" for a, b in zip(mean, std)]
@@ -181,7 +195,8 @@ def _figures(table: pd.DataFrame, out: Path) -> list[Path]:
     from evsim.plots import save_figure
     paths = []
     label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c != "runs"]
-    labels = table[label_cols].astype(str).agg(" / ".join, axis=1) if label_cols else table.index.astype(str)
+    labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
+              .agg(" / ".join, axis=1) if label_cols else table.index.astype(str))
     for metric, title in FIGURES.items():
         if f"{metric}_mean" not in table.columns:
             continue

@@ -6,6 +6,10 @@ config from Hydra's compose API.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -16,7 +20,7 @@ from omegaconf import DictConfig
 
 from evsim.config import validate
 from evsim.formulation import horizon_slots
-from evsim.errors import ConfigError
+from evsim.errors import ConfigError, OutputError, RunInterrupted
 from evsim.market import Mechanism
 from evsim.metrics import summarise
 from evsim.recorder import Recorder
@@ -24,7 +28,28 @@ from evsim.results import INCOMPLETE, Results, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
-__all__ = ["run", "make_mechanism"]
+__all__ = ["run", "make_mechanism", "provenance"]
+
+
+@functools.lru_cache(maxsize=1)
+def provenance() -> dict:
+    """Which evsim made a result: its version and, run from a git checkout, the commit (with
+    ``+dirty`` when the tree had uncommitted changes)."""
+    import subprocess
+
+    import evsim
+    info = {"evsim_version": evsim.__version__}
+    root = Path(evsim.__file__).resolve().parent.parent
+    if (root / ".git").exists():
+        try:
+            commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                    timeout=5, check=True).stdout.strip()
+            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+            info["evsim_commit"] = commit + ("+dirty" if dirty else "")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return info
 
 
 def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
@@ -42,8 +67,75 @@ def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
     return mech
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised where the run is (as Ctrl-C raises KeyboardInterrupt)."""
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """While the world runs, SIGTERM (``timeout``, ``kill``, a batch scheduler) interrupts it like
+    Ctrl-C, so that what was computed is kept; only in the main thread, where signals arrive."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _refuse_reuse(out: Path) -> None:
+    """A run directory that holds another run's results is never written over."""
+    found = [p.name for p in (out / "summary.json", out / INCOMPLETE, out / "slots.parquet") if p.exists()]
+    if found:
+        raise ConfigError(f"hydra.run.dir={str(out)!r} is invalid: it already holds a run ({', '.join(found)}); "
+                          "choose another directory or remove that one")
+
+
+def _assemble(recorder: Recorder, scenario, mechanism, seed: int) -> Results:
+    slots = recorder.slots_frame()
+    timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
+    slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
+    summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
+                        has_storage=scenario.storage is not None, counts=dict(recorder.counts),
+                        treatments=scenario.treatments)
+    summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
+    return Results(slots=slots, sessions=recorder.sessions.reset_index(), iterations=recorder.iterations_frame(),
+                   ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary)
+
+
+def _mark(out: Path, reason: str) -> None:
+    try:
+        mark_incomplete(out, reason)
+    except OSError:  # the disk that refused the results may refuse the marker too
+        pass
+
+
+def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechanism, seed: int, reason: str) -> None:
+    """Write what was computed up to the interruption, marked incomplete with the reason."""
+    try:
+        recorder.finish_sessions(world)
+        partial = _assemble(recorder, scenario, mechanism, seed)
+        partial.summary["incomplete"] = reason
+        partial.write(out)
+    except Exception as exc:  # noqa: BLE001 - the reason for stopping stays the first fault
+        reason += f"; the partial results could not be written ({type(exc).__name__}: {exc})"
+    _mark(out, reason)
+
+
 def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
-    """Simulate the configured scenario under the configured mechanism and write its results."""
+    """Simulate the configured scenario under the configured mechanism and write its results.
+
+    A run that is interrupted (Ctrl-C, SIGTERM) or fails keeps the slots computed so far in its
+    directory, with an ``INCOMPLETE`` marker that says why and where (``interrupted at slot k of
+    n``); ``evsim.results.load(dir, allow_incomplete=True)`` reads them. An interruption is then
+    raised as `RunInterrupted`, a failure to write as `OutputError`.
+    """
     t_start = time.perf_counter()
     if cfg.get("experiment") is not None and cfg.experiment.get("name"):
         from evsim.experiments import run_experiment
@@ -57,7 +149,11 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         mechanism.seed(rng_mechanism)
     out = Path(out_dir)
     if write:
-        mark_incomplete(out, "running")
+        _refuse_reuse(out)
+        try:
+            mark_incomplete(out, "running")
+        except OSError as exc:
+            raise OutputError(f"cannot write the run directory {str(out)!r}: {exc}") from None
     m = cfg.market
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
     world = World(scenario, mechanism, recorder, horizon=m.horizon,
@@ -65,27 +161,34 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                   initial_price_c_per_kwh=m.initial_price_c_per_kwh,
                   on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:
-        world.run()
+        with _sigterm_raises():
+            world.run()
     except BaseException as exc:
+        where = f"at slot {recorder.slots_recorded} of {scenario.n_slots}"
+        interrupted = isinstance(exc, (KeyboardInterrupt, _Terminated))
+        sig = "SIGTERM" if isinstance(exc, _Terminated) else "SIGINT"
+        reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
+        world.progress.close()
         if write:
-            mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
+            _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)
+        if interrupted:
+            raise RunInterrupted(reason + (f"; the slots before it are kept in {out}" if write else ""),
+                                 signal=sig) from None
         raise
-    slots = recorder.slots_frame()
-    timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
-    slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
-    summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
-                        has_storage=scenario.storage is not None, counts=dict(recorder.counts),
-                        treatments=scenario.treatments)
-    summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **summary}
-    results = Results(slots=slots, sessions=recorder.sessions.reset_index(), iterations=recorder.iterations_frame(),
-                      ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary)
+    results = _assemble(recorder, scenario, mechanism, seed)
+    summary = results.summary
     if write:
-        if cfg.output.figures:
-            from evsim.plots import save_run_figures
-            results.figures = save_run_figures(results, out / "figures", title=f"{scenario.name} / {mechanism.name}")
-        summary["wall_time_s"] = time.perf_counter() - t_start
-        results.write(out)
-        (out / INCOMPLETE).unlink(missing_ok=True)
+        try:
+            if cfg.output.figures:
+                from evsim.plots import save_run_figures
+                results.figures = save_run_figures(results, out / "figures",
+                                                   title=f"{scenario.name} / {mechanism.name}")
+            summary["wall_time_s"] = time.perf_counter() - t_start
+            results.write(out)
+            (out / INCOMPLETE).unlink(missing_ok=True)
+        except OSError as exc:
+            _mark(out, f"failed: {type(exc).__name__}: {exc}")
+            raise OutputError(f"cannot write the results to {str(out)!r}: {exc}") from None
     else:
         summary["wall_time_s"] = time.perf_counter() - t_start
     return results

@@ -34,3 +34,15 @@ class SolverError(EvsimError, RuntimeError):
         self.status = status
         self.slot = slot
         self.n_ev = n_ev
+
+
+class OutputError(EvsimError, OSError):
+    """The run directory or a result file could not be written (the message names the OS error)."""
+
+
+class RunInterrupted(EvsimError):
+    """The run was interrupted (Ctrl-C or SIGTERM); what was computed is kept, marked incomplete."""
+
+    def __init__(self, message: str, *, signal: str = "SIGINT"):
+        super().__init__(message)
+        self.signal = signal

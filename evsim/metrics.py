@@ -13,6 +13,11 @@ WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms
                   "mechanism_time_per_slot_ms_max")
 
 
+def _stat(f, x) -> float:
+    """A statistic of a possibly empty array (a run interrupted before its first slot)."""
+    return _f(f(x)) if np.size(x) else float("nan")
+
+
 def _f(x) -> float:
     x = float(x)
     return x if np.isfinite(x) else float("nan")
@@ -63,18 +68,18 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "max_over_limit_kw": float(max(over.max(initial=0.0), 0.0)),
         "peak_grid_kw": float(grid.max()) if grid.size else 0.0,
         "min_grid_kw": float(grid.min()) if grid.size else 0.0,
-        "price_mean_c_per_kwh": _f(np.mean(price)),
-        "price_std_c_per_kwh": _f(np.std(price)),
-        "price_min_c_per_kwh": _f(np.min(price)),
-        "price_max_c_per_kwh": _f(np.max(price)),
+        "price_mean_c_per_kwh": _stat(np.mean, price),
+        "price_std_c_per_kwh": _stat(np.std, price),
+        "price_min_c_per_kwh": _stat(np.min, price),
+        "price_max_c_per_kwh": _stat(np.max, price),
         "pi_c_per_kwh": float(pi_c_per_kwh),
         "price_cap_c_per_kwh": cap,
         "slots_at_price_cap": at_cap,
         "paid_by_drivers_eur": float(sessions["paid_c"].sum()) / 100.0,
         "dso_cost_eur": dso_c / 100.0,
         "storage_throughput_kwh": float(np.sum(np.abs(slots["storage_kw"].to_numpy())) * dt_h) if has_storage else 0.0,
-        "storage_soc_min_kwh": _f(np.nanmin(soc)) if has_storage else float("nan"),
-        "storage_soc_max_kwh": _f(np.nanmax(soc)) if has_storage else float("nan"),
+        "storage_soc_min_kwh": _stat(np.nanmin, soc) if has_storage else float("nan"),
+        "storage_soc_max_kwh": _stat(np.nanmax, soc) if has_storage else float("nan"),
         "utility_eur": utility_c / 100.0,
         "storage_penalty_eur": storage_c / 100.0,
         "unmet_penalty_eur": unmet_c / 100.0,

@@ -26,6 +26,15 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["Recorder"]
 
 
+_UNMET_NOISE_KWH = 1e-9  # per kWh requested: the solvers' rounding, not energy a driver misses
+
+
+def _unmet(requested: np.ndarray, delivered: np.ndarray) -> np.ndarray:
+    """Energy not delivered [kWh]; a shortfall within solver rounding (1e-9 of the request) is 0."""
+    unmet = np.maximum(requested - delivered, 0.0)
+    return np.where(unmet > _UNMET_NOISE_KWH * np.maximum(requested, 1.0), unmet, 0.0)
+
+
 class Recorder:
     def __init__(self, scenario: "Scenario", keep_ev_slots: bool = True):
         n = scenario.n_slots
@@ -50,12 +59,14 @@ class Recorder:
         self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
+        self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
 
     def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
                     p_kw: np.ndarray, present: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
                     x_kwh: float, price: float, wall_s: float, n_plugged: int) -> None:
         sc = self.sc
         s, si, sb = self.s, self.si, self.sb
+        self.slots_recorded = k + 1
         g = load_kw - p_s_kw
         b = float(problem.b_c_per_kwh[0])
         a = sc.a_c_per_kw2h
@@ -125,23 +136,25 @@ class Recorder:
             "plug_in_min": world.plug_in,
             "p_max_kw": world.p_max, "eta": world.eta, "w": world.w,
             "requested_kwh": world.request, "delivered_kwh": delivered,
-            "unmet_kwh": np.maximum(world.request - delivered, 0.0),
+            "unmet_kwh": _unmet(world.request, delivered),
             "paid_c": paid, "status": status.astype(str),
         })
         self.sessions.index.name = "ev_id"
 
     # ---------------------------------------------------------------- frames
     def slots_frame(self) -> pd.DataFrame:
+        """One row per slot recorded (every slot of a finished run; those up to an interruption)."""
         sc = self.sc
-        k = np.arange(sc.n_slots, dtype=np.int64)
+        n = self.slots_recorded
+        k = np.arange(n, dtype=np.int64)
         df = pd.DataFrame({"slot": k, "t_min": k * sc.dt_min})
         if sc.start is not None:
             df["time"] = (sc.start + pd.to_timedelta(df["t_min"], unit="min")).dt.tz_localize(None) \
                 if getattr(sc.start, "tzinfo", None) is not None else sc.start + pd.to_timedelta(df["t_min"], unit="min")
         for src in (self.s, self.si, self.sb):
             for name, arr in src.items():
-                df[name] = arr
-        df["status"] = self.status.astype(str)
+                df[name] = arr[:n]
+        df["status"] = self.status[:n].astype(str)
         return df
 
     def iterations_frame(self) -> pd.DataFrame:

@@ -25,6 +25,15 @@ BAD = [
     (["scenario.source=csv"], "scenario.source='csv'"),
     (["mechanism.price_rule=magic"], "mechanism.price_rule='magic'"),
     (["mechanism.tol_kw=-1"], "mechanism.tol_kw=-1"),
+    (["seed=-1"], "seed=-1 is invalid: must be an integer >= 0"),
+    (["+scenario.n_sesions=10"], "scenario.n_sesions is not a known key \\(did you mean scenario.n_sessions\\?\\)"),
+    (["+scenario.ev.wwww=1"], "scenario.ev.wwww is not a known key"),
+    (["+market.pi_c_per_kwh=50"], "market.pi_c_per_kwh is not a known key"),
+    (["scenario=acn_jpl", "scenario.n_sessions=500"], "scenario.n_sessions=500 is invalid: does not apply to scenario source 'acn'"),
+    (["scenario.date=2019-07-01"], "scenario.date='2019-07-01' is invalid: does not apply to scenario source 'paper'"),
+    (["scenario=acn_jpl", "scenario.timezone=Mars/Olympus"], "scenario.timezone='Mars/Olympus' is invalid: must be an IANA"),
+    (["scenario.dso.price_tz=Nowhere/Else"], "scenario.dso.price_tz='Nowhere/Else'"),
+    (["scenario=acn_caltech", "scenario.n_days=200"], "scenario.n_days=200 is invalid: .* at most 62 day"),
 ]
 
 

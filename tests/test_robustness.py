@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from evsim.analysis import load_sweep
 from evsim.app import run
-from evsim.errors import SolverError
+from evsim.errors import OutputError, RunInterrupted, SolverError
+from evsim.results import IncompleteRunError, load
 from evsim.market import Plan, objective
 from evsim.recorder import Recorder
 from evsim.testing import random_slot_problem
@@ -148,8 +149,10 @@ def test_failed_run_leaves_a_marked_directory(compose, tmp_path, monkeypatch):
     monkeypatch.setattr(lm.LagrangianMPC, "clear", boom)
     with pytest.raises(RuntimeError):
         run(compose("output.figures=false"), tmp_path)
-    assert (tmp_path / "INCOMPLETE").read_text().startswith("failed: RuntimeError: boom")
-    assert not (tmp_path / "summary.json").exists()
+    assert (tmp_path / "INCOMPLETE").read_text().startswith("failed at slot 0 of 48: RuntimeError: boom")
+    with pytest.raises(IncompleteRunError):
+        load(tmp_path)
+    assert len(load(tmp_path, allow_incomplete=True).slots) == 0
 
 
 def test_killed_run_is_marked_incomplete(tmp_path):
@@ -185,9 +188,126 @@ def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return orig(self, problem)
     monkeypatch.setattr(lm.LagrangianMPC, "clear", interrupt)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(RunInterrupted, match="interrupted at slot 5 of 48"):
         run(compose("output.figures=false"), tmp_path)
-    assert "KeyboardInterrupt" in (tmp_path / "INCOMPLETE").read_text()
+    assert (tmp_path / "INCOMPLETE").read_text().strip() == "interrupted at slot 5 of 48 (SIGINT)"
+    part = load(tmp_path, allow_incomplete=True)
+    assert part.slots["slot"].tolist() == [0, 1, 2, 3, 4]
+    assert part.summary["incomplete"] == "interrupted at slot 5 of 48 (SIGINT)"
+    # what the partial run delivered is what its slots delivered
+    assert part.sessions["delivered_kwh"].sum() == pytest.approx(part.slots["energy_delivered_kwh"].sum())
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_cli_interrupt_keeps_the_slots_computed(tmp_path, sig, code):
+    out = tmp_path / "job"
+    proc = subprocess.Popen([sys.executable, "-m", "evsim", "scenario=workplace_day", "scenario.n_sessions=3000",
+                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never"],
+                            cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (out / "slots.parquet").exists() and not (out / "INCOMPLETE").exists():
+            assert time.time() < deadline and proc.poll() is None, "run did not start"
+            time.sleep(0.05)
+        time.sleep(1.5)
+        assert proc.poll() is None, "the run finished before it could be interrupted"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    name = "SIGINT" if sig == signal.SIGINT else "SIGTERM"
+    assert proc.returncode == code
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    reason = (out / "INCOMPLETE").read_text().strip()
+    k, n = (int(x) for x in reason.removeprefix("interrupted at slot ").split(f" ({name})")[0].split(" of "))
+    assert 0 < k < n == 96
+    part = load(out, allow_incomplete=True)
+    assert part.slots["slot"].tolist() == list(range(k)) and part.summary["incomplete"] == reason
+    with pytest.raises(IncompleteRunError):
+        load(out)
+
+
+def test_a_full_disk_is_one_error_and_the_marker_names_it(compose, tmp_path, monkeypatch):
+    import errno
+
+    import evsim.results as results
+
+    def full(df, path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    monkeypatch.setattr(results, "_atomic_parquet", full)
+    with pytest.raises(OutputError, match="No space left on device"):
+        run(compose("output.figures=false"), tmp_path)
+    assert "No space left on device" in (tmp_path / "INCOMPLETE").read_text()
+
+
+def _cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "evsim", *args, "output.progress=never", "output.figures=false"],
+                          cwd=cwd, env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True, timeout=300)
+
+
+def test_two_runs_started_together_get_their_own_directories(tmp_path):
+    cmd = [sys.executable, "-m", "evsim", "scenario.duration_h=2", "scenario.arrival_window_h=[0,1]",
+           "scenario.dwell_h=[0.5,1]", "output.progress=never", "output.figures=false"]
+    procs = [subprocess.Popen(cmd + [f"seed={s}"], cwd=tmp_path, env=dict(os.environ, MPLBACKEND="Agg"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for s in (1, 2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    dirs = [o.strip().rsplit(" -> ", 1)[1] for o in outs]
+    assert dirs[0] != dirs[1]
+    assert {load(d).summary["seed"] for d in dirs} == {1, 2}
+
+
+def test_a_run_directory_is_never_reused(tmp_path):
+    out = tmp_path / "run"
+    assert _cli(f"hydra.run.dir={out}", "scenario.duration_h=2", "scenario.arrival_window_h=[0,1]").returncode == 0
+    before = (out / ".hydra" / "config.yaml").read_bytes()
+    again = _cli(f"hydra.run.dir={out}", "seed=5")
+    assert again.returncode == 2 and again.stderr.strip().startswith("evsim: error: hydra.run.dir=")
+    assert "already holds a run" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    assert (out / ".hydra" / "config.yaml").read_bytes() == before  # the first run's config untouched
+
+
+@pytest.mark.parametrize("args,match", [
+    (["hydra.run.dir={tmp}/afile/run"], "is not a directory"),
+    (["seed=-1"], "seed=-1 is invalid"),
+    (["scenario=acn_jpl", "scenario.timezone=Mars/Olympus"], "IANA time zone"),
+    (["scenario=acn_caltech", "scenario.n_days=200"], "at most 62 day"),
+])
+def test_cli_errors_are_one_line(tmp_path, args, match):
+    (tmp_path / "afile").write_text("")
+    res = _cli(*[a.format(tmp=tmp_path) for a in args], cwd=tmp_path)
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and match in res.stderr, res.stderr
+
+
+def test_a_failed_sweep_job_keeps_its_reason(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "evsim", "-m", "seed=-1,0", "scenario.duration_h=2",
+                          "scenario.arrival_window_h=[0,1]", f"hydra.sweep.dir={tmp_path}", "output.progress=never",
+                          "output.figures=false"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    frame = load_sweep(tmp_path).set_index("seed")
+    assert frame.loc[-1, "status"] == "failed" and "seed=-1 is invalid" in frame.loc[-1, "reason"]
+    assert frame.loc[0, "status"] == "complete"
+
+
+def test_export_allowed_prints_no_solver_warnings(tmp_path):
+    for mech in ("lagrangian_mpc", "centralised"):
+        res = _cli(f"mechanism={mech}", "scenario.dso.allow_export=true", "scenario.duration_h=4",
+                   "scenario.arrival_window_h=[0,2]", f"hydra.run.dir={tmp_path / mech}")
+        assert res.returncode == 0
+        assert "infinity" not in res.stdout + res.stderr and len(res.stdout.strip().splitlines()) == 1
+
+
+def test_summary_says_which_evsim_made_it(compose, tmp_path):
+    import evsim
+    s = run(compose("scenario.duration_h=2", "scenario.arrival_window_h=[0,1]", "output.figures=false"),
+            tmp_path, write=False).summary
+    assert s["evsim_version"] == evsim.__version__
+    if (ROOT / ".git").exists():
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+        assert s["evsim_commit"].removesuffix("+dirty") == head.strip()
 
 
 def test_infeasible_requests_are_unmet_not_errors(compose, tmp_path):

@@ -103,6 +103,14 @@ class _Progress:
             sys.stderr.flush()
         if k >= self.total:
             sys.stderr.write("\n")
+            self.on = False
+
+    def close(self) -> None:
+        """End the bar's line (a run that stops early)."""
+        if self.on and self._last >= 0:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+        self.on = False
 
 
 class World:
