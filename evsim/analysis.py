@@ -123,6 +123,15 @@ def load_slots(root: str | Path) -> pd.DataFrame:
     return pd.concat(parts, ignore_index=True)
 
 
+def _label(value) -> str:
+    """A swept value as text: ``(default)`` where a run did not set it, ``7`` for 7.0."""
+    if pd.isna(value):
+        return "(default)"
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
+
+
 def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
     """Mean and std of each metric over seeds, grouped by every other swept key."""
     done = frame[frame["status"] == "complete"]
@@ -137,8 +146,7 @@ def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
     done = done.copy()
     for c in swept:  # a run that did not override a key ran with its default
         if done[c].isna().any():
-            col = done[c].astype(object)
-            done[c] = col.where(col.notna(), "(default)").astype(str)
+            done[c] = done[c].map(_label)
     g = done.groupby(keys, dropna=False)[present]
     table = g.agg(["mean", "std"])
     table.columns = [f"{m}_{s}" for m, s in table.columns]

@@ -2,6 +2,7 @@
 
 import re
 
+import pandas as pd
 import pytest
 
 from evsim.analysis import compare, load_slots, load_sweep, main, regret
@@ -95,3 +96,28 @@ def test_readme_plugin_example_works(compose, tmp_path, monkeypatch):
     assert res.summary["mechanism"] == "equal_share"
     assert res.summary["slots_over_limit"] == 0
     assert res.summary["energy_delivered_kwh"] > 0
+
+
+def test_analysis_of_a_folder_of_different_single_runs(tmp_path):
+    """Runs with different overrides (and output options) side by side: one table, no crash;
+    output.* keys are not study parameters; a key a run did not set groups as its default."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+    short = ["scenario.duration_h=2", "scenario.arrival_window_h=[0,1]", "scenario.dwell_h=[0.5,1]",
+             "output.progress=never"]
+    for name, extra in (("a", ["output.figures=false"]), ("b", ["mechanism=uncontrolled", "scenario.n_sessions=7"]),
+                        ("c", ["scenario.n_sessions=7", "output.ev_slots=false"])):
+        res = subprocess.run([sys.executable, "-m", "evsim", *short, *extra, f"hydra.run.dir={tmp_path / name}"],
+                             cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+    res = subprocess.run([sys.executable, "-m", "evsim.analysis", str(tmp_path)], cwd=ROOT,
+                         env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    table = pd.read_csv(tmp_path / "analysis" / "comparison.csv")
+    assert not any(c.startswith("output.") for c in table.columns)
+    assert sorted(table["scenario.n_sessions"].astype(str)) == ["(default)", "7", "7"]
+    assert set(table["mechanism"]) == {"lagrangian_mpc", "uncontrolled"}
+    assert (tmp_path / "analysis" / "social_welfare_eur.png").is_file()

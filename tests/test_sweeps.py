@@ -57,7 +57,7 @@ def test_a_failing_job_does_not_abort_the_sweep(tmp_path):
 @pytest.mark.parametrize("preset,short,jobs", [
     ("scaling", ["scenario.n_sessions=20,40", "scenario.duration_h=12", "scenario.start_hour=6"], 4),
     ("storage_sensitivity", ["scenario.storage.capacity_kwh=100,400", "seed=0", "scenario.duration_h=6",
-                             "scenario.arrival_window_h=[0,3]"], 4),
+                             "scenario.arrival_window_h=[0,3]"], 6),
 ])
 def test_presets_run_shortened(tmp_path, preset, short, jobs, launcher):
     extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
@@ -65,6 +65,9 @@ def test_presets_run_shortened(tmp_path, preset, short, jobs, launcher):
     assert len(frame) == jobs and (frame["status"] == "complete").all()
     table = compare(frame)
     assert table["runs"].sum() == jobs
+    if preset == "storage_sensitivity":  # what the preset studies moves with what it sweeps
+        assert table["storage_throughput_kwh_mean"].nunique() == len(table)
+        assert {"peak_grid_kw_mean", "storage_throughput_kwh_mean"} <= set(table.columns)
 
 
 @pytest.mark.ray
