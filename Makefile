@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 OPENBLAS_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS
 
-.PHONY: run test test-all test-ray bench figures clean
+.PHONY: run test test-all test-ray bench docs figures clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,8 +37,11 @@ test-ray: .venv-ray/.installed
 bench: $(STAMP)
 	$(PY) -m benchmarks.run $(ARGS)
 
-figures: $(STAMP)
-	$(PY) -m evsim +experiment=paper_figures
+# regenerate the generated pages (docs/paper_reproduction.{md,json}, docs/figures/) from the code
+docs: $(STAMP)
+	$(PY) -m evsim +experiment=paper_figures experiment.docs_dir=docs output.progress=never
+
+figures: docs
 
 clean:
 	rm -rf $(VENV) .venv-ray .pytest_cache

@@ -195,12 +195,9 @@ def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "stor
     return out
 
 
-def _figures(table: pd.DataFrame, out: Path) -> list[Path]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evsim.plots import save_figure
+def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
+             root: Path | None = None) -> list[Path]:
+    from evsim.plots import new_figure, plot_sessions, save_figure
     paths = []
     label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c != "runs"]
     labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
@@ -208,12 +205,26 @@ def _figures(table: pd.DataFrame, out: Path) -> list[Path]:
     for metric, title in FIGURES.items():
         if f"{metric}_mean" not in table.columns:
             continue
-        fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(table) + 2), 3.2))
+        fig, ax = new_figure(figsize=(max(5, 0.8 * len(table) + 2), 3.6))
         ax.bar(range(len(table)), table[f"{metric}_mean"], yerr=table[f"{metric}_std"].fillna(0), capsize=3)
         ax.set_xticks(range(len(table)), labels, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(title)
         ax.grid(alpha=0.3, axis="y")
         paths.append(save_figure(fig, out / f"{metric}.png"))
+    if frame is not None and root is not None and "mechanism" in frame.columns:
+        # per EV, on one scenario and seed: the first complete run of each mechanism there
+        done = frame[frame["status"] == "complete"].sort_values(["seed", "run"])
+        if len(done):
+            first = done.iloc[0]
+            same = done[(done["scenario"] == first["scenario"]) & (done["seed"] == first["seed"])]
+            runs = same.drop_duplicates("mechanism")
+            if len(runs):
+                sessions = {r["mechanism"]: pd.read_parquet(Path(root) / r["run"] / "sessions.parquet")
+                            for _, r in runs.iterrows()}
+                fig, ax = new_figure(figsize=(5.5, 4.5))
+                plot_sessions(sessions, ax)
+                ax.set_title(f"{first['scenario']}, seed {first['seed']}: each EV", fontsize=10)
+                paths.append(save_figure(fig, out / "sessions.png"))
     return paths
 
 
@@ -244,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                                        if _has_tabulate() else table.to_string(index=False) + "\n")
     frame.to_csv(out / "runs.csv", index=False)
     if not args.no_figures:
-        _figures(table, out)
+        _figures(table, out, frame, root)
     print(f"wrote {out}")
     return 0 if bad.empty else 1
 

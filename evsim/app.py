@@ -189,6 +189,10 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         except OSError as exc:
             _mark(out, f"failed: {type(exc).__name__}: {exc}")
             raise OutputError(f"cannot write the results to {str(out)!r}: {exc}") from None
+        except BaseException as exc:  # the frames are computed: keep them, say what failed
+            _keep_partial(out, recorder, world, scenario, mechanism, seed,
+                          f"failed writing the results: {type(exc).__name__}: {exc}")
+            raise
     else:
         summary["wall_time_s"] = time.perf_counter() - t_start
     return results

@@ -5,8 +5,12 @@ directory under ``<run dir>/runs/``) and writes figures and numbers from them.
 
 ``paper_figures`` reproduces the paper's three figures on the paper scenario, measures the
 claims behind them (with small sweeps over the parameters the paper leaves unstated), runs the
-real-time-pricing extension on a real ACN-Data day with Dutch day-ahead prices, and (with
-``experiment.docs_dir``) regenerates ``docs/paper_reproduction.md`` and its figures.
+real-time-pricing extension on a real ACN-Data day with Dutch day-ahead prices, and writes the
+document, its figures and its numbers into the run directory. Only when asked
+(``experiment.docs_dir=docs``, which ``make docs`` passes) does it regenerate the repository's
+``docs/paper_reproduction.md``, ``docs/paper_reproduction.json`` and ``docs/figures/``; running the
+preset never changes tracked files otherwise. Its run directory is itself a complete run (the
+paper's base case with storage), so that ``evsim.analysis`` reads it.
 """
 
 from __future__ import annotations
@@ -67,24 +71,20 @@ def _hours(s):
 
 
 def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float, dt_h: float) -> list[Path]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evsim.plots import save_figure
+    from evsim.plots import new_figure, save_figure, step_slots
     paths = []
     u, a, b = no_storage_unc.slots, no_storage.slots, storage.slots
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-    axes[0].step(_hours(u), u["load_kw"], where="post", label="uncontrolled load")
-    axes[0].step(_hours(u), u["station_limit_kw"], where="post", ls=":", color="k", label="station limit")
+    fig, axes = new_figure(3, 1, figsize=(8, 8), sharex=True)
+    step_slots(axes[0], u, u["load_kw"], label="uncontrolled load")
+    step_slots(axes[0], u, u["station_limit_kw"], ls=":", color="k", label="station limit")
     axes[0].set_ylabel("power [kW]")
     axes[0].legend(fontsize=8)
-    axes[1].step(_hours(a), a["load_kw"], where="post", lw=2.5, alpha=0.6, label="demand $\\sum p$")
-    axes[1].step(_hours(a), a["grid_kw"], where="post", ls="--", label="offer $P_l$")
-    axes[1].step(_hours(a), a["station_limit_kw"], where="post", ls=":", color="k")
+    step_slots(axes[1], a, a["load_kw"], lw=2.5, alpha=0.6, label="demand $\\sum p$")
+    step_slots(axes[1], a, a["grid_kw"], ls="--", label="offer $P_l$")
+    step_slots(axes[1], a, a["station_limit_kw"], ls=":", color="k")
     axes[1].set_ylabel("power [kW]")
     axes[1].legend(fontsize=8)
-    axes[2].step(_hours(a), a["price_c_per_kwh"], where="post", color="tab:red")
+    step_slots(axes[2], a, a["price_c_per_kwh"], color="tab:red")
     axes[2].set_ylabel("price [c/kWh]")
     axes[2].set_xlabel("time [h from start]")
     axes[0].set_title("Fig. 1: case without storage (lagrangian_mpc)")
@@ -92,14 +92,14 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float,
         ax.grid(alpha=0.3)
     paths.append(save_figure(fig, out / "paper_fig1_no_storage.png"))
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    axes[0].step(_hours(a), a["load_kw"], where="post", label="demand, no storage")
-    axes[0].step(_hours(b), b["load_kw"], where="post", ls="--", label="demand, storage")
-    axes[0].step(_hours(b), b["grid_kw"], where="post", ls="-.", label="offer $P_l - P_s$, storage")
+    fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+    step_slots(axes[0], a, a["load_kw"], label="demand, no storage")
+    step_slots(axes[0], b, b["load_kw"], ls="--", label="demand, storage")
+    step_slots(axes[0], b, b["grid_kw"], ls="-.", label="offer $P_l - P_s$, storage")
     axes[0].set_ylabel("power [kW]")
     axes[0].legend(fontsize=8)
-    axes[1].step(_hours(a), a["price_c_per_kwh"], where="post", label="price, no storage")
-    axes[1].step(_hours(b), b["price_c_per_kwh"], where="post", label="price, storage")
+    step_slots(axes[1], a, a["price_c_per_kwh"], label="price, no storage")
+    step_slots(axes[1], b, b["price_c_per_kwh"], label="price, storage")
     axes[1].set_ylabel("price [c/kWh]")
     axes[1].set_xlabel("time [h from start]")
     axes[1].legend(fontsize=8)
@@ -108,9 +108,9 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float,
         ax.grid(alpha=0.3)
     paths.append(save_figure(fig, out / "paper_fig2_storage.png"))
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    axes[0].step(_hours(b), b["grid_kw"], where="post", label="net grid power $P_l - P_s$")
-    axes[0].step(_hours(b), b["storage_kw"], where="post", label="storage power $P_s$ (> 0 discharges)")
+    fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+    step_slots(axes[0], b, b["grid_kw"], label="net grid power $P_l - P_s$")
+    step_slots(axes[0], b, b["storage_kw"], label="storage power $P_s$ (> 0 discharges)")
     axes[0].set_ylabel("power [kW]")
     axes[0].legend(fontsize=8)
     axes[1].plot(_hours(b) + dt_h, b["storage_soc_kwh"], marker=".", label="state of charge (end of slot)")
@@ -125,28 +125,30 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float,
     return paths
 
 
-def _fig_real_day(runs: dict[str, Results], out: Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from evsim.plots import save_figure
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+def _fig_real_day(runs: dict[str, Results], out: Path) -> list[Path]:
+    from evsim.plots import STYLES, format_time_axis, new_figure, plot_sessions, save_figure, step_slots
+    fig, axes = new_figure(3, 1, figsize=(8, 8), sharex=True)
     first = next(iter(runs.values())).slots
-    axes[0].step(_hours(first), first["b_c_per_kwh"], where="post", color="k")
+    step_slots(axes[0], first, first["b_c_per_kwh"], color="k")
     axes[0].set_ylabel("day-ahead price [c/kWh]")
     for name, r in runs.items():
-        axes[1].step(_hours(r.slots), r.slots["load_kw"], where="post", label=name)
-        axes[2].step(_hours(r.slots), r.slots["price_c_per_kwh"], where="post", label=name)
-    axes[1].step(_hours(first), first["station_limit_kw"], where="post", ls=":", color="k")
+        style = STYLES.get(name, {})
+        step_slots(axes[1], r.slots, r.slots["load_kw"], label=name, **style)
+        step_slots(axes[2], r.slots, r.slots["price_c_per_kwh"], label=name, **style)
+    step_slots(axes[1], first, first["station_limit_kw"], ls=":", color="k", label="station limit")
     axes[1].set_ylabel("station load [kW]")
     axes[1].legend(fontsize=8)
     axes[2].set_ylabel("station price [c/kWh]")
-    axes[2].set_xlabel("time [h from local midnight]")
+    format_time_axis(axes[2], first)
     axes[0].set_title("Real-time pricing on a real day: ACN Caltech sessions, NL day-ahead prices")
     for ax in axes:
         ax.grid(alpha=0.3)
-    return save_figure(fig, out / "real_day_prices.png")
+    paths = [save_figure(fig, out / "real_day_prices.png")]
+    fig, ax = new_figure(figsize=(5.5, 4.5))
+    plot_sessions({name: r.sessions for name, r in runs.items()}, ax)
+    ax.set_title("Real day: what each EV got against what it asked for", fontsize=10)
+    paths.append(save_figure(fig, out / "real_day_sessions.png"))
+    return paths
 
 
 # ---------------------------------------------------------------------------------------- numbers
@@ -172,11 +174,10 @@ def paper_figures(cfg: DictConfig, out: Path) -> Results:
     }
     figures = _fig_paper(runs["uncontrolled_no_storage"], runs["lagrangian_no_storage"], runs["lagrangian_storage"],
                          fig_dir, x_ref_kwh=float(cfg.scenario.storage.x_ref_kwh), dt_h=float(cfg.scenario.dt_h))
-    from evsim.plots import plot_convergence, save_figure
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    from evsim.plots import new_figure, plot_convergence, save_figure
+    fig, ax = new_figure(figsize=(8, 3.6))
     plot_convergence(runs["lagrangian_storage"].iterations, ax)
-    ax.set_title("price iterations per slot (paper scenario, storage, default rule)")
+    fig.suptitle("price rounds per slot (paper scenario, storage, default rule)")
     figures.append(save_figure(fig, fig_dir / "paper_convergence.png"))
 
     ns, st = runs["lagrangian_no_storage"], runs["lagrangian_storage"]
@@ -241,7 +242,7 @@ def paper_figures(cfg: DictConfig, out: Path) -> Results:
         with open_dict(c):
             c.scenario = OmegaConf.merge(OmegaConf.structured(_schema_scenario()), sc)
         real_runs[mech] = _sub(c, out, f"real_day_{mech}", mech)
-    figures.append(_fig_real_day(real_runs, fig_dir))
+    figures += _fig_real_day(real_runs, fig_dir)
     numbers["real_day"] = {m: {"peak_load_kw": r.summary["peak_load_kw"], "energy_delivered_kwh": r.summary["energy_delivered_kwh"],
                                "energy_unmet_kwh": r.summary["energy_unmet_kwh"], "paid_by_drivers_eur": r.summary["paid_by_drivers_eur"],
                                "price_mean_c_per_kwh": r.summary["price_mean_c_per_kwh"],
@@ -249,7 +250,8 @@ def paper_figures(cfg: DictConfig, out: Path) -> Results:
                                "corr_load_day_ahead": float(np.corrcoef(r.slots["load_kw"], r.slots["b_c_per_kwh"])[0, 1])
                                if r.slots["load_kw"].std() > 0 else float("nan")}
                            for m, r in real_runs.items()}
-    atomic_write_bytes(out / "numbers.json", (json.dumps(numbers, indent=2) + "\n").encode())
+    numbers_json = (json.dumps(numbers, indent=2) + "\n").encode()
+    atomic_write_bytes(out / "numbers.json", numbers_json)
     doc = _paper_doc(numbers, cfg)
     atomic_write_bytes(out / "paper_reproduction.md", doc.encode())
     if exp.get("docs_dir"):
@@ -260,8 +262,10 @@ def paper_figures(cfg: DictConfig, out: Path) -> Results:
         for f in figures:
             shutil.copyfile(f, docs / "figures" / f.name)
         atomic_write_bytes(docs / "paper_reproduction.md", doc.encode())
+        atomic_write_bytes(docs / "paper_reproduction.json", numbers_json)
     headline = runs["lagrangian_storage"]
     headline.summary = {**headline.summary, "experiment": "paper_figures", "figures": [str(f) for f in figures]}
+    headline.write(out)  # the experiment's own directory is a complete run (its headline case)
     return headline
 
 
@@ -291,8 +295,9 @@ def _paper_doc(n: dict, cfg: DictConfig) -> str:
     s = cfg.scenario
     return f"""# Reproducing the paper
 
-Generated by `python -m evsim +experiment=paper_figures` (seed {cfg.seed}); every figure and number
-below comes from that command (`numbers.json` in its run directory). Scenario: `{s.name}`,
+Generated by `make docs` (`python -m evsim +experiment=paper_figures experiment.docs_dir=docs`, seed
+{cfg.seed}); every figure and number below comes from that command (`paper_reproduction.json` beside
+this page; a test re-runs the preset and compares its numbers with that file). Scenario: `{s.name}`,
 {int(round(s.duration_h / s.dt_h))} slots of {s.dt_h * 60:g} min, {s.n_sessions} EVs, arrivals U({s.arrival_window_h[0]:g},
 {s.arrival_window_h[1]:g}) h, dwell U({s.dwell_h[0]:g}, {s.dwell_h[1]:g}) h, requests U({s.energy_kwh[0]:g}, {s.energy_kwh[1]:g}) kWh
 (the paper states none of these distributions), storage rho = {s.storage.rho:g} c/(kWh^2 h) (the paper's table gives the
@@ -366,6 +371,11 @@ local time {rd.price_tz}); the sessions are the real ACN-Data sessions of `{rd.s
 (announced departure = the driver's estimate), {rd.duration_h:g} h.
 
 ![real day](figures/real_day_prices.png)
+
+![real day sessions](figures/real_day_sessions.png)
+
+`lagrangian_mpc` and `centralised` solve the same problem: their lines coincide (the thick
+translucent one is `lagrangian_mpc`, the dashed one on top `centralised`).
 
 | mechanism | sessions | peak load [kW] | delivered [kWh] | unmet [kWh] | mean price [c/kWh] | paid [EUR] | corr(load, day-ahead) |
 | --- | --- | --- | --- | --- | --- | --- | --- |

@@ -1,117 +1,204 @@
-"""Matplotlib figures of a run. Each ``plot_*`` draws on ``ax`` (or a new one) and returns it;
-nothing here calls ``plt.show()``."""
+"""Matplotlib figures of a run. Each ``plot_*`` draws on ``ax`` (or a new one) and returns it.
+
+Figures are made with matplotlib's object-oriented API (`new_figure`), never through pyplot's
+global state: importing evsim does not change the backend of a notebook or a GUI, and nothing
+here calls ``plt.show()``. Dated scenarios (ACN days, traces with timestamps) are drawn against
+clock time, the others against hours from the start.
+"""
 
 from __future__ import annotations
 
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib import colormaps
+from matplotlib.dates import AutoDateLocator, ConciseDateFormatter
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+from evsim.results import Results, atomic_write_bytes
 
-from evsim.results import Results, atomic_write_bytes  # noqa: E402
+__all__ = ["plot_load", "plot_price", "plot_storage", "plot_convergence", "plot_sessions", "save_run_figures",
+           "save_figure", "new_figure", "time_axis", "step_slots", "format_time_axis", "STYLES"]
 
-__all__ = ["plot_load", "plot_price", "plot_storage", "plot_convergence", "save_run_figures", "save_figure"]
+# one look per mechanism wherever runs are compared; the optimisers that agree to 1e-9 are drawn
+# thick and translucent under thin dashed lines, so that neither hides the other
+STYLES = {
+    "uncontrolled": {"color": "tab:gray", "lw": 1.4, "ls": "-"},
+    "lagrangian_mpc": {"color": "tab:blue", "lw": 3.0, "ls": "-", "alpha": 0.55},
+    "centralised": {"color": "tab:orange", "lw": 1.2, "ls": "--"},
+    "offline_optimal": {"color": "tab:green", "lw": 1.2, "ls": "-."},
+}
 
 
-def _hours(slots: pd.DataFrame) -> np.ndarray:
-    return slots["t_min"].to_numpy() / 60.0
+def new_figure(nrows: int = 1, ncols: int = 1, figsize=(8, 3.2), **kwargs):
+    """A figure and its axes, without pyplot (``sharex`` etc. as for ``Figure.subplots``)."""
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def time_axis(slots: pd.DataFrame) -> tuple[np.ndarray, str]:
+    """The x values of a run's slots and their label: clock time where the run has a date."""
+    if "time" in slots.columns and slots["time"].notna().all():
+        return slots["time"].to_numpy(), "local time"
+    return slots["t_min"].to_numpy() / 60.0, "time [h from start]"
+
+
+def _slot_edges(slots: pd.DataFrame) -> tuple[np.ndarray, str]:
+    """The x values of the slot starts plus the end of the last slot (for step plots)."""
+    x, label = time_axis(slots)
+    if len(x) == 0:
+        return x, label
+    dt = (slots["t_min"].iloc[1] - slots["t_min"].iloc[0]) if len(slots) > 1 else 15
+    end = x[-1] + (np.timedelta64(int(dt), "m") if label == "local time" else dt / 60.0)
+    return np.append(x, end), label
+
+
+def step_slots(ax, slots: pd.DataFrame, values, **kwargs):
+    """A slot series drawn as steps over each slot's whole length."""
+    x, _ = _slot_edges(slots)
+    v = np.asarray(values, dtype=float)
+    return ax.step(x, np.append(v, v[-1:]), where="post", **kwargs)
+
+
+def format_time_axis(ax, slots: pd.DataFrame) -> None:
+    _, label = time_axis(slots)
+    if label == "local time":
+        loc = AutoDateLocator()
+        ax.xaxis.set_major_locator(loc)
+        ax.xaxis.set_major_formatter(ConciseDateFormatter(loc))
+    ax.set_xlabel(label)
 
 
 def _ax(ax):
     if ax is None:
-        _, ax = plt.subplots(figsize=(8, 3.2))
+        _, ax = new_figure()
     return ax
 
 
-def plot_load(slots: pd.DataFrame, ax=None, label: str = "station load"):
+def plot_load(slots: pd.DataFrame, ax=None, label: str = "station load", style: dict | None = None):
     """Station load, grid power and the station limit [kW] over the run."""
     ax = _ax(ax)
-    h = _hours(slots)
-    ax.step(h, slots["load_kw"], where="post", label=label, lw=1.6)
+    step_slots(ax, slots, slots["load_kw"], label=label, **(style or {"lw": 1.6}))
     if np.any(slots["storage_kw"].to_numpy() != 0):
-        ax.step(h, slots["grid_kw"], where="post", label="grid $P_l - P_s$", lw=1.2, ls="--")
-    ax.step(h, slots["station_limit_kw"], where="post", color="k", lw=0.8, ls=":", label="station limit")
-    ax.set_xlabel("time [h from start]")
+        step_slots(ax, slots, slots["grid_kw"], label="grid $P_l - P_s$", lw=1.2, ls="--")
+    step_slots(ax, slots, slots["station_limit_kw"], color="k", lw=0.8, ls=":", label="station limit")
+    format_time_axis(ax, slots)
     ax.set_ylabel("power [kW]")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     return ax
 
 
-def plot_price(slots: pd.DataFrame, ax=None, label: str = "price"):
-    """The real-time price [c/kWh] of each slot."""
+def plot_price(slots: pd.DataFrame, ax=None, label: str = "station price", style: dict | None = None,
+               energy_price: bool = True):
+    """The real-time price [c/kWh] of each slot, with the exogenous energy price ``b`` it starts from."""
     ax = _ax(ax)
-    ax.step(_hours(slots), slots["price_c_per_kwh"], where="post", label=label, lw=1.6)
-    ax.set_xlabel("time [h from start]")
+    step_slots(ax, slots, slots["price_c_per_kwh"], label=label, **(style or {"lw": 1.6}))
+    if energy_price:
+        step_slots(ax, slots, slots["b_c_per_kwh"], color="k", lw=0.9, ls="--", label="energy price $b$ (exogenous)")
+    format_time_axis(ax, slots)
     ax.set_ylabel("price [c/kWh]")
+    ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     return ax
 
 
 def plot_storage(slots: pd.DataFrame, ax=None):
-    """Storage state of charge [kWh] and power [kW]."""
+    """Storage state of charge [kWh] (at the end of each slot) and power [kW]."""
     ax = _ax(ax)
-    h = _hours(slots)
-    ax.plot(h + slots["t_min"].diff().median() / 60.0 if len(h) > 1 else h, slots["storage_soc_kwh"],
-            marker=".", label="state of charge [kWh]")
+    x, _ = _slot_edges(slots)
+    soc = ax.plot(x[1:], slots["storage_soc_kwh"], marker=".", color="tab:blue", label="state of charge (end of slot)")
     ax.set_ylabel("state of charge [kWh]")
     ax2 = ax.twinx()
-    ax2.step(h, slots["storage_kw"], where="post", color="tab:red", lw=1.0, label="storage power [kW]")
-    ax2.set_ylabel("power [kW] (> 0 discharges)")
-    ax.set_xlabel("time [h from start]")
+    power = step_slots(ax2, slots, slots["storage_kw"], color="tab:red", lw=1.0, label="storage power (> 0 discharges)")
+    ax2.set_ylabel("storage power [kW]")
+    ax.legend(handles=soc + power, loc="upper right", fontsize=8)
+    format_time_axis(ax, slots)
     ax.grid(alpha=0.3)
     return ax
 
 
 def plot_convergence(iterations: pd.DataFrame, ax=None, max_slots: int = 12):
-    """Balance residual against price iteration, one line per slot (a sample of slots)."""
+    """Balance residual against price round for a sample of the slots that needed more than one
+    round (colour = slot, on a colour bar); slots settled in one round are counted in the title."""
     ax = _ax(ax)
-    slots = np.unique(iterations["slot"].to_numpy())
-    pick = slots[np.linspace(0, slots.size - 1, min(max_slots, slots.size)).astype(int)] if slots.size else slots
+    rounds = iterations.groupby("slot")["iteration"].max() if len(iterations) else pd.Series(dtype=int)
+    multi = rounds[rounds > 1].index.to_numpy()
+    pick = multi[np.linspace(0, multi.size - 1, min(max_slots, multi.size)).astype(int)] if multi.size else multi
+    pick = np.unique(pick)
+    cmap = colormaps["viridis"]
+    lo, hi = (int(rounds.index.min()), int(rounds.index.max())) if len(rounds) else (0, 1)
     for k in pick:
         it = iterations[iterations["slot"] == k]
-        ax.semilogy(it["iteration"], np.maximum(it["residual_kw"], 1e-12), lw=1, label=f"slot {k}")
-    ax.set_xlabel("price iteration")
+        c = cmap((k - lo) / max(hi - lo, 1))
+        ax.semilogy(it["iteration"], np.maximum(it["residual_kw"], 1e-12), lw=1, marker=".", ms=3, color=c)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("price round")
     ax.set_ylabel("max |P_l - sum p| [kW]")
     ax.grid(alpha=0.3, which="both")
     if pick.size:
-        ax.legend(fontsize=6, ncol=2)
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import Normalize
+        ax.figure.colorbar(ScalarMappable(Normalize(lo, hi), cmap), ax=ax, label="slot")
+    ax.set_title(f"{pick.size} of {multi.size} slots with more than one round shown; "
+                 f"{int((rounds <= 1).sum())} slots settled in one round", fontsize=8)
+    return ax
+
+
+def plot_sessions(sessions: dict[str, pd.DataFrame], ax=None):
+    """What each EV got against what it asked for [kWh], one colour per run (mechanism)."""
+    ax = _ax(ax)
+    top = 0.0
+    # a marker and size per run, so that runs that agree exactly still show as a combined mark
+    marks = (("o", 18), ("+", 80), ("x", 28), ("^", 14), ("s", 10))
+    for i, (name, s) in enumerate(sessions.items()):
+        style = STYLES.get(name, {})
+        marker, size = marks[i % len(marks)]
+        ax.scatter(s["requested_kwh"], s["delivered_kwh"], s=size, alpha=0.8, lw=1.2,
+                   color=style.get("color", f"C{i}"), marker=marker, label=name)
+        top = max(top, float(np.max(s["requested_kwh"].to_numpy(), initial=0.0)))
+    ax.plot([0, top], [0, top], color="k", lw=0.8, ls=":", label="delivered = requested")
+    ax.set_xlabel("requested [kWh]")
+    ax.set_ylabel("delivered [kWh]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     return ax
 
 
 def save_figure(fig, path: Path) -> Path:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    fig.savefig(buf, format="png", dpi=110)
     atomic_write_bytes(path, buf.getvalue())
     return path
 
 
 def save_run_figures(results: Results, fig_dir: Path, title: str = "") -> list[Path]:
-    """The standard figures of a run: load, price, storage (if any), convergence (if any)."""
+    """The standard figures of a run: load, price, storage (if any), convergence (if any), and
+    what each EV got against what it asked for."""
     fig_dir = Path(fig_dir)
     out = []
-    fig, ax = plt.subplots(figsize=(8, 3.2))
-    plot_load(results.slots, ax)
-    ax.set_title(f"{title} load".strip())
-    out.append(save_figure(fig, fig_dir / "load.png"))
-    fig, ax = plt.subplots(figsize=(8, 3.2))
-    plot_price(results.slots, ax)
-    ax.set_title(f"{title} price".strip())
-    out.append(save_figure(fig, fig_dir / "price.png"))
-    if results.slots["storage_soc_kwh"].notna().any():
-        fig, ax = plt.subplots(figsize=(8, 3.2))
-        plot_storage(results.slots, ax)
+    slots = results.slots
+    for name, draw in (("load", plot_load), ("price", plot_price)):
+        fig, ax = new_figure()
+        draw(slots, ax)
+        ax.set_title(f"{title} {name}".strip())
+        out.append(save_figure(fig, fig_dir / f"{name}.png"))
+    if slots["storage_soc_kwh"].notna().any():
+        fig, ax = new_figure()
+        plot_storage(slots, ax)
         ax.set_title(f"{title} storage".strip())
         out.append(save_figure(fig, fig_dir / "storage.png"))
     if len(results.iterations):
-        fig, ax = plt.subplots(figsize=(8, 3.2))
+        fig, ax = new_figure(figsize=(8, 3.6))
         plot_convergence(results.iterations, ax)
-        ax.set_title(f"{title} convergence".strip())
+        fig.suptitle(f"{title} convergence".strip())
         out.append(save_figure(fig, fig_dir / "convergence.png"))
+    if len(results.sessions):
+        fig, ax = new_figure(figsize=(5, 4.2))
+        plot_sessions({results.summary.get("mechanism", "run"): results.sessions}, ax)
+        ax.set_title(f"{title} sessions".strip())
+        out.append(save_figure(fig, fig_dir / "sessions.png"))
     return out

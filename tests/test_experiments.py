@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from evsim.app import run
 
 
@@ -25,3 +27,49 @@ def test_paper_figures_short(compose, tmp_path):
     assert "Figure 1" in doc and "1/5" in doc
     for sub in ("uncontrolled_no_storage", "lagrangian_storage", "real_day_lagrangian_mpc"):
         assert (tmp_path / "runs" / sub / "summary.json").is_file()
+
+
+def _close(a, b, path="numbers"):
+    """Numbers equal, floats to 1e-6 relative (what BLAS order can move), structure exactly."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), f"{path}: keys {sorted(set(a) ^ set(b))}"
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-9, nan_ok=True), f"{path}: {a} != {b}"
+    else:
+        assert a == b, f"{path}: {a} != {b}"
+
+
+def test_committed_paper_reproduction_matches_its_command(tmp_path):
+    """The preset, run as a user runs it, reproduces the numbers of the committed generated page
+    (docs/paper_reproduction.json, written by `make docs` with the page) and leaves the
+    repository's files untouched; its run directory reads back as a complete run."""
+    import os
+    import subprocess
+    import sys
+
+    from evsim.analysis import load_sweep
+    from tests.conftest import ROOT
+
+    def tracked_state():
+        if not (ROOT / ".git").exists():
+            return None
+        return subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True, text=True).stdout
+
+    before = tracked_state()
+    out = tmp_path / "paper"
+    res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=paper_figures", f"hydra.run.dir={out}",
+                          "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert tracked_state() == before, "running the preset changed files of the repository"
+    committed = json.loads((ROOT / "docs" / "paper_reproduction.json").read_text())
+    _close(json.loads((out / "numbers.json").read_text()), committed)
+    assert (ROOT / "docs" / "paper_reproduction.md").read_text() == (out / "paper_reproduction.md").read_text()
+    frame = load_sweep(out)
+    assert frame.loc[frame["run"] == ".", "status"].item() == "complete"

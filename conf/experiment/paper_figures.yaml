@@ -6,7 +6,7 @@ defaults:
 
 experiment:
   name: paper_figures
-  docs_dir: docs                 # regenerate docs/paper_reproduction.md and docs/figures/ (null: run dir only)
+  docs_dir: null                 # null: the run dir only; `make docs` passes docs (regenerates docs/paper_reproduction.*, docs/figures/)
   rho_sweep: [0.04, 0.4, 4.0]    # [c/(kWh^2 h)]: the paper's 0.01, 0.1, 1 per 15-min slot
   energy_scale_sweep: [0.5, 1.0, 1.5]
   real_day:
