@@ -208,3 +208,12 @@ def test_a_null_needs_a_marginal_cost_above_b(compose):
     from evsim.errors import ConfigError
     with pytest.raises(ConfigError, match="marginal_cost_at_limit_c_per_kwh"):
         validate(compose("scenario=workplace_day", "scenario.dso.marginal_cost_at_limit_c_per_kwh=0.5"))
+
+
+def test_fully_served_sessions_report_no_unmet_energy(compose, tmp_path):
+    """Solver rounding (1e-12 kWh) is not unmet energy: a run that serves everyone reports 0."""
+    for mech in ("lagrangian_mpc", "centralised"):
+        res = run(compose(f"mechanism={mech}", "output.figures=false", "output.progress=never"),
+                  tmp_path / mech, write=False)
+        assert res.summary["sessions_fully_charged"] == res.summary["sessions_arrived"]
+        assert (res.sessions["unmet_kwh"] == 0.0).all() and res.summary["energy_unmet_kwh"] == 0.0
