@@ -158,7 +158,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
     world = World(scenario, mechanism, recorder, horizon=m.horizon,
                   horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
-                  initial_price_c_per_kwh=m.initial_price_c_per_kwh,
+                  initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
                   on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:
         with _sigterm_raises():

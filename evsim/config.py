@@ -31,6 +31,9 @@ class EvConfig:
     # what a driver loses per kWh not delivered by departure [c/kWh]: the price of buying it at a
     # public fast charger (Fastned's standard tariff in NL, BE and DE since Nov 2021: 0.69 EUR/kWh)
     pi_c_per_kwh: float = 69.0
+    # what a kWh delivered an hour sooner is worth to a driver [c/kWh per h]: charge early, in case
+    # plans change (0: indifferent, the paper's model)
+    time_preference_c_per_kwh_h: float = 3.0
     # optional mix of charger powers: p_max drawn from these with these weights
     p_max_choices_kw: list[float] = field(default_factory=list)
     p_max_weights: list[float] = field(default_factory=list)
@@ -87,6 +90,11 @@ class ScenarioConfig:
     date: Optional[str] = None
     n_days: int = 1
     timezone: str = "US/Pacific"
+    # what the market is told of departures: announced (the drivers' estimates; generated
+    # sessions announce their real departure), actual (the real departures: an upper bound), noise
+    # (generated sessions: announcements off by the ACN-Data sessions' own overruns)
+    departure_info: str = "announced"
+    request: str = "claimed"  # ACN: claimed (the driver's request) or delivered (ACN's delivered energy)
     ev: EvConfig = field(default_factory=EvConfig)
     dso: DsoConfig = field(default_factory=DsoConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
@@ -98,6 +106,10 @@ class MarketConfig:
     horizon_h: float = 24.0  # H for "fixed"; an upper bound for "latest_departure" [h]
     initial_price_c_per_kwh: float = 16.0
     on_solver_failure: str = "fallback"  # or "stop"
+    # early_value: a kWh delivered sooner is worth the unmet energy it avoids should the EV leave
+    # early (pi times the drop in its probability of still being plugged in, learned from the
+    # sessions that ended); none: trust the announcements. Overstays are re-estimated either way.
+    departure_risk: str = "early_value"
 
 
 @dataclass
@@ -138,7 +150,7 @@ def _whole(x: float) -> bool:
 _SOURCE_KEYS = {
     "paper": {"n_sessions", "arrival_window_h", "dwell_h", "energy_kwh"},
     "elaad": {"n_sessions", "profile"},
-    "acn": {"path", "date", "n_days", "timezone"},
+    "acn": {"path", "date", "n_days", "timezone", "request"},
     "trace": {"path", "date", "timezone"},
 }
 
@@ -223,6 +235,11 @@ def validate(cfg: DictConfig | dict) -> None:
     if s.source == "acn" and not s.date:
         raise _fail("scenario.date", s.date, "an ACN scenario needs a date (YYYY-MM-DD)")
     _keys_of_other_sources(s)
+    infos = ("announced", "actual", "noise") if s.source in ("paper", "elaad") else ("announced", "actual")
+    if s.departure_info not in infos:
+        raise _fail("scenario.departure_info", s.departure_info, f"allowed for source {s.source!r}: {', '.join(infos)}")
+    if s.request not in ("claimed", "delivered"):
+        raise _fail("scenario.request", s.request, "allowed: claimed, delivered")
     _timezone("scenario.timezone", s.timezone)
 
     ev = s.ev
@@ -234,6 +251,7 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("scenario.ev.eta", ev.eta, "must be in (0, 1]")
     pos("scenario.ev.w", ev.w)
     pos("scenario.ev.pi_c_per_kwh", ev.pi_c_per_kwh)
+    pos("scenario.ev.time_preference_c_per_kwh_h", ev.time_preference_c_per_kwh_h, strict=False)
     if len(ev.p_max_choices_kw) != len(ev.p_max_weights):
         raise _fail("scenario.ev.p_max_weights", list(ev.p_max_weights),
                     f"must have one weight per entry of p_max_choices_kw ({len(ev.p_max_choices_kw)})")
@@ -286,6 +304,8 @@ def validate(cfg: DictConfig | dict) -> None:
         raise _fail("market.horizon_h", m.horizon_h,
                     f"must be a number of hours >= scenario.dt_h={s.dt_h} (a horizon of 0 slots plans nothing)")
     pos("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
+    if m.departure_risk not in ("early_value", "none"):
+        raise _fail("market.departure_risk", m.departure_risk, "allowed: early_value, none")
     if m.on_solver_failure not in ("stop", "fallback"):
         raise _fail("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")
     if c.output.progress not in ("auto", "always", "never"):

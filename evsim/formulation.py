@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
-    "unmet_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
+    "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
     "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
 ]
 
@@ -66,6 +66,12 @@ def soc_kwh(x0_kwh: float, delta: float, dt_h: float, p_s_kw) -> np.ndarray:
 def storage_penalty_rate(rho_c_per_kwh2h: float, x_kwh, x_ref_kwh: float):
     """The storage penalty rate ``rho (x - x_ref)^2`` [c/h]."""
     return rho_c_per_kwh2h * (np.asarray(x_kwh) - x_ref_kwh) ** 2
+
+
+def early_value_rate(early_value_c_per_kwh, eta, p_kw, weight) -> np.ndarray:
+    """The early value of each entry's energy, ``v eta f p`` [c/h] (v: what a kWh delivered in
+    that slot is worth over one delivered at the window's end, `evsim.departures`)."""
+    return np.asarray(early_value_c_per_kwh) * np.asarray(eta)[:, None] * np.asarray(weight) * np.maximum(p_kw, 0.0)
 
 
 def unmet_rate(pi_c_per_kwh: float, dt_h: float) -> float:
@@ -142,14 +148,17 @@ class WelfareParts:
     dso_cost_c: float
     storage_penalty_c: float
     unmet_penalty_c: float
+    early_value_c: float = 0.0  # a plan's early value of energy (optimisers' objective only)
 
     @property
     def welfare_c(self) -> float:
-        return self.utility_c - self.dso_cost_c - self.storage_penalty_c - self.unmet_penalty_c
+        return (self.utility_c - self.dso_cost_c - self.storage_penalty_c - self.unmet_penalty_c
+                + self.early_value_c)
 
 
 def welfare_parts(*, dt_h: float, w, p_kw, weight, a_c_per_kw2h: float, b_c_per_kwh, g_kw,
-                  pi_c_per_kwh: float, u_kwh, storage=None, p_s_kw=None) -> WelfareParts:
+                  pi_c_per_kwh: float, u_kwh, storage=None, p_s_kw=None, eta=None,
+                  early_value_c_per_kwh=None, unmet_weight=None) -> WelfareParts:
     """The money of a plan over ``H`` slots: ``p_kw`` ``(n, H)`` with entry weights ``weight``
     (`entry_weights`), net generation ``g_kw`` ``(H,)``, unmet energy ``u_kwh`` ``(n,)`` and, with
     ``storage`` (a `evsim.market.StorageState`), the storage power ``p_s_kw`` ``(H,)``."""
@@ -160,8 +169,13 @@ def welfare_parts(*, dt_h: float, w, p_kw, weight, a_c_per_kw2h: float, b_c_per_
     if storage is not None:
         x = soc_kwh(storage.x_kwh, storage.delta, dt_h, p_s_kw)
         pen = dt_h * float(np.sum(storage_penalty_rate(storage.rho, x, storage.x_ref_kwh)))
+    early = 0.0
+    if early_value_c_per_kwh is not None:
+        early = dt_h * float(np.sum(early_value_rate(early_value_c_per_kwh, eta, p_kw, weight)))
     return WelfareParts(utility_c=utility, dso_cost_c=dso, storage_penalty_c=pen,
-                        unmet_penalty_c=pi_c_per_kwh * float(np.sum(u_kwh)))
+                        unmet_penalty_c=pi_c_per_kwh * float(np.sum(u_kwh if unmet_weight is None
+                                                                     else unmet_weight * np.asarray(u_kwh))),
+                        early_value_c=early)
 
 
 def scale_dso_cost(p_l_max_kw: float, b_c_per_kwh: float,

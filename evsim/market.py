@@ -115,6 +115,12 @@ class SlotProblem:
     window : slots the EV may still draw in, ``0 <= window <= H``
     last_fraction : share of the window's last slot the EV is planned to be plugged in, in
         (0, 1] (its announced departure falls inside that slot); default 1
+    early_value_c_per_kwh : ``(n_ev, H)`` what a kWh delivered in each slot is worth over one
+        delivered at the end of the window, >= 0 (departure risk and time preference,
+        `evsim.departures`), or None: 0. Each EV's objective gains ``eta * early_value * p``
+    unmet_weight : ``(n_ev,)`` share in (0, 1] of ``pi`` that a kWh unmet at the window's end
+        costs (the probability that the EV is still there then: with the early value, a kWh
+        planned in slot tau is worth ``pi * P(still there at tau)``), or None: 1
     a_c_per_kw2h : DSO quadratic cost coefficient ``a`` of ``C(g) = a g^2 + b g``
     b_c_per_kwh : DSO linear cost ``b_tau`` over the horizon [c/kWh]
     p_l_min_kw, p_l_max_kw : station limits over the horizon [kW]
@@ -144,6 +150,8 @@ class SlotProblem:
     pi_c_per_kwh: float = 1000.0
     prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([16.0]))
     last_fraction: np.ndarray | None = None
+    early_value_c_per_kwh: np.ndarray | None = None
+    unmet_weight: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -157,6 +165,10 @@ class SlotProblem:
         set_(self, "window", _frozen_array(self.window, np.int64).reshape(-1))
         frac = np.ones(self.window.shape[0]) if self.last_fraction is None else self.last_fraction
         set_(self, "last_fraction", _frozen_array(frac).reshape(-1))
+        if self.early_value_c_per_kwh is not None:
+            set_(self, "early_value_c_per_kwh", _frozen_array(self.early_value_c_per_kwh))
+        if self.unmet_weight is not None:
+            set_(self, "unmet_weight", _frozen_array(self.unmet_weight).reshape(-1))
         for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
             arr = np.asarray(getattr(self, name), dtype=_F)
             if arr.ndim == 0:
@@ -182,6 +194,9 @@ class SlotProblem:
         for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
             if getattr(self, name).shape != (H,):
                 errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({H},) = (horizon,)")
+        ev = self.early_value_c_per_kwh
+        if ev is not None and ev.shape != (n, H):
+            errors.append(f"early_value_c_per_kwh has shape {ev.shape}, expected ({n}, {H}) = (n_ev, horizon)")
         if self.prev_price_c_per_kwh.size < 1:
             errors.append("prev_price_c_per_kwh must have at least one entry")
         if errors:  # shape errors first: value checks below need consistent shapes
@@ -208,6 +223,11 @@ class SlotProblem:
             bad = np.flatnonzero(~ok)
             if bad.size:
                 errors.append(f"{msg}: ev_id {self.ev_id[bad[:5]].tolist()}")
+        if ev is not None and not np.all(np.isfinite(ev) & (ev >= 0)):
+            errors.append("early_value_c_per_kwh must be finite and >= 0")
+        uw = self.unmet_weight
+        if uw is not None and (uw.shape != (n,) or not np.all((uw > 0) & (uw <= 1))):
+            errors.append(f"unmet_weight must have shape ({n},) and entries in (0, 1]")
         if not self.a_c_per_kw2h > 0:
             errors.append(f"a_c_per_kw2h ({self.a_c_per_kw2h}) must be > 0")
         if np.any(self.p_l_min_kw > self.p_l_max_kw):
@@ -355,4 +375,5 @@ def plan_welfare(problem: SlotProblem, plan: Plan):
     return welfare_parts(dt_h=problem.dt_h, w=problem.w, p_kw=np.where(wt > 0, plan.p_kw, 0.0), weight=wt,
                          a_c_per_kw2h=problem.a_c_per_kw2h, b_c_per_kwh=problem.b_c_per_kwh,
                          g_kw=plan.p_l_kw - plan.p_s_kw, pi_c_per_kwh=problem.pi_c_per_kwh, u_kwh=plan.u_kwh,
-                         storage=problem.storage, p_s_kw=plan.p_s_kw)
+                         storage=problem.storage, p_s_kw=plan.p_s_kw, eta=problem.eta,
+                         early_value_c_per_kwh=problem.early_value_c_per_kwh, unmet_weight=problem.unmet_weight)

@@ -19,7 +19,7 @@ __all__ = ["random_slot_problem"]
 def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, storage: bool = True,
                         station_limit: str = "loose", infeasible_fraction: float = 0.1,
                         rho: float = 4.0, dt_h: float = 0.25, slot: int = 0,
-                        partial_fraction: float = 0.0) -> SlotProblem:
+                        partial_fraction: float = 0.0, departure_risk: bool = False) -> SlotProblem:
     """A random, valid slot problem.
 
     Parameters
@@ -33,6 +33,8 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
     rho : storage penalty rate [c/(kWh^2 h)]
     partial_fraction : share of EVs whose window ends with a partial slot (its fraction uniform
         in (0, 1)), as an announced departure inside a slot gives
+    departure_risk : give each EV a random, decreasing probability of still being plugged in over
+        its window and the early values and unmet weights it implies (as the world builds them)
     """
     n, H = int(n_ev), int(horizon)
     window = rng.integers(1, H + 1, size=n) if H > 0 else np.zeros(n, dtype=int)
@@ -52,8 +54,16 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
     if storage:
         st = StorageState(x_kwh=float(rng.uniform(0, 200)), x_ref_kwh=100.0, capacity_kwh=200.0,
                           p_min_kw=-100.0, p_max_kw=100.0, delta=1.0, rho=rho)
+    risk = {}
+    if departure_risk and n and H:
+        s = np.exp(-rng.uniform(0.0, 0.1, size=(n, 1)) * np.arange(H)[None, :])
+        last = np.maximum(window - 1, 0)
+        s_last = np.clip(s[np.arange(n), last], 1e-3, 1.0)
+        value = np.maximum(1000.0 * (s - s_last[:, None]), 0.0) * (np.arange(H)[None, :] < window[:, None])
+        risk = {"early_value_c_per_kwh": value, "unmet_weight": s_last}
     return SlotProblem(
         slot=slot, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max,
         p_min_kw=np.zeros(n), eta=eta, w=w, window=window, a_c_per_kw2h=0.06, b_c_per_kwh=b,
         p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([16.0]), last_fraction=frac,
+        **risk,
     )

@@ -218,6 +218,8 @@ class LagrangianMPC:
         st = problem.storage
         g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
         ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
+        if problem.early_value_c_per_kwh is not None:  # an EV pays up to its early value more
+            ev_max += float(np.max(problem.early_value_c_per_kwh * problem.eta[:, None], initial=0.0))
         pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
         hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + 1.0
         lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span

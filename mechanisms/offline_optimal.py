@@ -49,12 +49,17 @@ class OfflineOptimal:
         frac = np.where(end > start, frac, 1.0)
         end = np.maximum(end, start)
         H = sc.n_slots
+        early = None
+        if sc.time_preference_c_per_kwh_h > 0:  # the drivers' time preference, as online (no risk: it knows)
+            tau = np.arange(H)[None, :]
+            inside = (tau >= start[:, None]) & (tau < end[:, None])
+            early = np.where(inside, sc.time_preference_c_per_kwh_h * np.maximum(end[:, None] - 1 - tau, 0) * sc.dt_h, 0.0)
         wp = WelfareProblem(
             dt_h=sc.dt_h, horizon=H, e_kwh=s["energy_kwh"].to_numpy(float), p_min_kw=np.zeros(len(s)),
             p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),
             start=start.astype(np.int64), end=end.astype(np.int64), a=sc.a_c_per_kw2h, b=sc.b_over(0, H),
             p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
-            storage=sc.storage, pi=pi, slot=0, last_fraction=frac,
+            storage=sc.storage, pi=pi, slot=0, last_fraction=frac, early_value_c_per_kwh=early,
         )
         t0 = time.perf_counter()
         self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)

@@ -95,7 +95,8 @@ def test_decomposition_with_partial_slots_reaches_the_centralised_optimum(seed):
 
 
 # ---------------------------------------------------------------------- runs through the CLI stack
-JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
+JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never",
+           "scenario.ev.time_preference_c_per_kwh_h=0"]  # the price cap is then pi eta + U'(p)
 
 
 def _dt_runs(compose, tmp_path, mechanism):
@@ -217,3 +218,35 @@ def test_fully_served_sessions_report_no_unmet_energy(compose, tmp_path):
                   tmp_path / mech, write=False)
         assert res.summary["sessions_fully_charged"] == res.summary["sessions_arrived"]
         assert (res.sessions["unmet_kwh"] == 0.0).all() and res.summary["energy_unmet_kwh"] == 0.0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_decomposition_with_departure_risk_reaches_the_centralised_optimum(seed):
+    """Early values and unmet weights (evsim.departures) are a per-entry price shift and a
+    per-EV penalty: the water-filling and the centralised solvers optimise the same objective."""
+    pb = random_slot_problem(np.random.default_rng(40 + seed), 100, 48, storage=bool(seed % 2),
+                             station_limit=("loose", "binding", "tight", "binding")[seed], infeasible_fraction=0.2,
+                             partial_fraction=0.5, departure_risk=True)
+    cen, sqp = Centralised().clear(pb), Centralised(solver="sqp").clear(pb)
+    lag = LagrangianMPC().clear(pb)
+    assert lag.diagnostics.converged
+    w_c = objective(pb, cen.plan)
+    assert abs(w_c - objective(pb, lag.plan)) <= 1e-6 * abs(w_c)
+    assert abs(w_c - objective(pb, sqp.plan)) <= 1e-7 * abs(w_c)
+    assert np.allclose(cen.p_kw, lag.p_kw, atol=1e-3)
+    # an EV short of energy values a kWh now at pi eta: the price never exceeds pi eta + w
+    assert lag.price_c_per_kwh[0] <= pb.pi_c_per_kwh * pb.eta.max() + pb.w.max() + 1e-6
+
+
+def test_early_value_front_loads_an_evs_charging():
+    """One EV, flat prices: with the drivers' time preference its charging moves to the first slots."""
+    pb = one_ev(5.0, H=4)
+    flat = LagrangianMPC(tol_kw=1e-8).clear(pb).plan.p_kw[0]
+    early = pb.replace(early_value_c_per_kwh=np.array([[3.0, 2.0, 1.0, 0.0]]))
+    d = LagrangianMPC(tol_kw=1e-8).clear(early)
+    assert np.allclose(flat, flat.mean(), atol=1e-5)  # equal slots: an even split
+    assert np.all(np.diff(d.plan.p_kw[0]) < 0) and d.plan.p_kw[0].sum() == pytest.approx(flat.sum(), rel=1e-9)
+    # stationarity by hand: w / (1 + p_tau) = lambda_tau - v_tau + nu, lambda_tau = 0.12 p_tau + 0.9
+    p = d.plan.p_kw[0]
+    nu = 10 / (1 + p) - (0.12 * p + 0.9) + np.array([3.0, 2.0, 1.0, 0.0])
+    assert np.ptp(nu) <= 1e-6

@@ -20,6 +20,7 @@ ev:
   eta: 1.0
   w: 10.0
   pi_c_per_kwh: 1000.0
+  time_preference_c_per_kwh_h: 0.0   # the paper's drivers are indifferent to when they charge
 dso:
   a_c_per_kw2h: 0.06
   b_c_per_kwh: 0.9

@@ -2,12 +2,13 @@
 
 EV i, given prices ``lambda``, solves (the rate form of `evsim.formulation`: money / dt)::
 
-    max  sum_{tau < window_i} f_tau w_i log(1 + p_tau) - lambda_tau p_tau  -  (pi / dt) u
+    max  sum_{tau < window_i} f_tau w_i log(1 + p_tau) + v_tau eta f_tau p_tau - lambda_tau p_tau  -  (pi / dt) u
     s.t. p_min <= p_tau <= p_max,   eta dt sum_tau f_tau p_tau + u = e,   u >= 0
 
 where ``f_tau`` is 1 except in the window's last slot, where it is the share of that slot the EV
 is planned to stay (``last_fraction``). Its KKT conditions give the water-filling curve
-``p_tau(nu) = clip(w / (lambda_tau / f_tau + nu) - 1, p_min, p_max)`` (``p_max`` where
+``p_tau(nu) = clip(w / (lambda_tau / f_tau - eta v_tau + nu) - 1, p_min, p_max)`` (``v``: the
+early value of energy, `SlotProblem.early_value_c_per_kwh`, 0 unless given; ``p_max`` where
 ``lambda_tau / f_tau + nu <= w / (1 + p_max)``) with one scalar ``nu`` per EV,
 ``nu >= nu_min = -pi eta``: in a partial last slot the EV pays the station's power for the
 whole slot but gets energy for its share of it. The delivered energy ``E(nu)`` is non-increasing in
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evsim.formulation import unmet_rate, utility_rate
+from evsim.formulation import early_value_rate, unmet_rate, utility_rate
 from evsim.market import SlotProblem
 
 __all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
@@ -70,11 +71,15 @@ class EvFleet:
         self._mask = mask
         p_min = problem.p_min_kw[idx]
         self._w = problem.w[idx][:, None]
+        # energy now is worth more than at the window's end: a per-entry price discount eta * v
+        ev = problem.early_value_c_per_kwh
+        self._early = None if ev is None else np.where(mask, ev[idx], 0.0) * problem.eta[idx][:, None]
         self._lo1 = (1.0 + p_min)[:, None]
         self._hi1 = (1.0 + problem.p_max_kw[idx])[:, None]
         self._c, self._e, self._win = c[idx], e[idx], window[idx]
         self._pi_rate = unmet_rate(problem.pi_c_per_kwh, problem.dt_h)
-        self._nu_min = -self._pi_rate * self._c  # = -pi eta
+        self._uw = np.ones(n) if problem.unmet_weight is None else problem.unmet_weight
+        self._nu_min = -self._pi_rate * self._c * self._uw[idx]  # = -pi eta (times the unmet weight)
         # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
         frac = problem.last_fraction[idx]
         self._last = self._win - 1
@@ -169,7 +174,10 @@ class EvFleet:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``."""
         pb = self.problem
         wt = pb.weights if self.problem.has_partial_slots else None
-        return float(np.sum(utility_rate(pb.w[:, None], p, wt) - lam[None, :] * p) - self._pi_rate * np.sum(u))
+        v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - lam[None, :] * p) - self._pi_rate * np.sum(self._uw * u))
+        if pb.early_value_c_per_kwh is not None:
+            v += float(np.sum(early_value_rate(pb.early_value_c_per_kwh, pb.eta, p, pb.weights)))
+        return v
 
     def _roots(self, lam, start):
         """Safeguarded Newton on ``E(nu) = e``, every row at once, with ``nu >= nu_min``.
@@ -192,6 +200,8 @@ class EvFleet:
         part, last = self._part, self._last
         if part.size:  # the partial entry's price lambda / f may be the window's lowest
             lam_min[part] = np.minimum(lam_min[part], lam[last[part]] / self._f_part)
+        if self._early is not None:  # a lower bound of the window's lowest effective price
+            lam_min = lam_min - self._early.max(axis=1)
         nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
@@ -212,6 +222,8 @@ class EvFleet:
             g1 = np.zeros(k)  # 1 - f: the share of the entry's energy that does not count
             g1[part] = 1.0 - self._f_part
             jl = last.copy()
+        if self._early is not None:
+            L -= self._early
         rows = np.arange(k)
         Lw, w, lo1, hi1 = L, self._w, self._lo1, self._hi1
         c, e, const, tol, numin = self._c, self._e, self._const, self._tol, nu_lo

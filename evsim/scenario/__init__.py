@@ -15,7 +15,7 @@ from evsim.formulation import scale_dso_cost
 from evsim.market import StorageState
 from evsim.scenario.prices import load_price_file, slot_prices
 from evsim.scenario.synthetic import draw_p_max, elaad_sessions, paper_sessions
-from evsim.scenario.traces import ACN_BUNDLED, load_acn, load_trace
+from evsim.scenario.traces import ACN_BUNDLED, acn_overruns_min, load_acn, load_trace
 
 __all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
 
@@ -45,6 +45,10 @@ class Scenario:
     g_min_kw: float
     storage: StorageState | None
     pi_c_per_kwh: float = 69.0
+    time_preference_c_per_kwh_h: float = 0.0
+    # departure overruns (actual - announced) [min] of sessions that ended before the run: the
+    # departure model's history (evsim.departures)
+    history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
 
@@ -71,6 +75,27 @@ def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
     return s.reset_index(drop=True)
 
 
+def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng: np.random.Generator,
+                    treatments: dict[str, int]) -> tuple[pd.DataFrame, np.ndarray]:
+    """What the market is told of departures (``scenario.departure_info``): the announcements as
+    they are; ``actual``, the real departures (an upper bound: no information is that good); or,
+    for generated sessions, ``noise``: announcements off by overruns drawn from the ACN-Data
+    sessions' own (the departure model then starts from that calibration)."""
+    s = sessions.copy()
+    if info == "actual":
+        s["announced_departure_min"] = s["departure_min"]
+        return s, np.zeros(0)
+    if info == "noise":
+        d = acn_overruns_min()
+        draw = d[rng.integers(0, d.size, size=len(s))]
+        announced = np.rint(s["departure_min"].to_numpy() - draw).astype(np.int64)
+        low = s["arrival_min"].to_numpy() + 1
+        treatments["noise_announcement_moved_after_arrival"] = int(np.sum(announced < low))
+        s["announced_departure_min"] = np.maximum(announced, low)
+        return s, d.copy()
+    return s, history
+
+
 def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     """Build the `Scenario` described by the (validated) ``scenario`` config node."""
     dt_min = int(round(cfg.dt_h * 60))
@@ -78,6 +103,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     duration_min = n_slots * dt_min
     treatments: dict[str, int] = {}
     start: pd.Timestamp | None = None
+    history = np.zeros(0)
     if cfg.source == "paper":
         sessions = paper_sessions(cfg, rng)
         n_plugs_default = len(sessions)
@@ -91,7 +117,8 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
                               f"(bundled: {', '.join(ACN_BUNDLED)})")
         # p_max per session is drawn after loading, so the draw count is known
         sessions, treatments, start, n_plugs_default = load_acn(
-            path, cfg.date, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw))
+            path, cfg.date, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw), str(cfg.request))
+        history = np.asarray(sessions.attrs.get("history_overrun_min", np.zeros(0)), dtype=float)
         if cfg.ev.p_max_choices_kw:
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
     elif cfg.source == "trace":
@@ -104,6 +131,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         n_plugs_default = len(sessions)
     else:  # validate() has checked the source already
         raise ConfigError(f"scenario.source={cfg.source!r} is invalid")
+    sessions, history = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments)
 
     late = sessions["arrival_min"].to_numpy() >= duration_min
     if late.any():
@@ -143,5 +171,6 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
+        history_overrun_min=history, time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
         start=start, treatments=treatments,
     )

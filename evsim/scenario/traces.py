@@ -7,6 +7,8 @@ kept and counted in ``treatments`` (reported in the run's summary), never repair
 
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,7 @@ import pandas as pd
 
 from evsim.errors import ConfigError, DataError
 
-__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace"]
+__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace", "acn_overruns_min"]
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 ACN_BUNDLED = {
@@ -79,12 +81,17 @@ def _minutes(ts: pd.Series, start: pd.Timestamp) -> np.ndarray:
 
 
 def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
-             p_max_kw: np.ndarray | float) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
+             p_max_kw: np.ndarray | float, request: str = "claimed"
+             ) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
     """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
     ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
 
     Announced departure = ``estimated_departure``, actual departure = ``departure``, request =
-    ``requested_energy (kWh)``. Returns (sessions, treatments, local start time, plugs at the site).
+    ``requested_energy (kWh)`` (``request="claimed"``) or ``delivered_energy (kWh)``
+    (``"delivered"``, what ACN's own controller delivered, as peers evaluate on). Returns
+    (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
+    ["history_overrun_min"]`` holds ``departure - estimated_departure`` [min] of the file's sessions
+    that ended before the run starts (the departure model's history, `evsim.departures`).
     """
     path = Path(path)
     df = _read(path)
@@ -92,7 +99,10 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     arrival = _times(df, "arrival", path)
     departure = _times(df, "departure", path)
     estimate = _times(df, "estimated_departure", path)
-    energy = _floats(df, "requested_energy (kWh)", path, min_value=0.0)
+    column = {"claimed": "requested_energy (kWh)", "delivered": "delivered_energy (kWh)"}[request]
+    if column not in df.columns:
+        raise DataError(f"{path}: scenario.request={request!r} needs the column {column!r}; found {list(df.columns)}")
+    energy = _floats(df, column, path, min_value=0.0)
     _check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
     try:
         day = pd.Timestamp(date)
@@ -136,7 +146,25 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
         "energy_kwh": e, "p_max_kw": p_max.copy(),
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
+    ended = (departure < start).to_numpy() & (estimate > arrival).to_numpy()
+    sessions.attrs["history_overrun_min"] = (
+        (departure[ended] - estimate[ended]).dt.total_seconds().to_numpy() / 60.0)
     return sessions, treatments, start, n_plugs
+
+
+@functools.lru_cache(maxsize=1)
+def acn_overruns_min() -> np.ndarray:
+    """``departure - estimated_departure`` [min] of every session of the bundled ACN-Data files
+    (both sites) with an estimate after its arrival: the calibration of ``departure_info=noise``."""
+    parts = []
+    for path in ACN_BUNDLED.values():
+        df = _read(Path(path))
+        arrival, departure, estimate = (_times(df, c, Path(path)) for c in ("arrival", "departure", "estimated_departure"))
+        ok = (estimate > arrival).to_numpy()
+        parts.append((departure[ok] - estimate[ok]).dt.total_seconds().to_numpy() / 60.0)
+    out = np.concatenate(parts)
+    out.setflags(write=False)
+    return out
 
 
 def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: np.ndarray | float

@@ -59,6 +59,8 @@ class WelfareProblem:
     pi: float  # value of a kWh not delivered [c/kWh]
     slot: int = 0
     last_fraction: np.ndarray | None = None  # (n,) share of the window's last slot, in (0, 1]; None: 1
+    early_value_c_per_kwh: np.ndarray | None = None  # (n, H) value of energy sooner (SlotProblem); None: 0
+    unmet_weight: np.ndarray | None = None  # (n,) share of pi an unmet kWh costs (SlotProblem); None: 1
 
     @property
     def n_ev(self) -> int:
@@ -82,12 +84,20 @@ class WelfareProblem:
         """Weight of unmet energy in the rate-form objective, ``pi / dt``."""
         return unmet_rate(self.pi, self.dt_h)
 
+    def early_rate(self) -> np.ndarray | None:
+        """``(n, H)`` the early value of a kW in each entry, ``eta v f`` [c/kWh]; None without one."""
+        if self.early_value_c_per_kwh is None:
+            return None
+        return np.asarray(self.early_value_c_per_kwh) * self.eta[:, None] * self.weights
+
     def welfare_c(self, p_kw, u_kwh, p_l_kw, p_s_kw) -> float:
         """Welfare of a full plan [c] (`evsim.formulation.welfare_parts`)."""
         wt = self.weights
         return welfare_parts(dt_h=self.dt_h, w=self.w, p_kw=np.where(wt > 0, p_kw, 0.0), weight=wt,
                              a_c_per_kw2h=self.a, b_c_per_kwh=self.b, g_kw=p_l_kw - p_s_kw, pi_c_per_kwh=self.pi,
-                             u_kwh=u_kwh, storage=self.storage, p_s_kw=p_s_kw).welfare_c
+                             u_kwh=u_kwh, storage=self.storage, p_s_kw=p_s_kw, eta=self.eta,
+                             early_value_c_per_kwh=self.early_value_c_per_kwh,
+                             unmet_weight=self.unmet_weight).welfare_c
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -117,6 +127,7 @@ def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
         p_l_min_kw=problem.p_l_min_kw, p_l_max_kw=problem.p_l_max_kw, g_min_kw=problem.g_min_kw,
         storage=problem.storage, pi=problem.pi_c_per_kwh, slot=problem.slot,
         last_fraction=problem.last_fraction if problem.has_partial_slots else None,
+        early_value_c_per_kwh=problem.early_value_c_per_kwh, unmet_weight=problem.unmet_weight,
     )
 
 
@@ -161,7 +172,7 @@ class _Structure:
 
         add(2 * wp.a * I, self.i_l, self.i_l)
         c = np.zeros(self.nz)
-        c[self.i_u:self.i_u + n] = wp.pi_rate
+        c[self.i_u:self.i_u + n] = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight))
         c[self.i_l:self.i_l + H] = wp.b
         g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
         h_l = [np.full(H, wp.g_min_kw)]
@@ -191,6 +202,8 @@ class _Structure:
                              np.full(self.ns, st.p_max_kw if st is not None else 0.0)])
         self.x_l, self.x_u = lo, hi
         self.w_m = wp.w[rows] * self.f_m  # utility weight of each entry
+        early = wp.early_rate()
+        self.early_m = early[rows, cols] if early is not None else 0.0
 
     def P(self, p: np.ndarray) -> sp.csc_matrix:
         h = self.w_m / (1.0 + p) ** 2
@@ -201,7 +214,7 @@ class _Structure:
     def c(self, p: np.ndarray) -> np.ndarray:
         h = self.w_m / (1.0 + p) ** 2
         c = self.c_const.copy()
-        c[:self.m] = -self.w_m / (1.0 + p) - h * p
+        c[:self.m] = -self.w_m / (1.0 + p) - h * p - self.early_m
         return c
 
     def objective(self, z: np.ndarray) -> float:

@@ -133,7 +133,9 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     C = c_all[act][:, None] * Wt[act]  # energy per kW of each entry [h]
     w = wp.w[act][:, None] * np.where(Mk > 0, Wt[act], 1.0)  # utility weight of each entry (masked outside)
     lo, hi = pmin_all[act][:, None], pmax_all[act][:, None]
-    pi = wp.pi_rate
+    pi = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight)[act])
+    early = wp.early_rate()
+    E = early[act] * Mk if early is not None else 0.0  # the early value of a kW per entry
     H2, G, h, K = _dso_blocks(wp, Mk.sum(axis=0) == 0)
     nz2 = H2.shape[0]
     b_lin = np.asarray(wp.b, dtype=float)
@@ -170,7 +172,7 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     dl = np.where(Mk > 0, p - lo, 1.0)
     dh = np.where(Mk > 0, hi - p, 1.0)
     for it in range(1, max_iter + 1):
-        gp = -w / (1.0 + p)
+        gp = -w / (1.0 + p) - E
         r_stat = (gp + C * nu[:, None] + lam[None, :] - zl + zh) * Mk
         r_u = pi + nu - zu
         g2 = grad2(z2)

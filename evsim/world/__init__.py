@@ -28,6 +28,7 @@ import numpy as np
 import simpy
 from simpy.events import Event
 
+from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import marginal_cost, stay_slots
 from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
@@ -118,7 +119,7 @@ class World:
 
     def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
                  horizon: str = "latest_departure", horizon_slots: int = 96,
-                 initial_price_c_per_kwh: float = 16.0,
+                 initial_price_c_per_kwh: float = 16.0, departure_risk: str = "early_value",
                  on_solver_failure: str = "fallback", progress: str = "never"):
         self.sc = scenario
         self.mechanism = mechanism
@@ -148,6 +149,12 @@ class World:
         self.x_kwh = scenario.storage.x_kwh if scenario.storage is not None else 0.0
         self.prev_price = np.array([float(initial_price_c_per_kwh)])
         self.free_plugs = scenario.n_plugs
+        # what the market believes of departures: the announcements, corrected by the overruns of
+        # sessions that have already ended (evsim.departures); never a session's real departure
+        self.departure_risk = departure_risk
+        self.time_preference = float(scenario.time_preference_c_per_kwh_h)
+        self.departures = DepartureModel(scenario.history_overrun_min)
+        self._ended: list[int] = []  # sessions left since the model was last updated
         self.queue: list[int] = []
         self.env = simpy.Environment()
         self._applied: _Applied | None = None
@@ -171,6 +178,7 @@ class World:
             self.status[i] = LEFT_QUEUE
             return
         self.status[i] = DEPARTED
+        self._ended.append(i)
         self.free_plugs += 1
         while self.queue and self.free_plugs > 0:
             self._plug(self.queue.pop(0))
@@ -193,17 +201,65 @@ class World:
                 return
             self._clear(k)
 
+    def _planned_ends(self, k: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each EV's planned window end and last fraction: its announcement, or, for an EV
+        already past it, the median remaining stay of sessions that overran as long."""
+        end, frac = self.end_slot[rows], self.end_fraction[rows]
+        if self._ended:
+            done = np.asarray(self._ended)
+            self.departures.add(self.leave[done] - self.announced[done])
+            self._ended.clear()
+        now = k * self.sc.dt_min
+        over = self.announced[rows] <= now
+        if np.any(over):
+            elapsed = now - self.announced[rows[over]]
+            until = now + np.ceil(self.departures.reestimate(elapsed, floor_min=self.sc.dt_min)).astype(np.int64)
+            e2, f2 = stay_slots(until, self.sc.dt_min, self.sc.n_slots)
+            end, frac = end.copy(), frac.copy()
+            end[over], frac[over] = e2, f2
+            self.rec.counts["overstay_reestimates"] += int(over.sum())
+        return end, frac
+
+    def _departure_risk(self, k: int, rows: np.ndarray, H: int, window: np.ndarray) -> dict:
+        """What a kWh delivered in each slot of the horizon is worth over one delivered in the
+        window's last slot [c/kWh] (``early_value_c_per_kwh``) and what share of ``pi`` a kWh
+        unmet at the end costs (``unmet_weight``). With ``S_tau`` the probability that the EV is
+        still plugged in at slot tau (`evsim.departures`), the expected unmet energy falls by
+        ``S_tau`` per kWh delivered at tau: ``early_value = pi (S_tau - S_last)`` and
+        ``unmet_weight = S_last``, so that a kWh at tau is worth ``pi S_tau`` to an EV that falls
+        short, and the price cap stays ``pi eta + U'``. The drivers' time preference adds its
+        value per hour sooner."""
+        out = {}
+        if not rows.size:
+            return out
+        last = np.clip(window - 1, 0, H - 1)
+        value = np.zeros((rows.size, H))
+        if self.time_preference > 0:
+            value += self.time_preference * np.maximum(last[:, None] - np.arange(H)[None, :], 0) * self.sc.dt_h
+        if self.departure_risk == "early_value" and self.departures.trusted():
+            now = k * self.sc.dt_min
+            s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min)
+            s_last = np.clip(s[np.arange(rows.size), last], 1e-3, 1.0)
+            value += np.maximum(self.pi * (s - s_last[:, None]), 0.0)
+            if np.any(s_last < 1.0):
+                out["unmet_weight"] = s_last
+        value *= np.arange(H)[None, :] < window[:, None]
+        if np.any(value > 0):
+            out["early_value_c_per_kwh"] = value
+        return out
+
     def _problem(self, k: int) -> tuple[SlotProblem, np.ndarray]:
         sc = self.sc
         rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
+        end_slot, end_fraction = self._planned_ends(k, rows)
         # the run's end is a hard horizon: nothing can be planned past the last slot
-        rel = self.end_slot[rows] - k
+        rel = end_slot - k
         if self.horizon_mode == "fixed":
             H = self.horizon_slots
         else:
             H = int(min(max(1, rel.max(initial=1)), self.horizon_slots))
         window = np.clip(rel, 0, H)
-        frac = np.where(rel <= H, self.end_fraction[rows], 1.0)  # a horizon cut ends on a whole slot
+        frac = np.where(rel <= H, end_fraction, 1.0)  # a horizon cut ends on a whole slot
         e = self.remaining[rows]
         eta = self.eta[rows]
         # p_min cannot force more energy than requested: it is lowered where it would
@@ -221,6 +277,7 @@ class World:
             b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
             pi_c_per_kwh=self.pi, prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
+            **self._departure_risk(k, rows, H, window),
         )
         return problem, rows
 

@@ -1,0 +1,86 @@
+"""The information model: what the market may know of departures, the departure model learned
+from sessions that ended, overstays, and the peers' baselines on real data."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from evsim.departures import DepartureModel
+from evsim.recorder import Recorder
+from evsim.world import World
+from mechanisms.lagrangian_mpc import LagrangianMPC
+from tests.test_world import make_scenario
+
+
+class Recording(LagrangianMPC):
+    """The paper's mechanism, keeping every slot problem it was given."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def clear(self, problem):
+        self.seen.append(problem)
+        return super().clear(problem)
+
+
+def _problems(sc):
+    mech = Recording()
+    World(sc, mech, Recorder(sc)).run()
+    return mech.seen
+
+
+def _same(a, b) -> bool:
+    def eq(x, y):
+        if x is None or y is None:
+            return x is y
+        return np.array_equal(np.asarray(x), np.asarray(y))
+    return all(eq(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a) if f.name != "storage")
+
+
+def test_no_mechanism_sees_a_real_departure_before_it_happens():
+    """Two runs whose sessions differ only in when EV 0 really leaves (both after its
+    announcement): every slot problem up to that departure is the same."""
+    base = dict(arrival_min=[0, 0, 30], announced_departure_min=[60, 240, 200], energy_kwh=[20.0, 10.0, 8.0])
+    early = make_scenario({**base, "departure_min": [100, 240, 200]}, n_slots=16)
+    late = make_scenario({**base, "departure_min": [220, 240, 200]}, n_slots=16)
+    a, b = _problems(early), _problems(late)
+    first_diff = next(i for i, (x, y) in enumerate(zip(a, b)) if not _same(x, y))
+    assert first_diff * 15 >= 100  # only once EV 0 has left in the first run
+    # and EV 0, past its announcement (60 min), was still in the market until then
+    assert all(0 in p.ev_id and p.window[list(p.ev_id).index(0)] >= 1 for p in a[5:7])
+
+
+def test_actual_departure_info_is_the_upper_bound(compose):
+    from evsim.app import run
+    over = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
+    told = run(compose(*over), "unused", write=False).summary
+    knows = run(compose(*over, "scenario.departure_info=actual"), "unused", write=False).summary
+    assert knows["energy_delivered_kwh"] >= told["energy_delivered_kwh"]
+    with pytest.raises(Exception, match="scenario.departure_info='noise' is invalid: allowed for source 'acn'"):
+        run(compose(*over, "scenario.departure_info=noise"), "unused", write=False)
+
+
+def test_noise_announcements_are_calibrated_on_acn(compose):
+    from evsim.scenario import build_scenario
+    from evsim.scenario.traces import acn_overruns_min
+    cfg = compose("scenario=workplace_day", "scenario.n_sessions=2000", "scenario.departure_info=noise").scenario
+    sc = build_scenario(cfg, np.random.default_rng(0))
+    s = sc.sessions
+    d = (s["departure_min"] - s["announced_departure_min"]).to_numpy()
+    ref = acn_overruns_min()
+    assert np.median(d) == pytest.approx(np.median(ref), abs=15)  # the ACN overrun, up to the arrival clip
+    assert (s["announced_departure_min"] > s["arrival_min"]).all()
+    assert sc.history_overrun_min.size == ref.size  # the model starts from the calibration
+
+
+def test_departure_model_by_hand():
+    m = DepartureModel(np.arange(100.0), min_history=10)  # overruns 0, 1, ..., 99 minutes
+    s = m.survival(np.array([-10.0, 50.0]), np.array([0.0, 10.0, 60.0]))
+    assert s[0] == pytest.approx([1.0, 0.99, 0.49])  # P(D > 0) = 99/100, P(D > 50) = 49/100
+    assert s[1] == pytest.approx([1.0, 39 / 49, 0.0])  # given D > 50: P(D > 60) = 39/49
+    assert m.reestimate(np.array([49.5]), floor_min=1.0)[0] == pytest.approx(24.5)  # median of 50..99 minus 49.5
+    untrained = DepartureModel(np.arange(5.0), min_history=10)
+    assert untrained.survival(np.array([-30.0]), np.array([0.0, 20.0, 40.0]))[0].tolist() == [1.0, 1.0, 0.0]
+    assert untrained.reestimate(np.array([10.0]), floor_min=15.0)[0] == 15.0
