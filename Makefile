@@ -40,6 +40,7 @@ bench: $(STAMP)
 # regenerate the generated pages (docs/paper_reproduction.{md,json}, docs/figures/) from the code
 docs: $(STAMP)
 	$(PY) -m evsim +experiment=paper_figures experiment.docs_dir=docs output.progress=never
+	$(PY) -m evsim +experiment=real_weeks experiment.docs_dir=docs output.progress=never
 
 figures: docs
 

@@ -21,6 +21,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.errors import ConfigError
@@ -386,4 +387,106 @@ to cheap hours; uncontrolled charging ignores the price.
 """
 
 
-EXPERIMENTS = {"paper_figures": paper_figures}
+# ---------------------------------------------------------------------------------------- real weeks
+def real_weeks(cfg: DictConfig, out: Path) -> Results:
+    """Every mechanism on real ACN-Data weeks of both sites (announced departures): delivered
+    energy against ``offline_optimal`` (which knows the real departures), peaks, limit violations,
+    payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
+    exp = cfg.experiment
+    rows, runs = [], {}
+    for week in exp.weeks:
+        site, date = str(week.site), str(week.date)
+        sc = _scenario(site)
+        with open_dict(sc):
+            sc.date = date
+            sc.n_days = int(exp.n_days)
+            sc.duration_h = 24.0 * int(exp.n_days)
+        base = copy.deepcopy(cfg)
+        with open_dict(base):
+            base.scenario = OmegaConf.merge(OmegaConf.structured(_schema_scenario()), sc)
+            base.output.ev_slots = False
+        for mech in exp.mechanisms:
+            r = _sub(base, out, f"{site}_{date}_{mech}", mech)
+            runs[(site, date, mech)] = r
+            s = r.summary
+            rows.append({"site": site, "week": date, "mechanism": mech, "sessions": s["sessions_arrived"],
+                         "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
+                         "slots_over_limit": s["slots_over_limit"],
+                         "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
+    table = pd.DataFrame(rows)
+    ref = table[table["mechanism"] == "offline_optimal"].set_index(["site", "week"])["delivered_kwh"]
+    table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))
+                               for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"])]
+    atomic_write_bytes(out / "real_weeks.csv", table.to_csv(index=False).encode())
+    fig_path = _fig_real_weeks(table, out / "figures")
+    lines = ["| site | week | mechanism | sessions | delivered [kWh] | % of offline_optimal | peak [kW] | "
+             "slots over the limit | paid [c/kWh] |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in table.itertuples():
+        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
+                     f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
+    doc = _real_weeks_doc("\n".join(lines), table, exp)
+    atomic_write_bytes(out / "real_weeks.md", doc.encode())
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    if exp.get("docs_dir"):
+        docs = Path(exp.docs_dir)
+        if not docs.is_absolute():
+            docs = Path(__file__).resolve().parent.parent / docs
+        (docs / "figures").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(fig_path, docs / "figures" / fig_path.name)
+        atomic_write_bytes(docs / "real_weeks.md", doc.encode())
+        atomic_write_bytes(docs / "real_weeks.csv", table.to_csv(index=False).encode())
+    first = next(iter(runs.values()))
+    first.summary = {**first.summary, "experiment": "real_weeks"}
+    first.write(out)
+    return first
+
+
+def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
+    from evsim.plots import STYLES, new_figure, save_figure
+    weeks = list(dict.fromkeys(zip(table["site"], table["week"])))
+    mechs = [m for m in dict.fromkeys(table["mechanism"]) if m != "offline_optimal"]
+    fig, ax = new_figure(figsize=(8, 4.4))
+    width = 0.8 / max(len(mechs), 1)
+    for j, m in enumerate(mechs):
+        sub = table[table["mechanism"] == m].set_index(["site", "week"])
+        vals = [sub["pct_of_offline"].get(w, np.nan) for w in weeks]
+        ax.bar(np.arange(len(weeks)) + (j - (len(mechs) - 1) / 2) * width, vals, width,
+               color=STYLES.get(m, {}).get("color", f"C{j}"),
+               label=m + (" (over the station limit)" if m == "uncontrolled" else ""))
+    ax.axhline(100, color="k", lw=0.8, ls=":", label="offline_optimal (knows real departures)")
+    ax.axhline(98, color="tab:red", lw=0.8, ls="--", label="98%")
+    ax.set_xticks(range(len(weeks)), [f"{s.replace('acn_', '')}\n{w}" for s, w in weeks], fontsize=8)
+    ax.set_ylabel("energy delivered [% of offline_optimal]")
+    lo = np.nanmin(table["pct_of_offline"].to_numpy())
+    ax.set_ylim(max(0.0, min(lo, 98) - 3), 104)
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=7, ncol=4, loc="outside lower center")
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("Real ACN weeks: energy delivered with announced departures", fontsize=10)
+    return save_figure(fig, out / "real_weeks.png")
+
+
+def _real_weeks_doc(table_md: str, table: pd.DataFrame, exp) -> str:
+    lag = table[table["mechanism"] == "lagrangian_mpc"]
+    llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
+    beats = [d >= llf.get((s, w), np.inf) - 1e-9 for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])]
+    return f"""# Real weeks: what each mechanism delivers on ACN-Data
+
+Generated by `make docs` (`python -m evsim +experiment=real_weeks experiment.docs_dir=docs`); every
+number below comes from that command (`real_weeks.csv` beside this page). Each week is {int(exp.n_days)}
+days of real sessions of one ACN site (150 kW station, 6.6 kW chargers, the drivers' requests
+and **announced** departures, `scenario.departure_info=announced`). `offline_optimal` alone knows
+the real departures: it is the bound. The online mechanisms see only what
+[the information model](departures.md) allows.
+
+![real weeks](figures/real_weeks.png)
+
+{table_md}
+
+`lagrangian_mpc` (default settings: departure risk `early_value`, time preference 3 c/kWh per
+hour) delivers {lag['pct_of_offline'].min():.1f}-{lag['pct_of_offline'].max():.1f}% of `offline_optimal` and at least
+what `llf` delivers in {sum(beats)} of {len(beats)} weeks; it never exceeds the station limit.
+`uncontrolled` delivers about as much as the optimum but only by going over the limit.
+"""
+
+
+EXPERIMENTS = {"paper_figures": paper_figures, "real_weeks": real_weeks}

@@ -84,3 +84,35 @@ def test_departure_model_by_hand():
     untrained = DepartureModel(np.arange(5.0), min_history=10)
     assert untrained.survival(np.array([-30.0]), np.array([0.0, 20.0, 40.0]))[0].tolist() == [1.0, 1.0, 0.0]
     assert untrained.reestimate(np.array([10.0]), floor_min=15.0)[0] == 15.0
+
+
+def test_sorted_baselines_by_hand():
+    from mechanisms.baselines import allocate_in_order, equal_share
+    need = np.array([5.0, 3.0, 4.0])
+    assert allocate_in_order(need, np.array([1, 2, 0]), 8.0).tolist() == [1.0, 3.0, 4.0]
+    assert allocate_in_order(need, np.array([0, 1, 2]), 100.0).tolist() == need.tolist()
+    assert equal_share(need, 9.0).tolist() == [3.0, 3.0, 3.0]
+    assert equal_share(need, 10.0) == pytest.approx([3.5, 3.0, 3.5])  # 3 met, the others share 7
+    assert equal_share(need, 20.0).tolist() == need.tolist()
+
+
+@pytest.mark.parametrize("name", ["edf", "llf", "round_robin"])
+def test_baselines_order_and_limit(name):
+    from evsim.market import SlotProblem
+    from evsim.testing import random_slot_problem
+    from mechanisms.baselines import EarliestDeadlineFirst, LeastLaxityFirst, RoundRobin
+    mech = {"edf": EarliestDeadlineFirst, "llf": LeastLaxityFirst, "round_robin": RoundRobin}[name]()
+    # two EVs, room for one: EV 1 leaves first (edf), EV 0 has the least slack (llf: 2 h - 20/10 = 0)
+    pb = SlotProblem(slot=0, dt_h=0.25, horizon=16, ev_id=[0, 1], e_kwh=[20.0, 2.0], p_max_kw=[10.0, 10.0],
+                     p_min_kw=[0.0, 0.0], eta=[1.0, 1.0], w=[10.0, 10.0], window=[8, 4], a_c_per_kw2h=0.06,
+                     b_c_per_kwh=0.9, p_l_min_kw=0.0, p_l_max_kw=10.0)
+    p = mech.clear(pb).p_kw
+    assert p.sum() == pytest.approx(10.0)
+    expected = {"edf": [2.0, 8.0], "llf": [10.0, 0.0], "round_robin": [5.0, 5.0]}[name]
+    assert p.tolist() == pytest.approx(expected)
+    for seed in range(5):
+        rp = random_slot_problem(np.random.default_rng(seed), 60, 24, storage=False, station_limit="binding",
+                                 partial_fraction=0.5)
+        d = mech.clear(rp)
+        assert d.p_kw.sum() <= rp.p_l_max_kw[0] * (1 + 1e-12) and np.all(d.p_kw >= 0)
+        assert np.all(d.p_kw <= rp.p_max_kw + 1e-12)

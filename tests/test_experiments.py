@@ -73,3 +73,24 @@ def test_committed_paper_reproduction_matches_its_command(tmp_path):
     assert (ROOT / "docs" / "paper_reproduction.md").read_text() == (out / "paper_reproduction.md").read_text()
     frame = load_sweep(out)
     assert frame.loc[frame["run"] == ".", "status"].item() == "complete"
+
+
+def test_committed_real_weeks_page_matches_its_command(tmp_path):
+    """The real-weeks study, run as a user runs it, reproduces the committed docs/real_weeks.*."""
+    import os
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    from tests.conftest import ROOT
+    out = tmp_path / "weeks"
+    res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=real_weeks", f"hydra.run.dir={out}",
+                          "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
+                         capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-2000:]
+    got, committed = pd.read_csv(out / "real_weeks.csv"), pd.read_csv(ROOT / "docs" / "real_weeks.csv")
+    pd.testing.assert_frame_equal(got, committed, rtol=1e-6, atol=1e-9)
+    assert (out / "real_weeks.md").read_text() == (ROOT / "docs" / "real_weeks.md").read_text()
+    # what the study reports: no mechanism but uncontrolled over the station limit
+    assert (got.loc[got["mechanism"] != "uncontrolled", "slots_over_limit"] == 0).all()
