@@ -21,6 +21,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -200,6 +201,8 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
     from evsim.plots import new_figure, plot_sessions, save_figure
     paths = []
     label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c != "runs"]
+    varying = [c for c in label_cols if table[c].nunique(dropna=False) > 1]
+    label_cols = varying or label_cols  # what is the same for every bar goes to the title
     labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
               .agg(" / ".join, axis=1) if label_cols else table.index.astype(str))
     for metric, title in FIGURES.items():
@@ -210,6 +213,16 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
         ax.set_xticks(range(len(table)), labels, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(title)
         ax.grid(alpha=0.3, axis="y")
+        values = table[f"{metric}_mean"].to_numpy(dtype=float)
+        if np.nanmin(values, initial=0.0) >= 0:
+            ax.set_ylim(bottom=0.0)
+        if np.all(values == 0):
+            ax.set_ylim(0.0, 1.0)
+            ax.text(0.5, 0.5, "0 in every run", transform=ax.transAxes, ha="center", va="center")
+        fixed = [f"{c} = {table[c].iloc[0]}" for c in table.columns
+                 if c not in label_cols and not c.endswith(("_mean", "_std")) and c != "runs"]
+        if fixed:
+            ax.set_title(", ".join(fixed), fontsize=8)
         paths.append(save_figure(fig, out / f"{metric}.png"))
     if frame is not None and root is not None and "mechanism" in frame.columns:
         # per EV, on one scenario and seed: the first complete run of each mechanism there
