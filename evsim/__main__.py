@@ -31,13 +31,15 @@ def _remove_if_empty_run(run_dir: Path) -> None:
 def main(cfg: DictConfig) -> None:
     from evsim.app import run
     from evsim.errors import ConfigError, DataError, RunInterrupted
+    from evsim.experiments import run_experiment
     from evsim.results import mark_incomplete
 
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
     try:
-        res = run(cfg, out)
+        preset = cfg.get("experiment") is not None and cfg.experiment.get("name")
+        res = run_experiment(cfg, out) if preset else run(cfg, out)
     except RunInterrupted as exc:
         print(f"evsim: {exc}", file=sys.stderr)
         raise SystemExit(143 if exc.signal == "SIGTERM" else 130) from None

@@ -19,8 +19,8 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from evsim.config import validate
-from evsim.formulation import horizon_slots
 from evsim.errors import ConfigError, OutputError, RunInterrupted
+from evsim.formulation import horizon_slots
 from evsim.market import Mechanism
 from evsim.metrics import summarise
 from evsim.recorder import Recorder
@@ -119,7 +119,7 @@ def _mark(out: Path, reason: str) -> None:
 def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechanism, seed: int, reason: str) -> None:
     """Write what was computed up to the interruption, marked incomplete with the reason."""
     try:
-        recorder.finish_sessions(world)
+        world.finish_sessions()
         partial = _assemble(recorder, scenario, mechanism, seed)
         partial.summary["incomplete"] = reason
         partial.write(out)
@@ -138,8 +138,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     """
     t_start = time.perf_counter()
     if cfg.get("experiment") is not None and cfg.experiment.get("name"):
-        from evsim.experiments import run_experiment
-        return run_experiment(cfg, Path(out_dir))
+        raise ConfigError(f"experiment={cfg.experiment.name!r}: a study preset runs through "
+                          "evsim.experiments.run_experiment (python -m evsim +experiment=NAME), not app.run")
     validate(cfg)
     seed = int(cfg.seed)
     rng_scenario, rng_mechanism = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from evsim.app import run
 from evsim.errors import ConfigError
 from evsim.results import Results, atomic_write_bytes
 
@@ -48,7 +49,6 @@ def _scenario(name: str) -> DictConfig:
 
 def _sub(cfg: DictConfig, out: Path, name: str, mechanism: str, overrides: dict | None = None) -> Results:
     """One complete evsim run of the experiment, in ``out/runs/<name>``."""
-    from evsim.app import run
     c = copy.deepcopy(cfg)
     with open_dict(c):
         c.experiment = None

@@ -18,10 +18,10 @@ import pandas as pd
 
 from evsim.formulation import dso_cost_rate, marginal_cost, storage_penalty_rate, utility_rate
 from evsim.market import SlotDecision, SlotProblem
+from evsim.status import result_names
 
 if TYPE_CHECKING:  # pragma: no cover
     from evsim.scenario import Scenario
-    from evsim.world import World
 
 __all__ = ["Recorder"]
 
@@ -119,25 +119,20 @@ class Recorder:
             self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), rows[nz], p_avg_kw[nz],
                              energy_kwh[nz], np.full(int(nz.sum()), price), p_kw[nz]))
 
-    def finish_sessions(self, world: "World") -> None:
-        from evsim.world import STATUS
-        sc = self.sc
-        ses = sc.sessions
-        paid = self.paid_c
-        status = np.array([STATUS[int(x)] for x in world.status], dtype=object)
-        still = (status == "plugged")
-        status = np.where(still, "plugged_at_end", status)
-        status = np.where(status == "departed", "served", status)
-        delivered = world.delivered
+    def finish_sessions(self, *, status: np.ndarray, arrival_min: np.ndarray, departure_min: np.ndarray,
+                        announced_min: np.ndarray, plug_in_min: np.ndarray, p_max_kw: np.ndarray, eta: np.ndarray,
+                        w: np.ndarray, requested_kwh: np.ndarray, delivered_kwh: np.ndarray) -> None:
+        """The ``sessions`` frame from the world's per-session arrays (``status``: `evsim.status` codes)."""
+        ses = self.sc.sessions
         self.sessions = pd.DataFrame({
             "session_id": ses["session_id"].to_numpy(),
-            "arrival_min": world.arrival, "departure_min": world.departure,
-            "announced_departure_min": world.announced,
-            "plug_in_min": world.plug_in,
-            "p_max_kw": world.p_max, "eta": world.eta, "w": world.w,
-            "requested_kwh": world.request, "delivered_kwh": delivered,
-            "unmet_kwh": _unmet(world.request, delivered),
-            "paid_c": paid, "status": status.astype(str),
+            "arrival_min": arrival_min, "departure_min": departure_min,
+            "announced_departure_min": announced_min,
+            "plug_in_min": plug_in_min,
+            "p_max_kw": p_max_kw, "eta": eta, "w": w,
+            "requested_kwh": requested_kwh, "delivered_kwh": delivered_kwh,
+            "unmet_kwh": _unmet(requested_kwh, delivered_kwh),
+            "paid_c": self.paid_c, "status": result_names(status),
         })
         self.sessions.index.name = "ev_id"
 

@@ -16,8 +16,8 @@ import time
 import numpy as np
 
 from evsim.errors import ConfigError, EvsimError
-from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.formulation import stay_slots
+from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.solvers.central import WelfareProblem, solve_welfare
 
 __all__ = ["OfflineOptimal"]

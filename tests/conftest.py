@@ -11,9 +11,10 @@ CONF = ROOT / "conf"
 @pytest.fixture
 def compose():
     """Compose a config through Hydra's compose API, as the CLI does."""
-    import evsim.config  # noqa: F401  (schemas and resolvers)
     from hydra import compose as _compose
     from hydra import initialize_config_dir
+
+    import evsim.config  # noqa: F401  (schemas and resolvers)
 
     def make(*overrides: str):
         with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from evsim.app import run
+from evsim.experiments import run_experiment
 
 
 def test_paper_figures_short(compose, tmp_path):
@@ -13,7 +13,7 @@ def test_paper_figures_short(compose, tmp_path):
                   "experiment.rho_sweep=[1.0]", "experiment.energy_scale_sweep=[1.0]",
                   "experiment.real_day.duration_h=8", "experiment.real_day.mechanisms=[uncontrolled,lagrangian_mpc]",
                   "output.progress=never")
-    res = run(cfg, tmp_path)
+    res = run_experiment(cfg, tmp_path)
     assert res.summary["experiment"] == "paper_figures"
     names = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"paper_fig1_no_storage.png", "paper_fig2_storage.png", "paper_fig3_net_power_soc.png",

@@ -13,9 +13,9 @@ from evsim.plots import new_figure, plot_convergence, plot_price, plot_sessions,
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    import evsim.config  # noqa: F401
     from hydra import compose, initialize_config_dir
 
+    import evsim.config  # noqa: F401
     from tests.conftest import CONF
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         paper = run(compose("config", overrides=["scenario.storage.rho=0.04", "output.progress=never",

@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 from evsim.analysis import load_sweep
 from evsim.app import run
 from evsim.errors import OutputError, RunInterrupted, SolverError
-from evsim.results import IncompleteRunError, load
 from evsim.market import Plan, objective
 from evsim.recorder import Recorder
+from evsim.results import IncompleteRunError, load
 from evsim.testing import random_slot_problem
 from evsim.world import World
 from mechanisms.centralised import Centralised

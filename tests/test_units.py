@@ -2,7 +2,6 @@
 money that adds up, partial last slots, and the stopping rule's welfare guarantee."""
 
 import numpy as np
-import pandas as pd
 import pytest
 from scipy.optimize import brentq
 

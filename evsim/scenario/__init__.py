@@ -7,6 +7,7 @@ random draw comes from the one `numpy.random.Generator` it is given.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
 import pandas as pd
 

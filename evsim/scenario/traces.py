@@ -8,7 +8,6 @@ kept and counted in ``treatments`` (reported in the run's summary), never repair
 from __future__ import annotations
 
 import functools
-
 from pathlib import Path
 
 import numpy as np

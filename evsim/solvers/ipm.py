@@ -33,7 +33,7 @@ import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from evsim.formulation import storage_qp_blocks
-from evsim.solvers.central import WelfareProblem, WelfareSolution
+from evsim.solvers.problem import WelfareProblem, WelfareSolution
 
 __all__ = ["solve_welfare_ipm", "IpmNotApplicable"]
 

@@ -34,15 +34,14 @@ from evsim.formulation import marginal_cost, stay_slots
 from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
+from evsim.status import CODE_NAMES, DEPARTED, LEFT_QUEUE, PENDING, PLUGGED, QUEUED, REJECTED
 
 __all__ = ["World", "PhaseTimeout", "PHASE_DEPART", "PHASE_ARRIVE", "PHASE_MARKET",
            "fallback_decision", "STATUS"]
 
 PHASE_DEPART, PHASE_ARRIVE, PHASE_MARKET = 0, 1, 2
 # session status codes
-PENDING, QUEUED, PLUGGED, DEPARTED, REJECTED, LEFT_QUEUE = range(6)
-STATUS = {PENDING: "pending", QUEUED: "queued", PLUGGED: "plugged", DEPARTED: "departed",
-          REJECTED: "rejected", LEFT_QUEUE: "left_queue"}
+STATUS = CODE_NAMES  # the session status codes (evsim.status)
 _TOL_KW = 1e-7
 
 
@@ -365,6 +364,12 @@ class World:
                              load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
                              n_plugged=int(np.sum(self.status == PLUGGED)))
 
+    def finish_sessions(self) -> None:
+        """Hand the sessions' state to the recorder (at the end, or when the run stops)."""
+        self.rec.finish_sessions(status=self.status, arrival_min=self.arrival, departure_min=self.departure,
+                                 announced_min=self.announced, plug_in_min=self.plug_in, p_max_kw=self.p_max,
+                                 eta=self.eta, w=self.w, requested_kwh=self.request, delivered_kwh=self.delivered)
+
     # ---------------------------------------------------------------- run
     def run(self) -> Recorder:
         prepare = getattr(self.mechanism, "prepare", None)
@@ -374,5 +379,5 @@ class World:
             self.env.process(self._ev(i))
         clock = self.env.process(self._clock())
         self.env.run(until=clock)
-        self.rec.finish_sessions(self)
+        self.finish_sessions()
         return self.rec

@@ -1,0 +1,93 @@
+"""The layers, read from the code's own imports (every import, inside functions too)."""
+
+import ast
+from pathlib import Path
+
+from tests.conftest import ROOT
+
+PACKAGES = ("evsim", "mechanisms")
+
+
+def _module(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            mod = _module(path)
+            found = set()
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.Import):
+                    found |= {a.name for a in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                    found.add(node.module)
+                    found |= {f"{node.module}.{a.name}" for a in node.names}
+            graph[mod] = found
+    return graph
+
+
+def _project_edges(graph):
+    mods = set(graph)
+    edges = {}
+    for mod, names in graph.items():
+        targets = set()
+        for name in names:
+            # the longest project module the name lives in (evsim.world.STATUS -> evsim.world)
+            parts = name.split(".")
+            for k in range(len(parts), 0, -1):
+                cand = ".".join(parts[:k])
+                if cand in mods and cand != mod:
+                    targets.add(cand)
+                    break
+        edges[mod] = targets
+    return edges
+
+
+def test_no_import_circle():
+    edges = _project_edges(_imports())
+    # a package's __init__ importing its own submodules is not a circle
+    def own(a, b):
+        return b.startswith(a + ".")
+    seen, stack, cycles = {}, [], []
+
+    def visit(m):
+        seen[m] = 1
+        stack.append(m)
+        for t in edges.get(m, ()):
+            if own(m, t):
+                continue
+            if seen.get(t) == 1:
+                cycles.append(stack[stack.index(t):] + [t])
+            elif t not in seen:
+                visit(t)
+        stack.pop()
+        seen[m] = 2
+
+    for m in sorted(edges):
+        if m not in seen:
+            visit(m)
+    assert not cycles, f"import circles: {cycles}"
+
+
+def test_upward_imports():
+    graph = _imports()
+    for mod, names in graph.items():
+        if mod.startswith("evsim"):
+            assert not any(n == "mechanisms" or n.startswith("mechanisms.") for n in names), \
+                f"{mod}: the library imports a plugin"
+        if mod.startswith(("mechanisms", "evsim.agents", "evsim.solvers", "evsim.formulation", "evsim.market")):
+            bad = [n for n in names if n.split(".")[0] == "simpy" or n.startswith(("evsim.world", "evsim.app"))]
+            assert not bad, f"{mod} imports {bad}: mechanisms, agents and solvers never see the world"
+
+
+def test_the_test_reads_the_imports_it_should():
+    """The walker itself: it sees imports inside functions (the circles used to hide there)."""
+    graph = _imports()
+    assert "evsim.app" in graph["evsim.__main__"] and "evsim.experiments" in graph["evsim.__main__"]
+    assert "evsim.solvers.ipm" in graph["evsim.solvers.central"]
