@@ -142,11 +142,11 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                           "evsim.experiments.run_experiment (python -m evsim +experiment=NAME), not app.run")
     validate(cfg)
     seed = int(cfg.seed)
-    rng_scenario, rng_mechanism = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    # the scenario's stream is the first child of the run's seed (the second is reserved: results
+    # of earlier versions, which spawned two, stay the same)
+    rng_scenario = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
     scenario = build_scenario(cfg.scenario, rng_scenario)
     mechanism = make_mechanism(cfg.mechanism)
-    if hasattr(mechanism, "seed"):
-        mechanism.seed(rng_mechanism)
     out = Path(out_dir)
     if write:
         _refuse_reuse(out)

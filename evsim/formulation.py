@@ -28,7 +28,7 @@ import numpy as np
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
     "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
-    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
@@ -124,6 +124,12 @@ def horizon_slots(horizon_h: float, dt_min: int) -> int:
     """The number of whole slots of ``dt_min`` minutes in a horizon of ``horizon_h`` hours (>= 1):
     the horizon is a time, so it covers the same hours at any slot length."""
     return max(1, int(round(horizon_h * 60.0, 6)) // int(dt_min))
+
+
+def over_limit(load_kw, limit_kw):
+    """A load above the station limit by more than rounding (1e-9 relative, 1e-9 kW): the one
+    test the world, the recorder and the summary share."""
+    return np.asarray(load_kw) > np.asarray(limit_kw) * (1 + 1e-9) + 1e-9
 
 
 def stay_slots(departure_min, dt_min: int, n_slots: int) -> tuple[np.ndarray, np.ndarray]:

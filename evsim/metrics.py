@@ -64,7 +64,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "peak_load_kw": peak,
         "mean_load_kw": mean,
         "load_factor": mean / peak if peak > 0 else 0.0,
-        "slots_over_limit": int(np.sum(over > 1e-6 * np.maximum(1.0, limit))),
+        "slots_over_limit": int(slots["over_limit"].sum()),  # the recorder's test (formulation.over_limit)
         "max_over_limit_kw": float(max(over.max(initial=0.0), 0.0)),
         "peak_grid_kw": float(grid.max()) if grid.size else 0.0,
         "min_grid_kw": float(grid.min()) if grid.size else 0.0,

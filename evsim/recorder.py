@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from evsim.formulation import dso_cost_rate, marginal_cost, storage_penalty_rate, utility_rate
+from evsim.formulation import dso_cost_rate, marginal_cost, over_limit, storage_penalty_rate, utility_rate
 from evsim.market import SlotDecision, SlotProblem
 from evsim.status import result_names
 
@@ -101,7 +101,7 @@ class Recorder:
         si["floats"][k] = d.floats
         sb["converged"][k] = d.converged
         sb["fallback"][k] = d.fallback
-        sb["over_limit"][k] = load_kw > sc.p_l_max_kw * (1 + 1e-9) + 1e-9
+        sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
         self.status[k] = d.status
         if d.fallback:
             self.counts["slots_fallback"] += 1

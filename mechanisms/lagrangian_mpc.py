@@ -168,6 +168,8 @@ class LagrangianMPC:
             p0 *= limit / total
             note = f"EV setpoints scaled by {limit / total:.6f} to the station limit"
         iters = state["evals"]
+        if dso.qp is not None and dso.qp.retries:
+            note = "; ".join(x for x in (note, f"DSO QP solved again 100x looser in {dso.qp.retries} round(s)") if x)
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=residuals[-1], converged=bool(converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),

@@ -121,3 +121,14 @@ def test_ipm_equals_sqp_on_random_problems(n, H, seed, storage, limit, infeasibl
     assert np.all(sol.u_kwh >= -1e-9)
     assert np.all(sol.p_kw >= pb.p_min_kw[:, None] * pb.mask - 1e-9)
     assert np.all(sol.p_kw <= pb.p_max_kw[:, None] + 1e-9)
+
+
+def test_the_interior_point_method_itself_solves_storage_problems():
+    """The storage comparisons above mean something only if the interior point solved them:
+    on the parametrised storage cases it must not fall back to SQP."""
+    methods = []
+    for seed, limit in [(0, "loose"), (1, "binding"), (2, "tight"), (3, "binding"), (4, "loose"), (5, "tight")]:
+        pb = random_slot_problem(np.random.default_rng(seed), 40, 48, storage=True, station_limit=limit,
+                                 infeasible_fraction=0.2, partial_fraction=0.5)
+        methods.append(solve_welfare(from_slot_problem(pb), method="ipm").method)
+    assert methods.count("ipm") == len(methods), methods

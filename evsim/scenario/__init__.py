@@ -132,6 +132,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         n_plugs_default = len(sessions)
     else:  # validate() has checked the source already
         raise ConfigError(f"scenario.source={cfg.source!r} is invalid")
+    treatments.update(sessions.attrs.get("treatments", {}))
     sessions, history = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments)
 
     late = sessions["arrival_min"].to_numpy() >= duration_min

@@ -38,10 +38,13 @@ def paper_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
     lo, hi = (float(x) * 60 for x in cfg.arrival_window_h)
     arrival = np.floor(rng.uniform(lo, hi, n)).astype(np.int64)
     dwell = rng.uniform(*(float(x) * 60 for x in cfg.dwell_h), n)
-    departure = np.minimum(arrival + np.maximum(np.round(dwell), 1).astype(np.int64), end)
-    departure = np.maximum(departure, arrival + 1)
+    departure = np.minimum(arrival + np.round(dwell).astype(np.int64), end)
+    short = departure <= arrival  # a stay under a minute, or cut to nothing at the end
+    departure = np.where(short, arrival + 1, departure)
     energy = rng.uniform(*(float(x) for x in cfg.energy_kwh), n)
-    return _frame(arrival, departure, departure, energy, draw_p_max(rng, n, cfg.ev))
+    s = _frame(arrival, departure, departure, energy, draw_p_max(rng, n, cfg.ev))
+    s.attrs["treatments"] = {"stays_under_a_minute_set_to_one_minute": int(short.sum())}
+    return s
 
 
 def _read_elaad(name: str) -> pd.DataFrame:
@@ -84,9 +87,14 @@ def elaad_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
     clock_min = quarter * 15 + rng.integers(0, 15, size=n)
     arrival = (clock_min - int(round(cfg.start_hour * 60))) % (24 * 60)
     dwell_h = _sample_exceedance(conn, rng.uniform(size=n))
-    departure = arrival + np.maximum(np.round(dwell_h * 60), 1).astype(np.int64)
-    e = np.maximum(_sample_exceedance(energy, rng.uniform(size=n)), 0.1)
-    return _frame(arrival.astype(np.int64), departure, departure, e, draw_p_max(rng, n, cfg.ev))
+    stay = np.round(dwell_h * 60).astype(np.int64)
+    departure = arrival + np.maximum(stay, 1)
+    raw = _sample_exceedance(energy, rng.uniform(size=n))
+    e = np.maximum(raw, 0.1)
+    s = _frame(arrival.astype(np.int64), departure, departure, e, draw_p_max(rng, n, cfg.ev))
+    s.attrs["treatments"] = {"stays_under_a_minute_set_to_one_minute": int(np.sum(stay < 1)),
+                             "requests_under_0.1_kwh_set_to_0.1": int(np.sum(raw < 0.1))}
+    return s
 
 
 def _frame(arrival, departure, announced, energy, p_max) -> pd.DataFrame:

@@ -126,7 +126,8 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     arr_min = _minutes(arrival.iloc[sub], start)
     dep_min = _minutes(departure.iloc[sub], start)
     est_min = _minutes(estimate.iloc[sub], start)
-    dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute
+    sub_minute = dep_min < arr_min + 1
+    dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute (counted)
     est_bad = est_min <= arr_min
     announced = np.where(est_bad, dep_min, est_min)
     e = energy[sub]
@@ -135,6 +136,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "acn_estimate_not_after_arrival_used_departure": int(est_bad.sum()),
         "acn_departed_before_estimate": int(np.sum(dep_min < announced)),
         "acn_departed_after_estimate": int(np.sum(dep_min > announced)),
+        "acn_stays_under_a_minute_set_to_one_minute": int(sub_minute.sum()),
         "acn_request_exceeds_announced_stay": int(np.sum(e > p_max * (announced - arr_min) / 60.0)),
         "acn_request_unclaimed": int(np.sum(df["claimed"].iloc[sub].astype(str).str.lower() != "true"))
         if "claimed" in df.columns else 0,

@@ -91,10 +91,6 @@ class QPResult:
     dual_res: float
     duality_gap: float
 
-    def is_optimal(self, eps: float = 1e-6) -> bool:
-        return (self.status is SolverStatus.SOLVED and self.primal_res <= eps
-                and self.dual_res <= eps)
-
 
 def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int, assume_feasible: bool = False) -> None:
     solver.settings.eps_abs = eps_abs

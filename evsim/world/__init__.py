@@ -30,7 +30,7 @@ from simpy.events import Event
 
 from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
-from evsim.formulation import marginal_cost, stay_slots
+from evsim.formulation import marginal_cost, over_limit, stay_slots
 from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -314,7 +314,7 @@ class World:
         limit = sc.p_l_max_kw
         total = p.sum()
         if decision.enforce_station_limit and total > limit:
-            if total > limit * (1 + 1e-9) + 1e-9:  # more than rounding: the mechanism overdrew
+            if over_limit(total, limit):  # more than rounding: the mechanism overdrew
                 counts["slots_station_limit_enforced_by_world"] += 1
             p *= limit / total
         p_s = decision.p_s_kw
