@@ -21,6 +21,7 @@ import argparse  # noqa: E402
 import csv  # noqa: E402
 import os  # noqa: E402
 import platform  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -103,6 +104,7 @@ def full_run(args, repeats):
     walls, rss = [], []
     for _ in range(repeats):
         env = dict(os.environ, MPLBACKEND="Agg")
+        shutil.rmtree(OUT / "tmp_run", ignore_errors=True)  # evsim never writes over an earlier run
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "evsim", *args, "hydra.run.dir=" + str(OUT / "tmp_run"),
                                  "output.progress=never"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
@@ -220,7 +222,6 @@ def main(argv=None) -> int:
         wr.writeheader()
         for r in slot_rows + run_rows:
             wr.writerow(r)
-    import shutil
     shutil.rmtree(OUT / "tmp_run", ignore_errors=True)
     return 0
 
