@@ -34,15 +34,15 @@ def measure(date: str, mechanism: str = "lagrangian_mpc") -> dict:
 
 def main(argv: list[str]) -> int:
     days = argv or DAYS
-    print("| JPL day | paid per kWh at 5 / 15 / 30 min [c] | paid 5:15 | paid 30:15 | price max 5:15, 30:15 | "
-          "delivered 5:15 |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| JPL day | paid per kWh at 5 / 15 / 30 min [c] | paid 5:15 | paid 30:15 | price max at 15 min [c/kWh] | "
+          "price max 5:15, 30:15 | delivered 5:15 |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     with initialize_config_module("conf", version_base="1.3"):
         for day in days:
             m = measure(day)
             b = m[15]
             print(f"| {day} | {m[5]['paid']:.1f} / {b['paid']:.1f} / {m[30]['paid']:.1f} | "
-                  f"{m[5]['paid'] / b['paid']:.3f} | {m[30]['paid'] / b['paid']:.3f} | "
+                  f"{m[5]['paid'] / b['paid']:.3f} | {m[30]['paid'] / b['paid']:.3f} | {b['price_max']:.1f} | "
                   f"{m[5]['price_max'] / b['price_max']:.3f}, {m[30]['price_max'] / b['price_max']:.3f} | "
                   f"{m[5]['delivered'] / b['delivered']:.3f} |", flush=True)
     return 0

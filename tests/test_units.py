@@ -94,8 +94,7 @@ def test_decomposition_with_partial_slots_reaches_the_centralised_optimum(seed):
 
 
 # ---------------------------------------------------------------------- runs through the CLI stack
-JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never",
-           "scenario.ev.time_preference_c_per_kwh_h=0"]  # the price cap is then pi eta + U'(p)
+JPL_DAY = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
 
 
 def _dt_runs(compose, tmp_path, mechanism):
