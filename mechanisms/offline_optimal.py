@@ -57,9 +57,10 @@ class OfflineOptimal:
         wp = WelfareProblem(
             dt_h=sc.dt_h, horizon=H, e_kwh=s["energy_kwh"].to_numpy(float), p_min_kw=np.zeros(len(s)),
             p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),
-            start=start.astype(np.int64), end=end.astype(np.int64), a=sc.a_c_per_kw2h, b=sc.b_over(0, H),
+            start=start.astype(np.int64), end=end.astype(np.int64), a_c_per_kw2h=sc.a_c_per_kw2h,
+            b_c_per_kwh=sc.b_over(0, H),
             p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
-            storage=sc.storage, pi=pi, slot=0, last_fraction=frac, early_value_c_per_kwh=early,
+            storage=sc.storage, pi_c_per_kwh=pi, slot=0, last_fraction=frac, early_value_c_per_kwh=early,
         )
         t0 = time.perf_counter()
         self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)

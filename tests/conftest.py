@@ -27,3 +27,20 @@ def compose():
 TINY = ["scenario.duration_h=4", "scenario.n_sessions=6", "scenario.arrival_window_h=[0,2]",
         "scenario.dwell_h=[1,2]", "scenario.energy_kwh=[5,15]", "output.figures=false",
         "output.progress=never"]
+
+
+def assert_energy_physical(sessions, run_end_min=None):
+    """Each session's energy against what its stay allows, from the scenario's own numbers
+    (no identity of the recorder): none negative, none above its request, none above
+    ``eta * p_max`` times the time it was plugged in, nothing for a session never plugged in."""
+    import numpy as np
+    d = sessions["delivered_kwh"].to_numpy()
+    end = sessions["departure_min"].to_numpy()
+    if run_end_min is not None:
+        end = np.minimum(end, run_end_min)
+    plugged = sessions["plug_in_min"].to_numpy()
+    stay_h = np.where(plugged >= 0, np.maximum(end - plugged, 0), 0) / 60.0
+    cap = sessions["eta"].to_numpy() * sessions["p_max_kw"].to_numpy() * stay_h
+    assert (d >= -1e-12).all()
+    assert (d <= sessions["requested_kwh"].to_numpy() * (1 + 1e-12) + 1e-9).all()
+    assert (d <= cap * (1 + 1e-12) + 1e-9).all(), "more energy than the stay allows"

@@ -12,7 +12,7 @@ import pytest
 from evsim.app import run
 from evsim.market import Mechanism
 from evsim.results import load
-from tests.conftest import CONF, ROOT, TINY
+from tests.conftest import CONF, ROOT, TINY, assert_energy_physical
 
 MECHANISMS = sorted(p.stem for p in (CONF / "mechanism").glob("*.yaml"))
 
@@ -33,7 +33,7 @@ def test_every_mechanism_runs_end_to_end(compose, tmp_path, mechanism, storage):
     back = load(tmp_path)
     pd.testing.assert_frame_equal(back.slots, res.slots)
     s = res.summary
-    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    assert_energy_physical(res.sessions, run_end_min=16 * 15)
     assert s["energy_delivered_kwh"] == pytest.approx(res.ev_slots["energy_kwh"].sum())
     assert len(res.slots) == 16
     if mechanism != "uncontrolled":
@@ -114,6 +114,6 @@ def test_real_and_user_traces_run_end_to_end(compose, tmp_path, scenario):
                       "market.horizon=fixed", "market.horizon_h=12"), tmp_path / "run")
     s = res.summary
     assert s["sessions_arrived"] >= 2 and s["slots_not_converged"] == 0 and s["slots_over_limit"] == 0
-    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    assert_energy_physical(res.sessions)
     if scenario == "trace":
         assert res.sessions["delivered_kwh"].tolist() == pytest.approx([12.0, 30.0])

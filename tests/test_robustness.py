@@ -23,7 +23,7 @@ from mechanisms.centralised import Centralised
 from mechanisms.lagrangian_mpc import LagrangianMPC
 from mechanisms.offline_optimal import OfflineOptimal
 from mechanisms.uncontrolled import Uncontrolled
-from tests.conftest import ROOT
+from tests.conftest import ROOT, assert_energy_physical
 from tests.kkt import check_primal
 from tests.test_world import make_scenario
 
@@ -85,8 +85,7 @@ def test_world_invariants_for_every_mechanism(t, m):
     rec = Recorder(sc)
     World(sc, MECHS[m](), rec).run()
     s, ev, slots = rec.sessions, rec.ev_slots_frame(), rec.slots_frame()
-    assert np.allclose(s["delivered_kwh"] + s["unmet_kwh"], s["requested_kwh"])
-    assert (s["delivered_kwh"] <= s["requested_kwh"] + 1e-9).all()
+    assert_energy_physical(s, run_end_min=16 * 15)
     merged = ev.merge(s.reset_index(), on="ev_id")
     assert (merged["p_kw"] <= merged["p_max_kw"] + 1e-9).all()
     t0 = merged["slot"] * 15
@@ -317,6 +316,6 @@ def test_infeasible_requests_are_unmet_not_errors(compose, tmp_path):
                           "output.figures=false"), tmp_path / mech, write=False)
         s = res.summary
         assert s["energy_unmet_kwh"] > 0
-        assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+        assert_energy_physical(res.sessions)
         assert (res.sessions["unmet_kwh"] >= 0).all()
         assert s["slots_not_converged"] == 0, mech

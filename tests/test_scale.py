@@ -8,6 +8,7 @@ from evsim.market import objective
 from evsim.testing import random_slot_problem
 from mechanisms.centralised import Centralised
 from mechanisms.lagrangian_mpc import LagrangianMPC
+from tests.conftest import assert_energy_physical
 
 pytestmark = pytest.mark.slow
 
@@ -37,5 +38,5 @@ def test_a_10000_session_day(compose, tmp_path):
     s = res.summary
     assert s["sessions_arrived"] == 10000
     assert s["slots_not_converged"] == 0 and s["slots_over_limit"] == 0
-    assert s["energy_delivered_kwh"] + s["energy_unmet_kwh"] == pytest.approx(s["energy_requested_kwh"])
+    assert_energy_physical(res.sessions)
     assert res.ev_slots["energy_kwh"].sum() == pytest.approx(s["energy_delivered_kwh"])

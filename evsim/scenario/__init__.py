@@ -22,7 +22,7 @@ __all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
 
 SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
                    "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w")
-_PAD_SLOTS_H = 48  # price entries kept past the end of the run for long MPC horizons [h]
+_PRICE_PAD_H = 48  # hours of price entries kept past the end of the run, for long MPC horizons
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,7 +146,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     sessions = _complete(sessions, cfg.ev)
 
     d = cfg.dso
-    n_b = n_slots + int(_PAD_SLOTS_H * 60 // dt_min)
+    n_b = n_slots + int(_PRICE_PAD_H * 60 // dt_min)
     if d.price_series:
         series = load_price_file(d.price_series)
         b, filled = slot_prices(series, d.price_date, d.price_tz, cfg.start_hour, dt_min, n_b)

@@ -78,15 +78,15 @@ class _Structure:
             blocks_c.append(mat.col + c0)
             blocks_v.append(mat.data)
 
-        add(2 * wp.a * I, self.i_l, self.i_l)
+        add(2 * wp.a_c_per_kw2h * I, self.i_l, self.i_l)
         c = np.zeros(self.nz)
         c[self.i_u:self.i_u + n] = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight))
-        c[self.i_l:self.i_l + H] = wp.b
+        c[self.i_l:self.i_l + H] = wp.b_c_per_kwh
         g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
         h_l = [np.full(H, wp.g_min_kw)]
         h_u = [np.full(H, np.inf)]
         if st is not None:
-            blocks = storage_qp_blocks(st, wp.a, wp.b, dt)
+            blocks = storage_qp_blocks(st, wp.a_c_per_kw2h, wp.b_c_per_kwh, dt)
             K = blocks.K
             add(blocks.P[:H, H:], self.i_l, self.i_s)
             add(np.triu(blocks.P[H:, H:]), self.i_s, self.i_s)

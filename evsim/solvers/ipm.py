@@ -50,7 +50,7 @@ def _dso_blocks(wp: WelfareProblem, empty: np.ndarray):
     bound that the balance holds exactly would leave the barrier problem without interior."""
     H = wp.horizon
     st = wp.storage
-    a = wp.a
+    a = wp.a_c_per_kw2h
     I = np.eye(H)
     rows, rhs = [], []
 
@@ -69,7 +69,7 @@ def _dso_blocks(wp: WelfareProblem, empty: np.ndarray):
         add(I, np.where(empty, -np.inf, wp.g_min_kw))  # g = P_l without storage
         K = None
     else:
-        blocks = storage_qp_blocks(st, a, wp.b, wp.dt_h)
+        blocks = storage_qp_blocks(st, a, wp.b_c_per_kwh, wp.dt_h)
         K, H2 = blocks.K, blocks.P
         Z = np.zeros((H, H))
         add(np.hstack([I, Z]), l_min)
@@ -138,13 +138,13 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     E = early[act] * Mk if early is not None else 0.0  # the early value of a kW per entry
     H2, G, h, K = _dso_blocks(wp, Mk.sum(axis=0) == 0)
     nz2 = H2.shape[0]
-    b_lin = np.asarray(wp.b, dtype=float)
+    b_lin = np.asarray(wp.b_c_per_kwh, dtype=float)
 
     def grad2(z2):
         if st is None:
-            return 2 * wp.a * z2 + b_lin
+            return 2 * wp.a_c_per_kw2h * z2 + b_lin
         g = z2[:H] - z2[H:]
-        mc = 2 * wp.a * g + b_lin
+        mc = 2 * wp.a_c_per_kw2h * g + b_lin
         x = st.x_kwh - K @ z2[H:]
         return np.concatenate([mc, -mc - 2 * st.rho * (K.T @ (x - st.x_ref_kwh))])
 

@@ -28,13 +28,13 @@ class WelfareProblem:
     w: np.ndarray
     start: np.ndarray  # first slot of each EV's window
     end: np.ndarray  # one past its last slot
-    a: float
-    b: np.ndarray  # (H,)
+    a_c_per_kw2h: float
+    b_c_per_kwh: np.ndarray  # (H,)
     p_l_min_kw: np.ndarray
     p_l_max_kw: np.ndarray
     g_min_kw: float
     storage: StorageState | None
-    pi: float  # value of a kWh not delivered [c/kWh]
+    pi_c_per_kwh: float  # value of a kWh not delivered [c/kWh]
     slot: int = 0
     last_fraction: np.ndarray | None = None  # (n,) share of the window's last slot, in (0, 1]; None: 1
     early_value_c_per_kwh: np.ndarray | None = None  # (n, H) value of energy sooner (SlotProblem); None: 0
@@ -60,7 +60,7 @@ class WelfareProblem:
     @property
     def pi_rate(self) -> float:
         """Weight of unmet energy in the rate-form objective, ``pi / dt``."""
-        return unmet_rate(self.pi, self.dt_h)
+        return unmet_rate(self.pi_c_per_kwh, self.dt_h)
 
     def early_rate(self) -> np.ndarray | None:
         """``(n, H)`` the early value of a kW in each entry, ``eta v f`` [c/kWh]; None without one."""
@@ -72,7 +72,8 @@ class WelfareProblem:
         """Welfare of a full plan [c] (`evsim.formulation.welfare_parts`)."""
         wt = self.weights
         return welfare_parts(dt_h=self.dt_h, w=self.w, p_kw=np.where(wt > 0, p_kw, 0.0), weight=wt,
-                             a_c_per_kw2h=self.a, b_c_per_kwh=self.b, g_kw=p_l_kw - p_s_kw, pi_c_per_kwh=self.pi,
+                             a_c_per_kw2h=self.a_c_per_kw2h, b_c_per_kwh=self.b_c_per_kwh, g_kw=p_l_kw - p_s_kw,
+                             pi_c_per_kwh=self.pi_c_per_kwh,
                              u_kwh=u_kwh, storage=self.storage, p_s_kw=p_s_kw, eta=self.eta,
                              early_value_c_per_kwh=self.early_value_c_per_kwh,
                              unmet_weight=self.unmet_weight).welfare_c
@@ -101,9 +102,10 @@ def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
     return WelfareProblem(
         dt_h=problem.dt_h, horizon=problem.horizon, e_kwh=problem.e_kwh, p_min_kw=problem.p_min_kw,
         p_max_kw=problem.p_max_kw, eta=problem.eta, w=problem.w, start=np.zeros(n, dtype=np.int64),
-        end=problem.window.astype(np.int64), a=problem.a_c_per_kw2h, b=problem.b_c_per_kwh,
+        end=problem.window.astype(np.int64), a_c_per_kw2h=problem.a_c_per_kw2h,
+        b_c_per_kwh=problem.b_c_per_kwh,
         p_l_min_kw=problem.p_l_min_kw, p_l_max_kw=problem.p_l_max_kw, g_min_kw=problem.g_min_kw,
-        storage=problem.storage, pi=problem.pi_c_per_kwh, slot=problem.slot,
+        storage=problem.storage, pi_c_per_kwh=problem.pi_c_per_kwh, slot=problem.slot,
         last_fraction=problem.last_fraction if problem.has_partial_slots else None,
         early_value_c_per_kwh=problem.early_value_c_per_kwh, unmet_weight=problem.unmet_weight,
     )

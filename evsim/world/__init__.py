@@ -125,7 +125,7 @@ class World:
         self.rec = recorder
         self.horizon_mode = horizon
         self.horizon_slots = int(horizon_slots)
-        self.pi = float(scenario.pi_c_per_kwh)
+        self.pi_c_per_kwh = float(scenario.pi_c_per_kwh)
         self.on_failure = on_solver_failure
         self.progress = _Progress(scenario.n_slots, progress)
         s = scenario.sessions
@@ -239,7 +239,7 @@ class World:
             now = k * self.sc.dt_min
             s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min)
             s_last = np.clip(s[np.arange(rows.size), last], 1e-3, 1.0)
-            value += np.maximum(self.pi * (s - s_last[:, None]), 0.0)
+            value += np.maximum(self.pi_c_per_kwh * (s - s_last[:, None]), 0.0)
             if np.any(s_last < 1.0):
                 out["unmet_weight"] = s_last
         value *= np.arange(H)[None, :] < window[:, None]
@@ -275,7 +275,7 @@ class World:
             p_min_kw=p_min, eta=eta, w=self.w[rows], window=window, a_c_per_kw2h=sc.a_c_per_kw2h,
             b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
-            pi_c_per_kwh=self.pi, prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
+            pi_c_per_kwh=self.pi_c_per_kwh, prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
             **self._departure_risk(k, rows, H, window),
         )
         return problem, rows
