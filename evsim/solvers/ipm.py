@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-from evsim.formulation import storage_qp_blocks
+from evsim.formulation import marginal_cost, storage_qp_blocks
 from evsim.solvers.problem import WelfareProblem, WelfareSolution
 
 __all__ = ["solve_welfare_ipm", "IpmNotApplicable"]
@@ -142,9 +142,9 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
 
     def grad2(z2):
         if st is None:
-            return 2 * wp.a_c_per_kw2h * z2 + b_lin
+            return marginal_cost(wp.a_c_per_kw2h, z2, b_lin)
         g = z2[:H] - z2[H:]
-        mc = 2 * wp.a_c_per_kw2h * g + b_lin
+        mc = marginal_cost(wp.a_c_per_kw2h, g, b_lin)
         x = st.x_kwh - K @ z2[H:]
         return np.concatenate([mc, -mc - 2 * st.rho * (K.T @ (x - st.x_ref_kwh))])
 
