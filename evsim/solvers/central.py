@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import storage_qp_blocks
 from evsim.solvers.ipm import IpmNotApplicable, solve_welfare_ipm
-from evsim.solvers.piqp_qp import _STATUS, SolverStatus
+from evsim.solvers.piqp_qp import RETRY_LOOSENING, SolverStatus, configure, status_of
 from evsim.solvers.problem import WelfareProblem, WelfareSolution, from_slot_problem
 
 __all__ = ["WelfareProblem", "WelfareSolution", "solve_welfare", "from_slot_problem", "METHODS"]
@@ -135,21 +135,12 @@ class _Structure:
 
 
 def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
+    """A sparse PIQP solver with evsim's settings (`evsim.solvers.piqp_qp.configure`). Every
+    welfare problem is feasible by construction (u absorbs any request) and bounded, so
+    infeasibility detection is off; the objective is large (the unmet-energy penalty) next to the
+    curves' marginal terms, so the duality-gap test is tied to the tolerances."""
     solver = piqp.SparseSolver()
-    solver.settings.eps_abs = eps_abs
-    solver.settings.eps_rel = eps_rel
-    solver.settings.max_iter = max_iter
-    solver.settings.verbose = False
-    # Every welfare problem is feasible by construction (u absorbs any request) and bounded
-    # (strictly concave utility, bounded powers): an infeasibility "certificate" can only be a
-    # numerical artefact, seen on well-posed instances. Make the detection practically inert.
-    solver.settings.eps_primal_inf = 1e-30
-    solver.settings.eps_dual_inf = 1e-30
-    # the objective is large (the unmet-energy penalty) next to the curves' marginal terms:
-    # PIQP's default duality-gap test would stop while prices are still off by ~1e-4
-    if not gap_default:
-        solver.settings.eps_duality_gap_abs = eps_abs
-        solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
+    configure(solver, eps_abs, eps_rel, max_iter, assume_feasible=True, gap_default=gap_default)
     return solver
 
 
@@ -199,14 +190,14 @@ def _solve_welfare_sqp(wp: WelfareProblem, *, tol: float, max_iter: int, eps_abs
     for it in range(1, max_iter + 1):
         if it > 1:
             solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
-        status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
+        status = status_of(solver.solve())
         qp_iters += int(solver.result.info.iter)
         if status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
             # tight tolerances can stall the interior point: retry this step 100x looser
-            solver = _new_solver(eps_abs * 100, eps_rel * 100, qp_max_iter, gap_default=True)
+            solver = _new_solver(eps_abs * RETRY_LOOSENING, eps_rel * RETRY_LOOSENING, qp_max_iter, gap_default=True)
             zp = z[:s.m] if z is not None else p
             solver.setup(P=s.P(zp), c=s.c(zp), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
-            status = _STATUS.get(solver.solve(), SolverStatus.UNSOLVED)
+            status = status_of(solver.solve())
             qp_iters += int(solver.result.info.iter)
             retries += 1
         if status is not SolverStatus.SOLVED:

@@ -16,7 +16,11 @@ import piqp
 
 from evsim.errors import ProblemError
 
-__all__ = ["SolverStatus", "QP", "QPResult", "DenseQP"]
+__all__ = ["SolverStatus", "QP", "QPResult", "DenseQP", "configure", "status_of", "RETRY_LOOSENING"]
+
+# a solve that stalls (max_iter_reached, numerics) is solved again once with tolerances this much
+# looser: the one retry policy of every PIQP solve in evsim
+RETRY_LOOSENING = 100.0
 
 
 class SolverStatus(enum.Enum):
@@ -92,15 +96,25 @@ class QPResult:
     duality_gap: float
 
 
-def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int, assume_feasible: bool = False) -> None:
+def status_of(code) -> SolverStatus:
+    """PIQP's status code as a `SolverStatus`."""
+    return _STATUS.get(code, SolverStatus.UNSOLVED)
+
+
+def configure(solver, eps_abs: float, eps_rel: float, max_iter: int, assume_feasible: bool = False,
+              gap_default: bool = False) -> None:
+    """evsim's settings of a PIQP solver (dense or sparse): tolerances, a duality-gap test tied to
+    them (``gap_default``: PIQP's own), quiet, and with ``assume_feasible`` no infeasibility
+    detection."""
     solver.settings.eps_abs = eps_abs
     solver.settings.eps_rel = eps_rel
     solver.settings.max_iter = max_iter
     solver.settings.verbose = False
     # objectives dominated by large penalty terms: the default duality-gap test (1e-9 relative)
     # stops while the small marginal terms are still off, so it is tied to eps_abs / eps_rel
-    solver.settings.eps_duality_gap_abs = eps_abs
-    solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
+    if not gap_default:
+        solver.settings.eps_duality_gap_abs = eps_abs
+        solver.settings.eps_duality_gap_rel = min(eps_rel, 1e-13)
     if assume_feasible:
         # a problem feasible and bounded by construction: an infeasibility "certificate" can
         # only be a numerical artefact (seen on well-posed instances), so detection is made inert
@@ -111,7 +125,7 @@ def _settings(solver, eps_abs: float, eps_rel: float, max_iter: int, assume_feas
 def _result(solver, status) -> QPResult:
     r = solver.result
     return QPResult(
-        status=_STATUS.get(status, SolverStatus.UNSOLVED),
+        status=status_of(status),
         x=np.array(r.x), y=np.array(r.y), z_l=np.array(r.z_l), z_u=np.array(r.z_u),
         iterations=int(r.info.iter), primal_res=float(r.info.primal_res),
         dual_res=float(r.info.dual_res), duality_gap=float(r.info.duality_gap),
@@ -129,7 +143,7 @@ class DenseQP:
                  assume_feasible: bool = False):
         qp.check()
         self._solver = piqp.DenseSolver()
-        _settings(self._solver, eps_abs, eps_rel, max_iter, assume_feasible)
+        configure(self._solver, eps_abs, eps_rel, max_iter, assume_feasible)
         dense = lambda m: None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))  # noqa: E731
         self._data = dict(
             P=np.asfortranarray(np.triu(np.asarray(qp.P, dtype=np.float64))), c=_vec(qp.c),
@@ -152,7 +166,8 @@ class DenseQP:
         res = _result(self._solver, self._solver.solve())
         if res.status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
             loose = piqp.DenseSolver()
-            _settings(loose, self._eps[0] * 100, self._eps[1] * 100, self._eps[2], self._eps[3])
+            configure(loose, self._eps[0] * RETRY_LOOSENING, self._eps[1] * RETRY_LOOSENING, self._eps[2],
+                      self._eps[3])
             loose.setup(**{**self._data, "c": self._c})
             res = _result(loose, loose.solve())
             self.retries += 1
