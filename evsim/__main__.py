@@ -63,14 +63,15 @@ def main(cfg: DictConfig) -> None:
 def _check_run_dir(argv: list[str]) -> None:
     """Before Hydra writes into it: an explicit ``hydra.run.dir`` must be creatable and must not
     hold another run (Hydra would write its ``.hydra/`` over that run's first)."""
+    from evsim.app import refuse_reuse
     for arg in argv:
         if not arg.startswith("hydra.run.dir="):
             continue
         out = Path(arg.partition("=")[2])
-        held = [p.name for p in (out / "summary.json", out / "INCOMPLETE", out / "slots.parquet") if p.exists()]
-        if held:
-            _die(f"hydra.run.dir={str(out)!r} is invalid: it already holds a run ({', '.join(held)}); "
-                 "choose another directory or remove that one")
+        try:
+            refuse_reuse(out)
+        except EvsimError as exc:
+            _die(str(exc))
         parent = out
         while not parent.exists() and parent != parent.parent:
             parent = parent.parent

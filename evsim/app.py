@@ -89,7 +89,7 @@ def _sigterm_raises():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _refuse_reuse(out: Path) -> None:
+def refuse_reuse(out: Path) -> None:
     """A run directory that holds another run's results is never written over."""
     found = [p.name for p in (out / "summary.json", out / INCOMPLETE, out / "slots.parquet") if p.exists()]
     if found:
@@ -149,7 +149,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     mechanism = make_mechanism(cfg.mechanism)
     out = Path(out_dir)
     if write:
-        _refuse_reuse(out)
+        refuse_reuse(out)
         try:
             mark_incomplete(out, "running")
         except OSError as exc:

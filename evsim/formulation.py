@@ -28,7 +28,7 @@ import numpy as np
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
     "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
-    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "time_preference_value", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
@@ -124,6 +124,15 @@ def horizon_slots(horizon_h: float, dt_min: int) -> int:
     """The number of whole slots of ``dt_min`` minutes in a horizon of ``horizon_h`` hours (>= 1):
     the horizon is a time, so it covers the same hours at any slot length."""
     return max(1, int(round(horizon_h * 60.0, 6)) // int(dt_min))
+
+
+def time_preference_value(time_preference_c_per_kwh_h: float, start, end, horizon: int, dt_h: float) -> np.ndarray:
+    """``(n, H)`` what a kWh delivered in each slot of a window ``start <= tau < end`` is worth over
+    one delivered in its last slot, at ``time_preference`` per hour sooner [c/kWh]; 0 outside."""
+    tau = np.arange(horizon)[None, :]
+    start, end = np.asarray(start)[:, None], np.asarray(end)[:, None]
+    inside = (tau >= start) & (tau < end)
+    return np.where(inside, time_preference_c_per_kwh_h * np.maximum(end - 1 - tau, 0) * dt_h, 0.0)
 
 
 def over_limit(load_kw, limit_kw):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from evsim.formulation import price_cap
+from evsim.formulation import WelfareParts, price_cap
 
 __all__ = ["summarise", "WALL_TIME_KEYS"]
 
@@ -83,7 +83,8 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "utility_eur": utility_c / 100.0,
         "storage_penalty_eur": storage_c / 100.0,
         "unmet_penalty_eur": unmet_c / 100.0,
-        "social_welfare_eur": (utility_c - dso_c - storage_c - unmet_c) / 100.0,
+        "social_welfare_eur": WelfareParts(utility_c=utility_c, dso_cost_c=dso_c, storage_penalty_c=storage_c,
+                                           unmet_penalty_c=unmet_c).welfare_c / 100.0,
         "slots": int(len(slots)),
         "slots_not_converged": int(np.sum(~slots["converged"].to_numpy())),
         "slots_fallback": int(np.sum(slots["fallback"].to_numpy())),

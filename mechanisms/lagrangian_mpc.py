@@ -40,6 +40,7 @@ from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
 from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
 __all__ = ["LagrangianMPC", "warm_start_prices"]
 
@@ -169,7 +170,7 @@ class LagrangianMPC:
             note = f"EV setpoints scaled by {limit / total:.6f} to the station limit"
         iters = state["evals"]
         if dso.qp is not None and dso.qp.retries:
-            note = "; ".join(x for x in (note, f"DSO QP solved again 100x looser in {dso.qp.retries} round(s)") if x)
+            note = "; ".join(x for x in (note, f"DSO QP solved again {RETRY_LOOSENING:g}x looser in {dso.qp.retries} round(s)") if x)
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=residuals[-1], converged=bool(converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),

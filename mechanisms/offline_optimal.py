@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from evsim.errors import ConfigError, EvsimError
-from evsim.formulation import stay_slots
+from evsim.formulation import stay_slots, time_preference_value
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.solvers.central import WelfareProblem, solve_welfare
 
@@ -51,9 +51,7 @@ class OfflineOptimal:
         H = sc.n_slots
         early = None
         if sc.time_preference_c_per_kwh_h > 0:  # the drivers' time preference, as online (no risk: it knows)
-            tau = np.arange(H)[None, :]
-            inside = (tau >= start[:, None]) & (tau < end[:, None])
-            early = np.where(inside, sc.time_preference_c_per_kwh_h * np.maximum(end[:, None] - 1 - tau, 0) * sc.dt_h, 0.0)
+            early = time_preference_value(sc.time_preference_c_per_kwh_h, start, end, H, sc.dt_h)
         wp = WelfareProblem(
             dt_h=sc.dt_h, horizon=H, e_kwh=s["energy_kwh"].to_numpy(float), p_min_kw=np.zeros(len(s)),
             p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),

@@ -173,10 +173,11 @@ class EvFleet:
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``."""
         pb = self.problem
-        wt = pb.weights if self.problem.has_partial_slots else None
+        early = pb.early_value_c_per_kwh
+        wt = pb.weights if (pb.has_partial_slots or early is not None) else None
         v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - lam[None, :] * p) - self._pi_rate * np.sum(self._uw * u))
-        if pb.early_value_c_per_kwh is not None:
-            v += float(np.sum(early_value_rate(pb.early_value_c_per_kwh, pb.eta, p, pb.weights)))
+        if early is not None:
+            v += float(np.sum(early_value_rate(early, pb.eta, p, wt)))
         return v
 
     def _roots(self, lam, start):

@@ -30,7 +30,7 @@ from simpy.events import Event
 
 from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
-from evsim.formulation import marginal_cost, over_limit, stay_slots
+from evsim.formulation import marginal_cost, over_limit, stay_slots, time_preference_value
 from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -232,9 +232,8 @@ class World:
         if not rows.size:
             return out
         last = np.clip(window - 1, 0, H - 1)
-        value = np.zeros((rows.size, H))
-        if self.time_preference > 0:
-            value += self.time_preference * np.maximum(last[:, None] - np.arange(H)[None, :], 0) * self.sc.dt_h
+        value = time_preference_value(self.time_preference, np.zeros(rows.size, dtype=np.int64), window, H,
+                                      self.sc.dt_h)
         if self.departure_risk == "early_value" and self.departures.trusted():
             now = k * self.sc.dt_min
             s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min)
