@@ -22,7 +22,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q $(ARGS)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check evsim mechanisms tests benchmarks
+	$(VENV)/bin/ruff check evsim mechanisms studies tests benchmarks
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)

@@ -60,9 +60,9 @@ def _stats(xs):
 
 def slot_clearing(sizes, repeats, storage, with_central_max):
     from evsim.market import objective
+    from evsim.mechanisms.centralised import Centralised
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
     from evsim.testing import random_slot_problem
-    from mechanisms.centralised import Centralised
-    from mechanisms.lagrangian_mpc import LagrangianMPC
     rows = []
     for n in sizes:
         t_l, t_c, rounds, resid, gaps = [], [], [], [], []

@@ -27,7 +27,7 @@ def _remove_if_empty_run(run_dir: Path) -> None:
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from evsim.app import run
     from evsim.errors import ConfigError, DataError, RunInterrupted

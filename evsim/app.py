@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import signal
 import threading
 import time
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 
 from evsim.config import validate
 from evsim.errors import ConfigError, OutputError, RunInterrupted
@@ -29,6 +30,8 @@ from evsim.scenario import build_scenario
 from evsim.world import World
 
 __all__ = ["run", "make_mechanism", "provenance"]
+
+log = logging.getLogger(__name__)
 
 
 @functools.lru_cache(maxsize=1)
@@ -52,9 +55,32 @@ def provenance() -> dict:
     return info
 
 
+def _migrated_target(target: str | None) -> str | None:
+    """Before version 0.2 the bundled mechanisms were the top-level package ``mechanisms``;
+    installed they are ``evsim.mechanisms``. An old ``_target_: mechanisms.X`` naming a bundled
+    module is read as ``evsim.mechanisms.X`` (with a warning), so that the module is loaded once."""
+    import importlib.util
+    if not isinstance(target, str) or not target.startswith("mechanisms."):
+        return target
+    module = "evsim." + target.rpartition(".")[0]
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except ImportError:
+        found = False
+    if not found:
+        return target  # a package of the user's own that happens to be called mechanisms
+    log.warning("mechanism._target_=%r: the bundled mechanisms are evsim.mechanisms now; read as %r "
+                "(update the config)", target, "evsim." + target)
+    return "evsim." + target
+
+
 def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
     """Instantiate the mechanism of ``mechanism._target_``; a bad key is a `ConfigError`."""
-    target = mech_cfg.get("_target_")
+    target = _migrated_target(mech_cfg.get("_target_"))
+    if target != mech_cfg.get("_target_"):
+        mech_cfg = mech_cfg.copy()
+        with open_dict(mech_cfg):
+            mech_cfg._target_ = target
     try:
         mech = instantiate(mech_cfg, _convert_="all")
     except InstantiationException as exc:

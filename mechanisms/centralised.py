@@ -3,7 +3,8 @@
 The slot problem of ``docs/formulation.md`` (log utility, soft energy constraint, DSO, storage)
 is solved exactly by `evsim.solvers.central.solve_welfare`: a structure-exploiting interior-point
 method (`evsim.solvers.ipm`, one ``H x H`` price system per step) or sequential quadratic
-programming with PIQP (``solver``: ``ipm``, with SQP where it does not apply, or ``sqp``). The
+programming with PIQP (``solver``: ``ipm``, with SQP where it does not apply, or ``sqp``, or a
+method of one's own by its dotted path, see `evsim.solvers.central`). The
 prices are the balance constraints' multipliers. This is the reference that `lagrangian_mpc` must
 reach: same problem, same optimum, no price loop.
 """
@@ -14,9 +15,9 @@ import time
 
 import numpy as np
 
-from evsim.errors import ConfigError
+from evsim.errors import ConfigError, ProblemError
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
-from evsim.solvers.central import METHODS, from_slot_problem, solve_welfare
+from evsim.solvers.central import from_slot_problem, resolve_method, solve_welfare
 
 __all__ = ["Centralised"]
 
@@ -31,8 +32,10 @@ class Centralised:
                 raise ConfigError(f"mechanism.{key}={v!r} is invalid: must be > 0")
         if not (isinstance(max_iter, int) and max_iter >= 1):
             raise ConfigError(f"mechanism.max_iter={max_iter!r} is invalid: must be an integer >= 1")
-        if solver not in METHODS:
-            raise ConfigError(f"mechanism.solver={solver!r} is invalid: allowed: {', '.join(METHODS)}")
+        try:
+            resolve_method(solver)
+        except ProblemError as exc:
+            raise ConfigError(f"mechanism.solver={solver!r} is invalid: {str(exc).partition(': ')[2]}") from None
         self.tol, self.max_iter, self.eps_abs, self.eps_rel = float(tol), int(max_iter), float(eps_abs), float(eps_rel)
         self.solver = solver
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from evsim.departures import DepartureModel
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.recorder import Recorder
 from evsim.world import World
-from mechanisms.lagrangian_mpc import LagrangianMPC
 from tests.test_world import make_scenario
 
 
@@ -87,7 +87,7 @@ def test_departure_model_by_hand():
 
 
 def test_sorted_baselines_by_hand():
-    from mechanisms.baselines import allocate_in_order, equal_share
+    from evsim.mechanisms.baselines import allocate_in_order, equal_share
     need = np.array([5.0, 3.0, 4.0])
     assert allocate_in_order(need, np.array([1, 2, 0]), 8.0).tolist() == [1.0, 3.0, 4.0]
     assert allocate_in_order(need, np.array([0, 1, 2]), 100.0).tolist() == need.tolist()
@@ -99,8 +99,8 @@ def test_sorted_baselines_by_hand():
 @pytest.mark.parametrize("name", ["edf", "llf", "round_robin"])
 def test_baselines_order_and_limit(name):
     from evsim.market import SlotProblem
+    from evsim.mechanisms.baselines import EarliestDeadlineFirst, LeastLaxityFirst, RoundRobin
     from evsim.testing import random_slot_problem
-    from mechanisms.baselines import EarliestDeadlineFirst, LeastLaxityFirst, RoundRobin
     mech = {"edf": EarliestDeadlineFirst, "llf": LeastLaxityFirst, "round_robin": RoundRobin}[name]()
     # two EVs, room for one: EV 1 leaves first (edf), EV 0 has the least slack (llf: 2 h - 20/10 = 0)
     pb = SlotProblem(slot=0, dt_h=0.25, horizon=16, ev_id=[0, 1], e_kwh=[20.0, 2.0], p_max_kw=[10.0, 10.0],

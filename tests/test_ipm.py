@@ -8,10 +8,10 @@ from hypothesis import strategies as st
 
 from evsim.errors import ConfigError, ProblemError
 from evsim.market import SlotProblem
+from evsim.mechanisms.centralised import Centralised
 from evsim.solvers.central import from_slot_problem, solve_welfare
 from evsim.solvers.ipm import IpmNotApplicable, solve_welfare_ipm
 from evsim.testing import random_slot_problem
-from mechanisms.centralised import Centralised
 
 
 def _occupied(pb, sol):

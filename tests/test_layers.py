@@ -5,7 +5,9 @@ from pathlib import Path
 
 from tests.conftest import ROOT
 
-PACKAGES = ("evsim", "mechanisms")
+# the repository's folders and the packages they are installed as (pyproject's package-dir)
+PACKAGES = {"evsim": "evsim", "mechanisms": "evsim.mechanisms", "studies": "evsim.studies", "conf": "evsim.conf"}
+PLUGINS = ("evsim.mechanisms", "evsim.studies")
 
 
 def _module(path: Path) -> str:
@@ -13,7 +15,11 @@ def _module(path: Path) -> str:
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts = parts[:-1]
-    return ".".join(parts)
+    return ".".join([PACKAGES[parts[0]], *parts[1:]])
+
+
+def _is(name: str, packages) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in packages)
 
 
 def _imports() -> dict[str, set[str]]:
@@ -78,10 +84,11 @@ def test_no_import_circle():
 def test_upward_imports():
     graph = _imports()
     for mod, names in graph.items():
-        if mod.startswith("evsim"):
-            assert not any(n == "mechanisms" or n.startswith("mechanisms.") for n in names), \
-                f"{mod}: the library imports a plugin"
-        if mod.startswith(("mechanisms", "evsim.agents", "evsim.solvers", "evsim.formulation", "evsim.market")):
+        if not _is(mod, PLUGINS):
+            assert not any(_is(n, PLUGINS) for n in names), f"{mod}: the library imports a plugin or a study"
+        if _is(mod, ("evsim.mechanisms",)):
+            assert not any(_is(n, ("evsim.studies",)) for n in names), f"{mod}: a mechanism imports a study"
+        if _is(mod, ("evsim.mechanisms", "evsim.agents", "evsim.solvers", "evsim.formulation", "evsim.market")):
             bad = [n for n in names if n.split(".")[0] == "simpy" or n.startswith(("evsim.world", "evsim.app"))]
             assert not bad, f"{mod} imports {bad}: mechanisms, agents and solvers never see the world"
 

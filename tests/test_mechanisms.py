@@ -5,10 +5,10 @@ import pytest
 from scipy.optimize import brentq
 
 from evsim.market import SlotProblem, StorageState, objective
+from evsim.mechanisms.centralised import Centralised
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+from evsim.mechanisms.uncontrolled import Uncontrolled
 from evsim.testing import random_slot_problem
-from mechanisms.centralised import Centralised
-from mechanisms.lagrangian_mpc import LagrangianMPC
-from mechanisms.uncontrolled import Uncontrolled
 from tests.kkt import check_dso_optimal, check_ev_kkt, check_primal
 
 TOL_KW = 1e-6

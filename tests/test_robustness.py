@@ -15,14 +15,14 @@ from evsim.analysis import load_sweep
 from evsim.app import run
 from evsim.errors import OutputError, RunInterrupted, SolverError
 from evsim.market import Plan, objective
+from evsim.mechanisms.centralised import Centralised
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+from evsim.mechanisms.offline_optimal import OfflineOptimal
+from evsim.mechanisms.uncontrolled import Uncontrolled
 from evsim.recorder import Recorder
 from evsim.results import IncompleteRunError, load
 from evsim.testing import random_slot_problem
 from evsim.world import World
-from mechanisms.centralised import Centralised
-from mechanisms.lagrangian_mpc import LagrangianMPC
-from mechanisms.offline_optimal import OfflineOptimal
-from mechanisms.uncontrolled import Uncontrolled
 from tests.conftest import ROOT, assert_energy_physical
 from tests.kkt import check_primal
 from tests.test_world import make_scenario
@@ -141,7 +141,7 @@ def test_non_convergence_stops_with_a_clear_error_when_asked():
 
 
 def test_failed_run_leaves_a_marked_directory(compose, tmp_path, monkeypatch):
-    import mechanisms.lagrangian_mpc as lm
+    import evsim.mechanisms.lagrangian_mpc as lm
 
     def boom(self, problem):
         raise RuntimeError("boom")
@@ -179,7 +179,7 @@ def test_killed_run_is_marked_incomplete(tmp_path):
 
 
 def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
-    import mechanisms.lagrangian_mpc as lm
+    import evsim.mechanisms.lagrangian_mpc as lm
     orig = lm.LagrangianMPC.clear
 
     def interrupt(self, problem):

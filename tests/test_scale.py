@@ -5,9 +5,9 @@ import pytest
 
 from evsim.app import run
 from evsim.market import objective
+from evsim.mechanisms.centralised import Centralised
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.testing import random_slot_problem
-from mechanisms.centralised import Centralised
-from mechanisms.lagrangian_mpc import LagrangianMPC
 from tests.conftest import assert_energy_physical
 
 pytestmark = pytest.mark.slow

@@ -7,10 +7,10 @@ from scipy.optimize import brentq
 
 from evsim.app import run
 from evsim.market import SlotProblem, objective
+from evsim.mechanisms.centralised import Centralised
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+from evsim.mechanisms.uncontrolled import Uncontrolled
 from evsim.testing import random_slot_problem
-from mechanisms.centralised import Centralised
-from mechanisms.lagrangian_mpc import LagrangianMPC
-from mechanisms.uncontrolled import Uncontrolled
 
 MECHS = [pytest.param(lambda: LagrangianMPC(tol_kw=1e-7), id="lagrangian_newton"),
          pytest.param(lambda: LagrangianMPC(tol_kw=1e-7, price_rule="bb", max_iter=20000), id="lagrangian_bb"),

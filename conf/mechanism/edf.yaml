@@ -1,2 +1,2 @@
 # edf (docs/mechanisms.md): a peer's baseline, the station limit shared in a fixed rule, no market
-_target_: mechanisms.baselines.EarliestDeadlineFirst
+_target_: evsim.mechanisms.baselines.EarliestDeadlineFirst

@@ -1,5 +1,5 @@
 # The paper's Lagrangian dual-decomposition MPC with real-time prices (docs/mechanisms.md).
-_target_: mechanisms.lagrangian_mpc.LagrangianMPC
+_target_: evsim.mechanisms.lagrangian_mpc.LagrangianMPC
 price_rule: newton        # newton (default): dual Newton | bb: Barzilai-Borwein | fixed: paper gradient step
 step_size: 0.01           # gamma of the fixed rule [(c/kWh)/kW]
 tol_kw: 0.001             # stop when max |P_l - sum p| <= tol_kw ...

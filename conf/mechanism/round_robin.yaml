@@ -1,2 +1,2 @@
 # round_robin (docs/mechanisms.md): a peer's baseline, the station limit shared in a fixed rule, no market
-_target_: mechanisms.baselines.RoundRobin
+_target_: evsim.mechanisms.baselines.RoundRobin

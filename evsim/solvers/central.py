@@ -1,239 +1,65 @@
-"""The welfare problem solved by one planner with full information.
+"""The welfare problem solved by one planner with full information: the method dispatcher.
 
-Variables: every EV's power in the slots of its window, its unmet energy ``u``, the station
-load ``P_l`` and (with storage) the storage power ``P_s``. The objective is the rate form of
-`evsim.formulation` (welfare / dt, so that the balance multipliers are prices in c/kWh)::
-
-    min  - sum f_i,tau w_i log(1 + p_i,tau) + sum_tau (a g_tau^2 + b_tau g_tau)
-         + rho sum_tau (x_tau - x_ref)^2 + (pi / dt) sum_i u_i,        g = P_l - P_s
-    s.t. eta_i dt sum_tau f_i,tau p_i,tau + u_i = e_i            (energy, one row per EV)
-         sum_i p_i,tau - P_l,tau = 0                             (balance; multiplier = price)
-         g_tau >= g_min,  0 <= x_0 - delta dt sum_{j<=tau} P_s,j <= capacity
-         p_min <= p <= p_max, u >= 0, P_l_min <= P_l <= P_l_max, P_s_min <= P_s <= P_s_max
-
-The log utility is handled exactly by sequential quadratic programming: at the current point
-``p`` the utility is replaced by its second-order expansion (curvature ``w / (1 + p)^2``), the
-QP is solved with PIQP's ``SparseSolver`` (pattern fixed, only values updated), and a line
-search on the true objective takes the step. Every iterate after the first is feasible, and at
-the fixed point the QP's multipliers are the true problem's: the balance multipliers are the
-prices ``lambda_tau = 2 a g_tau + b_tau`` (+ storage terms).
-
-The windows are general (``start_i <= tau < end_i``), so the same code solves one MPC slot
-problem (``start = 0``) and the whole day with perfect foresight.
+The problem (`evsim.solvers.problem.WelfareProblem`, the rate form of `evsim.formulation`) is
+solved exactly by a *method*: a function ``method(problem, options) -> WelfareSolution``.
+Built in: ``"ipm"``, the structure-exploiting interior-point method (`evsim.solvers.ipm`, the
+default), and ``"sqp"``, sequential quadratic programming with PIQP (`evsim.solvers.sqp`, exact on
+every problem). A method of one's own is one module with such a function, named by its dotted
+path (``mechanism.solver=my_solvers.solve``) or registered under a name (`register_method`).
+A method that raises `MethodNotApplicable` is replaced by SQP for that problem, and the
+solution's ``note`` says why.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+from typing import Callable
 
-import numpy as np
-import piqp
-import scipy.sparse as sp
+from evsim.errors import ProblemError
+from evsim.solvers import ipm, sqp
+from evsim.solvers.problem import MethodNotApplicable, SolveOptions, WelfareProblem, WelfareSolution, from_slot_problem
 
-from evsim.errors import ProblemError, SolverError
-from evsim.formulation import storage_qp_blocks
-from evsim.solvers.ipm import IpmNotApplicable, solve_welfare_ipm
-from evsim.solvers.piqp_qp import RETRY_LOOSENING, SolverStatus, configure, status_of
-from evsim.solvers.problem import WelfareProblem, WelfareSolution, from_slot_problem
+__all__ = ["WelfareProblem", "WelfareSolution", "SolveOptions", "solve_welfare", "from_slot_problem", "METHODS",
+           "register_method", "resolve_method"]
 
-__all__ = ["WelfareProblem", "WelfareSolution", "solve_welfare", "from_slot_problem", "METHODS"]
+Method = Callable[[WelfareProblem, SolveOptions], WelfareSolution]
 
-
-class _Structure:
-    """Index maps and constant matrices of the QP; only the utility's curvature changes."""
-
-    def __init__(self, wp: WelfareProblem):
-        n, H = wp.n_ev, wp.horizon
-        self.wp = wp
-        rows, cols = np.nonzero(wp.mask)
-        self.ev_of, self.tau_of = rows, cols
-        self.f_m = wp.weights[rows, cols]  # share of the slot each entry is planned for
-        m = rows.size
-        self.m = m
-        st = wp.storage
-        self.ns = H if st is not None else 0
-        self.i_u = m
-        self.i_l = m + n
-        self.i_s = m + n + H
-        self.nz = m + n + H + self.ns
-        dt = wp.dt_h
-        # equality rows: n energy rows, then H balance rows
-        e_rows = np.concatenate([rows, np.arange(n)])
-        e_cols = np.concatenate([np.arange(m), self.i_u + np.arange(n)])
-        e_vals = np.concatenate([wp.eta[rows] * dt * self.f_m, np.ones(n)])
-        b_rows = n + np.concatenate([cols, np.arange(H)])
-        b_cols = np.concatenate([np.arange(m), self.i_l + np.arange(H)])
-        b_vals = np.concatenate([np.ones(m), -np.ones(H)])
-        self.A = sp.csc_matrix((np.concatenate([e_vals, b_vals]),
-                                (np.concatenate([e_rows, b_rows]), np.concatenate([e_cols, b_cols]))),
-                               shape=(n + H, self.nz))
-        self.beq = np.concatenate([wp.e_kwh, np.zeros(H)])
-        # constant part of the Hessian (upper triangle) and linear term
-        I = sp.identity(H, format="coo")
-        blocks_r, blocks_c, blocks_v = [], [], []
-
-        def add(mat, r0, c0):
-            mat = sp.coo_matrix(mat)
-            blocks_r.append(mat.row + r0)
-            blocks_c.append(mat.col + c0)
-            blocks_v.append(mat.data)
-
-        add(2 * wp.a_c_per_kw2h * I, self.i_l, self.i_l)
-        c = np.zeros(self.nz)
-        c[self.i_u:self.i_u + n] = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight))
-        c[self.i_l:self.i_l + H] = wp.b_c_per_kwh
-        g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
-        h_l = [np.full(H, wp.g_min_kw)]
-        h_u = [np.full(H, np.inf)]
-        if st is not None:
-            blocks = storage_qp_blocks(st, wp.a_c_per_kw2h, wp.b_c_per_kwh, dt)
-            K = blocks.K
-            add(blocks.P[:H, H:], self.i_l, self.i_s)
-            add(np.triu(blocks.P[H:, H:]), self.i_s, self.i_s)
-            c[self.i_s:] = blocks.c_s
-            g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), -sp.identity(H)]),
-                      sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(K)])]
-            h_l.append(np.full(H, st.x_kwh - st.capacity_kwh))
-            h_u.append(np.full(H, st.x_kwh))
-        h_l, h_u = np.concatenate(h_l), np.concatenate(h_u)
-        keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
-        self.G = sp.vstack(g_rows, format="csc")[np.flatnonzero(keep)].tocsc()
-        self.h_l, self.h_u = h_l[keep], h_u[keep]
-        # utility curvature on the diagonal of the p block comes first, so its values are a prefix
-        self.P_r = np.concatenate([np.arange(m)] + blocks_r)
-        self.P_c = np.concatenate([np.arange(m)] + blocks_c)
-        self.P_const = np.concatenate(blocks_v) if blocks_v else np.zeros(0)
-        self.c_const = c
-        lo = np.concatenate([wp.p_min_kw[rows], np.zeros(n), wp.p_l_min_kw,
-                             np.full(self.ns, st.p_min_kw if st is not None else 0.0)])
-        hi = np.concatenate([wp.p_max_kw[rows], np.full(n, np.inf), wp.p_l_max_kw,
-                             np.full(self.ns, st.p_max_kw if st is not None else 0.0)])
-        self.x_l, self.x_u = lo, hi
-        self.w_m = wp.w[rows] * self.f_m  # utility weight of each entry
-        early = wp.early_rate()
-        self.early_m = early[rows, cols] if early is not None else 0.0
-
-    def P(self, p: np.ndarray) -> sp.csc_matrix:
-        h = self.w_m / (1.0 + p) ** 2
-        data = np.concatenate([h, self.P_const])
-        mat = sp.csc_matrix((data, (self.P_r, self.P_c)), shape=(self.nz, self.nz))
-        return mat
-
-    def c(self, p: np.ndarray) -> np.ndarray:
-        h = self.w_m / (1.0 + p) ** 2
-        c = self.c_const.copy()
-        c[:self.m] = -self.w_m / (1.0 + p) - h * p - self.early_m
-        return c
-
-    def objective(self, z: np.ndarray) -> float:
-        """Welfare of a full variable vector [c] (the line search compares these)."""
-        wp = self.wp
-        P = np.zeros((wp.n_ev, wp.horizon))
-        P[self.ev_of, self.tau_of] = np.maximum(z[:self.m], -1 + 1e-300)
-        p_s = z[self.i_s:] if self.ns else np.zeros(wp.horizon)
-        return wp.welfare_c(P, z[self.i_u:self.i_u + wp.n_ev], z[self.i_l:self.i_l + wp.horizon], p_s)
+METHODS: dict[str, Method] = {"ipm": ipm.solve, "sqp": sqp.solve_welfare_sqp}
 
 
-def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
-    """A sparse PIQP solver with evsim's settings (`evsim.solvers.piqp_qp.configure`). Every
-    welfare problem is feasible by construction (u absorbs any request) and bounded, so
-    infeasibility detection is off; the objective is large (the unmet-energy penalty) next to the
-    curves' marginal terms, so the duality-gap test is tied to the tolerances."""
-    solver = piqp.SparseSolver()
-    configure(solver, eps_abs, eps_rel, max_iter, assume_feasible=True, gap_default=gap_default)
-    return solver
+def register_method(name: str, method: Method) -> None:
+    """Make ``method`` available as ``solve_welfare(..., method=name)`` (and ``mechanism.solver=name``)."""
+    if not callable(method):
+        raise ProblemError(f"method {name!r} is invalid: it must be callable as method(problem, options)")
+    METHODS[name] = method
 
 
-METHODS = ("ipm", "sqp")
+def resolve_method(name: str) -> Method:
+    """A registered method by name, or a function by its dotted path (``package.module.function``)."""
+    if name in METHODS:
+        return METHODS[name]
+    module, _, attr = str(name).rpartition(".")
+    allowed = f"allowed: {', '.join(METHODS)}, or the dotted path of a function method(problem, options)"
+    if not module:
+        raise ProblemError(f"method={name!r} is invalid: {allowed}")
+    try:
+        fn = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ProblemError(f"method={name!r} is invalid: {exc}; {allowed}") from None
+    if not callable(fn):
+        raise ProblemError(f"method={name!r} is invalid: it is not a function; {allowed}")
+    return fn
 
 
 def solve_welfare(wp: WelfareProblem, *, method: str = "ipm", tol: float = 1e-9, max_iter: int = 50,
                   eps_abs: float = 1e-9, eps_rel: float = 1e-10, qp_max_iter: int = 500) -> WelfareSolution:
-    """Maximise welfare exactly.
-
-    ``method``: ``"ipm"`` (default), the structure-exploiting interior-point method of
-    `evsim.solvers.ipm` (``tol`` is its tolerance), and SQP wherever it cannot be applied or does
-    not converge (``note`` then says why); ``"sqp"``, SQP with PIQP only (below).
-    """
-    if method not in METHODS:
-        raise ProblemError(f"method={method!r} is invalid: allowed: {', '.join(METHODS)}")
-    note = ""
-    if method == "ipm":
-        try:
-            return solve_welfare_ipm(wp, tol=tol)
-        except IpmNotApplicable as exc:
-            note = f"interior point not used: {exc}; solved by SQP"
-    sol = _solve_welfare_sqp(wp, tol=tol, max_iter=max_iter, eps_abs=eps_abs, eps_rel=eps_rel, qp_max_iter=qp_max_iter)
-    return dataclasses.replace(sol, note=note) if note else sol
-
-
-def _solve_welfare_sqp(wp: WelfareProblem, *, tol: float, max_iter: int, eps_abs: float, eps_rel: float,
-                       qp_max_iter: int) -> WelfareSolution:
-    """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP."""
-    n, H = wp.n_ev, wp.horizon
-    if H < 1:
-        raise ProblemError("horizon must be >= 1")
-    s = _Structure(wp)
-    # start: each EV spreads its request evenly over its window (curvature point only)
-    win = np.maximum(wp.end - wp.start, 1)
-    p = np.clip(wp.e_kwh / (wp.eta * wp.dt_h * win), wp.p_min_kw, wp.p_max_kw)[s.ev_of]
-    solver = _new_solver(eps_abs, eps_rel, qp_max_iter)
-    P0 = s.P(p)
-    solver.setup(P=P0, c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
-    z = None
-    f = -np.inf
-    qp_iters = 0
-    converged = False
-    it = 0
-    retries = 0
-    y = np.zeros(n + H)
-    for it in range(1, max_iter + 1):
-        if it > 1:
-            solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
-        status = status_of(solver.solve())
-        qp_iters += int(solver.result.info.iter)
-        if status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
-            # tight tolerances can stall the interior point: retry this step 100x looser
-            solver = _new_solver(eps_abs * RETRY_LOOSENING, eps_rel * RETRY_LOOSENING, qp_max_iter, gap_default=True)
-            zp = z[:s.m] if z is not None else p
-            solver.setup(P=s.P(zp), c=s.c(zp), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
-            status = status_of(solver.solve())
-            qp_iters += int(solver.result.info.iter)
-            retries += 1
-        if status is not SolverStatus.SOLVED:
-            raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
-                              status=status.value, slot=wp.slot, n_ev=n)
-        z_qp = np.array(solver.result.x)
-        y = np.array(solver.result.y)
-        if z is None:
-            z, f = z_qp, s.objective(z_qp)
-            continue
-        d = z_qp - z
-        step = float(np.max(np.abs(d[:s.m]), initial=0.0))
-        scale = 1.0 + float(np.max(np.abs(z), initial=0.0))
-        if step <= tol * scale:
-            z = z_qp
-            converged = True
-            break
-        t = 1.0
-        while True:  # backtracking on the true (concave) welfare along the feasible segment
-            z_t = z + t * d
-            f_t = s.objective(z_t)
-            if f_t >= f - 1e-14 * max(1.0, abs(f)) or t < 1e-6:
-                break
-            t *= 0.5
-        z, f = z_t, f_t
-        if t == 1.0 and step <= 1e3 * tol * scale:
-            # the QP's optimum was accepted whole and barely moved: one more solve makes it exact
-            continue
-    p = z[:s.m]
-    P = np.zeros((n, H))
-    P[s.ev_of, s.tau_of] = p
-    p_l = z[s.i_l:s.i_l + H].copy()
-    p_s = z[s.i_s:].copy() if s.ns else np.zeros(H)
-    res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
-    return WelfareSolution(
-        p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
-        nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp_iters,
-        balance_residual_kw=res, converged=converged, retries=retries,
-    )
+    """Maximise welfare exactly with ``method`` (a name of `METHODS` or a dotted path); where it
+    raises `MethodNotApplicable`, with SQP (``note`` then says why)."""
+    solve = resolve_method(method)
+    options = SolveOptions(tol=tol, max_iter=max_iter, eps_abs=eps_abs, eps_rel=eps_rel, qp_max_iter=qp_max_iter)
+    try:
+        return solve(wp, options)
+    except MethodNotApplicable as exc:
+        note = f"{'interior point' if method == 'ipm' else f'method {method!r}'} not used: {exc}; solved by SQP"
+    return dataclasses.replace(sqp.solve_welfare_sqp(wp, options), note=note)

@@ -33,14 +33,14 @@ import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from evsim.formulation import marginal_cost, storage_qp_blocks
-from evsim.solvers.problem import WelfareProblem, WelfareSolution
+from evsim.solvers.problem import MethodNotApplicable, SolveOptions, WelfareProblem, WelfareSolution
 
-__all__ = ["solve_welfare_ipm", "IpmNotApplicable"]
+__all__ = ["solve_welfare_ipm", "solve", "IpmNotApplicable"]
 
 _FRACTION = 0.995  # fraction-to-boundary factor
 
 
-class IpmNotApplicable(Exception):
+class IpmNotApplicable(MethodNotApplicable):
     """The problem has no interior (a fixed variable) or the method did not converge."""
 
 
@@ -290,3 +290,8 @@ def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 
     res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
     return WelfareSolution(p_kw=P, u_kwh=U, p_l_kw=p_l, p_s_kw=p_s, price=lam, nu=NU, objective=val,
                            iterations=it, qp_iterations=0, balance_residual_kw=res, converged=True, method="ipm")
+
+
+def solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
+    """The method as the dispatcher calls it (`evsim.solvers.central`): its tolerance is ``tol``."""
+    return solve_welfare_ipm(wp, tol=options.tol)

@@ -2,7 +2,8 @@
 
 `WelfareProblem` is one planner's view of a slot problem (`from_slot_problem`) or of a whole run
 (`mechanisms.offline_optimal`): every EV's window as ``start <= tau < end``; `WelfareSolution` its
-optimum. Both solver methods (`evsim.solvers.ipm`, SQP in `evsim.solvers.central`) use them.
+optimum; `SolveOptions` the tolerances a method may read. Every solver method (`evsim.solvers.ipm`,
+`evsim.solvers.sqp`, or one of the user's, named in `evsim.solvers.central`) takes and returns them.
 """
 
 from __future__ import annotations
@@ -14,7 +15,23 @@ import numpy as np
 from evsim.formulation import entry_weights, unmet_rate, welfare_parts
 from evsim.market import SlotProblem, StorageState
 
-__all__ = ["WelfareProblem", "WelfareSolution", "from_slot_problem"]
+__all__ = ["WelfareProblem", "WelfareSolution", "SolveOptions", "MethodNotApplicable", "from_slot_problem"]
+
+
+@dataclass(frozen=True, slots=True)
+class SolveOptions:
+    """What a solver method may read; a method ignores what does not apply to it."""
+
+    tol: float = 1e-9  # ipm: residual and complementarity; sqp: step in p relative to 1 + max |z|
+    max_iter: int = 50  # SQP steps at most
+    eps_abs: float = 1e-9  # PIQP tolerances (sqp)
+    eps_rel: float = 1e-10
+    qp_max_iter: int = 500  # PIQP iterations per QP
+
+
+class MethodNotApplicable(Exception):
+    """A solver method cannot solve this problem (no interior, no convergence): the dispatcher
+    solves it with SQP instead and says why in the solution's ``note``."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
