@@ -29,17 +29,16 @@ def _remove_if_empty_run(run_dir: Path) -> None:
 
 @hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    from evsim.app import run
+    from evsim.app import run, run_study
     from evsim.errors import ConfigError, DataError, RunInterrupted
-    from evsim.experiments import run_experiment
     from evsim.results import mark_incomplete
 
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
     try:
-        preset = cfg.get("experiment") is not None and cfg.experiment.get("name")
-        res = run_experiment(cfg, out) if preset else run(cfg, out)
+        study = cfg.get("experiment") is not None and cfg.experiment.get("_target_")
+        res = run_study(cfg, out) if study else run(cfg, out)
     except RunInterrupted as exc:
         print(f"evsim: {exc}", file=sys.stderr)
         raise SystemExit(143 if exc.signal == "SIGTERM" else 130) from None

@@ -29,7 +29,7 @@ from evsim.results import INCOMPLETE, Results, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
-__all__ = ["run", "make_mechanism", "provenance"]
+__all__ = ["run", "run_study", "make_mechanism", "provenance"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,21 @@ def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
     if not isinstance(mech, Mechanism):
         raise ConfigError(f"mechanism._target_={target!r} is invalid: it must have a name and clear(problem)")
     return mech
+
+
+def run_study(cfg: DictConfig, out_dir: str | Path) -> Results:
+    """Run the study that ``experiment._target_`` names: a function ``study(cfg, out_dir) ->
+    Results`` (evsim's are in ``studies/``, installed as ``evsim.studies``), which performs its
+    runs with `run` and writes its figures and documents into ``out_dir``."""
+    from hydra.utils import get_method
+    target = cfg.experiment.get("_target_")
+    try:
+        study = get_method(target)
+    except Exception as exc:  # noqa: BLE001 - Hydra raises ImportError, ValueError or its own
+        raise ConfigError(f"experiment._target_={target!r} is invalid: {str(exc).splitlines()[0]}") from None
+    out = Path(out_dir)
+    refuse_reuse(out)
+    return study(cfg, out)
 
 
 class _Terminated(BaseException):
@@ -163,10 +178,10 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     raised as `RunInterrupted`, a failure to write as `OutputError`.
     """
     t_start = time.perf_counter()
-    if cfg.get("experiment") is not None and cfg.experiment.get("name"):
-        raise ConfigError(f"experiment={cfg.experiment.name!r}: a study preset runs through "
-                          "evsim.experiments.run_experiment (python -m evsim +experiment=NAME), not app.run")
-    validate(cfg)
+    if cfg.get("experiment") is not None and cfg.experiment.get("_target_"):
+        raise ConfigError(f"experiment._target_={cfg.experiment._target_!r}: a study preset runs through "
+                          "evsim.app.run_study (python -m evsim +experiment=NAME), not app.run")
+    cfg = validate(cfg)
     seed = int(cfg.seed)
     # the scenario's stream is the first child of the run's seed (the second is reserved: results
     # of earlier versions, which spawned two, stay the same)

@@ -11,6 +11,11 @@ class ConfigError(EvsimError, ValueError):
     """A configuration value is invalid; the message names the key, the value and what is allowed."""
 
 
+def invalid(key: str, value, allowed: str) -> ConfigError:
+    """The one-line error of a bad configuration value: ``key=value is invalid: allowed``."""
+    return ConfigError(f"{key}={value!r} is invalid: {allowed}")
+
+
 class DataError(EvsimError, ValueError):
     """An input data file is malformed; the message names the file, the row and the column."""
 

@@ -23,6 +23,15 @@ def compose():
     return make
 
 
+def repo_state():
+    """``git status --porcelain`` of the repository (tracked changes and untracked files that are
+    not ignored), or None outside a git checkout: a study or sweep must leave it as it found it."""
+    import subprocess
+    if not (ROOT / ".git").exists():
+        return None
+    return subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True, text=True).stdout
+
+
 # a short paper-like scenario used by fast end-to-end tests
 TINY = ["scenario.duration_h=4", "scenario.n_sessions=6", "scenario.arrival_window_h=[0,2]",
         "scenario.dwell_h=[1,2]", "scenario.energy_kwh=[5,15]", "output.figures=false",

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from evsim.experiments import run_experiment
+from evsim.app import run_study
 
 
 def test_paper_figures_short(compose, tmp_path):
@@ -13,7 +13,7 @@ def test_paper_figures_short(compose, tmp_path):
                   "experiment.rho_sweep=[1.0]", "experiment.energy_scale_sweep=[1.0]",
                   "experiment.real_day.duration_h=8", "experiment.real_day.mechanisms=[uncontrolled,lagrangian_mpc]",
                   "output.progress=never")
-    res = run_experiment(cfg, tmp_path)
+    res = run_study(cfg, tmp_path)
     assert res.summary["experiment"] == "paper_figures"
     names = {p.name for p in (tmp_path / "figures").glob("*.png")}
     assert {"paper_fig1_no_storage.png", "paper_fig2_storage.png", "paper_fig3_net_power_soc.png",
@@ -54,20 +54,15 @@ def test_committed_paper_reproduction_matches_its_command(tmp_path):
     import sys
 
     from evsim.analysis import load_sweep
-    from tests.conftest import ROOT
+    from tests.conftest import ROOT, repo_state
 
-    def tracked_state():
-        if not (ROOT / ".git").exists():
-            return None
-        return subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True, text=True).stdout
-
-    before = tracked_state()
+    before = repo_state()
     out = tmp_path / "paper"
     res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=paper_figures", f"hydra.run.dir={out}",
                           "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
                          capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert tracked_state() == before, "running the preset changed files of the repository"
+    assert repo_state() == before, "running the preset changed files of the repository"
     committed = json.loads((ROOT / "docs" / "paper_reproduction.json").read_text())
     _close(json.loads((out / "numbers.json").read_text()), committed)
     assert (ROOT / "docs" / "paper_reproduction.md").read_text() == (out / "paper_reproduction.md").read_text()
@@ -83,12 +78,14 @@ def test_committed_real_weeks_page_matches_its_command(tmp_path):
 
     import pandas as pd
 
-    from tests.conftest import ROOT
+    from tests.conftest import ROOT, repo_state
     out = tmp_path / "weeks"
+    before = repo_state()
     res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=real_weeks", f"hydra.run.dir={out}",
                           "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
                          capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert repo_state() == before, "running the study changed files of the repository"
     got, committed = pd.read_csv(out / "real_weeks.csv"), pd.read_csv(ROOT / "docs" / "real_weeks.csv")
     pd.testing.assert_frame_equal(got, committed, rtol=1e-6, atol=1e-9)
     assert (out / "real_weeks.md").read_text() == (ROOT / "docs" / "real_weeks.md").read_text()

@@ -96,5 +96,6 @@ def test_upward_imports():
 def test_the_test_reads_the_imports_it_should():
     """The walker itself: it sees imports inside functions (the circles used to hide there)."""
     graph = _imports()
-    assert "evsim.app" in graph["evsim.__main__"] and "evsim.experiments" in graph["evsim.__main__"]
+    assert "evsim.app" in graph["evsim.__main__"] and "evsim.results" in graph["evsim.__main__"]
+    assert "evsim.app" in graph["evsim.studies.common"]
     assert "evsim.solvers.ipm" in graph["evsim.solvers.central"]

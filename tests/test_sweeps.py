@@ -7,16 +7,18 @@ import sys
 import pytest
 
 from evsim.analysis import compare, load_sweep
-from tests.conftest import ROOT
+from tests.conftest import ROOT, repo_state
 
 SHORT = ["scenario.n_sessions=30", "scenario.duration_h=12", "scenario.start_hour=6", "output.progress=never"]
 
 
 def _multirun(tmp_path, *args):
     env = dict(os.environ, MPLBACKEND="Agg")
+    before = repo_state()
     r = subprocess.run([sys.executable, "-m", "evsim", "-m", *args, f"hydra.sweep.dir={tmp_path}"], cwd=ROOT,
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert repo_state() == before, "the sweep changed or added files in the repository"
     return load_sweep(tmp_path)
 
 

@@ -5,7 +5,7 @@ defaults:
   - override /scenario: paper
 
 experiment:
-  name: paper_figures
+  _target_: evsim.studies.paper_figures.run   # the study: run(cfg, out_dir) -> Results (studies/paper_figures.py)
   docs_dir: null                 # null: the run dir only; `make docs` passes docs (regenerates docs/paper_reproduction.*, docs/figures/)
   rho_sweep: [0.04, 0.4, 4.0]    # [c/(kWh^2 h)]: the paper's 0.01, 0.1, 1 per 15-min slot
   energy_scale_sweep: [0.5, 1.0, 1.5]

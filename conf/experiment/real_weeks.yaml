@@ -5,7 +5,7 @@ defaults:
   - override /scenario: acn_jpl
 
 experiment:
-  name: real_weeks
+  _target_: evsim.studies.real_weeks.run   # the study: run(cfg, out_dir) -> Results (studies/real_weeks.py)
   docs_dir: null                 # null: the run dir only; `make docs` passes docs
   n_days: 7
   weeks:

@@ -1,6 +1,9 @@
 # Real sessions of the NASA JPL ACN garage (ACN-Data, bundled May-Aug 2019).
+defaults:
+  - /scenario_schema/acn@_here_   # the keys of this source and their types (evsim.scenario)
+  - _self_
+
 name: acn_jpl
-source: acn
 path: null            # null: the bundled file; or any ACN-Data export with the same columns
 date: "2019-07-01"
 n_days: 1

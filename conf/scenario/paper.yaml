@@ -4,8 +4,11 @@
 # The paper writes its weights per slot of 15 min; evsim's are rates per hour (docs/formulation.md):
 # its storage weight rho = 1 per slot is 4 c/(kWh^2 h). Its terminal condition e(t_f) = 0 is hard:
 # a large value of unmet energy (1000 c/kWh) stands for it.
+defaults:
+  - /scenario_schema/paper@_here_   # the keys of this source and their types (evsim.scenario)
+  - _self_
+
 name: paper
-source: paper
 dt_h: 0.25
 duration_h: 12
 start_hour: 7

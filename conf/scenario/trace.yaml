@@ -1,8 +1,11 @@
 # A CSV trace of your own: columns arrival, departure, energy_kwh (+ optional session_id,
 # announced_departure, p_max_kw). Times: minutes from the start, or ISO 8601 timestamps.
 #   python -m evsim scenario=trace scenario.path=my_sessions.csv scenario.duration_h=24
+defaults:
+  - /scenario_schema/trace@_here_   # the keys of this source and their types (evsim.scenario)
+  - _self_
+
 name: trace
-source: trace
 path: ???
 date: null
 dt_h: 0.25

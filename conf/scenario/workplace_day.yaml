@@ -1,7 +1,10 @@
 # A 24 h workplace day from the ElaadNL statistics: arrivals per quarter hour, connection
 # times and energy per session by inverse transform; a mix of charger powers.
+defaults:
+  - /scenario_schema/elaad@_here_   # the keys of this source and their types (evsim.scenario)
+  - _self_
+
 name: workplace_day
-source: elaad
 profile: workplace
 dt_h: 0.25
 duration_h: 24

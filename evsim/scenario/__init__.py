@@ -1,7 +1,9 @@
 """Scenarios: the sessions table, the station, the DSO and its storage, and the price series.
 
 `build_scenario(cfg, rng)` turns the ``scenario`` config group into a frozen `Scenario`; every
-random draw comes from the one `numpy.random.Generator` it is given.
+random draw comes from the one `numpy.random.Generator` it is given. The sessions come from the
+scenario source that ``scenario._target_`` names (`evsim.scenario.base`): evsim's are
+`synthetic.PaperSource`, `synthetic.ElaadSource`, `traces.AcnSource` and `traces.TraceSource`.
 """
 
 from __future__ import annotations
@@ -14,9 +16,9 @@ import pandas as pd
 from evsim.errors import ConfigError
 from evsim.formulation import scale_dso_cost
 from evsim.market import StorageState
+from evsim.scenario.base import typed_scenario
 from evsim.scenario.prices import load_price_file, slot_prices
-from evsim.scenario.synthetic import draw_p_max, elaad_sessions, paper_sessions
-from evsim.scenario.traces import ACN_BUNDLED, acn_overruns_min, load_acn, load_trace
+from evsim.scenario.traces import acn_overruns_min
 
 __all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
 
@@ -97,42 +99,48 @@ def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng:
     return s, history
 
 
+_SOURCE_COLUMNS = ("arrival_min", "departure_min", "announced_departure_min", "energy_kwh", "p_max_kw")
+
+
+def _source_frame(sessions, source) -> pd.DataFrame:
+    """A source's sessions as the world needs them, or one `DataError` naming what is wrong:
+    the columns of `SourceSessions`, integer minutes, departures after arrivals, requests >= 0;
+    ``session_id`` numbered if the source gives none; sorted by arrival (stable)."""
+    from evsim.errors import DataError
+    where = f"scenario source {source.__module__}.{source.__qualname__}"
+    if not isinstance(sessions, pd.DataFrame):
+        raise DataError(f"{where}: sessions must be a pandas DataFrame, got {type(sessions).__name__}")
+    missing = [c for c in _SOURCE_COLUMNS if c not in sessions.columns]
+    if missing:
+        raise DataError(f"{where}: the sessions lack the column(s) {', '.join(missing)}; "
+                        f"needed: {', '.join(_SOURCE_COLUMNS)} (+ optional session_id)")
+    for col in ("arrival_min", "departure_min", "announced_departure_min"):
+        if not pd.api.types.is_integer_dtype(sessions[col]):
+            raise DataError(f"{where}: column {col!r} must hold integer minutes, got {sessions[col].dtype}")
+    bad = np.flatnonzero(sessions["departure_min"].to_numpy() <= sessions["arrival_min"].to_numpy())
+    if bad.size:
+        raise DataError(f"{where}: session row {bad[0]} departs at or before it arrives (departure_min must be > arrival_min)")
+    for col, low in (("energy_kwh", 0.0), ("p_max_kw", 0.0)):
+        v = sessions[col].to_numpy(dtype=float)
+        if not (np.isfinite(v).all() and (v >= low).all()):
+            raise DataError(f"{where}: column {col!r} must be finite and >= {low:g}")
+    s = sessions
+    if "session_id" not in s.columns:
+        s = s.assign(session_id=[f"s{i:06d}" for i in range(len(s))])
+    if not s["arrival_min"].is_monotonic_increasing:
+        s = s.sort_values("arrival_min", kind="stable").reset_index(drop=True)
+    return s
+
+
 def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     """Build the `Scenario` described by the (validated) ``scenario`` config node."""
+    cfg, source = typed_scenario(cfg)
     dt_min = int(round(cfg.dt_h * 60))
     n_slots = int(round(cfg.duration_h / cfg.dt_h))
     duration_min = n_slots * dt_min
-    treatments: dict[str, int] = {}
-    start: pd.Timestamp | None = None
-    history = np.zeros(0)
-    if cfg.source == "paper":
-        sessions = paper_sessions(cfg, rng)
-        n_plugs_default = len(sessions)
-    elif cfg.source == "elaad":
-        sessions = elaad_sessions(cfg, rng)
-        n_plugs_default = len(sessions)
-    elif cfg.source == "acn":
-        path = cfg.path or ACN_BUNDLED.get(cfg.name)
-        if path is None:
-            raise ConfigError(f"scenario.path=None is invalid: give the path of an ACN-Data CSV "
-                              f"(bundled: {', '.join(ACN_BUNDLED)})")
-        # p_max per session is drawn after loading, so the draw count is known
-        sessions, treatments, start, n_plugs_default = load_acn(
-            path, cfg.date, cfg.start_hour, cfg.timezone, duration_min, float(cfg.ev.p_max_kw), str(cfg.request))
-        history = np.asarray(sessions.attrs.get("history_overrun_min", np.zeros(0)), dtype=float)
-        if cfg.ev.p_max_choices_kw:
-            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
-    elif cfg.source == "trace":
-        start = None
-        if cfg.date:
-            start = (pd.Timestamp(cfg.date) + pd.Timedelta(hours=cfg.start_hour)).tz_localize(cfg.timezone)
-        sessions, start = load_trace(cfg.path, start, float(cfg.ev.p_max_kw))
-        if cfg.ev.p_max_choices_kw and not sessions.attrs.get("p_max_kw_from_file", False):
-            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
-        n_plugs_default = len(sessions)
-    else:  # validate() has checked the source already
-        raise ConfigError(f"scenario.source={cfg.source!r} is invalid")
-    treatments.update(sessions.attrs.get("treatments", {}))
+    got = source().sessions(cfg, rng, duration_min)
+    sessions, start, treatments = _source_frame(got.sessions, source), got.start, dict(got.treatments)
+    history, n_plugs_default = got.history_overrun_min, got.n_plugs
     sessions, history = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments)
 
     late = sessions["arrival_min"].to_numpy() >= duration_min

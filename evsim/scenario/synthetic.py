@@ -1,19 +1,25 @@
 """Seeded session generators: the paper's base case and ElaadNL-based realistic days.
 
 Every generator takes a `numpy.random.Generator` and returns a sessions frame with the columns
-of `evsim.scenario.SESSION_COLUMNS`; times are integer minutes from the start of the run.
+of `evsim.scenario.SESSION_COLUMNS`; times are integer minutes from the start of the run. The two
+scenario sources (`PaperSource`, `ElaadSource`; `evsim.scenario.base`) wrap them.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from evsim.errors import ConfigError, DataError
+from evsim.errors import ConfigError, DataError, invalid
+from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions
 
-__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max"]
+__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max", "PaperSource", "PaperScenarioConfig",
+           "ElaadSource", "ElaadScenarioConfig"]
+
+GENERATED_DEPARTURE_INFOS = ("announced", "actual", "noise")
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 
@@ -108,3 +114,64 @@ def _frame(arrival, departure, announced, energy, p_max) -> pd.DataFrame:
         "energy_kwh": np.asarray(energy, dtype=float)[order],
         "p_max_kw": np.asarray(p_max, dtype=float)[order],
     })
+
+
+def _check_fleet(n_sessions) -> None:
+    if not isinstance(n_sessions, int) or isinstance(n_sessions, bool) or n_sessions < 1:
+        raise invalid("scenario.n_sessions", n_sessions, "must be an integer >= 1 (a fleet of 0 sessions has nothing "
+                    "to simulate)")
+
+
+@dataclass
+class PaperScenarioConfig(ScenarioConfig):
+    _target_: str = "evsim.scenario.synthetic.PaperSource"
+    name: str = "paper"
+    n_sessions: int = 20
+    arrival_window_h: list[float] = field(default_factory=lambda: [0.0, 6.0])
+    dwell_h: list[float] = field(default_factory=lambda: [2.0, 6.0])
+    energy_kwh: list[float] = field(default_factory=lambda: [10.0, 30.0])
+
+
+class PaperSource(ScenarioSource):
+    """The paper's generator: uniform arrivals, dwell times and requests (`paper_sessions`)."""
+
+    Config = PaperScenarioConfig
+    departure_infos = GENERATED_DEPARTURE_INFOS
+
+    @classmethod
+    def check(cls, cfg) -> None:
+        _check_fleet(cfg.n_sessions)
+        for key in ("arrival_window_h", "dwell_h", "energy_kwh"):
+            v = list(cfg[key])
+            if len(v) != 2 or not (0 <= v[0] <= v[1]):
+                raise invalid(f"scenario.{key}", v, "must be [low, high] with 0 <= low <= high")
+        if cfg.arrival_window_h[1] > cfg.duration_h:
+            raise invalid("scenario.arrival_window_h", list(cfg.arrival_window_h),
+                        f"must end by duration_h={cfg.duration_h}")
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
+        s = paper_sessions(cfg, rng)
+        return SourceSessions(s, n_plugs=len(s), treatments=dict(s.attrs.get("treatments", {})))
+
+
+@dataclass
+class ElaadScenarioConfig(ScenarioConfig):
+    _target_: str = "evsim.scenario.synthetic.ElaadSource"
+    name: str = "workplace_day"
+    n_sessions: int = 200
+    profile: str = "workplace"  # workplace, public, private
+
+
+class ElaadSource(ScenarioSource):
+    """A day from the ElaadNL statistics of one profile (`elaad_sessions`)."""
+
+    Config = ElaadScenarioConfig
+    departure_infos = GENERATED_DEPARTURE_INFOS
+
+    @classmethod
+    def check(cls, cfg) -> None:
+        _check_fleet(cfg.n_sessions)
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
+        s = elaad_sessions(cfg, rng)
+        return SourceSessions(s, n_plugs=len(s), treatments=dict(s.attrs.get("treatments", {})))

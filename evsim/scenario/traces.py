@@ -8,14 +8,19 @@ kept and counted in ``treatments`` (reported in the run's summary), never repair
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pandas as pd
 
-from evsim.errors import ConfigError, DataError
+from evsim.errors import ConfigError, DataError, invalid
+from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, check_timezone
+from evsim.scenario.synthetic import draw_p_max
 
-__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace", "acn_overruns_min"]
+__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace", "acn_overruns_min",
+           "AcnSource", "AcnScenarioConfig", "TraceSource", "TraceScenarioConfig"]
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 ACN_BUNDLED = {
@@ -221,3 +226,76 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     sessions.attrs["p_max_kw_from_file"] = "p_max_kw" in df.columns
     return sessions, start
+
+
+@dataclass
+class AcnScenarioConfig(ScenarioConfig):
+    _target_: str = "evsim.scenario.traces.AcnSource"
+    name: str = "acn_caltech"
+    path: Optional[str] = None  # null: the bundled file of acn_caltech / acn_jpl
+    date: Optional[str] = None  # the first local day, YYYY-MM-DD
+    n_days: int = 1
+    timezone: str = "US/Pacific"
+    request: str = "claimed"  # claimed (the driver's request) or delivered (ACN's delivered energy)
+
+
+class AcnSource(ScenarioSource):
+    """Real sessions of an ACN-Data export (`load_acn`); the announced departure is the driver's
+    estimate, the site's plugs its distinct ``station_id``."""
+
+    Config = AcnScenarioConfig
+
+    @classmethod
+    def check(cls, cfg) -> None:
+        if not cfg.date:
+            raise invalid("scenario.date", cfg.date, "an ACN scenario needs a date (YYYY-MM-DD)")
+        if cfg.n_days < 1:
+            raise invalid("scenario.n_days", cfg.n_days, "must be >= 1")
+        if cfg.request not in ("claimed", "delivered"):
+            raise invalid("scenario.request", cfg.request, "allowed: claimed, delivered")
+        check_timezone("scenario.timezone", cfg.timezone)
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
+        path = cfg.path or ACN_BUNDLED.get(cfg.name)
+        if path is None:
+            raise ConfigError(f"scenario.path=None is invalid: give the path of an ACN-Data CSV "
+                              f"(bundled: {', '.join(ACN_BUNDLED)})")
+        # p_max per session is drawn after loading, so the draw count is known
+        sessions, treatments, start, n_plugs = load_acn(path, cfg.date, cfg.start_hour, cfg.timezone, duration_min,
+                                                        float(cfg.ev.p_max_kw), str(cfg.request))
+        history = np.asarray(sessions.attrs.get("history_overrun_min", np.zeros(0)), dtype=float)
+        if cfg.ev.p_max_choices_kw:
+            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
+        return SourceSessions(sessions, n_plugs=n_plugs, start=start, history_overrun_min=history,
+                              treatments={**treatments, **sessions.attrs.get("treatments", {})})
+
+
+@dataclass
+class TraceScenarioConfig(ScenarioConfig):
+    _target_: str = "evsim.scenario.traces.TraceSource"
+    name: str = "trace"
+    path: Optional[str] = None  # the CSV (TRACE_COLUMNS)
+    date: Optional[str] = None  # with timestamps: the local day the run starts (else the first arrival's)
+    timezone: str = "UTC"
+
+
+class TraceSource(ScenarioSource):
+    """A CSV of the user's own sessions (`load_trace`)."""
+
+    Config = TraceScenarioConfig
+
+    @classmethod
+    def check(cls, cfg) -> None:
+        if not cfg.path:
+            raise invalid("scenario.path", cfg.path, "a trace scenario needs the path of a CSV file")
+        check_timezone("scenario.timezone", cfg.timezone)
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
+        start = None
+        if cfg.date:
+            start = (pd.Timestamp(cfg.date) + pd.Timedelta(hours=cfg.start_hour)).tz_localize(cfg.timezone)
+        sessions, start = load_trace(cfg.path, start, float(cfg.ev.p_max_kw))
+        if cfg.ev.p_max_choices_kw and not sessions.attrs.get("p_max_kw_from_file", False):
+            sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
+        return SourceSessions(sessions, n_plugs=len(sessions), start=start,
+                              treatments=dict(sessions.attrs.get("treatments", {})))

@@ -1,0 +1,73 @@
+"""What the studies share: sub-runs composed with Hydra, documents from templates, publishing.
+
+A study is a function ``run(cfg, out) -> Results`` named by ``experiment._target_`` in a preset
+of ``conf/experiment/``; ``python -m evsim +experiment=NAME`` calls it through
+`evsim.app.run_study`. It performs complete evsim runs (each a run directory under
+``<out>/runs/``) with `evsim.app.run`, writes its figures (drawn with `evsim.plots`), numbers
+and document into ``out``, and only when asked (``experiment.docs_dir``) copies them into a
+documentation folder.
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from evsim.app import run
+from evsim.results import Results, atomic_write_bytes
+
+__all__ = ["compose_group", "sub_run", "render", "publish"]
+
+TEMPLATES = Path(__file__).resolve().parent / "templates"
+
+
+def compose_group(group: str, option: str, overrides: list[str] | None = None) -> DictConfig:
+    """The config node of ``group=option`` (with ``group.key=value`` overrides), composed by
+    Hydra as ``python -m evsim group=option ...`` would compose it (inside a running evsim, with
+    its config search path; otherwise from the package's own configs)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    ov = [f"{group}={option}", *(overrides or [])]
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name="config", overrides=ov)[group]
+    with initialize_config_module(config_module="evsim.conf", version_base="1.3"):
+        return compose(config_name="config", overrides=ov)[group]
+
+
+def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str, overrides: dict | None = None,
+            scenario: DictConfig | None = None) -> Results:
+    """One complete evsim run of a study, in ``out/runs/<name>``: the study's config with the
+    mechanism ``mechanism`` (composed), optionally another scenario node, and ``overrides``."""
+    c = copy.deepcopy(cfg)
+    with open_dict(c):
+        c.experiment = None
+        c.mechanism = compose_group("mechanism", mechanism)
+        if scenario is not None:
+            c.scenario = scenario
+        c.output.figures = False
+        for key, value in (overrides or {}).items():
+            OmegaConf.update(c, key, value, merge=True)
+    return run(c, out / "runs" / name)
+
+
+def render(template: str, **fields) -> str:
+    """The document ``templates/<template>`` with its fields filled: Python format fields
+    (``{n[peak_kw]:.1f}``), so that the template says how each number is written; a field
+    that is not given is an error."""
+    return (TEMPLATES / template).read_text().format_map(fields)
+
+
+def publish(docs_dir: str | None, files: dict[str, bytes], figures: list[Path]) -> None:
+    """Copy a study's document, numbers and figures into ``docs_dir`` (relative to the working
+    directory; ``make docs`` passes ``docs``). Nothing is written when it is null."""
+    if not docs_dir:
+        return
+    docs = Path(docs_dir)
+    (docs / "figures").mkdir(parents=True, exist_ok=True)
+    for f in figures:
+        shutil.copyfile(f, docs / "figures" / f.name)
+    for name, data in files.items():
+        atomic_write_bytes(docs / name, data)

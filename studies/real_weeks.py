@@ -1,0 +1,96 @@
+"""Every mechanism on real ACN-Data weeks (``python -m evsim +experiment=real_weeks``, docs/real_weeks.md).
+
+Each week of each site runs under every mechanism with announced departures; the table
+(``real_weeks.csv``), the figure and the document (``templates/real_weeks.md``) go into the run
+directory, and with ``experiment.docs_dir=docs`` (``make docs``) into the repository's ``docs/``.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from omegaconf import DictConfig, open_dict
+
+from evsim.results import Results, atomic_write_bytes
+from evsim.studies.common import compose_group, publish, render, sub_run
+
+__all__ = ["run"]
+
+
+def run(cfg: DictConfig, out: Path) -> Results:
+    """Every mechanism on real ACN-Data weeks of both sites (announced departures): delivered
+    energy against ``offline_optimal`` (which knows the real departures), peaks, limit violations,
+    payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
+    exp = cfg.experiment
+    rows, runs = [], {}
+    for week in exp.weeks:
+        site, date = str(week.site), str(week.date)
+        scenario = compose_group("scenario", site, [f"scenario.date='{date}'", f"scenario.n_days={int(exp.n_days)}",
+                                                    f"scenario.duration_h={24.0 * int(exp.n_days)}"])
+        base = copy.deepcopy(cfg)
+        with open_dict(base):
+            base.output.ev_slots = False
+        for mech in exp.mechanisms:
+            r = sub_run(base, out, f"{site}_{date}_{mech}", mech, scenario=scenario)
+            runs[(site, date, mech)] = r
+            s = r.summary
+            rows.append({"site": site, "week": date, "mechanism": mech, "sessions": s["sessions_arrived"],
+                         "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
+                         "slots_over_limit": s["slots_over_limit"],
+                         "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
+    table = pd.DataFrame(rows)
+    ref = table[table["mechanism"] == "offline_optimal"].set_index(["site", "week"])["delivered_kwh"]
+    table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))
+                               for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"])]
+    fig_path = _fig_real_weeks(table, out / "figures")
+    lines = ["| site | week | mechanism | sessions | delivered [kWh] | % of offline_optimal | peak [kW] | "
+             "slots over the limit | paid [c/kWh] |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in table.itertuples():
+        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
+                     f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
+    doc = _document("\n".join(lines), table, exp).encode()
+    csv = table.to_csv(index=False).encode()
+    atomic_write_bytes(out / "real_weeks.md", doc)
+    atomic_write_bytes(out / "real_weeks.csv", csv)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
+    publish(exp.get("docs_dir"), {"real_weeks.md": doc, "real_weeks.csv": csv}, [fig_path])
+    first = next(iter(runs.values()))
+    first.summary = {**first.summary, "experiment": "real_weeks"}
+    first.write(out)
+    return first
+
+
+def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
+    from evsim.plots import STYLES, new_figure, save_figure
+    weeks = list(dict.fromkeys(zip(table["site"], table["week"])))
+    mechs = [m for m in dict.fromkeys(table["mechanism"]) if m != "offline_optimal"]
+    fig, ax = new_figure(figsize=(8, 4.4))
+    width = 0.8 / max(len(mechs), 1)
+    for j, m in enumerate(mechs):
+        sub = table[table["mechanism"] == m].set_index(["site", "week"])
+        vals = [sub["pct_of_offline"].get(w, np.nan) for w in weeks]
+        ax.bar(np.arange(len(weeks)) + (j - (len(mechs) - 1) / 2) * width, vals, width,
+               color=STYLES.get(m, {}).get("color", f"C{j}"),
+               label=m + (" (over the station limit)" if m == "uncontrolled" else ""))
+    ax.axhline(100, color="k", lw=0.8, ls=":", label="offline_optimal (knows real departures)")
+    ax.axhline(98, color="tab:red", lw=0.8, ls="--", label="98%")
+    ax.set_xticks(range(len(weeks)), [f"{s.replace('acn_', '')}\n{w}" for s, w in weeks], fontsize=8)
+    ax.set_ylabel("energy delivered [% of offline_optimal]")
+    lo = np.nanmin(table["pct_of_offline"].to_numpy())
+    ax.set_ylim(max(0.0, min(lo, 98) - 3), 104)
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=7, ncol=4, loc="outside lower center")
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("Real ACN weeks: energy delivered with announced departures", fontsize=10)
+    return save_figure(fig, out / "real_weeks.png")
+
+
+def _document(table_md: str, table: pd.DataFrame, exp) -> str:
+    """``templates/real_weeks.md`` filled with the table and what it shows."""
+    lag = table[table["mechanism"] == "lagrangian_mpc"]
+    llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
+    beats = [d >= llf.get((s, w), np.inf) - 1e-9 for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])]
+    return render("real_weeks.md", table=table_md, n_days=int(exp.n_days), lag_min=lag["pct_of_offline"].min(),
+                  lag_max=lag["pct_of_offline"].max(), beats=sum(beats), weeks=len(beats))
