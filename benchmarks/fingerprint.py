@@ -36,6 +36,8 @@ RUNS = {
     **{f"paper_{m}": [f"mechanism={m}"] for m in
        ("uncontrolled", "centralised", "offline_optimal", "edf", "llf", "round_robin")},
     "paper_sqp": ["mechanism=centralised", "mechanism.solver=sqp"],
+    "paper_bb": ["mechanism.price_rule=bb"],
+    "paper_fixed_rule": ["mechanism.price_rule=fixed"],
     "paper_fixed_horizon": ["market.horizon=fixed", "market.horizon_h=6", "scenario.dt_h=0.5"],
     "workplace_300": ["scenario=workplace_day", "scenario.n_sessions=300"],
     "acn_jpl_day": ["scenario=acn_jpl", "scenario.date=2019-06-03"],

@@ -111,55 +111,18 @@ class LagrangianMPC:
         t0 = time.perf_counter()
         n, H = problem.n_ev, problem.horizon
         floor = self._floor(problem)
-        dso = DsoAgent(problem)
-        window_floats = int(problem.window.sum())
-        agents = EvFleet(problem)
-        state = {"evals": 0}
-        residuals: list[float] = []
-        changes: list[float] = []
-
-        derivs = self.price_rule == "newton"
-
-        def evaluate(lam: np.ndarray):
-            fleet = agents.respond(lam, sensitivities=derivs, value=self.price_rule == "bb")
-            offer = dso.respond(lam, jacobian=derivs)
-            r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
-            state["evals"] += 1
-            return fleet, offer, r, fleet.value + offer.value
-
-        def done(lam, fleet, offer, r) -> bool:
-            """Balanced to ``tol_kw`` and the imbalance worth at most ``gap_tol_rel`` of welfare."""
-            if not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
-                return False
-            value_gap = float(np.abs(lam * r).sum())
-            if value_gap == 0.0:
-                return True
-            dual = agents.value(lam, fleet.p_kw, fleet.u_kwh) + offer.value  # D(lambda), rate form
-            welfare = dual - float(lam @ r)  # the plan's welfare, rate form
-            # relative to the welfare rate; 1e-4 c/h at least: an empty slot's welfare is about 0,
-            # and the DSO's QP answers P_l to about 1e-7 kW, not exactly 0
-            return value_gap <= max(self.gap_tol_rel * max(abs(welfare), abs(dual)), _GAP_FLOOR_C_PER_H)
-
-        state["done"] = done
-        lam = np.maximum(warm_start_prices(problem, self.warm_start), floor)
-        fleet, offer, r, D = evaluate(lam)
-        residuals.append(float(np.abs(r).max()))
-        changes.append(0.0)
-        converged = state["done"](lam, fleet, offer, r)
+        loop = _PriceLoop(problem, self, floor)
+        loop.start(np.maximum(warm_start_prices(problem, self.warm_start), floor))
         if self.price_rule == "fixed":
-            while not converged and state["evals"] < self.max_iter:
-                new = np.maximum(lam - self.step_size * r, floor)
-                changes.append(float(np.abs(new - lam).max()))
-                lam = new
-                fleet, offer, r, D = evaluate(lam)
-                residuals.append(float(np.abs(r).max()))
-                converged = state["done"](lam, fleet, offer, r)
+            while not loop.converged and loop.evals < self.max_iter:
+                new = np.maximum(loop.lam - self.step_size * loop.r, floor)
+                loop.changes.append(float(np.abs(new - loop.lam).max()))
+                loop.accept(new, *loop.evaluate(new))
         elif self.price_rule == "newton":
-            lam, fleet, offer, r, converged = self._newton(problem, lam, fleet, offer, r, D, floor, evaluate,
-                                                           residuals, changes, converged, state)
+            self._newton(loop)
         else:
-            lam, fleet, offer, r, converged = self._spg(problem, lam, fleet, offer, r, D, floor, evaluate,
-                                                        residuals, changes, converged, state)
+            self._spg(loop)
+        fleet, offer, lam = loop.fleet, loop.offer, loop.lam
         p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
         total = p0.sum()
         limit = problem.p_l_max_kw[0]
@@ -168,16 +131,18 @@ class LagrangianMPC:
             # never more than the station may draw: unbalanced, or within tol_kw of a binding limit
             p0 *= limit / total
             note = f"EV setpoints scaled by {limit / total:.6f} to the station limit"
-        iters = state["evals"]
+        iters = loop.evals
+        dso = loop.dso
         if dso.qp is not None and dso.qp.retries:
             note = "; ".join(x for x in (note, f"DSO QP solved again {RETRY_LOOSENING:g}x looser in {dso.qp.retries} round(s)") if x)
+        window_floats = int(problem.window.sum())
         diag = SlotDiagnostics(
-            iterations=iters, residual_kw=residuals[-1], converged=bool(converged),
+            iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
             floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)),
-            status="converged" if converged else "max_iter", note=note,
-            residual_trace_kw=np.asarray(residuals) if self.record_iterations else None,
-            price_change_trace=np.asarray(changes) if self.record_iterations else None,
+            status="converged" if loop.converged else "max_iter", note=note,
+            residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
+            price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,
         )
         plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
         return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
@@ -229,7 +194,7 @@ class LagrangianMPC:
                                                - pi_eta - 1.0)
         return lo, hi
 
-    def _newton(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
+    def _newton(self, loop: _PriceLoop) -> None:
         """Projected Newton on the dual, with a line minimisation along the Newton direction.
 
         The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
@@ -239,71 +204,23 @@ class LagrangianMPC:
         at a station limit) have no curvature; there the direction is the gradient, scaled by the
         expansion. Prices stay in `price_box`, which contains an optimal price vector.
         """
-        H = problem.horizon
-        lo, hi = self.price_box(problem, floor)
+        problem = loop.problem
+        lo, hi = self.price_box(problem, loop.floor)
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
-        alpha = np.full(H, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
-        while not converged and state["evals"] < self.max_iter:
-            Hm = self._hessian(fleet, offer)
-            Hm = 0.5 * (Hm + Hm.T)
-            diag = np.diag(Hm)
-            scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
-            held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
-            flat = (diag <= 1e-9 * scale) & ~held
-            curved = ~flat & ~held
-            d = np.zeros(H)
-            if np.any(curved):
-                idx = np.flatnonzero(curved)
-                sub = Hm[np.ix_(idx, idx)] + mu_rel * scale * np.eye(idx.size)
-                try:
-                    d[idx] = -np.linalg.solve(sub, r[idx])
-                except np.linalg.LinAlgError:
-                    d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
-            d[flat] = -alpha[flat] * r[flat]
-            if problem.storage is None:
-                # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
-                # sits at a station limit because of it) jumps to that marginal cost, where the DSO
-                # starts to respond; exact for the closed-form DSO, so only without storage
-                mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
-                jump = flat & (((r < 0) & (lam < mc)) | ((r > 0) & (lam > mc)))
-                d[jump] = mc[jump] - lam[jump]
-            r_before = r
-            slope0 = float(r @ d)
+        alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        while not loop.converged and loop.evals < self.max_iter:
+            d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
+            r_before = loop.r
+            slope0 = float(loop.r @ d)
             if not slope0 < 0:
                 break
-            t_lo, s_lo = 0.0, slope0
-            t_hi, s_hi = None, None
-            t = t_first
-            best = None
-            for _ in range(60):
-                trial = np.clip(lam + t * d, lo, hi)
-                f_t, o_t, r_t, D_t = evaluate(trial)
-                residuals.append(float(np.abs(r_t).max()))
-                changes.append(float(np.abs(trial - lam).max()))
-                slope = float(r_t @ d)
-                best = (trial, f_t, o_t, r_t, D_t)
-                if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or residuals[-1] <= self.tol_kw
-                        or state["evals"] >= self.max_iter):
-                    break
-                if slope < 0:
-                    t_lo, s_lo = t, slope
-                    if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
-                        break  # against the price box: no further to go along d
-                else:
-                    t_hi, s_hi = t, slope
-                if t_hi is None:
-                    t *= 4.0
-                else:  # regula falsi on the monotone phi'
-                    t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
-                    if not (t_lo < t < t_hi):
-                        t = 0.5 * (t_lo + t_hi)
-            lam, fleet, offer, r, D = best
-            converged = state["done"](lam, fleet, offer, r)
+            best, t = self._line_search(loop, d, slope0, t_first, lo, hi)
+            loop.accept(*best, record=False)  # the line search recorded its points
             t_first = min(1.0, 3.0 * t)
             # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
             # further next time; one that overshot comes back with a quarter of the step
-            same = np.sign(r) == np.sign(r_before)
+            same = np.sign(loop.r) == np.sign(r_before)
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             # damping follows the step the line search kept: long steps that had to be cut
@@ -313,15 +230,78 @@ class LagrangianMPC:
                 mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
             else:
                 mu_rel = max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
-        return lam, fleet, offer, r, converged
 
-    def _spg(self, problem, lam, fleet, offer, r, D, floor, evaluate, residuals, changes, converged, state):
+    def _newton_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
+                          alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The damped Newton direction on the slots with curvature, a scaled gradient step on the
+        flat ones (none on slots held at the price box); and which slots were flat."""
+        problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
+        Hm = self._hessian(loop.fleet, offer)
+        Hm = 0.5 * (Hm + Hm.T)
+        diag = np.diag(Hm)
+        scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+        held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
+        flat = (diag <= 1e-9 * scale) & ~held
+        curved = ~flat & ~held
+        d = np.zeros(problem.horizon)
+        if np.any(curved):
+            idx = np.flatnonzero(curved)
+            sub = Hm[np.ix_(idx, idx)] + mu_rel * scale * np.eye(idx.size)
+            try:
+                d[idx] = -np.linalg.solve(sub, r[idx])
+            except np.linalg.LinAlgError:
+                d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
+        d[flat] = -alpha[flat] * r[flat]
+        if problem.storage is None:
+            # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
+            # sits at a station limit because of it) jumps to that marginal cost, where the DSO
+            # starts to respond; exact for the closed-form DSO, so only without storage
+            mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
+            jump = flat & (((r < 0) & (lam < mc)) | ((r > 0) & (lam > mc)))
+            d[jump] = mc[jump] - lam[jump]
+        return d, flat
+
+    def _line_search(self, loop: _PriceLoop, d: np.ndarray, slope0: float, t: float, lo: float,
+                     hi: float) -> tuple[tuple, float]:
+        """Minimise the dual along ``d`` (inside the price box) by bracketing and regula falsi on
+        its monotone slope; returns the last point evaluated (prices and responses) and its step."""
+        lam = loop.lam
+        t_lo, s_lo = 0.0, slope0
+        t_hi, s_hi = None, None
+        best = None
+        for _ in range(60):
+            trial = np.clip(lam + t * d, lo, hi)
+            f_t, o_t, r_t, D_t = loop.evaluate(trial)
+            loop.residuals.append(float(np.abs(r_t).max()))
+            loop.changes.append(float(np.abs(trial - lam).max()))
+            slope = float(r_t @ d)
+            best = (trial, f_t, o_t, r_t, D_t)
+            if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= self.tol_kw
+                    or loop.evals >= self.max_iter):
+                break
+            if slope < 0:
+                t_lo, s_lo = t, slope
+                if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
+                    break  # against the price box: no further to go along d
+            else:
+                t_hi, s_hi = t, slope
+            if t_hi is None:
+                t *= 4.0
+            else:  # regula falsi on the monotone phi'
+                t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
+                if not (t_lo < t < t_hi):
+                    t = 0.5 * (t_lo + t_hi)
+        return best, t
+
+    def _spg(self, loop: _PriceLoop) -> None:
         """Spectral projected gradient on the dual: min D(lambda) s.t. lambda >= floor."""
+        problem, floor = loop.problem, loop.floor
         gamma = 1e-4
         a_min, a_max = 1e-10, 1e10
         alpha = self._alpha if self._alpha is not None else 2.0 * problem.a_c_per_kw2h
-        history = [D]
-        while not converged and state["evals"] < self.max_iter:
+        history = [loop.D]
+        while not loop.converged and loop.evals < self.max_iter:
+            lam, r, D = loop.lam, loop.r, loop.D
             d = np.maximum(lam - alpha * r, floor) - lam
             gd = float(r @ d)
             if gd >= 0:  # projected step is no descent direction: at a (numerically) optimal point
@@ -330,10 +310,10 @@ class LagrangianMPC:
             t = 1.0
             while True:
                 trial = lam + t * d
-                f_t, o_t, r_t, D_t = evaluate(trial)
-                residuals.append(float(np.abs(r_t).max()))
-                changes.append(float(np.abs(trial - lam).max()))
-                if D_t <= f_ref + gamma * t * gd or state["evals"] >= self.max_iter or residuals[-1] <= self.tol_kw:
+                f_t, o_t, r_t, D_t = loop.evaluate(trial)
+                loop.residuals.append(float(np.abs(r_t).max()))
+                loop.changes.append(float(np.abs(trial - lam).max()))
+                if D_t <= f_ref + gamma * t * gd or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
                     break
                 # safeguarded quadratic interpolation of the step
                 denom = 2.0 * (D_t - D - t * gd)
@@ -343,8 +323,57 @@ class LagrangianMPC:
             y = r_t - r
             sy = float(s @ y)
             alpha = float(np.clip(float(s @ s) / sy, a_min, a_max)) if sy > 0 else a_max
-            lam, fleet, offer, r, D = trial, f_t, o_t, r_t, D_t
-            history.append(D)
-            converged = state["done"](lam, fleet, offer, r)
+            loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
+            history.append(loop.D)
         self._alpha = alpha
-        return lam, fleet, offer, r, converged
+
+
+class _PriceLoop:
+    """One slot's price loop: the agents, the rounds counted, the traces, the current prices and
+    the responses to them, and the stopping rule."""
+
+    def __init__(self, problem: SlotProblem, mech: LagrangianMPC, floor: float):
+        self.problem, self.floor = problem, floor
+        self.tol_kw, self.gap_tol_rel = mech.tol_kw, mech.gap_tol_rel
+        self.dso = DsoAgent(problem)
+        self.agents = EvFleet(problem)
+        self.sensitivities = mech.price_rule == "newton"
+        self.values = mech.price_rule == "bb"
+        self.evals = 0
+        self.residuals: list[float] = []
+        self.changes: list[float] = []
+        self.converged = False
+
+    def evaluate(self, lam: np.ndarray):
+        """One market round: the EVs' and the DSO's responses to ``lam``, the imbalance, D(lam)."""
+        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values)
+        offer = self.dso.respond(lam, jacobian=self.sensitivities)
+        r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
+        self.evals += 1
+        return fleet, offer, r, fleet.value + offer.value
+
+    def start(self, lam: np.ndarray) -> None:
+        self.changes.append(0.0)
+        self.accept(lam, *self.evaluate(lam))
+
+    def accept(self, lam, fleet, offer, r, D, record: bool = True) -> None:
+        """Move to ``lam`` (whose responses were computed); ``record``: append its residual
+        (the line searches record each point they evaluate themselves)."""
+        self.lam, self.fleet, self.offer, self.r, self.D = lam, fleet, offer, r, D
+        if record:
+            self.residuals.append(float(np.abs(r).max()))
+        self.converged = self.done()
+
+    def done(self) -> bool:
+        """Balanced to ``tol_kw`` and the imbalance worth at most ``gap_tol_rel`` of welfare."""
+        lam, r = self.lam, self.r
+        if not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
+            return False
+        value_gap = float(np.abs(lam * r).sum())
+        if value_gap == 0.0:
+            return True
+        dual = self.agents.value(lam, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value  # D(lambda), rate form
+        welfare = dual - float(lam @ r)  # the plan's welfare, rate form
+        # relative to the welfare rate; 1e-4 c/h at least: an empty slot's welfare is about 0,
+        # and the DSO's QP answers P_l to about 1e-7 kW, not exactly 0
+        return value_gap <= max(self.gap_tol_rel * max(abs(welfare), abs(dual)), _GAP_FLOOR_C_PER_H)

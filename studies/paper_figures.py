@@ -120,30 +120,53 @@ def run(cfg: DictConfig, out: Path) -> Results:
     """The paper's figures and claims, with sweeps over what it leaves unstated, and a real day."""
     exp = cfg.experiment
     fig_dir = out / "figures"
-    runs = {
-        "uncontrolled_no_storage": sub_run(cfg, out, "uncontrolled_no_storage", "uncontrolled",
-                                        {"scenario.storage.enabled": False}),
-        "lagrangian_no_storage": sub_run(cfg, out, "lagrangian_no_storage", "lagrangian_mpc",
-                                      {"scenario.storage.enabled": False}),
-        "lagrangian_storage": sub_run(cfg, out, "lagrangian_storage", "lagrangian_mpc",
-                                   {"scenario.storage.enabled": True}),
-        "centralised_storage": sub_run(cfg, out, "centralised_storage", "centralised",
-                                    {"scenario.storage.enabled": True}),
-    }
+    runs = _base_cases(cfg, out)
     figures = _fig_paper(runs["uncontrolled_no_storage"], runs["lagrangian_no_storage"], runs["lagrangian_storage"],
                          fig_dir, x_ref_kwh=float(cfg.scenario.storage.x_ref_kwh), dt_h=float(cfg.scenario.dt_h))
+    figures.append(_fig_convergence(runs["lagrangian_storage"], fig_dir))
+    numbers = _claims(runs)
+    numbers["rho_sweep"] = _rho_sweep(cfg, out, base_std=numbers["price_no_storage"]["std"])
+    numbers["energy_sweep"] = _energy_sweep(cfg, out)
+    real_runs = _real_day_runs(cfg, out)
+    figures += _fig_real_day(real_runs, fig_dir)
+    numbers["real_day"] = {m: _real_day_numbers(r) for m, r in real_runs.items()}
+
+    numbers_json = (json.dumps(numbers, indent=2) + "\n").encode()
+    atomic_write_bytes(out / "numbers.json", numbers_json)
+    doc = _document(numbers, cfg).encode()
+    atomic_write_bytes(out / "paper_reproduction.md", doc)
+    publish(exp.get("docs_dir"), {"paper_reproduction.md": doc, "paper_reproduction.json": numbers_json}, figures)
+    headline = runs["lagrangian_storage"]
+    headline.summary = {**headline.summary, "experiment": "paper_figures", "figures": [str(f) for f in figures]}
+    headline.write(out)  # the study's own directory is a complete run (its headline case)
+    return headline
+
+
+def _base_cases(cfg: DictConfig, out: Path) -> dict[str, Results]:
+    """The paper's base case: uncontrolled and lagrangian_mpc without storage, lagrangian_mpc and
+    centralised with it."""
+    cases = {"uncontrolled_no_storage": ("uncontrolled", False), "lagrangian_no_storage": ("lagrangian_mpc", False),
+             "lagrangian_storage": ("lagrangian_mpc", True), "centralised_storage": ("centralised", True)}
+    return {name: sub_run(cfg, out, name, mech, {"scenario.storage.enabled": storage})
+            for name, (mech, storage) in cases.items()}
+
+
+def _fig_convergence(r: Results, fig_dir: Path) -> Path:
     from evsim.plots import new_figure, plot_convergence, save_figure
     fig, ax = new_figure(figsize=(8, 3.6))
-    plot_convergence(runs["lagrangian_storage"].iterations, ax)
+    plot_convergence(r.iterations, ax)
     fig.suptitle("price rounds per slot (paper scenario, storage, default rule)")
-    figures.append(save_figure(fig, fig_dir / "paper_convergence.png"))
+    return save_figure(fig, fig_dir / "paper_convergence.png")
 
-    ns, st = runs["lagrangian_no_storage"], runs["lagrangian_storage"]
+
+def _claims(runs: dict[str, Results]) -> dict:
+    """The numbers behind the paper's claims on its three figures."""
+    unc, ns, st = runs["uncontrolled_no_storage"], runs["lagrangian_no_storage"], runs["lagrangian_storage"]
     a, b = ns.slots, st.slots
     numbers = {
-        "peak_load_uncontrolled_kw": runs["uncontrolled_no_storage"].summary["peak_load_kw"],
+        "peak_load_uncontrolled_kw": unc.summary["peak_load_kw"],
         "peak_load_controlled_kw": ns.summary["peak_load_kw"],
-        "slots_over_limit_uncontrolled": runs["uncontrolled_no_storage"].summary["slots_over_limit"],
+        "slots_over_limit_uncontrolled": unc.summary["slots_over_limit"],
         "slots_over_limit_controlled": ns.summary["slots_over_limit"],
         "station_limit_kw": float(a["station_limit_kw"].iloc[0]),
         "demand_minus_offer_max_kw_no_storage": float(np.abs(a["load_kw"] - a["grid_kw"]).max()),
@@ -155,62 +178,64 @@ def run(cfg: DictConfig, out: Path) -> Results:
         "corr_price_demand_storage": float(np.corrcoef(b["price_c_per_kwh"], b["load_kw"])[0, 1]),
         "corr_price_net_grid_storage": float(np.corrcoef(b["price_c_per_kwh"], b["grid_kw"])[0, 1]),
         "max_load_gap_lagrangian_vs_centralised_kw": float(np.abs(
-            st.slots["load_kw"] - runs["centralised_storage"].slots["load_kw"]).max()),
+            b["load_kw"] - runs["centralised_storage"].slots["load_kw"]).max()),
         "slots_not_converged": int(ns.summary["slots_not_converged"] + st.summary["slots_not_converged"]),
     }
-    numbers["price_std_ratio_storage"] = (numbers["price_storage"]["std"] / numbers["price_no_storage"]["std"]
-                                          if numbers["price_no_storage"]["std"] > 0 else float("nan"))
     base_std = numbers["price_no_storage"]["std"]
-    numbers["rho_sweep"] = []
-    for rho in exp.rho_sweep:
-        r = sub_run(cfg, out, f"rho_{rho}", "lagrangian_mpc", {"scenario.storage.enabled": True,
-                                                           "scenario.storage.rho": float(rho)})
-        ps = _price_stats(r)
-        numbers["rho_sweep"].append({"rho": float(rho), "price_std": ps["std"],
-                                     "price_std_ratio": ps["std"] / base_std if base_std > 0 else float("nan"),
-                                     "storage_throughput_kwh": r.summary["storage_throughput_kwh"],
-                                     "iterations_max": r.summary["iterations_max"],
-                                     "slots_not_converged": r.summary["slots_not_converged"]})
-    numbers["energy_sweep"] = []
-    lo, hi = (float(x) for x in cfg.scenario.energy_kwh)
-    for scale in exp.energy_scale_sweep:
-        rng = [lo * float(scale), hi * float(scale)]
-        unc = sub_run(cfg, out, f"energy_{scale}_uncontrolled", "uncontrolled",
-                   {"scenario.storage.enabled": False, "scenario.energy_kwh": rng})
-        lag = sub_run(cfg, out, f"energy_{scale}_lagrangian", "lagrangian_mpc",
-                   {"scenario.storage.enabled": False, "scenario.energy_kwh": rng})
-        lag_s = sub_run(cfg, out, f"energy_{scale}_lagrangian_storage", "lagrangian_mpc",
-                     {"scenario.storage.enabled": True, "scenario.energy_kwh": rng})
-        numbers["energy_sweep"].append({
-            "energy_kwh": rng, "peak_uncontrolled_kw": unc.summary["peak_load_kw"],
-            "peak_controlled_kw": lag.summary["peak_load_kw"], "unmet_kwh": lag.summary["energy_unmet_kwh"],
-            "price_std_no_storage": _price_stats(lag)["std"], "price_std_storage": _price_stats(lag_s)["std"]})
+    numbers["price_std_ratio_storage"] = numbers["price_storage"]["std"] / base_std if base_std > 0 else float("nan")
+    return numbers
 
-    rd = exp.real_day
-    real_runs = {}
+
+def _rho_sweep(cfg: DictConfig, out: Path, base_std: float) -> list[dict]:
+    """The storage penalty rate rho, which the paper does not state, against the price variation."""
+    rows = []
+    for rho in cfg.experiment.rho_sweep:
+        r = sub_run(cfg, out, f"rho_{rho}", "lagrangian_mpc", {"scenario.storage.enabled": True,
+                                                              "scenario.storage.rho": float(rho)})
+        ps = _price_stats(r)
+        rows.append({"rho": float(rho), "price_std": ps["std"],
+                     "price_std_ratio": ps["std"] / base_std if base_std > 0 else float("nan"),
+                     "storage_throughput_kwh": r.summary["storage_throughput_kwh"],
+                     "iterations_max": r.summary["iterations_max"],
+                     "slots_not_converged": r.summary["slots_not_converged"]})
+    return rows
+
+
+def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
+    """The requests, which the paper does not state, scaled: peaks, unmet energy, price variation."""
+    rows = []
+    lo, hi = (float(x) for x in cfg.scenario.energy_kwh)
+    for scale in cfg.experiment.energy_scale_sweep:
+        rng = [lo * float(scale), hi * float(scale)]
+
+        def case(name, mech, storage):
+            return sub_run(cfg, out, f"energy_{scale}_{name}", mech,
+                           {"scenario.storage.enabled": storage, "scenario.energy_kwh": rng})
+        unc, lag = case("uncontrolled", "uncontrolled", False), case("lagrangian", "lagrangian_mpc", False)
+        lag_s = case("lagrangian_storage", "lagrangian_mpc", True)
+        rows.append({"energy_kwh": rng, "peak_uncontrolled_kw": unc.summary["peak_load_kw"],
+                     "peak_controlled_kw": lag.summary["peak_load_kw"], "unmet_kwh": lag.summary["energy_unmet_kwh"],
+                     "price_std_no_storage": _price_stats(lag)["std"], "price_std_storage": _price_stats(lag_s)["std"]})
+    return rows
+
+
+def _real_day_runs(cfg: DictConfig, out: Path) -> dict[str, Results]:
+    """Real ACN-Data sessions of one day under a real day-ahead price, per mechanism."""
+    rd = cfg.experiment.real_day
     day = compose_group("scenario", rd.scenario, [f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
                                                   f"scenario.dso.price_series='{rd.price_series}'",
                                                   f"scenario.dso.price_date='{rd.price_date}'",
                                                   f"scenario.dso.price_tz='{rd.price_tz}'"])
-    for mech in rd.mechanisms:
-        real_runs[mech] = sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day)
-    figures += _fig_real_day(real_runs, fig_dir)
-    numbers["real_day"] = {m: {"peak_load_kw": r.summary["peak_load_kw"], "energy_delivered_kwh": r.summary["energy_delivered_kwh"],
-                               "energy_unmet_kwh": r.summary["energy_unmet_kwh"], "paid_by_drivers_eur": r.summary["paid_by_drivers_eur"],
-                               "price_mean_c_per_kwh": r.summary["price_mean_c_per_kwh"],
-                               "sessions": r.summary["sessions_arrived"],
-                               "corr_load_day_ahead": float(np.corrcoef(r.slots["load_kw"], r.slots["b_c_per_kwh"])[0, 1])
-                               if r.slots["load_kw"].std() > 0 else float("nan")}
-                           for m, r in real_runs.items()}
-    numbers_json = (json.dumps(numbers, indent=2) + "\n").encode()
-    atomic_write_bytes(out / "numbers.json", numbers_json)
-    doc = _document(numbers, cfg).encode()
-    atomic_write_bytes(out / "paper_reproduction.md", doc)
-    publish(exp.get("docs_dir"), {"paper_reproduction.md": doc, "paper_reproduction.json": numbers_json}, figures)
-    headline = runs["lagrangian_storage"]
-    headline.summary = {**headline.summary, "experiment": "paper_figures", "figures": [str(f) for f in figures]}
-    headline.write(out)  # the experiment's own directory is a complete run (its headline case)
-    return headline
+    return {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
+
+
+def _real_day_numbers(r: Results) -> dict:
+    s = r.summary
+    return {"peak_load_kw": s["peak_load_kw"], "energy_delivered_kwh": s["energy_delivered_kwh"],
+            "energy_unmet_kwh": s["energy_unmet_kwh"], "paid_by_drivers_eur": s["paid_by_drivers_eur"],
+            "price_mean_c_per_kwh": s["price_mean_c_per_kwh"], "sessions": s["sessions_arrived"],
+            "corr_load_day_ahead": float(np.corrcoef(r.slots["load_kw"], r.slots["b_c_per_kwh"])[0, 1])
+            if r.slots["load_kw"].std() > 0 else float("nan")}
 
 
 def _holds(cond: bool) -> str:

@@ -195,6 +195,45 @@ class EvFleet:
         sensitivities ``s`` (``(1 + p)^2 / w`` on free entries, else 0), and the number of passes.
         """
         H = lam.shape[0]
+        rows = self._root_rows(lam, start)
+        k = rows.nu.size
+        out_nu = np.empty_like(rows.nu)
+        out_u = np.zeros_like(rows.nu)
+        out_p = out_s = None
+        index = np.arange(k)
+        buf, buf_c = np.empty_like(rows.L), np.empty_like(rows.L)
+        it = 0
+        while True:
+            it += 1
+            Rc, R, short = rows.evaluate(buf[:index.size], buf_c[:index.size])
+            done = ((np.abs(rows.err) <= rows.tol) | short
+                    | (rows.hi - rows.lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(rows.nu))))
+            if it == _MAX_ROOT_ITER:  # bracket exhausted without meeting the tolerance: take this iterate
+                done[:] = True
+            if np.any(done):
+                if out_p is None and done.all():  # every row done in the first pass: no copies
+                    Rc -= 1.0
+                    R /= rows.w
+                    out_nu, out_u, out_p, out_s = rows.nu, np.where(short, -rows.err, 0.0), Rc, R
+                    break
+                if out_p is None:
+                    out_p, out_s = np.empty((k, H)), np.empty((k, H))
+                d_rows = index[done]
+                out_nu[d_rows] = rows.nu[done]
+                out_u[d_rows] = np.where(short[done], -rows.err[done], 0.0)
+                out_p[d_rows] = Rc[done] - 1.0
+                out_s[d_rows] = R[done] / rows.w[done]
+                keep = ~done
+                index = index[keep]
+                if not index.size:
+                    break
+                rows.keep(keep)
+            rows.step()
+        return out_nu, out_u, out_p, out_s, it
+
+    def _root_rows(self, lam, start) -> _RootRows:
+        """The rows of the root search for prices ``lam``: each EV's effective prices, its
+        bracket and its first ``nu`` (``start`` where it lies inside the bracket)."""
         win = self._win
         nu_lo = self._nu_min
         lam_min = np.minimum.accumulate(lam)[win - 1]
@@ -207,105 +246,96 @@ class EvFleet:
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
         nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
-        # where E(nu_min) turns out above the request (an EV that was short last round and is not
-        # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
-        # at the window's mean price instead
-        guess = self._free_guess(lam)
-        k = nu.size
-        out_nu = np.empty_like(nu)
-        out_u = np.zeros_like(nu)
-        out_p = out_s = None
         L = lam[None, :] + self._off
-        partial = part.size > 0
         g1 = jl = None
-        if partial:
+        if part.size:
             L[part, last[part]] /= self._f_part
-            g1 = np.zeros(k)  # 1 - f: the share of the entry's energy that does not count
+            g1 = np.zeros(nu.size)  # 1 - f: the share of the entry's energy that does not count
             g1[part] = 1.0 - self._f_part
             jl = last.copy()
         if self._early is not None:
             L -= self._early
-        rows = np.arange(k)
-        Lw, w, lo1, hi1 = L, self._w, self._lo1, self._hi1
-        c, e, const, tol, numin = self._c, self._e, self._const, self._tol, nu_lo
-        lo, hi = nu_lo.copy(), nu_hi.copy()
-        f_lo = np.full(nu.size, np.nan)  # E(lo) - e, unknown until evaluated
-        f_hi = self._e_floor - e
-        side = np.zeros(nu.size, dtype=np.int8)
-        buf, buf_c = np.empty_like(L), np.empty_like(L)
-        it = 0
-        while True:
-            it += 1
-            Q = np.add(Lw, nu[:, None], out=buf[:rows.size])
-            np.maximum(Q, _TINY, out=Q)
-            R = np.divide(w, Q, out=Q)
-            Rc = np.maximum(R, lo1, out=buf_c[:rows.size])  # cheaper than np.clip with array bounds
-            np.minimum(Rc, hi1, out=Rc)
-            F = Rc.sum(axis=1)
-            if partial:
-                ar = np.arange(rows.size)
-                F -= g1 * (Rc[ar, jl] - 1.0)
-            err = c * (F - const) - e
-            R *= Rc == R  # free entries only
-            F_free = R.sum(axis=1)
-            if partial:
-                F_free -= g1 * R[ar, jl]
-            R *= R
-            R2 = R.sum(axis=1)
-            if partial:
-                R2 -= g1 * R[ar, jl]
-            slope = -c * R2 / w[:, 0]
-            at_min = nu <= numin
-            short = at_min & (err <= 0)
-            done = ((np.abs(err) <= tol) | short
-                    | (hi - lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(nu))))
-            if it == _MAX_ROOT_ITER:  # bracket exhausted without meeting the tolerance: take this iterate
-                done[:] = True
-            if np.any(done):
-                if out_p is None and done.all():  # every row done in the first pass: no copies
-                    Rc -= 1.0
-                    R /= w
-                    out_nu, out_u, out_p, out_s = nu, np.where(short, -err, 0.0), Rc, R
-                    break
-                if out_p is None:
-                    out_p, out_s = np.empty((k, H)), np.empty((k, H))
-                d_rows = rows[done]
-                out_nu[d_rows] = nu[done]
-                out_u[d_rows] = np.where(short[done], -err[done], 0.0)
-                out_p[d_rows] = Rc[done] - 1.0
-                out_s[d_rows] = R[done] / w[done]
-                keep = ~done
-                rows = rows[keep]
-                if not rows.size:
-                    break
-                nu, lo, hi, err, slope, F_free = nu[keep], lo[keep], hi[keep], err[keep], slope[keep], F_free[keep]
-                f_lo, f_hi, side, guess, at_min = f_lo[keep], f_hi[keep], side[keep], guess[keep], at_min[keep]
-                c, e, const, tol, numin = c[keep], e[keep], const[keep], tol[keep], numin[keep]
-                Lw, w, lo1, hi1 = Lw[keep], w[keep], lo1[keep], hi1[keep]
-                if partial:
-                    g1, jl = g1[keep], jl[keep]
-            above = err > 0  # too much energy: the root lies at larger nu
-            # Illinois: halve the function value kept at the end that did not move twice in a row
-            f_hi = np.where(above & (side == 1), 0.5 * f_hi, f_hi)
-            f_lo = np.where(~above & (side == -1), 0.5 * f_lo, f_lo)
-            lo = np.where(above, nu, lo)
-            f_lo = np.where(above, err, f_lo)
-            hi = np.where(above, hi, nu)
-            f_hi = np.where(above, f_hi, err)
-            side = np.where(above, 1, -1).astype(np.int8)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                # Newton on 1 / F_free, F_free = sum of f w / (lambda / f + nu) over the free entries:
-                # exact for equal prices and full slots, as long as no entry crosses a power limit
-                target = F_free - err / c
-                newton = nu - err / slope * np.where(target > 0, F_free / target, 1.0)
-                falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
-            falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
-            try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
-            bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
-            nu = np.where(try_min, numin, np.where(bad, falsi, newton))
-            restart = at_min & above & (guess > lo) & (guess < hi)
-            nu = np.where(restart, guess, nu)
-        return out_nu, out_u, out_p, out_s, it
+        # where E(nu_min) turns out above the request (an EV that was short last round and is not
+        # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
+        # at the window's mean price instead
+        return _RootRows(nu=nu, lo=nu_lo.copy(), hi=nu_hi.copy(), f_lo=np.full(nu.size, np.nan),
+                         f_hi=self._e_floor - self._e, side=np.zeros(nu.size, dtype=np.int8),
+                         guess=self._free_guess(lam), c=self._c, e=self._e, const=self._const, tol=self._tol,
+                         numin=nu_lo, L=L, w=self._w, lo1=self._lo1, hi1=self._hi1, g1=g1, jl=jl)
+
+
+class _RootRows:
+    """The rows still searching for their root: per row its iterate ``nu``, bracket ``[lo, hi]``
+    (with ``E - e`` at its ends, ``nan`` where not evaluated), the side the last step moved, the
+    restart guess, its constants and curve arrays; and the last pass's error, slope and free
+    energy. `keep` drops the rows that are done."""
+
+    _PER_ROW = ("nu", "lo", "hi", "f_lo", "f_hi", "side", "guess", "c", "e", "const", "tol", "numin", "L", "w",
+                "lo1", "hi1", "err", "slope", "F_free", "at_min")
+
+    def __init__(self, **arrays):
+        self.err = self.slope = self.F_free = self.at_min = None
+        self.__dict__.update(arrays)
+        self.partial = self.g1 is not None
+
+    def evaluate(self, buf: np.ndarray, buf_c: np.ndarray):
+        """One pass over the rows' curves at their ``nu``: the energy error, the slope of the
+        energy and the free entries' share (kept for `step`); returns the clipped curves plus 1
+        (``Rc``), the free entries' ``((1 + p) / w)^2 w`` (``R``) and which rows are short."""
+        Q = np.add(self.L, self.nu[:, None], out=buf)
+        np.maximum(Q, _TINY, out=Q)
+        R = np.divide(self.w, Q, out=Q)
+        Rc = np.maximum(R, self.lo1, out=buf_c)  # cheaper than np.clip with array bounds
+        np.minimum(Rc, self.hi1, out=Rc)
+        F = Rc.sum(axis=1)
+        if self.partial:
+            ar = np.arange(self.nu.size)
+            F -= self.g1 * (Rc[ar, self.jl] - 1.0)
+        self.err = self.c * (F - self.const) - self.e
+        R *= Rc == R  # free entries only
+        self.F_free = R.sum(axis=1)
+        if self.partial:
+            self.F_free -= self.g1 * R[ar, self.jl]
+        R *= R
+        R2 = R.sum(axis=1)
+        if self.partial:
+            R2 -= self.g1 * R[ar, self.jl]
+        self.slope = -self.c * R2 / self.w[:, 0]
+        self.at_min = self.nu <= self.numin
+        return Rc, R, self.at_min & (self.err <= 0)
+
+    def keep(self, keep: np.ndarray) -> None:
+        for name in self._PER_ROW:
+            setattr(self, name, getattr(self, name)[keep])
+        if self.partial:
+            self.g1, self.jl = self.g1[keep], self.jl[keep]
+
+    def step(self) -> None:
+        """Shrink each bracket with the last pass and take the next ``nu``: Newton (on 1 / the
+        free energy), regula falsi where it would leave the bracket, ``nu_min`` once."""
+        err, lo, hi, nu = self.err, self.lo, self.hi, self.nu
+        above = err > 0  # too much energy: the root lies at larger nu
+        # Illinois: halve the function value kept at the end that did not move twice in a row
+        f_hi = np.where(above & (self.side == 1), 0.5 * self.f_hi, self.f_hi)
+        f_lo = np.where(~above & (self.side == -1), 0.5 * self.f_lo, self.f_lo)
+        lo = np.where(above, nu, lo)
+        f_lo = np.where(above, err, f_lo)
+        hi = np.where(above, hi, nu)
+        f_hi = np.where(above, f_hi, err)
+        self.side = np.where(above, 1, -1).astype(np.int8)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # Newton on 1 / F_free, F_free = sum of f w / (lambda / f + nu) over the free entries:
+            # exact for equal prices and full slots, as long as no entry crosses a power limit
+            target = self.F_free - err / self.c
+            newton = nu - err / self.slope * np.where(target > 0, self.F_free / target, 1.0)
+            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
+        falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
+        try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
+        bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
+        nu = np.where(try_min, self.numin, np.where(bad, falsi, newton))
+        restart = self.at_min & above & (self.guess > lo) & (self.guess < hi)
+        self.nu = np.where(restart, self.guess, nu)
+        self.lo, self.hi, self.f_lo, self.f_hi = lo, hi, f_lo, f_hi
 
 
 def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,
