@@ -11,11 +11,11 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()
 
-import sys  # noqa: E402
+import sys
 
-from hydra import compose, initialize_config_module  # noqa: E402
+from hydra import compose, initialize_config_module
 
-from evsim.app import run  # noqa: E402
+from evsim.app import run
 
 DAYS = ("2019-05-06", "2019-06-03", "2019-06-10", "2019-07-10", "2019-07-22", "2019-08-08")
 

@@ -18,16 +18,16 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()
 
-import argparse  # noqa: E402
-import hashlib  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,8 +60,9 @@ def _runs(tmp: Path) -> dict:
     for name, args in RUNS.items():
         run_dir = tmp / name
         env = dict(os.environ, MPLBACKEND="Agg")
-        proc = subprocess.run([sys.executable, "-m", "evsim", *args, f"hydra.run.dir={run_dir}", "output.progress=never",
-                               "output.figures=false"], cwd=ROOT, env=env, capture_output=True, text=True)
+        proc = subprocess.run([sys.executable, "-m", "evsim", *args, f"hydra.run.dir={run_dir}",
+                               "output.progress=never", "output.figures=false"],
+                              cwd=ROOT, env=env, capture_output=True, text=True)
         if proc.returncode != 0:
             raise SystemExit(f"python -m evsim {' '.join(args)} failed: {proc.stderr[-400:]}")
         files = {p.name: _sha(p) for p in sorted(run_dir.glob("*.parquet")) if p.name != "timings.parquet"}

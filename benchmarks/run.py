@@ -17,17 +17,17 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()  # before numpy loads, as `python -m evsim` does
 
-import argparse  # noqa: E402
-import csv  # noqa: E402
-import os  # noqa: E402
-import platform  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import csv
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "benchmarks" / "results"
@@ -94,8 +94,10 @@ def slot_clearing(sizes, repeats, storage, with_central_max):
 
 def _fmt_slot(r):
     c = (f"centralised {r['centralised_ms']:.0f} ms [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}], "
-         f"ratio {r['ratio']:.1f}, welfare gap {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "centralised not run"
-    return (f"{r['case']}: lagrangian {r['lagrangian_ms']:.1f} ms [{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}], "
+         f"ratio {r['ratio']:.1f}, welfare gap {r['welfare_gap_rel']:.1e}"
+         ) if "centralised_ms" in r else "centralised not run"
+    return (f"{r['case']}: lagrangian {r['lagrangian_ms']:.1f} ms "
+            f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}], "
             f"{r['rounds']:.0f} rounds, residual {r['residual_kw']:.1e} kW; {c}")
 
 
@@ -124,20 +126,22 @@ def full_run(args, repeats):
     busy = slots.merge(times, on="slot")
     busy = busy[busy["n_active"] > 0]
     if len(busy):
-        row.update(peak_active=int(busy["n_active"].max()), slot_ms_median=1e3 * float(busy["mechanism_wall_s"].median()),
+        row.update(peak_active=int(busy["n_active"].max()),
+                   slot_ms_median=1e3 * float(busy["mechanism_wall_s"].median()),
                    slot_ms_max=1e3 * float(busy["mechanism_wall_s"].max()),
                    slot_rounds_max=int(busy["iterations"].max()))
     return row
 
 
+_DAY = "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism="
 TARGETS = [
     ("lagrangian_mpc, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "lagrangian_ms", 20.0, "ms"),
     ("lagrangian_mpc, 10,000 active EVs, H = 96", "slot clearing, 10000 EVs, H=96", "lagrangian_ms", 200.0, "ms"),
     ("centralised, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "centralised_ms", 1000.0, "ms"),
     ("python -m evsim (paper, figures)", "python -m evsim", "wall_s", 4.0, "s"),
-    ("workplace_day, 10,000 sessions, lagrangian_mpc", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=lagrangian_mpc", "wall_s", 60.0, "s"),
-    ("  peak RSS of the same", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=lagrangian_mpc", "peak_rss_mb", 2048.0, "MB"),
-    ("workplace_day, 10,000 sessions, uncontrolled", "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism=uncontrolled", "wall_s", 10.0, "s"),
+    ("workplace_day, 10,000 sessions, lagrangian_mpc", _DAY + "lagrangian_mpc", "wall_s", 60.0, "s"),
+    ("  peak RSS of the same", _DAY + "lagrangian_mpc", "peak_rss_mb", 2048.0, "MB"),
+    ("workplace_day, 10,000 sessions, uncontrolled", _DAY + "uncontrolled", "wall_s", 10.0, "s"),
     ("price rounds per slot, paper case, median", "paper rounds", "rounds", 25.0, "rounds"),
 ]
 
@@ -166,7 +170,8 @@ def main(argv=None) -> int:
     for c in cases:
         r = full_run(c, 1 if (args.smoke or "scenario.n_sessions=10000" in c) else reps)
         run_rows.append(r)
-        print(f"{r['case']}: {r['wall_s']:.2f} s [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}], peak RSS {r['peak_rss_mb']:.0f} MB",
+        print(f"{r['case']}: {r['wall_s']:.2f} s [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}], "
+              f"peak RSS {r['peak_rss_mb']:.0f} MB",
               flush=True)
     import json
     paper_summary = json.loads((OUT / "tmp_run" / "summary.json").read_text()) if args.smoke else None
@@ -198,7 +203,8 @@ def main(argv=None) -> int:
     for r in slot_rows:
         cen = (f"{r['centralised_ms']:.0f} [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}] | "
                f"{r['ratio']:.1f} | {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "- | - | -"
-        md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} [{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
+        md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} "
+                  f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
                   f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
     md += ["", "## Full runs (whole process)", "",
            "In-run slot clearing: the mechanism's time per slot inside the run (warm-started from the previous "

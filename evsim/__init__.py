@@ -1,6 +1,6 @@
 """evsim: an agent-based discrete-event simulator for EV charging markets."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
 def limit_blas_threads() -> None:

@@ -6,18 +6,18 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()  # before numpy loads (see there)
 
-import os  # noqa: E402
-import shutil  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
+import os
+import shutil
+import sys
+from pathlib import Path
 
-import hydra  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from hydra.types import RunMode  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
 
-import evsim.config  # noqa: E402, F401  (registers the schemas and resolvers before Hydra composes)
-from evsim.errors import EvsimError  # noqa: E402
+import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
+from evsim.errors import EvsimError
 
 
 def _remove_if_empty_run(run_dir: Path) -> None:

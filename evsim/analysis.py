@@ -31,9 +31,9 @@ from evsim.results import INCOMPLETE, is_complete
 __all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
 
 _NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
-METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction", "price_std_c_per_kwh",
-           "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit", "slots_not_converged",
-           "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
+METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction",
+           "price_std_c_per_kwh", "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit",
+           "slots_not_converged", "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
 FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",
            "price_std_c_per_kwh": "price volatility (std) [c/kWh]", "social_welfare_eur": "social welfare [EUR]",
            "mechanism_time_per_slot_ms_median": "solve time per slot [ms]"}
@@ -185,10 +185,11 @@ def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "stor
     where some run has one)."""
     keys = [c for c in table.columns if not c.endswith(("_mean", "_std"))]
     out = table[keys].copy()
+    no_storage = "storage_throughput_kwh_mean" in table and not (table["storage_throughput_kwh_mean"] > 0).any()
     for m in metrics:
         if m == "storage_throughput_kwh" and not (table.get(f"{m}_mean", pd.Series([0.0])) > 0).any():
             continue
-        if m == "peak_grid_kw" and "storage_throughput_kwh_mean" in table and not (table["storage_throughput_kwh_mean"] > 0).any():
+        if m == "peak_grid_kw" and no_storage:
             continue  # without storage the grid power is the load
         if f"{m}_mean" in table:
             mean, std = table[f"{m}_mean"], table[f"{m}_std"].fillna(0.0)

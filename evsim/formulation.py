@@ -28,7 +28,8 @@ import numpy as np
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
     "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
-    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "time_preference_value", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "time_preference_value",
+    "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]

@@ -41,8 +41,13 @@ class Recorder:
         self.sc = scenario
         self.counts: defaultdict[str, int] = defaultdict(int)
         self.keep_ev_slots = keep_ev_slots
-        f = lambda: np.full(n, np.nan)  # noqa: E731
-        i = lambda: np.zeros(n, dtype=np.int64)  # noqa: E731
+
+        def f():
+            return np.full(n, np.nan)
+
+        def i():
+            return np.zeros(n, dtype=np.int64)
+
         self.s = {
             "load_kw": f(), "storage_kw": f(), "grid_kw": f(), "price_c_per_kwh": f(),
             "dso_marginal_cost_c_per_kwh": f(), "storage_soc_kwh": f(), "station_limit_kw": f(),
@@ -144,8 +149,8 @@ class Recorder:
         k = np.arange(n, dtype=np.int64)
         df = pd.DataFrame({"slot": k, "t_min": k * sc.dt_min})
         if sc.start is not None:
-            df["time"] = (sc.start + pd.to_timedelta(df["t_min"], unit="min")).dt.tz_localize(None) \
-                if getattr(sc.start, "tzinfo", None) is not None else sc.start + pd.to_timedelta(df["t_min"], unit="min")
+            time = sc.start + pd.to_timedelta(df["t_min"], unit="min")
+            df["time"] = time.dt.tz_localize(None) if getattr(sc.start, "tzinfo", None) is not None else time
         for src in (self.s, self.si, self.sb):
             for name, arr in src.items():
                 df[name] = arr[:n]

@@ -69,8 +69,9 @@ class LagrangianMPC:
     name = "lagrangian_mpc"
 
     def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
-                 gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift", price_floor_c_per_kwh: float | str | None = "auto",
-                 bb_memory: int = 10, record_iterations: bool = True):
+                 gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift",
+                 price_floor_c_per_kwh: float | str | None = "auto", bb_memory: int = 10,
+                 record_iterations: bool = True):
         if price_rule not in PRICE_RULES:
             raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
         if warm_start not in WARM_STARTS:
@@ -134,7 +135,8 @@ class LagrangianMPC:
         iters = loop.evals
         dso = loop.dso
         if dso.qp is not None and dso.qp.retries:
-            note = "; ".join(x for x in (note, f"DSO QP solved again {RETRY_LOOSENING:g}x looser in {dso.qp.retries} round(s)") if x)
+            retried = f"DSO QP solved again {RETRY_LOOSENING:g}x looser in {dso.qp.retries} round(s)"
+            note = "; ".join(x for x in (note, retried) if x)
         window_floats = int(problem.window.sum())
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),

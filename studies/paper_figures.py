@@ -222,10 +222,10 @@ def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
 def _real_day_runs(cfg: DictConfig, out: Path) -> dict[str, Results]:
     """Real ACN-Data sessions of one day under a real day-ahead price, per mechanism."""
     rd = cfg.experiment.real_day
-    day = compose_group("scenario", rd.scenario, [f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
-                                                  f"scenario.dso.price_series='{rd.price_series}'",
-                                                  f"scenario.dso.price_date='{rd.price_date}'",
-                                                  f"scenario.dso.price_tz='{rd.price_tz}'"])
+    day = compose_group("scenario", rd.scenario, [
+        f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
+        f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
+        f"scenario.dso.price_tz='{rd.price_tz}'"])
     return {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
 
 
@@ -252,8 +252,9 @@ def _document(n: dict, cfg: DictConfig) -> str:
                         f"{e['peak_controlled_kw']:.1f} | {e['unmet_kwh']:.1f} | {e['price_std_no_storage']:.2f} | "
                         f"{e['price_std_storage']:.2f} |" for e in n["energy_sweep"])
     rd_rows = "\n".join(f"| {m} | {v['sessions']} | {v['peak_load_kw']:.1f} | {v['energy_delivered_kwh']:.1f} | "
-                        f"{v['energy_unmet_kwh']:.1f} | {v['price_mean_c_per_kwh']:.2f} | {v['paid_by_drivers_eur']:.2f} | "
-                        f"{v['corr_load_day_ahead']:.2f} |" for m, v in n["real_day"].items())
+                        f"{v['energy_unmet_kwh']:.1f} | {v['price_mean_c_per_kwh']:.2f} | "
+                        f"{v['paid_by_drivers_eur']:.2f} | {v['corr_load_day_ahead']:.2f} |"
+                        for m, v in n["real_day"].items())
     s = cfg.scenario
     return render("paper_reproduction.md", n=n, s=s, rd=cfg.experiment.real_day, seed=cfg.seed,
                   n_slots=int(round(s.duration_h / s.dt_h)), slot_min=s.dt_h * 60,

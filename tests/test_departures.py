@@ -58,7 +58,8 @@ def test_actual_departure_info_is_the_upper_bound(compose):
     told = run(compose(*over), "unused", write=False).summary
     knows = run(compose(*over, "scenario.departure_info=actual"), "unused", write=False).summary
     assert knows["energy_delivered_kwh"] >= told["energy_delivered_kwh"]
-    with pytest.raises(Exception, match="scenario.departure_info='noise' is invalid: allowed for scenario source AcnSource"):
+    with pytest.raises(Exception,
+                       match="scenario.departure_info='noise' is invalid: allowed for scenario source AcnSource"):
         run(compose(*over, "scenario.departure_info=noise"), "unused", write=False)
 
 

@@ -41,7 +41,8 @@ class TestHandSolvable:
     def test_two_slots_different_costs(self, make):
         b = np.array([0.9, 2.1])
         # lambda_t = 0.12 p_t + b_t and lambda_t - 10/(1+p_t) equal over t, p_1 + p_2 = 10
-        f = lambda p1: (0.12 * p1 + b[0] - 10 / (1 + p1)) - (0.12 * (10 - p1) + b[1] - 10 / (11 - p1))  # noqa: E731
+        def f(p1):
+            return (0.12 * p1 + b[0] - 10 / (1 + p1)) - (0.12 * (10 - p1) + b[1] - 10 / (11 - p1))
         p1 = brentq(f, 0, 10, xtol=1e-14)
         d = make().clear(one_ev(2.5, H=2, b=b))
         assert d.plan.p_kw[0] == pytest.approx([p1, 10 - p1], abs=1e-5)

@@ -35,7 +35,8 @@ def slot_problems(draw):
     n = draw(st.integers(0, 40))
     H = draw(st.integers(1, 24))
     return random_slot_problem(np.random.default_rng(draw(st.integers(0, 2**31))), n, H,
-                               storage=draw(st.booleans()), station_limit=draw(st.sampled_from(["loose", "binding", "tight"])),
+                               storage=draw(st.booleans()),
+                               station_limit=draw(st.sampled_from(["loose", "binding", "tight"])),
                                infeasible_fraction=draw(st.sampled_from([0.0, 0.3, 1.0])))
 
 
@@ -113,8 +114,8 @@ class Broken:
 
 
 def _sessions():
-    return make_scenario({"arrival_min": [0, 10, 20], "departure_min": [200, 220, 230], "energy_kwh": [20.0, 30.0, 10.0]},
-                         n_slots=12, limit=15.0)
+    return make_scenario({"arrival_min": [0, 10, 20], "departure_min": [200, 220, 230],
+                          "energy_kwh": [20.0, 30.0, 10.0]}, n_slots=12, limit=15.0)
 
 
 def test_solver_fault_falls_back_and_is_counted():

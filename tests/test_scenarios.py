@@ -117,7 +117,8 @@ def test_price_loader_on_the_real_file():
 
 
 def test_price_loader_fills_the_missing_hour_and_rejects_dates_outside(tmp_path):
-    p = write(tmp_path, "utc_start,eur_per_mwh\n2023-01-01T00:00:00Z,10\n2023-01-01T02:00:00Z,-30\n2023-01-01T03:00:00Z,50\n")
+    p = write(tmp_path, "utc_start,eur_per_mwh\n2023-01-01T00:00:00Z,10\n2023-01-01T02:00:00Z,-30\n"
+                        "2023-01-01T03:00:00Z,50\n")
     b, filled = slot_prices(load_price_file(str(p)), "2023-01-01", "UTC", 0, 60, 4)
     assert filled == 1 and b.tolist() == pytest.approx([1.0, 1.0, -3.0, 5.0])
     with pytest.raises(DataError, match="outside the price series"):

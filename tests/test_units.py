@@ -194,11 +194,11 @@ def test_welfare_parts_add_up_to_welfare_from_the_frames(compose, tmp_path, stor
 @pytest.mark.parametrize("n", [100, 2000])
 def test_generated_station_prices_its_limit_like_the_papers(compose, n):
     from evsim.scenario import build_scenario
-    sc = build_scenario(compose("scenario=workplace_day", f"scenario.n_sessions={n}").scenario, np.random.default_rng(0))
+    day = ("scenario=workplace_day", f"scenario.n_sessions={n}")
+    sc = build_scenario(compose(*day).scenario, np.random.default_rng(0))
     assert sc.p_l_max_kw == pytest.approx(2.0 * n)
     assert 2 * sc.a_c_per_kw2h * sc.p_l_max_kw + 0.9 == pytest.approx(12.9)  # the paper's 2 * 0.06 * 100 + 0.9
-    mine = build_scenario(compose("scenario=workplace_day", f"scenario.n_sessions={n}", "scenario.dso.a_c_per_kw2h=0.06")
-                          .scenario, np.random.default_rng(0))
+    mine = build_scenario(compose(*day, "scenario.dso.a_c_per_kw2h=0.06").scenario, np.random.default_rng(0))
     assert mine.a_c_per_kw2h == 0.06  # the user's explicit a wins
 
 

@@ -22,7 +22,8 @@ def make_scenario(sessions, n_slots=8, dt_min=15, n_plugs=None, on_full="reject"
     if "announced_departure_min" not in df:
         df["announced_departure_min"] = df["departure_min"]
     df["session_id"] = [f"s{i}" for i in range(len(df))]
-    return Scenario(name="t", dt_min=dt_min, n_slots=n_slots, sessions=df[list(SESSION_COLUMNS)], n_plugs=n_plugs or len(df),
+    return Scenario(name="t", dt_min=dt_min, n_slots=n_slots, sessions=df[list(SESSION_COLUMNS)],
+                    n_plugs=n_plugs or len(df),
                     on_plugs_full=on_full, a_c_per_kw2h=0.06, b_c_per_kwh=np.full(n_slots + 10, 0.9), p_l_min_kw=0.0,
                     p_l_max_kw=limit, g_min_kw=0.0, storage=None)
 

@@ -88,7 +88,10 @@ class DsoAgent:
         H = self.problem.horizon
         P, G, h_l, h_u, x_l, x_u = self._P, self._G, self._h_l, self._h_u, self._x_l, self._x_u
         Gz = G @ z
-        scale = lambda v: tol * (1.0 + np.abs(np.where(np.isfinite(v), v, 0.0)))  # noqa: E731
+
+        def scale(v):
+            return tol * (1.0 + np.abs(np.where(np.isfinite(v), v, 0.0)))
+
         act_g = (np.abs(Gz - h_l) <= scale(h_l)) | (np.abs(Gz - h_u) <= scale(h_u))
         act_x = (np.abs(z - x_l) <= scale(x_l)) | (np.abs(z - x_u) <= scale(x_u))
         C = np.vstack([G[act_g], np.eye(2 * H)[act_x]])

@@ -119,7 +119,8 @@ def _source_frame(sessions, source) -> pd.DataFrame:
             raise DataError(f"{where}: column {col!r} must hold integer minutes, got {sessions[col].dtype}")
     bad = np.flatnonzero(sessions["departure_min"].to_numpy() <= sessions["arrival_min"].to_numpy())
     if bad.size:
-        raise DataError(f"{where}: session row {bad[0]} departs at or before it arrives (departure_min must be > arrival_min)")
+        raise DataError(f"{where}: session row {bad[0]} departs at or before it arrives "
+                        "(departure_min must be > arrival_min)")
     for col, low in (("energy_kwh", 0.0), ("p_max_kw", 0.0)):
         v = sessions[col].to_numpy(dtype=float)
         if not (np.isfinite(v).all() and (v >= low).all()):

@@ -45,19 +45,22 @@ def load_price_file(path_or_name: str) -> pd.Series:
     bad = np.flatnonzero(ts.isna().to_numpy())
     if bad.size:
         r = int(bad[0])
-        raise DataError(f"{path}: row {r + 2}, column 'utc_start': cannot parse {df['utc_start'].iloc[r]!r} as an ISO 8601 time")
+        raise DataError(f"{path}: row {r + 2}, column 'utc_start': cannot parse {df['utc_start'].iloc[r]!r} "
+                        "as an ISO 8601 time")
     val = pd.to_numeric(df["eur_per_mwh"], errors="coerce")
     bad = np.flatnonzero(val.isna().to_numpy() | ~np.isfinite(val.to_numpy(dtype=float, na_value=np.nan)))
     if bad.size:
         r = int(bad[0])
-        raise DataError(f"{path}: row {r + 2}, column 'eur_per_mwh': {df['eur_per_mwh'].iloc[r]!r} is not a finite number")
+        raise DataError(f"{path}: row {r + 2}, column 'eur_per_mwh': {df['eur_per_mwh'].iloc[r]!r} "
+                        "is not a finite number")
     dup = np.flatnonzero(ts.duplicated().to_numpy())
     if dup.size:
         raise DataError(f"{path}: row {int(dup[0]) + 2}, column 'utc_start': duplicate timestamp {ts.iloc[dup[0]]}")
     order = np.diff(ts.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy().astype("datetime64[s]").astype(np.int64))
     if np.any(order <= 0):
         r = int(np.flatnonzero(order <= 0)[0]) + 1
-        raise DataError(f"{path}: row {r + 2}, column 'utc_start': timestamps must be increasing ({ts.iloc[r]} after {ts.iloc[r - 1]})")
+        raise DataError(f"{path}: row {r + 2}, column 'utc_start': timestamps must be increasing "
+                        f"({ts.iloc[r]} after {ts.iloc[r - 1]})")
     return pd.Series(val.to_numpy(dtype=float) * 0.1, index=pd.DatetimeIndex(ts), name="c_per_kwh")
 
 

@@ -123,9 +123,10 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     covered_until = last.normalize() + pd.Timedelta(days=1)
     if end > covered_until:
         days = max((covered_until - start) // pd.Timedelta(days=1), 0)
-        raise ConfigError(f"scenario.n_days={duration_min // 1440 if duration_min % 1440 == 0 else duration_min / 1440:g} "
-                          f"is invalid: the run ({start.date()} to {(end - pd.Timedelta(minutes=1)).date()}) goes past "
-                          f"the file's last day ({last.date()}, {path.name}): at most {days} day(s) from {start.date()}")
+        n_days = duration_min // 1440 if duration_min % 1440 == 0 else duration_min / 1440
+        raise ConfigError(f"scenario.n_days={n_days:g} is invalid: the run ({start.date()} to "
+                          f"{(end - pd.Timedelta(minutes=1)).date()}) goes past the file's last day ({last.date()}, "
+                          f"{path.name}): at most {days} day(s) from {start.date()}")
     n_plugs = int(df["station_id"].nunique())
     sub = np.flatnonzero(sel.to_numpy())
     arr_min = _minutes(arrival.iloc[sub], start)
@@ -165,7 +166,8 @@ def acn_overruns_min() -> np.ndarray:
     parts = []
     for path in ACN_BUNDLED.values():
         df = _read(Path(path))
-        arrival, departure, estimate = (_times(df, c, Path(path)) for c in ("arrival", "departure", "estimated_departure"))
+        arrival, departure, estimate = (_times(df, c, Path(path))
+                                        for c in ("arrival", "departure", "estimated_departure"))
         ok = (estimate > arrival).to_numpy()
         parts.append((departure[ok] - estimate[ok]).dt.total_seconds().to_numpy() / 60.0)
     out = np.concatenate(parts)

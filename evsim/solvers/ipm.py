@@ -207,12 +207,13 @@ class _Ipm:
         self.r_s = self.G @ z2 - s - self.h
         self.gap = (float(np.sum(self.dl * self.zl * Mk) + np.sum(self.dh * self.zh * Mk) + u @ self.zu
                           + s @ self.zeta)) / max(self.n_compl, 1)
-        return bool(self.gap <= tol and np.max(np.abs(r_stat), initial=0.0) <= tol * lam_scale
-                    and np.max(np.abs(r_u), initial=0.0) <= tol * lam_scale
-                    and np.max(np.abs(r_d2), initial=0.0) <= tol * lam_scale
-                    and np.max(np.abs(self.r_e), initial=0.0) <= tol * (1.0 + float(np.max(self.e, initial=0.0)))
-                    and np.max(np.abs(self.r_b), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(z2[:H]), initial=0.0)))
-                    and np.max(np.abs(self.r_s), initial=0.0) <= tol * (1.0 + float(np.max(np.abs(self.h), initial=0.0))))
+        def small(r, scale):
+            return np.max(np.abs(r), initial=0.0) <= tol * scale
+
+        return bool(self.gap <= tol and small(r_stat, lam_scale) and small(r_u, lam_scale) and small(r_d2, lam_scale)
+                    and small(self.r_e, 1.0 + float(np.max(self.e, initial=0.0)))
+                    and small(self.r_b, 1.0 + float(np.max(np.abs(z2[:H]), initial=0.0)))
+                    and small(self.r_s, 1.0 + float(np.max(np.abs(self.h), initial=0.0))))
 
     def factorise(self) -> None:
         """EV diagonals, the DSO block and the price system of this step."""
@@ -240,8 +241,9 @@ class _Ipm:
     def direction(self, t_l, t_h, t_u, t_s):
         """Newton direction for complementarity targets ``dl zl = t_l``, ``dh zh = t_h``,
         ``u zu = t_u``, ``s zeta = t_s`` (``mu``, or ``mu`` minus the predictor's products)."""
-        C, Mk, invD, V, beta, dl, dh, u, s = self.C, self.Mk, self.invD, self.V, self.beta, self.dl, self.dh, self.u, self.s
-        zl, zh, zu, zeta, K2f, H = self.zl, self.zh, self.zu, self.zeta, self.K2f, self.H
+        C, Mk, invD, V, beta = self.C, self.Mk, self.invD, self.V, self.beta
+        dl, dh, u, s, zl, zh, zu, zeta = self.dl, self.dh, self.u, self.s, self.zl, self.zh, self.zu, self.zeta
+        K2f, H = self.K2f, self.H
         rt_p = (self.gp + C * self.nu[:, None] + self.lam[None, :] - t_l / dl + t_h / dh) * Mk
         rt_u = self.pi + self.nu - t_u / u
         rt_2 = self.g2 + self.A_lam - self.G.T @ (t_s / s - (zeta / s) * self.r_s)

@@ -144,7 +144,8 @@ class DenseQP:
         qp.check()
         self._solver = piqp.DenseSolver()
         configure(self._solver, eps_abs, eps_rel, max_iter, assume_feasible)
-        dense = lambda m: None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))  # noqa: E731
+        def dense(m):
+            return None if m is None else np.asfortranarray(np.asarray(m, dtype=np.float64))
         self._data = dict(
             P=np.asfortranarray(np.triu(np.asarray(qp.P, dtype=np.float64))), c=_vec(qp.c),
             A=dense(qp.A), b=_vec(qp.b), G=dense(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u),
