@@ -40,6 +40,8 @@ RUNS = {
     "paper_fixed_rule": ["mechanism.price_rule=fixed"],
     "paper_fixed_horizon": ["market.horizon=fixed", "market.horizon_h=6", "scenario.dt_h=0.5"],
     "workplace_300": ["scenario=workplace_day", "scenario.n_sessions=300"],
+    "workplace_plugs_queue": ["scenario=workplace_day", "scenario.n_plugs=40", "scenario.on_plugs_full=queue"],
+    "workplace_plugs_reject": ["scenario=workplace_day", "scenario.n_plugs=40", "mechanism=edf"],
     "acn_jpl_day": ["scenario=acn_jpl", "scenario.date=2019-06-03"],
     "acn_caltech_llf": ["scenario=acn_caltech", "scenario.date=2019-07-02", "mechanism=llf"],
 }

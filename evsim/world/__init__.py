@@ -1,5 +1,9 @@
 """The SimPy world: EV processes, the station's plugs, the storage, the DSO and the market clock.
 
+`evsim.world.plugs` holds the phased timeouts and the plugs with their queue,
+`evsim.world.physics` what a slot does (the decision applied with every clip counted, the slot
+integrated, the fallback); this module the processes, the clock and the slot problem.
+
 Simulated time is an integer number of minutes. Events at the same instant run in fixed
 phases: departures, then arrivals, then the market clock, so that the clock sees every EV that
 arrives at a slot boundary and an arrival finds the plug that a departure at the same instant
@@ -26,35 +30,21 @@ from dataclasses import dataclass
 
 import numpy as np
 import simpy
-from simpy.events import Event
 
 from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
-from evsim.formulation import marginal_cost, over_limit, stay_slots, time_preference_value
-from evsim.market import Mechanism, SlotDecision, SlotDiagnostics, SlotProblem, StorageState
+from evsim.formulation import marginal_cost, stay_slots, time_preference_value
+from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
 from evsim.status import CODE_NAMES, DEPARTED, LEFT_QUEUE, PENDING, PLUGGED, QUEUED, REJECTED
+from evsim.world.physics import apply_decision, fallback_decision, integrate_slot
+from evsim.world.plugs import PHASE_ARRIVE, PHASE_DEPART, PHASE_MARKET, PhaseTimeout, Plugs
 
 __all__ = ["World", "PhaseTimeout", "PHASE_DEPART", "PHASE_ARRIVE", "PHASE_MARKET",
            "fallback_decision", "STATUS"]
 
-PHASE_DEPART, PHASE_ARRIVE, PHASE_MARKET = 0, 1, 2
-# session status codes
 STATUS = CODE_NAMES  # the session status codes (evsim.status)
-_TOL_KW = 1e-7
-
-
-class PhaseTimeout(Event):
-    """A timeout that fires in a given phase among the events of the same instant."""
-
-    def __init__(self, env: simpy.Environment, delay: int, phase: int):
-        if delay < 0:
-            raise ProblemError(f"negative delay {delay}")
-        super().__init__(env)
-        self._ok = True
-        self._value = None
-        env.schedule(self, phase, delay)
 
 
 @dataclass
@@ -66,24 +56,6 @@ class _Applied:
     decision: SlotDecision
     problem: SlotProblem
     wall_s: float
-
-
-def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
-    """The documented fallback when a mechanism fails: every EV at the most it can take, scaled
-    down to the station limit, storage idle, price = DSO marginal cost of the load."""
-    p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
-    p = np.where(problem.window > 0, p, 0.0)
-    total = p.sum()
-    limit = problem.p_l_max_kw[0]
-    if total > limit > 0:
-        p = p * (limit / total)
-    elif limit <= 0:
-        p = np.zeros_like(p)
-    g = p.sum()
-    price = marginal_cost(problem.a_c_per_kw2h, g, problem.b_c_per_kwh[0])
-    diag = SlotDiagnostics(converged=False, fallback=True, status="fallback", note=reason)
-    return SlotDecision(p_kw=p, p_s_kw=0.0, price_c_per_kwh=np.full(problem.horizon, price),
-                        diagnostics=diag)
 
 
 class _Progress:
@@ -147,14 +119,13 @@ class World:
         self.leave = np.full(n, -1, dtype=np.int64)
         self.x_kwh = scenario.storage.x_kwh if scenario.storage is not None else 0.0
         self.prev_price = np.array([float(initial_price_c_per_kwh)])
-        self.free_plugs = scenario.n_plugs
+        self.plugs = Plugs(scenario.n_plugs)
         # what the market believes of departures: the announcements, corrected by the overruns of
         # sessions that have already ended (evsim.departures); never a session's real departure
         self.departure_risk = departure_risk
         self.time_preference = float(scenario.time_preference_c_per_kwh_h)
         self.departures = DepartureModel(scenario.history_overrun_min)
         self._ended: list[int] = []  # sessions left since the model was last updated
-        self.queue: list[int] = []
         self.env = simpy.Environment()
         self._applied: _Applied | None = None
 
@@ -162,28 +133,26 @@ class World:
     def _ev(self, i: int):
         env = self.env
         yield PhaseTimeout(env, int(self.arrival[i]), PHASE_ARRIVE)
-        if self.free_plugs > 0:
-            self._plug(i)
+        if self.plugs.take():
+            self._plugged(i)
         elif self.sc.on_plugs_full == "queue":
             self.status[i] = QUEUED
-            self.queue.append(i)
+            self.plugs.wait(i)
         else:
             self.status[i] = REJECTED
             return
         yield PhaseTimeout(env, int(self.departure[i] - env.now), PHASE_DEPART)
         self.leave[i] = env.now
         if self.status[i] == QUEUED:
-            self.queue.remove(i)
+            self.plugs.stop_waiting(i)
             self.status[i] = LEFT_QUEUE
             return
         self.status[i] = DEPARTED
         self._ended.append(i)
-        self.free_plugs += 1
-        while self.queue and self.free_plugs > 0:
-            self._plug(self.queue.pop(0))
+        for j in self.plugs.release():
+            self._plugged(j)
 
-    def _plug(self, i: int) -> None:
-        self.free_plugs -= 1
+    def _plugged(self, i: int) -> None:
         self.status[i] = PLUGGED
         self.plug_in[i] = self.env.now
 
@@ -296,37 +265,7 @@ class World:
             raise SolverError(f"mechanism {getattr(self.mechanism, 'name', '?')} did not converge "
                               f"(residual {diag.residual_kw:.3g} kW after {diag.iterations} iterations)",
                               status="not_converged", slot=k, n_ev=problem.n_ev)
-        sc = self.sc
-        p = np.asarray(decision.p_kw, dtype=float).copy()
-        counts = self.rec.counts
-        neg = p < -_TOL_KW
-        over = p > problem.p_max_kw + _TOL_KW
-        if neg.any() or over.any():
-            counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
-        p = np.clip(p, 0.0, problem.p_max_kw)
-        # the power that fills the request in the part of this slot the EV is planned to be there
-        f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
-        full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
-        overfill = p > full * (1 + 1e-9) + _TOL_KW
-        counts["setpoints_clipped_to_request"] += int(overfill.sum())
-        p = np.minimum(p, full)
-        limit = sc.p_l_max_kw
-        total = p.sum()
-        if decision.enforce_station_limit and total > limit:
-            if over_limit(total, limit):  # more than rounding: the mechanism overdrew
-                counts["slots_station_limit_enforced_by_world"] += 1
-            p *= limit / total
-        p_s = decision.p_s_kw
-        if sc.storage is not None:
-            st = sc.storage
-            lo = max(st.p_min_kw, (self.x_kwh - st.capacity_kwh) / (st.delta * sc.dt_h))
-            hi = min(st.p_max_kw, self.x_kwh / (st.delta * sc.dt_h), p.sum() - sc.g_min_kw)
-            hi = max(hi, lo)
-            if p_s < lo - _TOL_KW or p_s > hi + _TOL_KW:
-                counts["storage_setpoints_clipped"] += 1
-            p_s = float(min(max(p_s, lo), hi))
-        else:
-            p_s = 0.0
+        p, p_s = apply_decision(problem, decision, self.sc, self.x_kwh, self.rec.counts)
         self.prev_price = np.asarray(decision.price_c_per_kwh, dtype=float)
         self._applied = _Applied(p_kw=p, rows=rows, p_s_kw=p_s, price=float(self.prev_price[0]),
                                  decision=decision, problem=problem, wall_s=wall)
@@ -334,25 +273,12 @@ class World:
     def _integrate(self, k: int) -> None:
         a = self._applied
         sc = self.sc
-        t0, t1 = k * sc.dt_min, (k + 1) * sc.dt_min
         rows = a.rows
-        leave = self.leave[rows]
-        end = np.where((leave >= 0) & (leave < t1), leave, t1)
-        frac = (end - t0) / sc.dt_min
-        # the charger stops once the request is met (an EV that stays past its planned departure)
-        energy = np.minimum(self.eta[rows] * a.p_kw * frac * sc.dt_h, self.remaining[rows])
-        p_avg = energy / (self.eta[rows] * sc.dt_h)  # average power over the slot [kW]
-        frac = np.minimum(frac, p_avg / np.maximum(a.p_kw, 1e-300))  # share of the slot it charged
+        energy, _, frac, load, p_s, self.x_kwh = integrate_slot(
+            sc, k, a.p_kw, a.p_s_kw, self.leave[rows], self.eta[rows], self.remaining[rows], self.x_kwh,
+            self.rec.counts)
         self.delivered[rows] += energy
         self.remaining[rows] = np.maximum(self.remaining[rows] - energy, 0.0)
-        load = float(p_avg.sum())
-        p_s = a.p_s_kw
-        if sc.storage is not None:
-            if load - p_s < sc.g_min_kw - _TOL_KW:  # departures mid-slot: do not export
-                self.rec.counts["storage_reduced_after_early_departures"] += 1
-                p_s = load - sc.g_min_kw
-            self.x_kwh = self.x_kwh - sc.storage.delta * sc.dt_h * p_s
-            self.x_kwh = min(max(self.x_kwh, 0.0), sc.storage.capacity_kwh)
         price = a.price
         if load <= max(sc.p_l_min_kw, sc.g_min_kw) + 1e-6:
             # the station drew nothing: any price up to the DSO's marginal cost clears the slot,

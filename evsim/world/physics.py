@@ -1,0 +1,96 @@
+"""The physics of a slot: what the world does with a mechanism's decision, and what happens
+during the slot. Pure functions of the slot's state; every clip is counted in ``counts``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evsim.formulation import marginal_cost, over_limit
+from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
+
+__all__ = ["fallback_decision", "apply_decision", "integrate_slot"]
+
+_TOL_KW = 1e-7
+
+
+def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
+    """The documented fallback when a mechanism fails: every EV at the most it can take, scaled
+    down to the station limit, storage idle, price = DSO marginal cost of the load."""
+    p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
+    p = np.where(problem.window > 0, p, 0.0)
+    total = p.sum()
+    limit = problem.p_l_max_kw[0]
+    if total > limit > 0:
+        p = p * (limit / total)
+    elif limit <= 0:
+        p = np.zeros_like(p)
+    g = p.sum()
+    price = marginal_cost(problem.a_c_per_kw2h, g, problem.b_c_per_kwh[0])
+    diag = SlotDiagnostics(converged=False, fallback=True, status="fallback", note=reason)
+    return SlotDecision(p_kw=p, p_s_kw=0.0, price_c_per_kwh=np.full(problem.horizon, price),
+                        diagnostics=diag)
+
+
+def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh: float,
+                   counts) -> tuple[np.ndarray, float]:
+    """The setpoints the world applies: each EV within its power limits and at most what fills its
+    request in the part of the slot it is planned to be there; the station within its limit
+    (when the decision asks for it); the storage within its power and state-of-charge limits and
+    never turning the station into an exporter. Returns the EVs' powers and the storage power."""
+    sc = scenario
+    p = np.asarray(decision.p_kw, dtype=float).copy()
+    neg = p < -_TOL_KW
+    over = p > problem.p_max_kw + _TOL_KW
+    if neg.any() or over.any():
+        counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
+    p = np.clip(p, 0.0, problem.p_max_kw)
+    # the power that fills the request in the part of this slot the EV is planned to be there
+    f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
+    full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
+    overfill = p > full * (1 + 1e-9) + _TOL_KW
+    counts["setpoints_clipped_to_request"] += int(overfill.sum())
+    p = np.minimum(p, full)
+    limit = sc.p_l_max_kw
+    total = p.sum()
+    if decision.enforce_station_limit and total > limit:
+        if over_limit(total, limit):  # more than rounding: the mechanism overdrew
+            counts["slots_station_limit_enforced_by_world"] += 1
+        p *= limit / total
+    p_s = decision.p_s_kw
+    if sc.storage is not None:
+        st = sc.storage
+        lo = max(st.p_min_kw, (x_kwh - st.capacity_kwh) / (st.delta * sc.dt_h))
+        hi = min(st.p_max_kw, x_kwh / (st.delta * sc.dt_h), p.sum() - sc.g_min_kw)
+        hi = max(hi, lo)
+        if p_s < lo - _TOL_KW or p_s > hi + _TOL_KW:
+            counts["storage_setpoints_clipped"] += 1
+        p_s = float(min(max(p_s, lo), hi))
+    else:
+        p_s = 0.0
+    return p, p_s
+
+
+def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min: np.ndarray, eta: np.ndarray,
+                   remaining_kwh: np.ndarray, x_kwh: float, counts):
+    """Slot ``k`` as it happened: an EV that left at ``t_leave`` inside the slot charged until
+    then, and none more than it still requested (its charger stops); the storage followed its
+    setpoint, reduced where departures would have turned its discharge into export. Returns each
+    EV's energy [kWh], average power [kW] and share of the slot it charged, the station load, the
+    storage power and the storage's state of charge after the slot."""
+    sc = scenario
+    t0, t1 = k * sc.dt_min, (k + 1) * sc.dt_min
+    end = np.where((leave_min >= 0) & (leave_min < t1), leave_min, t1)
+    frac = (end - t0) / sc.dt_min
+    # the charger stops once the request is met (an EV that stays past its planned departure)
+    energy = np.minimum(eta * p_kw * frac * sc.dt_h, remaining_kwh)
+    p_avg = energy / (eta * sc.dt_h)  # average power over the slot [kW]
+    frac = np.minimum(frac, p_avg / np.maximum(p_kw, 1e-300))  # share of the slot it charged
+    load = float(p_avg.sum())
+    p_s = p_s_kw
+    if sc.storage is not None:
+        if load - p_s < sc.g_min_kw - _TOL_KW:  # departures mid-slot: do not export
+            counts["storage_reduced_after_early_departures"] += 1
+            p_s = load - sc.g_min_kw
+        x_kwh = x_kwh - sc.storage.delta * sc.dt_h * p_s
+        x_kwh = min(max(x_kwh, 0.0), sc.storage.capacity_kwh)
+    return energy, p_avg, frac, load, p_s, x_kwh
