@@ -15,6 +15,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.errors import invalid
+from evsim.formulation import INITIAL_PRICE_C_PER_KWH
 from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, unknown_keys
 from evsim.scenario.synthetic import ElaadScenarioConfig, PaperScenarioConfig
 from evsim.scenario.traces import AcnScenarioConfig, TraceScenarioConfig
@@ -32,7 +33,7 @@ SCENARIO_SCHEMAS = {"paper": PaperScenarioConfig, "elaad": ElaadScenarioConfig, 
 class MarketConfig:
     horizon: str = "latest_departure"  # paper method 2; "fixed" is method 1
     horizon_h: float = 24.0  # H for "fixed"; an upper bound for "latest_departure" [h]
-    initial_price_c_per_kwh: float = 16.0
+    initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH
     on_solver_failure: str = "fallback"  # or "stop"
     # early_value: a kWh delivered sooner is worth the unmet energy it avoids should the EV leave
     # early (pi times the drop in its probability of still being plugged in, learned from the

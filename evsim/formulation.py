@@ -29,11 +29,19 @@ __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
     "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
     "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "time_preference_value",
-    "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH", "PAPER_PI_C_PER_KWH",
+    "INITIAL_PRICE_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
 MARGINAL_COST_AT_LIMIT_C_PER_KWH = 12.9
+# what a driver loses per kWh not delivered: the price of a kWh at a public fast charger
+# (Fastned's standard tariff in NL, BE and DE since November 2021: 0.69 EUR/kWh) [c/kWh]
+DRIVER_PI_C_PER_KWH = 69.0
+# the paper's hard terminal condition e(t_f) = 0, as a large value of unmet energy [c/kWh]
+PAPER_PI_C_PER_KWH = 1000.0
+# the price announced before the first slot, when none is given [c/kWh]
+INITIAL_PRICE_C_PER_KWH = 16.0
 
 
 def utility_rate(w, p_kw, weight=None) -> np.ndarray:

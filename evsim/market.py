@@ -33,6 +33,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from evsim import formulation
 from evsim.errors import ProblemError
 from evsim.formulation import entry_weights, marginal_cost, soc_kwh, welfare_parts
 
@@ -147,8 +148,8 @@ class SlotProblem:
     p_l_max_kw: np.ndarray
     g_min_kw: float = 0.0
     storage: StorageState | None = None
-    pi_c_per_kwh: float = 1000.0
-    prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([16.0]))
+    pi_c_per_kwh: float = formulation.PAPER_PI_C_PER_KWH
+    prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([formulation.INITIAL_PRICE_C_PER_KWH]))
     last_fraction: np.ndarray | None = None
     early_value_c_per_kwh: np.ndarray | None = None
     unmet_weight: np.ndarray | None = None

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH
 from evsim.market import SlotProblem, StorageState
 
 __all__ = ["random_slot_problem"]
@@ -59,11 +60,12 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
         s = np.exp(-rng.uniform(0.0, 0.1, size=(n, 1)) * np.arange(H)[None, :])
         last = np.maximum(window - 1, 0)
         s_last = np.clip(s[np.arange(n), last], 1e-3, 1.0)
-        value = np.maximum(1000.0 * (s - s_last[:, None]), 0.0) * (np.arange(H)[None, :] < window[:, None])
+        value = np.maximum(PAPER_PI_C_PER_KWH * (s - s_last[:, None]), 0.0) * (np.arange(H)[None, :] < window[:, None])
         risk = {"early_value_c_per_kwh": value, "unmet_weight": s_last}
     return SlotProblem(
         slot=slot, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max,
         p_min_kw=np.zeros(n), eta=eta, w=w, window=window, a_c_per_kw2h=0.06, b_c_per_kwh=b,
-        p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([16.0]), last_fraction=frac,
+        p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]),
+        last_fraction=frac,
         **risk,
     )

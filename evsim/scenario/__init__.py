@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from evsim.errors import ConfigError
-from evsim.formulation import scale_dso_cost
+from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
 from evsim.scenario.base import typed_scenario
 from evsim.scenario.prices import load_price_file, slot_prices
@@ -47,7 +47,7 @@ class Scenario:
     p_l_max_kw: float
     g_min_kw: float
     storage: StorageState | None
-    pi_c_per_kwh: float = 69.0
+    pi_c_per_kwh: float = DRIVER_PI_C_PER_KWH
     time_preference_c_per_kwh_h: float = 0.0
     # departure overruns (actual - announced) [min] of sessions that ended before the run: the
     # departure model's history (evsim.departures)

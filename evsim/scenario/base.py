@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from evsim.errors import ConfigError
+from evsim.formulation import DRIVER_PI_C_PER_KWH, MARGINAL_COST_AT_LIMIT_C_PER_KWH
 
 __all__ = ["EvConfig", "DsoConfig", "StorageConfig", "ScenarioConfig", "ScenarioSource", "SourceSessions",
            "source_class", "typed_scenario", "check_timezone", "unknown_keys"]
@@ -38,9 +39,8 @@ class EvConfig:
     p_min_kw: float = 0.0
     eta: float = 1.0
     w: float = 10.0
-    # what a driver loses per kWh not delivered by departure [c/kWh]: the price of buying it at a
-    # public fast charger (Fastned's standard tariff in NL, BE and DE since Nov 2021: 0.69 EUR/kWh)
-    pi_c_per_kwh: float = 69.0
+    # what a driver loses per kWh not delivered by departure [c/kWh] (evsim.formulation)
+    pi_c_per_kwh: float = DRIVER_PI_C_PER_KWH
     # what a kWh delivered an hour sooner is worth to a driver [c/kWh per h]: charge early, in case
     # plans change (0: indifferent, the paper's model)
     time_preference_c_per_kwh_h: float = 3.0
@@ -54,7 +54,7 @@ class DsoConfig:
     # null: scaled with the station, so that its marginal cost at the limit is marginal_cost_at_limit
     a_c_per_kw2h: Optional[float] = 0.06
     b_c_per_kwh: float = 0.9
-    marginal_cost_at_limit_c_per_kwh: float = 12.9  # the paper's: 2 * 0.06 * 100 + 0.9
+    marginal_cost_at_limit_c_per_kwh: float = MARGINAL_COST_AT_LIMIT_C_PER_KWH  # the paper's: 2 * 0.06 * 100 + 0.9
     # real-time energy price for b_tau: null, a CSV path, or "nl_day_ahead_2023" (bundled)
     price_series: Optional[str] = None
     price_date: Optional[str] = None

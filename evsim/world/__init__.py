@@ -33,7 +33,7 @@ import simpy
 
 from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
-from evsim.formulation import marginal_cost, stay_slots, time_preference_value
+from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost, stay_slots, time_preference_value
 from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -90,7 +90,7 @@ class World:
 
     def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
                  horizon: str = "latest_departure", horizon_slots: int = 96,
-                 initial_price_c_per_kwh: float = 16.0, departure_risk: str = "early_value",
+                 initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH, departure_risk: str = "early_value",
                  on_solver_failure: str = "fallback", progress: str = "never"):
         self.sc = scenario
         self.mechanism = mechanism
