@@ -116,12 +116,6 @@ def _frame(arrival, departure, announced, energy, p_max) -> pd.DataFrame:
     })
 
 
-def _check_fleet(n_sessions) -> None:
-    if not isinstance(n_sessions, int) or isinstance(n_sessions, bool) or n_sessions < 1:
-        raise invalid("scenario.n_sessions", n_sessions, "must be an integer >= 1 (a fleet of 0 sessions has nothing "
-                    "to simulate)")
-
-
 @dataclass
 class PaperScenarioConfig(ScenarioConfig):
     _target_: str = "evsim.scenario.synthetic.PaperSource"
@@ -132,26 +126,40 @@ class PaperScenarioConfig(ScenarioConfig):
     energy_kwh: list[float] = field(default_factory=lambda: [10.0, 30.0])
 
 
-class PaperSource(ScenarioSource):
-    """The paper's generator: uniform arrivals, dwell times and requests (`paper_sessions`)."""
+class _GeneratedSource(ScenarioSource):
+    """A source that draws ``n_sessions`` sessions with a generator ``generate(cfg, rng)``;
+    generated sessions announce their real departure unless ``departure_info=noise``."""
 
-    Config = PaperScenarioConfig
     departure_infos = GENERATED_DEPARTURE_INFOS
+    generate = None  # a function (cfg, rng) -> sessions frame, set by each source
 
     @classmethod
     def check(cls, cfg) -> None:
-        _check_fleet(cfg.n_sessions)
+        if not isinstance(cfg.n_sessions, int) or isinstance(cfg.n_sessions, bool) or cfg.n_sessions < 1:
+            raise invalid("scenario.n_sessions", cfg.n_sessions,
+                          "must be an integer >= 1 (a fleet of 0 sessions has nothing to simulate)")
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
+        s = type(self).generate(cfg, rng)
+        return SourceSessions(s, n_plugs=len(s), treatments=dict(s.attrs.get("treatments", {})))
+
+
+class PaperSource(_GeneratedSource):
+    """The paper's generator: uniform arrivals, dwell times and requests (`paper_sessions`)."""
+
+    Config = PaperScenarioConfig
+    generate = staticmethod(paper_sessions)
+
+    @classmethod
+    def check(cls, cfg) -> None:
+        super().check(cfg)
         for key in ("arrival_window_h", "dwell_h", "energy_kwh"):
             v = list(cfg[key])
             if len(v) != 2 or not (0 <= v[0] <= v[1]):
                 raise invalid(f"scenario.{key}", v, "must be [low, high] with 0 <= low <= high")
         if cfg.arrival_window_h[1] > cfg.duration_h:
             raise invalid("scenario.arrival_window_h", list(cfg.arrival_window_h),
-                        f"must end by duration_h={cfg.duration_h}")
-
-    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
-        s = paper_sessions(cfg, rng)
-        return SourceSessions(s, n_plugs=len(s), treatments=dict(s.attrs.get("treatments", {})))
+                          f"must end by duration_h={cfg.duration_h}")
 
 
 @dataclass
@@ -162,16 +170,8 @@ class ElaadScenarioConfig(ScenarioConfig):
     profile: str = "workplace"  # workplace, public, private
 
 
-class ElaadSource(ScenarioSource):
+class ElaadSource(_GeneratedSource):
     """A day from the ElaadNL statistics of one profile (`elaad_sessions`)."""
 
     Config = ElaadScenarioConfig
-    departure_infos = GENERATED_DEPARTURE_INFOS
-
-    @classmethod
-    def check(cls, cfg) -> None:
-        _check_fleet(cfg.n_sessions)
-
-    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
-        s = elaad_sessions(cfg, rng)
-        return SourceSessions(s, n_plugs=len(s), treatments=dict(s.attrs.get("treatments", {})))
+    generate = staticmethod(elaad_sessions)
