@@ -143,6 +143,10 @@ TARGETS = [
     ("  peak RSS of the same", _DAY + "lagrangian_mpc", "peak_rss_mb", 2048.0, "MB"),
     ("workplace_day, 10,000 sessions, uncontrolled", _DAY + "uncontrolled", "wall_s", 10.0, "s"),
     ("price rounds per slot, paper case, median", "paper rounds", "rounds", 25.0, "rounds"),
+    ("cold start, families of 20-1,000 EVs: median rounds", "cold", "rounds_median", 20.0, "rounds"),
+    ("cold start, families of 20-1,000 EVs: max rounds", "cold", "rounds_max", 60.0, "rounds"),
+    ("cold start, storage, 200 and 1,000 EVs: time / centralised's (max)", "cold", "storage_ratio_max", 1.0, "x"),
+    ("cold start, no storage, loose, 1,000 EVs", "cold", "loose_1000_ms", 50.0, "ms"),
 ]
 
 
@@ -160,6 +164,10 @@ def main(argv=None) -> int:
     slot_rows = slot_clearing(sizes, reps, storage=False, with_central_max=50 if args.smoke else 1000)
     slot_rows += slot_clearing([20] if args.smoke else [100, 1000], reps, storage=True,
                                with_central_max=50 if args.smoke else 1000)
+    print("== cold-start families (issue 16) ==", flush=True)
+    from benchmarks.cold_start import families, summary, table
+    cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000], 1 if args.smoke else reps)
+    cold = summary(cold_rows)
     print("== full runs (whole process) ==", flush=True)
     cases = ([["scenario.duration_h=3", "scenario.arrival_window_h=[0,2]", "scenario.dwell_h=[1,2]"]] if args.smoke else
              [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
@@ -187,6 +195,7 @@ def main(argv=None) -> int:
 
     by_case = {r["case"]: r for r in slot_rows + run_rows}
     by_case["paper rounds"] = {"rounds": rounds}
+    by_case["cold"] = cold
     lines = ["| target | measured | target | met |", "| --- | --- | --- | --- |"]
     for label, case, key, target, unit in TARGETS:
         r = by_case.get(case)
@@ -206,6 +215,9 @@ def main(argv=None) -> int:
         md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} "
                   f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
                   f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
+    md += ["", "## Cold start on the hard families (issue 16; `python -m benchmarks.cold_start`)", "",
+           "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
+           f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
     md += ["", "## Full runs (whole process)", "",
            "In-run slot clearing: the mechanism's time per slot inside the run (warm-started from the previous "
            "slot), over the slots with at least one active EV.", "",
@@ -223,10 +235,11 @@ def main(argv=None) -> int:
     name = "bench_smoke" if args.smoke else "bench"
     (out / f"{name}.md").write_text(text)
     with open(out / f"{name}.csv", "w", newline="") as fh:
-        keys = sorted({k for r in slot_rows + run_rows for k in r})
+        all_rows = slot_rows + run_rows + cold_rows
+        keys = sorted({k for r in all_rows for k in r})
         wr = csv.DictWriter(fh, fieldnames=keys)
         wr.writeheader()
-        for r in slot_rows + run_rows:
+        for r in all_rows:
             wr.writerow(r)
     shutil.rmtree(OUT / "tmp_run", ignore_errors=True)
     return 0

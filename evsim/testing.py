@@ -9,12 +9,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH
-from evsim.market import SlotProblem, StorageState
+from evsim.market import SlotDecision, SlotProblem, StorageState
 
-__all__ = ["random_slot_problem"]
+__all__ = ["random_slot_problem", "cold_start_problem", "next_slot", "COLD_START_KINDS"]
+
+COLD_START_KINDS = ("loose", "tight")
 
 
 def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, storage: bool = True,
@@ -69,3 +73,66 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
         last_fraction=frac,
         **risk,
     )
+
+
+def cold_start_problem(rng: np.random.Generator, n_ev: int, kind: str = "loose", *, storage: bool = False,
+                       horizon: int = 96, dt_h: float = 0.25) -> SlotProblem:
+    """A day-long slot problem of the kind that is hard from a cold start (issue 16's families).
+
+    ``b_tau`` = 0.9 + U(0, 5) c/kWh over the horizon; ``a = 0.06 / (n/20)`` (the paper's DSO per 20
+    EVs); ``p_max`` from {7.4, 11, 22} kW; ``eta`` U(0.9, 1); each window uniform in 1..H slots.
+    ``loose``: requests 10-45% of what the window allows, station limit 100 kW per 20 EVs (it
+    does not bind). ``tight``: requests 10-90%, station limit 60 kW per 20 EVs: the limit binds,
+    prices near the value of unmet energy (the paper's 1000 c/kWh), some energy unmet. Storage
+    (``storage``): +-100 kW and 200 kWh per 20 EVs, starting at and held towards half, rho = 1
+    c/(kWh^2 h).
+    """
+    if kind not in COLD_START_KINDS:
+        raise ValueError(f"kind={kind!r} is invalid: allowed: {', '.join(COLD_START_KINDS)}")
+    n, H = int(n_ev), int(horizon)
+    scale = n / 20.0
+    b = 0.9 + rng.uniform(0.0, 5.0, size=H)
+    p_max = rng.choice([7.4, 11.0, 22.0], size=n)
+    eta = rng.uniform(0.9, 1.0, size=n)
+    window = rng.integers(1, H + 1, size=n)
+    share = rng.uniform(0.10, 0.45 if kind == "loose" else 0.90, size=n)
+    e = share * p_max * eta * dt_h * window
+    limit = (100.0 if kind == "loose" else 60.0) * scale
+    st = None
+    if storage:
+        cap = 200.0 * scale
+        st = StorageState(x_kwh=cap / 2, x_ref_kwh=cap / 2, capacity_kwh=cap, p_min_kw=-100.0 * scale,
+                          p_max_kw=100.0 * scale, delta=1.0, rho=1.0)
+    return SlotProblem(
+        slot=0, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max, p_min_kw=np.zeros(n), eta=eta,
+        w=np.full(n, 10.0), window=window, a_c_per_kw2h=0.06 / scale, b_c_per_kwh=b, p_l_min_kw=0.0,
+        p_l_max_kw=limit, storage=st, pi_c_per_kwh=PAPER_PI_C_PER_KWH,
+        prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]))
+
+
+def next_slot(problem: SlotProblem, decision: SlotDecision) -> SlotProblem:
+    """The slot after ``problem`` once ``decision`` is applied, as a rolling horizon sees it: each
+    EV's request less what its first-slot power delivered, its window one slot shorter (EVs whose
+    window ends leave), the horizon as long (the DSO's prices and limits shifted, the last one
+    held), the storage moved by its setpoint, and the decision's prices as the previous ones
+    (a warm start)."""
+    dt = problem.dt_h
+    keep = problem.window > 1
+    e = np.maximum(problem.e_kwh - problem.eta * dt * np.asarray(decision.p_kw, dtype=float), 0.0)
+    st = problem.storage
+    if st is not None:
+        x = min(max(st.x_kwh - st.delta * dt * float(decision.p_s_kw), 0.0), st.capacity_kwh)
+        st = dataclasses.replace(st, x_kwh=x)
+
+    def shift(v):
+        v = np.asarray(v, dtype=float)
+        return np.concatenate([v[1:], v[-1:]]) if v.ndim == 1 and v.size > 1 else v
+
+    rows = np.flatnonzero(keep)
+    pick = {name: getattr(problem, name)[rows] for name in ("ev_id", "p_max_kw", "p_min_kw", "eta", "w")}
+    last = None if problem.last_fraction is None else np.asarray(problem.last_fraction)[rows]
+    return dataclasses.replace(
+        problem, slot=problem.slot + 1, e_kwh=e[rows], window=problem.window[rows] - 1, last_fraction=last,
+        b_c_per_kwh=shift(problem.b_c_per_kwh), p_l_min_kw=shift(problem.p_l_min_kw),
+        p_l_max_kw=shift(problem.p_l_max_kw), storage=st, early_value_c_per_kwh=None, unmet_weight=None,
+        prev_price_c_per_kwh=np.asarray(decision.price_c_per_kwh, dtype=float), **pick)

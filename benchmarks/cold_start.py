@@ -1,0 +1,115 @@
+"""Slot clearing from a cold start on the hard families of issue 16, and the slot after it (warm).
+
+``python -m benchmarks.cold_start [--sizes 20,200,1000] [--seeds 3]`` (``make bench`` runs it
+too). Families: loose / tight x storage off / on x fleet sizes (`evsim.testing.cold_start_problem`).
+Per case: ``lagrangian_mpc``'s price rounds, time and convergence from the flat initial price
+(cold), the same for the next slot warm-started from the cold slot's prices
+(`evsim.testing.next_slot`), and ``centralised``'s time on the cold problem, with the welfare gap.
+"""
+
+from __future__ import annotations
+
+from evsim import limit_blas_threads
+
+limit_blas_threads()
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+OUT = Path(__file__).resolve().parent / "results"
+
+
+def _clear(mech, problem):
+    t0 = time.perf_counter()
+    d = mech.clear(problem)
+    return d, time.perf_counter() - t0
+
+
+def family(n: int, kind: str, storage: bool, seeds: int) -> dict:
+    from evsim.market import objective
+    from evsim.mechanisms.centralised import Centralised
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+    from evsim.testing import cold_start_problem, next_slot
+    cold_r, cold_t, warm_r, warm_t, cen_t, gaps, conv = [], [], [], [], [], [], True
+    for seed in range(seeds):
+        pb = cold_start_problem(np.random.default_rng(seed), n, kind, storage=storage)
+        d, t = _clear(LagrangianMPC(), pb)
+        cold_r.append(d.diagnostics.iterations)
+        cold_t.append(t)
+        conv &= bool(d.diagnostics.converged)
+        c, t = _clear(Centralised(), pb)
+        cen_t.append(t)
+        wc = objective(pb, c.plan)
+        gaps.append(abs(wc - objective(pb, d.plan)) / abs(wc))
+        w, t = _clear(LagrangianMPC(), next_slot(pb, d))
+        warm_r.append(w.diagnostics.iterations)
+        warm_t.append(t)
+        conv &= bool(w.diagnostics.converged)
+    return {"case": f"{kind}, {'storage' if storage else 'no storage'}, {n} EVs", "kind": kind, "storage": storage,
+            "n_ev": n, "seeds": seeds, "cold_rounds_median": float(np.median(cold_r)),
+            "cold_rounds_max": int(max(cold_r)),
+            "cold_ms": 1e3 * float(np.median(cold_t)), "warm_rounds_median": float(np.median(warm_r)),
+            "warm_rounds_max": int(max(warm_r)), "warm_ms": 1e3 * float(np.median(warm_t)),
+            "centralised_ms": 1e3 * float(np.median(cen_t)), "welfare_gap_rel": float(max(gaps)), "converged": conv,
+            "cold_rounds": cold_r}
+
+
+def families(sizes, seeds: int, large_seeds: int = 1) -> list[dict]:
+    rows = []
+    for storage in (False, True):
+        for kind in ("loose", "tight"):
+            for n in sizes:
+                r = family(n, kind, storage, seeds if n <= 1000 else large_seeds)
+                rows.append(r)
+                print(format_row(r), flush=True)
+    return rows
+
+
+def format_row(r: dict) -> str:
+    return (f"{r['case']}: cold {r['cold_rounds_median']:.0f} rounds (max {r['cold_rounds_max']}) "
+            f"{r['cold_ms']:.0f} ms; warm {r['warm_rounds_median']:.0f} (max {r['warm_rounds_max']}) "
+            f"{r['warm_ms']:.0f} ms; centralised {r['centralised_ms']:.0f} ms; "
+            f"gap {r['welfare_gap_rel']:.1e}; converged {r['converged']}")
+
+
+def summary(rows: list[dict]) -> dict:
+    """The issue's targets over the families of 20 to 1,000 EVs."""
+    small = [r for r in rows if r["n_ev"] <= 1000]
+    rounds = [x for r in small for x in r["cold_rounds"]]
+    out = {"rounds_median": float(np.median(rounds)) if rounds else float("nan"),
+           "rounds_max": max(rounds) if rounds else 0, "all_converged": all(r["converged"] for r in rows)}
+    st = [r for r in rows if r["storage"] and r["n_ev"] in (200, 1000)]
+    out["storage_ratio_max"] = max((r["cold_ms"] / r["centralised_ms"] for r in st), default=float("nan"))
+    loose = [r for r in rows if not r["storage"] and r["kind"] == "loose" and r["n_ev"] == 1000]
+    out["loose_1000_ms"] = loose[0]["cold_ms"] if loose else float("nan")
+    return out
+
+
+def table(rows: list[dict]) -> list[str]:
+    md = ["| family | cold rounds (median / max) | cold [ms] | warm rounds (median / max) | warm [ms] | "
+          "centralised [ms] | welfare gap | converged |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        md.append(f"| {r['case']} ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''}) | "
+                  f"{r['cold_rounds_median']:.0f} / {r['cold_rounds_max']} | {r['cold_ms']:.0f} | "
+                  f"{r['warm_rounds_median']:.0f} / {r['warm_rounds_max']} | "
+                  f"{r['warm_ms']:.0f} | {r['centralised_ms']:.0f} | {r['welfare_gap_rel']:.1e} | "
+                  f"{'yes' if r['converged'] else 'NO'} |")
+    return md
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.cold_start", description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="20,200,1000")
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args(argv)
+    rows = families([int(x) for x in args.sizes.split(",")], args.seeds)
+    print("\n".join(table(rows)))
+    print(summary(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
