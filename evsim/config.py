@@ -149,6 +149,21 @@ def _check_ev(ev) -> None:
         _positive(f"scenario.ev.p_max_choices_kw[{i}]", p)
     if ev.p_max_weights and (min(ev.p_max_weights) < 0 or sum(ev.p_max_weights) <= 0):
         raise invalid("scenario.ev.p_max_weights", list(ev.p_max_weights), "must be >= 0 with a positive sum")
+    if ev.battery not in ("ideal", "taper"):
+        raise invalid("scenario.ev.battery", ev.battery, "allowed: ideal, taper")
+    if not (isinstance(ev.taper_soc, (int, float)) and 0 < ev.taper_soc < 1):
+        raise invalid("scenario.ev.taper_soc", ev.taper_soc, "must be in (0, 1)")
+    if not ev.battery_capacity_choices_kwh:
+        raise invalid("scenario.ev.battery_capacity_choices_kwh", [], "must list at least one capacity [kWh]")
+    for i, c in enumerate(ev.battery_capacity_choices_kwh):
+        _positive(f"scenario.ev.battery_capacity_choices_kwh[{i}]", c)
+    if ev.battery_capacity_weights and (len(ev.battery_capacity_weights) != len(ev.battery_capacity_choices_kwh)
+                                        or min(ev.battery_capacity_weights) < 0
+                                        or sum(ev.battery_capacity_weights) <= 0):
+        raise invalid("scenario.ev.battery_capacity_weights", list(ev.battery_capacity_weights),
+                      "must be [] or one weight >= 0 per capacity choice, with a positive sum")
+    if not (isinstance(ev.departure_soc, (int, float)) and 0 < ev.departure_soc <= 1):
+        raise invalid("scenario.ev.departure_soc", ev.departure_soc, "must be in (0, 1]")
 
 
 def _check_dso(d) -> None:

@@ -68,7 +68,7 @@ class Recorder:
 
     def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
                     p_kw: np.ndarray, present: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
-                    x_kwh: float, price: float, wall_s: float, n_plugged: int) -> None:
+                    x_kwh: float, price: float, wall_s: float, n_plugged: int, soc: np.ndarray | None = None) -> None:
         sc = self.sc
         s, si, sb = self.s, self.si, self.sb
         self.slots_recorded = k + 1
@@ -122,11 +122,13 @@ class Recorder:
         if self.keep_ev_slots:
             nz = p_avg_kw > 0
             self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), rows[nz], p_avg_kw[nz],
-                             energy_kwh[nz], np.full(int(nz.sum()), price), p_kw[nz]))
+                             energy_kwh[nz], np.full(int(nz.sum()), price), p_kw[nz])
+                            + ((soc[nz],) if soc is not None else ()))
 
     def finish_sessions(self, *, status: np.ndarray, arrival_min: np.ndarray, departure_min: np.ndarray,
                         announced_min: np.ndarray, plug_in_min: np.ndarray, p_max_kw: np.ndarray, eta: np.ndarray,
-                        w: np.ndarray, requested_kwh: np.ndarray, delivered_kwh: np.ndarray) -> None:
+                        w: np.ndarray, requested_kwh: np.ndarray, delivered_kwh: np.ndarray,
+                        soc: np.ndarray | None = None) -> None:
         """The ``sessions`` frame from the world's per-session arrays (``status``: `evsim.status` codes)."""
         ses = self.sc.sessions
         self.sessions = pd.DataFrame({
@@ -139,6 +141,11 @@ class Recorder:
             "unmet_kwh": _unmet(requested_kwh, delivered_kwh),
             "paid_c": self.paid_c, "status": result_names(status),
         })
+        if soc is not None:  # scenario.ev.battery=taper: the batteries and their states of charge
+            bat = self.sc.battery
+            self.sessions["capacity_kwh"] = bat.capacity_kwh
+            self.sessions["soc_arrival"] = bat.soc_arrival
+            self.sessions["soc_departure"] = soc.copy()
         self.sessions.index.name = "ev_id"
 
     # ---------------------------------------------------------------- frames
@@ -165,13 +172,17 @@ class Recorder:
         return pd.concat(self._iters, ignore_index=True)
 
     def ev_slots_frame(self) -> pd.DataFrame:
+        battery = self.sc.battery is not None
         if not self._ev:
             cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float,
-                    "setpoint_kw": float}
+                    "setpoint_kw": float, **({"soc": float} if battery else {})}
             return pd.DataFrame({c: pd.Series([], dtype=t) for c, t in cols.items()})
         parts = list(zip(*self._ev))
-        return pd.DataFrame({
+        frame = pd.DataFrame({
             "slot": np.concatenate(parts[0]), "ev_id": np.concatenate(parts[1]).astype(np.int64),
             "p_kw": np.concatenate(parts[2]), "energy_kwh": np.concatenate(parts[3]),
             "price_c_per_kwh": np.concatenate(parts[4]), "setpoint_kw": np.concatenate(parts[5]),
         })
+        if battery:  # the state of charge at the start of the slot (0..1)
+            frame["soc"] = np.concatenate(parts[6])
+        return frame

@@ -22,6 +22,9 @@ ev:
   p_min_kw: 0.0
   eta: 1.0
   w: 10.0
+  # with battery=taper (scenario.ev.battery): capacities drawn from these weights (evsim's assumption
+  # of a mix of small, mid-size and large EVs; the data give none), arrival state of charge from the request
+  battery_capacity_weights: [0.1, 0.25, 0.35, 0.2, 0.1]   # for battery_capacity_choices_kwh [24, 40, 60, 75, 100]
   pi_c_per_kwh: 1000.0
   time_preference_c_per_kwh_h: 0.0   # the paper's drivers are indifferent to when they charge
 dso:

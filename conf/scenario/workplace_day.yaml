@@ -17,6 +17,9 @@ ev:
   p_max_weights: [0.15, 0.45, 0.3, 0.1]
   eta: 1.0
   w: 10.0
+  # with battery=taper (scenario.ev.battery): capacities drawn from these weights (evsim's assumption
+  # of a mix of small, mid-size and large EVs; the data give none), arrival state of charge from the request
+  battery_capacity_weights: [0.1, 0.25, 0.35, 0.2, 0.1]   # for battery_capacity_choices_kwh [24, 40, 60, 75, 100]
 dso:
   a_c_per_kw2h: null            # scaled with the station: marginal cost at the limit 12.9 c/kWh, as the paper's
   b_c_per_kwh: 0.9

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from evsim.battery import Batteries, battery_of_sessions
 from evsim.errors import ConfigError
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
@@ -54,6 +55,7 @@ class Scenario:
     history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
+    battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
 
     @property
     def dt_h(self) -> float:
@@ -177,11 +179,18 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     # a station of any size as congested at its limit as the paper's, unless a is given
     a = (float(d.a_c_per_kw2h) if d.a_c_per_kw2h is not None
          else scale_dso_cost(p_l_max, float(d.b_c_per_kwh), float(d.marginal_cost_at_limit_c_per_kwh)))
+    battery = None
+    if cfg.ev.battery == "taper":
+        battery = battery_of_sessions(sessions["energy_kwh"].to_numpy(), list(cfg.ev.battery_capacity_choices_kwh),
+                                      float(cfg.ev.departure_soc), float(cfg.ev.taper_soc),
+                                      weights=list(cfg.ev.battery_capacity_weights), rng=rng)
+        treatments["battery_requests_above_what_the_battery_holds"] = int(np.sum(
+            sessions["energy_kwh"].to_numpy() > battery.capacity_kwh * (1.0 - battery.soc_arrival) + 1e-9))
     return Scenario(
         name=str(cfg.name), dt_min=dt_min, n_slots=n_slots, sessions=sessions, n_plugs=n_plugs,
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
         history_overrun_min=history, time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
-        start=start, treatments=treatments,
+        start=start, treatments=treatments, battery=battery,
     )

@@ -47,6 +47,16 @@ class EvConfig:
     # optional mix of charger powers: p_max drawn from these with these weights
     p_max_choices_kw: list[float] = field(default_factory=list)
     p_max_weights: list[float] = field(default_factory=list)
+    # the battery's charging curve (evsim.battery): ideal (full power until the request is met) or
+    # taper (full power up to taper_soc, then falling linearly to zero at full)
+    battery: str = "ideal"
+    taper_soc: float = 0.8
+    # the sessions' batteries (evsim.battery.battery_of_sessions): capacities drawn from these with
+    # these weights, or without weights the smallest that holds the request at departure_soc; the
+    # state of charge at arrival is what the request brings to departure_soc
+    battery_capacity_choices_kwh: list[float] = field(default_factory=lambda: [24.0, 40.0, 60.0, 75.0, 100.0])
+    battery_capacity_weights: list[float] = field(default_factory=list)
+    departure_soc: float = 0.9
 
 
 @dataclass

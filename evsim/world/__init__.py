@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import simpy
 
+from evsim.battery import power_limit_kw
 from evsim.departures import DepartureModel
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost, stay_slots, time_preference_value
@@ -113,6 +114,8 @@ class World:
         self.eta = s["eta"].to_numpy(float)
         self.w = s["w"].to_numpy(float)
         self.remaining = self.request.copy()
+        # the batteries' states of charge (scenario.ev.battery=taper), else None
+        self.soc = scenario.battery.soc_arrival.copy() if scenario.battery is not None else None
         self.delivered = np.zeros(n)
         self.status = np.full(n, PENDING, dtype=np.int8)
         self.plug_in = np.full(n, -1, dtype=np.int64)
@@ -215,9 +218,18 @@ class World:
             out["early_value_c_per_kwh"] = value
         return out
 
+    def _power_limit(self, rows: np.ndarray) -> np.ndarray:
+        """What each EV can take at the start of the slot: its charger's power, and with a battery
+        curve what the curve allows at its state of charge (the mechanisms see it as p_max)."""
+        if self.soc is None:
+            return self.p_max[rows]
+        return power_limit_kw(self.p_max[rows], self.soc[rows], self.sc.battery.taper_soc)
+
     def _problem(self, k: int) -> tuple[SlotProblem, np.ndarray]:
         sc = self.sc
-        rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
+        able = self._power_limit(np.arange(self.p_max.size)) > 0 if self.soc is not None else True
+        rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12) & able)
+        p_max = self._power_limit(rows)
         end_slot, end_fraction = self._planned_ends(k, rows)
         # the run's end is a hard horizon: nothing can be planned past the last slot
         rel = end_slot - k
@@ -231,7 +243,7 @@ class World:
         eta = self.eta[rows]
         # p_min cannot force more energy than requested: it is lowered where it would
         planned = np.where(window > 0, window - 1 + frac, 1.0)
-        p_min = np.minimum(self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300))
+        p_min = np.minimum.reduce([self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300), p_max])
         storage = None
         if sc.storage is not None:
             st = sc.storage
@@ -239,7 +251,7 @@ class World:
                                    capacity_kwh=st.capacity_kwh, p_min_kw=st.p_min_kw,
                                    p_max_kw=st.p_max_kw, delta=st.delta, rho=st.rho)
         problem = SlotProblem(
-            slot=k, dt_h=sc.dt_h, horizon=H, ev_id=rows, e_kwh=e, p_max_kw=self.p_max[rows],
+            slot=k, dt_h=sc.dt_h, horizon=H, ev_id=rows, e_kwh=e, p_max_kw=p_max,
             p_min_kw=p_min, eta=eta, w=self.w[rows], window=window, a_c_per_kw2h=sc.a_c_per_kw2h,
             b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
@@ -274,10 +286,15 @@ class World:
         a = self._applied
         sc = self.sc
         rows = a.rows
+        soc_start = None if self.soc is None else self.soc[rows].copy()
+        battery = {} if self.soc is None else {"soc": soc_start, "capacity_kwh": sc.battery.capacity_kwh[rows],
+                                               "p_max_kw": self.p_max[rows]}
         energy, _, frac, load, p_s, self.x_kwh = integrate_slot(
             sc, k, a.p_kw, a.p_s_kw, self.leave[rows], self.eta[rows], self.remaining[rows], self.x_kwh,
-            self.rec.counts)
+            self.rec.counts, **battery)
         self.delivered[rows] += energy
+        if self.soc is not None:
+            self.soc[rows] = np.minimum(soc_start + energy / sc.battery.capacity_kwh[rows], 1.0)
         self.remaining[rows] = np.maximum(self.remaining[rows] - energy, 0.0)
         price = a.price
         if load <= max(sc.p_l_min_kw, sc.g_min_kw) + 1e-6:
@@ -287,13 +304,14 @@ class World:
             self.rec.counts["slots_price_set_to_marginal_cost"] += 1
         self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_kw=a.p_kw, present=frac, energy_kwh=energy,
                              load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
-                             n_plugged=int(np.sum(self.status == PLUGGED)))
+                             n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start)
 
     def finish_sessions(self) -> None:
         """Hand the sessions' state to the recorder (at the end, or when the run stops)."""
         self.rec.finish_sessions(status=self.status, arrival_min=self.arrival, departure_min=self.departure,
                                  announced_min=self.announced, plug_in_min=self.plug_in, p_max_kw=self.p_max,
-                                 eta=self.eta, w=self.w, requested_kwh=self.request, delivered_kwh=self.delivered)
+                                 eta=self.eta, w=self.w, requested_kwh=self.request, delivered_kwh=self.delivered,
+                                 soc=self.soc)
 
     # ---------------------------------------------------------------- run
     def run(self) -> Recorder:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evsim import battery as curve
 from evsim.formulation import marginal_cost, over_limit
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
 
@@ -71,18 +72,24 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
 
 
 def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min: np.ndarray, eta: np.ndarray,
-                   remaining_kwh: np.ndarray, x_kwh: float, counts):
+                   remaining_kwh: np.ndarray, x_kwh: float, counts, soc: np.ndarray | None = None,
+                   capacity_kwh: np.ndarray | None = None, p_max_kw: np.ndarray | None = None):
     """Slot ``k`` as it happened: an EV that left at ``t_leave`` inside the slot charged until
-    then, and none more than it still requested (its charger stops); the storage followed its
-    setpoint, reduced where departures would have turned its discharge into export. Returns each
-    EV's energy [kWh], average power [kW] and share of the slot it charged, the station load, the
-    storage power and the storage's state of charge after the slot."""
+    then, and none more than it still requested (its charger stops) nor, with a battery curve
+    (``soc`` given), more than the curve lets it take (`evsim.battery.energy_kwh`); the storage
+    followed its setpoint, reduced where departures would have turned its discharge into export.
+    Returns each EV's energy [kWh], average power [kW] and share of the slot it charged, the
+    station load, the storage power and the storage's state of charge after the slot."""
     sc = scenario
     t0, t1 = k * sc.dt_min, (k + 1) * sc.dt_min
     end = np.where((leave_min >= 0) & (leave_min < t1), leave_min, t1)
     frac = (end - t0) / sc.dt_min
     # the charger stops once the request is met (an EV that stays past its planned departure)
     energy = np.minimum(eta * p_kw * frac * sc.dt_h, remaining_kwh)
+    if soc is not None:
+        on_curve = curve.energy_kwh(soc, p_kw, p_max_kw, eta, capacity_kwh, sc.battery.taper_soc, frac * sc.dt_h)
+        counts["battery_curve_shortfall_kwh"] += float(np.maximum(energy - on_curve, 0.0).sum())
+        energy = np.minimum(energy, on_curve)
     p_avg = energy / (eta * sc.dt_h)  # average power over the slot [kW]
     frac = np.minimum(frac, p_avg / np.maximum(p_kw, 1e-300))  # share of the slot it charged
     load = float(p_avg.sum())
