@@ -105,6 +105,7 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
         raise invalid("scenario.departure_info", s.departure_info,
                     f"allowed for scenario source {source.__name__}: {', '.join(infos)}")
     _check_ev(s.ev)
+    _check_evse(s.evse)
     _check_dso(s.dso)
     if s.storage.enabled:
         _check_storage(s.storage)
@@ -162,8 +163,26 @@ def _check_ev(ev) -> None:
                                         or sum(ev.battery_capacity_weights) <= 0):
         raise invalid("scenario.ev.battery_capacity_weights", list(ev.battery_capacity_weights),
                       "must be [] or one weight >= 0 per capacity choice, with a positive sum")
+    for i, c in enumerate(ev.car_p_max_choices_kw):
+        _positive(f"scenario.ev.car_p_max_choices_kw[{i}]", c)
+    if ev.car_p_max_weights and (len(ev.car_p_max_weights) != len(ev.car_p_max_choices_kw)
+                                 or min(ev.car_p_max_weights) < 0 or sum(ev.car_p_max_weights) <= 0):
+        raise invalid("scenario.ev.car_p_max_weights", list(ev.car_p_max_weights),
+                      "must be [] (equal weights) or one weight >= 0 per car_p_max_choices_kw entry, "
+                      "with a positive sum")
     if not (isinstance(ev.departure_soc, (int, float)) and 0 < ev.departure_soc <= 1):
         raise invalid("scenario.ev.departure_soc", ev.departure_soc, "must be in (0, 1]")
+
+
+def _check_evse(e) -> None:
+    if e.pilot not in ("continuous", "deadband", "steps"):
+        raise invalid("scenario.evse.pilot", e.pilot, "allowed: continuous, deadband, steps")
+    _positive("scenario.evse.voltage_v", e.voltage_v)
+    _positive("scenario.evse.min_current_a", e.min_current_a, strict=False)
+    if e.pilot == "steps" and not e.currents_a:
+        raise invalid("scenario.evse.currents_a", [], "must list at least one current [A] for pilot=steps")
+    for i, c in enumerate(e.currents_a):
+        _positive(f"scenario.evse.currents_a[{i}]", c)
 
 
 def _check_dso(d) -> None:

@@ -99,8 +99,10 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
     }
     counts = dict(counts)
-    if "battery_curve_shortfall_kwh" in counts:  # energy the setpoints asked for that the battery curve refused
-        summary["battery_curve_shortfall_kwh"] = float(counts.pop("battery_curve_shortfall_kwh"))
+    # energies (not counts): what the battery curve refused, what rounding to the pilot's currents cost
+    for key in ("battery_curve_shortfall_kwh", "pilot_rounding_kwh"):
+        if key in counts:
+            summary[key] = float(counts.pop(key))
     summary["counts"] = {k: int(v) for k, v in sorted(counts.items())}
     summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
     return summary

@@ -16,6 +16,8 @@ ev:
   p_max_kw: 6.6
   eta: 1.0
   w: 10.0
+evse:
+  voltage_v: 208.0    # the ACN sites' chargers are on 208 V (scenario.evse.pilot=deadband|steps uses it)
 dso:
   a_c_per_kw2h: 0.06
   b_c_per_kwh: 0.9

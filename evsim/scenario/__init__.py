@@ -15,6 +15,7 @@ import pandas as pd
 
 from evsim.battery import Batteries, battery_of_sessions
 from evsim.errors import ConfigError
+from evsim.evse import Pilot
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
 from evsim.scenario.base import typed_scenario
@@ -56,6 +57,7 @@ class Scenario:
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
     battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
+    pilot: Pilot | None = None  # what the chargers can set (scenario.evse); None: any power
 
     @property
     def dt_h(self) -> float:
@@ -179,6 +181,11 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     # a station of any size as congested at its limit as the paper's, unless a is given
     a = (float(d.a_c_per_kw2h) if d.a_c_per_kw2h is not None
          else scale_dso_cost(p_l_max, float(d.b_c_per_kwh), float(d.marginal_cost_at_limit_c_per_kwh)))
+    if cfg.ev.car_p_max_choices_kw:  # the cars' onboard chargers cap the chargers' power
+        w = np.asarray(cfg.ev.car_p_max_weights or np.ones(len(cfg.ev.car_p_max_choices_kw)), dtype=float)
+        car = rng.choice(np.asarray(cfg.ev.car_p_max_choices_kw, dtype=float), size=len(sessions), p=w / w.sum())
+        treatments["sessions_limited_by_their_car"] = int(np.sum(car < sessions["p_max_kw"].to_numpy()))
+        sessions["p_max_kw"] = np.minimum(sessions["p_max_kw"].to_numpy(), car)
     battery = None
     if cfg.ev.battery == "taper":
         battery = battery_of_sessions(sessions["energy_kwh"].to_numpy(), list(cfg.ev.battery_capacity_choices_kwh),
@@ -192,5 +199,13 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
         history_overrun_min=history, time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
-        start=start, treatments=treatments, battery=battery,
+        start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse),
     )
+
+
+def _pilot(evse) -> Pilot | None:
+    if evse.pilot == "continuous":
+        return None
+    v = float(evse.voltage_v) / 1000.0
+    return Pilot(kind=str(evse.pilot), min_kw=float(evse.min_current_a) * v,
+                 steps_kw=tuple(float(i) * v for i in evse.currents_a))

@@ -29,7 +29,7 @@ import pandas as pd
 from evsim.errors import ConfigError
 from evsim.formulation import DRIVER_PI_C_PER_KWH, MARGINAL_COST_AT_LIMIT_C_PER_KWH
 
-__all__ = ["EvConfig", "DsoConfig", "StorageConfig", "ScenarioConfig", "ScenarioSource", "SourceSessions",
+__all__ = ["EvConfig", "EvseConfig", "DsoConfig", "StorageConfig", "ScenarioConfig", "ScenarioSource", "SourceSessions",
            "source_class", "typed_scenario", "check_timezone", "unknown_keys"]
 
 
@@ -57,6 +57,22 @@ class EvConfig:
     battery_capacity_choices_kwh: list[float] = field(default_factory=lambda: [24.0, 40.0, 60.0, 75.0, 100.0])
     battery_capacity_weights: list[float] = field(default_factory=list)
     departure_soc: float = 0.9
+    # the cars' onboard chargers: a draw from these (with these weights) caps each session's power
+    # below its charger's (p_max = min(EVSE, car)); [] : the charger's power alone
+    car_p_max_choices_kw: list[float] = field(default_factory=list)
+    car_p_max_weights: list[float] = field(default_factory=list)
+
+
+@dataclass
+class EvseConfig:
+    """The chargers' pilot signal: what currents the hardware can set (evsim.world.physics)."""
+
+    # continuous: any power up to p_max; deadband: nothing between 0 and min_current_a (J1772's
+    # 6 A); steps: only the currents of currents_a (and 0)
+    pilot: str = "continuous"
+    voltage_v: float = 230.0  # P [kW] = voltage_v * I / 1000 (three-phase: give 3 x 230)
+    min_current_a: float = 6.0
+    currents_a: list[float] = field(default_factory=lambda: [8.0, 16.0, 24.0, 32.0])
 
 
 @dataclass
@@ -105,6 +121,7 @@ class ScenarioConfig:
     # (generated sessions: announcements off by the ACN-Data sessions' own overruns)
     departure_info: str = "announced"
     ev: EvConfig = field(default_factory=EvConfig)
+    evse: EvseConfig = field(default_factory=EvseConfig)
     dso: DsoConfig = field(default_factory=DsoConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
 

@@ -57,6 +57,21 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
         if over_limit(total, limit):  # more than rounding: the mechanism overdrew
             counts["slots_station_limit_enforced_by_world"] += 1
         p *= limit / total
+    pilot = getattr(sc, "pilot", None)
+    if pilot is not None and pilot.kind != "continuous":
+        rounded = pilot.round_down(p)
+        # an EV that the lowest current finishes: set to it where the station has room
+        lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
+        lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + 1e-9))
+        if lift.any():
+            room = limit - rounded.sum() if decision.enforce_station_limit else np.inf
+            ok = lift & (np.cumsum(np.where(lift, lowest, 0.0)) <= room + 1e-9)
+            rounded = np.where(ok, lowest, rounded)
+        cut = p - rounded > _TOL_KW
+        counts["setpoints_rounded_down_by_pilot"] += int(cut.sum())
+        # the energy the rounding costs, were the EV there the whole slot
+        counts["pilot_rounding_kwh"] += float(np.sum((p - rounded) * problem.eta * sc.dt_h * f0))
+        p = rounded
     p_s = decision.p_s_kw
     if sc.storage is not None:
         st = sc.storage
