@@ -28,7 +28,7 @@ def _clear(mech, problem):
     return d, time.perf_counter() - t0
 
 
-def family(n: int, kind: str, storage: bool, seeds: int) -> dict:
+def family(n: int, kind: str, storage: bool, seeds: int, cold_start: str = "flat") -> dict:
     from evsim.market import objective
     from evsim.mechanisms.centralised import Centralised
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
@@ -36,7 +36,7 @@ def family(n: int, kind: str, storage: bool, seeds: int) -> dict:
     cold_r, cold_t, warm_r, warm_t, cen_t, gaps, conv = [], [], [], [], [], [], True
     for seed in range(seeds):
         pb = cold_start_problem(np.random.default_rng(seed), n, kind, storage=storage)
-        d, t = _clear(LagrangianMPC(), pb)
+        d, t = _clear(LagrangianMPC(cold_start=cold_start), pb)
         cold_r.append(d.diagnostics.iterations)
         cold_t.append(t)
         conv &= bool(d.diagnostics.converged)
@@ -57,12 +57,12 @@ def family(n: int, kind: str, storage: bool, seeds: int) -> dict:
             "cold_rounds": cold_r}
 
 
-def families(sizes, seeds: int, large_seeds: int = 1) -> list[dict]:
+def families(sizes, seeds: int, large_seeds: int = 1, cold_start: str = "flat") -> list[dict]:
     rows = []
     for storage in (False, True):
         for kind in ("loose", "tight"):
             for n in sizes:
-                r = family(n, kind, storage, seeds if n <= 1000 else large_seeds)
+                r = family(n, kind, storage, seeds if n <= 1000 else large_seeds, cold_start)
                 rows.append(r)
                 print(format_row(r), flush=True)
     return rows
@@ -104,8 +104,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.cold_start", description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="20,200,1000")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--cold-start", default="flat", choices=["flat", "spread"],
+                    help="lagrangian_mpc's cold_start (mechanism.cold_start)")
     args = ap.parse_args(argv)
-    rows = families([int(x) for x in args.sizes.split(",")], args.seeds)
+    rows = families([int(x) for x in args.sizes.split(",")], args.seeds, cold_start=args.cold_start)
     print("\n".join(table(rows)))
     print(summary(rows))
     return 0

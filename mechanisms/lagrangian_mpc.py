@@ -24,6 +24,10 @@ Price rules (``price_rule``):
 
 Warm start (``warm_start``): ``paper`` sets every price to the previous slot's real-time price;
 ``shift`` uses the previous slot's price vector shifted by one slot (its last entry repeated).
+With no previous slot (the first slot of a run, or a problem of one's own), ``cold_start``:
+``flat`` (default) starts from the single initial price; ``spread`` from the DSO's marginal cost
+at the load of every EV spreading its request over its window (`spread_prices`): 5x fewer rounds
+on issue 16's loose families, 3x more on the benchmark's random problems (benchmarks/README.md).
 
 If a slot does not converge the station still draws only what the EVs draw, clipped to the
 station limit; the slot is flagged (``converged = False``) and counted in the summary.
@@ -42,19 +46,35 @@ from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
-__all__ = ["LagrangianMPC", "warm_start_prices"]
+__all__ = ["LagrangianMPC", "warm_start_prices", "spread_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
 WARM_STARTS = ("shift", "paper")
+COLD_STARTS = ("spread", "flat")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
 _GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
 
 
-def warm_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
-    """Initial price vector of the slot's price loop."""
+def spread_prices(problem: SlotProblem) -> np.ndarray:
+    """A cold start's prices: the DSO's marginal cost at the load the EVs would draw if each spread
+    its request evenly over its window (at most its power limit), the station's limit at most.
+    Each EV reports its request, window, power limit and efficiency once for it."""
+    H = problem.horizon
+    inside = np.arange(H)[None, :] < problem.window[:, None]
+    even = problem.e_kwh / (problem.eta * problem.dt_h * np.maximum(problem.window, 1))
+    load = (np.minimum(even, problem.p_max_kw)[:, None] * inside).sum(axis=0)
+    return marginal_cost(problem.a_c_per_kw2h, np.minimum(load, problem.p_l_max_kw), problem.b_c_per_kwh)
+
+
+def warm_start_prices(problem: SlotProblem, mode: str, cold_start: str = "flat") -> np.ndarray:
+    """Initial price vector of the slot's price loop: the previous slot's prices (``shift``: shifted
+    by one slot; ``paper``: all at its real-time price); with no previous slot (a single previous
+    price), ``cold_start``: ``spread`` (`spread_prices`) or ``flat`` (that price everywhere)."""
     prev = problem.prev_price_c_per_kwh
     H = problem.horizon
+    if mode != "paper" and prev.size < 2 and cold_start == "spread" and problem.n_ev:
+        return spread_prices(problem)
     if mode == "paper" or prev.size < 2:
         return np.full(H, float(prev[0]))
     shifted = prev[1:]
@@ -71,11 +91,13 @@ class LagrangianMPC:
     def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
                  gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift",
                  price_floor_c_per_kwh: float | str | None = "auto", bb_memory: int = 10,
-                 record_iterations: bool = True):
+                 record_iterations: bool = True, cold_start: str = "flat"):
         if price_rule not in PRICE_RULES:
             raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
         if warm_start not in WARM_STARTS:
             raise ConfigError(f"mechanism.warm_start={warm_start!r} is invalid: allowed: {', '.join(WARM_STARTS)}")
+        if cold_start not in COLD_STARTS:
+            raise ConfigError(f"mechanism.cold_start={cold_start!r} is invalid: allowed: {', '.join(COLD_STARTS)}")
         if not (isinstance(step_size, (int, float)) and step_size > 0):
             raise ConfigError(f"mechanism.step_size={step_size!r} is invalid: must be > 0")
         if not (isinstance(tol_kw, (int, float)) and tol_kw > 0):
@@ -96,6 +118,7 @@ class LagrangianMPC:
         self.gap_tol_rel = float(gap_tol_rel)
         self.max_iter = int(max_iter)
         self.warm_start = warm_start
+        self.cold_start = cold_start
         self.price_floor = price_floor_c_per_kwh
         self.bb_memory = int(bb_memory)
         self.record_iterations = bool(record_iterations)
@@ -113,7 +136,9 @@ class LagrangianMPC:
         n, H = problem.n_ev, problem.horizon
         floor = self._floor(problem)
         loop = _PriceLoop(problem, self, floor)
-        loop.start(np.maximum(warm_start_prices(problem, self.warm_start), floor))
+        cold = (problem.prev_price_c_per_kwh.size < 2 and self.cold_start == "spread" and self.warm_start != "paper"
+                and problem.n_ev > 0)
+        loop.start(np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor))
         if self.price_rule == "fixed":
             while not loop.converged and loop.evals < self.max_iter:
                 new = np.maximum(loop.lam - self.step_size * loop.r, floor)
@@ -141,7 +166,8 @@ class LagrangianMPC:
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
-            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)),
+            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats))
+            + (4 * n if cold else 0),  # a cold start's reports: request, window, power limit, efficiency
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
             price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,

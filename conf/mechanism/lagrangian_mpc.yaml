@@ -9,3 +9,4 @@ warm_start: shift         # shift: previous price vector shifted one slot | pape
 price_floor_c_per_kwh: auto  # auto: 0 for fixed (the paper's projection), none otherwise | a number | null
 bb_memory: 10             # non-monotone line-search memory of the bb rule
 record_iterations: true   # write iterations.parquet
+cold_start: flat          # no previous slot: flat (the initial price) | spread (DSO marginal cost of evenly spread requests)
