@@ -198,3 +198,27 @@ def test_a_bad_solver_method_is_one_config_error(compose):
         run(compose(*TINY, "mechanism=centralised", "mechanism.solver=nowhere.solve"), "unused", write=False)
     with pytest.raises(ConfigError, match="mechanism.solver='magic' is invalid: allowed: ipm, sqp"):
         run(compose(*TINY, "mechanism=centralised", "mechanism.solver=magic"), "unused", write=False)
+
+
+def test_an_old_mechanisms_target_is_read_as_the_bundled_one(compose, caplog):
+    """Configs written before 0.2 name the bundled mechanisms as the top-level package mechanisms."""
+    import logging
+
+    from evsim.app import run
+    from evsim.mechanisms.uncontrolled import Uncontrolled
+    from tests.conftest import TINY
+    cfg = compose(*TINY, "mechanism=uncontrolled", "mechanism._target_=mechanisms.uncontrolled.Uncontrolled")
+    with caplog.at_level(logging.WARNING, logger="evsim.app"):
+        old = run(cfg, "unused", write=False)
+    assert "read as 'evsim.mechanisms.uncontrolled.Uncontrolled'" in caplog.text
+    new = run(compose(*TINY, "mechanism=uncontrolled"), "unused", write=False)
+    assert old.summary["energy_delivered_kwh"] == new.summary["energy_delivered_kwh"]
+    assert Uncontrolled.__module__ == "evsim.mechanisms.uncontrolled"
+
+
+def test_a_bad_study_target_is_one_config_error(compose, tmp_path):
+    from evsim.app import run_study
+    from evsim.errors import ConfigError
+    cfg = compose("+experiment=paper_figures", "experiment._target_=nowhere.run")
+    with pytest.raises(ConfigError, match="experiment._target_='nowhere.run' is invalid"):
+        run_study(cfg, tmp_path)
