@@ -61,15 +61,19 @@ def energy_kwh(soc, p_kw, p_max_kw, eta, capacity_kwh, taper_soc: float, hours) 
 
 
 def battery_of_sessions(energy_kwh_requested, capacity_choices_kwh, departure_soc: float, taper_soc: float, *,
-                        weights=None, rng: np.random.Generator | None = None) -> Batteries:
+                        weights=None, rng: np.random.Generator | None = None, capacity_kwh=None,
+                        soc_arrival=None) -> Batteries:
     """Each session's battery, where the data give none. Capacity: drawn from
     ``capacity_choices_kwh`` with ``weights`` (from ``rng``), or without weights the smallest
     choice whose ``departure_soc`` holds the request (the largest if none does, as acnportal sizes
     the batteries of ACN-Data sessions). State of charge at arrival: what the request would bring
-    to ``departure_soc``, at least 0 (a request above ``capacity`` cannot be met in full)."""
+    to ``departure_soc``, at least 0 (a request above ``capacity`` cannot be met in full).
+    ``capacity_kwh`` and ``soc_arrival``, where the data give them, are taken as they are."""
     e = np.asarray(energy_kwh_requested, dtype=float)
     choices = np.sort(np.asarray(capacity_choices_kwh, dtype=float))
-    if weights:
+    if capacity_kwh is not None:
+        cap = np.asarray(capacity_kwh, dtype=float)
+    elif weights:
         order = np.argsort(np.asarray(capacity_choices_kwh, dtype=float), kind="stable")
         w = np.asarray(weights, dtype=float)[order]
         cap = rng.choice(choices, size=e.size, p=w / w.sum())
@@ -77,5 +81,6 @@ def battery_of_sessions(energy_kwh_requested, capacity_choices_kwh, departure_so
         fits = e[:, None] <= departure_soc * choices[None, :]
         idx = np.where(fits.any(axis=1), np.argmax(fits, axis=1), choices.size - 1)
         cap = choices[idx]
-    soc0 = np.maximum(departure_soc - e / cap, 0.0)
+    soc0 = (np.asarray(soc_arrival, dtype=float) if soc_arrival is not None
+            else np.maximum(departure_soc - e / cap, 0.0))
     return Batteries(capacity_kwh=cap, soc_arrival=soc0, taper_soc=float(taper_soc))

@@ -101,3 +101,24 @@ def test_bad_battery_settings_are_one_line(compose, override, match):
     from evsim.errors import ConfigError
     with pytest.raises(ConfigError, match=match):
         run(compose(override), "unused", write=False)
+
+
+def test_a_trace_gives_its_own_batteries(compose, tmp_path):
+    from evsim.app import run
+    from evsim.errors import DataError
+    trace = tmp_path / "t.csv"
+    trace.write_text("arrival,departure,energy_kwh,capacity_kwh,soc_arrival\n"
+                     "0,240,20,50,0.3\n30,300,10,80,0.85\n")
+    over = ["scenario=trace", f"scenario.path={trace}", "scenario.duration_h=6", "scenario.ev.battery=taper",
+            "mechanism=uncontrolled", "output.figures=false", "output.progress=never"]
+    res = run(compose(*over), "unused", write=False)
+    ses = res.sessions.sort_values("session_id")
+    np.testing.assert_allclose(ses["capacity_kwh"], [50, 80])
+    np.testing.assert_allclose(ses["soc_arrival"], [0.3, 0.85])
+    # the second car starts in its taper (0.85 > 0.8): 11 kW at most 11 (1 - 0.85) / 0.2 = 8.25 kW
+    first = res.ev_slots[res.ev_slots["ev_id"] == 1].sort_values("slot").iloc[0]
+    assert first["p_kw"] <= 8.25 + 1e-9 and first["soc"] == pytest.approx(0.85)
+    assert res.summary["data_treatments"]["batteries_from_the_data"] == 2
+    trace.write_text("arrival,departure,energy_kwh,capacity_kwh,soc_arrival\n0,240,20,50,1.5\n")
+    with pytest.raises(DataError, match="row 2, column 'soc_arrival': 1.5 is above 1"):
+        run(compose(*over), "unused", write=False)

@@ -156,6 +156,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
         raise ConfigError(f"scenario {cfg.name!r}: no session arrives during the run "
                           f"({cfg.duration_h} h); check scenario.date / duration_h")
     treatments["sessions_still_plugged_at_end"] = int(np.sum(sessions["departure_min"].to_numpy() > duration_min))
+    given = {c: sessions[c].to_numpy(float) for c in ("capacity_kwh", "soc_arrival") if c in sessions.columns}
     sessions = _complete(sessions, cfg.ev)
 
     d = cfg.dso
@@ -190,7 +191,9 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     if cfg.ev.battery == "taper":
         battery = battery_of_sessions(sessions["energy_kwh"].to_numpy(), list(cfg.ev.battery_capacity_choices_kwh),
                                       float(cfg.ev.departure_soc), float(cfg.ev.taper_soc),
-                                      weights=list(cfg.ev.battery_capacity_weights), rng=rng)
+                                      weights=list(cfg.ev.battery_capacity_weights), rng=rng, **given)
+        if given:
+            treatments["batteries_from_the_data"] = len(sessions)
         treatments["battery_requests_above_what_the_battery_holds"] = int(np.sum(
             sessions["energy_kwh"].to_numpy() > battery.capacity_kwh * (1.0 - battery.soc_arrival) + 1e-9))
     return Scenario(

@@ -178,7 +178,8 @@ def acn_overruns_min() -> np.ndarray:
 def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: np.ndarray | float
                ) -> tuple[pd.DataFrame, pd.Timestamp | None]:
     """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional
-    ``session_id``, ``announced_departure``, ``p_max_kw``).
+    ``session_id``, ``announced_departure``, ``p_max_kw``, and for ``scenario.ev.battery=taper``
+    ``capacity_kwh`` and ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
 
     Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
     counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
@@ -222,9 +223,20 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     if pd.Index(ids).has_duplicates:
         r = int(np.flatnonzero(pd.Index(ids).duplicated())[0])
         raise DataError(f"{path}: row {r + 2}, column 'session_id': duplicate id {ids[r]!r}")
+    battery = {}
+    if "capacity_kwh" in df.columns:
+        battery["capacity_kwh"] = _floats(df, "capacity_kwh", path, min_value=0.0, strict=True)
+    if "soc_arrival" in df.columns:
+        soc = _floats(df, "soc_arrival", path, min_value=0.0)
+        bad = np.flatnonzero(soc > 1.0)
+        if bad.size:
+            r = int(bad[0])
+            raise DataError(f"{path}: row {r + 2}, column 'soc_arrival': {float(soc[r])!r} is above 1 "
+                            "(a state of charge, 0..1)")
+        battery["soc_arrival"] = soc
     sessions = pd.DataFrame({
         "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
-        "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max,
+        "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max, **battery,
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     sessions.attrs["p_max_kw_from_file"] = "p_max_kw" in df.columns
     return sessions, start
