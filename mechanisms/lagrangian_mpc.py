@@ -67,13 +67,18 @@ def spread_prices(problem: SlotProblem) -> np.ndarray:
     return marginal_cost(problem.a_c_per_kw2h, np.minimum(load, problem.p_l_max_kw), problem.b_c_per_kwh)
 
 
+def _spread_start(problem: SlotProblem, mode: str, cold_start: str) -> bool:
+    """No previous slot (a single previous price) and ``cold_start=spread`` (never with ``paper``)."""
+    return mode != "paper" and problem.prev_price_c_per_kwh.size < 2 and cold_start == "spread" and problem.n_ev > 0
+
+
 def warm_start_prices(problem: SlotProblem, mode: str, cold_start: str = "flat") -> np.ndarray:
     """Initial price vector of the slot's price loop: the previous slot's prices (``shift``: shifted
     by one slot; ``paper``: all at its real-time price); with no previous slot (a single previous
     price), ``cold_start``: ``spread`` (`spread_prices`) or ``flat`` (that price everywhere)."""
     prev = problem.prev_price_c_per_kwh
     H = problem.horizon
-    if mode != "paper" and prev.size < 2 and cold_start == "spread" and problem.n_ev:
+    if _spread_start(problem, mode, cold_start):
         return spread_prices(problem)
     if mode == "paper" or prev.size < 2:
         return np.full(H, float(prev[0]))
@@ -136,14 +141,12 @@ class LagrangianMPC:
         n, H = problem.n_ev, problem.horizon
         floor = self._floor(problem)
         loop = _PriceLoop(problem, self, floor)
-        cold = (problem.prev_price_c_per_kwh.size < 2 and self.cold_start == "spread" and self.warm_start != "paper"
-                and problem.n_ev > 0)
+        cold = _spread_start(problem, self.warm_start, self.cold_start)
         loop.start(np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor))
         if self.price_rule == "fixed":
             while not loop.converged and loop.evals < self.max_iter:
                 new = np.maximum(loop.lam - self.step_size * loop.r, floor)
-                loop.changes.append(float(np.abs(new - loop.lam).max()))
-                loop.accept(new, *loop.evaluate(new))
+                loop.accept(new, *loop.probe(new), record=False)
         elif self.price_rule == "newton":
             self._newton(loop)
         else:
@@ -299,9 +302,7 @@ class LagrangianMPC:
         best = None
         for _ in range(60):
             trial = np.clip(lam + t * d, lo, hi)
-            f_t, o_t, r_t, D_t = loop.evaluate(trial)
-            loop.residuals.append(float(np.abs(r_t).max()))
-            loop.changes.append(float(np.abs(trial - lam).max()))
+            f_t, o_t, r_t, D_t = loop.probe(trial)
             slope = float(r_t @ d)
             best = (trial, f_t, o_t, r_t, D_t)
             if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= self.tol_kw
@@ -338,9 +339,7 @@ class LagrangianMPC:
             t = 1.0
             while True:
                 trial = lam + t * d
-                f_t, o_t, r_t, D_t = loop.evaluate(trial)
-                loop.residuals.append(float(np.abs(r_t).max()))
-                loop.changes.append(float(np.abs(trial - lam).max()))
+                f_t, o_t, r_t, D_t = loop.probe(trial)
                 if D_t <= f_ref + gamma * t * gd or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
                     break
                 # safeguarded quadratic interpolation of the step
@@ -379,6 +378,14 @@ class _PriceLoop:
         r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
         self.evals += 1
         return fleet, offer, r, fleet.value + offer.value
+
+    def probe(self, lam: np.ndarray):
+        """`evaluate` at a trial price vector, recording its residual and its price change from the
+        current prices (the iteration traces)."""
+        fleet, offer, r, D = self.evaluate(lam)
+        self.residuals.append(float(np.abs(r).max()))
+        self.changes.append(float(np.abs(lam - self.lam).max()))
+        return fleet, offer, r, D
 
     def start(self, lam: np.ndarray) -> None:
         self.changes.append(0.0)

@@ -14,12 +14,13 @@ import numpy as np
 import pandas as pd
 
 from evsim.battery import Batteries, battery_of_sessions
-from evsim.errors import ConfigError
+from evsim.errors import ConfigError, DataError
 from evsim.evse import Pilot
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
 from evsim.scenario.base import typed_scenario
 from evsim.scenario.prices import load_price_file, slot_prices
+from evsim.scenario.synthetic import draw_choices
 from evsim.scenario.traces import acn_overruns_min
 
 __all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
@@ -110,7 +111,6 @@ def _source_frame(sessions, source) -> pd.DataFrame:
     """A source's sessions as the world needs them, or one `DataError` naming what is wrong:
     the columns of `SourceSessions`, integer minutes, departures after arrivals, requests >= 0;
     ``session_id`` numbered if the source gives none; sorted by arrival (stable)."""
-    from evsim.errors import DataError
     where = f"scenario source {source.__module__}.{source.__qualname__}"
     if not isinstance(sessions, pd.DataFrame):
         raise DataError(f"{where}: sessions must be a pandas DataFrame, got {type(sessions).__name__}")
@@ -183,8 +183,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
     a = (float(d.a_c_per_kw2h) if d.a_c_per_kw2h is not None
          else scale_dso_cost(p_l_max, float(d.b_c_per_kwh), float(d.marginal_cost_at_limit_c_per_kwh)))
     if cfg.ev.car_p_max_choices_kw:  # the cars' onboard chargers cap the chargers' power
-        w = np.asarray(cfg.ev.car_p_max_weights or np.ones(len(cfg.ev.car_p_max_choices_kw)), dtype=float)
-        car = rng.choice(np.asarray(cfg.ev.car_p_max_choices_kw, dtype=float), size=len(sessions), p=w / w.sum())
+        car = draw_choices(rng, len(sessions), list(cfg.ev.car_p_max_choices_kw), list(cfg.ev.car_p_max_weights))
         treatments["sessions_limited_by_their_car"] = int(np.sum(car < sessions["p_max_kw"].to_numpy()))
         sessions["p_max_kw"] = np.minimum(sessions["p_max_kw"].to_numpy(), car)
     battery = None

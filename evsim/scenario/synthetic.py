@@ -16,7 +16,8 @@ import pandas as pd
 from evsim.errors import ConfigError, DataError, invalid
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions
 
-__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max", "PaperSource", "PaperScenarioConfig",
+__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max", "draw_choices", "PaperSource",
+           "PaperScenarioConfig",
            "ElaadSource", "ElaadScenarioConfig"]
 
 GENERATED_DEPARTURE_INFOS = ("announced", "actual", "noise")
@@ -24,13 +25,18 @@ GENERATED_DEPARTURE_INFOS = ("announced", "actual", "noise")
 _DATA = Path(__file__).resolve().parent.parent / "data"
 
 
+def draw_choices(rng: np.random.Generator, n: int, choices, weights) -> np.ndarray:
+    """``n`` draws from ``choices`` with ``weights`` (normalised; empty: equal weights)."""
+    w = np.asarray(weights if len(weights) else np.ones(len(choices)), dtype=float)
+    return rng.choice(np.asarray(choices, dtype=float), size=n, p=w / w.sum())
+
+
 def draw_p_max(rng: np.random.Generator, n: int, ev_cfg) -> np.ndarray:
     """Charger power of each session: ``ev.p_max_kw``, or a draw from ``ev.p_max_choices_kw``."""
     choices = list(ev_cfg.p_max_choices_kw)
     if not choices:
         return np.full(n, float(ev_cfg.p_max_kw))
-    weights = np.asarray(ev_cfg.p_max_weights, dtype=float)
-    return rng.choice(np.asarray(choices, dtype=float), size=n, p=weights / weights.sum())
+    return draw_choices(rng, n, choices, list(ev_cfg.p_max_weights))
 
 
 def paper_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:

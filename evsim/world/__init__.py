@@ -227,9 +227,11 @@ class World:
 
     def _problem(self, k: int) -> tuple[SlotProblem, np.ndarray]:
         sc = self.sc
-        able = self._power_limit(np.arange(self.p_max.size)) > 0 if self.soc is not None else True
-        rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12) & able)
+        rows = np.flatnonzero((self.status == PLUGGED) & (self.remaining > 1e-12))
         p_max = self._power_limit(rows)
+        if self.soc is not None:  # a full battery takes nothing: the EV leaves the slot problem
+            able = p_max > 0
+            rows, p_max = rows[able], p_max[able]
         end_slot, end_fraction = self._planned_ends(k, rows)
         # the run's end is a hard horizon: nothing can be planned past the last slot
         rel = end_slot - k

@@ -57,8 +57,8 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
         if over_limit(total, limit):  # more than rounding: the mechanism overdrew
             counts["slots_station_limit_enforced_by_world"] += 1
         p *= limit / total
-    pilot = getattr(sc, "pilot", None)
-    if pilot is not None and pilot.kind != "continuous":
+    pilot = sc.pilot
+    if pilot is not None:
         rounded = pilot.round_down(p)
         # an EV that the lowest current finishes: set to it where the station has room
         lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
