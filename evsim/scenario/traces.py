@@ -281,7 +281,7 @@ class AcnSource(ScenarioSource):
         if cfg.ev.p_max_choices_kw:
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
         return SourceSessions(sessions, n_plugs=n_plugs, start=start, history_overrun_min=history,
-                              treatments={**treatments, **sessions.attrs.get("treatments", {})})
+                              treatments=treatments)
 
 
 @dataclass
@@ -311,5 +311,4 @@ class TraceSource(ScenarioSource):
         sessions, start = load_trace(cfg.path, start, float(cfg.ev.p_max_kw))
         if cfg.ev.p_max_choices_kw and not sessions.attrs.get("p_max_kw_from_file", False):
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
-        return SourceSessions(sessions, n_plugs=len(sessions), start=start,
-                              treatments=dict(sessions.attrs.get("treatments", {})))
+        return SourceSessions(sessions, n_plugs=len(sessions), start=start)
