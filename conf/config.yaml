@@ -4,6 +4,7 @@ defaults:
   - evsim_schema
   - scenario: paper
   - mechanism: lagrangian_mpc
+  - network: single          # the limits below the station's: single | feeders | acn_caltech | acn_jpl
   - _self_
 
 seed: 0

@@ -142,12 +142,13 @@ def _assemble(recorder: Recorder, scenario, mechanism, seed: int) -> Results:
     slots = recorder.slots_frame()
     timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
     slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
+    nodes = recorder.nodes_frame()
     summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
                         has_storage=scenario.storage is not None, counts=dict(recorder.counts),
-                        treatments=scenario.treatments)
+                        treatments=scenario.treatments, nodes=nodes)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
     return Results(slots=slots, sessions=recorder.sessions.reset_index(), iterations=recorder.iterations_frame(),
-                   ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary)
+                   ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary, nodes=nodes)
 
 
 def _mark(out: Path, reason: str) -> None:
@@ -183,10 +184,10 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                           "evsim.app.run_study (python -m evsim +experiment=NAME), not app.run")
     cfg = validate(cfg)
     seed = int(cfg.seed)
-    # the scenario's stream is the first child of the run's seed (the second is reserved: results
-    # of earlier versions, which spawned two, stay the same)
-    rng_scenario = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
-    scenario = build_scenario(cfg.scenario, rng_scenario)
+    # the scenario's stream is the first child of the run's seed; the second places the sessions
+    # on the network's EVSEs (so that a network leaves the sessions as they are)
+    rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
     mechanism = make_mechanism(cfg.mechanism)
     out = Path(out_dir)
     if write:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -20,7 +20,8 @@ from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, 
 from evsim.scenario.synthetic import ElaadScenarioConfig, PaperScenarioConfig
 from evsim.scenario.traces import AcnScenarioConfig, TraceScenarioConfig
 
-__all__ = ["MarketConfig", "OutputConfig", "EvsimConfig", "register_schemas", "validate", "SCENARIO_SCHEMAS"]
+__all__ = ["MarketConfig", "OutputConfig", "NetworkConfig", "EvsimConfig", "register_schemas", "validate",
+           "SCENARIO_SCHEMAS"]
 
 # evsim's scenario sources' schemas, as the scenario YAMLs name them in their defaults
 # (``/scenario_schema/<name>@_here_``); ``common`` is the keys every scenario has, untyped, for a
@@ -49,11 +50,27 @@ class OutputConfig:
 
 
 @dataclass
+class NetworkConfig:
+    """The limits below the station limit (`evsim.network`; conf/network/ has the presets)."""
+
+    name: str = "single"
+    root: str = "site"  # the station limit's node in nodes.parquet
+    source: Optional[str] = None  # where the topology and its ratings come from
+    # a published site's topology (evsim.network.acn): acn_caltech | acn_jpl, with its options
+    site: Optional[str] = None
+    site_options: dict[str, float] = field(default_factory=dict)
+    # or a tree: {name, parent (default: the root), limit_kw (a number or a daily profile) or
+    # limit_share (of the station limit), evses (on a leaf: a count or a list of station ids)}
+    nodes: list[Any] = field(default_factory=list)
+
+
+@dataclass
 class EvsimConfig:
     seed: int = 0
     scenario: Any = None  # typed by its source's schema (evsim.scenario.base)
     mechanism: Any = None
     market: MarketConfig = field(default_factory=MarketConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     experiment: Any = None  # a preset of conf/experiment/ (python -m evsim +experiment=NAME)
 
@@ -86,7 +103,7 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     """Check the values of a composed config; raise `ConfigError` at the first bad key. Returns
     the config with its scenario typed by its source's schema (`evsim.scenario.base`)."""
     c = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
-    for key, schema in (("market", MarketConfig), ("output", OutputConfig)):
+    for key, schema in (("market", MarketConfig), ("output", OutputConfig), ("network", NetworkConfig)):
         if isinstance(c.get(key), DictConfig):
             unknown_keys(c[key], schema, f"{key}.")
     if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:

@@ -36,6 +36,7 @@ import numpy as np
 from evsim import formulation
 from evsim.errors import ProblemError
 from evsim.formulation import entry_weights, marginal_cost, soc_kwh, welfare_parts
+from evsim.network import NodeLimits
 
 __all__ = [
     "StorageState",
@@ -130,6 +131,8 @@ class SlotProblem:
     pi_c_per_kwh : penalty of unmet energy [c/kWh]
     prev_price_c_per_kwh : the previous slot's price vector (its first entry is the
         previous slot's real-time price) [c/kWh]
+    nodes : the limits of the network's nodes below the station (`evsim.network.NodeLimits`:
+        ``sum_i c_k,i p_i,tau <= limit_k,tau``), or None: the station limit alone
     """
 
     slot: int
@@ -153,6 +156,7 @@ class SlotProblem:
     last_fraction: np.ndarray | None = None
     early_value_c_per_kwh: np.ndarray | None = None
     unmet_weight: np.ndarray | None = None
+    nodes: NodeLimits | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -200,6 +204,10 @@ class SlotProblem:
             errors.append(f"early_value_c_per_kwh has shape {ev.shape}, expected ({n}, {H}) = (n_ev, horizon)")
         if self.prev_price_c_per_kwh.size < 1:
             errors.append("prev_price_c_per_kwh must have at least one entry")
+        nd = self.nodes
+        if nd is not None and (nd.group.shape != (n,) or nd.limit_kw.shape != (nd.n_nodes, H)):
+            errors.append(f"nodes has groups of shape {nd.group.shape} and limits of shape {nd.limit_kw.shape}, "
+                          f"expected ({n},) and ({nd.n_nodes}, {H})")
         if errors:  # shape errors first: value checks below need consistent shapes
             raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
         for name, arr in (("e_kwh", self.e_kwh), ("p_max_kw", self.p_max_kw), ("p_min_kw", self.p_min_kw),
@@ -270,6 +278,11 @@ class SlotProblem:
     def has_storage(self) -> bool:
         return self.storage is not None
 
+    @property
+    def has_nodes(self) -> bool:
+        """Some node limit below the station's."""
+        return self.nodes is not None and self.nodes.n_nodes > 0
+
     def replace(self, **changes: Any) -> "SlotProblem":
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
@@ -312,9 +325,10 @@ class SlotDecision:
     p_s_kw : storage power for this slot (> 0 discharges) [kW]
     price_c_per_kwh : price vector over the horizon; entry 0 is this slot's real-time price
     enforce_station_limit : False only for mechanisms that ignore the station limit
-        (``uncontrolled``); the world then measures the violation instead
+        (``uncontrolled``); the world then measures the violation instead (of the node limits too)
     plan : the full-horizon plan, when the mechanism has one
     diagnostics : how the slot was cleared
+    node_price_c_per_kwh : ``(K, H)`` the nodes' congestion prices, when the mechanism has them
     """
 
     p_kw: np.ndarray
@@ -323,11 +337,14 @@ class SlotDecision:
     enforce_station_limit: bool = True
     plan: Plan | None = None
     diagnostics: SlotDiagnostics = field(default_factory=SlotDiagnostics)
+    node_price_c_per_kwh: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "p_kw", _frozen_array(self.p_kw).reshape(-1))
         object.__setattr__(self, "p_s_kw", float(self.p_s_kw))
         object.__setattr__(self, "price_c_per_kwh", _frozen_array(np.atleast_1d(self.price_c_per_kwh)))
+        if self.node_price_c_per_kwh is not None:
+            object.__setattr__(self, "node_price_c_per_kwh", _frozen_array(np.atleast_2d(self.node_price_c_per_kwh)))
 
     def check_against(self, problem: SlotProblem) -> None:
         """Raise `ProblemError` if the decision does not fit the problem it answers."""
@@ -340,6 +357,11 @@ class SlotDecision:
             errors.append(f"p_s_kw ({self.p_s_kw}) is not finite")
         if self.price_c_per_kwh.size < 1 or not np.all(np.isfinite(self.price_c_per_kwh)):
             errors.append("price_c_per_kwh must be a non-empty finite vector")
+        npr = self.node_price_c_per_kwh
+        if npr is not None and (not problem.has_nodes or npr.shape[0] != problem.nodes.n_nodes
+                                or not np.all(np.isfinite(npr))):
+            errors.append(f"node_price_c_per_kwh must be finite with one row per node of the problem, "
+                          f"got shape {npr.shape}")
         if errors:
             raise ProblemError(f"slot {problem.slot}: invalid SlotDecision: " + "; ".join(errors))
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from evsim.formulation import WelfareParts, price_cap
+from evsim.formulation import WelfareParts, over_limit, price_cap
 
 __all__ = ["summarise", "WALL_TIME_KEYS"]
 
@@ -25,7 +25,7 @@ def _f(x) -> float:
 
 def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame, *, dt_h: float,
               pi_c_per_kwh: float, has_storage: bool, counts: dict[str, int],
-              treatments: dict[str, int]) -> dict:
+              treatments: dict[str, int], nodes: pd.DataFrame | None = None) -> dict:
     """Metrics of a run: sessions, energy, load, grid, price, money, storage, welfare, solver."""
     load = slots["load_kw"].to_numpy()
     grid = slots["grid_kw"].to_numpy()
@@ -98,6 +98,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "mechanism_time_per_slot_ms_median": float(np.median(mech_ms)) if mech_ms.size else 0.0,
         "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
     }
+    summary.update(_node_metrics(nodes))
     counts = dict(counts)
     # energies (not counts): what the battery curve refused, what rounding to the pilot's currents cost
     for key in ("battery_curve_shortfall_kwh", "pilot_rounding_kwh"):
@@ -106,3 +107,22 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
     summary["counts"] = {k: int(v) for k, v in sorted(counts.items())}
     summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
     return summary
+
+
+def _node_metrics(nodes: pd.DataFrame | None) -> dict:
+    """The nodes below the station (``nodes`` frame without its root): node-slots over their
+    limit (the test `evsim.formulation.over_limit`) and by how much at most, node-slots at their
+    limit (within 1e-6 relative), and which nodes reached it."""
+    if nodes is None or not len(nodes):
+        return {}
+    below = nodes[nodes["node"] != nodes["node"].cat.categories[0]]
+    if not len(below):
+        return {}
+    load, limit = below["load_kw"].to_numpy(), below["limit_kw"].to_numpy()
+    at = load >= limit * (1 - 1e-6) - 1e-9
+    return {
+        "node_slots_over_limit": int(np.sum(over_limit(load, limit))),
+        "max_node_over_limit_kw": float(max(np.max(load - limit, initial=0.0), 0.0)),
+        "node_slots_at_limit": int(at.sum()),
+        "nodes_at_limit": sorted(str(x) for x in below["node"][at].unique()),
+    }

@@ -5,7 +5,10 @@ Frames (column names carry units):
 - ``slots``: one row per slot (load, storage, grid, price, limits, diagnostics);
 - ``sessions``: one row per session (times, request, delivered, unmet, status, payment);
 - ``iterations``: one row per price iteration of an iterative mechanism;
-- ``ev_slots``: one row per (slot, session) with a non-zero setpoint.
+- ``ev_slots``: one row per (slot, session) with a non-zero setpoint;
+- ``nodes``: one row per node of the network and slot (the root first: the station limit, with
+  the energy price; then the nodes below it, with their congestion prices where the mechanism
+  has them, else NaN).
 """
 
 from __future__ import annotations
@@ -64,11 +67,16 @@ class Recorder:
         self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
+        site = scenario.site
+        self.node_names = ((site.network.root,) + site.network.node_names) if site is not None else ("site",)
+        self.node = {name: np.full((len(self.node_names), n), np.nan) for name in ("load_kw", "limit_kw",
+                                                                                    "price_c_per_kwh")}
         self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
 
     def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
                     p_kw: np.ndarray, present: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
-                    x_kwh: float, price: float, wall_s: float, n_plugged: int, soc: np.ndarray | None = None) -> None:
+                    x_kwh: float, price: float, wall_s: float, n_plugged: int, soc: np.ndarray | None = None,
+                    p_avg_kw: np.ndarray | None = None) -> None:
         sc = self.sc
         s, si, sb = self.s, self.si, self.sb
         self.slots_recorded = k + 1
@@ -107,6 +115,15 @@ class Recorder:
         sb["converged"][k] = d.converged
         sb["fallback"][k] = d.fallback
         sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
+        nd = self.node
+        nd["load_kw"][0, k], nd["limit_kw"][0, k], nd["price_c_per_kwh"][0, k] = load_kw, sc.p_l_max_kw, price
+        if problem.has_nodes:  # the nodes' loads of the slot's mean powers
+            nodes = problem.nodes
+            mean_kw = p_avg_kw if p_avg_kw is not None else p_kw * present
+            nd["load_kw"][1:, k] = nodes.loads(mean_kw) if mean_kw.size else 0.0
+            nd["limit_kw"][1:, k] = nodes.limit_kw[:, 0]
+            if decision.node_price_c_per_kwh is not None:
+                nd["price_c_per_kwh"][1:, k] = decision.node_price_c_per_kwh[:, 0]
         self.status[k] = d.status
         if d.fallback:
             self.counts["slots_fallback"] += 1
@@ -163,6 +180,18 @@ class Recorder:
                 df[name] = arr[:n]
         df["status"] = self.status[:n].astype(str)
         return df
+
+    def nodes_frame(self) -> pd.DataFrame:
+        """One row per node and slot recorded: ``node``, ``slot``, ``load_kw``, ``limit_kw``,
+        ``price_c_per_kwh`` (the root's is the energy price; a node's its congestion price)."""
+        n, K = self.slots_recorded, len(self.node_names)
+        frame = pd.DataFrame({
+            "node": pd.Categorical(np.repeat(np.asarray(self.node_names, dtype=object), n), categories=self.node_names),
+            "slot": np.tile(np.arange(n, dtype=np.int64), K),
+        })
+        for name, arr in self.node.items():
+            frame[name] = arr[:, :n].reshape(-1)
+        return frame
 
     def iterations_frame(self) -> pd.DataFrame:
         if not self._iters:

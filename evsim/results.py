@@ -2,8 +2,8 @@
 
 Files of a run directory:
 
-- ``slots.parquet``, ``sessions.parquet``, ``iterations.parquet``, ``ev_slots.parquet``:
-  deterministic for a given config and seed (byte-identical across runs);
+- ``slots.parquet``, ``sessions.parquet``, ``iterations.parquet``, ``ev_slots.parquet``,
+  ``nodes.parquet``: deterministic for a given config and seed (byte-identical across runs);
 - ``timings.parquet``: wall times per slot (the only non-deterministic frame);
 - ``summary.json``: the run's metrics (written last; its ``wall_time_s`` and
   ``mechanism_time_*`` fields vary between runs);
@@ -29,7 +29,7 @@ from evsim.errors import EvsimError
 __all__ = ["Results", "load", "FRAMES", "INCOMPLETE", "is_complete", "atomic_write_bytes",
            "mark_incomplete", "IncompleteRunError"]
 
-FRAMES = ("slots", "sessions", "iterations", "ev_slots", "timings")
+FRAMES = ("slots", "sessions", "iterations", "ev_slots", "nodes", "timings")
 INCOMPLETE = "INCOMPLETE"
 
 
@@ -92,6 +92,7 @@ class Results:
     ev_slots: pd.DataFrame
     timings: pd.DataFrame
     summary: dict
+    nodes: pd.DataFrame = field(default_factory=pd.DataFrame)
     run_dir: Path | None = None
     figures: list[Path] = field(default_factory=list)
 

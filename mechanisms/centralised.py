@@ -56,4 +56,4 @@ class Centralised:
         plan = Plan(p_kw=sol.p_kw, p_l_kw=sol.p_l_kw, p_s_kw=sol.p_s_kw, u_kwh=sol.u_kwh)
         p0 = sol.p_kw[:, 0] if n else np.zeros(0)
         return SlotDecision(p_kw=p0, p_s_kw=float(sol.p_s_kw[0]), price_c_per_kwh=sol.price, plan=plan,
-                            diagnostics=diag)
+                            diagnostics=diag, node_price_c_per_kwh=sol.node_price)

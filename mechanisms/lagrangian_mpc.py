@@ -29,8 +29,18 @@ With no previous slot (the first slot of a run, or a problem of one's own), ``co
 at the load of every EV spreading its request over its window (`spread_prices`): 5x fewer rounds
 on issue 16's loose families, 3x more on the benchmark's random problems (benchmarks/README.md).
 
+Node limits (``network`` other than ``single``, `evsim.network`): each node's limit
+``sum_i c_k,i p_i,tau <= limit_k,tau`` is relaxed with its own congestion price ``mu_k,tau >= 0``
+(K more price vectors, exchanged like the energy price); EV i pays ``lambda + sum_k c_k,i mu_k``, so
+its best response is the same water-filling with a price row of its own. The aggregator updates
+``(lambda, mu)`` together with the same rule: the dual gradient in ``mu_k`` is the node's slack
+``limit_k - load_k``, its Hessian is assembled per group of EVs with equal coefficients, and
+Newton's system keeps only the node entries that may bind (``mu > 0`` or the node over its
+limit); a node with slack and no price stays out of it.
+
 If a slot does not converge the station still draws only what the EVs draw, clipped to the
-station limit; the slot is flagged (``converged = False``) and counted in the summary.
+station limit (and the node limits); the slot is flagged (``converged = False``) and counted in
+the summary.
 """
 
 from __future__ import annotations
@@ -44,9 +54,10 @@ from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
 from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
-__all__ = ["LagrangianMPC", "warm_start_prices", "spread_prices"]
+__all__ = ["LagrangianMPC", "warm_start_prices", "spread_prices", "node_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
 WARM_STARTS = ("shift", "paper")
@@ -142,24 +153,31 @@ class LagrangianMPC:
         floor = self._floor(problem)
         loop = _PriceLoop(problem, self, floor)
         cold = _spread_start(problem, self.warm_start, self.cold_start)
-        loop.start(np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor))
+        start = np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor)
+        loop.start(start if not loop.K else np.concatenate([start, node_start_prices(problem, self.warm_start)]))
         if self.price_rule == "fixed":
             while not loop.converged and loop.evals < self.max_iter:
-                new = np.maximum(loop.lam - self.step_size * loop.r, floor)
+                new = np.maximum(loop.lam - self.step_size * loop.r, loop.floor_v)
                 loop.accept(new, *loop.probe(new), record=False)
         elif self.price_rule == "newton":
             self._newton(loop)
         else:
             self._spg(loop)
-        fleet, offer, lam = loop.fleet, loop.offer, loop.lam
+        fleet, offer, lam = loop.fleet, loop.offer, loop.lam[:H]
+        node_price = loop.lam[H:].reshape(loop.K, H) if loop.K else None
         p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
+        note = ""
+        if loop.K:
+            fitted = fit_to_limits(p0, problem.nodes)
+            if not np.array_equal(fitted, p0):
+                p0, note = fitted, "EV setpoints scaled to the node limits"
         total = p0.sum()
         limit = problem.p_l_max_kw[0]
-        note = ""
         if total > limit:
             # never more than the station may draw: unbalanced, or within tol_kw of a binding limit
             p0 *= limit / total
-            note = f"EV setpoints scaled by {limit / total:.6f} to the station limit"
+            note = "; ".join(x for x in (note, f"EV setpoints scaled by {limit / total:.6f} to the station limit")
+                             if x)
         iters = loop.evals
         dso = loop.dso
         if dso.qp is not None and dso.qp.retries:
@@ -169,7 +187,8 @@ class LagrangianMPC:
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
-            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats))
+            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)
+                            + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0),  # a cold start's reports: request, window, power limit, efficiency
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
@@ -177,7 +196,7 @@ class LagrangianMPC:
         )
         plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
         return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
-                            diagnostics=diag)
+                            diagnostics=diag, node_price_c_per_kwh=node_price)
 
     def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:
         """Floats sent per round beyond prices and curves: the agents' objective values (bb);
@@ -237,9 +256,13 @@ class LagrangianMPC:
         """
         problem = loop.problem
         lo, hi = self.price_box(problem, loop.floor)
+        if loop.K:  # congestion prices: >= 0, and never above the span of the energy price
+            KH = loop.K * problem.horizon
+            lo, hi = (np.concatenate([np.full(problem.horizon, lo), np.zeros(KH)]),
+                      np.concatenate([np.full(problem.horizon, hi), np.full(KH, hi - lo)]))
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
-        alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
         while not loop.converged and loop.evals < self.max_iter:
             d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
             r_before = loop.r
@@ -267,17 +290,24 @@ class LagrangianMPC:
         """The damped Newton direction on the slots with curvature, a scaled gradient step on the
         flat ones (none on slots held at the price box); and which slots were flat."""
         problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
-        Hm = self._hessian(loop.fleet, offer)
-        Hm = 0.5 * (Hm + Hm.T)
-        diag = np.diag(Hm)
+        H = problem.horizon
+        if loop.K:
+            diag, block = _NodeHessian(loop, self._dso_jacobian(offer)).parts()
+        else:
+            Hm = self._hessian(loop.fleet, offer)
+            Hm = 0.5 * (Hm + Hm.T)
+            diag = np.diag(Hm)
+
+            def block(idx):
+                return Hm[np.ix_(idx, idx)]
         scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
         flat = (diag <= 1e-9 * scale) & ~held
         curved = ~flat & ~held
-        d = np.zeros(problem.horizon)
+        d = np.zeros(lam.size)
         if np.any(curved):
             idx = np.flatnonzero(curved)
-            sub = Hm[np.ix_(idx, idx)] + mu_rel * scale * np.eye(idx.size)
+            sub = block(idx) + mu_rel * scale * np.eye(idx.size)
             try:
                 d[idx] = -np.linalg.solve(sub, r[idx])
             except np.linalg.LinAlgError:
@@ -288,9 +318,15 @@ class LagrangianMPC:
             # sits at a station limit because of it) jumps to that marginal cost, where the DSO
             # starts to respond; exact for the closed-form DSO, so only without storage
             mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
-            jump = flat & (((r < 0) & (lam < mc)) | ((r > 0) & (lam > mc)))
-            d[jump] = mc[jump] - lam[jump]
+            lam_e, r_e, d_e = lam[:H], r[:H], d[:H]
+            jump = flat[:H] & (((r_e < 0) & (lam_e < mc)) | ((r_e > 0) & (lam_e > mc)))
+            d_e[jump] = mc[jump] - lam_e[jump]
         return d, flat
+
+    @staticmethod
+    def _dso_jacobian(offer) -> np.ndarray:
+        jac = offer.jacobian
+        return np.array(jac, dtype=float) if jac.ndim == 2 else np.diag(jac)
 
     def _line_search(self, loop: _PriceLoop, d: np.ndarray, slope0: float, t: float, lo: float,
                      hi: float) -> tuple[tuple, float]:
@@ -324,7 +360,7 @@ class LagrangianMPC:
 
     def _spg(self, loop: _PriceLoop) -> None:
         """Spectral projected gradient on the dual: min D(lambda) s.t. lambda >= floor."""
-        problem, floor = loop.problem, loop.floor
+        problem, floor = loop.problem, loop.floor_v
         gamma = 1e-4
         a_min, a_max = 1e-10, 1e10
         alpha = self._alpha if self._alpha is not None else 2.0 * problem.a_c_per_kw2h
@@ -357,7 +393,11 @@ class LagrangianMPC:
 
 class _PriceLoop:
     """One slot's price loop: the agents, the rounds counted, the traces, the current prices and
-    the responses to them, and the stopping rule."""
+    the responses to them, and the stopping rule.
+
+    The prices are one vector ``y``: the energy prices (H) and, with node limits, the K nodes'
+    congestion prices after them (``lam`` and ``r`` hold the whole vector and its dual gradient:
+    the imbalance, then the nodes' slacks)."""
 
     def __init__(self, problem: SlotProblem, mech: LagrangianMPC, floor: float):
         self.problem, self.floor = problem, floor
@@ -370,20 +410,50 @@ class _PriceLoop:
         self.residuals: list[float] = []
         self.changes: list[float] = []
         self.converged = False
+        self.nodes = problem.nodes if problem.has_nodes else None
+        self.K = self.nodes.n_nodes if self.nodes is not None else 0
+        H = problem.horizon
+        self.floor_v = floor if not self.K else np.concatenate([np.full(H, floor), np.zeros(self.K * H)])
+
+    def _node_part(self, y: np.ndarray) -> np.ndarray:
+        return y[self.problem.horizon:].reshape(self.K, self.problem.horizon)
 
     def evaluate(self, lam: np.ndarray):
         """One market round: the EVs' and the DSO's responses to ``lam``, the imbalance, D(lam)."""
+        if self.K:
+            return self._evaluate_nodes(lam)
         fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values)
         offer = self.dso.respond(lam, jacobian=self.sensitivities)
         r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
         self.evals += 1
         return fleet, offer, r, fleet.value + offer.value
 
+    def _evaluate_nodes(self, y: np.ndarray):
+        H, nodes = self.problem.horizon, self.nodes
+        lam, mu = y[:H], self._node_part(y)
+        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values,
+                                    row_price=nodes.ev_price(mu))
+        offer = self.dso.respond(lam, jacobian=self.sensitivities)
+        slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
+        g = np.concatenate([offer.p_l_kw - fleet.p_kw.sum(axis=0), slack.ravel()])
+        self.evals += 1
+        return fleet, offer, g, fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
+
+    def residual(self, y: np.ndarray, g: np.ndarray) -> float:
+        """The largest violation of the optimality conditions [kW]: the imbalance; with node
+        limits also a priced node's slack and an unpriced node's overload."""
+        if not self.K:
+            return float(np.abs(g).max())
+        H = self.problem.horizon
+        slack, mu = g[H:], y[H:]
+        node = np.where(mu > 0, np.abs(slack), np.maximum(-slack, 0.0))
+        return max(float(np.abs(g[:H]).max()), float(node.max(initial=0.0)))
+
     def probe(self, lam: np.ndarray):
         """`evaluate` at a trial price vector, recording its residual and its price change from the
         current prices (the iteration traces)."""
         fleet, offer, r, D = self.evaluate(lam)
-        self.residuals.append(float(np.abs(r).max()))
+        self.residuals.append(self.residual(lam, r))
         self.changes.append(float(np.abs(lam - self.lam).max()))
         return fleet, offer, r, D
 
@@ -396,19 +466,89 @@ class _PriceLoop:
         (the line searches record each point they evaluate themselves)."""
         self.lam, self.fleet, self.offer, self.r, self.D = lam, fleet, offer, r, D
         if record:
-            self.residuals.append(float(np.abs(r).max()))
+            self.residuals.append(self.residual(lam, r))
         self.converged = self.done()
 
     def done(self) -> bool:
         """Balanced to ``tol_kw`` and the imbalance worth at most ``gap_tol_rel`` of welfare."""
         lam, r = self.lam, self.r
-        if not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
+        if self.K:
+            if not self.residual(lam, r) <= self.tol_kw:
+                return False
+        elif not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
             return False
         value_gap = float(np.abs(lam * r).sum())
         if value_gap == 0.0:
             return True
-        dual = self.agents.value(lam, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value  # D(lambda), rate form
+        if self.K:
+            H, nodes = self.problem.horizon, self.nodes
+            mu = self._node_part(lam)
+            paid = lam[None, :H] + nodes.ev_price(mu)
+            dual = (self.agents.value(paid, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value
+                    + float(np.sum(mu * nodes.limit_kw)))
+        else:
+            dual = self.agents.value(lam, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value  # D, rate form
         welfare = dual - float(lam @ r)  # the plan's welfare, rate form
         # relative to the welfare rate; 1e-4 c/h at least: an empty slot's welfare is about 0,
         # and the DSO's QP answers P_l to about 1e-7 kW, not exactly 0
         return value_gap <= max(self.gap_tol_rel * max(abs(welfare), abs(dual)), _GAP_FLOOR_C_PER_H)
+
+
+class _NodeHessian:
+    """The dual Hessian in ``(lambda, mu)`` from the agents' reports, per group of EVs with equal
+    node coefficients ``C_g = [1; c_g]``: ``sum_g C_g C_g' (x) J_g`` plus the DSO's Jacobian on
+    the energy block, with ``J_g = diag(sum_{i in g} s_i / f_i) - sum_{i in g, binding} s_i s_i' /
+    S_i`` (`LagrangianMPC._hessian` for one group). `parts` gives its diagonal and a function
+    that assembles the block of chosen entries (never the whole ``(1+K)H`` square)."""
+
+    def __init__(self, loop: _PriceLoop, dso_jacobian: np.ndarray):
+        fleet, nodes = loop.fleet, loop.nodes
+        H = loop.problem.horizon
+        G = nodes.coeff.shape[1]
+        self.H, self.dso = H, dso_jacobian
+        self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
+        J = np.zeros((G, H, H))
+        J[:, np.arange(H), np.arange(H)] = fleet.sens_price_groups
+        b = fleet.binding
+        if np.any(b):
+            S = fleet.sens_energy[b]
+            ok = S > 0
+            rows = np.flatnonzero(b)[ok]
+            V = fleet.sens[rows] / np.sqrt(S[ok])[:, None]
+            grp = nodes.group[rows]
+            for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
+                Vg = V[grp == g]
+                J[g] -= Vg.T @ Vg
+        self.J = J
+
+    def parts(self):
+        H, C, J = self.H, self.C, self.J
+        diag = ((C * C) @ J[:, np.arange(H), np.arange(H)]).ravel()
+        diag[:H] += np.diag(self.dso)
+
+        def block(idx: np.ndarray) -> np.ndarray:
+            a, t = idx // H, idx % H
+            Ca = C[a]  # (m, G)
+            M = np.einsum("eg,fg,gef->ef", Ca, Ca, J[:, t][:, :, t])
+            e0 = np.flatnonzero(a == 0)
+            if e0.size:
+                M[np.ix_(e0, e0)] += self.dso[np.ix_(t[e0], t[e0])]
+            return 0.5 * (M + M.T)
+
+        return diag, block
+
+
+def node_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
+    """The congestion prices a slot's loop starts from, flattened node after node: the previous
+    slot's, shifted by one slot as the energy prices (``shift``) or at their first entry
+    (``paper``); 0 without a previous slot."""
+    nodes = problem.nodes
+    K, H = nodes.n_nodes, problem.horizon
+    prev = nodes.prev_price_c_per_kwh
+    if prev is None or prev.shape[0] != K:
+        return np.zeros(K * H)
+    if mode == "paper":
+        return np.repeat(np.maximum(prev[:, 0], 0.0), H)
+    shifted = prev[:, 1:] if prev.shape[1] > 1 else prev
+    out = np.concatenate([shifted, np.repeat(shifted[:, -1:], max(H - shifted.shape[1], 0), axis=1)], axis=1)
+    return np.maximum(out[:, :H], 0.0).ravel()

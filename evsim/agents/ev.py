@@ -49,6 +49,7 @@ class FleetResponse:
     binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
     sens_price: np.ndarray | None = None  # (H,) sum_i -dp_i/dlambda at fixed nu: sum_i sens_i / f_i
     sens_energy: np.ndarray | None = None  # (n,) sum_tau f_tau sens_tau (the rank-one term's norm)
+    sens_price_groups: np.ndarray | None = None  # (G, H) sens_price per group of the problem's nodes
 
 
 class EvFleet:
@@ -96,9 +97,14 @@ class EvFleet:
 
     # -- warm start --------------------------------------------------------------------------
     def _free_guess(self, lam):
-        """The multiplier at which every entry of the window would be free at its mean price."""
+        """The multiplier at which every entry of the window would be free at its mean price
+        (``lam``: one price vector, or one row per active EV)."""
         win = self._win
-        return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - np.cumsum(lam)[win - 1] / win
+        if lam.ndim == 2:
+            mean = np.cumsum(lam, axis=1)[np.arange(win.size), win - 1] / win
+        else:
+            mean = np.cumsum(lam)[win - 1] / win
+        return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - mean
 
     def _start(self, lam, nu0, lam0):
         """Initial multipliers: the caller's (shifted by the window's mean price change), the
@@ -107,22 +113,24 @@ class EvFleet:
         if nu0 is not None:
             start = np.asarray(nu0, dtype=np.float64)[self._idx]
             if lam0 is not None:  # windows are prefixes: mean price change from a prefix sum
-                csum = np.concatenate([[0.0], np.cumsum(lam - np.asarray(lam0, dtype=np.float64))])
-                start = start - csum[win] / win
+                start = start - _window_mean(lam - np.asarray(lam0, dtype=np.float64), win)
             return np.where(np.isfinite(start), start, np.nan)
         if self._nu is None:
             return self._free_guess(lam)
         d = lam - self._lam
         S = self._S
-        csum = np.concatenate([[0.0], np.cumsum(d)])
+        moved = (self._s @ d) if d.ndim == 1 else np.einsum("ij,ij->i", self._s, d)
         with np.errstate(divide="ignore", invalid="ignore"):
-            start = np.where(S > 0, self._nu - (self._s @ d) / S, self._nu - csum[win] / win)
+            start = np.where(S > 0, self._nu - moved / S, self._nu - _window_mean(d, win))
         return np.where(self._short, self._nu_min, start)
 
     # -- one answer ----------------------------------------------------------------------------
     def respond(self, lam: np.ndarray, *, sensitivities: bool = False, value: bool = False,
-                nu0: np.ndarray | None = None, lam0: np.ndarray | None = None) -> FleetResponse:
-        """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``).
+                nu0: np.ndarray | None = None, lam0: np.ndarray | None = None,
+                row_price: np.ndarray | None = None) -> FleetResponse:
+        """Every active EV's optimal curve for the price vector ``lam`` (shape ``(H,)``), plus, with
+        ``row_price`` ``(n_ev, H)``, each EV's own charges on top of it (the congestion prices of
+        the nodes above it, `evsim.network.NodeLimits.ev_price`).
 
         ``nu0`` (one entry per EV of the problem), found at prices ``lam0``, overrides the
         warm start from the previous answer. With ``sensitivities`` the response also carries
@@ -137,21 +145,24 @@ class EvFleet:
         lam = np.asarray(lam, dtype=np.float64)
         k = self._idx.size
         passes = 0
+        price = lam if row_price is None else lam[None, :] + np.asarray(row_price, dtype=np.float64)[self._idx]
         if k:
-            nu_k, u_k, p_k, s_k, passes = self._roots(lam, self._start(lam, nu0, lam0))
+            nu_k, u_k, p_k, s_k, passes = self._roots(price, self._start(price, nu0, lam0))
             if self._zero_outside:
                 p_k *= self._mask
             short = u_k > 0
             S_k = s_k.sum(axis=1)
             if self._part.size:  # the partial entries count f of their energy
                 S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
-            self._nu, self._lam, self._s, self._S, self._short = nu_k, lam, s_k, S_k, short
-        sens = binding = sens_price = sens_energy = None
+            self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
+        sens = binding = sens_price = sens_energy = groups = None
         if sensitivities:
             sens_price = s_k.sum(axis=0) if k else np.zeros(H)
             if k and self._part.size:
                 np.add.at(sens_price, self._last[self._part],
                           (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
+            if pb.has_nodes:  # the same sums per group of the nodes' EVs
+                groups = self._group_sens(s_k) if k else np.zeros((pb.nodes.coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
             p, nu, u = p_k, nu_k, u_k
             if sensitivities:
@@ -166,16 +177,28 @@ class EvFleet:
                     sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
         val = float("nan")
         if value:
-            val = self.value(lam, p, u)
+            val = self.value(lam if row_price is None else lam[None, :] + row_price, p, u)
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
-                             sens_price=sens_price, sens_energy=sens_energy)
+                             sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
+
+    def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
+        """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
+        sf = s_k
+        if self._part.size:
+            sf = s_k.copy()
+            sf[self._part, self._last[self._part]] /= self._f_part
+        nodes = self.problem.nodes
+        onehot = (np.arange(nodes.coeff.shape[1])[:, None] == nodes.group[self._idx][None, :]).astype(np.float64)
+        return onehot @ sf
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
-        """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``."""
+        """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``, at
+        prices ``lam`` (one vector, or one row per EV of the problem)."""
         pb = self.problem
         early = pb.early_value_c_per_kwh
         wt = pb.weights if (pb.has_partial_slots or early is not None) else None
-        v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - lam[None, :] * p) - self._pi_rate * np.sum(self._uw * u))
+        paid = lam * p if lam.ndim == 2 else lam[None, :] * p
+        v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - paid) - self._pi_rate * np.sum(self._uw * u))
         if early is not None:
             v += float(np.sum(early_value_rate(early, pb.eta, p, wt)))
         return v
@@ -194,7 +217,7 @@ class EvFleet:
         Returns ``nu``, ``u``, the curves ``p`` (``p_min`` outside the windows) and the
         sensitivities ``s`` (``(1 + p)^2 / w`` on free entries, else 0), and the number of passes.
         """
-        H = lam.shape[0]
+        H = lam.shape[-1]
         rows = self._root_rows(lam, start)
         k = rows.nu.size
         out_nu = np.empty_like(rows.nu)
@@ -236,17 +259,20 @@ class EvFleet:
         bracket and its first ``nu`` (``start`` where it lies inside the bracket)."""
         win = self._win
         nu_lo = self._nu_min
-        lam_min = np.minimum.accumulate(lam)[win - 1]
+        rows = lam.ndim == 2  # one price row per EV (node congestion prices)
+        lam_min = (np.minimum.accumulate(lam, axis=1)[np.arange(win.size), win - 1] if rows
+                   else np.minimum.accumulate(lam)[win - 1])
         part, last = self._part, self._last
         if part.size:  # the partial entry's price lambda / f may be the window's lowest
-            lam_min[part] = np.minimum(lam_min[part], lam[last[part]] / self._f_part)
+            at_last = lam[part, last[part]] if rows else lam[last[part]]
+            lam_min[part] = np.minimum(lam_min[part], at_last / self._f_part)
         if self._early is not None:  # a lower bound of the window's lowest effective price
             lam_min = lam_min - self._early.max(axis=1)
         nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
         nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
-        L = lam[None, :] + self._off
+        L = (lam if rows else lam[None, :]) + self._off
         g1 = jl = None
         if part.size:
             L[part, last[part]] /= self._f_part
@@ -262,6 +288,14 @@ class EvFleet:
                          f_hi=self._e_floor - self._e, side=np.zeros(nu.size, dtype=np.int8),
                          guess=self._free_guess(lam), c=self._c, e=self._e, const=self._const, tol=self._tol,
                          numin=nu_lo, L=L, w=self._w, lo1=self._lo1, hi1=self._hi1, g1=g1, jl=jl)
+
+
+def _window_mean(x: np.ndarray, win: np.ndarray) -> np.ndarray:
+    """Each row's mean of ``x`` over its window ``tau < win`` (``x``: one vector for every row,
+    or one row each); windows are prefixes, so a prefix sum."""
+    if x.ndim == 2:
+        return np.cumsum(x, axis=1)[np.arange(win.size), win - 1] / win
+    return np.concatenate([[0.0], np.cumsum(x)])[win] / win
 
 
 class _RootRows:

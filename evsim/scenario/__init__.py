@@ -18,16 +18,29 @@ from evsim.errors import ConfigError, DataError
 from evsim.evse import Pilot
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
+from evsim.network import Network, NodeLimits, build_network
 from evsim.scenario.base import typed_scenario
 from evsim.scenario.prices import load_price_file, slot_prices
 from evsim.scenario.synthetic import draw_choices
 from evsim.scenario.traces import acn_overruns_min
 
-__all__ = ["Scenario", "SESSION_COLUMNS", "build_scenario"]
+__all__ = ["Scenario", "Site", "SESSION_COLUMNS", "build_scenario"]
 
 SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
                    "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w")
 _PRICE_PAD_H = 48  # hours of price entries kept past the end of the run, for long MPC horizons
+
+
+@dataclass(frozen=True, eq=False)
+class Site:
+    """The network of limits of a run and where its sessions are: each session's EVSE (an index
+    into ``network.evse_ids``) and group, each node's limit per slot (``(K, slots)``, the run's
+    and a margin past it)."""
+
+    network: Network
+    evse: np.ndarray
+    group: np.ndarray
+    limit_kw: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,6 +72,16 @@ class Scenario:
     treatments: dict[str, int] = field(default_factory=dict)
     battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
     pilot: Pilot | None = None  # what the chargers can set (scenario.evse); None: any power
+    site: Site | None = None  # the network of limits below the station (network group); None: none
+
+    def node_limits(self, rows: np.ndarray, slot: int, horizon: int, prev_price=None) -> NodeLimits | None:
+        """The node limits of the EVs ``rows`` over slots ``slot .. slot + horizon - 1``."""
+        if self.site is None:
+            return None
+        s = self.site
+        idx = np.minimum(np.arange(slot, slot + horizon), s.limit_kw.shape[1] - 1)
+        return NodeLimits(names=s.network.node_names, coeff=s.network.coeff, group=s.group[rows],
+                          limit_kw=s.limit_kw[:, idx], prev_price_c_per_kwh=prev_price)
 
     @property
     def dt_h(self) -> float:
@@ -137,8 +160,12 @@ def _source_frame(sessions, source) -> pd.DataFrame:
     return s
 
 
-def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
-    """Build the `Scenario` described by the (validated) ``scenario`` config node."""
+def build_scenario(cfg, rng: np.random.Generator, network=None,
+                   placement_rng: np.random.Generator | None = None) -> Scenario:
+    """Build the `Scenario` described by the (validated) ``scenario`` config node; with a
+    ``network`` config node of nodes below the station, its `Site`, the sessions placed on EVSEs
+    with draws from ``placement_rng`` (a stream of its own: the sessions stay those of the
+    station alone)."""
     cfg, source = typed_scenario(cfg)
     dt_min = int(round(cfg.dt_h * 60))
     n_slots = int(round(cfg.duration_h / cfg.dt_h))
@@ -157,6 +184,7 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
                           f"({cfg.duration_h} h); check scenario.date / duration_h")
     treatments["sessions_still_plugged_at_end"] = int(np.sum(sessions["departure_min"].to_numpy() > duration_min))
     given = {c: sessions[c].to_numpy(float) for c in ("capacity_kwh", "soc_arrival") if c in sessions.columns}
+    located = sessions[["session_id", "station_id"] if "station_id" in sessions.columns else ["session_id"]]
     sessions = _complete(sessions, cfg.ev)
 
     d = cfg.dso
@@ -195,14 +223,29 @@ def build_scenario(cfg, rng: np.random.Generator) -> Scenario:
             treatments["batteries_from_the_data"] = len(sessions)
         treatments["battery_requests_above_what_the_battery_holds"] = int(np.sum(
             sessions["energy_kwh"].to_numpy() > battery.capacity_kwh * (1.0 - battery.soc_arrival) + 1e-9))
+    site = _site(network, located, p_l_max, dt_min, n_slots + int(_PRICE_PAD_H * 60 // dt_min), float(cfg.start_hour),
+                 placement_rng, treatments)
     return Scenario(
         name=str(cfg.name), dt_min=dt_min, n_slots=n_slots, sessions=sessions, n_plugs=n_plugs,
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
         history_overrun_min=history, time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
-        start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse),
+        start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
     )
+
+
+def _site(network_cfg, located: pd.DataFrame, station_limit_kw: float, dt_min: int, n_limit_slots: int,
+          start_hour: float, rng: np.random.Generator | None, treatments: dict) -> Site | None:
+    """The network of limits (``network`` config group) with every session placed on an EVSE."""
+    network = build_network(network_cfg, station_limit_kw)
+    if network is None:
+        return None
+    if rng is None:
+        raise ConfigError("a network of limits needs the run's placement stream (build_scenario(placement_rng=...))")
+    evse = network.place(located, rng, treatments)
+    return Site(network=network, evse=evse, group=network.evse_group[evse],
+                limit_kw=network.limits_kw(n_limit_slots, dt_min, start_hour))
 
 
 def _pilot(evse) -> Pilot | None:

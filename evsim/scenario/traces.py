@@ -152,6 +152,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "session_id": np.asarray(ids, dtype=str),
         "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
         "energy_kwh": e, "p_max_kw": p_max.copy(),
+        "station_id": df["station_id"].iloc[sub].astype(str).to_numpy(),  # the EVSE (network=acn_*)
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     ended = (departure < start).to_numpy() & (estimate > arrival).to_numpy()
     sessions.attrs["history_overrun_min"] = (

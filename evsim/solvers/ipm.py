@@ -108,6 +108,8 @@ def _spd_solve(f, b: np.ndarray) -> np.ndarray:
 
 def solve_welfare_ipm(wp: WelfareProblem, *, tol: float = 1e-9, max_iter: int = 150) -> WelfareSolution:
     """Maximise welfare with the interior-point method; raise `IpmNotApplicable` if it cannot."""
+    if wp.nodes is not None:
+        raise IpmNotApplicable("node limits below the station (its price system has the station's only)")
     ipm = _Ipm(wp, tol)
     for it in range(1, max_iter + 1):
         if ipm.converged():

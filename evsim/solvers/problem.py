@@ -8,12 +8,14 @@ optimum; `SolveOptions` the tolerances a method may read. Every solver method (`
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from evsim.formulation import entry_weights, unmet_rate, welfare_parts
 from evsim.market import SlotProblem, StorageState
+from evsim.network import NodeLimits
 
 __all__ = ["WelfareProblem", "WelfareSolution", "SolveOptions", "MethodNotApplicable", "from_slot_problem"]
 
@@ -56,6 +58,7 @@ class WelfareProblem:
     last_fraction: np.ndarray | None = None  # (n,) share of the window's last slot, in (0, 1]; None: 1
     early_value_c_per_kwh: np.ndarray | None = None  # (n, H) value of energy sooner (SlotProblem); None: 0
     unmet_weight: np.ndarray | None = None  # (n,) share of pi an unmet kWh costs (SlotProblem); None: 1
+    nodes: NodeLimits | None = None  # node limits below the station (evsim.network); None: none
 
     @property
     def n_ev(self) -> int:
@@ -85,6 +88,16 @@ class WelfareProblem:
             return None
         return np.asarray(self.early_value_c_per_kwh) * self.eta[:, None] * self.weights
 
+    def rows(self, keep: np.ndarray) -> "WelfareProblem":
+        """The same problem for the EVs ``keep`` (a boolean mask) only."""
+        def sub(x):
+            return None if x is None else np.asarray(x)[keep]
+        return dataclasses.replace(
+            self, e_kwh=self.e_kwh[keep], p_min_kw=self.p_min_kw[keep], p_max_kw=self.p_max_kw[keep],
+            eta=self.eta[keep], w=self.w[keep], start=self.start[keep], end=self.end[keep],
+            last_fraction=sub(self.last_fraction), early_value_c_per_kwh=sub(self.early_value_c_per_kwh),
+            unmet_weight=sub(self.unmet_weight), nodes=None if self.nodes is None else self.nodes.subset(keep))
+
     def welfare_c(self, p_kw, u_kwh, p_l_kw, p_s_kw) -> float:
         """Welfare of a full plan [c] (`evsim.formulation.welfare_parts`)."""
         wt = self.weights
@@ -112,6 +125,7 @@ class WelfareSolution:
     retries: int = 0  # QP steps solved again with 100x looser tolerances after a stall
     method: str = "sqp"  # "ipm" (evsim.solvers.ipm) or "sqp" (PIQP)
     note: str = ""  # why the interior-point method was not used, when it was asked for
+    node_price: np.ndarray | None = None  # (K, H) the node limits' multipliers [c/kWh], with nodes
 
 
 def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
@@ -125,4 +139,5 @@ def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
         storage=problem.storage, pi_c_per_kwh=problem.pi_c_per_kwh, slot=problem.slot,
         last_fraction=problem.last_fraction if problem.has_partial_slots else None,
         early_value_c_per_kwh=problem.early_value_c_per_kwh, unmet_weight=problem.unmet_weight,
+        nodes=problem.nodes if problem.has_nodes else None,
     )

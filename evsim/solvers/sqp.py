@@ -10,6 +10,8 @@ load ``P_l`` and (with storage) the storage power ``P_s``. The objective is the 
          sum_i p_i,tau - P_l,tau = 0                             (balance; multiplier = price)
          g_tau >= g_min,  0 <= x_0 - delta dt sum_{j<=tau} P_s,j <= capacity
          p_min <= p <= p_max, u >= 0, P_l_min <= P_l <= P_l_max, P_s_min <= P_s <= P_s_max
+         sum_i c_k,i p_i,tau <= limit_k,tau                      (node limits, `evsim.network`;
+                                                                  multiplier: congestion price)
 
 The log utility is handled exactly by sequential quadratic programming: at the current point
 ``p`` the utility is replaced by its second-order expansion (curvature ``w / (1 + p)^2``), the
@@ -23,6 +25,8 @@ problem (``start = 0``) and the whole day with perfect foresight.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import piqp
@@ -94,8 +98,12 @@ class _Structure:
             h_u.append(np.full(H, st.x_kwh))
         h_l, h_u = np.concatenate(h_l), np.concatenate(h_u)
         keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
-        self.G = sp.vstack(g_rows, format="csc")[np.flatnonzero(keep)].tocsc()
-        self.h_l, self.h_u = h_l[keep], h_u[keep]
+        G = sp.vstack(g_rows, format="csc")[np.flatnonzero(keep)].tocsc()
+        h_l, h_u = h_l[keep], h_u[keep]
+        self.i_nodes = G.shape[0]  # the node rows come last
+        if wp.nodes is not None:
+            G, h_l, h_u = self._node_rows(wp, G, h_l, h_u)
+        self.G, self.h_l, self.h_u = G, h_l, h_u
         # utility curvature on the diagonal of the p block comes first, so its values are a prefix
         self.P_r = np.concatenate([np.arange(m)] + blocks_r)
         self.P_c = np.concatenate([np.arange(m)] + blocks_c)
@@ -109,6 +117,19 @@ class _Structure:
         self.w_m = wp.w[rows] * self.f_m  # utility weight of each entry
         early = wp.early_rate()
         self.early_m = early[rows, cols] if early is not None else 0.0
+
+    def _node_rows(self, wp: WelfareProblem, G, h_l, h_u):
+        """Append one row per node and slot that carries some entry (``node_rows``, flat
+        ``k H + tau``): ``sum_m c_k,ev(m) p_m [tau(m) = tau] <= limit_k,tau``. A node without EVs
+        in a slot has no row (an empty row stalls PIQP) and no price."""
+        H, K = wp.horizon, wp.nodes.n_nodes
+        rc = wp.nodes.row_coeff[:, self.ev_of]  # (K, m) each entry's coefficient on each node
+        k_idx, m_idx = np.nonzero(rc)
+        flat = k_idx * H + self.tau_of[m_idx]
+        self.node_rows, rows = np.unique(flat, return_inverse=True)
+        N = sp.csc_matrix((rc[k_idx, m_idx], (rows.reshape(-1), m_idx)), shape=(self.node_rows.size, self.nz))
+        return (sp.vstack([G, N], format="csc"), np.concatenate([h_l, np.full(self.node_rows.size, -np.inf)]),
+                np.concatenate([h_u, wp.nodes.limit_kw.ravel()[self.node_rows]]))
 
     def P(self, p: np.ndarray) -> sp.csc_matrix:
         h = self.w_m / (1.0 + p) ** 2
@@ -141,8 +162,27 @@ def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
     return solver
 
 
+# requests below this are set aside (p = 0, the request unmet, at most pi * 1e-6 c per EV): energy
+# rows whose feasible powers are that small stall PIQP's interior point (seen at 1e-11..2e-8 kWh,
+# the rounding left of requests that a slot nearly met)
+_NEGLIGIBLE_KWH = 1e-6
+
+
 def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions = SolveOptions()) -> WelfareSolution:
-    """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP."""
+    """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP.
+    EVs whose request is negligible (``<= 1e-6 kWh``) are set aside: nothing planned, the request
+    reported unmet, no energy multiplier (nan)."""
+    aside = (wp.e_kwh > 0) & (wp.e_kwh <= _NEGLIGIBLE_KWH)
+    if not np.any(aside):
+        return _solve(wp, options)
+    sol = _solve(wp.rows(~aside), options)
+    n, H = wp.n_ev, wp.horizon
+    P, U, NU = np.zeros((n, H)), wp.e_kwh.copy(), np.full(n, np.nan)
+    P[~aside], U[~aside], NU[~aside] = sol.p_kw, sol.u_kwh, sol.nu
+    return dataclasses.replace(sol, p_kw=P, u_kwh=U, nu=NU, objective=wp.welfare_c(P, U, sol.p_l_kw, sol.p_s_kw))
+
+
+def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     tol, max_iter, qp_max_iter = options.tol, options.max_iter, options.qp_max_iter
     eps_abs, eps_rel = options.eps_abs, options.eps_rel
     n, H = wp.n_ev, wp.horizon
@@ -207,8 +247,13 @@ def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions = SolveOptions()
     p_l = z[s.i_l:s.i_l + H].copy()
     p_s = z[s.i_s:].copy() if s.ns else np.zeros(H)
     res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
+    node_price = None
+    if wp.nodes is not None:
+        node_price = np.zeros(wp.nodes.n_nodes * H)
+        node_price[s.node_rows] = np.array(solver.result.z_u)[s.i_nodes:]
+        node_price = node_price.reshape(wp.nodes.n_nodes, H)
     return WelfareSolution(
         p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
         nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp_iters,
-        balance_residual_kw=res, converged=converged, retries=retries,
+        balance_residual_kw=res, converged=converged, retries=retries, node_price=node_price,
     )

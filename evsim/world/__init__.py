@@ -122,6 +122,7 @@ class World:
         self.leave = np.full(n, -1, dtype=np.int64)
         self.x_kwh = scenario.storage.x_kwh if scenario.storage is not None else 0.0
         self.prev_price = np.array([float(initial_price_c_per_kwh)])
+        self.prev_node_price: np.ndarray | None = None  # the last slot's congestion prices (K, H)
         self.plugs = Plugs(scenario.n_plugs)
         # what the market believes of departures: the announcements, corrected by the overruns of
         # sessions that have already ended (evsim.departures); never a session's real departure
@@ -258,7 +259,7 @@ class World:
             b_c_per_kwh=sc.b_over(k, H), p_l_min_kw=np.full(H, sc.p_l_min_kw),
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
             pi_c_per_kwh=self.pi_c_per_kwh, prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
-            **self._departure_risk(k, rows, H, window),
+            nodes=sc.node_limits(rows, k, H, self.prev_node_price), **self._departure_risk(k, rows, H, window),
         )
         return problem, rows
 
@@ -281,6 +282,7 @@ class World:
                               status="not_converged", slot=k, n_ev=problem.n_ev)
         p, p_s = apply_decision(problem, decision, self.sc, self.x_kwh, self.rec.counts)
         self.prev_price = np.asarray(decision.price_c_per_kwh, dtype=float)
+        self.prev_node_price = decision.node_price_c_per_kwh
         self._applied = _Applied(p_kw=p, rows=rows, p_s_kw=p_s, price=float(self.prev_price[0]),
                                  decision=decision, problem=problem, wall_s=wall)
 
@@ -291,7 +293,7 @@ class World:
         soc_start = None if self.soc is None else self.soc[rows].copy()
         battery = {} if self.soc is None else {"soc": soc_start, "capacity_kwh": sc.battery.capacity_kwh[rows],
                                                "p_max_kw": self.p_max[rows]}
-        energy, _, frac, load, p_s, self.x_kwh = integrate_slot(
+        energy, p_avg, frac, load, p_s, self.x_kwh = integrate_slot(
             sc, k, a.p_kw, a.p_s_kw, self.leave[rows], self.eta[rows], self.remaining[rows], self.x_kwh,
             self.rec.counts, **battery)
         self.delivered[rows] += energy
@@ -306,7 +308,8 @@ class World:
             self.rec.counts["slots_price_set_to_marginal_cost"] += 1
         self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_kw=a.p_kw, present=frac, energy_kwh=energy,
                              load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
-                             n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start)
+                             n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start,
+                             p_avg_kw=p_avg)
 
     def finish_sessions(self) -> None:
         """Hand the sessions' state to the recorder (at the end, or when the run stops)."""

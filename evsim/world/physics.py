@@ -8,6 +8,7 @@ import numpy as np
 from evsim import battery as curve
 from evsim.formulation import marginal_cost, over_limit
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.network import fit_to_limits
 
 __all__ = ["fallback_decision", "apply_decision", "integrate_slot"]
 
@@ -19,6 +20,7 @@ def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
     down to the station limit, storage idle, price = DSO marginal cost of the load."""
     p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
     p = np.where(problem.window > 0, p, 0.0)
+    p = fit_to_limits(p, problem.nodes)
     total = p.sum()
     limit = problem.p_l_max_kw[0]
     if total > limit > 0:
@@ -52,6 +54,8 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     counts["setpoints_clipped_to_request"] += int(overfill.sum())
     p = np.minimum(p, full)
     limit = sc.p_l_max_kw
+    if decision.enforce_station_limit:  # the nodes' limits, then the station's (both only lower p)
+        p = fit_to_limits(p, problem.nodes, counts)
     total = p.sum()
     if decision.enforce_station_limit and total > limit:
         if over_limit(total, limit):  # more than rounding: the mechanism overdrew
@@ -60,12 +64,18 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     pilot = sc.pilot
     if pilot is not None:
         rounded = pilot.round_down(p)
-        # an EV that the lowest current finishes: set to it where the station has room
+        # an EV that the lowest current finishes: set to it where the station (and every node
+        # above it) has room
         lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
         lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + 1e-9))
         if lift.any():
             room = limit - rounded.sum() if decision.enforce_station_limit else np.inf
-            ok = lift & (np.cumsum(np.where(lift, lowest, 0.0)) <= room + 1e-9)
+            extra = np.where(lift, lowest, 0.0)
+            ok = lift & (np.cumsum(extra) <= room + 1e-9)
+            if decision.enforce_station_limit and problem.has_nodes:
+                rc = problem.nodes.row_coeff
+                node_room = problem.nodes.limit_kw[:, 0] - rc @ rounded
+                ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + 1e-9, axis=0)
             rounded = np.where(ok, lowest, rounded)
         cut = p - rounded > _TOL_KW
         counts["setpoints_rounded_down_by_pilot"] += int(cut.sum())
