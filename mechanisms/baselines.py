@@ -10,6 +10,14 @@ in the part of the slot it is planned to be there). The station limit is shared 
 - ``round_robin``: every EV gets the same power, up to its need, which is the limit of acnportal's
   round robin when its increments go to zero (max-min fair sharing; a water level over the needs).
 
+With node limits below the station (`evsim.network`) each rule respects every one of them: the
+sorted rules give each EV, in order, the most it can take with the EVs before it served (every
+node above it and the station keep their limits); round robin raises one level for all until a
+node (or the station) is full, then freezes the EVs below it and raises the others (max-min
+fairness, progressive filling). Both vectorised over the EVs: the sorted rule as a fixed point of
+its triangular system (Jacobi sweeps, exact after at most n, in practice a few), round robin one
+level per node that fills.
+
 Departures are what the world plans (the announced ones, re-estimated for EVs that overstay:
 `evsim.departures`), never the real ones. The storage stays idle; the reported price is the DSO's
 marginal cost of the load.
@@ -34,8 +42,19 @@ def need_kw(problem: SlotProblem) -> np.ndarray:
     return np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h * f0))
 
 
-def allocate_in_order(need: np.ndarray, order: np.ndarray, limit_kw: float) -> np.ndarray:
-    """Each EV in ``order`` takes its need while ``limit_kw`` lasts (the last one what is left)."""
+def _limits(problem: SlotProblem, limit_kw: float) -> tuple[np.ndarray, np.ndarray]:
+    """The slot's constraints as rows: the station (every EV, coefficient 1) and each node."""
+    nodes = problem.nodes
+    A = np.vstack([np.ones(problem.n_ev), nodes.row_coeff])
+    return A, np.concatenate([[limit_kw], nodes.limit_kw[:, 0]])
+
+
+def allocate_in_order(need: np.ndarray, order: np.ndarray, limit_kw: float, A: np.ndarray | None = None,
+                      L: np.ndarray | None = None) -> np.ndarray:
+    """Each EV in ``order`` takes its need while ``limit_kw`` lasts (the last one what is left);
+    with constraint rows ``A p <= L`` (`_limits`), the most that every row it is on leaves it."""
+    if A is not None:
+        return _in_order_rows(need, order, A, L)
     p = np.zeros_like(need)
     sorted_need = need[order]
     before = np.cumsum(sorted_need) - sorted_need
@@ -43,8 +62,64 @@ def allocate_in_order(need: np.ndarray, order: np.ndarray, limit_kw: float) -> n
     return p
 
 
-def equal_share(need: np.ndarray, limit_kw: float) -> np.ndarray:
-    """Max-min fair shares: ``min(need, level)`` with the level that uses the whole limit."""
+def _in_order_rows(need: np.ndarray, order: np.ndarray, A: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """The greedy in ``order`` under ``A p <= L``: ``p_i = min(need_i, min_rows (L - A p_before) / A_i)^+``,
+    a triangular system solved by Jacobi sweeps from ``need`` (each sweep fixes at least the next
+    EV in order, so at most n + 1)."""
+    ns, As = need[order], A[:, order]
+    a = ns.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(ns.size + 1):
+            used = np.cumsum(As * a, axis=1) - As * a  # each row's load of the EVs before
+            room = np.where(As > 0, (L[:, None] - used) / As, np.inf).min(axis=0)
+            new = np.clip(room, 0.0, ns)
+            if np.array_equal(new, a):
+                break
+            a = new
+    p = np.zeros_like(need)
+    p[order] = a
+    return p
+
+
+def _level(need: np.ndarray, coeff: np.ndarray, room: float) -> float:
+    """The level ``t`` with ``sum_i coeff_i min(need_i, t) = room`` (inf if every need fits)."""
+    if coeff @ need <= room:
+        return np.inf
+    o = np.argsort(need, kind="stable")
+    s, c = need[o], coeff[o]
+    below = np.concatenate([[0.0], np.cumsum(c * s)])[:-1]  # the needs under each breakpoint, met
+    above = np.cumsum(c[::-1])[::-1]  # the coefficients of the EVs at or above it
+    at = below + s * above  # load at level s_k
+    k = int(np.argmax(at >= room))
+    return float((room - below[k]) / above[k])
+
+
+def _fair_rows(need: np.ndarray, A: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Max-min fair shares under ``A p <= L`` by progressive filling: one level for every EV not
+    yet frozen, raised until a row fills; the EVs on it (and those whose need is met) freeze."""
+    p = np.zeros_like(need)
+    frozen = need <= 0
+    for _ in range(A.shape[0] + 1):
+        free = ~frozen
+        if not free.any():
+            break
+        room = L - A @ np.where(frozen, p, 0.0)
+        on = (A[:, free] > 0).any(axis=1)
+        levels = np.array([_level(need[free], A[r, free], max(room[r], 0.0)) if on[r] else np.inf
+                           for r in range(A.shape[0])])  # one per constraint row (K + 1), not per EV
+        t = float(levels.min())
+        p[free] = np.minimum(need[free], t)
+        full = levels <= t * (1 + 1e-12)
+        frozen |= (need <= t) | ((A[full] > 0).any(axis=0) & free)
+    return p
+
+
+def equal_share(need: np.ndarray, limit_kw: float, A: np.ndarray | None = None,
+                L: np.ndarray | None = None) -> np.ndarray:
+    """Max-min fair shares: ``min(need, level)`` with the level that uses the whole limit; with
+    constraint rows ``A p <= L`` (`_limits`), by progressive filling."""
+    if A is not None:
+        return _fair_rows(need, A, L)
     if need.sum() <= limit_kw:
         return need.copy()
     s = np.sort(need)
@@ -72,7 +147,10 @@ class _Sorted:
                             diagnostics=SlotDiagnostics(wall_s=time.perf_counter() - t0, status="ok"))
 
     def _allocate(self, problem: SlotProblem, need: np.ndarray, limit: float) -> np.ndarray:
-        return allocate_in_order(need, np.argsort(self._key(problem, need), kind="stable"), limit)
+        order = np.argsort(self._key(problem, need), kind="stable")
+        if problem.has_nodes:
+            return allocate_in_order(need, order, limit, *_limits(problem, limit))
+        return allocate_in_order(need, order, limit)
 
 
 def _hours_left(problem: SlotProblem) -> np.ndarray:
@@ -105,4 +183,6 @@ class RoundRobin(_Sorted):
     name = "round_robin"
 
     def _allocate(self, problem, need, limit):
+        if problem.has_nodes:
+            return equal_share(need, limit, *_limits(problem, limit))
         return equal_share(need, limit)

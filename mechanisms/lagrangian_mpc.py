@@ -160,7 +160,10 @@ class LagrangianMPC:
                 new = np.maximum(loop.lam - self.step_size * loop.r, loop.floor_v)
                 loop.accept(new, *loop.probe(new), record=False)
         elif self.price_rule == "newton":
-            self._newton(loop)
+            if loop.K:
+                self._projected_newton(loop)
+            else:
+                self._newton(loop)
         else:
             self._spg(loop)
         fleet, offer, lam = loop.fleet, loop.offer, loop.lam[:H]
@@ -285,10 +288,65 @@ class LagrangianMPC:
             else:
                 mu_rel = max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
 
+    def _projected_newton(self, loop: _PriceLoop) -> None:
+        """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
+
+        The prices at a bound whose gradient pushes them out (a node with slack and no price)
+        stay there; on the others the damped Newton direction of `_newton_direction`. The step
+        follows the projected arc ``P(y + t d)`` (prices kept in the box, ``mu >= 0``), from
+        ``t = 1``, cut back by safeguarded quadratic interpolation until the dual falls by
+        ``1e-4`` of its first-order prediction (Armijo): with inequality prices the active set
+        changes along the arc, where the imbalance-only line search of `_newton` needs a
+        straight line."""
+        problem = loop.problem
+        H, KH = problem.horizon, loop.K * problem.horizon
+        lo_e, hi_e = self.price_box(problem, loop.floor)
+        lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
+        hi = np.concatenate([np.full(H, hi_e), np.full(KH, hi_e - lo_e)])
+        mu_rel = 1e-8
+        alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
+        while not loop.converged and loop.evals < self.max_iter:
+            y, g, D = loop.lam, loop.r, loop.D
+            # prices that the Newton step would push through their bound while their gradient
+            # points there too (a node whose slack says its price should fall to 0) go to the
+            # bound instead, and the others' step is solved again without them (so that the
+            # arc descends: Bertsekas's active set)
+            to_bound = np.zeros(y.size, dtype=bool)
+            for _ in range(4):
+                d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound)
+                cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
+                if not cross.any():
+                    break
+                to_bound |= cross
+            if not float(g @ (np.clip(y + d, lo, hi) - y)) < 0:  # still no descent: a projected gradient step
+                d = np.clip(y - alpha * g, lo, hi) - y
+            r_before = g
+            t, accepted = 1.0, None
+            for _ in range(40):
+                trial = np.clip(y + t * d, lo, hi)
+                pred = float(g @ (trial - y))  # first-order change of D along the arc
+                if not pred < 0:
+                    break  # no descent along the arc: a (numerically) optimal point
+                f_t, o_t, r_t, D_t = loop.probe(trial)
+                if D_t <= D + 1e-4 * pred or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
+                    accepted = (trial, f_t, o_t, r_t, D_t)
+                    break
+                denom = 2.0 * (D_t - D - pred)
+                t_new = -pred * t / denom if denom > 0 else 0.5 * t
+                t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+            if accepted is None:
+                break
+            loop.accept(*accepted, record=False)
+            same = np.sign(loop.r) == np.sign(r_before)
+            alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
+            alpha = np.clip(alpha, 1e-12, hi - lo)
+            mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
+
     def _newton_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
-                          alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                          alpha: np.ndarray, to_bound: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The damped Newton direction on the slots with curvature, a scaled gradient step on the
-        flat ones (none on slots held at the price box); and which slots were flat."""
+        flat ones (none on slots held at the price box; ``to_bound``: entries that go to their
+        bound); and which slots were flat."""
         problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
         H = problem.horizon
         if loop.K:
@@ -302,6 +360,8 @@ class LagrangianMPC:
                 return Hm[np.ix_(idx, idx)]
         scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
+        if to_bound is not None:
+            held = held | to_bound
         flat = (diag <= 1e-9 * scale) & ~held
         curved = ~flat & ~held
         d = np.zeros(lam.size)
@@ -313,6 +373,8 @@ class LagrangianMPC:
             except np.linalg.LinAlgError:
                 d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
         d[flat] = -alpha[flat] * r[flat]
+        if to_bound is not None:
+            d[to_bound] = np.where(r > 0, lo, hi)[to_bound] - lam[to_bound]
         if problem.storage is None:
             # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
             # sits at a station limit because of it) jumps to that marginal cost, where the DSO
@@ -405,7 +467,8 @@ class _PriceLoop:
         self.dso = DsoAgent(problem)
         self.agents = EvFleet(problem)
         self.sensitivities = mech.price_rule == "newton"
-        self.values = mech.price_rule == "bb"
+        # bb's line search compares dual values, and so does the projected Newton of node prices
+        self.values = mech.price_rule == "bb" or (mech.price_rule == "newton" and problem.has_nodes)
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []

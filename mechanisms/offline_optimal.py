@@ -6,7 +6,8 @@ over the run (`evsim.solvers.central`, each EV's window from the slot boundary a
 arrival to its real departure, the last, partial slot with its fraction, as in
 `evsim.formulation.stay_slots`), and then the world plays the plan. It is the upper
 bound of welfare for online mechanisms on the same scenario and seed (it assumes every session
-gets a plug, so with too few plugs the bound is loose).
+gets a plug, so with too few plugs the bound is loose). With a network of limits
+(`evsim.network`) every node's limit holds in every slot of the plan.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class OfflineOptimal:
             b_c_per_kwh=sc.b_over(0, H),
             p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
             storage=sc.storage, pi_c_per_kwh=pi, slot=0, last_fraction=frac, early_value_c_per_kwh=early,
+            nodes=sc.node_limits(np.arange(len(s)), 0, H),  # every node limit of the site, over the run
         )
         t0 = time.perf_counter()
         self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)
@@ -82,4 +84,5 @@ class OfflineOptimal:
         plan = Plan(p_kw=sol.p_kw[problem.ev_id][:, idx] if problem.n_ev else np.zeros((0, H)),
                     p_l_kw=sol.p_l_kw[idx], p_s_kw=sol.p_s_kw[idx], u_kwh=np.zeros(problem.n_ev))
         return SlotDecision(p_kw=p, p_s_kw=float(sol.p_s_kw[k]), price_c_per_kwh=sol.price[idx], plan=plan,
-                            diagnostics=diag)
+                            diagnostics=diag,
+                            node_price_c_per_kwh=None if sol.node_price is None else sol.node_price[:, idx])

@@ -122,7 +122,7 @@ class _Structure:
         """Append one row per node and slot that carries some entry (``node_rows``, flat
         ``k H + tau``): ``sum_m c_k,ev(m) p_m [tau(m) = tau] <= limit_k,tau``. A node without EVs
         in a slot has no row (an empty row stalls PIQP) and no price."""
-        H, K = wp.horizon, wp.nodes.n_nodes
+        H = wp.horizon
         rc = wp.nodes.row_coeff[:, self.ev_of]  # (K, m) each entry's coefficient on each node
         k_idx, m_idx = np.nonzero(rc)
         flat = k_idx * H + self.tau_of[m_idx]
