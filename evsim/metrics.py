@@ -110,15 +110,16 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
 
 
 def _node_metrics(nodes: pd.DataFrame | None) -> dict:
-    """The nodes below the station (``nodes`` frame without its root): node-slots over their
-    limit (the test `evsim.formulation.over_limit`) and by how much at most, node-slots at their
-    limit (within 1e-6 relative), and which nodes reached it."""
+    """The nodes below the station (``nodes`` frame without its root), on the load of the slots'
+    setpoints (the highest of each slot): node-slots over their limit (the test
+    `evsim.formulation.over_limit`) and by how much at most, node-slots at their limit (within
+    1e-6 relative), and which nodes reached it."""
     if nodes is None or not len(nodes):
         return {}
     below = nodes[nodes["node"] != nodes["node"].cat.categories[0]]
     if not len(below):
         return {}
-    load, limit = below["load_kw"].to_numpy(), below["limit_kw"].to_numpy()
+    load, limit = below["setpoint_load_kw"].to_numpy(), below["limit_kw"].to_numpy()
     at = load >= limit * (1 - 1e-6) - 1e-9
     return {
         "node_slots_over_limit": int(np.sum(over_limit(load, limit))),

@@ -8,7 +8,8 @@ Frames (column names carry units):
 - ``ev_slots``: one row per (slot, session) with a non-zero setpoint;
 - ``nodes``: one row per node of the network and slot (the root first: the station limit, with
   the energy price; then the nodes below it, with their congestion prices where the mechanism
-  has them, else NaN).
+  has them, else NaN): the slot's mean load and the load of the setpoints at its start (every EV
+  still there: the highest load of the slot).
 """
 
 from __future__ import annotations
@@ -69,8 +70,8 @@ class Recorder:
         self.paid_c = np.zeros(scenario.n_sessions)
         site = scenario.site
         self.node_names = ((site.network.root,) + site.network.node_names) if site is not None else ("site",)
-        self.node = {name: np.full((len(self.node_names), n), np.nan) for name in ("load_kw", "limit_kw",
-                                                                                    "price_c_per_kwh")}
+        self.node = {name: np.full((len(self.node_names), n), np.nan)
+                     for name in ("load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh")}
         self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
 
     def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
@@ -117,10 +118,12 @@ class Recorder:
         sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
         nd = self.node
         nd["load_kw"][0, k], nd["limit_kw"][0, k], nd["price_c_per_kwh"][0, k] = load_kw, sc.p_l_max_kw, price
-        if problem.has_nodes:  # the nodes' loads of the slot's mean powers
+        nd["setpoint_load_kw"][0, k] = float(p_kw.sum())
+        if problem.has_nodes:  # the nodes' loads of the slot's mean powers and of its setpoints
             nodes = problem.nodes
             mean_kw = p_avg_kw if p_avg_kw is not None else p_kw * present
             nd["load_kw"][1:, k] = nodes.loads(mean_kw) if mean_kw.size else 0.0
+            nd["setpoint_load_kw"][1:, k] = nodes.loads(p_kw) if p_kw.size else 0.0
             nd["limit_kw"][1:, k] = nodes.limit_kw[:, 0]
             if decision.node_price_c_per_kwh is not None:
                 nd["price_c_per_kwh"][1:, k] = decision.node_price_c_per_kwh[:, 0]
@@ -182,8 +185,9 @@ class Recorder:
         return df
 
     def nodes_frame(self) -> pd.DataFrame:
-        """One row per node and slot recorded: ``node``, ``slot``, ``load_kw``, ``limit_kw``,
-        ``price_c_per_kwh`` (the root's is the energy price; a node's its congestion price)."""
+        """One row per node and slot recorded: ``node``, ``slot``, ``load_kw`` (mean over the slot),
+        ``setpoint_load_kw`` (at its start), ``limit_kw``, ``price_c_per_kwh`` (the root's is the
+        energy price; a node's its congestion price)."""
         n, K = self.slots_recorded, len(self.node_names)
         frame = pd.DataFrame({
             "node": pd.Categorical(np.repeat(np.asarray(self.node_names, dtype=object), n), categories=self.node_names),

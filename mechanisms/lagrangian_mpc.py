@@ -259,13 +259,9 @@ class LagrangianMPC:
         """
         problem = loop.problem
         lo, hi = self.price_box(problem, loop.floor)
-        if loop.K:  # congestion prices: >= 0, and never above the span of the energy price
-            KH = loop.K * problem.horizon
-            lo, hi = (np.concatenate([np.full(problem.horizon, lo), np.zeros(KH)]),
-                      np.concatenate([np.full(problem.horizon, hi), np.full(KH, hi - lo)]))
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
-        alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
         while not loop.converged and loop.evals < self.max_iter:
             d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
             r_before = loop.r
@@ -307,19 +303,7 @@ class LagrangianMPC:
         alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
         while not loop.converged and loop.evals < self.max_iter:
             y, g, D = loop.lam, loop.r, loop.D
-            # prices that the Newton step would push through their bound while their gradient
-            # points there too (a node whose slack says its price should fall to 0) go to the
-            # bound instead, and the others' step is solved again without them (so that the
-            # arc descends: Bertsekas's active set)
-            to_bound = np.zeros(y.size, dtype=bool)
-            for _ in range(4):
-                d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound)
-                cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
-                if not cross.any():
-                    break
-                to_bound |= cross
-            if not float(g @ (np.clip(y + d, lo, hi) - y)) < 0:  # still no descent: a projected gradient step
-                d = np.clip(y - alpha * g, lo, hi) - y
+            d, flat = self._active_direction(loop, lo, hi, mu_rel, alpha)
             r_before = g
             t, accepted = 1.0, None
             for _ in range(40):
@@ -341,6 +325,24 @@ class LagrangianMPC:
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
+
+    def _active_direction(self, loop: _PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray):
+        """The Newton direction with Bertsekas's active set: prices that the step would push
+        through their bound while their gradient points there too (a node whose slack says its
+        price should fall to 0) go to the bound instead, and the others' step is solved again
+        without them, so that the projected arc descends; a projected gradient step if it still
+        does not."""
+        y, g = loop.lam, loop.r
+        to_bound = np.zeros(y.size, dtype=bool)
+        for _ in range(4):
+            d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound)
+            cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
+            if not cross.any():
+                break
+            to_bound |= cross
+        if not float(g @ (np.clip(y + d, lo, hi) - y)) < 0:
+            d = np.clip(y - alpha * g, lo, hi) - y
+        return d, flat
 
     def _newton_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
                           alpha: np.ndarray, to_bound: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
