@@ -50,6 +50,17 @@ class OutputConfig:
 
 
 @dataclass
+class NodeConfig:
+    """One node of a tree (`evsim.network.tree_network`)."""
+
+    name: str = "node"
+    parent: Optional[str] = None  # the node above it; null: the root (the station limit)
+    limit_kw: Any = None  # a number, or a daily profile of equal steps from local midnight [kW]
+    limit_share: Optional[float] = None  # or a share of the station limit
+    evses: Any = None  # on a leaf: a count of EVSEs, or a list of station ids
+
+
+@dataclass
 class NetworkConfig:
     """The limits below the station limit (`evsim.network`; conf/network/ has the presets)."""
 
@@ -61,7 +72,7 @@ class NetworkConfig:
     site_options: dict[str, float] = field(default_factory=dict)
     # or a tree: {name, parent (default: the root), limit_kw (a number or a daily profile) or
     # limit_share (of the station limit), evses (on a leaf: a count or a list of station ids)}
-    nodes: list[Any] = field(default_factory=list)
+    nodes: list[NodeConfig] = field(default_factory=list)
 
 
 @dataclass

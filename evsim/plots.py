@@ -20,7 +20,8 @@ from matplotlib.ticker import MaxNLocator
 
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["plot_load", "plot_price", "plot_storage", "plot_convergence", "plot_sessions", "save_run_figures",
+__all__ = ["plot_load", "plot_price", "plot_storage", "plot_convergence", "plot_sessions", "plot_nodes",
+           "save_run_figures",
            "save_figure", "new_figure", "time_axis", "step_slots", "format_time_axis", "STYLES"]
 
 # one look per mechanism wherever runs are compared; the optimisers that agree to 1e-9 are drawn
@@ -168,6 +169,45 @@ def plot_sessions(sessions: dict[str, pd.DataFrame], ax=None):
     return ax
 
 
+def _busiest_nodes(nodes: pd.DataFrame, most: int) -> list[str]:
+    """The root and the nodes that came nearest their limit (setpoint load / limit), at most ``most``."""
+    names = list(nodes["node"].cat.categories)
+    peak = nodes.assign(use=nodes["setpoint_load_kw"] / nodes["limit_kw"].where(nodes["limit_kw"] > 0)).groupby(
+        "node", observed=True)["use"].max()
+    below = sorted(names[1:], key=lambda n: (-float(peak.get(n, 0.0) if np.isfinite(peak.get(n, 0.0)) else 0.0),
+                                             names.index(n)))
+    return [names[0]] + below[:most - 1]
+
+
+def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figure:
+    """The network's nodes: each one's load of the setpoints (the highest of each slot) against
+    its limit, and its price (the root's energy price, a node's congestion price) on a second
+    axis; the root and the nodes nearest their limits, at most ``most`` panels."""
+    show = _busiest_nodes(nodes, most)
+    fig, axes = new_figure(len(show), 1, figsize=(8, 1.5 + 1.45 * len(show)), sharex=True, squeeze=False)
+    for ax, name in zip(axes[:, 0], show):
+        part = nodes[nodes["node"] == name].sort_values("slot")
+        step_slots(ax, slots, part["setpoint_load_kw"].to_numpy(), color="tab:blue", lw=1.2, label="load (setpoints)")
+        step_slots(ax, slots, part["limit_kw"].to_numpy(), color="black", lw=1.0, ls="--", label="limit")
+        over = part["setpoint_load_kw"].to_numpy() > part["limit_kw"].to_numpy() * (1 + 1e-9) + 1e-9
+        if over.any():
+            ax.fill_between(_slot_edges(slots)[0][:-1], part["limit_kw"], part["setpoint_load_kw"], where=over,
+                            step="post", color="tab:red", alpha=0.35, label="over the limit")
+        price = part["price_c_per_kwh"].to_numpy()
+        if np.isfinite(price).any():
+            tw = ax.twinx()
+            step_slots(tw, slots, np.nan_to_num(price), color="tab:orange", lw=0.9, alpha=0.8)
+            tw.set_ylim(min(0.0, float(np.nanmin(price))), max(1.0, 1.1 * float(np.nanmax(price))))
+            tw.set_ylabel("c/kWh", color="tab:orange", fontsize=8)
+            tw.tick_params(axis="y", labelcolor="tab:orange", labelsize=7)
+        ax.set_ylabel("kW", fontsize=8)
+        ax.set_title(name, fontsize=9, loc="left")
+        ax.set_ylim(bottom=0)
+    axes[0, 0].legend(fontsize=7, loc="upper right", ncols=3)
+    format_time_axis(axes[-1, 0], slots)
+    return fig
+
+
 def save_figure(fig, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -196,6 +236,10 @@ def save_run_figures(results: Results, fig_dir: Path, title: str = "") -> list[P
         plot_convergence(results.iterations, ax)
         fig.suptitle(f"{title} convergence".strip())
         out.append(save_figure(fig, fig_dir / "convergence.png"))
+    if len(results.nodes) and results.nodes["node"].nunique() > 1:
+        fig = plot_nodes(results.nodes, slots)
+        fig.suptitle(f"{title} network: load against limit (price in orange)".strip())
+        out.append(save_figure(fig, fig_dir / "nodes.png"))
     if len(results.sessions):
         fig, ax = new_figure(figsize=(5, 4.2))
         plot_sessions({results.summary.get("mechanism", "run"): results.sessions}, ax)

@@ -161,6 +161,8 @@ class Recorder:
             "unmet_kwh": _unmet(requested_kwh, delivered_kwh),
             "paid_c": self.paid_c, "status": result_names(status),
         })
+        if self.sc.site is not None:  # the EVSE each session was placed on (network)
+            self.sessions["evse"] = np.asarray(self.sc.site.network.evse_ids, dtype=object)[self.sc.site.evse]
         if soc is not None:  # scenario.ev.battery=taper: the batteries and their states of charge
             bat = self.sc.battery
             self.sessions["capacity_kwh"] = bat.capacity_kwh

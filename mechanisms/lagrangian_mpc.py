@@ -297,8 +297,13 @@ class LagrangianMPC:
         problem = loop.problem
         H, KH = problem.horizon, loop.K * problem.horizon
         lo_e, hi_e = self.price_box(problem, loop.floor)
+        # an EV under node k pays c_k mu_k of its price (at most its price cap): a node's price is
+        # at most the span of the energy price over its smallest coefficient
+        c = loop.nodes.coeff
+        c_min = np.where(c > 0, c, np.inf).min(axis=1, initial=np.inf)
+        span = np.where(np.isfinite(c_min), (hi_e - lo_e) / np.where(np.isfinite(c_min), c_min, 1.0), 0.0)
         lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
-        hi = np.concatenate([np.full(H, hi_e), np.full(KH, hi_e - lo_e)])
+        hi = np.concatenate([np.full(H, hi_e), np.repeat(span, H)])
         mu_rel = 1e-8
         alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
         while not loop.converged and loop.evals < self.max_iter:
