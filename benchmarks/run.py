@@ -92,6 +92,68 @@ def slot_clearing(sizes, repeats, storage, with_central_max):
     return rows
 
 
+def network_clearing(n: int, repeats: int) -> dict:
+    """Slot clearing with ``network=feeders``: random problems of ``n`` EVs (H = 96, no storage,
+    cold) with three feeders (`evsim.testing.with_feeders`) against the same problems without
+    them; the median of the per-problem time ratios, the rounds and how many feeder entries
+    carried a price."""
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+    from evsim.testing import random_slot_problem, with_feeders
+    ratios, t_single, t_nodes, r_single, r_nodes, priced = [], [], [], [], [], []
+    for seed in range(repeats):
+        pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=False)
+        pf = with_feeders(pb, np.random.default_rng(1000 + seed))
+        ts, tf = [], []
+        for _ in range(3):  # interleaved, best of 3 each
+            t0 = time.perf_counter()
+            d = LagrangianMPC().clear(pb)
+            ts.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            f = LagrangianMPC().clear(pf)
+            tf.append(time.perf_counter() - t0)
+        t_single.append(min(ts))
+        t_nodes.append(min(tf))
+        ratios.append(min(tf) / min(ts))
+        r_single.append(d.diagnostics.iterations)
+        r_nodes.append(f.diagnostics.iterations)
+        priced.append(int((f.node_price_c_per_kwh > 0).sum()))
+    row = {"case": f"network=feeders, slot clearing, {n} EVs, H=96, cold", "ratio": float(np.median(ratios)),
+           "ratio_min": float(np.min(ratios)), "ratio_max": float(np.max(ratios)),
+           "single_ms": 1e3 * float(np.median(t_single)), "feeders_ms": 1e3 * float(np.median(t_nodes)),
+           "rounds_single": float(np.median(r_single)), "rounds_feeders": float(np.median(r_nodes)),
+           "priced_entries": float(np.median(priced))}
+    print(f"{row['case']}: {row['feeders_ms']:.0f} ms vs {row['single_ms']:.0f} ms single, ratio "
+          f"{row['ratio']:.2f} [{row['ratio_min']:.2f}-{row['ratio_max']:.2f}], rounds {row['rounds_feeders']:.0f} vs "
+          f"{row['rounds_single']:.0f}", flush=True)
+    return row
+
+
+def network_in_run(n_sessions: int, min_active: int) -> dict:
+    """In-run slot clearing on a workplace day with ``network=feeders`` (``feeder_a`` at 20 % of
+    the station limit, so that it binds at the peak) against ``single``: the median mechanism time
+    over the slots with at least ``min_active`` active EVs."""
+    import json
+
+    import pandas as pd
+    out = {}
+    for name, extra in (("single", []), ("feeders", ["network=feeders", "network.nodes.0.limit_share=0.2"])):
+        full_run(["scenario=workplace_day", f"scenario.n_sessions={n_sessions}", *extra], 1)
+        slots = pd.read_parquet(OUT / "tmp_run" / "slots.parquet", columns=["slot", "n_active", "iterations"])
+        times = pd.read_parquet(OUT / "tmp_run" / "timings.parquet", columns=["slot", "mechanism_wall_s"])
+        busy = slots.merge(times, on="slot")
+        busy = busy[busy["n_active"] >= min_active]
+        summary = json.loads((OUT / "tmp_run" / "summary.json").read_text())
+        out[name] = (1e3 * float(busy["mechanism_wall_s"].median()), len(busy), float(busy["iterations"].median()),
+                     summary.get("node_slots_at_limit", 0))
+    row = {"case": f"network=feeders, in-run slots of >= {min_active} active EVs (workplace_day, {n_sessions} "
+                   "sessions)", "ratio": out["feeders"][0] / out["single"][0], "single_ms": out["single"][0],
+           "feeders_ms": out["feeders"][0], "slots": out["feeders"][1], "rounds_single": out["single"][2],
+           "rounds_feeders": out["feeders"][2], "node_slots_at_limit": out["feeders"][3]}
+    print(f"{row['case']}: {row['feeders_ms']:.1f} ms vs {row['single_ms']:.1f} ms, ratio {row['ratio']:.2f} "
+          f"over {row['slots']} slots; feeder-slots at the limit {row['node_slots_at_limit']}", flush=True)
+    return row
+
+
 def _fmt_slot(r):
     c = (f"centralised {r['centralised_ms']:.0f} ms [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}], "
          f"ratio {r['ratio']:.1f}, welfare gap {r['welfare_gap_rel']:.1e}"
@@ -147,6 +209,8 @@ TARGETS = [
     ("cold start, families of 20-1,000 EVs: max rounds", "cold", "rounds_max", 60.0, "rounds"),
     ("cold start, storage, 200 and 1,000 EVs: time / centralised's (max)", "cold", "storage_ratio_max", 1.0, "x"),
     ("cold start, no storage, loose, 1,000 EVs", "cold", "loose_1000_ms", 50.0, "ms"),
+    ("network=feeders, 1,000 EVs, cold: time / single's (median)", "network cold", "ratio", 2.0, "x"),
+    ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
 ]
 
 
@@ -168,6 +232,9 @@ def main(argv=None) -> int:
     from benchmarks.cold_start import families, summary, table
     cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000], 1 if args.smoke else reps)
     cold = summary(cold_rows)
+    print("== network of limits (issue 15) ==", flush=True)
+    net_cold = network_clearing(50 if args.smoke else 1000, 1 if args.smoke else max(reps, 5))
+    net_run = None if args.smoke else network_in_run(2500, 1000)
     print("== full runs (whole process) ==", flush=True)
     cases = ([["scenario.duration_h=3", "scenario.arrival_window_h=[0,2]", "scenario.dwell_h=[1,2]"]] if args.smoke else
              [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
@@ -196,6 +263,9 @@ def main(argv=None) -> int:
     by_case = {r["case"]: r for r in slot_rows + run_rows}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
+    by_case["network cold"] = net_cold
+    if net_run is not None:
+        by_case["network in-run"] = net_run
     lines = ["| target | measured | target | met |", "| --- | --- | --- | --- |"]
     for label, case, key, target, unit in TARGETS:
         r = by_case.get(case)
@@ -218,6 +288,17 @@ def main(argv=None) -> int:
     md += ["", "## Cold start on the hard families (issue 16; `python -m benchmarks.cold_start`)", "",
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
+    md += ["", "## Network of limits (issue 15)", "",
+           "Cold: the slot-clearing problems above with three feeders (`evsim.testing.with_feeders`), "
+           "median over seeds of the per-problem time ratio (best of 3 each). In-run: `workplace_day` with "
+           "`network=feeders network.nodes.0.limit_share=0.2` against `single`, the slots with at least 1,000 "
+           "active EVs.", "",
+           "| case | feeders [ms] | single [ms] | ratio | rounds feeders / single |", "| --- | --- | --- | --- | --- |"]
+    for r in (net_cold, net_run):
+        if r is not None:
+            span = f" [{r['ratio_min']:.2f}-{r['ratio_max']:.2f}]" if "ratio_min" in r else ""
+            md.append(f"| {r['case']} | {r['feeders_ms']:.1f} | {r['single_ms']:.1f} | {r['ratio']:.2f}{span} | "
+                      f"{r['rounds_feeders']:.0f} / {r['rounds_single']:.0f} |")
     md += ["", "## Full runs (whole process)", "",
            "In-run slot clearing: the mechanism's time per slot inside the run (warm-started from the previous "
            "slot), over the slots with at least one active EV.", "",
@@ -235,7 +316,7 @@ def main(argv=None) -> int:
     name = "bench_smoke" if args.smoke else "bench"
     (out / f"{name}.md").write_text(text)
     with open(out / f"{name}.csv", "w", newline="") as fh:
-        all_rows = slot_rows + run_rows + cold_rows
+        all_rows = slot_rows + run_rows + cold_rows + [r for r in (net_cold, net_run) if r is not None]
         keys = sorted({k for r in all_rows for k in r})
         wr = csv.DictWriter(fh, fieldnames=keys)
         wr.writeheader()

@@ -16,7 +16,7 @@ import numpy as np
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH
 from evsim.market import SlotDecision, SlotProblem, StorageState
 
-__all__ = ["random_slot_problem", "cold_start_problem", "next_slot", "COLD_START_KINDS"]
+__all__ = ["random_slot_problem", "cold_start_problem", "next_slot", "with_feeders", "COLD_START_KINDS"]
 
 COLD_START_KINDS = ("loose", "tight")
 
@@ -136,3 +136,17 @@ def next_slot(problem: SlotProblem, decision: SlotDecision) -> SlotProblem:
         b_c_per_kwh=shift(problem.b_c_per_kwh), p_l_min_kw=shift(problem.p_l_min_kw),
         p_l_max_kw=shift(problem.p_l_max_kw), storage=st, early_value_c_per_kwh=None, unmet_weight=None,
         prev_price_c_per_kwh=np.asarray(decision.price_c_per_kwh, dtype=float), **pick)
+
+
+def with_feeders(problem: SlotProblem, rng: np.random.Generator, shares=(0.25, 0.35, 0.40),
+                 load_share: float = 0.5) -> SlotProblem:
+    """The problem with three feeders under its station (`evsim.network.NodeLimits`), each EV on
+    one drawn uniformly, rated at ``shares`` of ``load_share`` times the fleet's summed power
+    limits (the ``feeders`` preset's proportions; with the default, a feeder binds whenever more
+    than about 40 % of its EVs would charge at full power)."""
+    from evsim.network import NodeLimits
+    n, H = problem.n_ev, problem.horizon
+    total = load_share * float(problem.p_max_kw.sum())
+    nodes = NodeLimits(names=("feeder_a", "feeder_b", "feeder_c"), coeff=np.eye(3), group=rng.integers(0, 3, n),
+                       limit_kw=np.outer(np.asarray(shares, dtype=float) * total, np.ones(H)))
+    return problem.replace(nodes=nodes)

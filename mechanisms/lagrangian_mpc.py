@@ -550,7 +550,9 @@ class _PriceLoop:
         value_gap = float(np.abs(lam * r).sum())
         if value_gap == 0.0:
             return True
-        if self.K:
+        if self.K and self.values:  # D(y), computed with the responses
+            dual = self.D
+        elif self.K:
             H, nodes = self.problem.horizon, self.nodes
             mu = self._node_part(lam)
             paid = lam[None, :H] + nodes.ev_price(mu)

@@ -93,6 +93,7 @@ class EvFleet:
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
+        self._weights = None  # the entries' weights, when value() needs them
         self._short = None
 
     # -- warm start --------------------------------------------------------------------------
@@ -196,7 +197,9 @@ class EvFleet:
         prices ``lam`` (one vector, or one row per EV of the problem)."""
         pb = self.problem
         early = pb.early_value_c_per_kwh
-        wt = pb.weights if (pb.has_partial_slots or early is not None) else None
+        if self._weights is None and (pb.has_partial_slots or early is not None):
+            self._weights = pb.weights  # fixed for the slot: computed once
+        wt = self._weights
         paid = lam * p if lam.ndim == 2 else lam[None, :] * p
         v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - paid) - self._pi_rate * np.sum(self._uw * u))
         if early is not None:
