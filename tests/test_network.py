@@ -319,3 +319,15 @@ def test_fit_to_limits_cuts_only_the_overloaded_nodes():
     counts = {"slots_node_limit_enforced_by_world": 0}
     p = fit_to_limits(np.array([4.0, 6.0, 3.0, 3.0]), nodes, counts)
     assert p.tolist() == [2.0, 3.0, 3.0, 3.0] and counts["slots_node_limit_enforced_by_world"] == 1
+
+
+def test_feeders_preset_is_its_yaml(compose):
+    """conf/network/feeders.yaml: three feeders of 40 EVSEs at 25, 35 and 40 % of the station limit,
+    under the transformer (the station limit, the root)."""
+    cfg = compose("scenario=workplace_day", "network=feeders")
+    net = build_network(cfg.network, 600.0)
+    assert net.root == "transformer" and net.node_names == ("feeder_a", "feeder_b", "feeder_c")
+    assert net.limit_profile_kw[:, 0].tolist() == pytest.approx([150.0, 210.0, 240.0])
+    carried = net.coeff[:, net.evse_group]
+    assert carried.sum(axis=1).tolist() == [40, 40, 40] and (carried.sum(axis=0) == 1).all()
+    assert build_network(compose().network, 600.0) is None  # single: the station limit alone

@@ -110,3 +110,13 @@ def test_a_bad_network_override_is_one_line(tmp_path):
     err = [x for x in proc.stderr.strip().splitlines() if x]
     assert len(err) == 1 and "network.nodes[0].parent='nowhere' is invalid" in err[0], proc.stderr
     assert not (tmp_path / "r" / "slots.parquet").exists()
+
+
+@pytest.mark.parametrize("pilot", ["deadband", "steps"])
+def test_pilot_rules_keep_the_node_limits(compose, tmp_path, pilot):
+    """Rounding setpoints to the pilot's currents, and lifting an EV that the lowest current
+    finishes, never overloads a node."""
+    r = run(compose("scenario=acn_jpl", "network=acn_jpl", f"scenario.evse.pilot={pilot}", "scenario.ev.battery=taper",
+                    *QUIET), tmp_path)
+    assert not _over(pd.read_parquet(tmp_path / "nodes.parquet")).any()
+    assert r.summary["counts"].get("setpoints_rounded_down_by_pilot", 0) > 0
