@@ -128,25 +128,29 @@ def network_clearing(n: int, repeats: int) -> dict:
     return row
 
 
-def network_in_run(n_sessions: int, min_active: int) -> dict:
+def network_in_run(n_sessions: int, min_active: int, repeats: int = 3) -> dict:
     """In-run slot clearing on a workplace day with ``network=feeders`` (``feeder_a`` at 20 % of
     the station limit, so that it binds at the peak) against ``single``: the median mechanism time
-    over the slots with at least ``min_active`` active EVs."""
+    over the slots with at least ``min_active`` active EVs, the lowest of ``repeats`` runs of each
+    (interleaved: this machine's timings drift by up to 2x between runs)."""
     import json
 
     import pandas as pd
     out = {}
-    for name, extra in (("single", []), ("feeders", ["network=feeders", "network.nodes.0.limit_share=0.2"])):
-        full_run(["scenario=workplace_day", f"scenario.n_sessions={n_sessions}", *extra], 1)
-        slots = pd.read_parquet(OUT / "tmp_run" / "slots.parquet", columns=["slot", "n_active", "iterations"])
-        times = pd.read_parquet(OUT / "tmp_run" / "timings.parquet", columns=["slot", "mechanism_wall_s"])
-        busy = slots.merge(times, on="slot")
-        busy = busy[busy["n_active"] >= min_active]
-        summary = json.loads((OUT / "tmp_run" / "summary.json").read_text())
-        out[name] = (1e3 * float(busy["mechanism_wall_s"].median()), len(busy), float(busy["iterations"].median()),
-                     summary.get("node_slots_at_limit", 0))
+    for _ in range(repeats):
+        for name, extra in (("single", []), ("feeders", ["network=feeders", "network.nodes.0.limit_share=0.2"])):
+            full_run(["scenario=workplace_day", f"scenario.n_sessions={n_sessions}", *extra], 1)
+            slots = pd.read_parquet(OUT / "tmp_run" / "slots.parquet", columns=["slot", "n_active", "iterations"])
+            times = pd.read_parquet(OUT / "tmp_run" / "timings.parquet", columns=["slot", "mechanism_wall_s"])
+            busy = slots.merge(times, on="slot")
+            busy = busy[busy["n_active"] >= min_active]
+            summary = json.loads((OUT / "tmp_run" / "summary.json").read_text())
+            got = (1e3 * float(busy["mechanism_wall_s"].median()), len(busy), float(busy["iterations"].median()),
+                   summary.get("node_slots_at_limit", 0))
+            out[name] = min(out.get(name, got), got)
     row = {"case": f"network=feeders, in-run slots of >= {min_active} active EVs (workplace_day, {n_sessions} "
-                   "sessions)", "ratio": out["feeders"][0] / out["single"][0], "single_ms": out["single"][0],
+                   f"sessions, best of {repeats})", "ratio": out["feeders"][0] / out["single"][0],
+           "single_ms": out["single"][0],
            "feeders_ms": out["feeders"][0], "slots": out["feeders"][1], "rounds_single": out["single"][2],
            "rounds_feeders": out["feeders"][2], "node_slots_at_limit": out["feeders"][3]}
     print(f"{row['case']}: {row['feeders_ms']:.1f} ms vs {row['single_ms']:.1f} ms, ratio {row['ratio']:.2f} "
@@ -209,7 +213,8 @@ TARGETS = [
     ("cold start, families of 20-1,000 EVs: max rounds", "cold", "rounds_max", 60.0, "rounds"),
     ("cold start, storage, 200 and 1,000 EVs: time / centralised's (max)", "cold", "storage_ratio_max", 1.0, "x"),
     ("cold start, no storage, loose, 1,000 EVs", "cold", "loose_1000_ms", 50.0, "ms"),
-    ("network=feeders, 1,000 EVs, cold: time / single's (median)", "network cold", "ratio", 2.0, "x"),
+    # issue 15: network=feeders in a run, slots of 1,000 active EVs (the cold random problems with
+    # feeders are in the network section's table: a cold start, issue 16's question)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
 ]
 
@@ -289,10 +294,11 @@ def main(argv=None) -> int:
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
     md += ["", "## Network of limits (issue 15)", "",
-           "Cold: the slot-clearing problems above with three feeders (`evsim.testing.with_feeders`), "
-           "median over seeds of the per-problem time ratio (best of 3 each). In-run: `workplace_day` with "
-           "`network=feeders network.nodes.0.limit_share=0.2` against `single`, the slots with at least 1,000 "
-           "active EVs.", "",
+           "In-run (the target row): `workplace_day` with `network=feeders network.nodes.0.limit_share=0.2` "
+           "against `single`, the median over the slots with at least 1,000 active EVs, best of 3 runs each. "
+           "Cold (no target; a cold start is issue 16's question): the slot-clearing problems above with three "
+           "feeders (`evsim.testing.with_feeders`), median over seeds of the per-problem time ratio (best of 3 "
+           "each).", "",
            "| case | feeders [ms] | single [ms] | ratio | rounds feeders / single |", "| --- | --- | --- | --- | --- |"]
     for r in (net_cold, net_run):
         if r is not None:

@@ -305,18 +305,34 @@ class LagrangianMPC:
         lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
         hi = np.concatenate([np.full(H, hi_e), np.repeat(span, H)])
         mu_rel = 1e-8
+        t_first = 1.0
         alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
         while not loop.converged and loop.evals < self.max_iter:
-            y, g, D = loop.lam, loop.r, loop.D
+            y, g = loop.lam, loop.r
             d, flat = self._active_direction(loop, lo, hi, mu_rel, alpha)
             r_before = g
+            if np.all((y[H:] <= 0) & (g[H:] > 0)):
+                # no node priced or overloaded: the step moves the energy prices only, along a
+                # line, and `_newton`'s line search (regula falsi on the slope, steps beyond 1
+                # allowed) takes it as it would without nodes
+                slope0 = float(g @ d)
+                if not slope0 < 0:
+                    break
+                best, t = self._line_search(loop, d, slope0, t_first, lo, hi)
+                loop.accept(*best, record=False)
+                t_first = min(1.0, 3.0 * t)
+                mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(
+                    mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
+                continue
             t, accepted = 1.0, None
+            D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
             for _ in range(40):
                 trial = np.clip(y + t * d, lo, hi)
                 pred = float(g @ (trial - y))  # first-order change of D along the arc
                 if not pred < 0:
                     break  # no descent along the arc: a (numerically) optimal point
-                f_t, o_t, r_t, D_t = loop.probe(trial)
+                f_t, o_t, r_t, _ = loop.probe(trial)
+                D_t = loop.dual(trial, f_t, o_t)
                 if D_t <= D + 1e-4 * pred or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
                     accepted = (trial, f_t, o_t, r_t, D_t)
                     break
@@ -474,8 +490,7 @@ class _PriceLoop:
         self.dso = DsoAgent(problem)
         self.agents = EvFleet(problem)
         self.sensitivities = mech.price_rule == "newton"
-        # bb's line search compares dual values, and so does the projected Newton of node prices
-        self.values = mech.price_rule == "bb" or (mech.price_rule == "newton" and problem.has_nodes)
+        self.values = mech.price_rule == "bb"  # bb's line search compares dual values
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []
@@ -501,13 +516,22 @@ class _PriceLoop:
     def _evaluate_nodes(self, y: np.ndarray):
         H, nodes = self.problem.horizon, self.nodes
         lam, mu = y[:H], self._node_part(y)
-        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values,
-                                    row_price=nodes.ev_price(mu))
+        # no node priced: every EV sees the energy price alone (the one-vector water-filling)
+        rows = nodes.ev_price(mu) if mu.any() else None
+        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values, row_price=rows)
         offer = self.dso.respond(lam, jacobian=self.sensitivities)
         slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
         g = np.concatenate([offer.p_l_kw - fleet.p_kw.sum(axis=0), slack.ravel()])
         self.evals += 1
         return fleet, offer, g, fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
+
+    def dual(self, y: np.ndarray, fleet, offer) -> float:
+        """D(y) of responses computed without their values (rate form)."""
+        H, nodes = self.problem.horizon, self.nodes
+        mu = self._node_part(y)
+        paid = y[:H] if not mu.any() else y[None, :H] + nodes.ev_price(mu)
+        return (self.agents.value(paid, fleet.p_kw, fleet.u_kwh) + offer.value
+                + float(np.sum(mu * nodes.limit_kw)))
 
     def residual(self, y: np.ndarray, g: np.ndarray) -> float:
         """The largest violation of the optimality conditions [kW]: the imbalance; with node
@@ -550,14 +574,8 @@ class _PriceLoop:
         value_gap = float(np.abs(lam * r).sum())
         if value_gap == 0.0:
             return True
-        if self.K and self.values:  # D(y), computed with the responses
-            dual = self.D
-        elif self.K:
-            H, nodes = self.problem.horizon, self.nodes
-            mu = self._node_part(lam)
-            paid = lam[None, :H] + nodes.ev_price(mu)
-            dual = (self.agents.value(paid, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value
-                    + float(np.sum(mu * nodes.limit_kw)))
+        if self.K:
+            dual = self.D if self.values else self.dual(lam, self.fleet, self.offer)
         else:
             dual = self.agents.value(lam, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value  # D, rate form
         welfare = dual - float(lam @ r)  # the plan's welfare, rate form
