@@ -201,6 +201,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     world = World(scenario, mechanism, recorder, horizon=m.horizon,
                   horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
                   initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
+                  departure_stay_bins_h=tuple(m.departure_stay_bins_h),
                   on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:
         with _sigterm_raises():

@@ -40,6 +40,9 @@ class MarketConfig:
     # early (pi times the drop in its probability of still being plugged in, learned from the
     # sessions that ended); none: trust the announcements. Overstays are re-estimated either way.
     departure_risk: str = "early_value"
+    # the departure model conditions on the announced stay, in bins with these edges [h]
+    # (evsim.departures); []: one pooled history
+    departure_stay_bins_h: list[float] = field(default_factory=lambda: [2.0, 4.0, 6.0, 8.0, 10.0])
 
 
 @dataclass
@@ -260,6 +263,9 @@ def _check_market(m, dt_h: float) -> None:
     _positive("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
     if m.departure_risk not in ("early_value", "none"):
         raise invalid("market.departure_risk", m.departure_risk, "allowed: early_value, none")
+    bins = list(m.departure_stay_bins_h)
+    if any(not (isinstance(b, (int, float)) and b > 0) for b in bins) or bins != sorted(set(bins)):
+        raise invalid("market.departure_stay_bins_h", bins, "increasing positive hours, or [] for one pooled history")
     if m.on_solver_failure not in ("stop", "fallback"):
         raise invalid("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")
 

@@ -4,14 +4,20 @@ Drivers announce a departure; they leave earlier or later than that (on ACN-Data
 318 JPL sessions left before their estimate and 195 after). `DepartureModel` keeps the
 *overrun* ``D = actual - announced`` [min] of every session that has ended before the simulated
 time (the sessions of the data file that ended before the run starts, then each session of the
-run as it leaves) and answers, for EVs still plugged in at time ``t`` with announced departures
-``A``:
+run as it leaves), with the stay it had announced, and answers, for EVs still plugged in at time
+``t`` with announced departures ``A``:
 
 - ``survival``: the probability that each is still plugged in at ``t + offset``, given that it is
   at ``t``: ``S = Fbar(t + offset - A) / Fbar(t - A)`` with ``Fbar`` the empirical survival
   function of ``D`` (the overrun already seen conditions the estimate);
 - ``reestimate``: for an EV already past its announced departure, the median of its remaining
   stay under the same conditional distribution (never the real departure).
+
+**By announced stay** (``stay_bins_h``): drivers who announce long stays leave early far more
+often than those who announce short ones (ACN-Data, JPL: 9 % of stays announced up to 2 h end
+more than 15 min early, 60 % of those announced over 10 h), so ``Fbar`` is that of the ended
+sessions whose announced stay fell in the same bin as the EV's, where the bin holds at least
+``min_history`` of them, else of all (an empty ``stay_bins_h``: always of all).
 
 It never sees a session's departure before that session has left. Without history (the first
 sessions of a run with no earlier data) it trusts the announcements: ``S = 1`` up to ``A``.
@@ -21,64 +27,112 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DepartureModel", "DEPARTURE_RISKS"]
+__all__ = ["DepartureModel", "DEPARTURE_RISKS", "STAY_BINS_H"]
 
 DEPARTURE_RISKS = ("survival", "none")
+STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]
 
 
 class DepartureModel:
-    """Empirical distribution of departure overruns, growing as sessions end (see the module)."""
+    """Empirical distributions of departure overruns, growing as sessions end (see the module)."""
 
-    def __init__(self, overrun_min=(), min_history: int = 20):
-        self._d = np.sort(np.asarray(overrun_min, dtype=np.float64))
+    def __init__(self, overrun_min=(), announced_stay_min=None, min_history: int = 20,
+                 stay_bins_h=STAY_BINS_H):
         self.min_history = int(min_history)
+        self._edges = np.asarray(stay_bins_h, dtype=np.float64) * 60.0
+        d = np.asarray(overrun_min, dtype=np.float64).ravel()
+        stay = (np.full(d.size, np.nan) if announced_stay_min is None
+                else np.asarray(announced_stay_min, dtype=np.float64).ravel())
+        if stay.shape != d.shape:
+            raise ValueError(f"announced_stay_min has {stay.size} entries for {d.size} overruns")
+        self._raw_d, self._raw_stay = d, stay
+        self._index()
+
+    def _index(self) -> None:
+        """The pooled history sorted, and each bin's (None where it holds too few)."""
+        self._d = np.sort(self._raw_d)
+        b = self._bin(self._raw_stay)
+        self._bins = []
+        for k in range(self._edges.size + 1):
+            mine = np.sort(self._raw_d[b == k])
+            self._bins.append(mine if mine.size >= self.min_history else None)
+
+    def _bin(self, stay_min) -> np.ndarray:
+        """The bin of each announced stay (-1: unknown)."""
+        s = np.asarray(stay_min, dtype=np.float64)
+        return np.where(np.isfinite(s), np.searchsorted(self._edges, s, side="right"), -1)
 
     @property
     def n(self) -> int:
         return int(self._d.size)
 
-    def add(self, overrun_min) -> None:
-        """Sessions that have just ended: their overruns join the history."""
+    def add(self, overrun_min, announced_stay_min=None) -> None:
+        """Sessions that have just ended: their overruns (and announced stays) join the history."""
         new = np.asarray(overrun_min, dtype=np.float64).ravel()
-        if new.size:
-            self._d = np.sort(np.concatenate([self._d, new]))
-
-    def _fbar(self, x: np.ndarray) -> np.ndarray:
-        """Share of the history with an overrun strictly above ``x``."""
-        return (self._d.size - np.searchsorted(self._d, x, side="right")) / self._d.size
+        if not new.size:
+            return
+        stay = (np.full(new.size, np.nan) if announced_stay_min is None
+                else np.asarray(announced_stay_min, dtype=np.float64).ravel())
+        self._raw_d = np.concatenate([self._raw_d, new])
+        self._raw_stay = np.concatenate([self._raw_stay, stay])
+        self._index()
 
     def trusted(self) -> bool:
         return self._d.size >= self.min_history
 
-    def survival(self, elapsed_min: np.ndarray, offsets_min: np.ndarray) -> np.ndarray:
+    def _groups(self, stay_min, n: int):
+        """(history, rows) pairs covering ``n`` EVs: each bin with enough history, and the pool."""
+        b = self._bin(np.full(n, np.nan) if stay_min is None else stay_min)
+        own = np.zeros(n, dtype=bool)
+        for k, hist in enumerate(self._bins):
+            rows = np.flatnonzero(b == k)
+            if hist is not None and rows.size:
+                own[rows] = True
+                yield hist, rows
+        rest = np.flatnonzero(~own)
+        if rest.size:
+            yield self._d, rest
+
+    @staticmethod
+    def _fbar(hist: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Share of ``hist`` (sorted) with an overrun strictly above ``x``."""
+        return (hist.size - np.searchsorted(hist, x, side="right")) / hist.size
+
+    def survival(self, elapsed_min: np.ndarray, offsets_min: np.ndarray, stay_min=None) -> np.ndarray:
         """``(n, H)`` probability that each EV is still plugged in ``offsets_min`` from now, given
-        that it is now; ``elapsed_min = now - announced`` (negative before the announcement)."""
+        that it is now; ``elapsed_min = now - announced`` (negative before the announcement),
+        ``stay_min`` its announced stay (None: every EV from the pooled history)."""
         e = np.asarray(elapsed_min, dtype=np.float64)[:, None]
         off = np.asarray(offsets_min, dtype=np.float64)
         if not self.trusted():
             return np.where(e + off[None, :] < 0, 1.0, 0.0) if off.size else np.zeros((e.shape[0], 0))
-        now = self._fbar(e)
-        later = self._fbar(e + off[None, :])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(now > 0, later / now, 0.0)
+        s = np.empty((e.shape[0], off.size))
+        for hist, rows in self._groups(stay_min, e.shape[0]):  # a few bins, each vectorised
+            now = self._fbar(hist, e[rows])
+            later = self._fbar(hist, e[rows] + off[None, :])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s[rows] = np.where(now > 0, later / now, 0.0)
         return np.clip(s, 0.0, 1.0)
 
-    def remaining(self, elapsed_min: np.ndarray, stay_probability: float, floor_min: float) -> np.ndarray:
+    def remaining(self, elapsed_min: np.ndarray, stay_probability: float, floor_min: float,
+                  stay_min=None) -> np.ndarray:
         """How much longer [min] each EV stays with probability ``stay_probability``, given that it
         is still here ``elapsed_min`` after its announcement (0.5: the median remaining stay), at
         least ``floor_min``; ``nan`` where there is no history to tell."""
         e = np.asarray(elapsed_min, dtype=np.float64)
         if not self.trusted():
             return np.full(e.shape, np.nan)
-        # P(D > e + r | D > e) = q: e + r is the order statistic that leaves a share q above it
-        above = self._d.size - np.searchsorted(self._d, e, side="right")
-        keep = np.floor(stay_probability * above).astype(np.int64)  # values kept above e + r
-        idx = self._d.size - 1 - keep
-        rem = np.where(above > 0, self._d[np.clip(idx, 0, self._d.size - 1)] - e, np.nan)
+        rem = np.full(e.shape, np.nan)
+        for hist, rows in self._groups(stay_min, e.size):
+            # P(D > e + r | D > e) = q: e + r is the order statistic that leaves a share q above it
+            above = hist.size - np.searchsorted(hist, e[rows], side="right")
+            keep = np.floor(stay_probability * above).astype(np.int64)  # values kept above e + r
+            idx = hist.size - 1 - keep
+            rem[rows] = np.where(above > 0, hist[np.clip(idx, 0, hist.size - 1)] - e[rows], np.nan)
         return np.maximum(rem, floor_min)
 
-    def reestimate(self, elapsed_min: np.ndarray, floor_min: float) -> np.ndarray:
+    def reestimate(self, elapsed_min: np.ndarray, floor_min: float, stay_min=None) -> np.ndarray:
         """The median remaining stay [min] of EVs past their announced departure, at least
         ``floor_min`` (without enough history: ``floor_min``)."""
-        rem = self.remaining(elapsed_min, 0.5, floor_min)
+        rem = self.remaining(elapsed_min, 0.5, floor_min, stay_min)
         return np.where(np.isnan(rem), float(floor_min), rem)

@@ -87,6 +87,30 @@ def test_departure_model_by_hand():
     assert untrained.reestimate(np.array([10.0]), floor_min=15.0)[0] == 15.0
 
 
+def test_departure_model_by_announced_stay():
+    """Short announced stays overrun (+30 min), long ones leave early (-60 min): each EV is told
+    by its own bin; a bin with too little history, and an unknown stay, use the pool."""
+    short = np.full(40, 30.0)
+    long_ = np.full(40, -60.0)
+    few = np.full(5, 0.0)
+    stays = np.concatenate([np.full(40, 60.0), np.full(40, 11 * 60.0), np.full(5, 5 * 60.0)])
+    m = DepartureModel(np.concatenate([short, long_, few]), stays, min_history=20)
+    s = m.survival(np.array([-120.0, -120.0, -120.0, -120.0]), np.array([0.0, 80.0]),
+                   stay_min=np.array([90.0, 12 * 60.0, 5.5 * 60.0, np.nan]))
+    assert s[0].tolist() == [1.0, 1.0]  # 2 h before its announcement: short stays all overrun
+    assert s[1].tolist() == [1.0, 0.0]  # long stays are gone 60 min before theirs
+    pooled = 45 / 85  # of the 85 in the pool, 40 short and 5 on time are still there 40 min before
+    assert s[2] == pytest.approx([1.0, pooled]) and s[3] == pytest.approx([1.0, pooled])
+    assert m.reestimate(np.array([10.0]), floor_min=1.0, stay_min=np.array([60.0]))[0] == pytest.approx(20.0)
+    # no stays: one pooled history, as before
+    p = DepartureModel(np.concatenate([short, long_, few]), min_history=20)
+    assert np.array_equal(p.survival(np.array([-120.0]), np.array([0.0, 80.0])),
+                          m.survival(np.array([-120.0]), np.array([0.0, 80.0]), stay_min=np.array([np.nan])))
+    m.add(np.full(30, -30.0), np.full(30, 5 * 60.0))  # the 4-6 h bin fills up: its own 35 now
+    s = m.survival(np.array([-120.0]), np.array([0.0, 100.0]), stay_min=np.array([300.0]))
+    assert s[0, 1] == pytest.approx(5 / 35)  # 20 min before: only the 5 on time are left
+
+
 def test_sorted_baselines_by_hand():
     from evsim.mechanisms.baselines import allocate_in_order, equal_share
     need = np.array([5.0, 3.0, 4.0])

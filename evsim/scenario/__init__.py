@@ -68,6 +68,7 @@ class Scenario:
     # departure overruns (actual - announced) [min] of sessions that ended before the run: the
     # departure model's history (evsim.departures)
     history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    history_announced_stay_min: np.ndarray | None = None  # their announced stays [min]; None: unknown
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
     battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
@@ -107,7 +108,8 @@ def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
 
 
 def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng: np.random.Generator,
-                    treatments: dict[str, int]) -> tuple[pd.DataFrame, np.ndarray]:
+                    treatments: dict[str, int], stays: np.ndarray | None = None
+                    ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray | None]:
     """What the market is told of departures (``scenario.departure_info``): the announcements as
     they are; ``actual``, the real departures (an upper bound: no information is that good); or,
     for generated sessions, ``noise``: announcements off by overruns drawn from the ACN-Data
@@ -115,7 +117,7 @@ def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng:
     s = sessions.copy()
     if info == "actual":
         s["announced_departure_min"] = s["departure_min"]
-        return s, np.zeros(0)
+        return s, np.zeros(0), None
     if info == "noise":
         d = acn_overruns_min()
         draw = d[rng.integers(0, d.size, size=len(s))]
@@ -123,8 +125,8 @@ def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng:
         low = s["arrival_min"].to_numpy() + 1
         treatments["noise_announcement_moved_after_arrival"] = int(np.sum(announced < low))
         s["announced_departure_min"] = np.maximum(announced, low)
-        return s, d.copy()
-    return s, history
+        return s, d.copy(), None  # drawn whatever the stay: the pooled history is theirs
+    return s, history, stays
 
 
 _SOURCE_COLUMNS = ("arrival_min", "departure_min", "announced_departure_min", "energy_kwh", "p_max_kw")
@@ -173,7 +175,10 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
     got = source().sessions(cfg, rng, duration_min)
     sessions, start, treatments = _source_frame(got.sessions, source), got.start, dict(got.treatments)
     history, n_plugs_default = got.history_overrun_min, got.n_plugs
-    sessions, history = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments)
+    stays = getattr(got, "history_announced_stay_min", None)
+    if stays is not None and np.asarray(stays).size != np.asarray(history).size:
+        stays = None  # a source of one's own that gives them for some sessions only: pooled
+    sessions, history, stays = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments, stays)
 
     late = sessions["arrival_min"].to_numpy() >= duration_min
     if late.any():
@@ -230,7 +235,8 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
-        history_overrun_min=history, time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
+        history_overrun_min=history, history_announced_stay_min=stays,
+        time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
         start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
     )
 

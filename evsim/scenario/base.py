@@ -138,6 +138,7 @@ class SourceSessions:
     start: pd.Timestamp | None = None
     history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     treatments: dict[str, int] = field(default_factory=dict)
+    history_announced_stay_min: np.ndarray | None = None  # the history's announced stays; None: unknown
 
 
 class ScenarioSource:

@@ -95,7 +95,8 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     (``"delivered"``, what ACN's own controller delivered, as peers evaluate on). Returns
     (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
     ["history_overrun_min"]`` holds ``departure - estimated_departure`` [min] of the file's sessions
-    that ended before the run starts (the departure model's history, `evsim.departures`).
+    that ended before the run starts (the departure model's history, `evsim.departures`), and
+    ``["history_announced_stay_min"]`` their ``estimated_departure - arrival``.
     """
     path = Path(path)
     df = _read(path)
@@ -157,6 +158,8 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     ended = (departure < start).to_numpy() & (estimate > arrival).to_numpy()
     sessions.attrs["history_overrun_min"] = (
         (departure[ended] - estimate[ended]).dt.total_seconds().to_numpy() / 60.0)
+    sessions.attrs["history_announced_stay_min"] = (
+        (estimate[ended] - arrival[ended]).dt.total_seconds().to_numpy() / 60.0)
     return sessions, treatments, start, n_plugs
 
 
@@ -279,10 +282,11 @@ class AcnSource(ScenarioSource):
         sessions, treatments, start, n_plugs = load_acn(path, cfg.date, cfg.start_hour, cfg.timezone, duration_min,
                                                         float(cfg.ev.p_max_kw), str(cfg.request))
         history = np.asarray(sessions.attrs.get("history_overrun_min", np.zeros(0)), dtype=float)
+        stays = np.asarray(sessions.attrs.get("history_announced_stay_min", np.zeros(0)), dtype=float)
         if cfg.ev.p_max_choices_kw:
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
         return SourceSessions(sessions, n_plugs=n_plugs, start=start, history_overrun_min=history,
-                              treatments=treatments)
+                              history_announced_stay_min=stays, treatments=treatments)
 
 
 @dataclass

@@ -32,7 +32,7 @@ import numpy as np
 import simpy
 
 from evsim.battery import power_limit_kw
-from evsim.departures import DepartureModel
+from evsim.departures import STAY_BINS_H, DepartureModel
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost, stay_slots, time_preference_value
 from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
@@ -92,6 +92,7 @@ class World:
     def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
                  horizon: str = "latest_departure", horizon_slots: int = 96,
                  initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH, departure_risk: str = "early_value",
+                 departure_stay_bins_h=STAY_BINS_H,
                  on_solver_failure: str = "fallback", progress: str = "never"):
         self.sc = scenario
         self.mechanism = mechanism
@@ -128,7 +129,8 @@ class World:
         # sessions that have already ended (evsim.departures); never a session's real departure
         self.departure_risk = departure_risk
         self.time_preference = float(scenario.time_preference_c_per_kwh_h)
-        self.departures = DepartureModel(scenario.history_overrun_min)
+        self.departures = DepartureModel(scenario.history_overrun_min, scenario.history_announced_stay_min,
+                                         stay_bins_h=departure_stay_bins_h)
         self._ended: list[int] = []  # sessions left since the model was last updated
         self.env = simpy.Environment()
         self._applied: _Applied | None = None
@@ -179,13 +181,15 @@ class World:
         end, frac = self.end_slot[rows], self.end_fraction[rows]
         if self._ended:
             done = np.asarray(self._ended)
-            self.departures.add(self.leave[done] - self.announced[done])
+            self.departures.add(self.leave[done] - self.announced[done], self.announced[done] - self.arrival[done])
             self._ended.clear()
         now = k * self.sc.dt_min
         over = self.announced[rows] <= now
         if np.any(over):
             elapsed = now - self.announced[rows[over]]
-            until = now + np.ceil(self.departures.reestimate(elapsed, floor_min=self.sc.dt_min)).astype(np.int64)
+            stay = self.announced[rows[over]] - self.arrival[rows[over]]
+            until = now + np.ceil(self.departures.reestimate(elapsed, floor_min=self.sc.dt_min,
+                                                             stay_min=stay)).astype(np.int64)
             e2, f2 = stay_slots(until, self.sc.dt_min, self.sc.n_slots)
             end, frac = end.copy(), frac.copy()
             end[over], frac[over] = e2, f2
@@ -209,7 +213,8 @@ class World:
                                       self.sc.dt_h)
         if self.departure_risk == "early_value" and self.departures.trusted():
             now = k * self.sc.dt_min
-            s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min)
+            s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min,
+                                         stay_min=self.announced[rows] - self.arrival[rows])
             s_last = np.clip(s[np.arange(rows.size), last], 1e-3, 1.0)
             value += np.maximum(self.pi_c_per_kwh * (s - s_last[:, None]), 0.0)
             if np.any(s_last < 1.0):
