@@ -12,6 +12,7 @@ import pytest
 from conftest import ROOT
 
 from evsim.app import run
+from evsim.errors import DataError
 from evsim.scenario.traces import ACN_BUNDLED
 
 QUIET = ["output.figures=false", "output.progress=never"]
@@ -120,3 +121,19 @@ def test_pilot_rules_keep_the_node_limits(compose, tmp_path, pilot):
                     *QUIET), tmp_path)
     assert not _over(pd.read_parquet(tmp_path / "nodes.parquet")).any()
     assert r.summary["counts"].get("setpoints_rounded_down_by_pilot", 0) > 0
+
+
+def test_a_trace_sits_on_its_stations(compose, tmp_path):
+    """A user's trace with a station_id column on the Caltech network: each session on its EVSE;
+    a station the network lacks is one error naming it."""
+    csv = tmp_path / "t.csv"
+    pd.DataFrame({"arrival": [0, 10, 20], "departure": [300, 400, 500], "energy_kwh": [10.0, 12.0, 8.0],
+                  "station_id": ["CA-322", "CA-304", "CA-307"]}).to_csv(csv, index=False)
+    r = run(compose("scenario=trace", f"scenario.path={csv}", "scenario.duration_h=10", "network=acn_caltech",
+                    *QUIET), tmp_path / "r", write=False)
+    assert r.sessions["evse"].tolist() == ["CA-322", "CA-304", "CA-307"]
+    pd.DataFrame({"arrival": [0], "departure": [300], "energy_kwh": [10.0], "station_id": ["X-1"]}).to_csv(
+        csv, index=False)
+    with pytest.raises(DataError, match="station_id 'X-1'"):
+        run(compose("scenario=trace", f"scenario.path={csv}", "scenario.duration_h=10", "network=acn_caltech",
+                    *QUIET), tmp_path / "r2", write=False)

@@ -182,8 +182,9 @@ def acn_overruns_min() -> np.ndarray:
 def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: np.ndarray | float
                ) -> tuple[pd.DataFrame, pd.Timestamp | None]:
     """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional
-    ``session_id``, ``announced_departure``, ``p_max_kw``, and for ``scenario.ev.battery=taper``
-    ``capacity_kwh`` and ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
+    ``session_id``, ``announced_departure``, ``p_max_kw``, ``station_id`` (the EVSE, for a network
+    whose EVSEs are named), and for ``scenario.ev.battery=taper`` ``capacity_kwh`` and
+    ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
 
     Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
     counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
@@ -238,6 +239,8 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
             raise DataError(f"{path}: row {r + 2}, column 'soc_arrival': {float(soc[r])!r} is above 1 "
                             "(a state of charge, 0..1)")
         battery["soc_arrival"] = soc
+    if "station_id" in df.columns:
+        battery["station_id"] = df["station_id"].astype(str).to_numpy()
     sessions = pd.DataFrame({
         "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
         "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max, **battery,
