@@ -276,13 +276,7 @@ class LagrangianMPC:
             same = np.sign(loop.r) == np.sign(r_before)
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
-            # damping follows the step the line search kept: long steps that had to be cut
-            # back mean the local model is poor (kinks ahead), full steps that it is good, and
-            # steps that had to be stretched that it is too damped
-            if t < 0.5:
-                mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
-            else:
-                mu_rel = max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
+            mu_rel = _damping(mu_rel, t)
 
     def _projected_newton(self, loop: _PriceLoop) -> None:
         """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
@@ -321,8 +315,7 @@ class LagrangianMPC:
                 best, t = self._line_search(loop, d, slope0, t_first, lo, hi)
                 loop.accept(*best, record=False)
                 t_first = min(1.0, 3.0 * t)
-                mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(
-                    mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
+                mu_rel = _damping(mu_rel, t)
                 continue
             t, accepted = 1.0, None
             D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
@@ -474,6 +467,15 @@ class LagrangianMPC:
             loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
             history.append(loop.D)
         self._alpha = alpha
+
+
+def _damping(mu_rel: float, t: float) -> float:
+    """The next Levenberg-Marquardt damping from the step the line search kept: long steps that
+    had to be cut back mean the local model is poor (kinks ahead), full steps that it is good,
+    and steps that had to be stretched that it is too damped."""
+    if t < 0.5:
+        return min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
+    return max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
 
 
 class _PriceLoop:
