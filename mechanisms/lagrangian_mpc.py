@@ -235,7 +235,10 @@ class LagrangianMPC:
         the price is the DSO's marginal cost ``2 a g + b``, bounded on the range of ``g``; where it
         is at its upper limit the price is what the EVs bid for the last kW, at most their price
         cap (`evsim.formulation.price_cap`); at its lower limit any price up to the marginal cost
-        clears the slot. The storage moves ``g``, not the price, so it adds only its power range."""
+        clears the slot. The storage moves ``g``, not the price, so it adds its power range; and
+        where it must discharge through the station (no export) more than the EVs can take, the
+        price falls to what its penalty makes that power worth, at most ``2 rho capacity delta dt
+        H`` per kW below."""
         st = problem.storage
         g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
         ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
@@ -243,8 +246,9 @@ class LagrangianMPC:
             ev_max += float(np.max(problem.early_value_c_per_kwh * problem.eta[:, None], initial=0.0))
         pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
         hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + 1.0
+        dump = 2.0 * st.rho * st.capacity_kwh * st.delta * problem.dt_h * problem.horizon if st else 0.0
         lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
-                                               - pi_eta - 1.0)
+                                               - pi_eta - dump - 1.0)
         return lo, hi
 
     def _newton(self, loop: _PriceLoop) -> None:
@@ -296,8 +300,13 @@ class LagrangianMPC:
         c = loop.nodes.coeff
         c_min = np.where(c > 0, c, np.inf).min(axis=1, initial=np.inf)
         span = np.where(np.isfinite(c_min), (hi_e - lo_e) / np.where(np.isfinite(c_min), c_min, 1.0), 0.0)
+        # a node that carries every EV with coefficient 1 and is no tighter than the station is
+        # the station limit again: its price and the energy price would be perfect substitutes
+        # (a flat dual along lambda + t, mu - t), so it stays at 0
+        every = np.all(loop.nodes.row_coeff == 1.0, axis=1) if problem.n_ev else np.ones(loop.K, dtype=bool)
+        same = every[:, None] & (loop.nodes.limit_kw >= problem.p_l_max_kw[None, :])
         lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
-        hi = np.concatenate([np.full(H, hi_e), np.repeat(span, H)])
+        hi = np.concatenate([np.full(H, hi_e), np.where(same, 0.0, span[:, None]).ravel()])
         mu_rel = 1e-8
         t_first = 1.0
         alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
@@ -317,21 +326,13 @@ class LagrangianMPC:
                 t_first = min(1.0, 3.0 * t)
                 mu_rel = _damping(mu_rel, t)
                 continue
-            t, accepted = 1.0, None
             D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
-            for _ in range(40):
-                trial = np.clip(y + t * d, lo, hi)
-                pred = float(g @ (trial - y))  # first-order change of D along the arc
-                if not pred < 0:
-                    break  # no descent along the arc: a (numerically) optimal point
-                f_t, o_t, r_t, _ = loop.probe(trial)
-                D_t = loop.dual(trial, f_t, o_t)
-                if D_t <= D + 1e-4 * pred or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
-                    accepted = (trial, f_t, o_t, r_t, D_t)
-                    break
-                denom = 2.0 * (D_t - D - pred)
-                t_new = -pred * t / denom if denom > 0 else 0.5 * t
-                t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+            accepted, t = self._armijo(loop, d, D, lo, hi)
+            if accepted is None:
+                # the Newton arc does not descend where the search ends (its entries need not
+                # each descend, and the box cuts them unevenly): the projected gradient's arc,
+                # on which every price moves against its gradient, once
+                accepted, t = self._armijo(loop, np.clip(y - alpha * g, lo, hi) - y, D, lo, hi)
             if accepted is None:
                 break
             loop.accept(*accepted, record=False)
@@ -339,6 +340,26 @@ class LagrangianMPC:
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
+
+    def _armijo(self, loop: _PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.ndarray):
+        """Backtracking along the projected arc ``P(y + t d)`` from ``t = 1`` (safeguarded quadratic
+        interpolation) until the dual falls by 1e-4 of its first-order prediction; the accepted
+        point (prices and responses) and its step, or None where the arc stops descending."""
+        y, g = loop.lam, loop.r
+        t = 1.0
+        for _ in range(40):
+            trial = np.clip(y + t * d, lo, hi)
+            pred = float(g @ (trial - y))  # first-order change of D along the arc
+            if not pred < 0:
+                return None, t
+            f_t, o_t, r_t, _ = loop.probe(trial)
+            D_t = loop.dual(trial, f_t, o_t)
+            if D_t <= D + 1e-4 * pred or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
+                return (trial, f_t, o_t, r_t, D_t), t
+            denom = 2.0 * (D_t - D - pred)
+            t_new = -pred * t / denom if denom > 0 else 0.5 * t
+            t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+        return None, t
 
     def _active_direction(self, loop: _PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray):
         """The Newton direction with Bertsekas's active set: prices that the step would push
@@ -354,7 +375,7 @@ class LagrangianMPC:
             if not cross.any():
                 break
             to_bound |= cross
-        if not float(g @ (np.clip(y + d, lo, hi) - y)) < 0:
+        if not (float(g @ d) < 0 and float(g @ (np.clip(y + d, lo, hi) - y)) < 0):
             d = np.clip(y - alpha * g, lo, hi) - y
         return d, flat
 
@@ -372,8 +393,8 @@ class LagrangianMPC:
             Hm = 0.5 * (Hm + Hm.T)
             diag = np.diag(Hm)
 
-            def block(idx):
-                return Hm[np.ix_(idx, idx)]
+            def block(idx, cols=None):
+                return Hm[np.ix_(idx, idx if cols is None else cols)]
         scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
         if to_bound is not None:
@@ -381,16 +402,24 @@ class LagrangianMPC:
         flat = (diag <= 1e-9 * scale) & ~held
         curved = ~flat & ~held
         d = np.zeros(lam.size)
+        rhs = r
+        if to_bound is not None and to_bound.any():
+            # prices sent to their bound move the others' gradient too (substitutes: an energy
+            # price and the congestion price of a node over the same EVs): H_FB d_B
+            d[to_bound] = np.where(r > 0, lo, hi)[to_bound] - lam[to_bound]
+            tb = np.flatnonzero(to_bound)
+            rhs = r.copy()
+            rest = np.flatnonzero(curved)
+            if rest.size:
+                rhs[rest] += block(rest, tb) @ d[tb]
         if np.any(curved):
             idx = np.flatnonzero(curved)
             sub = block(idx) + mu_rel * scale * np.eye(idx.size)
             try:
-                d[idx] = -np.linalg.solve(sub, r[idx])
+                d[idx] = -np.linalg.solve(sub, rhs[idx])
             except np.linalg.LinAlgError:
-                d[idx] = -r[idx] / np.maximum(diag[idx], 1e-12 * scale)
+                d[idx] = -rhs[idx] / np.maximum(diag[idx], 1e-12 * scale)
         d[flat] = -alpha[flat] * r[flat]
-        if to_bound is not None:
-            d[to_bound] = np.where(r > 0, lo, hi)[to_bound] - lam[to_bound]
         if problem.storage is None:
             # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
             # sits at a station limit because of it) jumps to that marginal cost, where the DSO
@@ -618,14 +647,17 @@ class _NodeHessian:
         diag = ((C * C) @ J[:, np.arange(H), np.arange(H)]).ravel()
         diag[:H] += np.diag(self.dso)
 
-        def block(idx: np.ndarray) -> np.ndarray:
+        def block(idx: np.ndarray, cols: np.ndarray | None = None) -> np.ndarray:
+            """The Hessian's rows ``idx`` and columns ``cols`` (``idx``: the symmetric block)."""
+            square = cols is None
+            cols = idx if square else cols
             a, t = idx // H, idx % H
-            Ca = C[a]  # (m, G)
-            M = np.einsum("eg,fg,gef->ef", Ca, Ca, J[:, t][:, :, t])
-            e0 = np.flatnonzero(a == 0)
-            if e0.size:
-                M[np.ix_(e0, e0)] += self.dso[np.ix_(t[e0], t[e0])]
-            return 0.5 * (M + M.T)
+            b, u = cols // H, cols % H
+            M = np.einsum("eg,fg,gef->ef", C[a], C[b], J[:, t][:, :, u])
+            e0, f0 = np.flatnonzero(a == 0), np.flatnonzero(b == 0)
+            if e0.size and f0.size:
+                M[np.ix_(e0, f0)] += self.dso[np.ix_(t[e0], u[f0])]
+            return 0.5 * (M + M.T) if square else M
 
         return diag, block
 
