@@ -188,9 +188,7 @@ class EvFleet:
         if self._part.size:
             sf = s_k.copy()
             sf[self._part, self._last[self._part]] /= self._f_part
-        nodes = self.problem.nodes
-        onehot = (np.arange(nodes.coeff.shape[1])[:, None] == nodes.group[self._idx][None, :]).astype(np.float64)
-        return onehot @ sf
+        return self.problem.nodes.group_sums(sf, rows=self._idx)
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``, at

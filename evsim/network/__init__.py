@@ -193,9 +193,9 @@ class NodeLimits:
         """``(K, n)`` each EV's coefficient on each node."""
         return self.coeff[:, self.group]
 
-    def group_sums(self, x: np.ndarray) -> np.ndarray:
-        """``(G, ...)`` the sums of ``x`` (one row per EV) over each group."""
-        return self._onehot @ x
+    def group_sums(self, x: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """``(G, ...)`` the sums of ``x`` (one row per EV, or per EV of ``rows``) over each group."""
+        return (self._onehot if rows is None else self._onehot[:, rows]) @ x
 
     def loads(self, p_kw: np.ndarray) -> np.ndarray:
         """``(K, H)`` the nodes' loads of the EVs' powers ``p_kw`` ``(n, H)`` (or ``(n,)``)."""
