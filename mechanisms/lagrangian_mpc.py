@@ -216,16 +216,11 @@ class LagrangianMPC:
     def _hessian(fleet, offer) -> np.ndarray:
         """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports:
         ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` for the EVs."""
-        s = fleet.sens
-        H = s.shape[1]
-        jac = offer.jacobian
-        Hm = np.array(jac, dtype=float) if jac.ndim == 2 else np.diag(jac)
+        H = fleet.sens.shape[1]
+        Hm = LagrangianMPC._dso_jacobian(offer)
         Hm[np.diag_indices(H)] += fleet.sens_price
-        b = fleet.binding
-        if np.any(b):
-            S = fleet.sens_energy[b]
-            ok = S > 0
-            V = s[b][ok] / np.sqrt(S[ok])[:, None]
+        if np.any(fleet.binding):
+            _, V = _rank_one_rows(fleet)
             Hm -= V.T @ V
         return Hm
 
@@ -369,8 +364,9 @@ class LagrangianMPC:
         does not."""
         y, g = loop.lam, loop.r
         to_bound = np.zeros(y.size, dtype=bool)
+        parts = self._hessian_parts(loop)  # one Hessian for the re-solves
         for _ in range(4):
-            d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound)
+            d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound, parts)
             cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
             if not cross.any():
                 break
@@ -379,22 +375,28 @@ class LagrangianMPC:
             d = np.clip(y - alpha * g, lo, hi) - y
         return d, flat
 
+    def _hessian_parts(self, loop: _PriceLoop):
+        """The dual Hessian at the loop's point as its diagonal and a function of (rows[, columns])
+        that gives a block of it (`_NodeHessian` with node limits, `_hessian` without)."""
+        if loop.K:
+            return _NodeHessian(loop, self._dso_jacobian(loop.offer)).parts()
+        Hm = self._hessian(loop.fleet, loop.offer)
+        Hm = 0.5 * (Hm + Hm.T)
+
+        def block(idx, cols=None):
+            return Hm[np.ix_(idx, idx if cols is None else cols)]
+        return np.diag(Hm), block
+
     def _newton_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
-                          alpha: np.ndarray, to_bound: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                          alpha: np.ndarray, to_bound: np.ndarray | None = None,
+                          parts=None) -> tuple[np.ndarray, np.ndarray]:
         """The damped Newton direction on the slots with curvature, a scaled gradient step on the
         flat ones (none on slots held at the price box; ``to_bound``: entries that go to their
-        bound); and which slots were flat."""
+        bound); and which slots were flat. ``parts``: the Hessian's (`_hessian_parts`), when the
+        caller has them."""
         problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
         H = problem.horizon
-        if loop.K:
-            diag, block = _NodeHessian(loop, self._dso_jacobian(offer)).parts()
-        else:
-            Hm = self._hessian(loop.fleet, offer)
-            Hm = 0.5 * (Hm + Hm.T)
-            diag = np.diag(Hm)
-
-            def block(idx, cols=None):
-                return Hm[np.ix_(idx, idx if cols is None else cols)]
+        diag, block = parts if parts is not None else self._hessian_parts(loop)
         scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
         if to_bound is not None:
@@ -496,6 +498,15 @@ class LagrangianMPC:
             loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
             history.append(loop.D)
         self._alpha = alpha
+
+
+def _rank_one_rows(fleet):
+    """The binding EVs with a curve that moves (``S > 0``) and their rank-one terms of the dual
+    Hessian, ``s_i / sqrt(S_i)`` (one row each)."""
+    rows = np.flatnonzero(fleet.binding)
+    S = fleet.sens_energy[rows]
+    ok = S > 0
+    return rows[ok], fleet.sens[rows[ok]] / np.sqrt(S[ok])[:, None]
 
 
 def _damping(mu_rel: float, t: float) -> float:
@@ -630,12 +641,8 @@ class _NodeHessian:
         self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
         J = np.zeros((G, H, H))
         J[:, np.arange(H), np.arange(H)] = fleet.sens_price_groups
-        b = fleet.binding
-        if np.any(b):
-            S = fleet.sens_energy[b]
-            ok = S > 0
-            rows = np.flatnonzero(b)[ok]
-            V = fleet.sens[rows] / np.sqrt(S[ok])[:, None]
+        if np.any(fleet.binding):
+            rows, V = _rank_one_rows(fleet)
             grp = nodes.group[rows]
             for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
                 Vg = V[grp == g]

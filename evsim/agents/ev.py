@@ -101,11 +101,7 @@ class EvFleet:
         """The multiplier at which every entry of the window would be free at its mean price
         (``lam``: one price vector, or one row per active EV)."""
         win = self._win
-        if lam.ndim == 2:
-            mean = np.cumsum(lam, axis=1)[np.arange(win.size), win - 1] / win
-        else:
-            mean = np.cumsum(lam)[win - 1] / win
-        return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - mean
+        return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - _window_mean(lam, win)
 
     def _start(self, lam, nu0, lam0):
         """Initial multipliers: the caller's (shifted by the window's mean price change), the

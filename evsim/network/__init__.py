@@ -130,12 +130,6 @@ class Network:
             treatments["sessions_placed_on_a_drawn_evse"] = n
         return rng.integers(0, len(self.evse_ids), size=n).astype(np.int64)
 
-    def describe(self) -> pd.DataFrame:
-        """One row per node: name, parent, limit (its daily minimum) and the EVSEs it carries."""
-        carried = [(self.coeff[k][self.evse_group] > 0).sum() for k in range(self.n_nodes)]
-        return pd.DataFrame({"node": list(self.node_names), "parent": list(self.node_parents),
-                             "limit_kw": self.limit_profile_kw.min(axis=1), "evses": carried})
-
 
 @dataclass(frozen=True, slots=True, eq=False)
 class NodeLimits:
