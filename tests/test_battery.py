@@ -91,18 +91,6 @@ def test_the_curve_costs_energy_the_ideal_battery_gets(compose):
     assert "soc" not in ideal.ev_slots.columns and "battery_curve_shortfall_kwh" not in ideal.summary
 
 
-@pytest.mark.parametrize("override,match", [
-    ("scenario.ev.battery=magic", "scenario.ev.battery='magic' is invalid: allowed: ideal, taper"),
-    ("scenario.ev.taper_soc=1.2", "scenario.ev.taper_soc=1.2 is invalid: must be in \\(0, 1\\)"),
-    ("scenario.ev.battery_capacity_weights=[1,2]", "scenario.ev.battery_capacity_weights=\\[1.0, 2.0\\] is invalid"),
-])
-def test_bad_battery_settings_are_one_line(compose, override, match):
-    from evsim.app import run
-    from evsim.errors import ConfigError
-    with pytest.raises(ConfigError, match=match):
-        run(compose(override), "unused", write=False)
-
-
 def test_a_trace_gives_its_own_batteries(compose, tmp_path):
     from evsim.app import run
     from evsim.errors import DataError

@@ -41,6 +41,14 @@ BAD = [
      "scenario.timezone='Mars/Olympus' is invalid: must be an IANA"),
     (["scenario.dso.price_tz=Nowhere/Else"], "scenario.dso.price_tz='Nowhere/Else'"),
     (["scenario=acn_caltech", "scenario.n_days=200"], "scenario.n_days=200 is invalid: .* at most 62 day"),
+    (["scenario.ev.battery=magic"], "scenario.ev.battery='magic' is invalid: allowed: ideal, taper"),
+    (["scenario.ev.taper_soc=1.2"], "scenario.ev.taper_soc=1.2 is invalid: must be in \\(0, 1\\)"),
+    (["scenario.ev.battery_capacity_weights=[1,2]"], "scenario.ev.battery_capacity_weights=\\[1.0, 2.0\\] is invalid"),
+    (["scenario.evse.pilot=magic"], "scenario.evse.pilot='magic' is invalid: allowed: continuous, deadband, steps"),
+    (["scenario.evse.voltage_v=0"], "scenario.evse.voltage_v=0"),
+    (["scenario.ev.car_p_max_weights=[1]"], "scenario.ev.car_p_max_weights=\\[1.0\\] is invalid"),
+    (["market.departure_stay_bins_h=[4,2]"], "market.departure_stay_bins_h=\\[4.0, 2.0\\] is invalid: increasing"),
+    (["network=feeders", "network.nodes.0.limit_share=-1"], "network.nodes\\[0\\].limit_share=-1.0 is invalid"),
 ]
 
 

@@ -53,15 +53,3 @@ def test_the_car_caps_the_charger(compose):
     np.testing.assert_allclose(capped.sessions["p_max_kw"], np.minimum(free.sessions["p_max_kw"], 3.7))
     assert capped.summary["data_treatments"]["sessions_limited_by_their_car"] == int(
         np.sum(free.sessions["p_max_kw"] > 3.7))
-
-
-@pytest.mark.parametrize("override,match", [
-    ("scenario.evse.pilot=magic", "scenario.evse.pilot='magic' is invalid: allowed: continuous, deadband, steps"),
-    ("scenario.evse.voltage_v=0", "scenario.evse.voltage_v=0"),
-    ("scenario.ev.car_p_max_weights=[1]", "scenario.ev.car_p_max_weights=\\[1.0\\] is invalid"),
-])
-def test_bad_charger_settings_are_one_line(compose, override, match):
-    from evsim.app import run
-    from evsim.errors import ConfigError
-    with pytest.raises(ConfigError, match=match):
-        run(compose(override), "unused", write=False)
