@@ -24,13 +24,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 __all__ = [
-    "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate",
-    "unmet_rate", "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "WelfareParts",
-    "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit", "time_preference_value",
-    "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH", "PAPER_PI_C_PER_KWH",
-    "INITIAL_PRICE_C_PER_KWH",
+    "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate", "unmet_rate",
+    "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "storage_qp", "StorageQP",
+    "WelfareParts", "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit",
+    "time_preference_value", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH",
+    "PAPER_PI_C_PER_KWH", "INITIAL_PRICE_C_PER_KWH",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]
@@ -117,6 +118,39 @@ def storage_qp_blocks(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_
     P = 2.0 * np.block([[a * I, -a * I], [-a * I, a * I + storage.rho * (K.T @ K)]])
     c_s = -b - 2.0 * storage.rho * (storage.x_kwh - storage.x_ref_kwh) * K.sum(axis=0)
     return StorageBlocks(K=K, P=P, c_l=b.copy(), c_s=c_s)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StorageQP:
+    """The same objective as `StorageBlocks`, as a QP in ``z = [P_l; P_s; x]`` with the state of
+    charge as variables (every matrix banded: a sparse solve is ``O(H)``; the DSO's response)::
+
+        min  1/2 z' P z + c_l' P_l + c_s' P_s + c_x' x   (+ constants)
+        s.t. A z = b:  x_tau - x_tau-1 + delta dt P_s,tau = 0,  x_-1 = x_0
+
+    ``P = 2 [[a I, -a I, 0], [-a I, a I, 0], [0, 0, rho I]]`` (``a g^2`` with ``g = P_l - P_s``,
+    ``rho (x - x_ref)^2``), ``c_l = b``, ``c_s = -b``, ``c_x = -2 rho x_ref``."""
+
+    P: sp.csc_matrix  # (3H, 3H)
+    c_l: np.ndarray  # (H,)
+    c_s: np.ndarray  # (H,)
+    c_x: np.ndarray  # (H,)
+    A: sp.csc_matrix  # (H, 3H) the state-of-charge dynamics
+    b: np.ndarray  # (H,)
+
+
+def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: float) -> StorageQP:
+    """The DSO's cost and storage penalty as a QP in ``[P_l; P_s; x]`` (`StorageQP`)."""
+    b = np.asarray(b_c_per_kwh, dtype=np.float64)
+    H = b.size
+    a = a_c_per_kw2h
+    I = sp.identity(H, format="csc")
+    P = 2.0 * sp.bmat([[a * I, -a * I, None], [-a * I, a * I, None], [None, None, storage.rho * I]], format="csc")
+    A = sp.bmat([[sp.csc_matrix((H, H)), storage.delta * dt_h * I, I - sp.eye(H, k=-1, format="csc")]],
+                format="csc")
+    rhs = np.zeros(H)
+    rhs[0] = storage.x_kwh
+    return StorageQP(P=P, c_l=b.copy(), c_s=-b, c_x=np.full(H, -2.0 * storage.rho * storage.x_ref_kwh), A=A, b=rhs)
 
 
 def entry_weights(window, last_fraction, horizon: int) -> np.ndarray:

@@ -17,8 +17,12 @@ Price rules (``price_rule``):
 - ``newton`` (default): a projected Newton step on the dual with a line search on D. Besides
   its curve, each EV reports the curve's price sensitivity (one more float per slot of its
   window) and the DSO its offer's Jacobian; the aggregator sums them into the dual Hessian
-  ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). No step to tune,
-  and a handful of rounds per slot from 1 EV to 10,000 (docs/mechanisms.md has measurements).
+  ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). Without storage
+  the step minimises a model of the dual in which the DSO's offer (a clipped line per slot,
+  whose curve the DSO reports once) is exact and only the EVs' part is linearised: the kinks at
+  the station limits no longer throw the step out by orders of magnitude (issue 16's families:
+  median 55 -> 15 rounds). No step to tune, and a handful of rounds per slot from 1 EV to
+  10,000 (docs/mechanisms.md has measurements).
 - ``bb``: spectral projected gradient, Barzilai-Borwein steps with a non-monotone line search
   on D (Birgin, Martinez & Raydan 2000): curves only, no tuning, but many more rounds.
 
@@ -52,7 +56,7 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
-from evsim.formulation import marginal_cost, price_cap
+from evsim.formulation import dso_cost_rate, marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
@@ -65,6 +69,7 @@ COLD_STARTS = ("spread", "flat")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
 _GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
+_MODEL_ITER = 30  # Newton steps on the aggregator's model of the dual (`LagrangianMPC._dso_model_direction`)
 
 
 def spread_prices(problem: SlotProblem) -> np.ndarray:
@@ -192,7 +197,8 @@ class LagrangianMPC:
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
             floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
-            + (4 * n if cold else 0),  # a cold start's reports: request, window, power limit, efficiency
+            + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
+            + (3 * H + 1 if self._models_dso(problem, loop) else 0),  # the DSO's curve: a, b, limits, once
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
             price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,
@@ -200,6 +206,10 @@ class LagrangianMPC:
         plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
         return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
                             diagnostics=diag, node_price_c_per_kwh=node_price)
+
+    def _models_dso(self, problem: SlotProblem, loop: _PriceLoop) -> bool:
+        """The `newton` rule models the DSO's offer exactly (`_dso_model_direction`): no storage, no nodes."""
+        return self.price_rule == "newton" and problem.storage is None and not loop.K
 
     def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:
         """Floats sent per round beyond prices and curves: the agents' objective values (bb);
@@ -251,18 +261,24 @@ class LagrangianMPC:
 
         The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
         is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
-        regula falsi until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full step passes
-        at once. Slots where no agent responds to its price (every EV at a power limit, the DSO
-        at a station limit) have no curvature; there the direction is the gradient, scaled by the
-        expansion. Prices stay in `price_box`, which contains an optimal price vector.
+        regula falsi (Illinois) until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full
+        step passes at once. Without storage the direction is the minimiser of a model with the
+        DSO's offer exact (`_dso_model_direction`). With storage, slots where no agent responds to
+        its price (every EV at a power limit, the DSO at a station limit) have no curvature; there
+        the direction is the gradient, scaled by the expansion. Prices stay in `price_box`, which
+        contains an optimal price vector.
         """
         problem = loop.problem
         lo, hi = self.price_box(problem, loop.floor)
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
         alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        exact_dso = self._models_dso(problem, loop)
         while not loop.converged and loop.evals < self.max_iter:
-            d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
+            if exact_dso:
+                d, flat = self._dso_model_direction(loop, lo, hi, mu_rel), np.zeros(problem.horizon, dtype=bool)
+            else:
+                d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
             r_before = loop.r
             slope0 = float(loop.r @ d)
             if not slope0 < 0:
@@ -276,6 +292,67 @@ class LagrangianMPC:
             alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             mu_rel = _damping(mu_rel, t)
+
+    def _dso_model_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float) -> np.ndarray:
+        """The step to the minimiser of a model of the dual over the price box: the DSO's part exact,
+        the EVs' linearised from their sensitivities (without storage only).
+
+        Without storage the DSO's offer is a clipped line per slot, ``P_l(lambda) = clip((lambda -
+        b) / 2a, lo, P_l_max)``, known to the aggregator from the DSO's curve (``a``, ``b`` and the
+        station limits, once per slot). Its kinks are where the plain Newton step fails: a slot at
+        the station limit has only the EVs' curvature, often tiny, and the step overshoots the
+        price at which the DSO starts to respond by orders of magnitude. The model is ``m(x) =
+        V(x) - q.x + (x - lambda)' M (x - lambda) / 2`` with ``V`` the DSO's value (its gradient
+        ``P_l``), ``q`` the EVs' load at ``lambda`` and ``M`` their curvature (the dual Hessian
+        less the DSO's Jacobian, damped as the Newton step); it is convex and piecewise
+        quadratic, minimised by projected Newton steps with Armijo backtracking on ``m`` itself
+        (``H x H`` work, no market round). ``m`` agrees with the dual's gradient at ``lambda``, so
+        the step descends the dual wherever it moves."""
+        problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
+        a, b = problem.a_c_per_kw2h, problem.b_c_per_kwh
+        p_lo, p_hi = loop.dso.lo, problem.p_l_max_kw
+        diag, block = self._hessian_parts(loop)
+        scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * a))
+        M = block(np.arange(problem.horizon)) - self._dso_jacobian(offer)
+        M[np.diag_indices_from(M)] += mu_rel * scale
+        q = offer.p_l_kw - r  # the EVs' load
+
+        def model(x):
+            p_l = np.clip((x - b) / (2.0 * a), p_lo, p_hi)
+            dx = x - lam
+            return float(x @ p_l - np.sum(dso_cost_rate(a, p_l, b)) - q @ x + 0.5 * dx @ M @ dx), p_l
+
+        x = lam.copy()
+        m_x, p_l = model(x)
+        tol = 1e-9 * max(1.0, float(np.abs(q).max(initial=0.0)))
+        for _ in range(_MODEL_ITER):
+            grad = p_l - q + M @ (x - lam)
+            free = ~(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))  # not pushed out of the box
+            idx = np.flatnonzero(free)
+            if not idx.size or float(np.abs(grad[idx]).max()) <= tol:
+                break
+            raw = (x[idx] - b[idx]) / (2.0 * a)
+            J = M[np.ix_(idx, idx)]
+            J[np.diag_indices_from(J)] += np.where((raw > p_lo[idx]) & (raw < p_hi[idx]), 1.0 / (2.0 * a),
+                                                   1e-12 * scale)
+            step = np.zeros_like(x)
+            step[idx] = -np.linalg.solve(J, grad[idx])
+            t, moved = 1.0, False
+            for _ in range(40):
+                trial = np.clip(x + t * step, lo, hi)
+                m_t, p_t = model(trial)
+                pred = float(grad @ (trial - x))
+                if pred > -1e-12 * max(1.0, abs(m_x)):  # below the model's rounding: take the step
+                    moved = pred < 0
+                    break
+                if m_t <= m_x + 1e-4 * pred:
+                    moved = m_t < m_x
+                    break
+                t *= 0.5
+            if not moved:
+                break
+            x, m_x, p_l = trial, m_t, p_t
+        return x - lam
 
     def _projected_newton(self, loop: _PriceLoop) -> None:
         """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
@@ -444,7 +521,7 @@ class LagrangianMPC:
         lam = loop.lam
         t_lo, s_lo = 0.0, slope0
         t_hi, s_hi = None, None
-        best = None
+        best, side = None, 0  # side: the end the last evaluation moved (-1 low, +1 high)
         for _ in range(60):
             trial = np.clip(lam + t * d, lo, hi)
             f_t, o_t, r_t, D_t = loop.probe(trial)
@@ -453,12 +530,20 @@ class LagrangianMPC:
             if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= self.tol_kw
                     or loop.evals >= self.max_iter):
                 break
+            # Illinois: an end kept twice in a row has its slope halved, so that regula falsi does
+            # not creep towards a kink of phi' from one side (tens of evaluations at tight limits)
             if slope < 0:
                 t_lo, s_lo = t, slope
+                if side == -1 and s_hi is not None:
+                    s_hi *= 0.5
+                side = -1
                 if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
                     break  # against the price box: no further to go along d
             else:
                 t_hi, s_hi = t, slope
+                if side == 1:
+                    s_lo *= 0.5
+                side = 1
             if t_hi is None:
                 t *= 4.0
             else:  # regula falsi on the monotone phi'

@@ -4,11 +4,13 @@ Given prices ``lambda`` the DSO solves (rate form, `evsim.formulation`; welfare 
 
     max  sum_tau lambda_tau P_l,tau - a g_tau^2 - b_tau g_tau - rho sum_tau (x_tau - x_ref)^2
     s.t. P_l_min <= P_l <= P_l_max,  g = P_l - P_s >= g_min,  P_s_min <= P_s <= P_s_max,
-         x_tau = x_0 - delta dt sum_{j<=tau} P_s,j,  0 <= x_tau <= capacity
+         x_tau = x_tau-1 - delta dt P_s,tau,  0 <= x_tau <= capacity
 
 Without storage the problem separates per slot: ``P_l = clip((lambda - b) / 2a, lo, P_l_max)``.
-With storage it is a strictly convex QP in ``2H`` variables, set up once per slot with PIQP's
-``DenseSolver``; between price iterations only its linear term changes.
+With storage it is a strictly convex QP, kept in ``[P_l; P_s; x]`` with the state of charge as
+variables (`evsim.formulation.storage_qp`: every matrix banded), set up once per slot with PIQP's
+sparse solver; between price rounds only its linear term changes. Its Jacobian ``dP_l/dlambda``
+comes from the same banded KKT system with the active constraints held (a sparse LU).
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from evsim.errors import SolverError
-from evsim.formulation import dso_cost_rate, storage_penalty_rate, storage_qp_blocks
+from evsim.formulation import dso_cost_rate, storage_penalty_rate, storage_qp
 from evsim.market import SlotProblem, storage_trajectory
-from evsim.solvers.piqp_qp import QP, DenseQP, SolverStatus
+from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
 
 __all__ = ["DsoResponse", "DsoAgent"]
 
@@ -40,24 +44,23 @@ class DsoAgent:
         self.problem = problem
         H = problem.horizon
         self.lo = np.maximum(problem.p_l_min_kw, problem.g_min_kw)
-        self.qp: DenseQP | None = None
+        self.qp: ParametricQP | None = None
         if problem.storage is None:
             return
         st = problem.storage
-        blocks = storage_qp_blocks(st, problem.a_c_per_kw2h, problem.b_c_per_kwh, problem.dt_h)
-        K, P, self._c_s = blocks.K, blocks.P, blocks.c_s
-        I = np.eye(H)
-        G = np.block([[I, -I], [np.zeros((H, H)), K]])
-        h_l = np.concatenate([np.full(H, problem.g_min_kw), np.full(H, st.x_kwh - st.capacity_kwh)])
-        h_u = np.concatenate([np.full(H, np.inf), np.full(H, st.x_kwh)])
-        keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
-        G, h_l, h_u = G[keep], h_l[keep], h_u[keep]
-        x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw)])
-        x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw)])
-        c = np.concatenate([blocks.c_l, self._c_s])
-        self._P, self._G, self._h_l, self._h_u, self._x_l, self._x_u = P, G, h_l, h_u, x_l, x_u
-        self.qp = DenseQP(QP(P=P, c=c, G=G, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u),
-                          eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
+        q = storage_qp(st, problem.a_c_per_kw2h, problem.b_c_per_kwh, problem.dt_h)
+        I = sp.identity(H, format="csc")
+        # g = P_l - P_s >= g_min (no row when export is allowed: PIQP warns of rows >= -inf)
+        G = sp.hstack([I, -I, sp.csc_matrix((H, H))], format="csc") if np.isfinite(problem.g_min_kw) else None
+        h_l = np.full(H, problem.g_min_kw) if G is not None else None
+        h_u = np.full(H, np.inf) if G is not None else None
+        x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw), np.zeros(H)])
+        x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw), np.full(H, st.capacity_kwh)])
+        self._c_sx = np.concatenate([q.c_s, q.c_x])
+        self._P_coo, self._A_coo, self._G, self._x_l, self._x_u = q.P.tocoo(), q.A.tocoo(), G, x_l, x_u
+        self.qp = ParametricQP(QP(P=q.P, c=np.concatenate([q.c_l, self._c_sx]), A=q.A, b=q.b, G=G, h_l=h_l,
+                                  h_u=h_u, x_l=x_l, x_u=x_u),
+                               eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
 
     def respond(self, lam: np.ndarray, jacobian: bool = False) -> DsoResponse:
         """The offer for prices ``lam``; with ``jacobian`` also ``dP_l/dlambda`` at that point
@@ -72,37 +75,55 @@ class DsoAgent:
             if jacobian:
                 jac = np.where((raw > self.lo) & (raw < pb.p_l_max_kw), 1.0 / (2.0 * pb.a_c_per_kw2h), 0.0)
         else:
-            res = self.qp.solve(np.concatenate([pb.b_c_per_kwh - lam, self._c_s]))
+            res = self.qp.solve(np.concatenate([pb.b_c_per_kwh - lam, self._c_sx]))
             if res.status is not SolverStatus.SOLVED:
                 raise SolverError("PIQP did not solve the DSO + storage best response",
                                   status=res.status.value, slot=pb.slot, n_ev=pb.n_ev)
             H = pb.horizon
-            p_l, p_s = res.x[:H].copy(), res.x[H:].copy()
+            p_l, p_s = res.x[:H].copy(), res.x[H:2 * H].copy()
             if jacobian:
                 jac = self._qp_jacobian(res.x)
         return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac)
 
     def _qp_jacobian(self, z: np.ndarray, tol: float = 1e-7) -> np.ndarray:
-        """``dP_l/dlambda`` of the QP solution with its active constraints held fixed:
-        solve ``[P C'; C 0] [X; Y] = [E; 0]`` with ``E = d(-c)/dlambda = [I; 0]``."""
+        """``dP_l/dlambda`` of the QP solution with its active constraints held fixed: solve
+        ``[P C'; C 0] [X; Y] = [E; 0]`` with ``E = d(-c)/dlambda = [I; 0; 0]`` and ``C`` the
+        dynamics, the active ``g`` rows and the variables at a bound (banded: a sparse LU)."""
         H = self.problem.horizon
-        P, G, h_l, h_u, x_l, x_u = self._P, self._G, self._h_l, self._h_u, self._x_l, self._x_u
-        Gz = G @ z
 
-        def scale(v):
-            return tol * (1.0 + np.abs(np.where(np.isfinite(v), v, 0.0)))
+        def at(v, bound):
+            return np.isfinite(bound) & (np.abs(v - bound) <= tol * (1.0 + np.abs(np.where(np.isfinite(bound),
+                                                                                            bound, 0.0))))
 
-        act_g = (np.abs(Gz - h_l) <= scale(h_l)) | (np.abs(Gz - h_u) <= scale(h_u))
-        act_x = (np.abs(z - x_l) <= scale(x_l)) | (np.abs(z - x_u) <= scale(x_u))
-        C = np.vstack([G[act_g], np.eye(2 * H)[act_x]])
-        k = C.shape[0]
-        K = np.block([[P, C.T], [C, np.zeros((k, k))]])
-        rhs = np.zeros((2 * H + k, H))
+        n = 3 * H
+        # the constraint rows held, as (row, column, value) triplets: dynamics, g rows, bounds
+        r_c, c_c, v_c = [self._A_coo.row], [self._A_coo.col], [self._A_coo.data]
+        k = H
+        if self._G is not None:
+            tau = np.flatnonzero(at(z[:H] - z[H:2 * H], np.full(H, self.problem.g_min_kw)))
+            rows = k + np.arange(tau.size)
+            r_c += [rows, rows]
+            c_c += [tau, H + tau]
+            v_c += [np.ones(tau.size), -np.ones(tau.size)]
+            k += tau.size
+        var = np.flatnonzero(at(z, self._x_l) | at(z, self._x_u))
+        r_c.append(k + np.arange(var.size))
+        c_c.append(var)
+        v_c.append(np.ones(var.size))
+        k += var.size
+        r_c, c_c, v_c = np.concatenate(r_c), np.concatenate(c_c), np.concatenate(v_c)
+        P = self._P_coo
+        K = sp.csc_matrix((np.concatenate([P.data, v_c, v_c]),
+                           (np.concatenate([P.row, n + r_c, c_c]), np.concatenate([P.col, c_c, n + r_c]))),
+                          shape=(n + k, n + k))
+        rhs = np.zeros((n + k, H))
         rhs[:H] = np.eye(H)
         try:
-            X = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:
-            X = np.linalg.lstsq(K, rhs, rcond=None)[0]
+            X = spla.splu(K).solve(rhs)
+            if not np.all(np.isfinite(X)):
+                raise RuntimeError("singular KKT system")
+        except RuntimeError:  # degenerate active set (dependent rows): least squares
+            X = np.linalg.lstsq(K.toarray(), rhs, rcond=None)[0]
         return X[:H]
 
     def value(self, lam: np.ndarray, p_l: np.ndarray, p_s: np.ndarray) -> float:

@@ -1,0 +1,95 @@
+"""The DSO agent's best response: by hand without storage; with storage against the same QP in
+the other variables (`[P_l; P_s]`, a dense PIQP solve), and its Jacobian against finite
+differences; the aggregator's model step landing on a hand-solved price."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from evsim.agents.dso import DsoAgent
+from evsim.formulation import storage_qp_blocks
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
+from evsim.testing import cold_start_problem
+
+
+def _storage_problem(seed, export=False, rho=1.0):
+    pb = cold_start_problem(np.random.default_rng(seed), 20, "tight", storage=True)
+    st = dataclasses.replace(pb.storage, rho=rho, x_kwh=float(np.random.default_rng(seed).uniform(0, 200)))
+    return dataclasses.replace(pb, storage=st, g_min_kw=-np.inf if export else 0.0)
+
+
+def _dense_reference(pb, lam):
+    """The DSO's QP in ``[P_l; P_s]`` with the state of charge as ``K P_s`` rows (a different
+    formulation of the same problem), solved dense."""
+    st, H = pb.storage, pb.horizon
+    blk = storage_qp_blocks(st, pb.a_c_per_kw2h, pb.b_c_per_kwh, pb.dt_h)
+    I = np.eye(H)
+    G = np.block([[I, -I], [np.zeros((H, H)), blk.K]])
+    h_l = np.concatenate([np.full(H, pb.g_min_kw), np.full(H, st.x_kwh - st.capacity_kwh)])
+    h_u = np.concatenate([np.full(H, np.inf), np.full(H, st.x_kwh)])
+    keep = np.isfinite(h_l) | np.isfinite(h_u)
+    qp = QP(P=blk.P, c=np.concatenate([blk.c_l - lam, blk.c_s]), G=G[keep], h_l=h_l[keep], h_u=h_u[keep],
+            x_l=np.concatenate([pb.p_l_min_kw, np.full(H, st.p_min_kw)]),
+            x_u=np.concatenate([pb.p_l_max_kw, np.full(H, st.p_max_kw)]))
+    res = ParametricQP(qp, eps_abs=1e-11, eps_rel=1e-12, dense=True).solve()
+    assert res.status is SolverStatus.SOLVED
+    return res.x[:H], res.x[H:]
+
+
+def test_without_storage_the_offer_is_the_clipped_marginal_cost_by_hand():
+    pb = dataclasses.replace(cold_start_problem(np.random.default_rng(0), 20, "loose"), storage=None)
+    a, b = pb.a_c_per_kw2h, pb.b_c_per_kwh
+    lam = b + np.linspace(-1.0, 20.0, pb.horizon)
+    r = DsoAgent(pb).respond(lam, jacobian=True)
+    for tau in (0, 40, 95):  # marginal cost 2 a P + b = lambda, inside [0, limit]
+        want = min(max((lam[tau] - b[tau]) / (2 * a), 0.0), pb.p_l_max_kw[tau])
+        assert r.p_l_kw[tau] == pytest.approx(want, rel=1e-12)
+        assert r.jacobian[tau] == (1 / (2 * a) if 0 < want < pb.p_l_max_kw[tau] else 0.0)
+
+
+@pytest.mark.parametrize("export", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_storage_response_equals_the_other_formulation(seed, export):
+    pb = _storage_problem(seed, export)
+    dso = DsoAgent(pb)
+    rng = np.random.default_rng(10 + seed)
+    for lam in (np.full(pb.horizon, 16.0), pb.b_c_per_kwh + rng.uniform(-3, 30, pb.horizon),
+                np.linspace(1.0, 900.0, pb.horizon)):
+        r = dso.respond(lam)
+        p_l, p_s = _dense_reference(pb, lam)
+        np.testing.assert_allclose(r.p_l_kw, p_l, atol=1e-6)
+        np.testing.assert_allclose(r.p_s_kw, p_s, atol=1e-6)
+        assert r.value == pytest.approx(dso.value(lam, p_l, p_s), rel=1e-9, abs=1e-6)
+
+
+@pytest.mark.parametrize("rho", [1.0, 0.05])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_storage_jacobian_matches_finite_differences(seed, rho):
+    pb = _storage_problem(seed, rho=rho)
+    dso, H = DsoAgent(pb), pb.horizon
+    lam = pb.b_c_per_kwh + np.random.default_rng(seed).uniform(0.0, 40.0, H)
+    J = dso.respond(lam, jacobian=True).jacobian
+    eps = 1e-4
+    fd = np.empty((H, H))
+    for j in range(H):
+        e = np.zeros(H)
+        e[j] = eps
+        fd[:, j] = (dso.respond(lam + e).p_l_kw - dso.respond(lam - e).p_l_kw) / (2 * eps)
+    assert np.abs(J - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
+
+
+def test_model_step_lands_on_the_marginal_cost_of_a_load_that_does_not_respond():
+    """One slot, one EV that takes its full 5 kW at any price it may pay (no curvature); the DSO
+    at its limit at the start. The clearing price is the DSO's marginal cost at 5 kW, 2 a 5 + b,
+    which the model step reaches at once (the plain Newton step has no curvature to use)."""
+    pb = cold_start_problem(np.random.default_rng(0), 1, "loose")
+    pb = dataclasses.replace(pb, horizon=1, e_kwh=np.array([100.0]), window=np.array([1]), p_max_kw=np.array([5.0]),
+                             b_c_per_kwh=np.array([3.0]), p_l_min_kw=np.array([0.0]), p_l_max_kw=np.array([100.0]),
+                             a_c_per_kw2h=0.06)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged
+    assert d.price_c_per_kwh[0] == pytest.approx(2 * 0.06 * 5.0 + 3.0, abs=1e-6)  # 2a x (1e-5 kW)
+    assert d.diagnostics.iterations <= 3
+    assert d.p_kw[0] == pytest.approx(5.0)
