@@ -17,11 +17,13 @@ Price rules (``price_rule``):
 - ``newton`` (default): a projected Newton step on the dual with a line search on D. Besides
   its curve, each EV reports the curve's price sensitivity (one more float per slot of its
   window) and the DSO its offer's Jacobian; the aggregator sums them into the dual Hessian
-  ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). Without storage
-  the step minimises a model of the dual in which the DSO's offer (a clipped line per slot,
-  whose curve the DSO reports once) is exact and only the EVs' part is linearised: the kinks at
-  the station limits no longer throw the step out by orders of magnitude (issue 16's families:
-  median 55 -> 15 rounds). No step to tune, and a handful of rounds per slot from 1 EV to
+  ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). Without node
+  limits the step is not the plain Newton step: the aggregator sends the DSO the EVs' load and
+  curvature (the Hessian's EV part) and the DSO answers the prices at which its own offer would
+  meet that linearised load (`DsoAgent.clearing_prices`), the minimiser of a model of the dual
+  whose DSO part is exact: the kinks at the station limits (and the storage's bounds) no longer
+  throw the step out by orders of magnitude (issue 16's families from a cold start: median 81
+  -> 16 rounds, max 416 -> 58). No step to tune, and a handful of rounds per slot from 1 EV to
   10,000 (docs/mechanisms.md has measurements).
 - ``bb``: spectral projected gradient, Barzilai-Borwein steps with a non-monotone line search
   on D (Birgin, Martinez & Raydan 2000): curves only, no tuning, but many more rounds.
@@ -56,7 +58,7 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
-from evsim.formulation import dso_cost_rate, marginal_cost, price_cap
+from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
@@ -69,7 +71,7 @@ COLD_STARTS = ("spread", "flat")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
 _GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
-_MODEL_ITER = 30  # Newton steps on the aggregator's model of the dual (`LagrangianMPC._dso_model_direction`)
+_MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`LagrangianMPC._model_direction`)
 
 
 def spread_prices(problem: SlotProblem) -> np.ndarray:
@@ -195,10 +197,10 @@ class LagrangianMPC:
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
             wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
-            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats)
+            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats, loop.K)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
-            + (3 * H + 1 if self._models_dso(problem, loop) else 0),  # the DSO's curve: a, b, limits, once
+            + loop.dso_jacobians * (H * H if problem.storage is not None else H),  # plain Newton steps' DSO Jacobians
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
             price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,
@@ -207,19 +209,18 @@ class LagrangianMPC:
         return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
                             diagnostics=diag, node_price_c_per_kwh=node_price)
 
-    def _models_dso(self, problem: SlotProblem, loop: _PriceLoop) -> bool:
-        """The `newton` rule models the DSO's offer exactly (`_dso_model_direction`): no storage, no nodes."""
-        return self.price_rule == "newton" and problem.storage is None and not loop.K
-
-    def _extra_floats(self, problem: SlotProblem, window_floats: int) -> int:
+    def _extra_floats(self, problem: SlotProblem, window_floats: int, K: int) -> int:
         """Floats sent per round beyond prices and curves: the agents' objective values (bb);
-        the EVs' sensitivities and binding flags and the DSO's Jacobian (plus its marginal cost
-        without storage) (newton)."""
+        the EVs' sensitivities and binding flags (newton), and with node limits the DSO's
+        Jacobian (plus its marginal cost without storage), without them the EVs' load and
+        curvature to the DSO (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
         n, H = problem.n_ev, problem.horizon
         if self.price_rule == "bb":
             return n + 1
         if self.price_rule == "newton":
-            return window_floats + n + (H * H if problem.storage is not None else 2 * H)
+            if K:
+                return window_floats + n + (H * H if problem.storage is not None else 2 * H)
+            return window_floats + n + 2 * H + H * (H + 1) // 2
         return 0
 
     @staticmethod
@@ -262,23 +263,19 @@ class LagrangianMPC:
         The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
         is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
         regula falsi (Illinois) until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full
-        step passes at once. Without storage the direction is the minimiser of a model with the
-        DSO's offer exact (`_dso_model_direction`). With storage, slots where no agent responds to
-        its price (every EV at a power limit, the DSO at a station limit) have no curvature; there
-        the direction is the gradient, scaled by the expansion. Prices stay in `price_box`, which
-        contains an optimal price vector.
+        step passes at once. The direction is the DSO's answer to the EVs' linearised load
+        (`_model_direction`); where that fails, the plain Newton step, in which slots where no
+        agent responds to its price (every EV at a power limit, the DSO at a station limit) have
+        no curvature and get the gradient, scaled by the expansion. Prices stay in `price_box`,
+        which contains an optimal price vector.
         """
         problem = loop.problem
         lo, hi = self.price_box(problem, loop.floor)
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
         alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
-        exact_dso = self._models_dso(problem, loop)
         while not loop.converged and loop.evals < self.max_iter:
-            if exact_dso:
-                d, flat = self._dso_model_direction(loop, lo, hi, mu_rel), np.zeros(problem.horizon, dtype=bool)
-            else:
-                d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha)
+            d, flat = self._model_direction(loop, lo, hi, mu_rel, alpha)
             r_before = loop.r
             slope0 = float(loop.r @ d)
             if not slope0 < 0:
@@ -293,66 +290,37 @@ class LagrangianMPC:
             alpha = np.clip(alpha, 1e-12, hi - lo)
             mu_rel = _damping(mu_rel, t)
 
-    def _dso_model_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float) -> np.ndarray:
-        """The step to the minimiser of a model of the dual over the price box: the DSO's part exact,
-        the EVs' linearised from their sensitivities (without storage only).
-
-        Without storage the DSO's offer is a clipped line per slot, ``P_l(lambda) = clip((lambda -
-        b) / 2a, lo, P_l_max)``, known to the aggregator from the DSO's curve (``a``, ``b`` and the
-        station limits, once per slot). Its kinks are where the plain Newton step fails: a slot at
-        the station limit has only the EVs' curvature, often tiny, and the step overshoots the
-        price at which the DSO starts to respond by orders of magnitude. The model is ``m(x) =
-        V(x) - q.x + (x - lambda)' M (x - lambda) / 2`` with ``V`` the DSO's value (its gradient
-        ``P_l``), ``q`` the EVs' load at ``lambda`` and ``M`` their curvature (the dual Hessian
-        less the DSO's Jacobian, damped as the Newton step); it is convex and piecewise
-        quadratic, minimised by projected Newton steps with Armijo backtracking on ``m`` itself
-        (``H x H`` work, no market round). ``m`` agrees with the dual's gradient at ``lambda``, so
-        the step descends the dual wherever it moves."""
-        problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
-        a, b = problem.a_c_per_kw2h, problem.b_c_per_kwh
-        p_lo, p_hi = loop.dso.lo, problem.p_l_max_kw
-        diag, block = self._hessian_parts(loop)
-        scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * a))
-        M = block(np.arange(problem.horizon)) - self._dso_jacobian(offer)
-        M[np.diag_indices_from(M)] += mu_rel * scale
-        q = offer.p_l_kw - r  # the EVs' load
-
-        def model(x):
-            p_l = np.clip((x - b) / (2.0 * a), p_lo, p_hi)
-            dx = x - lam
-            return float(x @ p_l - np.sum(dso_cost_rate(a, p_l, b)) - q @ x + 0.5 * dx @ M @ dx), p_l
-
-        x = lam.copy()
-        m_x, p_l = model(x)
-        tol = 1e-9 * max(1.0, float(np.abs(q).max(initial=0.0)))
-        for _ in range(_MODEL_ITER):
-            grad = p_l - q + M @ (x - lam)
-            free = ~(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))  # not pushed out of the box
-            idx = np.flatnonzero(free)
-            if not idx.size or float(np.abs(grad[idx]).max()) <= tol:
-                break
-            raw = (x[idx] - b[idx]) / (2.0 * a)
-            J = M[np.ix_(idx, idx)]
-            J[np.diag_indices_from(J)] += np.where((raw > p_lo[idx]) & (raw < p_hi[idx]), 1.0 / (2.0 * a),
-                                                   1e-12 * scale)
-            step = np.zeros_like(x)
-            step[idx] = -np.linalg.solve(J, grad[idx])
-            t, moved = 1.0, False
-            for _ in range(40):
-                trial = np.clip(x + t * step, lo, hi)
-                m_t, p_t = model(trial)
-                pred = float(grad @ (trial - x))
-                if pred > -1e-12 * max(1.0, abs(m_x)):  # below the model's rounding: take the step
-                    moved = pred < 0
-                    break
-                if m_t <= m_x + 1e-4 * pred:
-                    moved = m_t < m_x
-                    break
-                t *= 0.5
-            if not moved:
-                break
-            x, m_x, p_l = trial, m_t, p_t
-        return x - lam
+    def _model_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
+                         alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
+        current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
+        of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
+        curvature ``M = sum_i (diag(s_i / f_i) - s_i s_i' / S_i)``, damped as the Newton step,
+        at least ``_MODEL_DAMPING`` of the largest curvature). The DSO's kinks (the station
+        limits, and with storage its power and state-of-charge bounds) are where the plain
+        Newton step fails: a slot at the station limit has only the EVs' curvature, often
+        nearly zero, and the step overshoots by orders of magnitude. The model agrees with the
+        dual's gradient at the current prices, so its step descends the dual; where the DSO's
+        solve fails or the step does not descend (rounding near the optimum), the plain step of
+        `_newton_direction`. Returns the step and the flat slots (none for a model step)."""
+        problem, fleet, offer = loop.problem, loop.fleet, loop.offer
+        H = problem.horizon
+        M = np.diag(fleet.sens_price)
+        if np.any(fleet.binding):
+            _, V = _rank_one_rows(fleet)
+            M -= V.T @ V
+        M = 0.5 * (M + M.T)
+        scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+        M[np.diag_indices(H)] += max(mu_rel, _MODEL_DAMPING) * scale
+        x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
+        if x is not None:
+            d = x - loop.lam
+            if float(loop.r @ d) < 0:
+                return d, np.zeros(H, dtype=bool)
+        if offer.jacobian is None:  # the plain step needs the DSO's Jacobian: asked for now
+            loop.offer = loop.dso.respond(loop.lam, jacobian=True)
+            loop.dso_jacobians += 1
+        return self._newton_direction(loop, lo, hi, mu_rel, alpha)
 
     def _projected_newton(self, loop: _PriceLoop) -> None:
         """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
@@ -617,6 +585,7 @@ class _PriceLoop:
         self.dso = DsoAgent(problem)
         self.agents = EvFleet(problem)
         self.sensitivities = mech.price_rule == "newton"
+        self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
         self.values = mech.price_rule == "bb"  # bb's line search compares dual values
         self.evals = 0
         self.residuals: list[float] = []
@@ -635,7 +604,7 @@ class _PriceLoop:
         if self.K:
             return self._evaluate_nodes(lam)
         fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values)
-        offer = self.dso.respond(lam, jacobian=self.sensitivities)
+        offer = self.dso.respond(lam)  # the model step needs no DSO Jacobian (`_model_direction`)
         r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
         self.evals += 1
         return fleet, offer, r, fleet.value + offer.value

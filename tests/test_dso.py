@@ -1,6 +1,6 @@
-"""The DSO agent's best response: by hand without storage; with storage against the same QP in
-the other variables (`[P_l; P_s]`, a dense PIQP solve), and its Jacobian against finite
-differences; the aggregator's model step landing on a hand-solved price."""
+"""The DSO agent: its best response by hand without storage, with storage against the same QP in
+the other variables (`[P_l; P_s]`, a dense PIQP solve), its Jacobian against finite
+differences; its clearing prices against its own offer; the model step on a hand-solved price."""
 
 import dataclasses
 
@@ -90,6 +90,40 @@ def test_model_step_lands_on_the_marginal_cost_of_a_load_that_does_not_respond()
                              a_c_per_kw2h=0.06)
     d = LagrangianMPC().clear(pb)
     assert d.diagnostics.converged
-    assert d.price_c_per_kwh[0] == pytest.approx(2 * 0.06 * 5.0 + 3.0, abs=1e-6)  # 2a x (1e-5 kW)
+    # within what the loop's tol_kw (1e-3 kW of imbalance) allows: 2 a x 1e-3 kW
+    assert d.price_c_per_kwh[0] == pytest.approx(2 * 0.06 * 5.0 + 3.0, abs=2 * 0.06 * 1e-3)
     assert d.diagnostics.iterations <= 3
     assert d.p_kw[0] == pytest.approx(5.0)
+
+
+def _linear_fleet(pb, seed):
+    """A load ``q`` and a positive definite curvature ``M`` like the EVs' (diagonal less rank-one
+    terms)."""
+    rng = np.random.default_rng(seed)
+    H = pb.horizon
+    s = rng.uniform(0.0, 3.0, (5, H)) * (rng.uniform(size=(5, H)) < 0.7)
+    M = np.diag(s.sum(axis=0)) - sum(np.outer(r, r) / max(r.sum(), 1e-9) for r in s[:3])
+    M += 1e-6 * max(float(np.diag(M).max()), 1.0) * np.eye(H)
+    return rng.uniform(0.2, 1.5, H) * float(np.max(pb.p_l_max_kw)), 0.5 * (M + M.T)
+
+
+@pytest.mark.parametrize("storage", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_clearing_prices_clear_the_modelled_load(seed, storage):
+    """At the DSO's clearing prices its own offer (`respond`, a separate solve) meets the load
+    ``q - M (x - lam)`` on every slot whose price is inside the box; at the box's upper end the
+    load is at least the offer, at its lower end at most."""
+    pb = _storage_problem(seed)
+    if not storage:
+        pb = dataclasses.replace(pb, storage=None)
+    dso, H = DsoAgent(pb), pb.horizon
+    lam = pb.b_c_per_kwh + np.random.default_rng(seed).uniform(0.0, 20.0, H)
+    q, M = _linear_fleet(pb, seed)
+    lo, hi = -50.0, 1200.0
+    x = dso.clearing_prices(lam, q, M, lo, hi)
+    assert x is not None and np.all((x >= lo) & (x <= hi))
+    gap = dso.respond(x).p_l_kw - (q - M @ (x - lam))  # offer less modelled load
+    inside = (x > lo + 1e-9) & (x < hi - 1e-9)
+    assert inside.any()
+    assert np.abs(gap[inside]).max() <= 1e-5 * max(1.0, float(np.abs(q).max()))
+    assert np.all(gap[x >= hi - 1e-9] <= 1e-5) and np.all(gap[x <= lo + 1e-9] >= -1e-5)

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -27,6 +28,9 @@ from evsim.market import SlotProblem, storage_trajectory
 from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
 
 __all__ = ["DsoResponse", "DsoAgent"]
+
+_MODEL_ITER = 30  # projected Newton steps of `DsoAgent.clearing_prices` without storage
+_MODEL_QP_EPS = (1e-9, 1e-10)  # PIQP's absolute and relative tolerances of its QP with storage
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -125,6 +129,97 @@ class DsoAgent:
         except RuntimeError:  # degenerate active set (dependent rows): least squares
             X = np.linalg.lstsq(K.toarray(), rhs, rcond=None)[0]
         return X[:H]
+
+    def clearing_prices(self, lam: np.ndarray, load_kw: np.ndarray, curvature: np.ndarray, lo: float,
+                        hi: float) -> np.ndarray | None:
+        """The prices in ``[lo, hi]`` at which the DSO's offer would meet the EVs' load as the
+        aggregator models it: ``L(x) = load - curvature (x - lam)`` (their load at ``lam`` and the
+        dual Hessian's EV part, positive definite). They minimise the convex model ``m(x) = V(x) -
+        load.x + (x - lam)' curvature (x - lam) / 2`` over the box, ``V`` the DSO's value at
+        prices ``x`` (gradient ``P_l(x)``): the dual with the DSO exact and the EVs linearised.
+        None where the solve fails (the caller falls back to its plain Newton step).
+
+        Without storage ``V`` is closed form (a clipped line per slot): projected Newton steps
+        with backtracking on ``m``. With storage ``m``'s minimum is the QP (in ``z`` = the
+        storage QP's variables, ``v = lam - x``, and slacks ``s_lo, s_hi >= 0`` for prices held at
+        the box)::
+
+            min  1/2 z'Pz + (c - E'lam)'z + 1/2 v' curvature v + (lam - lo).s_lo + (hi - lam).s_hi
+            s.t. the storage QP's constraints on z,  curvature v - E z + s_lo - s_hi = -load
+
+        (its dual in ``v`` is the box-constrained model: ``s_hi`` is load left unserved at the
+        price ``hi``, ``s_lo`` supply dumped at ``lo``), solved by PIQP's sparse solver in ``w =
+        L' v`` with ``curvature = L L'`` (one triangular block instead of two dense ones: 3x
+        faster)."""
+        lam = np.asarray(lam, dtype=np.float64)
+        if self.qp is None:
+            return self._clearing_closed_form(lam, load_kw, curvature, lo, hi)
+        return self._clearing_qp(lam, load_kw, curvature, lo, hi)
+
+    def _clearing_closed_form(self, lam, load, M, lo, hi) -> np.ndarray:
+        pb = self.problem
+        a, b = pb.a_c_per_kw2h, pb.b_c_per_kwh
+        p_lo, p_hi = self.lo, pb.p_l_max_kw
+
+        def model(x):
+            p_l = np.clip((x - b) / (2.0 * a), p_lo, p_hi)
+            dx = x - lam
+            return float(x @ p_l - np.sum(dso_cost_rate(a, p_l, b)) - load @ x + 0.5 * dx @ M @ dx), p_l
+
+        x = lam.copy()
+        m_x, p_l = model(x)
+        tol = 1e-9 * max(1.0, float(np.abs(load).max(initial=0.0)))
+        tiny = 1e-12 * max(float(np.diag(M).max(initial=0.0)), 1.0 / (2.0 * a))
+        for _ in range(_MODEL_ITER):
+            grad = p_l - load + M @ (x - lam)
+            free = ~(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))  # not pushed out of the box
+            idx = np.flatnonzero(free)
+            if not idx.size or float(np.abs(grad[idx]).max()) <= tol:
+                break
+            raw = (x[idx] - b[idx]) / (2.0 * a)
+            J = M[np.ix_(idx, idx)]
+            J[np.diag_indices_from(J)] += np.where((raw > p_lo[idx]) & (raw < p_hi[idx]), 1.0 / (2.0 * a), tiny)
+            step = np.zeros_like(x)
+            step[idx] = -np.linalg.solve(J, grad[idx])
+            t, moved = 1.0, False
+            for _ in range(40):
+                trial = np.clip(x + t * step, lo, hi)
+                m_t, p_t = model(trial)
+                pred = float(grad @ (trial - x))
+                if pred > -1e-12 * max(1.0, abs(m_x)):  # below the model's rounding: take the step
+                    moved = pred < 0
+                    break
+                if m_t <= m_x + 1e-4 * pred:
+                    moved = m_t < m_x
+                    break
+                t *= 0.5
+            if not moved:
+                break
+            x, m_x, p_l = trial, m_t, p_t
+        return x
+
+    def _clearing_qp(self, lam, load, M, lo, hi) -> np.ndarray | None:
+        pb, H, d = self.problem, self.problem.horizon, self.qp.data
+        n = 3 * H
+        try:
+            L = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            return None
+        I = sp.identity(H, format="csc")
+        zero = sp.csc_matrix((H, H))
+        E = sp.hstack([I, sp.csc_matrix((H, 2 * H))])
+        # variables [z (3H); w (H); s_lo (H); s_hi (H)], v = L^-T w: v' M v = w'w and M v = L w
+        P = sp.block_diag([d["P"], I, zero, zero], format="csc")
+        c = np.concatenate([pb.b_c_per_kwh - lam, self._c_sx, np.zeros(H), lam - lo, hi - lam])
+        A = sp.bmat([[d["A"], None, None, None], [-E, sp.csc_matrix(L), I, -I]], format="csc")
+        G = None if d["G"] is None else sp.hstack([d["G"], sp.csc_matrix((H, 3 * H))], format="csc")
+        qp = QP(P=P, c=c, A=A, b=np.concatenate([d["b"], -np.asarray(load, dtype=np.float64)]), G=G,
+                h_l=d["h_l"], h_u=d["h_u"], x_l=np.concatenate([d["x_l"], np.full(H, -np.inf), np.zeros(2 * H)]),
+                x_u=np.concatenate([d["x_u"], np.full(3 * H, np.inf)]))
+        res = ParametricQP(qp, eps_abs=_MODEL_QP_EPS[0], eps_rel=_MODEL_QP_EPS[1], assume_feasible=True).solve()
+        if res.status is not SolverStatus.SOLVED:
+            return None
+        return np.clip(lam - sla.solve_triangular(L.T, res.x[n:n + H], lower=False), lo, hi)
 
     def value(self, lam: np.ndarray, p_l: np.ndarray, p_s: np.ndarray) -> float:
         pb = self.problem

@@ -159,12 +159,12 @@ class ParametricQP:
             m = sp.csc_matrix(m, dtype=np.float64)
             return sp.triu(m, format="csc") if upper else m
 
-        self._data = dict(
+        self.data = dict(  # the matrices and bounds as given to PIQP (read them, do not change them)
             P=matrix(qp.P, upper=True), c=_vec(qp.c), A=matrix(qp.A), b=_vec(qp.b), G=matrix(qp.G),
             h_l=_vec(qp.h_l), h_u=_vec(qp.h_u), x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
         )
-        self._solver.setup(**self._data)
-        self._c = self._data["c"]
+        self._solver.setup(**self.data)
+        self._c = self.data["c"]
         self.retries = 0
         self.n = qp.n
 
@@ -183,7 +183,7 @@ class ParametricQP:
         res = _result(self._solver, self._solver.solve())
         if res.status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
             loose = self._new_solver(self._eps[0] * RETRY_LOOSENING, self._eps[1] * RETRY_LOOSENING)
-            loose.setup(**{**self._data, "c": self._c})
+            loose.setup(**{**self.data, "c": self._c})
             res = _result(loose, loose.solve())
             self.retries += 1
         return res
