@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate", "unmet_rate",
@@ -131,23 +130,29 @@ class StorageQP:
     ``P = 2 [[a I, -a I, 0], [-a I, a I, 0], [0, 0, rho I]]`` (``a g^2`` with ``g = P_l - P_s``,
     ``rho (x - x_ref)^2``), ``c_l = b``, ``c_s = -b``, ``c_x = -2 rho x_ref``."""
 
-    P: sp.csc_matrix  # (3H, 3H)
+    P: object  # scipy.sparse.csc_matrix (3H, 3H)
     c_l: np.ndarray  # (H,)
     c_s: np.ndarray  # (H,)
     c_x: np.ndarray  # (H,)
-    A: sp.csc_matrix  # (H, 3H) the state-of-charge dynamics
+    A: object  # scipy.sparse.csc_matrix (H, 3H), the state-of-charge dynamics
     b: np.ndarray  # (H,)
 
 
 def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: float) -> StorageQP:
     """The DSO's cost and storage penalty as a QP in ``[P_l; P_s; x]`` (`StorageQP`)."""
+    import scipy.sparse as sp  # here, not at the top: 0.1 s of start-up that runs without storage skip
+
     b = np.asarray(b_c_per_kwh, dtype=np.float64)
     H = b.size
-    a = a_c_per_kw2h
-    I = sp.identity(H, format="csc")
-    P = 2.0 * sp.bmat([[a * I, -a * I, None], [-a * I, a * I, None], [None, None, storage.rho * I]], format="csc")
-    A = sp.bmat([[sp.csc_matrix((H, H)), storage.delta * dt_h * I, I - sp.eye(H, k=-1, format="csc")]],
-                format="csc")
+    a, i = a_c_per_kw2h, np.arange(H)
+    # triplets straight into CSC: scipy's block constructors cost milliseconds per slot
+    p_vals = np.concatenate([np.full(2 * H, 2 * a), np.full(2 * H, -2 * a), np.full(H, 2 * storage.rho)])
+    p_rows = np.concatenate([i, H + i, i, H + i, 2 * H + i])
+    p_cols = np.concatenate([i, H + i, H + i, i, 2 * H + i])
+    P = sp.csc_matrix((p_vals, (p_rows, p_cols)), shape=(3 * H, 3 * H))
+    A = sp.csc_matrix((np.concatenate([np.full(H, storage.delta * dt_h), np.ones(H), -np.ones(H - 1)]),
+                       (np.concatenate([i, i, i[1:]]), np.concatenate([H + i, 2 * H + i, 2 * H + i[:-1]]))),
+                      shape=(H, 3 * H))
     rhs = np.zeros(H)
     rhs[0] = storage.x_kwh
     return StorageQP(P=P, c_l=b.copy(), c_s=-b, c_x=np.full(H, -2.0 * storage.rho * storage.x_ref_kwh), A=A, b=rhs)

@@ -71,6 +71,7 @@ COLD_STARTS = ("spread", "flat")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
 _GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
+_MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`LagrangianMPC._model_direction`)
 _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`LagrangianMPC._model_direction`)
 
 
@@ -311,11 +312,13 @@ class LagrangianMPC:
             M -= V.T @ V
         M = 0.5 * (M + M.T)
         scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
-        M[np.diag_indices(H)] += max(mu_rel, _MODEL_DAMPING) * scale
+        M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
         x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
         if x is not None:
             d = x - loop.lam
-            if float(loop.r @ d) < 0:
+            # near the optimum the DSO's answer is only as accurate as its solver: a step at
+            # right angles to the imbalance (cosine 1e-5 to 1e-9 seen at 10,000 EVs) is noise
+            if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
                 return d, np.zeros(H, dtype=bool)
         if offer.jacobian is None:  # the plain step needs the DSO's Jacobian: asked for now
             loop.offer = loop.dso.respond(loop.lam, jacobian=True)

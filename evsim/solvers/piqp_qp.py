@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-import scipy.sparse as sp
 
 from evsim.errors import ProblemError
 
@@ -145,6 +144,8 @@ class ParametricQP:
 
     def __init__(self, qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,
                  assume_feasible: bool = False, dense: bool = False):
+        import scipy.sparse as sp  # here, not at the top: 0.1 s of start-up that runs without QPs skip
+
         qp.check()
         self._dense = dense
         self._eps = (eps_abs, eps_rel, max_iter, assume_feasible)
