@@ -32,8 +32,10 @@ Warm start (``warm_start``): ``paper`` sets every price to the previous slot's r
 ``shift`` uses the previous slot's price vector shifted by one slot (its last entry repeated).
 With no previous slot (the first slot of a run, or a problem of one's own), ``cold_start``:
 ``flat`` (default) starts from the single initial price; ``spread`` from the DSO's marginal cost
-at the load of every EV spreading its request over its window (`spread_prices`): 5x fewer rounds
-on issue 16's loose families, 3x more on the benchmark's random problems (benchmarks/README.md).
+at the load of every EV spreading its request over its window (`spread_prices`). With the model
+step: on issue 16's families of 20-1,000 EVs `spread` 7-68 rounds (median 13), `flat` 5-58
+(median 15.5); on the benchmark's random 1,000-EV problems `spread` 32-47, `flat` 9-12
+(benchmarks/README.md).
 
 Node limits (``network`` other than ``single``, `evsim.network`): each node's limit
 ``sum_i c_k,i p_i,tau <= limit_k,tau`` is relaxed with its own congestion price ``mu_k,tau >= 0``
