@@ -16,9 +16,10 @@ Price rules (``price_rule``):
 - ``fixed``: the paper's projected gradient, ``lambda <- max(lambda - step_size * r, floor)``;
 - ``newton`` (default): a projected Newton step on the dual with a line search on D. Besides
   its curve, each EV reports the curve's price sensitivity (one more float per slot of its
-  window) and the DSO its offer's Jacobian; the aggregator sums them into the dual Hessian
+  window); with the DSO's Jacobian they make the dual Hessian
   ``dP_l/dlambda + sum_i (diag(s_i) - s_i s_i'/S_i)`` (an ``H x H`` system). Without node
-  limits the step is not the plain Newton step: the aggregator sends the DSO the EVs' load and
+  limits the step is not the plain Newton step (the DSO's Jacobian is asked for only where the
+  plain step is taken): the aggregator sends the DSO the EVs' load and
   curvature (the Hessian's EV part) and the DSO answers the prices at which its own offer would
   meet that linearised load (`DsoAgent.clearing_prices`), the minimiser of a model of the dual
   whose DSO part is exact: the kinks at the station limits (and the storage's bounds) no longer

@@ -127,3 +127,19 @@ def test_clearing_prices_clear_the_modelled_load(seed, storage):
     assert inside.any()
     assert np.abs(gap[inside]).max() <= 1e-5 * max(1.0, float(np.abs(q).max()))
     assert np.all(gap[x >= hi - 1e-9] <= 1e-5) and np.all(gap[x <= lo + 1e-9] >= -1e-5)
+
+
+@pytest.mark.parametrize("storage", [False, True])
+def test_the_plain_newton_step_still_clears_where_the_dso_gives_no_clearing_prices(monkeypatch, storage):
+    """Where the DSO's answer fails (`clearing_prices` None), the loop takes the plain Newton step
+    with the DSO's Jacobian asked for then, and still reaches the centralised optimum."""
+    from evsim.market import objective
+    from evsim.mechanisms.centralised import Centralised
+    from evsim.testing import random_slot_problem
+
+    pb = random_slot_problem(np.random.default_rng(4), 30, 24, storage=storage)
+    monkeypatch.setattr(DsoAgent, "clearing_prices", lambda self, *args: None)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged
+    ref = objective(pb, Centralised().clear(pb).plan)
+    assert objective(pb, d.plan) == pytest.approx(ref, rel=1e-6)
