@@ -231,13 +231,7 @@ class LagrangianMPC:
     def _hessian(fleet, offer) -> np.ndarray:
         """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports:
         ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` for the EVs."""
-        H = fleet.sens.shape[1]
-        Hm = LagrangianMPC._dso_jacobian(offer)
-        Hm[np.diag_indices(H)] += fleet.sens_price
-        if np.any(fleet.binding):
-            _, V = _rank_one_rows(fleet)
-            Hm -= V.T @ V
-        return Hm
+        return _add_ev_curvature(LagrangianMPC._dso_jacobian(offer), fleet)
 
     @staticmethod
     def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
@@ -309,10 +303,7 @@ class LagrangianMPC:
         `_newton_direction`. Returns the step and the flat slots (none for a model step)."""
         problem, fleet, offer = loop.problem, loop.fleet, loop.offer
         H = problem.horizon
-        M = np.diag(fleet.sens_price)
-        if np.any(fleet.binding):
-            _, V = _rank_one_rows(fleet)
-            M -= V.T @ V
+        M = _add_ev_curvature(np.zeros((H, H)), fleet)
         M = 0.5 * (M + M.T)
         scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
@@ -557,6 +548,16 @@ class LagrangianMPC:
             loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
             history.append(loop.D)
         self._alpha = alpha
+
+
+def _add_ev_curvature(M: np.ndarray, fleet) -> np.ndarray:
+    """``M`` (``H x H``, changed in place) plus the EVs' part of the dual Hessian from their
+    reports, ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)``."""
+    M[np.diag_indices(M.shape[0])] += fleet.sens_price
+    if np.any(fleet.binding):
+        _, V = _rank_one_rows(fleet)
+        M -= V.T @ V
+    return M
 
 
 def _rank_one_rows(fleet):

@@ -59,11 +59,10 @@ class DsoAgent:
         lam = np.asarray(lam, dtype=np.float64)
         jac = None
         if self.qp is None:
-            raw = (lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h)  # marginal cost = lambda
-            p_l = np.clip(raw, self.lo, pb.p_l_max_kw)
+            p_l, slope = self._closed_form(lam)
             p_s = np.zeros_like(p_l)
             if jacobian:
-                jac = np.where((raw > self.lo) & (raw < pb.p_l_max_kw), 1.0 / (2.0 * pb.a_c_per_kw2h), 0.0)
+                jac = slope
         else:
             z = self._storage.solve(lam)
             H = pb.horizon
@@ -71,6 +70,14 @@ class DsoAgent:
             if jacobian:
                 jac = self._storage.jacobian(z)
         return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac)
+
+    def _closed_form(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Without storage: the offer ``P_l = clip((lambda - b) / 2a, lo, P_l_max)`` (marginal cost
+        = price) and its slope ``dP_l/dlambda`` (``1/2a`` where unclipped, else 0)."""
+        pb = self.problem
+        raw = (lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h)
+        slope = np.where((raw > self.lo) & (raw < pb.p_l_max_kw), 1.0 / (2.0 * pb.a_c_per_kw2h), 0.0)
+        return np.clip(raw, self.lo, pb.p_l_max_kw), slope
 
     def clearing_prices(self, lam: np.ndarray, load_kw: np.ndarray, curvature: np.ndarray, lo: float,
                         hi: float) -> np.ndarray | None:
@@ -99,19 +106,17 @@ class DsoAgent:
         return self._storage.clearing_prices(lam, load_kw, curvature, lo, hi)
 
     def _clearing_closed_form(self, lam, load, M, lo, hi) -> np.ndarray:
-        pb = self.problem
-        a, b = pb.a_c_per_kw2h, pb.b_c_per_kwh
-        p_lo, p_hi = self.lo, pb.p_l_max_kw
+        no_storage = np.zeros_like(lam)
 
         def model(x):
-            p_l = np.clip((x - b) / (2.0 * a), p_lo, p_hi)
+            p_l, slope = self._closed_form(x)
             dx = x - lam
-            return float(x @ p_l - np.sum(dso_cost_rate(a, p_l, b)) - load @ x + 0.5 * dx @ M @ dx), p_l
+            return self.value(x, p_l, no_storage) - load @ x + 0.5 * dx @ M @ dx, p_l, slope
 
         x = lam.copy()
-        m_x, p_l = model(x)
+        m_x, p_l, slope = model(x)
         tol = 1e-9 * max(1.0, float(np.abs(load).max(initial=0.0)))
-        tiny = 1e-12 * max(float(np.diag(M).max(initial=0.0)), 1.0 / (2.0 * a))
+        tiny = 1e-12 * max(float(np.diag(M).max(initial=0.0)), 1.0 / (2.0 * self.problem.a_c_per_kw2h))
         for _ in range(_MODEL_ITER):
             grad = p_l - load + M @ (x - lam)
             free = ~(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))  # not pushed out of the box
@@ -119,15 +124,14 @@ class DsoAgent:
             if not idx.size or float(np.abs(grad[idx]).max()) <= tol:
                 break
             every = idx.size == x.size
-            raw = (x - b) / (2.0 * a)
             J = M.copy() if every else M[np.ix_(idx, idx)]
-            J.flat[::J.shape[0] + 1] += np.where((raw > p_lo) & (raw < p_hi), 1.0 / (2.0 * a), tiny)[idx]
+            J.flat[::J.shape[0] + 1] += np.where(slope > 0, slope, tiny)[idx]
             step = np.zeros_like(x)
             step[idx] = -np.linalg.solve(J, grad if every else grad[idx])
             t, moved = 1.0, False
             for _ in range(40):
                 trial = np.clip(x + t * step, lo, hi)
-                m_t, p_t = model(trial)
+                m_t, p_t, s_t = model(trial)
                 pred = float(grad @ (trial - x))
                 if pred > -1e-12 * max(1.0, abs(m_x)):  # below the model's rounding: take the step
                     moved = pred < 0
@@ -138,7 +142,7 @@ class DsoAgent:
                 t *= 0.5
             if not moved:
                 break
-            x, m_x, p_l = trial, m_t, p_t
+            x, m_x, p_l, slope = trial, m_t, p_t, s_t
         return x
 
     def value(self, lam: np.ndarray, p_l: np.ndarray, p_s: np.ndarray) -> float:

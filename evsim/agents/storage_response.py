@@ -47,10 +47,14 @@ class StorageResponse:
                                eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
         self._clearing: _ClearingQP | None = None  # `clearing_prices`'s QP, built on first use
 
+    def _linear_term(self, lam: np.ndarray) -> np.ndarray:
+        """The storage QP's linear term at prices ``lam`` (only its ``P_l`` part moves)."""
+        return np.concatenate([self.problem.b_c_per_kwh - lam, self._c_sx])
+
     def solve(self, lam: np.ndarray) -> np.ndarray:
         """The QP's solution ``[P_l; P_s; x]`` at prices ``lam``."""
         pb = self.problem
-        res = self.qp.solve(np.concatenate([pb.b_c_per_kwh - lam, self._c_sx]))
+        res = self.qp.solve(self._linear_term(lam))
         if res.status is not SolverStatus.SOLVED:
             raise SolverError("PIQP did not solve the DSO + storage best response",
                               status=res.status.value, slot=pb.slot, n_ev=pb.n_ev)
@@ -105,7 +109,7 @@ class StorageResponse:
             return None
         if self._clearing is None:
             self._clearing = _ClearingQP(self.qp.data, self.problem.horizon)
-        w = self._clearing.solve(np.concatenate([self.problem.b_c_per_kwh - lam, self._c_sx]), lam, load, L, lo, hi)
+        w = self._clearing.solve(self._linear_term(lam), lam, load, L, lo, hi)
         if w is None:
             return None
         return np.clip(lam - sla.solve_triangular(L.T, w, lower=False), lo, hi)
