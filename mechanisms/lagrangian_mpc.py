@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from evsim.agents.dso import DsoAgent
-from evsim.agents.ev import EvFleet
+from evsim.agents.ev import EvFleet, rank_one_rows
 from evsim.errors import ConfigError
 from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
@@ -228,10 +228,10 @@ class LagrangianMPC:
         return 0
 
     @staticmethod
-    def _hessian(fleet, offer) -> np.ndarray:
-        """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` from the agents' reports:
-        ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` for the EVs."""
-        return _add_ev_curvature(LagrangianMPC._dso_jacobian(offer), fleet)
+    def _hessian(loop: _PriceLoop) -> np.ndarray:
+        """Dual Hessian ``dP_l/dlambda - sum_i dp_i/dlambda`` at the loop's point from the agents'
+        reports (the EVs' part by `EvFleet.add_curvature`)."""
+        return loop.agents.add_curvature(LagrangianMPC._dso_jacobian(loop.offer), loop.fleet)
 
     @staticmethod
     def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
@@ -303,7 +303,7 @@ class LagrangianMPC:
         `_newton_direction`. Returns the step and the flat slots (none for a model step)."""
         problem, fleet, offer = loop.problem, loop.fleet, loop.offer
         H = problem.horizon
-        M = _add_ev_curvature(np.zeros((H, H)), fleet)
+        M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
         M = 0.5 * (M + M.T)
         scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
         M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
@@ -422,7 +422,7 @@ class LagrangianMPC:
         that gives a block of it (`_NodeHessian` with node limits, `_hessian` without)."""
         if loop.K:
             return _NodeHessian(loop, self._dso_jacobian(loop.offer)).parts()
-        Hm = self._hessian(loop.fleet, loop.offer)
+        Hm = self._hessian(loop)
         Hm = 0.5 * (Hm + Hm.T)
 
         def block(idx, cols=None):
@@ -548,25 +548,6 @@ class LagrangianMPC:
             loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
             history.append(loop.D)
         self._alpha = alpha
-
-
-def _add_ev_curvature(M: np.ndarray, fleet) -> np.ndarray:
-    """``M`` (``H x H``, changed in place) plus the EVs' part of the dual Hessian from their
-    reports, ``sum_i diag(s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)``."""
-    M[np.diag_indices(M.shape[0])] += fleet.sens_price
-    if np.any(fleet.binding):
-        _, V = _rank_one_rows(fleet)
-        M -= V.T @ V
-    return M
-
-
-def _rank_one_rows(fleet):
-    """The binding EVs with a curve that moves (``S > 0``) and their rank-one terms of the dual
-    Hessian, ``s_i / sqrt(S_i)`` (one row each)."""
-    rows = np.flatnonzero(fleet.binding)
-    S = fleet.sens_energy[rows]
-    ok = S > 0
-    return rows[ok], fleet.sens[rows[ok]] / np.sqrt(S[ok])[:, None]
 
 
 def _damping(mu_rel: float, t: float) -> float:
@@ -703,7 +684,7 @@ class _NodeHessian:
         J = np.zeros((G, H, H))
         J[:, np.arange(H), np.arange(H)] = fleet.sens_price_groups
         if np.any(fleet.binding):
-            rows, V = _rank_one_rows(fleet)
+            rows, V = rank_one_rows(fleet)
             grp = nodes.group[rows]
             for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
                 Vg = V[grp == g]

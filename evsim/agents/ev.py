@@ -32,9 +32,11 @@ import numpy as np
 from evsim.formulation import early_value_rate, unmet_rate, utility_rate
 from evsim.market import SlotProblem
 
-__all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
+__all__ = ["FleetResponse", "EvFleet", "fleet_best_response", "rank_one_rows"]
 
 _MAX_ROOT_ITER = 200
+# window entries (active EVs x horizon) from which the root search is the compiled one
+KERNEL_MIN_ENTRIES = 20_000
 _TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
@@ -56,10 +58,13 @@ class EvFleet:
     """The active EVs of one slot problem, answering price vectors (see the module docstring).
 
     Only EVs with energy to charge and a non-empty window take part; the others report
-    ``p = 0`` and, with a request but no window, ``u = e``.
+    ``p = 0`` and, with a request but no window, ``u = e``. ``compiled``: the root search of
+    `evsim.agents.ev_kernel` (the same steps, compiled, EV by EV over its window only) or the
+    numpy one; by default the compiled one from `KERNEL_MIN_ENTRIES` active EVs x slots on (a
+    smaller fleet does not pay numba's start-up).
     """
 
-    def __init__(self, problem: SlotProblem, energy_tol_kwh: float = 1e-11):
+    def __init__(self, problem: SlotProblem, energy_tol_kwh: float = 1e-11, compiled: bool | None = None):
         self.problem = problem
         n, H = problem.n_ev, problem.horizon
         e, window = problem.e_kwh, problem.window
@@ -95,6 +100,18 @@ class EvFleet:
         self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
         self._weights = None  # the entries' weights, when value() needs them
         self._short = None
+        # large fleets: the compiled search (`evsim.agents.ev_kernel`), the same steps EV by EV
+        self._compiled = idx.size * H >= KERNEL_MIN_ENTRIES if compiled is None else bool(compiled)
+        if self._compiled:  # its per-EV constants, as contiguous arrays of fixed types
+            f_row = np.ones(idx.size)
+            f_row[self._part] = self._f_part
+            c64 = np.ascontiguousarray
+            self._kernel_args = (
+                c64(self._early) if self._early is not None else np.zeros((1, 1)), self._early is not None,
+                c64(self._win, dtype=np.int64), f_row, c64(self._w[:, 0]), c64(self._lo1[:, 0]),
+                c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
+                c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
+            self._all_win = c64(window, dtype=np.int64)
 
     # -- warm start --------------------------------------------------------------------------
     def _free_guess(self, lam):
@@ -144,13 +161,17 @@ class EvFleet:
         passes = 0
         price = lam if row_price is None else lam[None, :] + np.asarray(row_price, dtype=np.float64)[self._idx]
         if k:
-            nu_k, u_k, p_k, s_k, passes = self._roots(price, self._start(price, nu0, lam0))
-            if self._zero_outside:
-                p_k *= self._mask
+            start = self._start(price, nu0, lam0)
+            if self._compiled:
+                nu_k, u_k, p_k, s_k, S_k, passes = self._compiled_roots(price, start)
+            else:
+                nu_k, u_k, p_k, s_k, passes = self._roots(price, start)
+                if self._zero_outside:
+                    p_k *= self._mask
+                S_k = s_k.sum(axis=1)
+                if self._part.size:  # the partial entries count f of their energy
+                    S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
             short = u_k > 0
-            S_k = s_k.sum(axis=1)
-            if self._part.size:  # the partial entries count f of their energy
-                S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
             self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
         sens = binding = sens_price = sens_energy = groups = None
         if sensitivities:
@@ -177,6 +198,25 @@ class EvFleet:
             val = self.value(lam if row_price is None else lam[None, :] + row_price, p, u)
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
+
+    def add_curvature(self, M: np.ndarray, response: FleetResponse) -> np.ndarray:
+        """``M`` (``H x H``, changed in place) plus the EVs' part of the dual Hessian from their
+        reports in ``response`` (one with sensitivities): ``sum_i diag(s_i / f_i) - sum_{i binding}
+        s_i s_i' / sum(f_i s_i)``."""
+        M[np.diag_indices(M.shape[0])] += response.sens_price
+        if not np.any(response.binding):
+            return M
+        if self._compiled:  # over each window only
+            from evsim.agents.ev_kernel import subtract_rank_one
+            S = response.sens_energy
+            weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
+            G = np.zeros_like(M)
+            subtract_rank_one(G, response.sens, weight, self._all_win)
+            M += G
+        else:
+            _, V = rank_one_rows(response)
+            M -= V.T @ V
+        return M
 
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
         """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
@@ -251,6 +291,14 @@ class EvFleet:
             rows.step()
         return out_nu, out_u, out_p, out_s, it
 
+    def _compiled_roots(self, lam, start):
+        """`_roots` by `evsim.agents.ev_kernel.roots` (``lam``: one price vector, or one row per
+        active EV); also returns each EV's ``sum(f s)``."""
+        from evsim.agents.ev_kernel import roots
+        rows = lam.ndim == 2
+        prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
+        return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER)
+
     def _root_rows(self, lam, start) -> _RootRows:
         """The rows of the root search for prices ``lam``: each EV's effective prices, its
         bracket and its first ``nu`` (``start`` where it lies inside the bracket)."""
@@ -285,6 +333,15 @@ class EvFleet:
                          f_hi=self._e_floor - self._e, side=np.zeros(nu.size, dtype=np.int8),
                          guess=self._free_guess(lam), c=self._c, e=self._e, const=self._const, tol=self._tol,
                          numin=nu_lo, L=L, w=self._w, lo1=self._lo1, hi1=self._hi1, g1=g1, jl=jl)
+
+
+def rank_one_rows(response: FleetResponse) -> tuple[np.ndarray, np.ndarray]:
+    """The binding EVs with a curve that moves (``S > 0``) and their rank-one terms of the dual
+    Hessian, ``s_i / sqrt(S_i)`` (one row each)."""
+    rows = np.flatnonzero(response.binding)
+    S = response.sens_energy[rows]
+    ok = S > 0
+    return rows[ok], response.sens[rows[ok]] / np.sqrt(S[ok])[:, None]
 
 
 def _window_mean(x: np.ndarray, win: np.ndarray) -> np.ndarray:

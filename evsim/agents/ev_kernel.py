@@ -1,0 +1,163 @@
+"""The EVs' root search compiled (numba): the same safeguarded Newton as `evsim.agents.ev._RootRows`,
+EV after EV over its own window only, in one pass over memory per iteration.
+
+`evsim.agents.ev.EvFleet` calls it for large fleets (`KERNEL_MIN_ENTRIES` window entries or more);
+small fleets keep the numpy search, so that a small run never imports numba (0.3 s of start-up).
+``tests/test_ev_kernel.py`` checks that both give the same answers.
+
+The compiled code is cached next to this module (numba's ``cache=True``): the first large fleet on
+a new install compiles it once (about 2 s).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["roots"]
+
+_EPS4 = 4.0 * np.finfo(np.float64).eps
+_TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max (as `evsim.agents.ev`)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "nsz"})
+def _sums(L, n_w, nu, w, lo1, hi1):
+    """The sums of one EV's curve at ``nu`` over its effective prices ``L[:n_w]``: of ``1 + p``,
+    and of the free entries' ``w / (L + nu)`` and its square (reassociated: vectorised)."""
+    F = 0.0
+    Ff = 0.0
+    R2 = 0.0
+    for t in range(n_w):
+        r = w / max(L[t] + nu, _TINY)
+        rc = min(max(r, lo1), hi1)
+        F += rc
+        free = rc == r
+        Ff += r if free else 0.0
+        R2 += r * r if free else 0.0
+    return F, Ff, R2
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
+          max_iter):
+    """Every EV's root of ``E(nu) = e`` (see `evsim.agents.ev.EvFleet._roots`): returns ``nu``, ``u``,
+    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)`` and
+    the largest number of passes an EV took."""
+    k = w.size
+    H = lam.shape[1]
+    p = np.zeros((k, H))
+    s = np.zeros((k, H))
+    out_nu = np.empty(k)
+    out_u = np.zeros(k)
+    out_S = np.empty(k)
+    L = np.empty(H)
+    passes = 0
+    for i in range(k):
+        n_w = win[i]
+        wi, c_i, e_i, f_i, lo1_i, hi1_i = w[i], c[i], e[i], part_f[i], lo1[i], hi1[i]
+        g1 = 1.0 - f_i
+        # the effective prices (a partial last entry's lambda / f, less the early value), the
+        # bracket from nu_min to the level where every entry is at p_min, the restart guess
+        lam_min = np.inf
+        mean = 0.0
+        emax = 0.0
+        for t in range(n_w):
+            x = lam[i, t] if row_prices else lam[0, t]
+            mean += x
+            lam_min = min(lam_min, x)
+            L[t] = x
+        if g1 > 0.0:
+            L[n_w - 1] /= f_i
+            lam_min = min(lam_min, L[n_w - 1])
+        if has_early:
+            for t in range(n_w):
+                emax = max(emax, early[i, t])
+                L[t] -= early[i, t]
+        lam_min -= emax
+        lo = nu_lo[i]
+        numin = lo
+        hi = max(wi / lo1_i - lam_min, lo)
+        guess = wi / (e_i / (c_i * n_w) + 1.0) - mean / n_w
+        st = start[i]
+        mid = 0.5 * (lo + hi)
+        if np.isnan(st):
+            nu = mid
+        elif st > lo and st < hi:
+            nu = st
+        elif st <= lo:
+            nu = lo
+        else:
+            nu = mid
+        f_lo = np.nan
+        f_hi = e_floor[i] - e_i
+        side = 0
+        it = 0
+        while True:
+            it += 1
+            F, Ff, R2 = _sums(L, n_w, nu, wi, lo1_i, hi1_i)
+            if g1 > 0.0:  # the partial entry counts f of its energy
+                r = wi / max(L[n_w - 1] + nu, _TINY)
+                rc = min(max(r, lo1_i), hi1_i)
+                F -= g1 * (rc - 1.0)
+                if rc == r:
+                    Ff -= g1 * r
+                    R2 -= g1 * r * r
+            err = c_i * (F - n_w) - e_i
+            at_min = nu <= numin
+            short = at_min and err <= 0.0
+            if abs(err) <= tol[i] or short or hi - lo <= _EPS4 * max(1.0, abs(nu)) or it == max_iter:
+                break
+            above = err > 0.0
+            if above and side == 1:  # Illinois
+                f_hi *= 0.5
+            if (not above) and side == -1:
+                f_lo *= 0.5
+            if above:
+                lo, f_lo = nu, err
+            else:
+                hi, f_hi = nu, err
+            side = 1 if above else -1
+            slope = -c_i * R2 / wi
+            target = Ff - err / c_i
+            newton = nu - err / slope * (Ff / target if target > 0.0 else 1.0)
+            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
+            if not (np.isfinite(falsi) and falsi > lo and falsi < hi):
+                falsi = 0.5 * (lo + hi)
+            if (not above) and np.isnan(f_lo) and not (newton > lo):
+                nu = numin  # heading below nu_min, never tried there
+            elif not np.isfinite(newton) or newton <= lo or newton >= hi:
+                nu = falsi
+            else:
+                nu = newton
+            if at_min and above and guess > lo and guess < hi:
+                nu = guess  # E(nu_min) above the request: restart with every entry free
+        out_nu[i] = nu
+        out_u[i] = -err if short else 0.0
+        out_S[i] = R2 / wi
+        for t in range(n_w):  # the curve of the last pass
+            r = wi / max(L[t] + nu, _TINY)
+            rc = min(max(r, lo1_i), hi1_i)
+            p[i, t] = rc - 1.0
+            s[i, t] = r * r / wi if rc == r else 0.0
+        passes = max(passes, it)
+    return out_nu, out_u, p, s, out_S, passes
+
+
+@numba.njit(cache=True, nogil=True)
+def subtract_rank_one(M, s, weight, win):
+    """``M -= sum_i weight_i s_i s_i'`` for a symmetric ``M`` (``H x H``, changed in place), each
+    row ``s_i`` zero beyond its window ``win_i``: the lower triangle over each window, mirrored at
+    the end."""
+    H = M.shape[0]
+    for i in range(s.shape[0]):
+        a = weight[i]
+        if a == 0.0:
+            continue
+        for t in range(win[i]):
+            x = a * s[i, t]
+            if x != 0.0:
+                for u in range(t + 1):
+                    M[t, u] -= x * s[i, u]
+    for t in range(H):
+        for u in range(t):
+            M[u, t] = M[t, u]

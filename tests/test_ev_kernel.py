@@ -1,0 +1,127 @@
+"""The compiled root search (`evsim.agents.ev_kernel`) against the numpy one, and on its own."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import evsim.agents.ev as ev_module
+from evsim.agents.ev import EvFleet
+from evsim.market import objective
+from evsim.mechanisms.centralised import Centralised
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+from evsim.testing import random_slot_problem
+
+
+def _problem(seed: int):
+    """A random fleet with every feature the search handles: partial last slots, early values and
+    unmet weights, EVs that fall short, and (odd seeds) a power floor."""
+    rng = np.random.default_rng(seed)
+    n, H = int(rng.integers(1, 300)), int(rng.integers(1, 97))
+    pb = random_slot_problem(rng, n, H, storage=False, partial_fraction=0.4 * (seed % 2),
+                             departure_risk=seed % 3 == 0, station_limit=("loose", "binding", "tight")[seed % 3],
+                             infeasible_fraction=0.25)
+    if seed % 2:  # a floor of up to a third of p_max, with requests at least what the floor delivers
+        p_min = pb.p_max_kw * rng.uniform(0, 0.33, size=n) * (rng.uniform(size=n) < 0.5)
+        f = pb.mask.astype(float)
+        last = np.maximum(pb.window - 1, 0)
+        f[np.arange(n), last] *= np.where(pb.window > 0, pb.last_fraction, 1.0)
+        floor = pb.eta * pb.dt_h * p_min * f.sum(axis=1)
+        pb = dataclasses.replace(pb, p_min_kw=p_min, e_kwh=np.maximum(pb.e_kwh, 1.01 * floor))
+    return rng, pb
+
+
+def _close(a, b, scale):
+    return np.abs(a - b).max(initial=0.0) <= 1e-9 * max(1.0, scale)
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_compiled_and_numpy_search_give_the_same_answers(seed):
+    rng, pb = _problem(seed)
+    numpy_fleet, compiled_fleet = EvFleet(pb, compiled=False), EvFleet(pb, compiled=True)
+    lam = rng.uniform(-5.0, 200.0, size=pb.horizon)
+    first = None
+    for round_ in range(5):
+        kw = {}
+        if round_ == 3:  # a price row per EV (node congestion prices)
+            kw["row_price"] = rng.uniform(0.0, 30.0, size=(pb.n_ev, pb.horizon))
+        if round_ == 4:  # the caller's multipliers, found at other prices
+            kw.update(nu0=first.nu, lam0=lam * 0.8)
+        a = numpy_fleet.respond(lam, sensitivities=True, value=True, **kw)
+        b = compiled_fleet.respond(lam, sensitivities=True, value=True, **kw)
+        first = first or a
+        assert _close(a.p_kw, b.p_kw, pb.p_max_kw.max(initial=1.0))
+        assert _close(a.u_kwh, b.u_kwh, pb.e_kwh.max(initial=1.0))
+        finite = np.isfinite(a.nu)
+        assert np.array_equal(finite, np.isfinite(b.nu))
+        assert _close(a.nu[finite], b.nu[finite], np.abs(a.nu[finite]).max(initial=1.0))
+        assert _close(a.sens, b.sens, a.sens.max(initial=1.0))
+        assert _close(a.sens_energy, b.sens_energy, a.sens_energy.max(initial=1.0))
+        assert _close(a.sens_price, b.sens_price, a.sens_price.max(initial=1.0))
+        assert np.array_equal(a.binding, b.binding)
+        assert abs(a.value - b.value) <= 1e-9 * max(1.0, abs(a.value))
+        lam = lam + rng.normal(0.0, 25.0, size=pb.horizon)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_search_meets_every_request_and_the_curve_formula(seed):
+    """Checked against the model, not the numpy search: energy balance to 1e-9 kWh, power limits,
+    and each free entry on ``w / (lambda / f - eta v + nu) - 1``; an EV short exactly at nu_min."""
+    rng, pb = _problem(seed)
+    lam = rng.uniform(0.0, 300.0, size=pb.horizon)
+    r = EvFleet(pb, compiled=True).respond(lam, sensitivities=True)
+    m = pb.mask
+    f = m.astype(float)
+    has = pb.window > 0
+    f[np.flatnonzero(has), pb.window[has] - 1] = pb.last_fraction[has]
+    active = (pb.e_kwh > 0) & has
+    delivered = pb.eta * pb.dt_h * (f * r.p_kw).sum(axis=1)
+    assert np.abs(delivered + r.u_kwh - pb.e_kwh)[active].max(initial=0.0) <= 1e-9
+    assert np.all(r.p_kw[~m] == 0.0)
+    assert np.all(r.p_kw >= pb.p_min_kw[:, None] * m - 1e-12) and np.all(r.p_kw <= pb.p_max_kw[:, None] + 1e-12)
+    early = pb.early_value_c_per_kwh if pb.early_value_c_per_kwh is not None else np.zeros_like(r.p_kw)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curve = pb.w[:, None] / (lam[None, :] / np.where(f > 0, f, 1.0) - pb.eta[:, None] * early
+                                 + r.nu[:, None]) - 1.0
+    free = m & (r.p_kw > pb.p_min_kw[:, None] + 1e-9) & (r.p_kw < pb.p_max_kw[:, None] - 1e-9)
+    assert np.allclose(r.p_kw[free], curve[free], rtol=1e-9, atol=1e-9)
+    short = r.u_kwh > 0
+    weight = pb.unmet_weight if pb.unmet_weight is not None else np.ones(pb.n_ev)
+    assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short] * weight[short])
+
+
+@pytest.mark.parametrize("n,H,storage,limit", [(5, 8, False, "binding"), (60, 96, True, "tight"),
+                                               (120, 96, False, "binding"), (40, 48, False, "loose")])
+def test_decomposition_on_the_compiled_search_reaches_the_centralised_optimum(n, H, storage, limit, monkeypatch):
+    monkeypatch.setattr(ev_module, "KERNEL_MIN_ENTRIES", 0)
+    pb = random_slot_problem(np.random.default_rng(n + H), n, H, storage=storage, station_limit=limit,
+                             infeasible_fraction=0.2, partial_fraction=0.3)
+    lag = LagrangianMPC().clear(pb)
+    cen = Centralised().clear(pb)
+    assert lag.diagnostics.converged
+    w_c, w_l = objective(pb, cen.plan), objective(pb, lag.plan)
+    assert abs(w_c - w_l) <= 1e-6 * abs(w_c) + 1e-3 * pb.horizon * (1.0 + np.abs(cen.price_c_per_kwh).max())
+
+
+def test_large_fleets_take_the_compiled_search_small_ones_numpy():
+    small = random_slot_problem(np.random.default_rng(0), 10, 96, storage=False)
+    large = random_slot_problem(np.random.default_rng(0), ev_module.KERNEL_MIN_ENTRIES // 96 + 1, 96, storage=False)
+    assert not EvFleet(small)._compiled and EvFleet(large)._compiled
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_compiled_and_numpy_curvature_agree(seed):
+    """`EvFleet.add_curvature` adds the same matrix either way, onto a matrix that is not
+    symmetric (as the DSO's Jacobian with storage need not be exactly)."""
+    rng, pb = _problem(seed)
+    lam = rng.uniform(0.0, 300.0, size=pb.horizon)
+    base = rng.normal(size=(pb.horizon, pb.horizon))
+    out = []
+    for compiled in (False, True):
+        fleet = EvFleet(pb, compiled=compiled)
+        out.append(fleet.add_curvature(base.copy(), fleet.respond(lam, sensitivities=True)))
+    scale = np.abs(out[0]).max()
+    assert np.abs(out[0] - out[1]).max() <= 1e-12 * scale
+    assert np.abs((out[1] - base) - (out[1] - base).T).max() <= 1e-12 * scale
