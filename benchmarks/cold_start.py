@@ -22,6 +22,16 @@ import numpy as np
 OUT = Path(__file__).resolve().parent / "results"
 
 
+def load_compiled_search() -> None:
+    """Load the compiled root search (`evsim.agents.ev_kernel`) before anything is timed: numba's
+    import and the cached code take about 0.45 s once per process, which a run pays once (the
+    full-run rows of ``make bench`` include it) and a slot-clearing row should not."""
+    from evsim.agents.ev import EvFleet
+    from evsim.testing import random_slot_problem
+    pb = random_slot_problem(np.random.default_rng(0), 2, 4, storage=False)
+    EvFleet(pb, compiled=True).respond(np.full(4, 16.0), sensitivities=True)
+
+
 def _clear(mech, problem):
     t0 = time.perf_counter()
     d = mech.clear(problem)
@@ -107,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cold-start", default="flat", choices=["flat", "spread"],
                     help="lagrangian_mpc's cold_start (mechanism.cold_start)")
     args = ap.parse_args(argv)
+    load_compiled_search()
     rows = families([int(x) for x in args.sizes.split(",")], args.seeds, cold_start=args.cold_start)
     print("\n".join(table(rows)))
     print(summary(rows))

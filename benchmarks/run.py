@@ -229,12 +229,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     reps = 1 if args.smoke else args.repeats
     sizes = [10, 50] if args.smoke else [10, 100, 1000, 10000]
+    from benchmarks.cold_start import families, load_compiled_search, summary, table
+    load_compiled_search()
     print("== slot clearing (random SlotProblems, cold start at 16 c/kWh) ==", flush=True)
     slot_rows = slot_clearing(sizes, reps, storage=False, with_central_max=50 if args.smoke else 1000)
     slot_rows += slot_clearing([20] if args.smoke else [100, 1000], reps, storage=True,
                                with_central_max=50 if args.smoke else 1000)
     print("== cold-start families (issue 16) ==", flush=True)
-    from benchmarks.cold_start import families, summary, table
     cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000], 1 if args.smoke else reps)
     cold = summary(cold_rows)
     print("== network of limits (issue 15) ==", flush=True)
@@ -282,6 +283,8 @@ def main(argv=None) -> int:
     ver = _versions()
     md = ["# evsim benchmark", "", "Machine and versions: " + ", ".join(f"{k} {v}" for k, v in ver.items()), "",
           "## Targets", "", *lines, "", "## Slot clearing (median [min-max] over seeds)", "",
+          "Timed after the compiled root search was loaded (`benchmarks.cold_start.load_compiled_search`: "
+          "numba's start-up, once per process, is in the full runs' wall times).", "",
           "| case | lagrangian [ms] | rounds | residual [kW] | centralised [ms] | ratio | welfare gap |",
           "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in slot_rows:

@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from evsim.agents.dso import DsoAgent
-from evsim.agents.ev import EvFleet, rank_one_rows
+from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
 from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
@@ -216,14 +216,15 @@ class LagrangianMPC:
     def _extra_floats(self, problem: SlotProblem, window_floats: int, K: int) -> int:
         """Floats sent per round beyond prices and curves: the agents' objective values (bb);
         the EVs' sensitivities and binding flags (newton), and with node limits the DSO's
-        Jacobian (plus its marginal cost without storage), without them the EVs' load and
-        curvature to the DSO (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
+        Jacobian (plus its marginal cost without storage) and the agents' objective values
+        (which the Armijo search compares), without them the EVs' load and curvature to the DSO
+        (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
         n, H = problem.n_ev, problem.horizon
         if self.price_rule == "bb":
             return n + 1
         if self.price_rule == "newton":
             if K:
-                return window_floats + n + (H * H if problem.storage is not None else 2 * H)
+                return window_floats + n + (H * H if problem.storage is not None else 2 * H) + n + 1
             return window_floats + n + 2 * H + H * (H + 1) // 2
         return 0
 
@@ -574,13 +575,15 @@ class _PriceLoop:
         self.agents = EvFleet(problem)
         self.sensitivities = mech.price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
-        self.values = mech.price_rule == "bb"  # bb's line search compares dual values
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []
         self.converged = False
         self.nodes = problem.nodes if problem.has_nodes else None
         self.K = self.nodes.n_nodes if self.nodes is not None else 0
+        # bb's line search compares dual values, and so does the node limits' Armijo search, for
+        # which the compiled EV search sums them at little cost
+        self.values = mech.price_rule == "bb" or (self.K > 0 and self.agents.compiled)
         H = problem.horizon
         self.floor_v = floor if not self.K else np.concatenate([np.full(H, floor), np.zeros(self.K * H)])
 
@@ -610,9 +613,12 @@ class _PriceLoop:
         return fleet, offer, g, fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
 
     def dual(self, y: np.ndarray, fleet, offer) -> float:
-        """D(y) of responses computed without their values (rate form)."""
+        """D(y) from the responses to ``y`` (rate form): from the EVs' value where they reported
+        it, else from their curves."""
         H, nodes = self.problem.horizon, self.nodes
         mu = self._node_part(y)
+        if np.isfinite(fleet.value):
+            return fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
         paid = y[:H] if not mu.any() else y[None, :H] + nodes.ev_price(mu)
         return (self.agents.value(paid, fleet.p_kw, fleet.u_kwh) + offer.value
                 + float(np.sum(mu * nodes.limit_kw)))
@@ -681,15 +687,7 @@ class _NodeHessian:
         G = nodes.coeff.shape[1]
         self.H, self.dso = H, dso_jacobian
         self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
-        J = np.zeros((G, H, H))
-        J[:, np.arange(H), np.arange(H)] = fleet.sens_price_groups
-        if np.any(fleet.binding):
-            rows, V = rank_one_rows(fleet)
-            grp = nodes.group[rows]
-            for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
-                Vg = V[grp == g]
-                J[g] -= Vg.T @ Vg
-        self.J = J
+        self.J = loop.agents.group_curvature(fleet)
 
     def parts(self):
         H, C, J = self.H, self.C, self.J

@@ -125,3 +125,23 @@ def test_compiled_and_numpy_curvature_agree(seed):
     scale = np.abs(out[0]).max()
     assert np.abs(out[0] - out[1]).max() <= 1e-12 * scale
     assert np.abs((out[1] - base) - (out[1] - base).T).max() <= 1e-12 * scale
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_and_numpy_group_curvature_agree_with_the_station_sum(seed):
+    """Per group of the node limits' EVs, `EvFleet.group_curvature` either way, and its groups
+    summed are the station's curvature (every EV in exactly one group)."""
+    from evsim.testing import with_feeders
+    rng, pb = _problem(seed)
+    pb = with_feeders(pb, rng)
+    lam = rng.uniform(0.0, 300.0, size=pb.horizon)
+    rows = rng.uniform(0.0, 20.0, size=(pb.n_ev, pb.horizon))
+    got = []
+    for compiled in (False, True):
+        fleet = EvFleet(pb, compiled=compiled)
+        r = fleet.respond(lam, sensitivities=True, row_price=rows)
+        got.append((fleet.group_curvature(r), fleet.add_curvature(np.zeros((pb.horizon, pb.horizon)), r)))
+    scale = np.abs(got[0][1]).max(initial=1.0)
+    assert np.abs(got[0][0] - got[1][0]).max() <= 1e-12 * scale
+    for J, M in got:
+        assert np.abs(J.sum(axis=0) - M).max() <= 1e-12 * scale

@@ -135,7 +135,10 @@ class EvFleet:
         S = self._S
         moved = (self._s @ d) if d.ndim == 1 else np.einsum("ij,ij->i", self._s, d)
         with np.errstate(divide="ignore", invalid="ignore"):
-            start = np.where(S > 0, self._nu - moved / S, self._nu - _window_mean(d, win))
+            start = self._nu - moved / S
+        flat = np.flatnonzero(~(S > 0))  # no free entry: the window's mean price change
+        if flat.size:
+            start[flat] = self._nu[flat] - _window_mean(d if d.ndim == 1 else d[flat], win[flat])
         return np.where(self._short, self._nu_min, start)
 
     # -- one answer ----------------------------------------------------------------------------
@@ -163,7 +166,7 @@ class EvFleet:
         if k:
             start = self._start(price, nu0, lam0)
             if self._compiled:
-                nu_k, u_k, p_k, s_k, S_k, passes = self._compiled_roots(price, start)
+                nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._compiled_roots(price, start, value)
             else:
                 nu_k, u_k, p_k, s_k, passes = self._roots(price, start)
                 if self._zero_outside:
@@ -194,7 +197,9 @@ class EvFleet:
                 if sensitivities:
                     sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
         val = float("nan")
-        if value:
+        if value and k and self._compiled:  # the kernel's sums, plus the unmet energy's term
+            val = float(v_k.sum()) - self._pi_rate * float(np.sum(self._uw * u))
+        elif value:
             val = self.value(lam if row_price is None else lam[None, :] + row_price, p, u)
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
@@ -204,19 +209,40 @@ class EvFleet:
         reports in ``response`` (one with sensitivities): ``sum_i diag(s_i / f_i) - sum_{i binding}
         s_i s_i' / sum(f_i s_i)``."""
         M[np.diag_indices(M.shape[0])] += response.sens_price
+        self._subtract_rank_one(M[None], response, None)
+        return M
+
+    def group_curvature(self, response: FleetResponse) -> np.ndarray:
+        """``(G, H, H)``: per group of the node limits' EVs (`evsim.network.NodeLimits.group`), the
+        same as `add_curvature` over the group's EVs alone."""
+        J = np.zeros((response.sens_price_groups.shape[0],) + (self.problem.horizon,) * 2)
+        H = self.problem.horizon
+        J[:, np.arange(H), np.arange(H)] = response.sens_price_groups
+        self._subtract_rank_one(J, response, self.problem.nodes.group)
+        return J
+
+    def _subtract_rank_one(self, J: np.ndarray, response: FleetResponse, group: np.ndarray | None) -> None:
+        """``J[g] -= sum_{i in g, binding} s_i s_i' / S_i`` (``J``: ``(G, H, H)``, in place; every EV
+        in group 0 without ``group``)."""
         if not np.any(response.binding):
-            return M
+            return
         if self._compiled:  # over each window only
             from evsim.agents.ev_kernel import subtract_rank_one
             S = response.sens_energy
             weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
-            G = np.zeros_like(M)
-            subtract_rank_one(G, response.sens, weight, self._all_win)
-            M += G
-        else:
-            _, V = rank_one_rows(response)
-            M -= V.T @ V
-        return M
+            part = np.zeros_like(J)
+            subtract_rank_one(part, response.sens, weight, self._all_win,
+                              np.zeros(weight.size, dtype=np.int64) if group is None else group.astype(np.int64))
+            J += part
+            return
+        rows, V = rank_one_rows(response)
+        if group is None:
+            J[0] -= V.T @ V
+            return
+        grp = group[rows]
+        for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
+            Vg = V[grp == g]
+            J[g] -= Vg.T @ Vg
 
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
         """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
@@ -291,13 +317,20 @@ class EvFleet:
             rows.step()
         return out_nu, out_u, out_p, out_s, it
 
-    def _compiled_roots(self, lam, start):
+    def _compiled_roots(self, lam, start, value: bool):
         """`_roots` by `evsim.agents.ev_kernel.roots` (``lam``: one price vector, or one row per
-        active EV); also returns each EV's ``sum(f s)``."""
+        active EV); also returns each EV's ``sum(f s)`` and, with ``value``, its local objective
+        without the unmet energy's term."""
         from evsim.agents.ev_kernel import roots
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
-        return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER)
+        return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER,
+                     bool(value))
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the root search is the compiled one (`evsim.agents.ev_kernel`)."""
+        return self._compiled
 
     def _root_rows(self, lam, start) -> _RootRows:
         """The rows of the root search for prices ``lam``: each EV's effective prices, its

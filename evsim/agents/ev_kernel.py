@@ -39,10 +39,11 @@ def _sums(L, n_w, nu, w, lo1, hi1):
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
-          max_iter):
+          max_iter, want_value):
     """Every EV's root of ``E(nu) = e`` (see `evsim.agents.ev.EvFleet._roots`): returns ``nu``, ``u``,
-    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)`` and
-    the largest number of passes an EV took."""
+    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
+    largest number of passes an EV took, and with ``want_value`` each EV's local objective
+    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0)."""
     k = w.size
     H = lam.shape[1]
     p = np.zeros((k, H))
@@ -50,6 +51,7 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
     out_nu = np.empty(k)
     out_u = np.zeros(k)
     out_S = np.empty(k)
+    out_v = np.zeros(k)
     L = np.empty(H)
     passes = 0
     for i in range(k):
@@ -134,30 +136,37 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
+        value = 0.0
         for t in range(n_w):  # the curve of the last pass
             r = wi / max(L[t] + nu, _TINY)
             rc = min(max(r, lo1_i), hi1_i)
             p[i, t] = rc - 1.0
             s[i, t] = r * r / wi if rc == r else 0.0
+            if want_value:  # f L p = lambda p - f eta v p: L is the effective price
+                ft = f_i if t == n_w - 1 else 1.0
+                value += ft * (wi * np.log1p(rc - 1.0) - L[t] * (rc - 1.0))
+        out_v[i] = value
         passes = max(passes, it)
-    return out_nu, out_u, p, s, out_S, passes
+    return out_nu, out_u, p, s, out_S, passes, out_v
 
 
 @numba.njit(cache=True, nogil=True)
-def subtract_rank_one(M, s, weight, win):
-    """``M -= sum_i weight_i s_i s_i'`` for a symmetric ``M`` (``H x H``, changed in place), each
-    row ``s_i`` zero beyond its window ``win_i``: the lower triangle over each window, mirrored at
-    the end."""
-    H = M.shape[0]
+def subtract_rank_one(M, s, weight, win, group):
+    """``M[g] -= sum_{i in g} weight_i s_i s_i'`` for symmetric ``M[g]`` (``G x H x H``, changed in
+    place; ``group_i``: row ``i``'s ``g``), each row ``s_i`` zero beyond its window ``win_i``:
+    the lower triangles over each window, mirrored at the end."""
+    n_groups, H = M.shape[0], M.shape[1]
     for i in range(s.shape[0]):
         a = weight[i]
         if a == 0.0:
             continue
+        g = group[i]
         for t in range(win[i]):
             x = a * s[i, t]
             if x != 0.0:
                 for u in range(t + 1):
-                    M[t, u] -= x * s[i, u]
-    for t in range(H):
-        for u in range(t):
-            M[u, t] = M[t, u]
+                    M[g, t, u] -= x * s[i, u]
+    for g in range(n_groups):
+        for t in range(H):
+            for u in range(t):
+                M[g, u, t] = M[g, t, u]
