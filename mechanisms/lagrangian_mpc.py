@@ -75,6 +75,9 @@ COLD_STARTS = ("spread", "flat")
 _LINE_SEARCH_C = 0.7
 _GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
 _MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`LagrangianMPC._model_direction`)
+# a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
+# above _STALL of what it was: the next step is the plain Newton step
+_STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
 _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`LagrangianMPC._model_direction`)
 
 
@@ -273,14 +276,20 @@ class LagrangianMPC:
         mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
         t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
         alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+        stalled = False
         while not loop.converged and loop.evals < self.max_iter:
-            d, flat = self._model_direction(loop, lo, hi, mu_rel, alpha)
-            r_before = loop.r
+            d, flat = self._model_direction(loop, lo, hi, mu_rel, alpha, plain=stalled)
+            r_before, lam_before = loop.r, loop.lam
             slope0 = float(loop.r @ d)
             if not slope0 < 0:
                 break
             best, t = self._line_search(loop, d, slope0, t_first, lo, hi)
             loop.accept(*best, record=False)  # the line search recorded its points
+            # a model step that moved no price and left the imbalance where it was (the DSO's
+            # clearing solve is only as accurate as its tolerance: seen at a storage's last slot,
+            # 0.014 kW for 7 rounds at 10,000 EVs): the next step is the plain one
+            stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
+                       and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
             t_first = min(1.0, 3.0 * t)
             # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
             # further next time; one that overshot comes back with a quarter of the step
@@ -290,7 +299,7 @@ class LagrangianMPC:
             mu_rel = _damping(mu_rel, t)
 
     def _model_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float,
-                         alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                         alpha: np.ndarray, plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
         current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
         of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
@@ -301,9 +310,12 @@ class LagrangianMPC:
         nearly zero, and the step overshoots by orders of magnitude. The model agrees with the
         dual's gradient at the current prices, so its step descends the dual; where the DSO's
         solve fails or the step does not descend (rounding near the optimum), the plain step of
-        `_newton_direction`. Returns the step and the flat slots (none for a model step)."""
+        `_newton_direction` (and with ``plain``: the last model step did not move the imbalance).
+        Returns the step and the flat slots (none for a model step)."""
         problem, fleet, offer = loop.problem, loop.fleet, loop.offer
         H = problem.horizon
+        if plain:
+            return self._plain_direction(loop, lo, hi, mu_rel, alpha)
         M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
         M = 0.5 * (M + M.T)
         scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
@@ -315,7 +327,11 @@ class LagrangianMPC:
             # right angles to the imbalance (cosine 1e-5 to 1e-9 seen at 10,000 EVs) is noise
             if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
                 return d, np.zeros(H, dtype=bool)
-        if offer.jacobian is None:  # the plain step needs the DSO's Jacobian: asked for now
+        return self._plain_direction(loop, lo, hi, mu_rel, alpha)
+
+    def _plain_direction(self, loop: _PriceLoop, lo: float, hi: float, mu_rel: float, alpha: np.ndarray):
+        """The plain Newton step of `_newton_direction`, the DSO's Jacobian asked for first."""
+        if loop.offer.jacobian is None:
             loop.offer = loop.dso.respond(loop.lam, jacobian=True)
             loop.dso_jacobians += 1
         return self._newton_direction(loop, lo, hi, mu_rel, alpha)

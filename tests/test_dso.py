@@ -143,3 +143,25 @@ def test_the_plain_newton_step_still_clears_where_the_dso_gives_no_clearing_pric
     assert d.diagnostics.converged
     ref = objective(pb, Centralised().clear(pb).plan)
     assert objective(pb, d.plan) == pytest.approx(ref, rel=1e-6)
+
+
+@pytest.mark.parametrize("storage", [False, True])
+def test_a_model_step_that_moves_no_price_is_followed_by_the_plain_step(monkeypatch, storage):
+    """A DSO whose clearing prices are its current ones nudged by 1e-9 c/kWh against the
+    imbalance (a descent step that moves nothing, as a solver at its tolerance gives): each such
+    step is followed by the plain Newton step, and the loop still reaches the optimum (taking
+    the nudges alone, it does not converge in 2,000 rounds)."""
+    from evsim.market import objective
+    from evsim.mechanisms.centralised import Centralised
+    from evsim.testing import random_slot_problem
+
+    pb = random_slot_problem(np.random.default_rng(5), 30, 24, storage=storage)
+
+    def nudge(self, lam, load, M, lo, hi):
+        r = self.respond(lam).p_l_kw - load
+        return lam - 1e-9 * r / max(float(np.abs(r).max()), 1e-300)
+    monkeypatch.setattr(DsoAgent, "clearing_prices", nudge)
+    d = LagrangianMPC(max_iter=2000).clear(pb)
+    assert d.diagnostics.converged
+    ref = objective(pb, Centralised().clear(pb).plan)
+    assert objective(pb, d.plan) == pytest.approx(ref, rel=1e-6)
