@@ -62,6 +62,36 @@ def test_acn_loader_on_the_real_files():
     assert len(s2) > len(s)
 
 
+ACN_HEAD = ("arrival,departure,requested_energy (kWh),delivered_energy (kWh),station_id,session_id,"
+            "estimated_departure,claimed\n")
+
+
+def test_an_unclaimed_acn_session_is_planned_on_the_earlier_announcements_not_its_departure(tmp_path):
+    """ACN-Data fills an unclaimed session's estimate from its real departure: the loader must
+    not pass that on. It plans it on the median announced stay of the claimed sessions that
+    arrived before it (2 h and 4 h: 3 h), and the departure history holds the overrun against
+    that plan, not 0."""
+    rows = [  # the day before the run (history), then the run's day
+        ("2019-06-02 08:00", "2019-06-02 10:30", "2019-06-02 10:00", "True"),  # announced 2 h
+        ("2019-06-02 09:00", "2019-06-02 12:00", "2019-06-02 13:00", "True"),  # announced 4 h
+        ("2019-06-02 11:00", "2019-06-02 16:00", "2019-06-02 16:00", "False"),  # unclaimed: 5 h real
+        ("2019-06-03 08:00", "2019-06-03 17:00", "2019-06-03 17:00", "False"),  # unclaimed, in the run
+        ("2019-06-03 09:00", "2019-06-03 18:00", "2019-06-03 15:00", "True"),
+    ]
+    text = ACN_HEAD + "".join(f"{a}-07:00,{d}-07:00,10,10,S{i},s{i},{e}-07:00,{c}\n"
+                              for i, (a, d, e, c) in enumerate(rows))
+    s, treat, start, _ = load_acn(write(tmp_path, text, "acn.csv"), "2019-06-03", 0, "US/Pacific", 1440, 6.6)
+    unclaimed = s.set_index("session_id").loc["s3"]
+    assert unclaimed["departure_min"] == 17 * 60
+    assert unclaimed["announced_departure_min"] == 8 * 60 + 180  # 3 h after its arrival, not 17:00
+    assert s.set_index("session_id").loc["s4", "announced_departure_min"] == 15 * 60  # a driver's own
+    assert treat["acn_no_announcement_planned_on_earlier_median"] == 1
+    assert treat["acn_request_unclaimed"] == 1
+    # history: 30 min and -60 min for the claimed ones, 5 h - 3 h = +120 min for the unclaimed one
+    assert sorted(s.attrs["history_overrun_min"]) == pytest.approx([-60.0, 30.0, 120.0])
+    assert sorted(s.attrs["history_announced_stay_min"]) == pytest.approx([120.0, 180.0, 240.0])
+
+
 def test_acn_date_outside_the_file():
     with pytest.raises(DataError, match="no session arrives"):
         load_acn(ACN_BUNDLED["acn_jpl"], "2021-01-01", 0, "US/Pacific", 1440, 6.6)

@@ -7,6 +7,7 @@ kept and counted in ``treatments`` (reported in the run's summary), never repair
 
 from __future__ import annotations
 
+import bisect
 import functools
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, 
 from evsim.scenario.synthetic import draw_p_max
 
 __all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace", "acn_overruns_min",
+           "announced_stays_min",
            "AcnSource", "AcnScenarioConfig", "TraceSource", "TraceScenarioConfig"]
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
@@ -84,13 +86,46 @@ def _minutes(ts: pd.Series, start: pd.Timestamp) -> np.ndarray:
     return np.floor((ts - start).dt.total_seconds().to_numpy() / 60.0).astype(np.int64)
 
 
+def _claimed(df: pd.DataFrame) -> np.ndarray:
+    """Which sessions a driver claimed in the app (entered a request and a departure); a file
+    without the column: all."""
+    if "claimed" not in df.columns:
+        return np.ones(len(df), dtype=bool)
+    return (df["claimed"].astype(str).str.strip().str.lower() == "true").to_numpy()
+
+
+def announced_stays_min(arrival: pd.Series, estimate: pd.Series, claimed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each session's announced stay [min] and which sessions announced none of their own.
+
+    A driver who claimed the session announced ``estimated_departure - arrival`` (where that is
+    after the arrival). The others announced nothing: in ACN-Data their request columns,
+    ``estimated_departure`` with them, are filled from what happened (the real departure), so
+    their estimate is never read. Such a session is planned on the median announced stay of
+    the sessions with an announcement that arrived before it (known at its arrival: nothing
+    from its future), or on one minute where none did (it is then re-estimated as an overstay).
+    """
+    stay = (estimate - arrival).dt.total_seconds().to_numpy() / 60.0
+    own = np.asarray(claimed, dtype=bool) & (stay > 0)
+    out = np.where(own, stay, np.nan)
+    order = np.argsort(arrival.to_numpy(), kind="stable")
+    seen: list[float] = []  # the announced stays so far, sorted
+    for i in order:
+        if own[i]:
+            bisect.insort(seen, stay[i])
+            continue
+        m = len(seen)
+        out[i] = 1.0 if m == 0 else (seen[m // 2] if m % 2 else 0.5 * (seen[m // 2 - 1] + seen[m // 2]))
+    return out, ~own
+
+
 def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
              p_max_kw: np.ndarray | float, request: str = "claimed"
              ) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
     """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
     ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
 
-    Announced departure = ``estimated_departure``, actual departure = ``departure``, request =
+    Announced departure = ``estimated_departure`` where the driver claimed the session (else the
+    median announced stay before it, `announced_stays_min`), actual departure = ``departure``, request =
     ``requested_energy (kWh)`` (``request="claimed"``) or ``delivered_energy (kWh)``
     (``"delivered"``, what ACN's own controller delivered, as peers evaluate on). Returns
     (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
@@ -130,23 +165,25 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
                           f"{path.name}): at most {days} day(s) from {start.date()}")
     n_plugs = int(df["station_id"].nunique())
     sub = np.flatnonzero(sel.to_numpy())
+    claimed = _claimed(df)
+    stay_min, none = announced_stays_min(arrival, estimate, claimed)
     arr_min = _minutes(arrival.iloc[sub], start)
     dep_min = _minutes(departure.iloc[sub], start)
-    est_min = _minutes(estimate.iloc[sub], start)
     sub_minute = dep_min < arr_min + 1
     dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute (counted)
-    est_bad = est_min <= arr_min
-    announced = np.where(est_bad, dep_min, est_min)
+    # the driver's estimate, or the arrival plus the median stay; at least a minute after the arrival
+    planned = estimate.where(~pd.Series(none, index=estimate.index),
+                             arrival + pd.to_timedelta(np.where(none, stay_min, 0.0), unit="min"))
+    announced = np.maximum(_minutes(planned.iloc[sub], start), arr_min + 1)
     e = energy[sub]
     p_max = np.broadcast_to(np.asarray(p_max_kw, dtype=float), e.shape)
     treatments = {
-        "acn_estimate_not_after_arrival_used_departure": int(est_bad.sum()),
+        "acn_no_announcement_planned_on_earlier_median": int(none[sub].sum()),
         "acn_departed_before_estimate": int(np.sum(dep_min < announced)),
         "acn_departed_after_estimate": int(np.sum(dep_min > announced)),
         "acn_stays_under_a_minute_set_to_one_minute": int(sub_minute.sum()),
         "acn_request_exceeds_announced_stay": int(np.sum(e > p_max * (announced - arr_min) / 60.0)),
-        "acn_request_unclaimed": int(np.sum(df["claimed"].iloc[sub].astype(str).str.lower() != "true"))
-        if "claimed" in df.columns else 0,
+        "acn_request_unclaimed": int(np.sum(~claimed[sub])),
     }
     ids = df["session_id"].iloc[sub].to_numpy() if "session_id" in df.columns else [f"acn{i}" for i in sub]
     sessions = pd.DataFrame({
@@ -155,24 +192,23 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "energy_kwh": e, "p_max_kw": p_max.copy(),
         "station_id": df["station_id"].iloc[sub].astype(str).to_numpy(),  # the EVSE (network=acn_*)
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
-    ended = (departure < start).to_numpy() & (estimate > arrival).to_numpy()
-    sessions.attrs["history_overrun_min"] = (
-        (departure[ended] - estimate[ended]).dt.total_seconds().to_numpy() / 60.0)
-    sessions.attrs["history_announced_stay_min"] = (
-        (estimate[ended] - arrival[ended]).dt.total_seconds().to_numpy() / 60.0)
+    ended = (departure < start).to_numpy()  # announced as in the run: a median where none
+    sessions.attrs["history_overrun_min"] = (departure[ended] - planned[ended]).dt.total_seconds().to_numpy() / 60.0
+    sessions.attrs["history_announced_stay_min"] = stay_min[ended]
     return sessions, treatments, start, n_plugs
 
 
 @functools.lru_cache(maxsize=1)
 def acn_overruns_min() -> np.ndarray:
     """``departure - estimated_departure`` [min] of every session of the bundled ACN-Data files
-    (both sites) with an estimate after its arrival: the calibration of ``departure_info=noise``."""
+    (both sites) whose driver announced a departure after the arrival (claimed sessions: the
+    others' estimate is their real departure): the calibration of ``departure_info=noise``."""
     parts = []
     for path in ACN_BUNDLED.values():
         df = _read(Path(path))
         arrival, departure, estimate = (_times(df, c, Path(path))
                                         for c in ("arrival", "departure", "estimated_departure"))
-        ok = (estimate > arrival).to_numpy()
+        ok = (estimate > arrival).to_numpy() & _claimed(df)
         parts.append((departure[ok] - estimate[ok]).dt.total_seconds().to_numpy() / 60.0)
     out = np.concatenate(parts)
     out.setflags(write=False)
