@@ -21,6 +21,12 @@ to ``energy_tol_kwh`` or the bracket collapses to machine precision.
 EV's multiplier and price sensitivity, so that the next round's root search starts from the
 first-order prediction ``nu - s.(lambda_new - lambda) / sum(s)`` (exact while no curve entry
 crosses a power limit): one or two passes over the curves per round near the equilibrium.
+
+From `KERNEL_MIN_ENTRIES` active EV x slot entries on (about 500 EVs over a day), the root
+search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) runs compiled
+(`evsim.agents.ev_kernel`, numba): the same steps, EV by EV over its own window, 3-4x faster at
+1,000 EVs; a smaller fleet keeps the numpy search, so that a small run does not pay numba's
+start-up (about 0.45 s once per process).
 """
 
 from __future__ import annotations
@@ -32,11 +38,13 @@ import numpy as np
 from evsim.formulation import early_value_rate, unmet_rate, utility_rate
 from evsim.market import SlotProblem
 
-__all__ = ["FleetResponse", "EvFleet", "fleet_best_response", "rank_one_rows"]
+__all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
-# window entries (active EVs x horizon) from which the root search is the compiled one
-KERNEL_MIN_ENTRIES = 20_000
+# active EVs x horizon slots from which the root search is the compiled one: about 500 EVs over a
+# day-long horizon, where a day of such slots saves about what numba's start-up costs (0.45 s
+# once per process); a 1,000-session workplace day (at most 30,000) stays on numpy
+KERNEL_MIN_ENTRIES = 50_000
 _TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
@@ -235,7 +243,7 @@ class EvFleet:
                               np.zeros(weight.size, dtype=np.int64) if group is None else group.astype(np.int64))
             J += part
             return
-        rows, V = rank_one_rows(response)
+        rows, V = _rank_one_rows(response)
         if group is None:
             J[0] -= V.T @ V
             return
@@ -368,7 +376,7 @@ class EvFleet:
                          numin=nu_lo, L=L, w=self._w, lo1=self._lo1, hi1=self._hi1, g1=g1, jl=jl)
 
 
-def rank_one_rows(response: FleetResponse) -> tuple[np.ndarray, np.ndarray]:
+def _rank_one_rows(response: FleetResponse) -> tuple[np.ndarray, np.ndarray]:
     """The binding EVs with a curve that moves (``S > 0``) and their rank-one terms of the dual
     Hessian, ``s_i / sqrt(S_i)`` (one row each)."""
     rows = np.flatnonzero(response.binding)

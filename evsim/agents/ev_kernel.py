@@ -1,9 +1,11 @@
 """The EVs' root search compiled (numba): the same safeguarded Newton as `evsim.agents.ev._RootRows`,
 EV after EV over its own window only, in one pass over memory per iteration.
 
-`evsim.agents.ev.EvFleet` calls it for large fleets (`KERNEL_MIN_ENTRIES` window entries or more);
-small fleets keep the numpy search, so that a small run never imports numba (0.3 s of start-up).
-``tests/test_ev_kernel.py`` checks that both give the same answers.
+`evsim.agents.ev.EvFleet` calls it for large fleets (`KERNEL_MIN_ENTRIES` active EV x slot
+entries or more); small fleets keep the numpy search, so that a small run never imports numba
+(about 0.45 s of start-up with the cached code). ``tests/test_ev_kernel.py`` checks that both
+give the same answers, and the compiled one against the model. The sums are reassociated (so
+vectorised): the last bits of a result may differ between processors, as numpy's own do.
 
 The compiled code is cached next to this module (numba's ``cache=True``): the first large fleet on
 a new install compiles it once (about 2 s).
@@ -14,7 +16,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["roots"]
+__all__ = ["roots", "subtract_rank_one"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max (as `evsim.agents.ev`)
