@@ -69,6 +69,7 @@ from evsim.solvers.piqp_qp import RETRY_LOOSENING
 __all__ = ["LagrangianMPC", "warm_start_prices", "spread_prices", "node_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
+EV_SEARCHES = ("auto", "numpy", "compiled")  # the EVs' root search (`evsim.agents.ev.EvFleet`)
 WARM_STARTS = ("shift", "paper")
 COLD_STARTS = ("spread", "flat")
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
@@ -121,13 +122,15 @@ class LagrangianMPC:
     def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
                  gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift",
                  price_floor_c_per_kwh: float | str | None = "auto", bb_memory: int = 10,
-                 record_iterations: bool = True, cold_start: str = "flat"):
+                 record_iterations: bool = True, cold_start: str = "flat", ev_search: str = "auto"):
         if price_rule not in PRICE_RULES:
             raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
         if warm_start not in WARM_STARTS:
             raise ConfigError(f"mechanism.warm_start={warm_start!r} is invalid: allowed: {', '.join(WARM_STARTS)}")
         if cold_start not in COLD_STARTS:
             raise ConfigError(f"mechanism.cold_start={cold_start!r} is invalid: allowed: {', '.join(COLD_STARTS)}")
+        if ev_search not in EV_SEARCHES:
+            raise ConfigError(f"mechanism.ev_search={ev_search!r} is invalid: allowed: {', '.join(EV_SEARCHES)}")
         if not (isinstance(step_size, (int, float)) and step_size > 0):
             raise ConfigError(f"mechanism.step_size={step_size!r} is invalid: must be > 0")
         if not (isinstance(tol_kw, (int, float)) and tol_kw > 0):
@@ -149,6 +152,7 @@ class LagrangianMPC:
         self.max_iter = int(max_iter)
         self.warm_start = warm_start
         self.cold_start = cold_start
+        self.ev_search = ev_search
         self.price_floor = price_floor_c_per_kwh
         self.bb_memory = int(bb_memory)
         self.record_iterations = bool(record_iterations)
@@ -588,7 +592,7 @@ class _PriceLoop:
         self.problem, self.floor = problem, floor
         self.tol_kw, self.gap_tol_rel = mech.tol_kw, mech.gap_tol_rel
         self.dso = DsoAgent(problem)
-        self.agents = EvFleet(problem)
+        self.agents = EvFleet(problem, compiled={"auto": None, "numpy": False, "compiled": True}[mech.ev_search])
         self.sensitivities = mech.price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
         self.evals = 0

@@ -145,3 +145,23 @@ def test_compiled_and_numpy_group_curvature_agree_with_the_station_sum(seed):
     assert np.abs(got[0][0] - got[1][0]).max() <= 1e-12 * scale
     for J, M in got:
         assert np.abs(J.sum(axis=0) - M).max() <= 1e-12 * scale
+
+
+@pytest.mark.parametrize("ev_search", ["numpy", "compiled"])
+def test_the_mechanism_s_ev_search_switch_picks_the_search_and_both_clear_alike(ev_search, monkeypatch):
+    """``mechanism.ev_search`` overrides the size rule; the two searches clear a slot to the same
+    prices (within the loop's tolerance)."""
+    from evsim.agents.ev import EvFleet as Fleet
+    made = []
+    original = Fleet.__init__
+
+    def spy(self, *args, **kw):
+        original(self, *args, **kw)
+        made.append(self.compiled)
+    monkeypatch.setattr(Fleet, "__init__", spy)
+    pb = random_slot_problem(np.random.default_rng(3), 40, 48, storage=False, station_limit="binding")
+    d = LagrangianMPC(ev_search=ev_search).clear(pb)
+    ref = LagrangianMPC().clear(pb)  # 40 x 48 entries: below KERNEL_MIN_ENTRIES, numpy
+    assert made == [ev_search == "compiled", False]
+    assert d.diagnostics.converged
+    assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)
