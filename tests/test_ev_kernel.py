@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import evsim.agents.ev as ev_module
 from evsim.agents.ev import EvFleet
@@ -165,3 +167,24 @@ def test_the_mechanism_s_ev_search_switch_picks_the_search_and_both_clear_alike(
     assert made == [ev_search == "compiled", False]
     assert d.diagnostics.converged
     assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 30), H=st.integers(1, 24),
+       level=st.floats(-50.0, 2000.0), spread=st.floats(0.0, 500.0), partial=st.booleans(), risk=st.booleans())
+def test_compiled_search_property_same_answers_and_every_request_accounted(seed, n, H, level, spread, partial, risk):
+    """Any fleet and any prices (negative, at the price cap, far above it): both searches agree and
+    each EV's delivered plus unmet energy is its request, with the unmet energy never negative."""
+    rng = np.random.default_rng(seed)
+    pb = random_slot_problem(rng, n, H, storage=False, partial_fraction=0.5 * partial, departure_risk=risk,
+                             infeasible_fraction=0.3)
+    lam = level + spread * rng.uniform(-1.0, 1.0, size=H)
+    a = EvFleet(pb, compiled=False).respond(lam, sensitivities=True)
+    b = EvFleet(pb, compiled=True).respond(lam, sensitivities=True)
+    assert _close(a.p_kw, b.p_kw, pb.p_max_kw.max())
+    assert _close(a.u_kwh, b.u_kwh, pb.e_kwh.max(initial=1.0))
+    f = pb.weights
+    active = (pb.e_kwh > 0) & (pb.window > 0)
+    balance = pb.eta * pb.dt_h * (f * b.p_kw).sum(axis=1) + b.u_kwh - pb.e_kwh
+    assert np.abs(balance[active]).max(initial=0.0) <= 1e-9 * max(1.0, pb.e_kwh.max(initial=1.0))
+    assert np.all(b.u_kwh >= 0.0)
