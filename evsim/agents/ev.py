@@ -120,6 +120,10 @@ class EvFleet:
                 c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
                 c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
             self._all_win = c64(window, dtype=np.int64)
+            # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
+            # (a writable int64 copy of their read-only array: numba compiles read-only ones apart)
+            self._kernel_groups = (np.zeros(n, dtype=np.int64),
+                                   problem.nodes.group.astype(np.int64) if problem.has_nodes else None)
 
     # -- warm start --------------------------------------------------------------------------
     def _free_guess(self, lam):
@@ -223,8 +227,8 @@ class EvFleet:
     def group_curvature(self, response: FleetResponse) -> np.ndarray:
         """``(G, H, H)``: per group of the node limits' EVs (`evsim.network.NodeLimits.group`), the
         same as `add_curvature` over the group's EVs alone."""
-        J = np.zeros((response.sens_price_groups.shape[0],) + (self.problem.horizon,) * 2)
         H = self.problem.horizon
+        J = np.zeros((response.sens_price_groups.shape[0], H, H))
         J[:, np.arange(H), np.arange(H)] = response.sens_price_groups
         self._subtract_rank_one(J, response, self.problem.nodes.group)
         return J
@@ -239,8 +243,7 @@ class EvFleet:
             S = response.sens_energy
             weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
             part = np.zeros_like(J)
-            subtract_rank_one(part, response.sens, weight, self._all_win,
-                              np.zeros(weight.size, dtype=np.int64) if group is None else group.astype(np.int64))
+            subtract_rank_one(part, response.sens, weight, self._all_win, self._kernel_groups[group is not None])
             J += part
             return
         rows, V = _rank_one_rows(response)

@@ -172,8 +172,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     sub_minute = dep_min < arr_min + 1
     dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute (counted)
     # the driver's estimate, or the arrival plus the median stay; at least a minute after the arrival
-    planned = estimate.where(~pd.Series(none, index=estimate.index),
-                             arrival + pd.to_timedelta(np.where(none, stay_min, 0.0), unit="min"))
+    planned = estimate.mask(none, arrival + pd.to_timedelta(stay_min, unit="min"))
     announced = np.maximum(_minutes(planned.iloc[sub], start), arr_min + 1)
     e = energy[sub]
     p_max = np.broadcast_to(np.asarray(p_max_kw, dtype=float), e.shape)
