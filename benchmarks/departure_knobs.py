@@ -1,7 +1,8 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
-(``python -m benchmarks.departure_knobs``, about a minute): ``lagrangian_mpc``'s delivered energy
-and its share of ``offline_optimal``'s, one row per setting, one column per week. docs/departures.md
-quotes the table.
+(``python -m benchmarks.departure_knobs``, about two minutes): ``lagrangian_mpc``'s delivered
+energy and its share of ``offline_optimal``'s, one row per setting, one column per week; with
+``--calibrate``, the grid on other weeks that chose the ACN scenarios' ``w`` and time preference.
+docs/departures.md quotes both tables.
 """
 
 from __future__ import annotations
@@ -15,11 +16,15 @@ from pathlib import Path
 
 WEEKS = ["2019-06-03", "2019-07-22", "2019-08-05"]
 SETTINGS = [
-    ("overstays re-estimated, announcements trusted (`departure_risk=none`), no time preference",
-     ["market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0"]),
-    ("+ time preference 3 c/kWh/h", ["market.departure_risk=none"]),
-    ("+ early value, one pooled history (`market.departure_stay_bins_h=[]`)", ["market.departure_stay_bins_h=[]"]),
-    ("+ the history by announced stay (the default)", []),
+    ("announcements trusted (`departure_risk=none`), no time preference, the paper's w = 10",
+     ["market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0", "scenario.ev.w=10"]),
+    ("+ time preference 9 c/kWh/h from now", ["market.departure_risk=none", "scenario.ev.w=10"]),
+    ("+ early value, one pooled history (`market.departure_stay_bins_h=[]`)",
+     ["market.departure_stay_bins_h=[]", "scenario.ev.w=10"]),
+    ("+ the history by announced stay", ["scenario.ev.w=10"]),
+    ("+ w = 1 (the default)", []),
+    ("default, time preference 3 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=3"]),
+    ("default, time preference 6 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=6"]),
     ("default, time preference 12 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=12"]),
     ("real departures given (`departure_info=actual`), no risk, no time preference",
      ["scenario.departure_info=actual", "market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0"]),
@@ -28,27 +33,74 @@ SETTINGS = [
 ]
 
 
-def main() -> int:
+CALIBRATION_WEEKS = ["2019-05-13", "2019-06-17", "2019-07-08"]  # none of docs/real_weeks.md's
+CALIBRATION_W = [1.0, 3.0, 10.0]
+CALIBRATION_TP = [3.0, 6.0, 9.0, 12.0]
+
+
+def _delivered(job: tuple[str, str, tuple[str, ...]]) -> float:
+    """One week of one site under the overrides: ``lagrangian_mpc``'s (or the overridden
+    mechanism's) delivered energy [kWh]."""
     from hydra import compose, initialize_config_module
 
     from evsim.app import run
 
-    def delivered(tmp, overrides):
-        cfg = compose("config", overrides=["scenario=acn_jpl", "scenario.n_days=7", "output.figures=false",
-                                           "output.progress=never", *overrides])
-        return run(cfg, Path(tmp) / "r", write=False).summary["energy_delivered_kwh"]
-
+    site, week, overrides = job
     with tempfile.TemporaryDirectory() as tmp, initialize_config_module("evsim.conf", version_base="1.3"):
-        bound = {w: delivered(tmp, [f"scenario.date={w}", "mechanism=offline_optimal"]) for w in WEEKS}
-        rows = ["| settings (JPL) | " + " | ".join(f"{w} [kWh] (%)" for w in WEEKS) + " |",
-                "| --- |" + " --- |" * len(WEEKS),
-                "| `offline_optimal` (knows the real departures) | "
-                + " | ".join(f"{bound[w]:,.1f} (100)" for w in WEEKS) + " |"]
-        for label, overrides in SETTINGS:
-            got = {w: delivered(tmp, [f"scenario.date={w}", *overrides]) for w in WEEKS}
-            rows.append(f"| {label} | " + " | ".join(f"{got[w]:,.1f} ({100 * got[w] / bound[w]:.1f})" for w in WEEKS)
-                        + " |")
-    print("\n".join(rows))
+        cfg = compose("config", overrides=[f"scenario={site}", "scenario.n_days=7", f"scenario.date={week}",
+                                           "output.figures=false", "output.progress=never", *overrides])
+        return float(run(cfg, Path(tmp) / "r", write=False).summary["energy_delivered_kwh"])
+
+
+def _run_all(jobs: list) -> list[float]:
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(max_workers=2) as pool:  # the machine's two cores; each run is independent
+        return list(pool.map(_delivered, jobs))
+
+
+def knob_table() -> str:
+    jobs = [("acn_jpl", w, ("mechanism=offline_optimal",)) for w in WEEKS]
+    jobs += [("acn_jpl", w, tuple(o)) for _, o in SETTINGS for w in WEEKS]
+    got = iter(_run_all(jobs))
+    bound = {w: next(got) for w in WEEKS}
+    rows = ["| settings (JPL) | " + " | ".join(f"{w} [kWh] (%)" for w in WEEKS) + " |",
+            "| --- |" + " --- |" * len(WEEKS),
+            "| `offline_optimal` (knows the real departures) | "
+            + " | ".join(f"{bound[w]:,.1f} (100)" for w in WEEKS) + " |"]
+    for label, _ in SETTINGS:
+        kwh = {w: next(got) for w in WEEKS}
+        rows.append(f"| {label} | " + " | ".join(f"{kwh[w]:,.1f} ({100 * kwh[w] / bound[w]:.1f})" for w in WEEKS)
+                    + " |")
+    return "\n".join(rows)
+
+
+def calibration_table() -> str:
+    """``lagrangian_mpc`` less ``llf`` [kWh] on weeks the results pages do not show, for each
+    utility weight ``w`` and time preference: how the ACN scenarios' defaults were chosen (the
+    largest worst margin over the six site-weeks)."""
+    cases = [(site, w) for w in CALIBRATION_WEEKS for site in ("acn_jpl", "acn_caltech")]
+    jobs = [(site, w, ("mechanism=llf",)) for site, w in cases]
+    grid = [(w, tp) for w in CALIBRATION_W for tp in CALIBRATION_TP]
+    jobs += [(site, week, (f"scenario.ev.w={w}", f"scenario.ev.time_preference_c_per_kwh_h={tp}"))
+             for w, tp in grid for site, week in cases]
+    got = iter(_run_all(jobs))
+    llf = {c: next(got) for c in cases}
+    names = [f"{site.removeprefix('acn_')} {week}" for site, week in cases]
+    rows = ["| w [c/h] | time preference [c/kWh/h] | " + " | ".join(names) + " | worst |",
+            "| --- | --- |" + " --- |" * (len(cases) + 1)]
+    for w, tp in grid:
+        margin = [next(got) - llf[c] for c in cases]
+        rows.append(f"| {w:g} | {tp:g} | " + " | ".join(f"{m:+.2f}" for m in margin) + f" | {min(margin):+.2f} |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--calibrate", action="store_true",
+                    help="the held-out grid of w and time preference against llf (about 6 minutes)")
+    args = ap.parse_args(argv)
+    print(calibration_table() if args.calibrate else knob_table())
     return 0
 
 

@@ -10,6 +10,9 @@ run as it leaves), with the stay it had announced, and answers, for EVs still pl
 - ``survival``: the probability that each is still plugged in at ``t + offset``, given that it is
   at ``t``: ``S = Fbar(t + offset - A) / Fbar(t - A)`` with ``Fbar`` the empirical survival
   function of ``D`` (the overrun already seen conditions the estimate);
+- ``stay_share``: the share of a slot each is expected to stay, given that it is there at the
+  slot's start (the mean of that survival over the slot's minutes): how a planned departure
+  inside a slot is planned;
 - ``reestimate``: for an EV already past its announced departure, the median of its remaining
   stay under the same conditional distribution (never the real departure).
 
@@ -113,6 +116,15 @@ class DepartureModel:
             with np.errstate(divide="ignore", invalid="ignore"):
                 s[rows] = np.where(now > 0, later / now, 0.0)
         return np.clip(s, 0.0, 1.0)
+
+    def stay_share(self, elapsed_min: np.ndarray, slot_min: int, stay_min=None) -> np.ndarray:
+        """The share of a slot of ``slot_min`` minutes each EV is expected to stay, given that it
+        is plugged in at the slot's start, ``elapsed_min = start - announced``: the mean of the
+        survival at the middle of each of the slot's minutes, at least one minute's share. With
+        announcements trusted (no history, or every overrun 0) it is the announced share."""
+        minutes = np.arange(int(slot_min)) + 0.5
+        s = self.survival(elapsed_min, minutes, stay_min=stay_min)
+        return np.clip(s.mean(axis=1), 1.0 / slot_min, 1.0)
 
     def remaining(self, elapsed_min: np.ndarray, stay_probability: float, floor_min: float,
                   stay_min=None) -> np.ndarray:

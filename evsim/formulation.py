@@ -29,7 +29,7 @@ __all__ = [
     "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate", "unmet_rate",
     "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "storage_qp", "StorageQP",
     "WelfareParts", "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit",
-    "time_preference_value", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH",
+    "time_preference_from_now", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH",
     "PAPER_PI_C_PER_KWH", "INITIAL_PRICE_C_PER_KWH",
 ]
 
@@ -79,7 +79,8 @@ def storage_penalty_rate(rho_c_per_kwh2h: float, x_kwh, x_ref_kwh: float):
 
 def early_value_rate(early_value_c_per_kwh, eta, p_kw, weight) -> np.ndarray:
     """The early value of each entry's energy, ``v eta f p`` [c/h] (v: what a kWh delivered in
-    that slot is worth over one delivered at the window's end, `evsim.departures`)."""
+    that slot is worth on top of the unmet energy it avoids, of either sign: the departure risk's
+    ``pi (S_tau - S_last)``, `evsim.departures`, and the time preference)."""
     return np.asarray(early_value_c_per_kwh) * np.asarray(eta)[:, None] * np.asarray(weight) * np.maximum(p_kw, 0.0)
 
 
@@ -174,13 +175,19 @@ def horizon_slots(horizon_h: float, dt_min: int) -> int:
     return max(1, int(round(horizon_h * 60.0, 6)) // int(dt_min))
 
 
-def time_preference_value(time_preference_c_per_kwh_h: float, start, end, horizon: int, dt_h: float) -> np.ndarray:
-    """``(n, H)`` what a kWh delivered in each slot of a window ``start <= tau < end`` is worth over
-    one delivered in its last slot, at ``time_preference`` per hour sooner [c/kWh]; 0 outside."""
+def time_preference_from_now(time_preference_c_per_kwh_h: float, window, horizon: int, dt_h: float) -> np.ndarray:
+    """``(n, H)`` the drivers' time preference in a slot problem [c/kWh]: a kWh delivered ``tau``
+    slots from now is worth ``time_preference * tau * dt_h`` less than one delivered now (<= 0),
+    for every EV alike, inside its window (``tau < window``); 0 outside.
+
+    Counted from now, not from each EV's departure: all EVs value the current slot alike, so
+    that under congestion a driver who announced a long stay does not outbid one who must charge
+    now (counted from the departure, a kWh now was worth ``time_preference`` more per hour of its
+    remaining stay), and no bid rises above the value of unmet energy. A planning term of the
+    online market (not in the welfare; `offline_optimal`, which sees every departure, has none)."""
     tau = np.arange(horizon)[None, :]
-    start, end = np.asarray(start)[:, None], np.asarray(end)[:, None]
-    inside = (tau >= start) & (tau < end)
-    return np.where(inside, time_preference_c_per_kwh_h * np.maximum(end - 1 - tau, 0) * dt_h, 0.0)
+    inside = tau < np.asarray(window)[:, None]
+    return np.where(inside, -time_preference_c_per_kwh_h * dt_h * tau, 0.0)
 
 
 def over_limit(load_kw, limit_kw):

@@ -116,10 +116,12 @@ class SlotProblem:
     w : utility weight of ``U(p) = w log(1 + p)`` [c/h]
     window : slots the EV may still draw in, ``0 <= window <= H``
     last_fraction : share of the window's last slot the EV is planned to be plugged in, in
-        (0, 1] (its announced departure falls inside that slot); default 1
-    early_value_c_per_kwh : ``(n_ev, H)`` what a kWh delivered in each slot is worth over one
-        delivered at the end of the window, >= 0 (departure risk and time preference,
-        `evsim.departures`), or None: 0. Each EV's objective gains ``eta * early_value * p``
+        (0, 1] (its planned departure falls inside that slot; with departure risk, the share it
+        is expected to stay); default 1
+    early_value_c_per_kwh : ``(n_ev, H)`` what a kWh delivered in each slot is worth on top of
+        the unmet energy it avoids, of either sign (departure risk, >= 0, and the time
+        preference counted from now, <= 0: `evsim.departures`), or None: 0. Each EV's objective
+        gains ``eta * early_value * p``
     unmet_weight : ``(n_ev,)`` share in (0, 1] of ``pi`` that a kWh unmet at the window's end
         costs (the probability that the EV is still there then: with the early value, a kWh
         planned in slot tau is worth ``pi * P(still there at tau)``), or None: 1
@@ -232,8 +234,8 @@ class SlotProblem:
             bad = np.flatnonzero(~ok)
             if bad.size:
                 errors.append(f"{msg}: ev_id {self.ev_id[bad[:5]].tolist()}")
-        if ev is not None and not np.all(np.isfinite(ev) & (ev >= 0)):
-            errors.append("early_value_c_per_kwh must be finite and >= 0")
+        if ev is not None and not np.all(np.isfinite(ev)):
+            errors.append("early_value_c_per_kwh must be finite")
         uw = self.unmet_weight
         if uw is not None and (uw.shape != (n,) or not np.all((uw > 0) & (uw <= 1))):
             errors.append(f"unmet_weight must have shape ({n},) and entries in (0, 1]")

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH
+from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH, time_preference_from_now
 from evsim.market import SlotDecision, SlotProblem, StorageState
 
 __all__ = ["random_slot_problem", "cold_start_problem", "next_slot", "with_feeders", "COLD_START_KINDS"]
@@ -39,7 +39,8 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
     partial_fraction : share of EVs whose window ends with a partial slot (its fraction uniform
         in (0, 1)), as an announced departure inside a slot gives
     departure_risk : give each EV a random, decreasing probability of still being plugged in over
-        its window and the early values and unmet weights it implies (as the world builds them)
+        its window and the early values and unmet weights it implies, plus a time preference
+        counted from now of U(0, 12) c/kWh per hour (as the world builds them)
     """
     n, H = int(n_ev), int(horizon)
     window = rng.integers(1, H + 1, size=n) if H > 0 else np.zeros(n, dtype=int)
@@ -65,6 +66,7 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
         last = np.maximum(window - 1, 0)
         s_last = np.clip(s[np.arange(n), last], 1e-3, 1.0)
         value = np.maximum(PAPER_PI_C_PER_KWH * (s - s_last[:, None]), 0.0) * (np.arange(H)[None, :] < window[:, None])
+        value += time_preference_from_now(rng.uniform(0.0, 12.0), window, H, dt_h)
         risk = {"early_value_c_per_kwh": value, "unmet_weight": s_last}
     return SlotProblem(
         slot=slot, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max,

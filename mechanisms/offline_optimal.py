@@ -8,6 +8,12 @@ arrival to its real departure, the last, partial slot with its fraction, as in
 bound of welfare for online mechanisms on the same scenario and seed (it assumes every session
 gets a plug, so with too few plugs the bound is loose). With a network of limits
 (`evsim.network`) every node's limit holds in every slot of the plan.
+
+It maximises the welfare the summary reports, nothing else: the online planners' hedges against
+what they cannot see, departure risk and the time preference (`evsim.formulation`), have no
+object for a plan that sees every departure and arrival (with the ACN scenarios' time
+preference it would trade delivered energy for sooner delivery and stop being the bound of
+delivered energy: docs/departures.md).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import time
 import numpy as np
 
 from evsim.errors import ConfigError, EvsimError
-from evsim.formulation import stay_slots, time_preference_value
+from evsim.formulation import stay_slots
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.solvers.central import WelfareProblem, solve_welfare
 
@@ -50,16 +56,13 @@ class OfflineOptimal:
         frac = np.where(end > start, frac, 1.0)
         end = np.maximum(end, start)
         H = sc.n_slots
-        early = None
-        if sc.time_preference_c_per_kwh_h > 0:  # the drivers' time preference, as online (no risk: it knows)
-            early = time_preference_value(sc.time_preference_c_per_kwh_h, start, end, H, sc.dt_h)
         wp = WelfareProblem(
             dt_h=sc.dt_h, horizon=H, e_kwh=s["energy_kwh"].to_numpy(float), p_min_kw=np.zeros(len(s)),
             p_max_kw=s["p_max_kw"].to_numpy(float), eta=s["eta"].to_numpy(float), w=s["w"].to_numpy(float),
             start=start.astype(np.int64), end=end.astype(np.int64), a_c_per_kw2h=sc.a_c_per_kw2h,
             b_c_per_kwh=sc.b_over(0, H),
             p_l_min_kw=np.full(H, sc.p_l_min_kw), p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw,
-            storage=sc.storage, pi_c_per_kwh=pi, slot=0, last_fraction=frac, early_value_c_per_kwh=early,
+            storage=sc.storage, pi_c_per_kwh=pi, slot=0, last_fraction=frac,
             nodes=sc.node_limits(np.arange(len(s)), 0, H),  # every node limit of the site, over the run
         )
         t0 = time.perf_counter()

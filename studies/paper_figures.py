@@ -82,6 +82,9 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float,
     return paths
 
 
+INDIFFERENT = "lagrangian_mpc, time preference 0"
+
+
 def _fig_real_day(runs: dict[str, Results], out: Path) -> list[Path]:
     from evsim.plots import STYLES, format_time_axis, new_figure, plot_sessions, save_figure, step_slots
     fig, axes = new_figure(3, 1, figsize=(8, 8), sharex=True)
@@ -89,7 +92,7 @@ def _fig_real_day(runs: dict[str, Results], out: Path) -> list[Path]:
     step_slots(axes[0], first, first["b_c_per_kwh"], color="k")
     axes[0].set_ylabel("day-ahead price [c/kWh]")
     for name, r in runs.items():
-        style = STYLES.get(name, {})
+        style = STYLES.get(name, {"color": "C2", "lw": 1.2})
         step_slots(axes[1], r.slots, r.slots["load_kw"], label=name, **style)
         step_slots(axes[2], r.slots, r.slots["price_c_per_kwh"], label=name, **style)
     step_slots(axes[1], first, first["station_limit_kw"], ls=":", color="k", label="station limit")
@@ -226,7 +229,15 @@ def _real_day_runs(cfg: DictConfig, out: Path) -> dict[str, Results]:
         f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
         f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
         f"scenario.dso.price_tz='{rd.price_tz}'"])
-    return {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
+    runs = {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
+    # what the ACN drivers' time preference costs in price response: the same day, drivers
+    # indifferent to when they charge (the paper's drivers)
+    indifferent = compose_group("scenario", rd.scenario, [
+        f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
+        f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
+        f"scenario.dso.price_tz='{rd.price_tz}'", "scenario.ev.time_preference_c_per_kwh_h=0"])
+    runs[INDIFFERENT] = sub_run(cfg, out, "real_day_lagrangian_mpc_tp0", "lagrangian_mpc", scenario=indifferent)
+    return runs
 
 
 def _real_day_numbers(r: Results) -> dict:
@@ -256,7 +267,8 @@ def _document(n: dict, cfg: DictConfig) -> str:
                         f"{v['paid_by_drivers_eur']:.2f} | {v['corr_load_day_ahead']:.2f} |"
                         for m, v in n["real_day"].items())
     s = cfg.scenario
-    return render("paper_reproduction.md", n=n, s=s, rd=cfg.experiment.real_day, seed=cfg.seed,
+    tp = float(compose_group("scenario", cfg.experiment.real_day.scenario, []).ev.time_preference_c_per_kwh_h)
+    return render("paper_reproduction.md", n=n, s=s, rd=cfg.experiment.real_day, seed=cfg.seed, tp=tp, tp3=3 * tp,
                   n_slots=int(round(s.duration_h / s.dt_h)), slot_min=s.dt_h * 60,
                   pn=n["price_no_storage"], ps=n["price_storage"], best=best,
                   rho_rows=rho_rows, en_rows=en_rows, rd_rows=rd_rows,

@@ -25,11 +25,12 @@ def run(cfg: DictConfig, out: Path) -> Results:
     energy against ``offline_optimal`` (which knows the real departures), peaks, limit violations,
     payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
     exp = cfg.experiment
-    rows, runs = [], {}
+    rows, runs, settings = [], {}, set()
     for week in exp.weeks:
         site, date = str(week.site), str(week.date)
         scenario = compose_group("scenario", site, [f"scenario.date='{date}'", f"scenario.n_days={int(exp.n_days)}",
                                                     f"scenario.duration_h={24.0 * int(exp.n_days)}"])
+        settings.add((float(scenario.ev.time_preference_c_per_kwh_h), float(scenario.ev.w)))
         base = copy.deepcopy(cfg)
         with open_dict(base):
             base.output.ev_slots = False
@@ -51,7 +52,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
     for r in table.itertuples():
         lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
                      f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
-    doc = _document("\n".join(lines), table, exp).encode()
+    doc = _document("\n".join(lines), table, exp, settings).encode()
     csv = table.to_csv(index=False).encode()
     atomic_write_bytes(out / "real_weeks.md", doc)
     atomic_write_bytes(out / "real_weeks.csv", csv)
@@ -87,10 +88,14 @@ def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
     return save_figure(fig, out / "real_weeks.png")
 
 
-def _document(table_md: str, table: pd.DataFrame, exp) -> str:
-    """``templates/real_weeks.md`` filled with the table and what it shows."""
+def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
+    """``templates/real_weeks.md`` filled with the table and what it shows (``settings``: the
+    scenarios' time preferences and utility weights)."""
     lag = table[table["mechanism"] == "lagrangian_mpc"]
     llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
-    beats = [d >= llf.get((s, w), np.inf) - 1e-9 for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])]
+    margin = np.array([d - llf.get((s, w), np.nan) for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])])
+    beats = int(np.sum(margin >= -1e-9))
+    drivers = "; ".join(f"time preference {tp:g} c/kWh per hour from now, w = {w:g} c/h" for tp, w in sorted(settings))
     return render("real_weeks.md", table=table_md, n_days=int(exp.n_days), lag_min=lag["pct_of_offline"].min(),
-                  lag_max=lag["pct_of_offline"].max(), beats=sum(beats), weeks=len(beats))
+                  lag_max=lag["pct_of_offline"].max(), beats=beats, weeks=margin.size, drivers=drivers,
+                  margin_min=np.nanmin(margin), margin_max=np.nanmax(margin))

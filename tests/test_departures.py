@@ -87,6 +87,23 @@ def test_departure_model_by_hand():
     assert untrained.reestimate(np.array([10.0]), floor_min=15.0)[0] == 15.0
 
 
+def test_stay_share_by_hand():
+    """The share of a slot an EV is expected to stay, given that it is there at the slot's start."""
+    m = DepartureModel(np.arange(100.0), min_history=10)  # overruns 0, 1, ..., 99 minutes
+    # announced 5 min into a 15-min slot; every overrun >= 0, so it stays the first 5 minutes,
+    # then minute m (middle m + 0.5) with P(D > m - 4.5) = (100 - (m - 4)) / 100 for m = 5..14
+    by_hand = (5 + sum((100 - (m - 4)) / 100 for m in range(5, 15))) / 15
+    assert m.stay_share(np.array([-5.0]), 15)[0] == pytest.approx(by_hand)
+    # 50 min after its announcement (D > 50 known): minute m stays with P(D > 50 + m + 0.5) / P(D > 50)
+    by_hand = sum((100 - (51 + m)) / 49 for m in range(15)) / 15
+    assert m.stay_share(np.array([50.0]), 15)[0] == pytest.approx(by_hand)
+    # announcements trusted (every overrun 0, or no history): exactly the announced share
+    assert DepartureModel(np.zeros(50), min_history=10).stay_share(np.array([-7.0]), 15)[0] == pytest.approx(7 / 15)
+    assert DepartureModel(np.arange(5.0), min_history=10).stay_share(np.array([-1.0]), 15)[0] == pytest.approx(1 / 15)
+    # everybody gone before the slot: at least one minute's share
+    assert DepartureModel(np.full(50, -60.0), min_history=10).stay_share(np.array([-5.0]), 15)[0] == 1 / 15
+
+
 def test_departure_model_by_announced_stay():
     """Short announced stays overrun (+30 min), long ones leave early (-60 min): each EV is told
     by its own bin; a bin with too little history, and an unknown stay, use the pool."""

@@ -58,10 +58,15 @@ def test_lagrangian_and_centralised_give_the_same_trajectories(compose, tmp_path
     assert np.allclose(a.loc[busy, "price_c_per_kwh"], b.loc[busy, "price_c_per_kwh"], atol=1e-3)
 
 
-def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path):
+@pytest.mark.parametrize("scenario", [[], ["scenario=workplace_day", "scenario.n_sessions=300"]],
+                         ids=["paper", "workplace_day"])
+def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path, scenario):
+    """Also where the online planners hedge with a time preference (workplace_day): it is not in
+    the welfare, and offline_optimal maximises the welfare itself."""
     welfare = {}
     for m in ("offline_optimal", "lagrangian_mpc", "centralised", "uncontrolled"):
-        res = run(compose(f"mechanism={m}", "output.figures=false"), tmp_path / m, write=False)
+        res = run(compose(f"mechanism={m}", "output.figures=false", "output.progress=never", *scenario),
+                  tmp_path / m, write=False)
         welfare[m] = res.summary["social_welfare_eur"]
     for m in ("lagrangian_mpc", "centralised", "uncontrolled"):
         assert welfare["offline_optimal"] >= welfare[m] - 1e-6 * abs(welfare[m]), (m, welfare)

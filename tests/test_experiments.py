@@ -22,7 +22,7 @@ def test_paper_figures_short(compose, tmp_path):
     assert n["slots_over_limit_controlled"] == 0
     assert n["demand_minus_offer_max_kw_no_storage"] < 0.01
     assert n["max_load_gap_lagrangian_vs_centralised_kw"] < 1e-3
-    assert set(n["real_day"]) == {"uncontrolled", "lagrangian_mpc"}
+    assert set(n["real_day"]) == {"uncontrolled", "lagrangian_mpc", "lagrangian_mpc, time preference 0"}
     doc = (tmp_path / "paper_reproduction.md").read_text()
     assert "Figure 1" in doc and "1/5" in doc
     for sub in ("uncontrolled_no_storage", "lagrangian_storage", "real_day_lagrangian_mpc"):

@@ -248,3 +248,28 @@ def test_early_value_front_loads_an_evs_charging():
     p = d.plan.p_kw[0]
     nu = 10 / (1 + p) - (0.12 * p + 0.9) + np.array([3.0, 2.0, 1.0, 0.0])
     assert np.ptp(nu) <= 1e-6
+
+
+@pytest.mark.parametrize("make", MECHS)
+def test_time_preference_from_now_lets_no_long_stay_outbid_a_short_one(make):
+    """Two EVs short of energy, windows of 2 and 8 slots, a 6.6 kW station limit: counted from
+    now, the time preference is the same for both in every slot, so they split the current slot
+    evenly and its price is what an EV short of energy bids, pi + w / (1 + 3.3) (hand-solved:
+    ``w / (1 + p) = lambda - pi`` for each). Counted from each EV's departure (the form of
+    `offline_optimal`), the long stay values a kWh now 6 slots' worth of time preference more
+    and takes the whole slot."""
+    from evsim.formulation import time_preference_from_now
+    H, dt, tp = 8, 0.25, 9.0
+    window = np.array([2, 8])
+    pb = SlotProblem(slot=0, dt_h=dt, horizon=H, ev_id=[0, 1], e_kwh=[20.0, 40.0], p_max_kw=[6.6, 6.6],
+                     p_min_kw=[0.0, 0.0], eta=[1.0, 1.0], w=[10.0, 10.0], window=window, a_c_per_kw2h=0.06,
+                     b_c_per_kwh=np.full(H, 0.9), p_l_min_kw=0.0, p_l_max_kw=6.6, pi_c_per_kwh=69.0,
+                     early_value_c_per_kwh=time_preference_from_now(tp, window, H, dt))
+    d = make().clear(pb)
+    assert d.p_kw == pytest.approx([3.3, 3.3], abs=1e-5)
+    assert d.price_c_per_kwh[0] == pytest.approx(69.0 + 10.0 / 4.3, rel=1e-6)
+    assert d.price_c_per_kwh.max() <= 69.0 + 10.0 + 1e-6  # no bid above pi eta + U'(0)
+    tau = np.arange(H)[None, :]
+    from_departure = np.where(tau < window[:, None], tp * (window[:, None] - 1 - tau) * dt, 0.0)
+    old = make().clear(pb.replace(early_value_c_per_kwh=from_departure))
+    assert old.p_kw == pytest.approx([0.0, 6.6], abs=1e-4)

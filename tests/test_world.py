@@ -67,6 +67,19 @@ def test_joins_at_the_next_boundary_and_stops_when_full():
     assert ev["slot"].min() == 1
 
 
+def test_a_setpoint_above_the_fill_stands_for_an_ev_that_leaves_early_in_the_slot():
+    """Announced to stay until 60 min, the EV leaves at 24 min with 1.5 kWh still wanted after
+    its first slot: at 10 kW it is full 9 minutes into the second slot, before it leaves. The
+    charger runs at the setpoint until the request is met; spread over the slot it was planned
+    to stay (1.5 kWh / 0.25 h = 6 kW), it would get only 6 kW x 9 min = 0.9 kWh."""
+    sc = make_scenario({"arrival_min": [0], "departure_min": [24], "announced_departure_min": [60],
+                        "energy_kwh": [2.5 + 1.5]})
+    rec, _ = simulate(sc)
+    assert rec.sessions["delivered_kwh"][0] == pytest.approx(4.0)
+    ev = rec.ev_slots_frame().set_index("slot")
+    assert ev.loc[1, "energy_kwh"] == pytest.approx(1.5) and ev.loc[1, "setpoint_kw"] == pytest.approx(10.0)
+
+
 def test_arrival_at_a_boundary_is_seen_by_that_slot_and_takes_a_freed_plug():
     # one plug; the first EV leaves at minute 15 exactly when the second arrives
     sc = make_scenario({"arrival_min": [0, 15], "departure_min": [15, 60], "energy_kwh": [50.0, 50.0]}, n_plugs=1)

@@ -15,7 +15,8 @@ n_plugs: null         # null: the site's real number of plugs (distinct station_
 ev:
   p_max_kw: 6.6
   eta: 1.0
-  w: 10.0
+  w: 1.0             # the paper's 10 spreads charging: these drivers value energy (pi) and time
+  time_preference_c_per_kwh_h: 9.0   # [c/kWh per h]; w and this: the best on held-out weeks (docs/departures.md)
 evse:
   voltage_v: 208.0    # the ACN sites' chargers are on 208 V (scenario.evse.pilot=deadband|steps uses it)
 dso:

@@ -356,7 +356,7 @@ class EvFleet:
             at_last = lam[part, last[part]] if rows else lam[last[part]]
             lam_min[part] = np.minimum(lam_min[part], at_last / self._f_part)
         if self._early is not None:  # a lower bound of the window's lowest effective price
-            lam_min = lam_min - self._early.max(axis=1)
+            lam_min = lam_min - np.maximum(self._early.max(axis=1), 0.0)
         nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))

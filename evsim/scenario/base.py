@@ -41,8 +41,8 @@ class EvConfig:
     w: float = 10.0
     # what a driver loses per kWh not delivered by departure [c/kWh] (evsim.formulation)
     pi_c_per_kwh: float = DRIVER_PI_C_PER_KWH
-    # what a kWh delivered an hour sooner is worth to a driver [c/kWh per h]: charge early, in case
-    # plans change (0: indifferent, the paper's model)
+    # what a kWh delivered an hour sooner is worth to a driver [c/kWh per h], counted from now:
+    # charge early, in case plans change (0: indifferent, the paper's model; the ACN scenarios: 9)
     time_preference_c_per_kwh_h: float = 3.0
     # optional mix of charger powers: p_max drawn from these with these weights
     p_max_choices_kw: list[float] = field(default_factory=list)

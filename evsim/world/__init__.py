@@ -34,7 +34,7 @@ import simpy
 from evsim.battery import power_limit_kw
 from evsim.departures import STAY_BINS_H, DepartureModel
 from evsim.errors import ProblemError, SolverError
-from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost, stay_slots, time_preference_value
+from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost, stay_slots, time_preference_from_now
 from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -177,7 +177,8 @@ class World:
 
     def _planned_ends(self, k: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each EV's planned window end and last fraction: its announcement, or, for an EV
-        already past it, the median remaining stay of sessions that overran as long."""
+        already past it, the median remaining stay of sessions that overran as long; with
+        departure risk, a last slot it leaves inside counts the share it is expected to stay."""
         end, frac = self.end_slot[rows], self.end_fraction[rows]
         if self._ended:
             done = np.asarray(self._ended)
@@ -194,23 +195,33 @@ class World:
             end, frac = end.copy(), frac.copy()
             end[over], frac[over] = e2, f2
             self.rec.counts["overstay_reestimates"] += int(over.sum())
+        if self.departure_risk == "early_value" and self.departures.trusted():
+            # a planned departure inside a slot: the share of it the EV is expected to stay. On the
+            # announced share, one who announced 17:01 would be planned on one minute of the slot
+            # from 17:00, pay the slot's power for that minute's energy and decline it, while most
+            # such drivers are still plugged in at 17:15
+            part = np.flatnonzero(frac < 1.0)
+            if part.size:
+                r = rows[part]
+                frac = frac.copy()
+                frac[part] = self.departures.stay_share((end[part] - 1) * self.sc.dt_min - self.announced[r],
+                                                        self.sc.dt_min, stay_min=self.announced[r] - self.arrival[r])
         return end, frac
 
     def _departure_risk(self, k: int, rows: np.ndarray, H: int, window: np.ndarray) -> dict:
-        """What a kWh delivered in each slot of the horizon is worth over one delivered in the
-        window's last slot [c/kWh] (``early_value_c_per_kwh``) and what share of ``pi`` a kWh
-        unmet at the end costs (``unmet_weight``). With ``S_tau`` the probability that the EV is
-        still plugged in at slot tau (`evsim.departures`), the expected unmet energy falls by
-        ``S_tau`` per kWh delivered at tau: ``early_value = pi (S_tau - S_last)`` and
-        ``unmet_weight = S_last``, so that a kWh at tau is worth ``pi S_tau`` to an EV that falls
-        short, and the price cap stays ``pi eta + U'``. The drivers' time preference adds its
-        value per hour sooner."""
+        """What a kWh delivered in each slot of the horizon is worth on top of the unmet energy it
+        avoids [c/kWh] (``early_value_c_per_kwh``) and what share of ``pi`` a kWh unmet at the end
+        costs (``unmet_weight``). With ``S_tau`` the probability that the EV is still plugged in
+        at slot tau (`evsim.departures`), the expected unmet energy falls by ``S_tau`` per kWh
+        delivered at tau: ``early_value = pi (S_tau - S_last)`` and ``unmet_weight = S_last``, so
+        that a kWh at tau is worth ``pi S_tau`` to an EV that falls short. The drivers' time
+        preference takes its value per hour from now off every later slot
+        (`evsim.formulation.time_preference_from_now`), so the price cap stays ``pi eta + U'``."""
         out = {}
         if not rows.size:
             return out
         last = np.clip(window - 1, 0, H - 1)
-        value = time_preference_value(self.time_preference, np.zeros(rows.size, dtype=np.int64), window, H,
-                                      self.sc.dt_h)
+        value = time_preference_from_now(self.time_preference, window, H, self.sc.dt_h)
         if self.departure_risk == "early_value" and self.departures.trusted():
             now = k * self.sc.dt_min
             s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min,
@@ -220,7 +231,7 @@ class World:
             if np.any(s_last < 1.0):
                 out["unmet_weight"] = s_last
         value *= np.arange(H)[None, :] < window[:, None]
-        if np.any(value > 0):
+        if np.any(value != 0):
             out["early_value_c_per_kwh"] = value
         return out
 

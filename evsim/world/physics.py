@@ -36,10 +36,14 @@ def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
 
 def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh: float,
                    counts) -> tuple[np.ndarray, float]:
-    """The setpoints the world applies: each EV within its power limits and at most what fills its
-    request in the part of the slot it is planned to be there; the station within its limit
-    (when the decision asks for it); the storage within its power and state-of-charge limits and
-    never turning the station into an exporter. Returns the EVs' powers and the storage power."""
+    """The setpoints the world applies: each EV within its power limits; the station within its
+    limit (when the decision asks for it); the storage within its power and state-of-charge
+    limits and never turning the station into an exporter. Returns the EVs' powers and the
+    storage power. A setpoint above what fills the request stands: the charger stops once the
+    request is met (`integrate_slot`). Lowered to fill it over the part of the slot the EV is
+    *planned* to stay, it would leave energy undelivered whenever the EV leaves earlier in the
+    slot (`offline_optimal`'s plan, which knows the real departure, lost 4 kWh of a Caltech week
+    so)."""
     sc = scenario
     p = np.asarray(decision.p_kw, dtype=float).copy()
     neg = p < -_TOL_KW
@@ -50,9 +54,6 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     # the power that fills the request in the part of this slot the EV is planned to be there
     f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
     full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
-    overfill = p > full * (1 + 1e-9) + _TOL_KW
-    counts["setpoints_clipped_to_request"] += int(overfill.sum())
-    p = np.minimum(p, full)
     limit = sc.p_l_max_kw
     if decision.enforce_station_limit:  # the nodes' limits, then the station's (both only lower p)
         p = fit_to_limits(p, problem.nodes, counts)
