@@ -225,17 +225,14 @@ def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
 def _real_day_runs(cfg: DictConfig, out: Path) -> dict[str, Results]:
     """Real ACN-Data sessions of one day under a real day-ahead price, per mechanism."""
     rd = cfg.experiment.real_day
-    day = compose_group("scenario", rd.scenario, [
-        f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
-        f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
-        f"scenario.dso.price_tz='{rd.price_tz}'"])
+    overrides = [f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
+                 f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
+                 f"scenario.dso.price_tz='{rd.price_tz}'"]
+    day = compose_group("scenario", rd.scenario, overrides)
     runs = {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
     # what the ACN drivers' time preference costs in price response: the same day, drivers
     # indifferent to when they charge (the paper's drivers)
-    indifferent = compose_group("scenario", rd.scenario, [
-        f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
-        f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
-        f"scenario.dso.price_tz='{rd.price_tz}'", "scenario.ev.time_preference_c_per_kwh_h=0"])
+    indifferent = compose_group("scenario", rd.scenario, [*overrides, "scenario.ev.time_preference_c_per_kwh_h=0"])
     runs[INDIFFERENT] = sub_run(cfg, out, "real_day_lagrangian_mpc_tp0", "lagrangian_mpc", scenario=indifferent)
     return runs
 

@@ -51,9 +51,6 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     if neg.any() or over.any():
         counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
     p = np.clip(p, 0.0, problem.p_max_kw)
-    # the power that fills the request in the part of this slot the EV is planned to be there
-    f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
-    full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
     limit = sc.p_l_max_kw
     if decision.enforce_station_limit:  # the nodes' limits, then the station's (both only lower p)
         p = fit_to_limits(p, problem.nodes, counts)
@@ -64,6 +61,9 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
         p *= limit / total
     pilot = sc.pilot
     if pilot is not None:
+        # the power that fills the request in the part of this slot the EV is planned to be there
+        f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
+        full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
         rounded = pilot.round_down(p)
         # an EV that the lowest current finishes: set to it where the station (and every node
         # above it) has room
