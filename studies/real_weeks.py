@@ -94,6 +94,7 @@ def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
     lag = table[table["mechanism"] == "lagrangian_mpc"]
     llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
     margin = np.array([d - llf.get((s, w), np.nan) for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])])
+    margin = np.round(margin, 6) + 0.0  # an equal delivery (to rounding) reads +0.0, not -0.0
     beats = int(np.sum(margin >= -1e-9))
     drivers = "; ".join(f"time preference {tp:g} c/kWh per hour from now, w = {w:g} c/h" for tp, w in sorted(settings))
     return render("real_weeks.md", table=table_md, n_days=int(exp.n_days), lag_min=lag["pct_of_offline"].min(),
