@@ -198,8 +198,8 @@ class World:
         if self.departure_risk == "early_value" and self.departures.trusted():
             # a planned departure inside a slot: the share of it the EV is expected to stay. On the
             # announced share, one who announced 17:01 would be planned on one minute of the slot
-            # from 17:00, pay the slot's power for that minute's energy and decline it, while most
-            # such drivers are still plugged in at 17:15
+            # from 17:00, pay the slot's power for that minute's energy and decline it, while more
+            # than half of the drivers stay over 14 minutes past their announcement (ACN, JPL)
             part = np.flatnonzero(frac < 1.0)
             if part.size:
                 r = rows[part]
