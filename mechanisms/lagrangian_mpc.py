@@ -45,7 +45,10 @@ its best response is the same water-filling with a price row of its own. The agg
 ``(lambda, mu)`` together with the same rule: the dual gradient in ``mu_k`` is the node's slack
 ``limit_k - load_k``, its Hessian is assembled per group of EVs with equal coefficients, and
 Newton's system keeps only the node entries that may bind (``mu > 0`` or the node over its
-limit); a node with slack and no price stays out of it.
+limit); a node with slack and no price stays out of it. Once a step has had to be cut back, the
+EVs report, for their curve entries at a power limit, the secants over the last step's price
+range instead of their derivatives, 0 there (one float more per EV and round, the range;
+`LagrangianMPC._projected_newton`).
 
 If a slot does not converge the station still draws only what the EVs draw, clipped to the
 station limit (and the node limits); the slot is flagged (``converged = False``) and counted in
@@ -79,6 +82,11 @@ _MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`LagrangianMPC
 # a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
 # above _STALL of what it was: the next step is the plain Newton step
 _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
+_DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding (`LagrangianMPC._armijo`)
+# the EVs' secants span half the last step's largest price change, and at least this share of the
+# previous span: one step cut back to almost nothing does not bring back the derivative's
+# curvature, whose step the cut was for (measured: `docs/network.md`)
+_SECANT_SHRINK = 0.5
 _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`LagrangianMPC._model_direction`)
 
 
@@ -211,7 +219,8 @@ class LagrangianMPC:
             floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats, loop.K)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
-            + loop.dso_jacobians * (H * H if problem.storage is not None else H),  # plain Newton steps' DSO Jacobians
+            + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # plain Newton steps' DSO Jacobians
+            + loop.secant_rounds * n,  # node limits: the secants' half width, sent to every EV
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
             price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,
@@ -349,7 +358,20 @@ class LagrangianMPC:
         ``t = 1``, cut back by safeguarded quadratic interpolation until the dual falls by
         ``1e-4`` of its first-order prediction (Armijo): with inequality prices the active set
         changes along the arc, where the imbalance-only line search of `_newton` needs a
-        straight line."""
+        straight line.
+
+        Once a step has had to be cut below half, the EVs' part of the Hessian takes, for each
+        curve entry at a power limit, its secant over half the last step's largest price change
+        either side (at least half the previous span; `evsim.agents.ev.EvFleet.secant_response`)
+        instead of its derivative, 0. With the ACN drivers' ``w = 1`` an EV's curve goes from
+        full power to none within 0.87 c/kWh: most entries sit at a limit, the derivatives see
+        no curvature there, and the Newton step overshoots to the price box, to be cut back by
+        Armijo probe after probe. The secant is what such an entry moves over a step of the
+        size just taken; near the optimum, as the steps shrink, the derivative again. A price
+        with no curvature at all gets the gradient step of `_newton_direction`, ``alpha r``;
+        while its slack keeps its sign, the next one goes 4x as far as the step it took. Measured
+        on the JPL network day: 1,775 rounds against 3,786 (at most 86 in a slot against 446);
+        of 200 random ``w = 1`` node problems none left unconverged (11 before); docs/network.md."""
         problem = loop.problem
         H, KH = problem.horizon, loop.K * problem.horizon
         lo_e, hi_e = self.price_box(problem, loop.floor)
@@ -368,9 +390,11 @@ class LagrangianMPC:
         mu_rel = 1e-8
         t_first = 1.0
         alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
+        secant = False  # a step had to be cut back: from then on the secants at the EVs' power limits
+        half_step = 0.0  # half the last step's largest price change [c/kWh]
         while not loop.converged and loop.evals < self.max_iter:
             y, g = loop.lam, loop.r
-            d, flat = self._active_direction(loop, lo, hi, mu_rel, alpha)
+            d, flat = self._active_direction(loop, lo, hi, mu_rel, alpha, half_step if secant else 0.0)
             r_before = g
             if np.all((y[H:] <= 0) & (g[H:] > 0)):
                 # no node priced or overloaded: the step moves the energy prices only, along a
@@ -381,6 +405,7 @@ class LagrangianMPC:
                     break
                 best, t = self._line_search(loop, d, slope0, t_first, lo, hi)
                 loop.accept(*best, record=False)
+                half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
                 t_first = min(1.0, 3.0 * t)
                 mu_rel = _damping(mu_rel, t)
                 continue
@@ -394,8 +419,13 @@ class LagrangianMPC:
             if accepted is None:
                 break
             loop.accept(*accepted, record=False)
+            half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
+            secant = secant or t < 0.5
+            # a flat price whose slack kept its sign: 4x further than the step it took (t of
+            # its alpha; growing alpha itself 4x while Armijo cut every step to almost nothing
+            # made that price's step, and so the whole direction, ever longer: a slot stalled)
             same = np.sign(loop.r) == np.sign(r_before)
-            alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
+            alpha = np.where(flat & same, alpha * 4.0 * min(t, 1.0), np.where(flat, alpha * 0.25, alpha))
             alpha = np.clip(alpha, 1e-12, hi - lo)
             mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
 
@@ -405,6 +435,8 @@ class LagrangianMPC:
         point (prices and responses) and its step, or None where the arc stops descending."""
         y, g = loop.lam, loop.r
         t = 1.0
+        residual = loop.residual(y, g)
+        rounding = _DUAL_ROUNDING * max(abs(D), 1.0)
         for _ in range(40):
             trial = np.clip(y + t * d, lo, hi)
             pred = float(g @ (trial - y))  # first-order change of D along the arc
@@ -412,22 +444,30 @@ class LagrangianMPC:
                 return None, t
             f_t, o_t, r_t, _ = loop.probe(trial)
             D_t = loop.dual(trial, f_t, o_t)
-            if D_t <= D + 1e-4 * pred or loop.evals >= self.max_iter or loop.residuals[-1] <= self.tol_kw:
+            # a predicted change within D's rounding cannot be checked on D (the EVs' and the
+            # DSO's answers to nearly the same prices differ by 5e-13 to 1e-11 of D): there the
+            # trial is taken if it cuts the largest violation
+            unseen = -pred <= rounding and loop.residuals[-1] < residual
+            if (D_t <= D + 1e-4 * pred or unseen or loop.evals >= self.max_iter
+                    or loop.residuals[-1] <= self.tol_kw):
                 return (trial, f_t, o_t, r_t, D_t), t
             denom = 2.0 * (D_t - D - pred)
             t_new = -pred * t / denom if denom > 0 else 0.5 * t
             t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
         return None, t
 
-    def _active_direction(self, loop: _PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray):
+    def _active_direction(self, loop: _PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray,
+                          secant_c_per_kwh: float = 0.0):
         """The Newton direction with Bertsekas's active set: prices that the step would push
         through their bound while their gradient points there too (a node whose slack says its
         price should fall to 0) go to the bound instead, and the others' step is solved again
         without them, so that the projected arc descends; a projected gradient step if it still
-        does not."""
+        does not. ``secant_c_per_kwh``: the curvature of the EVs' entries at a power limit from
+        their secants over that many c/kWh either side (`evsim.agents.ev.EvFleet.secant_response`);
+        0: the derivatives."""
         y, g = loop.lam, loop.r
         to_bound = np.zeros(y.size, dtype=bool)
-        parts = self._hessian_parts(loop)  # one Hessian for the re-solves
+        parts = self._hessian_parts(loop, secant_c_per_kwh)  # one Hessian for the re-solves
         for _ in range(4):
             d, flat = self._newton_direction(loop, lo, hi, mu_rel, alpha, to_bound, parts)
             cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
@@ -438,11 +478,12 @@ class LagrangianMPC:
             d = np.clip(y - alpha * g, lo, hi) - y
         return d, flat
 
-    def _hessian_parts(self, loop: _PriceLoop):
+    def _hessian_parts(self, loop: _PriceLoop, secant_c_per_kwh: float = 0.0):
         """The dual Hessian at the loop's point as its diagonal and a function of (rows[, columns])
-        that gives a block of it (`_NodeHessian` with node limits, `_hessian` without)."""
+        that gives a block of it (`_NodeHessian` with node limits, with the secants at the EVs'
+        power limits for ``secant_c_per_kwh`` > 0; `_hessian` without node limits)."""
         if loop.K:
-            return _NodeHessian(loop, self._dso_jacobian(loop.offer)).parts()
+            return _NodeHessian(loop, self._dso_jacobian(loop.offer), secant_c_per_kwh).parts()
         Hm = self._hessian(loop)
         Hm = 0.5 * (Hm + Hm.T)
 
@@ -595,6 +636,7 @@ class _PriceLoop:
         self.agents = EvFleet(problem, compiled={"auto": None, "numpy": False, "compiled": True}[mech.ev_search])
         self.sensitivities = mech.price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
+        self.secant_rounds = 0  # node limits: Newton steps on the EVs' secants (`_projected_newton`)
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []
@@ -701,12 +743,18 @@ class _NodeHessian:
     S_i`` (`LagrangianMPC._hessian` for one group). `parts` gives its diagonal and a function
     that assembles the block of chosen entries (never the whole ``(1+K)H`` square)."""
 
-    def __init__(self, loop: _PriceLoop, dso_jacobian: np.ndarray):
+    def __init__(self, loop: _PriceLoop, dso_jacobian: np.ndarray, secant_c_per_kwh: float = 0.0):
         fleet, nodes = loop.fleet, loop.nodes
         H = loop.problem.horizon
         G = nodes.coeff.shape[1]
         self.H, self.dso = H, dso_jacobian
         self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
+        if secant_c_per_kwh > 0:  # the secants at the EVs' power limits (`_projected_newton`)
+            loop.secant_rounds += 1
+            y = loop.lam
+            mu = loop._node_part(y)
+            price = y[None, :H] + nodes.ev_price(mu) if mu.any() else y[:H]
+            fleet = loop.agents.secant_response(fleet, price, secant_c_per_kwh)
         self.J = loop.agents.group_curvature(fleet)
 
     def parts(self):

@@ -188,3 +188,51 @@ def test_compiled_search_property_same_answers_and_every_request_accounted(seed,
     balance = pb.eta * pb.dt_h * (f * b.p_kw).sum(axis=1) + b.u_kwh - pb.e_kwh
     assert np.abs(balance[active]).max(initial=0.0) <= 1e-9 * max(1.0, pb.e_kwh.max(initial=1.0))
     assert np.all(b.u_kwh >= 0.0)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
+    """`EvFleet.secant_response`: for an EV whose request its window cannot meet (its multiplier
+    stays at its floor whatever the prices) an entry at a power limit gets the secant over
+    +-h, which is what the root search itself answers at the prices moved by -h and +h,
+    divided by 2h (on its full-slot entries, where a price is the entry's ``lambda / f``); an
+    entry between its limits keeps its derivative. Node prices per EV row; both searches."""
+    from evsim.testing import with_feeders
+    rng, pb = _problem(seed)
+    pb = with_feeders(pb, rng)
+    lam = rng.uniform(0.0, 150.0, size=pb.horizon)
+    rows = rng.uniform(0.0, 20.0, size=(pb.n_ev, pb.horizon))
+    price = lam[None, :] + rows
+    f = pb.mask.astype(float)
+    last = np.maximum(pb.window - 1, 0)
+    f[np.arange(pb.n_ev), last] *= np.where(pb.window > 0, pb.last_fraction, 1.0)
+    short = pb.e_kwh > 1.001 * pb.eta * pb.dt_h * (pb.p_max_kw[:, None] * f).sum(axis=1)
+    # the short EVs' rows put their entries around their kinks (their multiplier is their floor,
+    # -pi eta times the unmet weight, whatever the prices): price = w / (1 + p_max) + eta v - nu
+    nu_min = -pb.pi_c_per_kwh * pb.eta * (1.0 if pb.unmet_weight is None else pb.unmet_weight)
+    early = 0.0 if pb.early_value_c_per_kwh is None else pb.early_value_c_per_kwh * pb.eta[:, None]
+    kink = (pb.w / (1.0 + pb.p_max_kw) - nu_min)[:, None] + early
+    rows = np.where(short[:, None], kink - lam[None, :] + rng.uniform(-3.0, 3.0, size=rows.shape), rows)
+    price = lam[None, :] + rows
+    for compiled in (False, True):
+        fleet = EvFleet(pb, compiled=compiled)
+        r = fleet.respond(lam, sensitivities=True, row_price=rows)
+        assert np.allclose(r.nu[short], nu_min[short])
+        at_limit = pb.mask & (r.sens == 0)
+        sel = short[:, None] & (f == 1.0) & at_limit
+        assert sel.any() and (pb.mask & (r.sens > 0)).any()
+        moved = 0
+        for h in (0.05, 0.8, 7.0):
+            sec = fleet.secant_response(r, price, h)
+            down = EvFleet(pb, compiled=compiled).respond(lam - h, row_price=rows)
+            up = EvFleet(pb, compiled=compiled).respond(lam + h, row_price=rows)
+            want = (down.p_kw - up.p_kw) / (2 * h)
+            assert np.allclose(sec.sens[sel], want[sel], rtol=1e-9, atol=1e-9)
+            moved += int((want[sel] > 1e-9).sum())
+            assert np.array_equal(sec.sens[~at_limit], r.sens[~at_limit])
+            assert np.all(sec.sens >= 0)
+            # the energy sums and the fleet's sums are the secants', as for the derivatives
+            assert np.allclose(sec.sens_energy, (f * sec.sens).sum(axis=1))
+            assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
+        assert moved > 0  # some entries at a limit lie within h of their kink
+        assert fleet.secant_response(r, price, 0.0) is r

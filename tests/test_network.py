@@ -234,15 +234,18 @@ def _random_nodes(rng, pb, kind):
 
 @settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 40), H=st.integers(1, 12),
-       kind=st.sampled_from(["tree", "phases"]), storage=st.booleans(), partial=st.sampled_from([0.0, 0.5]))
-def test_node_prices_meet_the_centralised_optimum(seed, n, H, kind, storage, partial):
+       kind=st.sampled_from(["tree", "phases"]), storage=st.booleans(), partial=st.sampled_from([0.0, 0.5]),
+       w_one=st.booleans())
+def test_node_prices_meet_the_centralised_optimum(seed, n, H, kind, storage, partial, w_one):
     """Against centralised on random trees and phase-like networks. The storage (the paper's
     200 kWh, +-100 kW) only with 20 EVs or more: behind a station of a few EVs it must discharge
-    far more than they can take, where the price loop can stall (docs/network.md)."""
+    far more than they can take, where the price loop can stall (docs/network.md). ``w_one``:
+    the ACN drivers' w = 1, whose curves go from full power to none within 1 c/kWh (the loop's
+    secant curvature, `LagrangianMPC._projected_newton`)."""
     rng = np.random.default_rng(seed)
     storage = storage and n >= 20
     pb = random_slot_problem(rng, n, H, storage=storage, station_limit="binding", partial_fraction=partial)
-    pb = pb.replace(nodes=_random_nodes(rng, pb, kind))
+    pb = pb.replace(nodes=_random_nodes(rng, pb, kind), **({"w": np.ones(n)} if w_one else {}))
     d = LagrangianMPC().clear(pb)
     c = Centralised().clear(pb)
     assert d.diagnostics.converged
@@ -335,3 +338,48 @@ def test_feeders_preset_is_its_yaml(compose):
     carried = net.coeff[:, net.evse_group]
     assert carried.sum(axis=1).tolist() == [40, 40, 40] and (carried.sum(axis=0) == 1).all()
     assert build_network(compose().network, 600.0) is None  # single: the station limit alone
+
+
+def test_the_node_price_loop_converges_where_the_dual_s_rounding_hides_a_step(monkeypatch):
+    """Near the optimum a step's predicted change of the dual can be below the rounding of the
+    dual itself (the EVs' and the DSO's answers to nearly the same prices differ by 5e-13 to
+    1e-11 of D): the Armijo test cannot confirm it. With the dual made to round at 1e-10 of
+    itself, every slot still converges to the centralised optimum (without the rule, 2 of
+    these 40 stalled)."""
+    import evsim.mechanisms.lagrangian_mpc as lmpc
+    exact = lmpc._PriceLoop.dual
+
+    def rounded(self, y, fleet, offer):
+        D = exact(self, y, fleet, offer)
+        return D + 1e-10 * abs(D) * np.sin(1e7 * float(np.sum(y * np.arange(1, y.size + 1))))
+
+    monkeypatch.setattr(lmpc._PriceLoop, "dual", rounded)
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        n, H = int(rng.integers(5, 40)), int(rng.integers(2, 12))
+        pb = random_slot_problem(rng, n, H, storage=False, station_limit="binding")
+        pb = pb.replace(nodes=_random_nodes(rng, pb, "tree"), w=np.ones(n))
+        d = LagrangianMPC().clear(pb)
+        assert d.diagnostics.converged, seed
+        wc = objective(pb, Centralised().clear(pb).plan)
+        assert abs(objective(pb, d.plan) - wc) <= 1e-6 * max(1.0, abs(wc)) + 1e-4
+
+
+def test_drivers_whose_curves_are_nearly_steps_clear_under_node_limits():
+    """The ACN drivers' w = 1: an EV's curve goes from full power to none within 1 c/kWh, most
+    entries sit at a power limit with no curvature, and the Newton step on the derivatives
+    overshoots (`LagrangianMPC._projected_newton` then takes the secants of the entries at a
+    limit). 60 random problems of up to 150 EVs and 48 slots, trees and phase-like networks,
+    storage, partial slots and departure risk: every one converges to the centralised optimum
+    (before the secants and the flat prices' step rule, 4 of them stopped at max_iter)."""
+    for seed in range(1000, 1060):
+        rng = np.random.default_rng(seed)
+        n, H = int(rng.integers(1, 150)), int(rng.integers(1, 49))
+        storage = bool(rng.integers(0, 2)) and n >= 20
+        pb = random_slot_problem(rng, n, H, storage=storage, station_limit="binding",
+                                 partial_fraction=(0.0, 0.5)[(seed // 2) % 2], departure_risk=seed % 3 == 0)
+        pb = pb.replace(nodes=_random_nodes(rng, pb, ("tree", "phases")[seed % 2]), w=np.ones(n))
+        d = LagrangianMPC().clear(pb)
+        assert d.diagnostics.converged, seed
+        wd, wc = objective(pb, d.plan), objective(pb, Centralised().clear(pb).plan)
+        assert abs(wd - wc) <= 1e-6 * max(1.0, abs(wc)) + 1e-4, seed

@@ -54,6 +54,9 @@ def test_acn_jpl_network_with_every_mechanism(compose, tmp_path, mechanism):
         assert over.sum() > 0
     else:
         assert over.sum() == 0 and r.summary["slots_over_limit"] == 0
+    # the price loop clears every slot of the day (its w = 1 drivers' curves are nearly steps:
+    # before the secant curvature and the dual's rounding rule, slots stalled, docs/network.md)
+    assert r.summary["slots_not_converged"] == 0
     # every session sits on its real station
     data = pd.read_csv(ACN_BUNDLED["acn_jpl"], usecols=["session_id", "station_id"])
     placed = r.sessions.merge(data, on="session_id")

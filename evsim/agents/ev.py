@@ -31,7 +31,7 @@ start-up (about 0.45 s once per process).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -215,6 +215,52 @@ class EvFleet:
             val = self.value(lam if row_price is None else lam[None, :] + row_price, p, u)
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
+
+    def secant_response(self, response: FleetResponse, price: np.ndarray, half_width: float) -> FleetResponse:
+        """``response`` (one with sensitivities, to the prices ``price``: one vector, or one row per
+        EV of the problem) with the sensitivity of each curve entry at a power limit replaced by
+        its secant over the prices ``half_width`` [c/kWh, in the entry's ``lambda / f``] either
+        side, at the EV's ``nu``: ``(p(x - h) - p(x + h)) / 2h`` with ``p(x) = clip(w / x - 1,
+        p_min, p_max)``; an entry between its limits keeps its derivative. At a limit the
+        derivative is 0, yet with a small ``w`` an entry goes from ``p_max`` to ``p_min`` within
+        ``w (p_max - p_min) / ((1 + p_min)(1 + p_max))`` c/kWh (0.87 c/kWh at ``w = 1``, 0 to
+        6.6 kW): a step of the prices of that size moves it. The secant is what it moves over a
+        step of ``half_width`` either way (0 for an entry further than that from its kink); one
+        float per entry, as the derivative."""
+        k = self._idx.size
+        if not k or not half_width > 0:
+            return response
+        pb = self.problem
+        H = pb.horizon
+        rows = np.asarray(price, dtype=np.float64)
+        rows = rows[self._idx] if rows.ndim == 2 else np.broadcast_to(rows, (k, H))
+        x = rows + self._off  # the entries' lambda / f - eta v + nu; outside the window inf (p_min)
+        if self._part.size:
+            x[self._part, self._last[self._part]] /= self._f_part
+        if self._early is not None:
+            x -= self._early
+        x += response.nu[self._idx][:, None]
+        # an entry at p_max stays there as the price falls and one at p_min as it rises: the
+        # secant needs the curve on one side only, at x + h (p_max) or x - h (p_min)
+        at_max = x <= self._w / self._hi1
+        z = np.where(at_max, x + half_width, x - half_width)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            R = np.clip(np.where(z > 0, self._w / np.where(z > 0, z, 1.0), np.inf), self._lo1, self._hi1)
+        s_k = np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width)
+        derivative = response.sens[self._idx]
+        s_k = np.where(derivative > 0, derivative, s_k)  # between the limits: the derivative
+        S_k = s_k.sum(axis=1)
+        if self._part.size:
+            S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
+        sens_price = s_k.sum(axis=0)
+        if self._part.size:
+            np.add.at(sens_price, self._last[self._part],
+                      (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
+        sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
+        sens[self._idx], sens_energy[self._idx] = s_k, S_k
+        groups = self._group_sens(s_k) if pb.has_nodes else None
+        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=sens_price,
+                       sens_price_groups=groups)
 
     def add_curvature(self, M: np.ndarray, response: FleetResponse) -> np.ndarray:
         """``M`` (``H x H``, changed in place) plus the EVs' part of the dual Hessian from their
