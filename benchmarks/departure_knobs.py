@@ -1,8 +1,9 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
 (``python -m benchmarks.departure_knobs``, about two minutes): ``lagrangian_mpc``'s delivered
 energy and its share of ``offline_optimal``'s, one row per setting, one column per week; with
-``--calibrate``, the grid on other weeks that chose the ACN scenarios' ``w`` and time preference.
-docs/departures.md quotes both tables.
+``--calibrate``, the grid on other weeks that chose the ACN scenarios' ``w`` and time preference;
+with ``--all-weeks``, every whole week of the bundled months of both sites (about six minutes).
+docs/departures.md quotes the three tables.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from evsim import limit_blas_threads
 limit_blas_threads()
 
 import tempfile
+from datetime import date, timedelta
 from pathlib import Path
 
 WEEKS = ["2019-06-03", "2019-07-22", "2019-08-05"]
@@ -94,13 +96,44 @@ def calibration_table() -> str:
     return "\n".join(rows)
 
 
+# every week (Monday to Sunday) that the bundled files (2019-05-01 to 2019-08-31) hold whole
+ALL_WEEKS = [str(date(2019, 5, 6) + timedelta(days=7 * k)) for k in range(16)]
+
+
+def all_weeks_table() -> str:
+    """``offline_optimal``, ``lagrangian_mpc`` and ``llf`` on every whole week of the bundled months
+    of both sites (defaults, announced departures): delivered energy, share of the optimum, and
+    ``lagrangian_mpc`` less ``llf``; a last row per site counts the weeks at 98 % and at ``llf``."""
+    mechanisms = [("offline_optimal", ("mechanism=offline_optimal",)), ("lagrangian_mpc", ()),
+                  ("llf", ("mechanism=llf",))]
+    sites = ("acn_jpl", "acn_caltech")
+    jobs = [(site, w, o) for site in sites for w in ALL_WEEKS for _, o in mechanisms]
+    got = iter(_run_all(jobs))
+    rows = ["| site | week | `offline_optimal` [kWh] | `lagrangian_mpc` [kWh] (%) | `llf` [kWh] (%) "
+            "| `lagrangian_mpc` less `llf` [kWh] |", "| --- | --- | --- | --- | --- | --- |"]
+    for site in sites:
+        at_98 = at_llf = 0
+        for w in ALL_WEEKS:
+            off, mpc, llf = (next(got) for _ in mechanisms)
+            margin = round(mpc - llf, 2) + 0.0  # + 0.0: an equal delivery reads +0.00, not -0.00
+            at_98 += mpc >= 0.98 * off
+            at_llf += margin >= 0.0
+            rows.append(f"| {site} | {w} | {off:,.1f} | {mpc:,.1f} ({100 * mpc / off:.1f}) "
+                        f"| {llf:,.1f} ({100 * llf / off:.1f}) | {margin:+.2f} |")
+        rows.append(f"| {site} | {len(ALL_WEEKS)} weeks | | at 98 %: {at_98} | | at least `llf` (to 0.01 kWh): "
+                    f"{at_llf} |")
+    return "\n".join(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--calibrate", action="store_true",
                     help="the held-out grid of w and time preference against llf (about 6 minutes)")
+    ap.add_argument("--all-weeks", action="store_true",
+                    help="every whole week of the bundled months, both sites (about six minutes)")
     args = ap.parse_args(argv)
-    print(calibration_table() if args.calibrate else knob_table())
+    print(calibration_table() if args.calibrate else all_weeks_table() if args.all_weeks else knob_table())
     return 0
 
 
