@@ -62,7 +62,7 @@ import time
 import numpy as np
 
 from evsim.agents.dso import DsoAgent
-from evsim.agents.ev import EvFleet
+from evsim.agents.ev import COMPILED_AFTER_NUMPY_PASSES, EvFleet
 from evsim.errors import ConfigError
 from evsim.formulation import marginal_cost, price_cap
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
@@ -165,6 +165,18 @@ class LagrangianMPC:
         self.bb_memory = int(bb_memory)
         self.record_iterations = bool(record_iterations)
         self._alpha: float | None = None  # the last BB step, carried to the next slot
+        self._numpy_passes = 0  # the numpy root search's passes in the slots cleared so far
+
+    def compiled_search(self) -> bool | None:
+        """The EVs' root search for the next slot (`evsim.agents.ev.EvFleet`'s ``compiled``):
+        ``ev_search=auto`` leaves it to the fleet's size (None: compiled from
+        `evsim.agents.ev.KERNEL_MIN_ENTRIES` entries) until this mechanism's slots have made
+        `evsim.agents.ev.COMPILED_AFTER_NUMPY_PASSES` passes of the numpy search, the compiled one
+        from then on: a long run of small fleets pays numba's start-up once it has cost as much in
+        numpy. Counted, not timed: the same run switches at the same slot every time."""
+        if self.ev_search != "auto":
+            return self.ev_search == "compiled"
+        return True if self._numpy_passes >= COMPILED_AFTER_NUMPY_PASSES else None
 
     def _floor(self, problem: SlotProblem) -> float:
         if self.price_floor is None:
@@ -192,6 +204,7 @@ class LagrangianMPC:
                 self._newton(loop)
         else:
             self._spg(loop)
+        self._numpy_passes += loop.agents.numpy_passes
         fleet, offer, lam = loop.fleet, loop.offer, loop.lam[:H]
         node_price = loop.lam[H:].reshape(loop.K, H) if loop.K else None
         p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
@@ -633,7 +646,7 @@ class _PriceLoop:
         self.problem, self.floor = problem, floor
         self.tol_kw, self.gap_tol_rel = mech.tol_kw, mech.gap_tol_rel
         self.dso = DsoAgent(problem)
-        self.agents = EvFleet(problem, compiled={"auto": None, "numpy": False, "compiled": True}[mech.ev_search])
+        self.agents = EvFleet(problem, compiled=mech.compiled_search())
         self.sensitivities = mech.price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
         self.secant_rounds = 0  # node limits: Newton steps on the EVs' secants (`_projected_newton`)

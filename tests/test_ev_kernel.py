@@ -236,3 +236,38 @@ def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
             assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
         assert moved > 0  # some entries at a limit lie within h of their kink
         assert fleet.secant_response(r, price, 0.0) is r
+
+
+def test_auto_search_turns_compiled_once_the_run_has_made_its_passes_in_numpy(monkeypatch):
+    """``ev_search=auto``: small fleets take the numpy search until the mechanism's slots have made
+    `COMPILED_AFTER_NUMPY_PASSES` passes of it, the compiled one from the next slot on; the same
+    sequence of slots switches at the same slot in a new mechanism, and clears to the prices of
+    the numpy search (within the loop's tolerance)."""
+    import evsim.mechanisms.lagrangian_mpc as lmpc
+    from evsim.agents.ev import EvFleet as Fleet
+    monkeypatch.setattr(lmpc, "COMPILED_AFTER_NUMPY_PASSES", 40)
+    made = []
+    original = Fleet.__init__
+
+    def spy(self, *args, **kw):
+        original(self, *args, **kw)
+        made.append(self.compiled)
+    monkeypatch.setattr(Fleet, "__init__", spy)
+    problems = [random_slot_problem(np.random.default_rng(s), 20, 12, storage=False, station_limit="binding")
+                for s in range(12)]
+    runs = []
+    for _ in range(2):
+        made.clear()
+        mech, passes, decisions = LagrangianMPC(), [], []
+        for pb in problems:
+            passes.append(mech._numpy_passes)
+            decisions.append(mech.clear(pb))
+        runs.append((list(made), passes, decisions))
+    flags, passes, decisions = runs[0]
+    assert flags == [p >= 40 for p in passes]  # compiled exactly from the slot after the count
+    assert not flags[0] and flags[-1]
+    assert runs[1][0] == flags
+    made.clear()
+    numpy_only = [LagrangianMPC(ev_search="numpy").clear(pb) for pb in problems]
+    for d, ref in zip(decisions, numpy_only):
+        assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)

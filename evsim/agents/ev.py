@@ -26,7 +26,8 @@ From `KERNEL_MIN_ENTRIES` active EV x slot entries on (about 500 EVs over a day)
 search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) runs compiled
 (`evsim.agents.ev_kernel`, numba): the same steps, EV by EV over its own window, 3-4x faster at
 1,000 EVs; a smaller fleet keeps the numpy search, so that a small run does not pay numba's
-start-up (about 0.45 s once per process).
+start-up (about 0.45 s once per process), until the run's numpy search has made
+`COMPILED_AFTER_NUMPY_PASSES` passes (the mechanism counts them: `LagrangianMPC.compiled_search`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ _MAX_ROOT_ITER = 200
 # day-long horizon, where a day of such slots saves about what numba's start-up costs (0.45 s
 # once per process); a 1,000-session workplace day (at most 30,000) stays on numpy
 KERNEL_MIN_ENTRIES = 50_000
+# passes of the numpy root search after which a run's later slots take the compiled one whatever
+# their size (`evsim.mechanisms.lagrangian_mpc`, ``ev_search=auto``): a pass over a small fleet
+# costs about 0.07 ms more in numpy than compiled (a JPL week: 26,954 passes, the mechanism 3.3 s
+# in numpy, 1.6 s compiled), so that this many cost about numba's start-up (0.36-0.45 s); the
+# paper's run makes 423, a 1,000-session workplace day 1,392
+COMPILED_AFTER_NUMPY_PASSES = 4_000
 _TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
@@ -106,6 +113,7 @@ class EvFleet:
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
+        self.numpy_passes = 0  # passes of the numpy root search over all answers so far
         self._weights = None  # the entries' weights, when value() needs them
         self._short = None
         # large fleets: the compiled search (`evsim.agents.ev_kernel`), the same steps EV by EV
@@ -181,6 +189,7 @@ class EvFleet:
                 nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._compiled_roots(price, start, value)
             else:
                 nu_k, u_k, p_k, s_k, passes = self._roots(price, start)
+                self.numpy_passes += passes
                 if self._zero_outside:
                     p_k *= self._mask
                 S_k = s_k.sum(axis=1)

@@ -2,8 +2,9 @@
 EV after EV over its own window only, in one pass over memory per iteration.
 
 `evsim.agents.ev.EvFleet` calls it for large fleets (`KERNEL_MIN_ENTRIES` active EV x slot
-entries or more); small fleets keep the numpy search, so that a small run never imports numba
-(about 0.45 s of start-up with the cached code). ``tests/test_ev_kernel.py`` checks that both
+entries or more) and, in a run, once the numpy search has made `COMPILED_AFTER_NUMPY_PASSES`
+passes; small fleets keep the numpy search until then, so that a small, short run never imports
+numba (about 0.45 s of start-up with the cached code). ``tests/test_ev_kernel.py`` checks that both
 give the same answers, and the compiled one against the model. The sums are reassociated (so
 vectorised): the last bits of a result may differ between processors, as numpy's own do.
 
