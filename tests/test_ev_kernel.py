@@ -149,18 +149,23 @@ def test_compiled_and_numpy_group_curvature_agree_with_the_station_sum(seed):
         assert np.abs(J.sum(axis=0) - M).max() <= 1e-12 * scale
 
 
-@pytest.mark.parametrize("ev_search", ["numpy", "compiled"])
-def test_the_mechanism_s_ev_search_switch_picks_the_search_and_both_clear_alike(ev_search, monkeypatch):
-    """``mechanism.ev_search`` overrides the size rule; the two searches clear a slot to the same
-    prices (within the loop's tolerance)."""
-    from evsim.agents.ev import EvFleet as Fleet
+def _searches_made(monkeypatch) -> list:
+    """Which root search (compiled or not) each `EvFleet` made from now on takes, in order."""
     made = []
-    original = Fleet.__init__
+    original = EvFleet.__init__
 
     def spy(self, *args, **kw):
         original(self, *args, **kw)
         made.append(self.compiled)
-    monkeypatch.setattr(Fleet, "__init__", spy)
+    monkeypatch.setattr(EvFleet, "__init__", spy)
+    return made
+
+
+@pytest.mark.parametrize("ev_search", ["numpy", "compiled"])
+def test_the_mechanism_s_ev_search_switch_picks_the_search_and_both_clear_alike(ev_search, monkeypatch):
+    """``mechanism.ev_search`` overrides the size rule; the two searches clear a slot to the same
+    prices (within the loop's tolerance)."""
+    made = _searches_made(monkeypatch)
     pb = random_slot_problem(np.random.default_rng(3), 40, 48, storage=False, station_limit="binding")
     d = LagrangianMPC(ev_search=ev_search).clear(pb)
     ref = LagrangianMPC().clear(pb)  # 40 x 48 entries: below KERNEL_MIN_ENTRIES, numpy
@@ -244,15 +249,8 @@ def test_auto_search_turns_compiled_once_the_run_has_made_its_passes_in_numpy(mo
     sequence of slots switches at the same slot in a new mechanism, and clears to the prices of
     the numpy search (within the loop's tolerance)."""
     import evsim.mechanisms.lagrangian_mpc as lmpc
-    from evsim.agents.ev import EvFleet as Fleet
     monkeypatch.setattr(lmpc, "COMPILED_AFTER_NUMPY_PASSES", 40)
-    made = []
-    original = Fleet.__init__
-
-    def spy(self, *args, **kw):
-        original(self, *args, **kw)
-        made.append(self.compiled)
-    monkeypatch.setattr(Fleet, "__init__", spy)
+    made = _searches_made(monkeypatch)
     problems = [random_slot_problem(np.random.default_rng(s), 20, 12, storage=False, station_limit="binding")
                 for s in range(12)]
     runs = []
