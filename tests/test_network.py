@@ -237,13 +237,11 @@ def _random_nodes(rng, pb, kind):
        kind=st.sampled_from(["tree", "phases"]), storage=st.booleans(), partial=st.sampled_from([0.0, 0.5]),
        w_one=st.booleans())
 def test_node_prices_meet_the_centralised_optimum(seed, n, H, kind, storage, partial, w_one):
-    """Against centralised on random trees and phase-like networks. The storage (the paper's
-    200 kWh, +-100 kW) only with 20 EVs or more: behind a station of a few EVs it must discharge
-    far more than they can take, where the price loop can stall (docs/network.md). ``w_one``:
-    the ACN drivers' w = 1, whose curves go from full power to none within 1 c/kWh (the loop's
-    secant curvature, `LagrangianMPC._projected_newton`)."""
+    """Against centralised on random trees and phase-like networks, with the paper's storage
+    (200 kWh, +-100 kW) also behind a station of a few EVs, where it must discharge far more than
+    they can take (docs/network.md). ``w_one``: the ACN drivers' w = 1, whose curves go from full
+    power to none within 1 c/kWh (`LagrangianMPC._projected_newton`'s secants)."""
     rng = np.random.default_rng(seed)
-    storage = storage and n >= 20
     pb = random_slot_problem(rng, n, H, storage=storage, station_limit="binding", partial_fraction=partial)
     pb = pb.replace(nodes=_random_nodes(rng, pb, kind), **({"w": np.ones(n)} if w_one else {}))
     d = LagrangianMPC().clear(pb)
