@@ -192,17 +192,12 @@ class EvFleet:
                 self.numpy_passes += passes
                 if self._zero_outside:
                     p_k *= self._mask
-                S_k = s_k.sum(axis=1)
-                if self._part.size:  # the partial entries count f of their energy
-                    S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
+                S_k = self._energy_sens(s_k)
             short = u_k > 0
             self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
         sens = binding = sens_price = sens_energy = groups = None
         if sensitivities:
-            sens_price = s_k.sum(axis=0) if k else np.zeros(H)
-            if k and self._part.size:
-                np.add.at(sens_price, self._last[self._part],
-                          (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
+            sens_price = self._price_sens(s_k) if k else np.zeros(H)
             if pb.has_nodes:  # the same sums per group of the nodes' EVs
                 groups = self._group_sens(s_k) if k else np.zeros((pb.nodes.coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
@@ -258,18 +253,27 @@ class EvFleet:
         s_k = np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width)
         derivative = response.sens[self._idx]
         s_k = np.where(derivative > 0, derivative, s_k)  # between the limits: the derivative
+        S_k = self._energy_sens(s_k)
+        sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
+        sens[self._idx], sens_energy[self._idx] = s_k, S_k
+        groups = self._group_sens(s_k) if pb.has_nodes else None
+        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=self._price_sens(s_k),
+                       sens_price_groups=groups)
+
+    def _energy_sens(self, s_k: np.ndarray) -> np.ndarray:
+        """Each active EV's ``sum_tau f_tau s_tau`` (a partial last entry counts f of its energy)."""
         S_k = s_k.sum(axis=1)
         if self._part.size:
             S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
+        return S_k
+
+    def _price_sens(self, s_k: np.ndarray) -> np.ndarray:
+        """The fleet's ``sum_i s_i / f_i`` per slot (``sens_price``; a partial entry sees lambda / f)."""
         sens_price = s_k.sum(axis=0)
         if self._part.size:
             np.add.at(sens_price, self._last[self._part],
                       (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
-        sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
-        sens[self._idx], sens_energy[self._idx] = s_k, S_k
-        groups = self._group_sens(s_k) if pb.has_nodes else None
-        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=sens_price,
-                       sens_price_groups=groups)
+        return sens_price
 
     def add_curvature(self, M: np.ndarray, response: FleetResponse) -> np.ndarray:
         """``M`` (``H x H``, changed in place) plus the EVs' part of the dual Hessian from their
