@@ -690,13 +690,18 @@ class _PriceLoop:
     def dual(self, y: np.ndarray, fleet, offer) -> float:
         """D(y) from the responses to ``y`` (rate form): from the EVs' value where they reported
         it, else from their curves."""
-        H, nodes = self.problem.horizon, self.nodes
+        nodes = self.nodes
         mu = self._node_part(y)
         if np.isfinite(fleet.value):
             return fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
-        paid = y[:H] if not mu.any() else y[None, :H] + nodes.ev_price(mu)
-        return (self.agents.value(paid, fleet.p_kw, fleet.u_kwh) + offer.value
+        return (self.agents.value(self.ev_prices(y), fleet.p_kw, fleet.u_kwh) + offer.value
                 + float(np.sum(mu * nodes.limit_kw)))
+
+    def ev_prices(self, y: np.ndarray) -> np.ndarray:
+        """What the EVs pay at ``y``: the energy price, and with a priced node one row per EV with
+        the congestion prices of the nodes above it (`evsim.network.NodeLimits.ev_price`)."""
+        H, mu = self.problem.horizon, self._node_part(y)
+        return y[None, :H] + self.nodes.ev_price(mu) if mu.any() else y[:H]
 
     def residual(self, y: np.ndarray, g: np.ndarray) -> float:
         """The largest violation of the optimality conditions [kW]: the imbalance; with node
@@ -764,10 +769,7 @@ class _NodeHessian:
         self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
         if secant_c_per_kwh > 0:  # the secants at the EVs' power limits (`_projected_newton`)
             loop.secant_rounds += 1
-            y = loop.lam
-            mu = loop._node_part(y)
-            price = y[None, :H] + nodes.ev_price(mu) if mu.any() else y[:H]
-            fleet = loop.agents.secant_response(fleet, price, secant_c_per_kwh)
+            fleet = loop.agents.secant_response(fleet, loop.ev_prices(loop.lam), secant_c_per_kwh)
         self.J = loop.agents.group_curvature(fleet)
 
     def parts(self):

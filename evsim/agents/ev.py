@@ -237,13 +237,8 @@ class EvFleet:
         pb = self.problem
         H = pb.horizon
         rows = np.asarray(price, dtype=np.float64)
-        rows = rows[self._idx] if rows.ndim == 2 else np.broadcast_to(rows, (k, H))
-        x = rows + self._off  # the entries' lambda / f - eta v + nu; outside the window inf (p_min)
-        if self._part.size:
-            x[self._part, self._last[self._part]] /= self._f_part
-        if self._early is not None:
-            x -= self._early
-        x += response.nu[self._idx][:, None]
+        rows = rows[self._idx] if rows.ndim == 2 else rows
+        x = self._entry_prices(rows) + response.nu[self._idx][:, None]
         # an entry at p_max stays there as the price falls and one at p_min as it rises: the
         # secant needs the curve on one side only, at x + h (p_max) or x - h (p_min)
         at_max = x <= self._w / self._hi1
@@ -259,6 +254,17 @@ class EvFleet:
         groups = self._group_sens(s_k) if pb.has_nodes else None
         return replace(response, sens=sens, sens_energy=sens_energy, sens_price=self._price_sens(s_k),
                        sens_price_groups=groups)
+
+    def _entry_prices(self, lam: np.ndarray) -> np.ndarray:
+        """``(k, H)`` each active EV's price per curve entry, ``lambda / f - eta v`` (``lam``: one
+        vector, or one row per active EV), infinite outside its window (where the curve is at
+        ``p_min``): the water-filling curve is ``clip(w / (L + nu) - 1, p_min, p_max)``."""
+        L = (lam if lam.ndim == 2 else lam[None, :]) + self._off
+        if self._part.size:
+            L[self._part, self._last[self._part]] /= self._f_part
+        if self._early is not None:
+            L -= self._early
+        return L
 
     def _energy_sens(self, s_k: np.ndarray) -> np.ndarray:
         """Each active EV's ``sum_tau f_tau s_tau`` (a partial last entry counts f of its energy)."""
@@ -420,15 +426,12 @@ class EvFleet:
         nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
                       np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
         nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
-        L = (lam if rows else lam[None, :]) + self._off
+        L = self._entry_prices(lam)
         g1 = jl = None
         if part.size:
-            L[part, last[part]] /= self._f_part
             g1 = np.zeros(nu.size)  # 1 - f: the share of the entry's energy that does not count
             g1[part] = 1.0 - self._f_part
             jl = last.copy()
-        if self._early is not None:
-            L -= self._early
         # where E(nu_min) turns out above the request (an EV that was short last round and is not
         # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
         # at the window's mean price instead
