@@ -1,8 +1,8 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
-(``python -m benchmarks.departure_knobs``, about two minutes): ``lagrangian_mpc``'s delivered
+(``python -m benchmarks.departure_knobs``, about a minute): ``lagrangian_mpc``'s delivered
 energy and its share of ``offline_optimal``'s, one row per setting, one column per week; with
 ``--calibrate``, the grid on other weeks that chose the ACN scenarios' ``w`` and time preference;
-with ``--all-weeks``, every whole week of the bundled months of both sites (about six minutes).
+with ``--all-weeks``, every whole week of the bundled months of both sites (about a minute and a half).
 docs/departures.md quotes the three tables.
 """
 
@@ -17,14 +17,16 @@ from datetime import date, timedelta
 from pathlib import Path
 
 WEEKS = ["2019-06-03", "2019-07-22", "2019-08-05"]
+NO_DRIVERS = "scenario.departure_key=none"
 SETTINGS = [
     ("announcements trusted (`departure_risk=none`), no time preference, the paper's w = 10",
-     ["market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0", "scenario.ev.w=10"]),
-    ("+ time preference 9 c/kWh/h from now", ["market.departure_risk=none", "scenario.ev.w=10"]),
+     ["market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0", "scenario.ev.w=10", NO_DRIVERS]),
+    ("+ time preference 9 c/kWh/h from now", ["market.departure_risk=none", "scenario.ev.w=10", NO_DRIVERS]),
     ("+ early value, one pooled history (`market.departure_stay_bins_h=[]`)",
-     ["market.departure_stay_bins_h=[]", "scenario.ev.w=10"]),
-    ("+ the history by announced stay", ["scenario.ev.w=10"]),
-    ("+ w = 1 (the default)", []),
+     ["market.departure_stay_bins_h=[]", "scenario.ev.w=10", NO_DRIVERS]),
+    ("+ the history by announced stay", ["scenario.ev.w=10", NO_DRIVERS]),
+    ("+ w = 1", [NO_DRIVERS]),
+    ("+ each driver's own history (`scenario.departure_key=auto`: the default)", []),
     ("default, time preference 3 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=3"]),
     ("default, time preference 6 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=6"]),
     ("default, time preference 12 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=12"]),
@@ -35,6 +37,8 @@ SETTINGS = [
 ]
 
 
+# short of llf by less than this [kWh a week] counts as delivering as much (the tables' resolution)
+LLF_TOLERANCE_KWH = 0.01
 CALIBRATION_WEEKS = ["2019-05-13", "2019-06-17", "2019-07-08"]  # none of docs/real_weeks.md's
 CALIBRATION_W = [1.0, 3.0, 10.0]
 CALIBRATION_TP = [3.0, 6.0, 9.0, 12.0]
@@ -76,10 +80,13 @@ def knob_table() -> str:
     return "\n".join(rows)
 
 
+
+
 def calibration_table() -> str:
     """``lagrangian_mpc`` less ``llf`` [kWh] on weeks the results pages do not show, for each
-    utility weight ``w`` and time preference: how the ACN scenarios' defaults were chosen (the
-    largest worst margin over the six site-weeks)."""
+    utility weight ``w`` and time preference: how the ACN scenarios' defaults were chosen. Of
+    the pairs never more than ``LLF_TOLERANCE_KWH`` short of ``llf`` on the six
+    site-weeks (else of all), the one with the largest total margin; the last line names it."""
     cases = [(site, w) for w in CALIBRATION_WEEKS for site in ("acn_jpl", "acn_caltech")]
     jobs = [(site, w, ("mechanism=llf",)) for site, w in cases]
     grid = [(w, tp) for w in CALIBRATION_W for tp in CALIBRATION_TP]
@@ -90,9 +97,14 @@ def calibration_table() -> str:
     names = [f"{site.removeprefix('acn_')} {week}" for site, week in cases]
     rows = ["| w [c/h] | time preference [c/kWh/h] | " + " | ".join(names) + " | worst |",
             "| --- | --- |" + " --- |" * (len(cases) + 1)]
+    margins = {}
     for w, tp in grid:
-        margin = [next(got) - llf[c] for c in cases]
+        margin = margins[(w, tp)] = [next(got) - llf[c] for c in cases]
         rows.append(f"| {w:g} | {tp:g} | " + " | ".join(f"{m:+.2f}" for m in margin) + f" | {min(margin):+.2f} |")
+    never_short = [k for k, m in margins.items() if min(m) > -LLF_TOLERANCE_KWH] or list(margins)
+    w, tp = max(never_short, key=lambda k: sum(margins[k]))
+    rows.append(f"\nchosen: w = {w:g} c/h, time preference {tp:g} c/kWh/h (total margin {sum(margins[(w, tp)]):+.2f} "
+                f"kWh; {len(never_short)} of {len(grid)} pairs never more than {LLF_TOLERANCE_KWH} kWh short)")
     return "\n".join(rows)
 
 
@@ -117,11 +129,11 @@ def all_weeks_table() -> str:
             off, mpc, llf = (next(got) for _ in mechanisms)
             margin = round(mpc - llf, 2) + 0.0  # + 0.0: an equal delivery reads +0.00, not -0.00
             at_98 += mpc >= 0.98 * off
-            at_llf += margin >= 0.0
+            at_llf += mpc - llf > -LLF_TOLERANCE_KWH
             rows.append(f"| {site} | {w} | {off:,.1f} | {mpc:,.1f} ({100 * mpc / off:.1f}) "
                         f"| {llf:,.1f} ({100 * llf / off:.1f}) | {margin:+.2f} |")
-        rows.append(f"| {site} | {len(ALL_WEEKS)} weeks | | at 98 %: {at_98} | | at least `llf` (to 0.01 kWh): "
-                    f"{at_llf} |")
+        rows.append(f"| {site} | {len(ALL_WEEKS)} weeks | | at 98 %: {at_98} | | at least `llf` (short by under "
+                    f"{LLF_TOLERANCE_KWH} kWh): {at_llf} |")
     return "\n".join(rows)
 
 
@@ -129,9 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--calibrate", action="store_true",
-                    help="the held-out grid of w and time preference against llf (about 6 minutes)")
+                    help="the held-out grid of w and time preference against llf (about a minute)")
     ap.add_argument("--all-weeks", action="store_true",
-                    help="every whole week of the bundled months, both sites (about six minutes)")
+                    help="every whole week of the bundled months, both sites (about a minute and a half)")
     args = ap.parse_args(argv)
     print(calibration_table() if args.calibrate else all_weeks_table() if args.all_weeks else knob_table())
     return 0

@@ -170,8 +170,11 @@ def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechani
     _mark(out, reason)
 
 
-def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
+def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: type[World] = World) -> Results:
     """Simulate the configured scenario under the configured mechanism and write its results.
+
+    ``world_cls``: a `World` subclass to simulate with, for studies that change what the market
+    is told (benchmarks/information_bounds.py gives it information no online market has).
 
     A run that is interrupted (Ctrl-C, SIGTERM) or fails keeps the slots computed so far in its
     directory, with an ``INCOMPLETE`` marker that says why and where (``interrupted at slot k of
@@ -198,11 +201,11 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
             raise OutputError(f"cannot write the run directory {str(out)!r}: {exc}") from None
     m = cfg.market
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
-    world = World(scenario, mechanism, recorder, horizon=m.horizon,
-                  horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
-                  initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
-                  departure_stay_bins_h=tuple(m.departure_stay_bins_h),
-                  on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
+    world = world_cls(scenario, mechanism, recorder, horizon=m.horizon,
+                      horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
+                      initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
+                      departure_stay_bins_h=tuple(m.departure_stay_bins_h),
+                      on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
     try:
         with _sigterm_raises():
             world.run()

@@ -14,6 +14,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from evsim.departures import DEPARTURE_RISKS
 from evsim.errors import invalid
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH
 from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, unknown_keys
@@ -261,8 +262,8 @@ def _check_market(m, dt_h: float) -> None:
         raise invalid("market.horizon_h", m.horizon_h,
                     f"must be a number of hours >= scenario.dt_h={dt_h} (a horizon of 0 slots plans nothing)")
     _positive("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
-    if m.departure_risk not in ("early_value", "none"):
-        raise invalid("market.departure_risk", m.departure_risk, "allowed: early_value, none")
+    if m.departure_risk not in DEPARTURE_RISKS:
+        raise invalid("market.departure_risk", m.departure_risk, "allowed: " + ", ".join(DEPARTURE_RISKS))
     bins = list(m.departure_stay_bins_h)
     if any(not (isinstance(b, (int, float)) and b > 0) for b in bins) or bins != sorted(set(bins)):
         raise invalid("market.departure_stay_bins_h", bins, "increasing positive hours, or [] for one pooled history")

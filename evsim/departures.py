@@ -22,6 +22,14 @@ more than 15 min early, 60 % of those announced over 10 h), so ``Fbar`` is that 
 sessions whose announced stay fell in the same bin as the EV's, where the bin holds at least
 ``min_history`` of them, else of all (an empty ``stay_bins_h``: always of all).
 
+**By driver** (``driver``, an integer per session, -1: unknown): where an EV's driver has
+sessions that ended, their overruns tell more than any group: ``Fbar`` is
+``(n_d Fbar_d + m Fbar_g) / (n_d + m)``, the driver's own empirical ``Fbar_d`` over their
+``n_d`` ended sessions, shrunk towards that of the EV's group (bin or pool) with the weight of
+``m = DRIVER_PRIOR_SESSIONS`` sessions: one session moves it a little, twenty mostly decide.
+On the bundled ACN files the drivers are not named; sessions that announced the same stay to
+the minute stand in for them (`evsim.scenario.traces.departure_keys`).
+
 It never sees a session's departure before that session has left. Without history (the first
 sessions of a run with no earlier data) it trusts the announcements: ``S = 1`` up to ``A``.
 """
@@ -30,35 +38,52 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DepartureModel", "DEPARTURE_RISKS", "STAY_BINS_H"]
+__all__ = ["DepartureModel", "DEPARTURE_RISKS", "STAY_BINS_H", "DRIVER_PRIOR_SESSIONS"]
 
-DEPARTURE_RISKS = ("survival", "none")
+DEPARTURE_RISKS = ("early_value", "none")  # market.departure_risk
 STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]
+# the weight [sessions] of the group's distribution against a driver's own: on the 16 JPL weeks
+# of the bundled file (benchmarks/departure_knobs.py --all-weeks) 2, 5, 10 and 20 delivered
+# 117,104, 117,122, 117,099 and 117,067 kWh in all (chosen on those weeks: 5)
+DRIVER_PRIOR_SESSIONS = 5.0
+_REMAINING_GRID_MIN = 24 * 60  # how far [min] a driver's remaining stay is searched
 
 
 class DepartureModel:
     """Empirical distributions of departure overruns, growing as sessions end (see the module)."""
 
     def __init__(self, overrun_min=(), announced_stay_min=None, min_history: int = 20,
-                 stay_bins_h=STAY_BINS_H):
+                 stay_bins_h=STAY_BINS_H, driver=None, driver_prior_sessions: float = DRIVER_PRIOR_SESSIONS):
         self.min_history = int(min_history)
+        self.driver_prior_sessions = float(driver_prior_sessions)
         self._edges = np.asarray(stay_bins_h, dtype=np.float64) * 60.0
         d = np.asarray(overrun_min, dtype=np.float64).ravel()
-        stay = (np.full(d.size, np.nan) if announced_stay_min is None
-                else np.asarray(announced_stay_min, dtype=np.float64).ravel())
-        if stay.shape != d.shape:
-            raise ValueError(f"announced_stay_min has {stay.size} entries for {d.size} overruns")
-        self._raw_d, self._raw_stay = d, stay
+        self._raw_d = d
+        self._raw_stay = self._column(announced_stay_min, d.size, "announced_stay_min", np.nan, np.float64)
+        self._raw_driver = self._column(driver, d.size, "driver", -1, np.int64)
         self._index()
 
+    @staticmethod
+    def _column(values, n: int, name: str, missing, dtype) -> np.ndarray:
+        out = np.full(n, missing, dtype=dtype) if values is None else np.asarray(values, dtype=dtype).ravel()
+        if out.shape != (n,):
+            raise ValueError(f"{name} has {out.size} entries for {n} overruns")
+        return out
+
     def _index(self) -> None:
-        """The pooled history sorted, and each bin's (None where it holds too few)."""
+        """The pooled history sorted, each bin's (None where it holds too few), and the known
+        drivers' overruns side by side (``_drivers`` sorted, ``_driver_d[_driver_at[j]:][:n_j]``)."""
         self._d = np.sort(self._raw_d)
         b = self._bin(self._raw_stay)
         self._bins = []
         for k in range(self._edges.size + 1):
             mine = np.sort(self._raw_d[b == k])
             self._bins.append(mine if mine.size >= self.min_history else None)
+        known = self._raw_driver >= 0
+        order = np.argsort(self._raw_driver[known], kind="stable")
+        self._driver_d = self._raw_d[known][order]
+        self._drivers, self._driver_at, self._driver_n = np.unique(self._raw_driver[known][order],
+                                                                   return_index=True, return_counts=True)
 
     def _bin(self, stay_min) -> np.ndarray:
         """The bin of each announced stay (-1: unknown)."""
@@ -69,15 +94,16 @@ class DepartureModel:
     def n(self) -> int:
         return int(self._d.size)
 
-    def add(self, overrun_min, announced_stay_min=None) -> None:
-        """Sessions that have just ended: their overruns (and announced stays) join the history."""
+    def add(self, overrun_min, announced_stay_min=None, driver=None) -> None:
+        """Sessions that have just ended: their overruns (with announced stays and drivers)
+        join the history."""
         new = np.asarray(overrun_min, dtype=np.float64).ravel()
         if not new.size:
             return
-        stay = (np.full(new.size, np.nan) if announced_stay_min is None
-                else np.asarray(announced_stay_min, dtype=np.float64).ravel())
         self._raw_d = np.concatenate([self._raw_d, new])
-        self._raw_stay = np.concatenate([self._raw_stay, stay])
+        self._raw_stay = np.concatenate([self._raw_stay, self._column(announced_stay_min, new.size,
+                                                                      "announced_stay_min", np.nan, np.float64)])
+        self._raw_driver = np.concatenate([self._raw_driver, self._column(driver, new.size, "driver", -1, np.int64)])
         self._index()
 
     def trusted(self) -> bool:
@@ -101,36 +127,72 @@ class DepartureModel:
         """Share of ``hist`` (sorted) with an overrun strictly above ``x``."""
         return (hist.size - np.searchsorted(hist, x, side="right")) / hist.size
 
-    def survival(self, elapsed_min: np.ndarray, offsets_min: np.ndarray, stay_min=None) -> np.ndarray:
+    def _own(self, driver, n: int):
+        """The rows whose driver has ended sessions, and those sessions' overruns as a padded
+        ``(rows, most sessions)`` matrix (``nan`` past a driver's own: never above any ``x``)."""
+        if driver is None or not self._drivers.size:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 0))
+        drv = np.asarray(driver, dtype=np.int64).ravel()
+        if drv.shape != (n,):
+            raise ValueError(f"driver has {drv.size} entries for {n} EVs")
+        pos = np.minimum(np.searchsorted(self._drivers, drv), self._drivers.size - 1)
+        rows = np.flatnonzero((drv >= 0) & (self._drivers[pos] == drv))
+        if not rows.size:
+            return rows, np.zeros((0, 0))
+        j = pos[rows]
+        count = self._driver_n[j]
+        k = np.arange(count.max())
+        at = self._driver_at[j][:, None] + np.minimum(k[None, :], count[:, None] - 1)
+        return rows, np.where(k[None, :] < count[:, None], self._driver_d[at], np.nan)
+
+    def _fbar_of(self, x: np.ndarray, stay_min, driver) -> np.ndarray:
+        """``(n, m)`` share of overruns above ``x`` for each EV: its group's (bin or pool), and
+        where its driver has ended sessions, the driver's own shrunk towards it (the module)."""
+        n = x.shape[0]
+        out = np.empty(x.shape)
+        for hist, rows in self._groups(stay_min, n):  # a few bins, each vectorised
+            out[rows] = self._fbar(hist, x[rows])
+        rows, own = self._own(driver, n)
+        if rows.size:
+            above = (own[:, None, :] > x[rows][:, :, None]).sum(axis=2)
+            seen = np.sum(~np.isnan(own), axis=1)[:, None]
+            m = self.driver_prior_sessions
+            out[rows] = (above + m * out[rows]) / (seen + m)
+        return out
+
+    def survival(self, elapsed_min: np.ndarray, offsets_min: np.ndarray, stay_min=None,
+                 driver=None) -> np.ndarray:
         """``(n, H)`` probability that each EV is still plugged in ``offsets_min`` from now, given
         that it is now; ``elapsed_min = now - announced`` (negative before the announcement),
-        ``stay_min`` its announced stay (None: every EV from the pooled history)."""
+        ``stay_min`` its announced stay (None: every EV from the pooled history), ``driver``
+        each EV's driver (-1 or None: unknown)."""
         e = np.asarray(elapsed_min, dtype=np.float64)[:, None]
         off = np.asarray(offsets_min, dtype=np.float64)
         if not self.trusted():
             return np.where(e + off[None, :] < 0, 1.0, 0.0) if off.size else np.zeros((e.shape[0], 0))
-        s = np.empty((e.shape[0], off.size))
-        for hist, rows in self._groups(stay_min, e.shape[0]):  # a few bins, each vectorised
-            now = self._fbar(hist, e[rows])
-            later = self._fbar(hist, e[rows] + off[None, :])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s[rows] = np.where(now > 0, later / now, 0.0)
+        now = self._fbar_of(e, stay_min, driver)
+        later = self._fbar_of(e + off[None, :], stay_min, driver)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(now > 0, later / now, 0.0)
         return np.clip(s, 0.0, 1.0)
 
-    def stay_share(self, elapsed_min: np.ndarray, slot_min: int, stay_min=None) -> np.ndarray:
+    def stay_share(self, elapsed_min: np.ndarray, slot_min: int, stay_min=None, driver=None) -> np.ndarray:
         """The share of a slot of ``slot_min`` minutes each EV is expected to stay, given that it
         is plugged in at the slot's start, ``elapsed_min = start - announced``: the mean of the
         survival at the middle of each of the slot's minutes, at least one minute's share. With
         announcements trusted (no history, or every overrun 0) it is the announced share."""
         minutes = np.arange(int(slot_min)) + 0.5
-        s = self.survival(elapsed_min, minutes, stay_min=stay_min)
+        s = self.survival(elapsed_min, minutes, stay_min=stay_min, driver=driver)
         return np.clip(s.mean(axis=1), 1.0 / slot_min, 1.0)
 
     def remaining(self, elapsed_min: np.ndarray, stay_probability: float, floor_min: float,
-                  stay_min=None) -> np.ndarray:
+                  stay_min=None, driver=None) -> np.ndarray:
         """How much longer [min] each EV stays with probability ``stay_probability``, given that it
         is still here ``elapsed_min`` after its announcement (0.5: the median remaining stay), at
-        least ``floor_min``; ``nan`` where there is no history to tell."""
+        least ``floor_min``; ``nan`` where there is no history to tell. An EV whose driver has
+        ended sessions: the first whole minute, up to a day, at which its survival falls to
+        ``stay_probability`` (its mixed distribution has no single history to take the order
+        statistic of)."""
         e = np.asarray(elapsed_min, dtype=np.float64)
         if not self.trusted():
             return np.full(e.shape, np.nan)
@@ -141,10 +203,17 @@ class DepartureModel:
             keep = np.floor(stay_probability * above).astype(np.int64)  # values kept above e + r
             idx = hist.size - 1 - keep
             rem[rows] = np.where(above > 0, hist[np.clip(idx, 0, hist.size - 1)] - e[rows], np.nan)
+        rows, _ = self._own(driver, e.size)
+        if rows.size:
+            minutes = np.arange(1.0, _REMAINING_GRID_MIN + 1.0)
+            s = self.survival(e[rows], minutes, stay_min=None if stay_min is None else np.asarray(stay_min)[rows],
+                              driver=np.asarray(driver)[rows])
+            below = s <= stay_probability
+            rem[rows] = np.where(below.any(axis=1), minutes[np.argmax(below, axis=1)], _REMAINING_GRID_MIN)
         return np.maximum(rem, floor_min)
 
-    def reestimate(self, elapsed_min: np.ndarray, floor_min: float, stay_min=None) -> np.ndarray:
+    def reestimate(self, elapsed_min: np.ndarray, floor_min: float, stay_min=None, driver=None) -> np.ndarray:
         """The median remaining stay [min] of EVs past their announced departure, at least
         ``floor_min`` (without enough history: ``floor_min``)."""
-        rem = self.remaining(elapsed_min, 0.5, floor_min, stay_min)
+        rem = self.remaining(elapsed_min, 0.5, floor_min, stay_min, driver)
         return np.where(np.isnan(rem), float(floor_min), rem)

@@ -30,7 +30,8 @@ def run(cfg: DictConfig, out: Path) -> Results:
         site, date = str(week.site), str(week.date)
         scenario = compose_group("scenario", site, [f"scenario.date='{date}'", f"scenario.n_days={int(exp.n_days)}",
                                                     f"scenario.duration_h={24.0 * int(exp.n_days)}"])
-        settings.add((float(scenario.ev.time_preference_c_per_kwh_h), float(scenario.ev.w)))
+        settings.add((float(scenario.ev.time_preference_c_per_kwh_h), float(scenario.ev.w),
+                      str(scenario.get("departure_key", "none"))))
         base = copy.deepcopy(cfg)
         with open_dict(base):
             base.output.ev_slots = False
@@ -90,13 +91,14 @@ def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
 
 def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
     """``templates/real_weeks.md`` filled with the table and what it shows (``settings``: the
-    scenarios' time preferences and utility weights)."""
+    scenarios' time preferences, utility weights and departure keys)."""
     lag = table[table["mechanism"] == "lagrangian_mpc"]
     llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
     margin = np.array([d - llf.get((s, w), np.nan) for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])])
     margin = np.round(margin, 6) + 0.0  # an equal delivery (to rounding) reads +0.0, not -0.0
     beats = int(np.sum(margin >= -1e-9))
-    drivers = "; ".join(f"time preference {tp:g} c/kWh per hour from now, w = {w:g} c/h" for tp, w in sorted(settings))
+    drivers = "; ".join(f"time preference {tp:g} c/kWh per hour from now, w = {w:g} c/h, "
+                        f"drivers' own histories `departure_key={key}`" for tp, w, key in sorted(settings))
     return render("real_weeks.md", table=table_md, n_days=int(exp.n_days), lag_min=lag["pct_of_offline"].min(),
                   lag_max=lag["pct_of_offline"].max(), beats=beats, weeks=margin.size, drivers=drivers,
                   margin_min=np.nanmin(margin), margin_max=np.nanmax(margin))

@@ -35,6 +35,8 @@ BAD = [
     (["+scenario.date=2019-07-01"], "scenario.date is not a known key"),
     (["scenario=acn_jpl", "scenario.request=guessed"],
      "scenario.request='guessed' is invalid: allowed: claimed, delivered"),
+    (["scenario=acn_jpl", "scenario.departure_key=plate"],
+     "scenario.departure_key='plate' is invalid: allowed: auto, user, announced_stay, none"),
     (["scenario=workplace_day", "scenario.departure_info=psychic"],
      "scenario.departure_info='psychic' is invalid: allowed for scenario source ElaadSource: announced, actual, noise"),
     (["scenario=acn_jpl", "scenario.timezone=Mars/Olympus"],

@@ -104,6 +104,55 @@ def test_stay_share_by_hand():
     assert DepartureModel(np.full(50, -60.0), min_history=10).stay_share(np.array([-5.0]), 15)[0] == 1 / 15
 
 
+def test_departure_model_by_driver_by_hand():
+    """A driver's own ended sessions, shrunk towards the group by DRIVER_PRIOR_SESSIONS = m:
+    Fbar = (n_d Fbar_d + m Fbar_g) / (n_d + m). 40 sessions of others overran by 120 min,
+    driver 7's 5 by 40 min (the pool of 45 holds both)."""
+    d = np.concatenate([np.full(40, 120.0), np.full(5, 40.0)])
+    who = np.concatenate([np.full(40, -1), np.full(5, 7)])
+    m = DepartureModel(d, driver=who, min_history=20, driver_prior_sessions=5)
+    s = m.survival(np.array([0.0, 0.0, 0.0]), np.array([0.0, 60.0]), driver=np.array([7, -1, 3]))
+    # driver 7, 60 min after its announcement: own Fbar 0, pool 40/45: (5 * 0 + 5 * 40/45) / 10
+    assert s[0] == pytest.approx([1.0, 0.5 * 40 / 45])
+    assert s[1] == pytest.approx([1.0, 40 / 45]) and s[2] == pytest.approx([1.0, 40 / 45])  # unknown, no history
+    # the median remaining stay: driver 7's survival is 4/9 < 1/2 from 40 min on; the pool's is 120
+    rem = m.reestimate(np.array([0.0, 0.0]), floor_min=1.0, driver=np.array([7, -1]))
+    assert rem.tolist() == [40.0, 120.0]
+    assert np.array_equal(m.survival(np.array([0.0]), np.array([60.0])),  # no drivers given: the pool
+                          m.survival(np.array([0.0]), np.array([60.0]), driver=np.array([-1])))
+    # one ended session weighs 1 / (1 + m): driver 9 left on time once
+    m.add(np.array([0.0]), driver=np.array([9]))
+    s9 = m.survival(np.array([-10.0]), np.array([20.0]), driver=np.array([9]))[0, 0]
+    pool = 45 / 46  # of the 46 now in the pool, all but the one on time are above 10 min
+    assert s9 == pytest.approx((1 * 0.0 + 5 * pool) / 6)
+    with pytest.raises(ValueError, match="driver has 2 entries for 1 EVs"):
+        m.survival(np.array([0.0]), np.array([0.0]), driver=np.array([7, 7]))
+
+
+def test_a_drivers_history_is_what_has_ended():
+    """EV 0 and EV 2 are one driver's; the 30 sessions before the run all left on time. No slot
+    problem before EV 0 really leaves depends on when it does; once it has left an hour early,
+    EV 2 (arriving at 120 min, announced 240) is planned on that: the survival to its last slot
+    (offset 105 min, 15 min before its announcement) is (1 * 0 + 5 * 30/31) / 6 with its
+    driver known, 30/31 from the pool alone."""
+    base = dict(arrival_min=[0, 0, 120], announced_departure_min=[100, 240, 240], energy_kwh=[20.0, 10.0, 30.0])
+
+    def problems(departure_0, driver):
+        sc = make_scenario({**base, "departure_min": [departure_0, 240, 240], "driver": driver}, n_slots=16)
+        return _problems(dataclasses.replace(sc, history_overrun_min=np.zeros(30)))
+
+    early, late = problems(40, [5, -1, 5]), problems(100, [5, -1, 5])
+    first_diff = next(i for i, (x, y) in enumerate(zip(early, late)) if not _same(x, y))
+    assert first_diff * 15 >= 40
+
+    def s_last(probs):  # EV 2's weight of unmet energy at slot 8, when it arrives
+        p = probs[8]
+        return 1.0 if p.unmet_weight is None else p.unmet_weight[list(p.ev_id).index(2)]
+    assert s_last(early) == pytest.approx(5 * 30 / 31 / 6)
+    assert s_last(problems(40, [5, -1, -1])) == pytest.approx(30 / 31)
+    assert s_last(late) == pytest.approx(1.0)  # its driver left on time: as everybody did
+
+
 def test_departure_model_by_announced_stay():
     """Short announced stays overrun (+30 min), long ones leave early (-60 min): each EV is told
     by its own bin; a bin with too little history, and an unknown stay, use the pool."""

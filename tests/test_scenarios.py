@@ -92,6 +92,41 @@ def test_an_unclaimed_acn_session_is_planned_on_the_earlier_announcements_not_it
     assert sorted(s.attrs["history_announced_stay_min"]) == pytest.approx([120.0, 180.0, 240.0])
 
 
+def test_acn_departure_keys(tmp_path):
+    """Whose session each is: by default (no user column) a claimed session's announced stay to
+    the minute, -1 for an unclaimed one; the file's userID where it has one; the history carries
+    the keys of the sessions that ended before the run."""
+    rows = [  # (arrival, departure, estimate, claimed, user)
+        ("2019-06-02 08:00", "2019-06-02 10:30", "2019-06-02 10:00", "True", "u1"),  # 120 min
+        ("2019-06-02 09:00", "2019-06-02 12:00", "2019-06-02 13:00", "True", "u2"),  # 240 min
+        ("2019-06-02 11:00", "2019-06-02 16:00", "2019-06-02 16:00", "False", ""),   # unclaimed
+        ("2019-06-03 08:00", "2019-06-03 09:00", "2019-06-03 10:00", "True", "u1"),  # 120 min again
+        ("2019-06-03 09:00", "2019-06-03 18:00", "2019-06-03 15:00", "True", "u3"),  # 360 min
+    ]
+    def csv(with_user: bool) -> str:
+        head = ACN_HEAD.strip() + (",userID\n" if with_user else "\n")
+        return head + "".join(f"{a}-07:00,{d}-07:00,10,10,S{i},s{i},{e}-07:00,{c}" + (f",{u}\n" if with_user else "\n")
+                              for i, (a, d, e, c, u) in enumerate(rows))
+    plain = write(tmp_path, csv(False), "plain.csv")
+    s, *_ = load_acn(plain, "2019-06-03", 0, "US/Pacific", 1440, 6.6)
+    assert s["driver"].tolist() == [120, 360]
+    assert sorted(s.attrs["history_driver"].tolist()) == [-1, 120, 240]
+    none, *_ = load_acn(plain, "2019-06-03", 0, "US/Pacific", 1440, 6.6, departure_key="none")
+    assert none["driver"].tolist() == [-1, -1] and set(none.attrs["history_driver"].tolist()) == {-1}
+    with pytest.raises(DataError, match="departure_key='user' needs a column userID or user_id"):
+        load_acn(plain, "2019-06-03", 0, "US/Pacific", 1440, 6.6, departure_key="user")
+    named = write(tmp_path, csv(True), "named.csv")
+    u, *_ = load_acn(named, "2019-06-03", 0, "US/Pacific", 1440, 6.6)  # auto: the user column
+    assert u["driver"].tolist() == [0, 2]  # u1 and u3 in order of first appearance (u1, u2, u3)
+    assert sorted(u.attrs["history_driver"].tolist()) == [-1, 0, 1]
+
+
+def test_trace_driver_column(tmp_path):
+    text = "arrival,departure,energy_kwh,driver_id\n10,100,5,alice\n20,200,8,\n30,300,2,alice\n"
+    s, _ = load_trace(write(tmp_path, text), None, 11.0)
+    assert s["driver"].tolist() == [0, -1, 0]
+
+
 def test_acn_date_outside_the_file():
     with pytest.raises(DataError, match="no session arrives"):
         load_acn(ACN_BUNDLED["acn_jpl"], "2021-01-01", 0, "US/Pacific", 1440, 6.6)

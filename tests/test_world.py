@@ -16,7 +16,7 @@ from tests.conftest import TINY
 
 def make_scenario(sessions, n_slots=8, dt_min=15, n_plugs=None, on_full="reject", limit=100.0):
     df = pd.DataFrame(sessions)
-    for col, val in (("p_min_kw", 0.0), ("eta", 1.0), ("w", 10.0), ("p_max_kw", 10.0)):
+    for col, val in (("p_min_kw", 0.0), ("eta", 1.0), ("w", 10.0), ("p_max_kw", 10.0), ("driver", -1)):
         if col not in df:
             df[col] = val
     if "announced_departure_min" not in df:

@@ -27,7 +27,7 @@ from evsim.scenario.traces import acn_overruns_min
 __all__ = ["Scenario", "Site", "SESSION_COLUMNS", "build_scenario"]
 
 SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
-                   "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w")
+                   "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w", "driver")
 _PRICE_PAD_H = 48  # hours of price entries kept past the end of the run, for long MPC horizons
 
 
@@ -69,6 +69,7 @@ class Scenario:
     # departure model's history (evsim.departures)
     history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     history_announced_stay_min: np.ndarray | None = None  # their announced stays [min]; None: unknown
+    history_driver: np.ndarray | None = None  # whose they were (as the sessions' driver); None: unknown
     start: pd.Timestamp | None = None
     treatments: dict[str, int] = field(default_factory=dict)
     battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
@@ -103,21 +104,24 @@ def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
     s["p_min_kw"] = float(ev_cfg.p_min_kw)
     s["eta"] = float(ev_cfg.eta)
     s["w"] = float(ev_cfg.w)
+    if "driver" not in s.columns:
+        s["driver"] = np.int64(-1)
     s = s[list(SESSION_COLUMNS)]
     return s.reset_index(drop=True)
 
 
 def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng: np.random.Generator,
-                    treatments: dict[str, int], stays: np.ndarray | None = None
-                    ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray | None]:
+                    treatments: dict[str, int], stays: np.ndarray | None = None, drivers: np.ndarray | None = None
+                    ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """What the market is told of departures (``scenario.departure_info``): the announcements as
     they are; ``actual``, the real departures (an upper bound: no information is that good); or,
     for generated sessions, ``noise``: announcements off by overruns drawn from the ACN-Data
-    sessions' own (the departure model then starts from that calibration)."""
+    sessions' own (the departure model then starts from that calibration). Returns the sessions
+    and the departure model's history: overruns, announced stays and drivers."""
     s = sessions.copy()
     if info == "actual":
         s["announced_departure_min"] = s["departure_min"]
-        return s, np.zeros(0), None
+        return s, np.zeros(0), None, None
     if info == "noise":
         d = acn_overruns_min()
         draw = d[rng.integers(0, d.size, size=len(s))]
@@ -125,8 +129,8 @@ def _departure_info(sessions: pd.DataFrame, history: np.ndarray, info: str, rng:
         low = s["arrival_min"].to_numpy() + 1
         treatments["noise_announcement_moved_after_arrival"] = int(np.sum(announced < low))
         s["announced_departure_min"] = np.maximum(announced, low)
-        return s, d.copy(), None  # drawn whatever the stay: the pooled history is theirs
-    return s, history, stays
+        return s, d.copy(), None, None  # drawn whatever the stay: the pooled history is theirs
+    return s, history, stays, drivers
 
 
 _SOURCE_COLUMNS = ("arrival_min", "departure_min", "announced_departure_min", "energy_kwh", "p_max_kw")
@@ -154,6 +158,9 @@ def _source_frame(sessions, source) -> pd.DataFrame:
         v = sessions[col].to_numpy(dtype=float)
         if not (np.isfinite(v).all() and (v >= low).all()):
             raise DataError(f"{where}: column {col!r} must be finite and >= {low:g}")
+    if "driver" in sessions.columns and not (pd.api.types.is_integer_dtype(sessions["driver"])
+                                             and (sessions["driver"].to_numpy() >= -1).all()):
+        raise DataError(f"{where}: column 'driver' must hold integers >= 0 (a driver) or -1 (unknown)")
     s = sessions
     if "session_id" not in s.columns:
         s = s.assign(session_id=[f"s{i:06d}" for i in range(len(s))])
@@ -178,7 +185,11 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
     stays = getattr(got, "history_announced_stay_min", None)
     if stays is not None and np.asarray(stays).size != np.asarray(history).size:
         stays = None  # a source of one's own that gives them for some sessions only: pooled
-    sessions, history, stays = _departure_info(sessions, history, str(cfg.departure_info), rng, treatments, stays)
+    drivers = getattr(got, "history_driver", None)
+    if drivers is not None and np.asarray(drivers).size != np.asarray(history).size:
+        drivers = None  # as for the stays: no driver known
+    sessions, history, stays, drivers = _departure_info(sessions, history, str(cfg.departure_info), rng,
+                                                        treatments, stays, drivers)
 
     late = sessions["arrival_min"].to_numpy() >= duration_min
     if late.any():
@@ -235,7 +246,7 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
         p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
         g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
-        history_overrun_min=history, history_announced_stay_min=stays,
+        history_overrun_min=history, history_announced_stay_min=stays, history_driver=drivers,
         time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
         start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
     )

@@ -130,7 +130,8 @@ class ScenarioConfig:
 class SourceSessions:
     """What a source gives: the sessions (integer minutes from the start of the run; columns
     ``arrival_min``, ``departure_min``, ``announced_departure_min``, ``energy_kwh``, ``p_max_kw``,
-    optionally ``session_id``), the plugs at the site (when the config leaves ``n_plugs`` null),
+    optionally ``session_id`` and ``driver``, an integer per driver, -1: unknown), the plugs at
+    the site (when the config leaves ``n_plugs`` null),
     the local start time, the departure model's history and the data treatments counted."""
 
     sessions: pd.DataFrame
@@ -139,6 +140,7 @@ class SourceSessions:
     history_overrun_min: np.ndarray = field(default_factory=lambda: np.zeros(0))
     treatments: dict[str, int] = field(default_factory=dict)
     history_announced_stay_min: np.ndarray | None = None  # the history's announced stays; None: unknown
+    history_driver: np.ndarray | None = None  # whose sessions they were (-1: unknown); None: none known
 
 
 class ScenarioSource:

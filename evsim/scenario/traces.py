@@ -20,8 +20,8 @@ from evsim.errors import ConfigError, DataError, invalid
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, check_timezone
 from evsim.scenario.synthetic import draw_p_max
 
-__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "load_acn", "load_trace", "acn_overruns_min",
-           "announced_stays_min",
+__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "DEPARTURE_KEYS", "load_acn", "load_trace",
+           "acn_overruns_min", "announced_stays_min", "departure_keys",
            "AcnSource", "AcnScenarioConfig", "TraceSource", "TraceScenarioConfig"]
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
@@ -31,6 +31,8 @@ ACN_BUNDLED = {
 }
 ACN_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "estimated_departure", "station_id")
 TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional: session_id, announced_departure, p_max_kw
+ACN_USER_COLUMNS = ("userID", "user_id")  # ACN-Data's API names the driver of a claimed session userID
+DEPARTURE_KEYS = ("auto", "user", "announced_stay", "none")  # scenario.departure_key
 
 
 def _read(path: Path) -> pd.DataFrame:
@@ -118,8 +120,45 @@ def announced_stays_min(arrival: pd.Series, estimate: pd.Series, claimed: np.nda
     return out, ~own
 
 
+def _drivers(values: pd.Series) -> np.ndarray:
+    """A driver column as integers (in order of first appearance), -1 where it is empty."""
+    raw = values.astype(str).str.strip()
+    known = ~raw.str.lower().isin(["", "none", "null", "nan"])
+    codes, _ = pd.factorize(raw.where(known), use_na_sentinel=True)
+    return codes.astype(np.int64)
+
+
+def departure_keys(df: pd.DataFrame, own: np.ndarray, stay_min: np.ndarray, key: str, path: Path) -> np.ndarray:
+    """Whose session each row of an ACN-Data export is, for the departure model's per-driver
+    histories (`evsim.departures`; -1: unknown), by ``scenario.departure_key``:
+
+    - ``user``: the driver named by the file's ``userID`` (or ``user_id``) column, as ACN-Data's
+      API gives it for claimed sessions;
+    - ``announced_stay``: a session that announced a departure of its own is keyed by its
+      announced stay to the minute. The bundled files name no driver, but announcements repeat:
+      at JPL a stay of 574 min was announced 76 times in the four months, about once a working
+      day, as a driver's saved setting would be; on the file's sessions after 2019-06-15 with
+      three earlier ones of the same stay (83 % of them), the median overrun of those earlier
+      ones predicts theirs with a correlation of 0.51 and misses by 108 min on average, the
+      announced-stay bins' by 121;
+    - ``auto``: ``user`` where the file has the column, else ``announced_stay``; ``none``: no
+      per-driver history.
+    """
+    col = next((c for c in ACN_USER_COLUMNS if c in df.columns), None)
+    if key == "auto":
+        key = "user" if col is not None else "announced_stay"
+    if key == "none":
+        return np.full(len(df), -1, dtype=np.int64)
+    if key == "user":
+        if col is None:
+            raise DataError(f"{path}: scenario.departure_key='user' needs a column {' or '.join(ACN_USER_COLUMNS)}; "
+                            f"found {list(df.columns)}")
+        return _drivers(df[col])
+    return np.where(own, np.rint(np.nan_to_num(stay_min)), -1).astype(np.int64)
+
+
 def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
-             p_max_kw: np.ndarray | float, request: str = "claimed"
+             p_max_kw: np.ndarray | float, request: str = "claimed", departure_key: str = "auto"
              ) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
     """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
     ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
@@ -130,8 +169,9 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     (``"delivered"``, what ACN's own controller delivered, as peers evaluate on). Returns
     (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
     ["history_overrun_min"]`` holds ``departure - estimated_departure`` [min] of the file's sessions
-    that ended before the run starts (the departure model's history, `evsim.departures`), and
-    ``["history_announced_stay_min"]`` their ``estimated_departure - arrival``.
+    that ended before the run starts (the departure model's history, `evsim.departures`),
+    ``["history_announced_stay_min"]`` their ``estimated_departure - arrival`` and
+    ``["history_driver"]`` whose they were (`departure_keys`, as the sessions' ``driver``).
     """
     path = Path(path)
     df = _read(path)
@@ -167,6 +207,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     sub = np.flatnonzero(sel.to_numpy())
     claimed = _claimed(df)
     stay_min, none = announced_stays_min(arrival, estimate, claimed)
+    driver = departure_keys(df, ~none, stay_min, departure_key, path)
     arr_min = _minutes(arrival.iloc[sub], start)
     dep_min = _minutes(departure.iloc[sub], start)
     sub_minute = dep_min < arr_min + 1
@@ -190,10 +231,12 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
         "energy_kwh": e, "p_max_kw": p_max.copy(),
         "station_id": df["station_id"].iloc[sub].astype(str).to_numpy(),  # the EVSE (network=acn_*)
+        "driver": driver[sub],
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     ended = (departure < start).to_numpy()  # announced as in the run: a median where none
     sessions.attrs["history_overrun_min"] = (departure[ended] - planned[ended]).dt.total_seconds().to_numpy() / 60.0
     sessions.attrs["history_announced_stay_min"] = stay_min[ended]
+    sessions.attrs["history_driver"] = driver[ended]
     return sessions, treatments, start, n_plugs
 
 
@@ -218,8 +261,9 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
                ) -> tuple[pd.DataFrame, pd.Timestamp | None]:
     """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional
     ``session_id``, ``announced_departure``, ``p_max_kw``, ``station_id`` (the EVSE, for a network
-    whose EVSEs are named), and for ``scenario.ev.battery=taper`` ``capacity_kwh`` and
-    ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
+    whose EVSEs are named), ``driver_id`` (whose session it is, for the departure model's
+    per-driver histories; empty: unknown), and for ``scenario.ev.battery=taper`` ``capacity_kwh``
+    and ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
 
     Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
     counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
@@ -276,6 +320,8 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
         battery["soc_arrival"] = soc
     if "station_id" in df.columns:
         battery["station_id"] = df["station_id"].astype(str).to_numpy()
+    if "driver_id" in df.columns:
+        battery["driver"] = _drivers(df["driver_id"])
     sessions = pd.DataFrame({
         "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
         "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max, **battery,
@@ -293,6 +339,7 @@ class AcnScenarioConfig(ScenarioConfig):
     n_days: int = 1
     timezone: str = "US/Pacific"
     request: str = "claimed"  # claimed (the driver's request) or delivered (ACN's delivered energy)
+    departure_key: str = "auto"  # whose session: auto, user (userID column), announced_stay, none
 
 
 class AcnSource(ScenarioSource):
@@ -309,6 +356,8 @@ class AcnSource(ScenarioSource):
             raise invalid("scenario.n_days", cfg.n_days, "must be >= 1")
         if cfg.request not in ("claimed", "delivered"):
             raise invalid("scenario.request", cfg.request, "allowed: claimed, delivered")
+        if cfg.departure_key not in DEPARTURE_KEYS:
+            raise invalid("scenario.departure_key", cfg.departure_key, "allowed: " + ", ".join(DEPARTURE_KEYS))
         check_timezone("scenario.timezone", cfg.timezone)
 
     def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
@@ -318,13 +367,15 @@ class AcnSource(ScenarioSource):
                               f"(bundled: {', '.join(ACN_BUNDLED)})")
         # p_max per session is drawn after loading, so the draw count is known
         sessions, treatments, start, n_plugs = load_acn(path, cfg.date, cfg.start_hour, cfg.timezone, duration_min,
-                                                        float(cfg.ev.p_max_kw), str(cfg.request))
+                                                        float(cfg.ev.p_max_kw), str(cfg.request),
+                                                        str(cfg.departure_key))
         history = np.asarray(sessions.attrs.get("history_overrun_min", np.zeros(0)), dtype=float)
         stays = np.asarray(sessions.attrs.get("history_announced_stay_min", np.zeros(0)), dtype=float)
+        drivers = np.asarray(sessions.attrs.get("history_driver", np.full(history.size, -1)), dtype=np.int64)
         if cfg.ev.p_max_choices_kw:
             sessions["p_max_kw"] = draw_p_max(rng, len(sessions), cfg.ev)
         return SourceSessions(sessions, n_plugs=n_plugs, start=start, history_overrun_min=history,
-                              history_announced_stay_min=stays, treatments=treatments)
+                              history_announced_stay_min=stays, history_driver=drivers, treatments=treatments)
 
 
 @dataclass

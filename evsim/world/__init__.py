@@ -107,6 +107,8 @@ class World:
         self.arrival = s["arrival_min"].to_numpy(np.int64)
         self.departure = s["departure_min"].to_numpy(np.int64)
         self.announced = s["announced_departure_min"].to_numpy(np.int64)
+        # whose session it is (-1: unknown): the departure model's per-driver histories
+        self.driver = (s["driver"].to_numpy(np.int64) if "driver" in s.columns else np.full(n, -1, dtype=np.int64))
         # planned up to the announced departure: its last, partial slot with its fraction
         self.end_slot, self.end_fraction = stay_slots(self.announced, scenario.dt_min, scenario.n_slots)
         self.request = s["energy_kwh"].to_numpy(float)
@@ -130,7 +132,7 @@ class World:
         self.departure_risk = departure_risk
         self.time_preference = float(scenario.time_preference_c_per_kwh_h)
         self.departures = DepartureModel(scenario.history_overrun_min, scenario.history_announced_stay_min,
-                                         stay_bins_h=departure_stay_bins_h)
+                                         stay_bins_h=departure_stay_bins_h, driver=scenario.history_driver)
         self._ended: list[int] = []  # sessions left since the model was last updated
         self.env = simpy.Environment()
         self._applied: _Applied | None = None
@@ -182,15 +184,16 @@ class World:
         end, frac = self.end_slot[rows], self.end_fraction[rows]
         if self._ended:
             done = np.asarray(self._ended)
-            self.departures.add(self.leave[done] - self.announced[done], self.announced[done] - self.arrival[done])
+            self.departures.add(self.leave[done] - self.announced[done], self.announced[done] - self.arrival[done],
+                                self.driver[done])
             self._ended.clear()
         now = k * self.sc.dt_min
         over = self.announced[rows] <= now
         if np.any(over):
-            elapsed = now - self.announced[rows[over]]
-            stay = self.announced[rows[over]] - self.arrival[rows[over]]
-            until = now + np.ceil(self.departures.reestimate(elapsed, floor_min=self.sc.dt_min,
-                                                             stay_min=stay)).astype(np.int64)
+            r = rows[over]
+            until = now + np.ceil(self.departures.reestimate(now - self.announced[r], floor_min=self.sc.dt_min,
+                                                             stay_min=self.announced[r] - self.arrival[r],
+                                                             driver=self.driver[r])).astype(np.int64)
             e2, f2 = stay_slots(until, self.sc.dt_min, self.sc.n_slots)
             end, frac = end.copy(), frac.copy()
             end[over], frac[over] = e2, f2
@@ -205,7 +208,8 @@ class World:
                 r = rows[part]
                 frac = frac.copy()
                 frac[part] = self.departures.stay_share((end[part] - 1) * self.sc.dt_min - self.announced[r],
-                                                        self.sc.dt_min, stay_min=self.announced[r] - self.arrival[r])
+                                                        self.sc.dt_min, stay_min=self.announced[r] - self.arrival[r],
+                                                        driver=self.driver[r])
         return end, frac
 
     def _departure_risk(self, k: int, rows: np.ndarray, H: int, window: np.ndarray) -> dict:
@@ -225,7 +229,8 @@ class World:
         if self.departure_risk == "early_value" and self.departures.trusted():
             now = k * self.sc.dt_min
             s = self.departures.survival(now - self.announced[rows], np.arange(H) * self.sc.dt_min,
-                                         stay_min=self.announced[rows] - self.arrival[rows])
+                                         stay_min=self.announced[rows] - self.arrival[rows],
+                                         driver=self.driver[rows])
             s_last = np.clip(s[np.arange(rows.size), last], 1e-3, 1.0)
             value += np.maximum(self.pi_c_per_kwh * (s - s_last[:, None]), 0.0)
             if np.any(s_last < 1.0):
