@@ -44,18 +44,23 @@ CALIBRATION_W = [1.0, 3.0, 10.0]
 CALIBRATION_TP = [3.0, 6.0, 9.0, 12.0]
 
 
+def week_config(site: str, week: str, overrides=()):
+    """The config of one week (7 days from ``week``) of one ACN site, without figures."""
+    from hydra import compose, initialize_config_module
+    with initialize_config_module("evsim.conf", version_base="1.3"):
+        return compose("config", overrides=[f"scenario={site}", "scenario.n_days=7", f"scenario.date={week}",
+                                            "output.figures=false", "output.progress=never", *overrides])
+
+
 def _delivered(job: tuple[str, str, tuple[str, ...]]) -> float:
     """One week of one site under the overrides: ``lagrangian_mpc``'s (or the overridden
     mechanism's) delivered energy [kWh]."""
-    from hydra import compose, initialize_config_module
-
     from evsim.app import run
 
     site, week, overrides = job
-    with tempfile.TemporaryDirectory() as tmp, initialize_config_module("evsim.conf", version_base="1.3"):
-        cfg = compose("config", overrides=[f"scenario={site}", "scenario.n_days=7", f"scenario.date={week}",
-                                           "output.figures=false", "output.progress=never", *overrides])
-        return float(run(cfg, Path(tmp) / "r", write=False).summary["energy_delivered_kwh"])
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run(week_config(site, week, overrides), Path(tmp) / "r", write=False)
+        return float(res.summary["energy_delivered_kwh"])
 
 
 def _run_all(jobs: list) -> list[float]:

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.departure_knobs import week_config
 from evsim.departures import DepartureModel
 from evsim.world import World
 
@@ -82,13 +83,6 @@ class KnowsArrivals(World):
         return dataclasses.replace(problem, p_l_max_kw=limit), rows
 
 
-def _cfg(week: str, overrides):
-    from hydra import compose, initialize_config_module
-    with initialize_config_module("evsim.conf", version_base="1.3"):
-        return compose("config", overrides=["scenario=acn_jpl", "scenario.n_days=7", f"scenario.date={week}",
-                                            "output.figures=false", "output.progress=never", *overrides])
-
-
 def _delivered(job: tuple[str, str]) -> float:
     """One JPL week under one row's information: the delivered energy [kWh]."""
     from evsim.app import run
@@ -102,11 +96,12 @@ def _delivered(job: tuple[str, str]) -> float:
         if row == "distribution":
             world_cls = KnowsDistribution
         elif row == "arrivals":
-            unc = run(_cfg(week, ["mechanism=uncontrolled", "output.ev_slots=true"]), Path(tmp) / "u", write=False)
+            unc = run(week_config("acn_jpl", week, ["mechanism=uncontrolled", "output.ev_slots=true"]), Path(tmp) / "u",
+                      write=False)
             asap = np.zeros((len(unc.sessions), len(unc.slots)))
             asap[unc.ev_slots["ev_id"].to_numpy(), unc.ev_slots["slot"].to_numpy()] = unc.ev_slots["p_kw"].to_numpy()
             world_cls = type("KnowsTheseArrivals", (KnowsArrivals,), {"asap_kw": asap})
-        res = run(_cfg(week, overrides), Path(tmp) / "r", write=False, world_cls=world_cls)
+        res = run(week_config("acn_jpl", week, overrides), Path(tmp) / "r", write=False, world_cls=world_cls)
         return float(res.summary["energy_delivered_kwh"])
 
 

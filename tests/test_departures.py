@@ -207,3 +207,38 @@ def test_baselines_order_and_limit(name):
         d = mech.clear(rp)
         assert d.p_kw.sum() <= rp.p_l_max_kw[0] * (1 + 1e-12) and np.all(d.p_kw >= 0)
         assert np.all(d.p_kw <= rp.p_max_kw + 1e-12)
+
+
+def test_information_bounds_worlds(compose):
+    """benchmarks/information_bounds.py's worlds, through ``app.run(world_cls=...)``: one fits the
+    departure model on the run's own sessions and never adds to it; the other lowers the future
+    slots' limit by the load still to come, and keeps the slot being cleared at its limit."""
+    from benchmarks.information_bounds import KnowsArrivals, KnowsDistribution
+    from evsim.app import run
+
+    over = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
+    seen = {}
+
+    class Watch(KnowsDistribution):
+        def run(self):
+            seen["n0"] = self.departures.n
+            super().run()
+            seen["n1"], seen["sessions"] = self.departures.n, len(self.arrival)
+    run(compose(*over), "unused", write=False, world_cls=Watch)
+    assert seen["n0"] == seen["n1"] == seen["sessions"]
+
+    limits = []
+
+    class Reserve(KnowsArrivals):
+        asap_kw = None
+
+        def _problem(self, k):
+            if self.asap_kw is None:
+                self.asap_kw = np.full((len(self.arrival), self.sc.n_slots), 10.0)  # every EV 10 kW, always
+            problem, rows = super()._problem(k)
+            coming = int(np.sum(self.arrival > k * self.sc.dt_min))
+            limits.append((problem.p_l_max_kw[0], problem.p_l_max_kw[1:], coming))
+            return problem, rows
+    res = run(compose(*over), "unused", write=False, world_cls=Reserve)
+    assert res.summary["slots_over_limit"] == 0
+    assert all(first == 150.0 and np.allclose(rest, max(150.0 - 10.0 * coming, 0.0)) for first, rest, coming in limits)
