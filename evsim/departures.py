@@ -1,11 +1,12 @@
 """Departure risk: how long a plugged-in EV will really stay, learned from sessions that ended.
 
-Drivers announce a departure; they leave earlier or later than that (on ACN-Data weeks, 88 of
-318 JPL sessions left before their estimate and 195 after). `DepartureModel` keeps the
-*overrun* ``D = actual - announced`` [min] of every session that has ended before the simulated
-time (the sessions of the data file that ended before the run starts, then each session of the
-run as it leaves), with the stay it had announced, and answers, for EVs still plugged in at time
-``t`` with announced departures ``A``:
+Drivers announce a departure; they leave earlier or later than that (on the bundled ACN-Data,
+107 of the 318 JPL sessions of the week of 2019-06-03 left before their announcement and 210
+after). `DepartureModel` keeps the *overrun* ``D = actual - announced`` [min] of every session
+that has ended before the simulated time (the sessions of the data file that ended before the
+run starts, then each session of the run as it leaves), with the stay it had announced and
+whose session it was, and answers, for EVs still plugged in at time ``t`` with announced
+departures ``A``:
 
 - ``survival``: the probability that each is still plugged in at ``t + offset``, given that it is
   at ``t``: ``S = Fbar(t + offset - A) / Fbar(t - A)`` with ``Fbar`` the empirical survival
