@@ -128,37 +128,47 @@ class DepartureModel:
         """Share of ``hist`` (sorted) with an overrun strictly above ``x``."""
         return (hist.size - np.searchsorted(hist, x, side="right")) / hist.size
 
-    def _own(self, driver, n: int):
-        """The rows whose driver has ended sessions, and those sessions' overruns as a padded
-        ``(rows, most sessions)`` matrix (``nan`` past a driver's own: never above any ``x``)."""
+    def _known(self, driver, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The rows whose driver has ended sessions, and those drivers' places in ``_drivers``."""
         if driver is None or not self._drivers.size:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 0))
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         drv = np.asarray(driver, dtype=np.int64).ravel()
         if drv.shape != (n,):
             raise ValueError(f"driver has {drv.size} entries for {n} EVs")
         pos = np.minimum(np.searchsorted(self._drivers, drv), self._drivers.size - 1)
         rows = np.flatnonzero((drv >= 0) & (self._drivers[pos] == drv))
+        return rows, pos[rows]
+
+    def _own(self, driver, n: int):
+        """The rows whose driver has ended sessions, those sessions' overruns as a padded
+        ``(rows, most sessions)`` matrix (``nan`` past a driver's own: never above any ``x``),
+        and how many each driver has."""
+        rows, j = self._known(driver, n)
         if not rows.size:
-            return rows, np.zeros((0, 0))
-        j = pos[rows]
+            return rows, np.zeros((0, 0)), np.zeros((0, 1))
         count = self._driver_n[j]
         k = np.arange(count.max())
         at = self._driver_at[j][:, None] + np.minimum(k[None, :], count[:, None] - 1)
-        return rows, np.where(k[None, :] < count[:, None], self._driver_d[at], np.nan)
+        return rows, np.where(k[None, :] < count[:, None], self._driver_d[at], np.nan), count[:, None]
 
-    def _fbar_of(self, x: np.ndarray, stay_min, driver) -> np.ndarray:
-        """``(n, m)`` share of overruns above ``x`` for each EV: its group's (bin or pool), and
-        where its driver has ended sessions, the driver's own shrunk towards it (the module)."""
-        n = x.shape[0]
-        out = np.empty(x.shape)
-        for hist, rows in self._groups(stay_min, n):  # a few bins, each vectorised
-            out[rows] = self._fbar(hist, x[rows])
-        rows, own = self._own(driver, n)
-        if rows.size:
-            above = (own[:, None, :] > x[rows][:, :, None]).sum(axis=2)
-            seen = np.sum(~np.isnan(own), axis=1)[:, None]
-            m = self.driver_prior_sessions
-            out[rows] = (above + m * out[rows]) / (seen + m)
+    def _fbar_of(self, xs: tuple[np.ndarray, ...], stay_min, driver) -> list[np.ndarray]:
+        """For each ``x`` of ``xs`` (``(n, m)`` arrays of the same ``n`` EVs), each EV's share of
+        overruns above it: its group's (bin or pool), and where its driver has ended sessions,
+        the driver's own shrunk towards it (the module). The groups and the drivers' histories
+        are looked up once for all of ``xs``."""
+        n = xs[0].shape[0]
+        groups = list(self._groups(stay_min, n))  # a few bins, each vectorised
+        rows, own, seen = self._own(driver, n)
+        m = self.driver_prior_sessions
+        out = []
+        for x in xs:
+            f = np.empty(x.shape)
+            for hist, idx in groups:
+                f[idx] = self._fbar(hist, x[idx])
+            if rows.size:
+                above = (own[:, None, :] > x[rows][:, :, None]).sum(axis=2)
+                f[rows] = (above + m * f[rows]) / (seen + m)
+            out.append(f)
         return out
 
     def survival(self, elapsed_min: np.ndarray, offsets_min: np.ndarray, stay_min=None,
@@ -171,8 +181,7 @@ class DepartureModel:
         off = np.asarray(offsets_min, dtype=np.float64)
         if not self.trusted():
             return np.where(e + off[None, :] < 0, 1.0, 0.0) if off.size else np.zeros((e.shape[0], 0))
-        now = self._fbar_of(e, stay_min, driver)
-        later = self._fbar_of(e + off[None, :], stay_min, driver)
+        now, later = self._fbar_of((e, e + off[None, :]), stay_min, driver)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(now > 0, later / now, 0.0)
         return np.clip(s, 0.0, 1.0)
@@ -204,7 +213,7 @@ class DepartureModel:
             keep = np.floor(stay_probability * above).astype(np.int64)  # values kept above e + r
             idx = hist.size - 1 - keep
             rem[rows] = np.where(above > 0, hist[np.clip(idx, 0, hist.size - 1)] - e[rows], np.nan)
-        rows, _ = self._own(driver, e.size)
+        rows, _ = self._known(driver, e.size)
         if rows.size:
             minutes = np.arange(1.0, _REMAINING_GRID_MIN + 1.0)
             s = self.survival(e[rows], minutes, stay_min=None if stay_min is None else np.asarray(stay_min)[rows],
