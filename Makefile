@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 OPENBLAS_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS
 
-.PHONY: run test lint test-all test-ray bench docs figures clean
+.PHONY: run test lint test-all test-pages test-ray bench docs figures clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,14 +18,20 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(PY) -m evsim $(ARGS)
 
+# the default suite (no scale tests, no whole-study page checks, no network), its 15 slowest tests listed
 test: $(STAMP)
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q --durations=15 $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check evsim mechanisms studies tests benchmarks
 
+# everything: the default suite, the scale tests and the wheel build (slow), the page checks (pages)
 test-all: $(STAMP)
-	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
+	$(PY) -m pytest -q --durations=15 -m "slow or pages or not (slow or pages)" $(ARGS)
+
+# the generated pages re-run by their commands and checked at the solvers' precision (evsim/precision.py)
+test-pages: $(STAMP)
+	$(PY) -m pytest -q -m pages $(ARGS)
 
 # The Ray launcher pins cloudpickle<3, so it lives in its own venv (about 400 MB).
 .venv-ray/.installed: pyproject.toml

@@ -19,11 +19,15 @@ output:
   figures: true
   progress: auto              # auto (bar on a terminal) | always | never
   ev_slots: true              # write ev_slots.parquet (one row per charging EV and slot)
+  checkpoint_s: 60            # write the frames computed so far every this many seconds of wall time (0: never)
 
 hydra:
   job:
     name: evsim
     chdir: false
+  callbacks:
+    sweep_guard:   # a sweep never writes over runs; a failed job makes it exit 1 (evsim/sweeps.py)
+      _target_: evsim.sweeps.SweepGuard
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}   # microseconds: two runs started together never share one
   sweep:

@@ -1,6 +1,26 @@
-"""evsim: an agent-based discrete-event simulator for EV charging markets."""
+"""evsim: an agent-based discrete-event simulator for EV charging markets.
 
-__version__ = "0.2.0"
+``evsim.run(overrides)`` and ``evsim.compose(overrides)`` are the Python API (`evsim.api`):
+the same configs, runs and run directories as ``python -m evsim OVERRIDES``.
+"""
+
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
+
+try:
+    __version__ = _version("evsim")
+except PackageNotFoundError:  # a source tree on sys.path that was never installed
+    __version__ = "0+unknown"
+
+__all__ = ["run", "compose", "limit_blas_threads", "__version__"]
+
+
+def __getattr__(name: str):
+    """``evsim.run`` and ``evsim.compose``, imported when first used (``import evsim`` stays light)."""
+    if name in ("run", "compose"):
+        from evsim import api
+        return getattr(api, name)
+    raise AttributeError(f"module 'evsim' has no attribute {name!r}")
 
 
 def limit_blas_threads() -> None:

@@ -18,10 +18,15 @@ from omegaconf import DictConfig
 
 import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
 from evsim.errors import EvsimError
+from evsim.results import summary_line
 
 
 def _remove_if_empty_run(run_dir: Path) -> None:
-    """A run that failed before writing results leaves no directory behind (only Hydra's files)."""
+    """A run that failed before writing results leaves no directory behind (only Hydra's files),
+    and only a directory this process claimed: never another run's."""
+    from evsim.results import owns_run_dir
+    if not owns_run_dir(run_dir):
+        return
     leftovers = {p.name for p in run_dir.iterdir()} - {".hydra", "evsim.log", "__main__.log", "INCOMPLETE"}
     if not leftovers and "multirun" not in run_dir.parts:
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -52,25 +57,23 @@ def main(cfg: DictConfig) -> None:
             _remove_if_empty_run(out)
             raise SystemExit(2) from None
         raise SystemExit(1) from None
-    s = res.summary
-    print(f"evsim: {s['mechanism']} on {s['scenario']}: peak load {s['peak_load_kw']:.1f} kW, "
-          f"delivered {s['energy_delivered_kwh']:.1f}/{s['energy_requested_kwh']:.1f} kWh, "
-          f"price {s['price_mean_c_per_kwh']:.2f} c/kWh (std {s['price_std_c_per_kwh']:.2f}), "
-          f"slots not converged {s['slots_not_converged']} -> {out}")
+    print(f"evsim: {summary_line(res.summary)} -> {out}")
 
 
 def _check_run_dir(argv: list[str]) -> None:
-    """Before Hydra writes into it: an explicit ``hydra.run.dir`` must be creatable and must not
-    hold another run (Hydra would write its ``.hydra/`` over that run's first)."""
-    from evsim.app import refuse_reuse
+    """Before Hydra writes into it, an explicit ``hydra.run.dir`` is claimed for this process
+    (`evsim.results.claim_run_dir`): it must be creatable and must hold no other run, and of two
+    runs started into it at once only one gets it (Hydra would write its ``.hydra/`` over the
+    other's first)."""
+    from evsim.results import claim_run_dir
+    if any(a in ("-m", "--multirun") or a.startswith("hydra.mode=MULTIRUN") for a in argv):
+        return  # a sweep's jobs have their own directories (evsim.sweeps.SweepGuard)
+    if any(a in ("-c", "--cfg", "-h", "--help", "--hydra-help", "-i", "--info", "--version") for a in argv):
+        return  # nothing runs
     for arg in argv:
         if not arg.startswith("hydra.run.dir="):
             continue
         out = Path(arg.partition("=")[2])
-        try:
-            refuse_reuse(out)
-        except EvsimError as exc:
-            _die(str(exc))
         parent = out
         while not parent.exists() and parent != parent.parent:
             parent = parent.parent
@@ -78,6 +81,10 @@ def _check_run_dir(argv: list[str]) -> None:
             _die(f"hydra.run.dir={str(out)!r} is invalid: {str(parent)!r} is not a directory")
         if not os.access(parent, os.W_OK | os.X_OK):
             _die(f"hydra.run.dir={str(out)!r} is invalid: {str(parent)!r} is not writable")
+        try:
+            claim_run_dir(out)
+        except EvsimError as exc:
+            _die(str(exc))
 
 
 def _die(message: str) -> None:
@@ -85,13 +92,77 @@ def _die(message: str) -> None:
     raise SystemExit(2)
 
 
+def _help() -> str:
+    """evsim's help page: the config groups' options, read from the bundled configs."""
+    from importlib.resources import files
+
+    import evsim
+    conf = files("evsim.conf")
+
+    def options(group: str) -> str:
+        return ", ".join(sorted(p.name[:-5] for p in conf.joinpath(group).iterdir() if p.name.endswith(".yaml")))
+
+    return f"""evsim {evsim.__version__}: an agent-based simulator for EV charging markets
+
+usage: evsim [OVERRIDES ...]            one run   (python -m evsim works the same)
+       evsim -m [OVERRIDES ...]         a sweep: comma-separated values, e.g. seed=0,1,2
+       evsim +experiment=PRESET [...]   a study preset
+
+config groups (choose with GROUP=OPTION):
+  mechanism   {options("mechanism")}   (default lagrangian_mpc)
+  scenario    {options("scenario")}   (default paper)
+  network     {options("network")}   (default single)
+  +experiment {options("experiment")}
+
+main keys: seed, market.horizon, market.horizon_h, scenario.n_sessions, scenario.duration_h,
+  scenario.storage.enabled, scenario.dso.price_series, mechanism.<its parameters>,
+  output.figures, output.progress, output.checkpoint_s, hydra.run.dir, hydra.sweep.dir
+  (every key, its default and allowed values: docs/config.md)
+
+examples:
+  evsim mechanism=centralised scenario=workplace_day scenario.n_sessions=1000
+  evsim scenario=acn_jpl network=acn_jpl
+  evsim -m mechanism=uncontrolled,lagrangian_mpc seed=0,1 hydra.sweep.dir=sweeps/first
+  python -m evsim.analysis sweeps/first      the table and figures of a sweep
+
+flags: --version, --cfg job (print the composed config), --config-dir DIR (configs of your own),
+  --hydra-help (Hydra's own flags). Python: evsim.run([...overrides]) -> Results.
+Docs: docs/tutorial.md (a first session), README.md."""
+
+
 def cli() -> None:
-    _check_run_dir(sys.argv[1:])
+    import evsim
+    from evsim.hydra_errors import composition_error
+    argv = sys.argv[1:]
+    if "--version" in argv:
+        print(f"evsim {evsim.__version__}")
+        return
+    if "--help" in argv or "-h" in argv:
+        print(_help())
+        return
+    _check_run_dir(argv)
+    # Hydra raises its composition errors instead of printing them; evsim says them in one line
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         main()
     except KeyboardInterrupt:  # outside the simulation (composing, writing figures)
         print("evsim: interrupted", file=sys.stderr)
         raise SystemExit(130) from None
+    except Exception as exc:
+        error = composition_error(exc, argv)
+        if error is None:
+            raise
+        _release_claimed_run_dir(argv)
+        _die(str(error))
+
+
+def _release_claimed_run_dir(argv: list[str]) -> None:
+    """The explicit run directory claimed for a run that never started is removed again."""
+    for arg in argv:
+        if arg.startswith("hydra.run.dir="):
+            out = Path(arg.partition("=")[2])
+            if out.is_dir():
+                _remove_if_empty_run(out)
 
 
 if __name__ == "__main__":

@@ -26,14 +26,15 @@ import pandas as pd
 import yaml
 
 from evsim.errors import EvsimError
-from evsim.results import INCOMPLETE, is_complete
+from evsim.results import INCOMPLETE, is_complete, run_state
 
 __all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
 
 _NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
 METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction",
            "price_std_c_per_kwh", "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit",
-           "slots_not_converged", "iterations_median", "mechanism_time_per_slot_ms_median", "wall_time_s")
+           "node_slots_over_limit", "slots_not_converged", "iterations_median", "mechanism_time_per_slot_ms_median",
+           "wall_time_s")
 FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",
            "price_std_c_per_kwh": "price volatility (std) [c/kWh]", "social_welfare_eur": "social welfare [EUR]",
            "mechanism_time_per_slot_ms_median": "solve time per slot [ms]"}
@@ -72,13 +73,17 @@ def _overrides(run_dir: Path) -> dict:
 
 
 def _status(run_dir: Path) -> tuple[str, str]:
-    if is_complete(run_dir):
+    """``complete``, ``running``, ``failed`` or ``incomplete`` (killed or interrupted), with why."""
+    state = run_state(run_dir)
+    if state == "complete":
         return "complete", ""
     marker = run_dir / INCOMPLETE
-    if marker.exists():
-        reason = marker.read_text().strip()
-        return ("failed" if reason.startswith("failed") else "incomplete"), reason
-    return "incomplete", "no summary.json (the run never finished or was killed before writing)"
+    if not marker.exists():
+        return "incomplete", "no summary.json (the run never finished or was killed before writing)"
+    reason = marker.read_text().strip()
+    if state == "dead":
+        return "incomplete", f"killed: its process is gone ({reason})"
+    return ("failed" if state == "failed" else "running" if state == "running" else "incomplete"), reason
 
 
 def _flat(summary: dict) -> dict:
@@ -148,10 +153,20 @@ def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
     for c in swept:  # a run that did not override a key ran with its default
         if done[c].isna().any():
             done[c] = done[c].map(_label)
-    g = done.groupby(keys, dropna=False)[present]
-    table = g.agg(["mean", "std"])
+    over = np.zeros(len(done), dtype=bool)
+    for col in ("slots_over_limit", "node_slots_over_limit"):
+        if col in done.columns:
+            over |= done[col].fillna(0).to_numpy(dtype=float) > 0
+    done["_over"] = over
+    g = done.groupby(keys, dropna=False)
+    table = g[present].agg(["mean", "std"])
     table.columns = [f"{m}_{s}" for m, s in table.columns]
     table.insert(0, "runs", g.size())
+    # a mechanism that broke the station's or a node's limit in any run is flagged: its welfare
+    # is not comparable with that of one that kept them
+    broken = g["_over"].sum()
+    table.insert(1, "limits", ["kept" if b == 0 else f"BROKEN in {int(b)}/{n} runs"
+                               for b, n in zip(broken, table["runs"])])
     return table.reset_index()
 
 
@@ -179,7 +194,8 @@ def regret(online_dir: str | Path, offline_dir: str | Path) -> dict:
 
 def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh",
                                              "energy_unmet_kwh", "price_std_c_per_kwh", "social_welfare_eur",
-                                             "slots_not_converged", "mechanism_time_per_slot_ms_median")
+                                             "slots_over_limit", "node_slots_over_limit", "slots_not_converged",
+                                             "mechanism_time_per_slot_ms_median")
              ) -> pd.DataFrame:
     """A narrow view for the terminal: 'mean +- std' for the main metrics (the storage's only
     where some run has one)."""
@@ -201,7 +217,7 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
              root: Path | None = None) -> list[Path]:
     from evsim.plots import new_figure, plot_sessions, save_figure
     paths = []
-    label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c != "runs"]
+    label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
     varying = [c for c in label_cols if table[c].nunique(dropna=False) > 1]
     label_cols = varying or label_cols  # what is the same for every bar goes to the title
     labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
@@ -221,7 +237,7 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
             ax.set_ylim(0.0, 1.0)
             ax.text(0.5, 0.5, "0 in every run", transform=ax.transAxes, ha="center", va="center")
         fixed = [f"{c} = {table[c].iloc[0]}" for c in table.columns
-                 if c not in label_cols and not c.endswith(("_mean", "_std")) and c != "runs"]
+                 if c not in label_cols and not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
         if fixed:
             ax.set_title(", ".join(fixed), fontsize=8)
         paths.append(save_figure(fig, out / f"{metric}.png"))
@@ -246,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m evsim.analysis", description=__doc__.split("\n")[0])
     ap.add_argument("root", help="a multirun directory, or any folder of run directories")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--out", help="where to write the tables and figures (default: ROOT/analysis)")
     args = ap.parse_args(argv)
     root = Path(args.root)
     try:
@@ -254,8 +271,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evsim.analysis: error: {exc}", file=sys.stderr)
         return 2
     bad = frame[frame["status"] != "complete"]
-    out = root / "analysis"
-    out.mkdir(exist_ok=True)
+    out = Path(args.out) if args.out else root / "analysis"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        print(f"evsim.analysis: error: cannot write the analysis to {str(out)!r} ({exc.strerror}); "
+              "choose another folder with --out DIR", file=sys.stderr)
+        return 2
     print(f"{len(frame)} runs below {root}: {int((frame['status'] == 'complete').sum())} complete, "
           f"{len(bad)} failed or incomplete")
     for _, r in bad.iterrows():

@@ -25,7 +25,7 @@ from evsim.formulation import horizon_slots
 from evsim.market import Mechanism
 from evsim.metrics import summarise
 from evsim.recorder import Recorder
-from evsim.results import INCOMPLETE, Results, mark_incomplete
+from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
@@ -104,8 +104,15 @@ def run_study(cfg: DictConfig, out_dir: str | Path) -> Results:
     except Exception as exc:  # noqa: BLE001 - Hydra raises ImportError, ValueError or its own
         raise ConfigError(f"experiment._target_={target!r} is invalid: {str(exc).splitlines()[0]}") from None
     out = Path(out_dir)
-    refuse_reuse(out)
-    return study(cfg, out)
+    claim_run_dir(out)
+    try:
+        results = study(cfg, out)
+    except BaseException as exc:
+        interrupted = isinstance(exc, (KeyboardInterrupt, RunInterrupted))
+        _mark(out, f"interrupted: {exc}" if interrupted else f"failed: {type(exc).__name__}: {exc}")
+        raise
+    (out / INCOMPLETE).unlink(missing_ok=True)
+    return results
 
 
 class _Terminated(BaseException):
@@ -130,20 +137,17 @@ def _sigterm_raises():
         signal.signal(signal.SIGTERM, previous)
 
 
-def refuse_reuse(out: Path) -> None:
-    """A run directory that holds another run's results is never written over."""
-    found = [p.name for p in (out / "summary.json", out / INCOMPLETE, out / "slots.parquet") if p.exists()]
-    if found:
-        raise ConfigError(f"hydra.run.dir={str(out)!r} is invalid: it already holds a run ({', '.join(found)}); "
-                          "choose another directory or remove that one")
-
-
-def _assemble(recorder: Recorder, scenario, mechanism, seed: int) -> Results:
+def _assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False) -> Results:
+    """The run's frames and summary; ``partial``: of the slots recorded so far, with the summary's
+    session and energy counts over the sessions that arrived before the last recorded slot ended."""
     slots = recorder.slots_frame()
     timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
     slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
     nodes = recorder.nodes_frame()
-    summary = summarise(slots, recorder.sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
+    sessions = recorder.sessions
+    if partial:
+        sessions = sessions[sessions["arrival_min"] < recorder.slots_recorded * scenario.dt_min]
+    summary = summarise(slots, sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
                         has_storage=scenario.storage is not None, counts=dict(recorder.counts),
                         treatments=scenario.treatments, nodes=nodes)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
@@ -162,12 +166,35 @@ def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechani
     """Write what was computed up to the interruption, marked incomplete with the reason."""
     try:
         world.finish_sessions()
-        partial = _assemble(recorder, scenario, mechanism, seed)
+        partial = _assemble(recorder, scenario, mechanism, seed, partial=True)
         partial.summary["incomplete"] = reason
         partial.write(out)
     except Exception as exc:  # noqa: BLE001 - the reason for stopping stays the first fault
         reason += f"; the partial results could not be written ({type(exc).__name__}: {exc})"
     _mark(out, reason)
+
+
+class _Checkpoints:
+    """Every ``every_s`` seconds of wall time, the frames of the slots computed so far are
+    written into the run directory (each file atomically; ``INCOMPLETE`` still names the running
+    process), so that a run killed outright (``kill -9``, a node lost) keeps them."""
+
+    def __init__(self, out: Path, every_s: float, recorder: Recorder, scenario, mechanism, seed: int):
+        self.out, self.every_s = out, float(every_s)
+        self.args = (recorder, scenario, mechanism, seed)
+        self.last = time.monotonic()
+        self.written = 0
+
+    def __call__(self, world: World, k: int) -> None:
+        if self.every_s <= 0 or time.monotonic() - self.last < self.every_s:
+            return
+        recorder, scenario, mechanism, seed = self.args
+        world.finish_sessions()
+        partial = _assemble(recorder, scenario, mechanism, seed, partial=True)
+        partial.summary["incomplete"] = f"checkpoint at slot {recorder.slots_recorded} of {scenario.n_slots}"
+        partial.write(self.out)
+        self.written += 1
+        self.last = time.monotonic()
 
 
 def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: type[World] = World) -> Results:
@@ -194,11 +221,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
     mechanism = make_mechanism(cfg.mechanism)
     out = Path(out_dir)
     if write:
-        refuse_reuse(out)
-        try:
-            mark_incomplete(out, "running")
-        except OSError as exc:
-            raise OutputError(f"cannot write the run directory {str(out)!r}: {exc}") from None
+        claim_run_dir(out)  # a directory holding a run, or claimed by another process, is refused
     m = cfg.market
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
     world = world_cls(scenario, mechanism, recorder, horizon=m.horizon,
@@ -206,6 +229,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
                       initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
                       departure_stay_bins_h=tuple(m.departure_stay_bins_h),
                       on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
+    if write:
+        world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, recorder, scenario, mechanism, seed)
     try:
         with _sigterm_raises():
             world.run()

@@ -51,6 +51,8 @@ class OutputConfig:
     figures: bool = True
     progress: str = "auto"  # auto | always | never
     ev_slots: bool = True
+    # every this many seconds of wall time the frames computed so far are written (0: never)
+    checkpoint_s: float = 60.0
 
 
 @dataclass
@@ -144,6 +146,7 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     _check_market(c.market, s.dt_h)
     if c.output.progress not in ("auto", "always", "never"):
         raise invalid("output.progress", c.output.progress, "allowed: auto, always, never")
+    _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
     if c.mechanism is None or "_target_" not in c.mechanism:
         raise invalid("mechanism", None if c.mechanism is None else OmegaConf.to_container(c.mechanism),
                     "choose one with mechanism=<name> (a file in conf/mechanism/)")

@@ -9,7 +9,11 @@ Files of a run directory:
   ``mechanism_time_*`` fields vary between runs);
 - ``figures/*.png``;
 - ``INCOMPLETE``: present while a run is in progress, and left behind by a run that failed
-  or was killed. `load` refuses such a directory unless ``allow_incomplete=True``.
+  or was killed. `load` refuses such a directory unless ``allow_incomplete=True``. While the
+  run is alive it reads ``running (pid P on host H)``: the process that owns the directory, so
+  that `run_state` tells a live run from a dead one.
+
+Files are written with mode 0644 (less the umask), like the folders that hold them.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +32,7 @@ import pandas as pd
 from evsim.errors import EvsimError
 
 __all__ = ["Results", "load", "FRAMES", "INCOMPLETE", "is_complete", "atomic_write_bytes",
-           "mark_incomplete", "IncompleteRunError"]
+           "mark_incomplete", "claim_run_dir", "owns_run_dir", "run_state", "IncompleteRunError", "summary_line"]
 
 FRAMES = ("slots", "sessions", "iterations", "ev_slots", "nodes", "timings")
 INCOMPLETE = "INCOMPLETE"
@@ -37,12 +42,20 @@ class IncompleteRunError(EvsimError):
     """The run directory belongs to a run that did not finish."""
 
 
+def _file_mode() -> int:
+    """0644 less the process's umask: what ``open()`` would give a new file."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o644 & ~mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder, then rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _file_mode())  # mkstemp makes 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -73,13 +86,103 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
+def _owner() -> str:
+    return f"pid {os.getpid()} on host {socket.gethostname()}"
+
+
+RESULT_FILES = ("summary.json", INCOMPLETE, "slots.parquet")
+
+
 def mark_incomplete(run_dir: Path, reason: str = "running") -> None:
-    atomic_write_bytes(Path(run_dir) / INCOMPLETE, (reason + "\n").encode())
+    """Write the ``INCOMPLETE`` marker with ``reason`` (``running`` names this process)."""
+    text = f"running ({_owner()})" if reason == "running" else reason
+    atomic_write_bytes(Path(run_dir) / INCOMPLETE, (text + "\n").encode())
+
+
+def owns_run_dir(run_dir: Path) -> bool:
+    """Whether this process holds ``run_dir`` (its marker says ``running`` with our pid and host)."""
+    try:
+        return (Path(run_dir) / INCOMPLETE).read_text().strip() == f"running ({_owner()})"
+    except OSError:
+        return False
+
+
+def claim_run_dir(run_dir: Path, key: str = "hydra.run.dir") -> None:
+    """Make ``run_dir`` this process's, or refuse it: the marker is created exclusively
+    (``O_EXCL``), so of two runs started into one directory exactly one gets it, and the other
+    touches nothing. A directory that already holds a run's results is refused too. Raises
+    `ConfigError` naming ``key``; `OutputError` when the directory cannot be written."""
+    from evsim.errors import ConfigError, OutputError
+    run_dir = Path(run_dir)
+    if owns_run_dir(run_dir):
+        return
+    found = [name for name in RESULT_FILES if (run_dir / name).exists()]
+    if found:
+        raise ConfigError(f"{key}={str(run_dir)!r} is invalid: it already holds a run ({', '.join(found)}); "
+                          "choose another directory or remove that one")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(run_dir / INCOMPLETE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, _file_mode())
+    except FileExistsError:
+        raise ConfigError(f"{key}={str(run_dir)!r} is invalid: another run has just started in it; "
+                          "choose another directory") from None
+    except OSError as exc:
+        raise OutputError(f"cannot write the run directory {str(run_dir)!r}: {exc}") from None
+    with os.fdopen(fd, "w") as fh:
+        fh.write(f"running ({_owner()})\n")
+
+
+def run_state(run_dir: Path) -> str:
+    """``complete``, ``running`` (its process is alive on this host, or it runs on another
+    host), ``dead`` (its process on this host is gone: killed), ``failed``, ``interrupted``,
+    or ``incomplete`` (no marker and no summary)."""
+    import re
+    run_dir = Path(run_dir)
+    if is_complete(run_dir):
+        return "complete"
+    try:
+        text = (run_dir / INCOMPLETE).read_text().strip()
+    except OSError:
+        return "incomplete"
+    m = re.fullmatch(r"running \(pid (\d+) on host (.+)\)", text)
+    if m:
+        if m.group(2) != socket.gethostname():
+            return "running"
+        try:
+            os.kill(int(m.group(1)), 0)
+        except ProcessLookupError:
+            return "dead"
+        except PermissionError:
+            pass
+        return "running"
+    if text == "running":  # a marker written before the owner was recorded
+        return "running"
+    return "failed" if text.startswith("failed") else "interrupted" if text.startswith("interrupted") else "incomplete"
 
 
 def is_complete(run_dir: Path) -> bool:
     run_dir = Path(run_dir)
     return (run_dir / "summary.json").is_file() and not (run_dir / INCOMPLETE).exists()
+
+
+def limits_broken(s: dict) -> str:
+    """What a run's summary says of its limits: ``""`` when none was exceeded, else e.g.
+    ``"21 station and 224 node slots over the limit"``."""
+    station, nodes = int(s.get("slots_over_limit", 0) or 0), int(s.get("node_slots_over_limit", 0) or 0)
+    parts = [f"{station} station" if station else "", f"{nodes} node" if nodes else ""]
+    parts = [p for p in parts if p]
+    return f"{' and '.join(parts)} slot{'s' if station + nodes != 1 or len(parts) > 1 else ''} over the limit" \
+        if parts else ""
+
+
+def summary_line(s: dict) -> str:
+    """One line of a run's summary: mechanism, scenario, peak, energy, price, limits, convergence."""
+    broken = limits_broken(s)
+    limits = f"LIMIT BROKEN: {broken}" if broken else "no slot over a limit"
+    return (f"{s['mechanism']} on {s['scenario']}: peak load {s['peak_load_kw']:.1f} kW, "
+            f"delivered {s['energy_delivered_kwh']:.1f}/{s['energy_requested_kwh']:.1f} kWh, "
+            f"price {s['price_mean_c_per_kwh']:.2f} c/kWh (std {s['price_std_c_per_kwh']:.2f}), {limits}, "
+            f"slots not converged {s['slots_not_converged']}")
 
 
 @dataclass
@@ -95,6 +198,12 @@ class Results:
     nodes: pd.DataFrame = field(default_factory=pd.DataFrame)
     run_dir: Path | None = None
     figures: list[Path] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        frames = ", ".join(f"{name} {len(getattr(self, name))}" for name in FRAMES if name != "timings")
+        where = f" in {str(self.run_dir)!r}" if self.run_dir is not None else ""
+        head = summary_line(self.summary) if {"mechanism", "peak_load_kw"} <= set(self.summary) else "no summary"
+        return f"<Results{where}: {head}; rows: {frames}>"
 
     def write(self, run_dir: Path) -> None:
         """Write every frame, then ``summary.json`` last (each file atomically)."""

@@ -20,7 +20,7 @@ from omegaconf import DictConfig
 from evsim.results import Results, atomic_write_bytes
 from evsim.studies.common import compose_group, publish, render, sub_run
 
-__all__ = ["run"]
+__all__ = ["run", "page"]
 
 
 def _hours(s):
@@ -136,7 +136,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
 
     numbers_json = (json.dumps(numbers, indent=2) + "\n").encode()
     atomic_write_bytes(out / "numbers.json", numbers_json)
-    doc = _document(numbers, cfg).encode()
+    doc = page(numbers, cfg).encode()
     atomic_write_bytes(out / "paper_reproduction.md", doc)
     publish(exp.get("docs_dir"), {"paper_reproduction.md": doc, "paper_reproduction.json": numbers_json}, figures)
     headline = runs["lagrangian_storage"]
@@ -250,8 +250,10 @@ def _holds(cond: bool) -> str:
     return "holds" if cond else "does not hold"
 
 
-def _document(n: dict, cfg: DictConfig) -> str:
-    """``templates/paper_reproduction.md`` filled with the numbers; tables' rows are built here."""
+def page(n: dict, cfg: DictConfig) -> str:
+    """``templates/paper_reproduction.md`` filled with the numbers (a function of the numbers and
+    the preset alone, so that a committed page can be checked against its committed numbers);
+    tables' rows are built here."""
     best = min(n["rho_sweep"], key=lambda r: r["price_std_ratio"])
     rho_rows = "\n".join(f"| {r['rho']:g} | {r['price_std']:.3f} | {r['price_std_ratio']:.2f} | "
                          f"{r['storage_throughput_kwh']:.1f} | {r['iterations_max']} | {r['slots_not_converged']} |"

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, open_dict
 from evsim.results import Results, atomic_write_bytes
 from evsim.studies.common import compose_group, publish, render, sub_run
 
-__all__ = ["run"]
+__all__ = ["run", "page", "scenario_settings"]
 
 
 def run(cfg: DictConfig, out: Path) -> Results:
@@ -25,13 +25,10 @@ def run(cfg: DictConfig, out: Path) -> Results:
     energy against ``offline_optimal`` (which knows the real departures), peaks, limit violations,
     payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
     exp = cfg.experiment
-    rows, runs, settings = [], {}, set()
+    rows, runs = [], {}
     for week in exp.weeks:
         site, date = str(week.site), str(week.date)
-        scenario = compose_group("scenario", site, [f"scenario.date='{date}'", f"scenario.n_days={int(exp.n_days)}",
-                                                    f"scenario.duration_h={24.0 * int(exp.n_days)}"])
-        settings.add((float(scenario.ev.time_preference_c_per_kwh_h), float(scenario.ev.w),
-                      str(scenario.get("departure_key", "none"))))
+        scenario = _week_scenario(exp, site, date)
         base = copy.deepcopy(cfg)
         with open_dict(base):
             base.output.ev_slots = False
@@ -48,12 +45,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
     table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))
                                for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"])]
     fig_path = _fig_real_weeks(table, out / "figures")
-    lines = ["| site | week | mechanism | sessions | delivered [kWh] | % of offline_optimal | peak [kW] | "
-             "slots over the limit | paid [c/kWh] |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in table.itertuples():
-        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
-                     f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
-    doc = _document("\n".join(lines), table, exp, settings).encode()
+    doc = page(table, exp).encode()
     csv = table.to_csv(index=False).encode()
     atomic_write_bytes(out / "real_weeks.md", doc)
     atomic_write_bytes(out / "real_weeks.csv", csv)
@@ -87,6 +79,32 @@ def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Real ACN weeks: energy delivered with announced departures", fontsize=10)
     return save_figure(fig, out / "real_weeks.png")
+
+
+def _week_scenario(exp, site: str, date: str) -> DictConfig:
+    n_days = int(exp.n_days)
+    return compose_group("scenario", site, [f"scenario.date='{date}'", f"scenario.n_days={n_days}",
+                                            f"scenario.duration_h={24.0 * n_days}"])
+
+
+def scenario_settings(exp) -> set[tuple[float, float, str]]:
+    """The weeks' scenarios' time preferences, utility weights and departure keys."""
+    out = set()
+    for week in exp.weeks:
+        sc = _week_scenario(exp, str(week.site), str(week.date))
+        out.add((float(sc.ev.time_preference_c_per_kwh_h), float(sc.ev.w), str(sc.get("departure_key", "none"))))
+    return out
+
+
+def page(table: pd.DataFrame, exp) -> str:
+    """The page (``templates/real_weeks.md``) of a table of the study: a function of the table
+    and the preset alone, so that a committed page can be checked against its committed table."""
+    lines = ["| site | week | mechanism | sessions | delivered [kWh] | % of offline_optimal | peak [kW] | "
+             "slots over the limit | paid [c/kWh] |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in table.itertuples():
+        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
+                     f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
+    return _document("\n".join(lines), table, exp, scenario_settings(exp))
 
 
 def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:

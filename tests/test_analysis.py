@@ -8,7 +8,7 @@ import pytest
 from evsim.analysis import compare, load_slots, load_sweep, main, regret
 from evsim.app import run
 from evsim.errors import EvsimError
-from evsim.results import IncompleteRunError, load, mark_incomplete
+from evsim.results import IncompleteRunError, load
 from tests.conftest import ROOT, TINY
 
 
@@ -30,7 +30,9 @@ def sweep(compose, tmp_path):
             n += 1
     bad = root / str(n)
     _hydra_dir(bad, ["mechanism=centralised", "seed=0"])
-    mark_incomplete(bad, "running")
+    # a run whose process is gone (killed): no such pid on this host
+    import socket
+    (bad / "INCOMPLETE").write_text(f"running (pid {2**22 + 7} on host {socket.gethostname()})\n")
     return root
 
 

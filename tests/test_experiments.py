@@ -29,65 +29,79 @@ def test_paper_figures_short(compose, tmp_path):
         assert (tmp_path / "runs" / sub / "summary.json").is_file()
 
 
-def _close(a, b, path="numbers"):
-    """Numbers equal, floats to 1e-6 relative (what BLAS order can move), structure exactly."""
-    if isinstance(a, dict):
-        assert set(a) == set(b), f"{path}: keys {sorted(set(a) ^ set(b))}"
-        for k in a:
-            _close(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, list):
-        assert len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _close(x, y, f"{path}[{i}]")
-    elif isinstance(a, float) or isinstance(b, float):
-        assert a == pytest.approx(b, rel=1e-6, abs=1e-9, nan_ok=True), f"{path}: {a} != {b}"
-    else:
-        assert a == b, f"{path}: {a} != {b}"
+def _page_precision(cfg, energy_scale_kwh: float, price_scale_c_per_kwh: float, duration_h: float):
+    from evsim.precision import Precision
+    mech = compose_mechanism("lagrangian_mpc")
+    return Precision.of_stopping_rule(tol_kw=float(mech.tol_kw), a_c_per_kw2h=float(cfg.scenario.dso.a_c_per_kw2h),
+                                      duration_h=duration_h, energy_scale_kwh=energy_scale_kwh,
+                                      price_scale_c_per_kwh=price_scale_c_per_kwh)
 
 
-def test_committed_paper_reproduction_matches_its_command(tmp_path):
-    """The preset, run as a user runs it, reproduces the numbers of the committed generated page
-    (docs/paper_reproduction.json, written by `make docs` with the page) and leaves the
-    repository's files untouched; its run directory reads back as a complete run."""
+def compose_mechanism(name):
+    from evsim.studies.common import compose_group
+    return compose_group("mechanism", name)
+
+
+def _run_preset(preset: str, out, timeout: int):
     import os
     import subprocess
     import sys
 
-    from evsim.analysis import load_sweep
     from tests.conftest import ROOT, repo_state
-
     before = repo_state()
-    out = tmp_path / "paper"
-    res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=paper_figures", f"hydra.run.dir={out}",
-                          "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
-                         capture_output=True, text=True, timeout=900)
+    # CI re-runs the page checks with extra overrides that change the solvers' path but not the
+    # problem (another start price for every price loop), as another CPU's rounding does
+    extra = os.environ.get("EVSIM_PAGE_ARGS", "").split()
+    res = subprocess.run([sys.executable, "-m", "evsim", f"+experiment={preset}", f"hydra.run.dir={out}",
+                          "output.progress=never", *extra], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
+                         capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, res.stderr[-2000:]
     assert repo_state() == before, "running the preset changed files of the repository"
+
+
+@pytest.mark.pages
+def test_committed_paper_reproduction_matches_its_command(compose, tmp_path):
+    """The preset, run as a user runs it, reproduces the numbers of the committed generated page
+    (docs/paper_reproduction.json, written by `make docs` with the page) within what the solvers'
+    stopping rules guarantee (`evsim.precision`), its structure exactly; the committed page is
+    the committed numbers rendered; the run directory reads back as a complete run."""
+    from evsim.analysis import load_sweep
+    from evsim.precision import differences
+    from evsim.studies.paper_figures import page
+    from tests.conftest import ROOT
+
+    out = tmp_path / "paper"
+    _run_preset("paper_figures", out, timeout=900)
     committed = json.loads((ROOT / "docs" / "paper_reproduction.json").read_text())
-    _close(json.loads((out / "numbers.json").read_text()), committed)
-    assert (ROOT / "docs" / "paper_reproduction.md").read_text() == (out / "paper_reproduction.md").read_text()
+    cfg = compose("+experiment=paper_figures")
+    energies = [v["energy_delivered_kwh"] for v in committed["real_day"].values()]
+    prices = [committed["price_no_storage"]["mean"],
+              *(v["price_mean_c_per_kwh"] for v in committed["real_day"].values())]
+    precision = _page_precision(cfg, min(energies), min(prices),
+                                max(float(cfg.scenario.duration_h), float(cfg.experiment.real_day.duration_h)))
+    assert differences(json.loads((out / "numbers.json").read_text()), committed, precision) == []
+    assert page(committed, cfg) == (ROOT / "docs" / "paper_reproduction.md").read_text()
     frame = load_sweep(out)
     assert frame.loc[frame["run"] == ".", "status"].item() == "complete"
 
 
-def test_committed_real_weeks_page_matches_its_command(tmp_path):
-    """The real-weeks study, run as a user runs it, reproduces the committed docs/real_weeks.*."""
-    import os
-    import subprocess
-    import sys
-
+@pytest.mark.pages
+def test_committed_real_weeks_page_matches_its_command(compose, tmp_path):
+    """The real-weeks study, run as a user runs it, reproduces the committed docs/real_weeks.csv
+    within the solvers' precision, and the committed page is that table rendered."""
     import pandas as pd
 
-    from tests.conftest import ROOT, repo_state
+    from evsim.precision import frame_differences
+    from evsim.studies.real_weeks import page
+    from tests.conftest import ROOT
     out = tmp_path / "weeks"
-    before = repo_state()
-    res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=real_weeks", f"hydra.run.dir={out}",
-                          "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
-                         capture_output=True, text=True, timeout=1200)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert repo_state() == before, "running the study changed files of the repository"
+    _run_preset("real_weeks", out, timeout=1200)
     got, committed = pd.read_csv(out / "real_weeks.csv"), pd.read_csv(ROOT / "docs" / "real_weeks.csv")
-    pd.testing.assert_frame_equal(got, committed, rtol=1e-6, atol=1e-9)
-    assert (out / "real_weeks.md").read_text() == (ROOT / "docs" / "real_weeks.md").read_text()
+    cfg = compose("+experiment=real_weeks")
+    scale = committed["paid_c_per_kwh"][committed["paid_c_per_kwh"] > 0].min()
+    precision = _page_precision(compose("scenario=acn_jpl"), committed["delivered_kwh"].min(), scale,
+                                24.0 * int(cfg.experiment.n_days))
+    assert frame_differences(got, committed, precision) == []
+    assert page(committed, cfg.experiment) == (ROOT / "docs" / "real_weeks.md").read_text()
     # what the study reports: no mechanism but uncontrolled over the station limit
     assert (got.loc[got["mechanism"] != "uncontrolled", "slots_over_limit"] == 0).all()

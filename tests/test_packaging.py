@@ -9,6 +9,9 @@ import pytest
 
 from tests.conftest import ROOT
 
+# building the wheel with build isolation fetches setuptools from the package index
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):

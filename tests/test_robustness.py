@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from evsim.recorder import Recorder
 from evsim.results import IncompleteRunError, load
 from evsim.testing import random_slot_problem
 from evsim.world import World
-from tests.conftest import ROOT, assert_energy_physical
+from tests.conftest import ROOT, TINY, assert_energy_physical
 from tests.kkt import check_primal
 from tests.test_world import make_scenario
 
@@ -155,28 +156,52 @@ def test_failed_run_leaves_a_marked_directory(compose, tmp_path, monkeypatch):
     assert len(load(tmp_path, allow_incomplete=True).slots) == 0
 
 
-def test_killed_run_is_marked_incomplete(tmp_path):
+def test_killed_run_keeps_its_checkpoint_and_is_told_from_a_live_one(tmp_path):
+    """``kill -9``: the frames of the last checkpoint stay (``output.checkpoint_s``), the marker
+    still names the dead process, and `run_state` / the analysis tell it from a live run."""
+    from evsim.results import run_state
     out = tmp_path / "job"
     env = dict(os.environ, MPLBACKEND="Agg")
     proc = subprocess.Popen([sys.executable, "-m", "evsim", "scenario=workplace_day", "scenario.n_sessions=3000",
-                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never"],
+                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never",
+                             "output.checkpoint_s=0.5"],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 120
-        while not (out / "INCOMPLETE").exists():
-            assert time.time() < deadline and proc.poll() is None, "run did not start"
-            time.sleep(0.1)
-        time.sleep(1.0)
+        while not (out / "slots.parquet").exists():
+            assert time.time() < deadline and proc.poll() is None, "run did not checkpoint"
+            time.sleep(0.05)
+        assert run_state(out) == "running"
+        assert (out / "INCOMPLETE").read_text().startswith(f"running (pid {proc.pid} on host ")
+        time.sleep(0.3)
         assert proc.poll() is None, "the run finished before it could be killed"
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert (out / "INCOMPLETE").exists() and not (out / "summary.json").exists()
+    assert run_state(out) == "dead"
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
+    kept = load(out, allow_incomplete=True)
+    n = len(kept.slots)
+    assert 0 < n < 96 and kept.summary["incomplete"] == f"checkpoint at slot {n} of 96"
+    # the partial summary counts the sessions that had arrived by then, not the whole day's
+    arrived = kept.sessions["arrival_min"] < n * 15
+    assert kept.summary["sessions_arrived"] == int(arrived.sum()) < len(kept.sessions)
+    assert kept.summary["energy_requested_kwh"] == pytest.approx(kept.sessions.loc[arrived, "requested_kwh"].sum())
     frame = load_sweep(tmp_path)
-    assert frame["status"].tolist() == ["incomplete"]
+    assert frame["status"].tolist() == ["incomplete"] and frame["reason"].str.startswith("killed").all()
+
+
+def test_result_files_are_readable_like_their_folders(tmp_path):
+    """Every file a run writes is 0644 under the usual umask 022, as Hydra's own files are."""
+    res = subprocess.run([sys.executable, "-m", "evsim", *TINY[:-2], f"hydra.run.dir={tmp_path / 'r'}",
+                          "output.progress=never"], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
+                         capture_output=True, text=True, timeout=300, preexec_fn=lambda: os.umask(0o022))
+    assert res.returncode == 0, res.stderr
+    files = [p for p in (tmp_path / "r").rglob("*") if p.is_file()]
+    assert any(p.suffix == ".png" for p in files) and any(p.suffix == ".parquet" for p in files)
+    assert {p.name: oct(p.stat().st_mode & 0o777) for p in files} == {p.name: "0o644" for p in files}
 
 
 def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
@@ -274,19 +299,52 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["seed=-1"], "seed=-1 is invalid"),
     (["scenario=acn_jpl", "scenario.timezone=Mars/Olympus"], "IANA time zone"),
     (["scenario=acn_caltech", "scenario.n_days=200"], "at most 62 day"),
+    # what Hydra refuses as it composes, in evsim's words
+    (["scenario.n_sesions=10"], "scenario.n_sesions is not a known key (did you mean scenario.n_sessions?)"),
+    (["scenario.ev.p_maxx_kw=3"], "scenario.ev.p_maxx_kw is not a known key (did you mean scenario.ev.p_max_kw?)"),
+    (["scenario=acn_jpl", "scenario.n_sessions=4"], "scenario.n_sessions is not a known key: allowed: _target_"),
+    (["seed=abc"], "seed='abc' is invalid: must be an integer"),
+    (["scenario.ev.eta=fast"], "scenario.ev.eta='fast' is invalid: must be a number"),
+    (["mechanism=lagrangian_mcp"], "mechanism='lagrangian_mcp' is invalid: allowed: centralised, edf, lagrangian_mpc, "
+                                   "llf, offline_optimal, round_robin, uncontrolled (did you mean lagrangian_mpc?)"),
+    (["network=feeder"], "network='feeder' is invalid: allowed: acn_caltech, acn_jpl, feeders, single "
+                         "(did you mean feeders?)"),
+    (["+experiment=paper_figure"], "(did you mean paper_figures?)"),
+    (["seed=[1"], "cannot read the override 'seed=[1'"),
+    (["-m", "mechanism=edf,lagrangian_mcp", "hydra.sweep.dir={tmp}/sweep"], "(did you mean lagrangian_mpc?)"),
 ])
 def test_cli_errors_are_one_line(tmp_path, args, match):
     (tmp_path / "afile").write_text("")
-    res = _cli(*[a.format(tmp=tmp_path) for a in args], cwd=tmp_path)
+    out = tmp_path / "run"
+    res = _cli(*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}", cwd=tmp_path)
     assert res.returncode == 2
     assert len(res.stderr.strip().splitlines()) == 1 and match in res.stderr, res.stderr
+    assert res.stderr.startswith("evsim: error: ") and not out.exists()  # nothing left behind
+
+
+def test_version_and_help_are_evsims():
+    import evsim
+    version = subprocess.run([sys.executable, "-m", "evsim", "--version"], capture_output=True, text=True, timeout=60)
+    assert version.returncode == 0 and version.stdout.strip() == f"evsim {evsim.__version__}"
+    from importlib.metadata import version as installed
+    assert evsim.__version__ == installed("evsim")
+    page = subprocess.run([sys.executable, "-m", "evsim", "--help"], capture_output=True, text=True, timeout=60)
+    assert page.returncode == 0
+    for option in ("lagrangian_mpc", "offline_optimal", "acn_jpl", "workplace_day", "feeders", "paper_figures",
+                   "real_weeks", "--version"):
+        assert option in page.stdout
+    assert "scenario_schema" not in page.stdout  # an internal group
+    script = Path(sys.executable).parent / "evsim"
+    assert script.is_file(), "the evsim console script is not installed"
+    assert subprocess.run([str(script), "--version"], capture_output=True, text=True,
+                          timeout=60).stdout.strip() == f"evsim {evsim.__version__}"
 
 
 def test_a_failed_sweep_job_keeps_its_reason(tmp_path):
     res = subprocess.run([sys.executable, "-m", "evsim", "-m", "seed=-1,0", "scenario.duration_h=2",
                           "scenario.arrival_window_h=[0,1]", f"hydra.sweep.dir={tmp_path}", "output.progress=never",
                           "output.figures=false"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    assert res.returncode == 1, res.stderr  # the sweep ran every job, and says one failed
     frame = load_sweep(tmp_path).set_index("seed")
     assert frame.loc[-1, "status"] == "failed" and "seed=-1 is invalid" in frame.loc[-1, "reason"]
     assert frame.loc[0, "status"] == "complete"

@@ -1,5 +1,6 @@
 """Multirun sweeps through the CLI, with the basic and the joblib launchers, then the analysis."""
 
+import json
 import os
 import subprocess
 import sys
@@ -12,14 +13,22 @@ from tests.conftest import ROOT, repo_state
 SHORT = ["scenario.n_sessions=30", "scenario.duration_h=12", "scenario.start_hour=6", "output.progress=never"]
 
 
-def _multirun(tmp_path, *args):
+def _sweep(sweep_dir, *args):
     env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "evsim", "-m", *args, f"hydra.sweep.dir={sweep_dir}"], cwd=ROOT,
+                          capture_output=True, text=True, env=env, timeout=600)
+
+
+def _multirun(tmp_path, *args, returncode=0):
     before = repo_state()
-    r = subprocess.run([sys.executable, "-m", "evsim", "-m", *args, f"hydra.sweep.dir={tmp_path}"], cwd=ROOT,
-                       capture_output=True, text=True, env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = _sweep(tmp_path, *args)
+    assert r.returncode == returncode, r.stderr[-2000:]
     assert repo_state() == before, "the sweep changed or added files in the repository"
     return load_sweep(tmp_path)
+
+
+def _files(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.parametrize("launcher", ["basic", "joblib"])
@@ -49,10 +58,51 @@ def test_joblib_is_deterministic(tmp_path):
     assert a.sort_values("seed")[cols].reset_index(drop=True).equals(b.sort_values("seed")[cols].reset_index(drop=True))
 
 
-def test_a_failing_job_does_not_abort_the_sweep(tmp_path):
-    frame = _multirun(tmp_path, "mechanism=uncontrolled", "scenario.ev.eta=0.9,1.5", *SHORT)
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_a_failing_job_does_not_abort_the_sweep_but_fails_it(tmp_path, launcher):
+    """The other jobs run to the end; the sweep exits 1 and names the failed job and its reason."""
+    extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
+    r = _sweep(tmp_path, "mechanism=uncontrolled", "scenario.ev.eta=0.9,1.5", *SHORT, *extra)
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "1 job(s) of the sweep" in r.stderr and "scenario.ev.eta=1.5" in r.stderr
+    frame = load_sweep(tmp_path)
     assert sorted(frame["status"]) == ["complete", "failed"]
     assert frame.loc[frame["status"] == "failed", "reason"].str.contains("scenario.ev.eta").all()
+
+
+def test_a_second_sweep_into_a_used_dir_is_refused_and_touches_nothing(tmp_path):
+    """The second sweep stops before any job starts: the first sweep's files are byte for byte
+    what they were, and every run of it still loads as complete."""
+    _multirun(tmp_path, "mechanism=edf,llf", *SHORT, "output.figures=false")
+    before = _files(tmp_path)
+    r = _sweep(tmp_path, "mechanism=round_robin,uncontrolled", *SHORT)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]  # one line
+    assert "already holds runs" in r.stderr and "multirun.yaml" in r.stderr
+    assert _files(tmp_path) == before
+    frame = load_sweep(tmp_path)
+    assert sorted(frame["mechanism"]) == ["edf", "llf"] and (frame["status"] == "complete").all()
+
+
+def test_two_runs_into_one_run_dir_at_once_leave_the_winner_whole(tmp_path):
+    """Of two runs started into the same ``hydra.run.dir`` together, one runs and the other is
+    refused with one line (exit 2) without touching the winner's config record or log."""
+    env = dict(os.environ, MPLBACKEND="Agg")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "evsim", "mechanism=uncontrolled", *SHORT, "output.figures=false",
+           f"hydra.run.dir={out}"]
+    procs = [subprocess.Popen([*cmd, f"seed={k}"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for k in (1, 2)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    codes = sorted(code for code, _ in results)
+    assert codes == [0, 2], results
+    winner = next(k for k, (code, _) in zip((1, 2), results) if code == 0)
+    loser_err = next(err for code, err in results if code == 2)
+    assert "hydra.run.dir=" in loser_err and ("another run" in loser_err or "already holds a run" in loser_err)
+    assert (out / ".hydra" / "overrides.yaml").read_text().count(f"seed={winner}") == 1
+    assert (out / "evsim.log").exists()
+    from evsim.results import load
+    assert load(out).summary["seed"] == winner
 
 
 @pytest.mark.parametrize("launcher", ["basic", "joblib"])
@@ -83,3 +133,33 @@ def test_ray_launcher_on_a_local_instance(tmp_path):
     cols = ["mechanism", "peak_load_kw", "social_welfare_eur"]
     assert frame.sort_values("mechanism")[cols].reset_index(drop=True).equals(
         basic.sort_values("mechanism")[cols].reset_index(drop=True))
+
+
+def test_a_mechanism_that_breaks_the_limit_is_flagged(tmp_path):
+    """On the paper's day uncontrolled charging goes over the station limit: the run's own line
+    says so, and the analysis flags the mechanism beside its welfare."""
+    from evsim.analysis import main as analysis
+    one = subprocess.run([sys.executable, "-m", "evsim", "mechanism=uncontrolled", "output.figures=false",
+                          "output.progress=never", f"hydra.run.dir={tmp_path / 'one'}"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr
+    over = json.loads((tmp_path / "one" / "summary.json").read_text())["slots_over_limit"]
+    assert over > 0 and f"LIMIT BROKEN: {over} station slot" in one.stdout
+    sweep = tmp_path / "sweep"
+    frame = _multirun(sweep, "mechanism=uncontrolled,lagrangian_mpc", "output.figures=false", "output.progress=never")
+    table = compare(frame).set_index("mechanism")
+    assert table.loc["uncontrolled", "limits"] == "BROKEN in 1/1 runs"
+    assert table.loc["lagrangian_mpc", "limits"] == "kept"
+    assert table.loc["uncontrolled", "slots_over_limit_mean"] == over
+    # the analysis writes elsewhere when asked (a read-only sweep), and says so in one line when it cannot
+    assert analysis([str(sweep), "--out", str(tmp_path / "elsewhere"), "--no-figures"]) == 0
+    assert (tmp_path / "elsewhere" / "comparison.csv").is_file() and not (sweep / "analysis").exists()
+    (tmp_path / "afile").write_text("")
+    assert analysis([str(sweep), "--out", str(tmp_path / "afile" / "x"), "--no-figures"]) == 2
+
+
+def test_the_compare_preset_composes_on_every_scenario():
+    for scenario in ("paper", "workplace_day", "acn_caltech", "acn_jpl", "trace"):
+        r = subprocess.run([sys.executable, "-m", "evsim", "+experiment=compare_mechanisms", f"scenario={scenario}",
+                            "--cfg", "job"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, (scenario, r.stderr)

@@ -1,12 +1,9 @@
 # @package _global_
-# Mechanisms x seeds on a workplace day (a multirun):
-#   python -m evsim +experiment=compare_mechanisms [hydra/launcher=joblib]
+# Mechanisms x seeds on a workplace day of 200 sessions, or on any scenario (a multirun):
+#   python -m evsim +experiment=compare_mechanisms [scenario=acn_jpl] [hydra/launcher=joblib]
 #   python -m evsim.analysis multirun/<date>/<time>
 defaults:
   - override /scenario: workplace_day
-
-scenario:
-  n_sessions: 200
 
 output:
   figures: false

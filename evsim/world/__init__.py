@@ -136,6 +136,8 @@ class World:
         self._ended: list[int] = []  # sessions left since the model was last updated
         self.env = simpy.Environment()
         self._applied: _Applied | None = None
+        # called with (world, k) once slot k has been integrated and recorded (checkpoints)
+        self.after_slot = None
 
     # ---------------------------------------------------------------- EV processes
     def _ev(self, i: int):
@@ -172,6 +174,8 @@ class World:
             yield PhaseTimeout(env, delay, PHASE_MARKET)
             if k > 0:
                 self._integrate(k - 1)
+                if self.after_slot is not None and k < sc.n_slots:
+                    self.after_slot(self, k - 1)
             self.progress.update(k)
             if k == sc.n_slots:
                 return

@@ -1,0 +1,101 @@
+"""Hydra's composition errors as evsim's one-line `ConfigError` (key, value, what is allowed).
+
+Hydra refuses a key that is not in the typed schema, a value of the wrong type, a group option
+that does not exist and an override it cannot parse, each with several lines of its own (and,
+for a plain key typo, the advice to append it with ``+``). `composition_error` turns those into
+``scenario.n_sesions is not a known key (did you mean scenario.n_sessions?): ...`` and
+``mechanism='lagrangian_mcp' is invalid: allowed: centralised, ... (did you mean lagrangian_mpc?)``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from collections.abc import Sequence
+
+from evsim.errors import ConfigError
+
+__all__ = ["composition_error"]
+
+
+def _value_of(key: str, overrides: Sequence[str]) -> str | None:
+    for o in overrides:
+        k, sep, v = o.lstrip("+~").partition("=")
+        if sep and k == key:
+            return v
+    return None
+
+
+def _near(word: str, options: Sequence[str]) -> str:
+    near = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean {near[0]}?)" if near else ""
+
+
+def _unknown_key(full_key: str, object_type: str | None) -> ConfigError:
+    """A key the schema does not have: the keys it has, and the nearest one."""
+    from dataclasses import fields, is_dataclass
+
+    prefix, _, name = full_key.rpartition(".")
+    allowed: list[str] = []
+    schema = _schema(object_type) if object_type else None
+    if schema is not None and is_dataclass(schema):
+        allowed = [f.name for f in fields(schema)]
+    near = difflib.get_close_matches(name, allowed, n=1, cutoff=0.6)
+    hint = f" (did you mean {prefix + '.' if prefix else ''}{near[0]}?)" if near else ""
+    listed = f": allowed: {', '.join(allowed)}" if allowed else ""
+    return ConfigError(f"{full_key} is not a known key{hint}{listed}")
+
+
+def _schema(name: str):
+    """The dataclass of evsim's schemas called ``name`` (as OmegaConf reports object_type)."""
+    import evsim.config as config_module
+    from evsim.scenario import base
+
+    for module in (config_module, base):
+        obj = getattr(module, name, None)
+        if obj is not None:
+            return obj
+    for schema in config_module.SCENARIO_SCHEMAS.values():
+        if schema.__name__ == name:
+            return schema
+    return None
+
+
+def composition_error(exc: BaseException, overrides: Sequence[str]) -> ConfigError | None:
+    """evsim's one-line error for a Hydra composition error, or None for any other exception."""
+    from hydra.errors import ConfigCompositionException, MissingConfigException, OverrideParseException
+
+    text = str(exc)
+    if isinstance(exc, MissingConfigException):
+        m = re.search(r"Could not find '([^/']+)/([^']+)'", text)
+        if m:
+            group, option = m.group(1), m.group(2)
+            options = re.findall(r"^\t(\S+)$", text.split("Config search path")[0], flags=re.M)
+            return ConfigError(f"{group}={option!r} is invalid: allowed: {', '.join(options)}{_near(option, options)}")
+        m = re.search(r"Could not load '([^']+)'", text)
+        if m:
+            return ConfigError(f"{m.group(1)!r} is not a config evsim knows: {text.splitlines()[0]}")
+        return ConfigError(text.splitlines()[0])
+    if isinstance(exc, OverrideParseException):
+        bad = next((o for o in overrides if "=" not in o or o.count("[") != o.count("]")
+                    or o.count("{") != o.count("}") or o.count("'") % 2 or o.count('"') % 2), None)
+        what = f"{bad!r}: " if bad else ""
+        return ConfigError(f"cannot read the override {what}{text.splitlines()[0]} "
+                           "(overrides are key=value, e.g. scenario.n_sessions=50 or seed=0,1,2 in a sweep)")
+    if isinstance(exc, ConfigCompositionException):
+        cause = exc.__cause__
+        detail = str(cause) if cause is not None else text
+        key = re.search(r"full_key: (\S+)", detail)
+        obj = re.search(r"object_type=(\w+)", detail)
+        if key and ("not in" in detail or "not in struct" in detail):
+            return _unknown_key(key.group(1), obj.group(1) if obj else None)
+        if key:
+            value = _value_of(key.group(1), overrides)
+            first = detail.splitlines()[0]
+            if "could not be converted to" in first:
+                kind = {"integer": "an integer", "float": "a number", "bool": "true or false"}.get(
+                    first.rsplit("converted to ", 1)[1].lower(), first.rsplit("converted to ", 1)[1])
+                return ConfigError(f"{key.group(1)}={value!r} is invalid: must be {kind}")
+            return ConfigError(f"{key.group(1)}={value!r} is invalid: {first}")
+        return ConfigError(text.splitlines()[0])
+    return None
