@@ -37,10 +37,14 @@ def main(cfg: DictConfig) -> None:
     from evsim.app import run, run_study
     from evsim.errors import ConfigError, DataError, RunInterrupted
     from evsim.results import mark_incomplete
+    from evsim.sweeps import STOP_FILE
 
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
+    if multirun and (Path(hc.sweep.dir) / STOP_FILE).exists():
+        mark_incomplete(out, "interrupted before it started (the sweep was stopped)")
+        return
     try:
         study = cfg.get("experiment") is not None and cfg.experiment.get("_target_")
         res = run_study(cfg, out) if study else run(cfg, out)
@@ -149,11 +153,16 @@ def cli() -> None:
         print("evsim: interrupted", file=sys.stderr)
         raise SystemExit(130) from None
     except Exception as exc:
-        error = composition_error(exc, argv)
-        if error is None:
+        error = composition_error(exc, argv)  # (Hydra's missing-config error is an OSError too)
+        if error is not None:
+            _release_claimed_run_dir(argv)
+            _die(str(error))
+        if not isinstance(exc, OSError):
             raise
-        _release_claimed_run_dir(argv)
-        _die(str(error))
+        # Hydra could not make the run or sweep directory, or write its files there
+        key = "hydra.sweep.dir" if any(a in ("-m", "--multirun") for a in argv) else "hydra.run.dir"
+        where = f" {exc.filename!r}" if exc.filename else ""
+        _die(f"cannot write{where}: {exc.strerror or exc}; choose a writable folder with {key}=DIR")
 
 
 def _release_claimed_run_dir(argv: list[str]) -> None:

@@ -120,6 +120,22 @@ class _Terminated(BaseException):
 
 
 @contextlib.contextmanager
+def _signals_wait():
+    """SIGINT and SIGTERM are held back while the frames computed are written (main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: got.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
 def _sigterm_raises():
     """While the world runs, SIGTERM (``timeout``, ``kill``, a batch scheduler) interrupts it like
     Ctrl-C, so that what was computed is kept; only in the main thread, where signals arrive."""
@@ -241,7 +257,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
         reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
         world.progress.close()
         if write:
-            _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)
+            with _signals_wait():  # a second Ctrl-C or SIGTERM does not cut the save short
+                _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)
         if interrupted:
             raise RunInterrupted(reason + (f"; the slots before it are kept in {out}" if write else ""),
                                  signal=sig) from None
@@ -249,11 +266,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
     results = _assemble(recorder, scenario, mechanism, seed)
     summary = results.summary
     if write:
-        try:
-            if cfg.output.figures:
-                from evsim.plots import save_run_figures
-                results.figures = save_run_figures(results, out / "figures",
-                                                   title=f"{scenario.name} / {mechanism.name}")
+        try:  # the frames first (a full disk keeps them rather than the figures), the summary last
             summary["wall_time_s"] = time.perf_counter() - t_start
             results.write(out)
             (out / INCOMPLETE).unlink(missing_ok=True)
@@ -264,6 +277,14 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
             _keep_partial(out, recorder, world, scenario, mechanism, seed,
                           f"failed writing the results: {type(exc).__name__}: {exc}")
             raise
+        if cfg.output.figures:
+            from evsim.plots import save_run_figures
+            try:
+                results.figures = save_run_figures(results, out / "figures",
+                                                   title=f"{scenario.name} / {mechanism.name}")
+            except OSError as exc:
+                raise OutputError(f"the results are in {str(out)!r}, but its figures could not be written: "
+                                  f"{exc}") from None
     else:
         summary["wall_time_s"] = time.perf_counter() - t_start
     return results

@@ -378,3 +378,32 @@ def test_infeasible_requests_are_unmet_not_errors(compose, tmp_path):
         assert_energy_physical(res.sessions)
         assert (res.sessions["unmet_kwh"] >= 0).all()
         assert s["slots_not_converged"] == 0, mech
+
+
+def test_unwritable_output_folders_are_one_line(tmp_path):
+    """The default run folder, or a sweep folder, that cannot be made: one line naming it and the
+    key to choose another, exit 2 (root writes anywhere, so a file stands where a folder must go)."""
+    (tmp_path / "outputs").write_text("")
+    short = ["scenario.duration_h=2", "scenario.arrival_window_h=[0,1]"]
+    run_ = _cli(*short, cwd=tmp_path)
+    sweep = _cli("-m", "seed=0,1", *short, "hydra.sweep.dir=outputs/sweep", cwd=tmp_path)
+    for res, key in ((run_, "hydra.run.dir"), (sweep, "hydra.sweep.dir")):
+        assert res.returncode == 2
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("evsim: error: cannot write 'outputs/"), res.stderr
+        assert f"choose a writable folder with {key}=DIR" in lines[0]
+
+
+def test_a_full_disk_at_the_figures_keeps_the_frames(compose, tmp_path, monkeypatch):
+    """The frames and the summary are written before the figures: a disk that fills up while
+    the figures are drawn leaves a complete run that loads, and says what is missing."""
+    import errno
+
+    import evsim.plots as plots
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(plots, "save_run_figures", full)
+    with pytest.raises(OutputError, match="the results are in .*, but its figures could not be written"):
+        run(compose(*TINY[:-2], "output.progress=never"), tmp_path)
+    assert len(load(tmp_path).slots) == 16

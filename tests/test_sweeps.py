@@ -163,3 +163,55 @@ def test_the_compare_preset_composes_on_every_scenario():
         r = subprocess.run([sys.executable, "-m", "evsim", "+experiment=compare_mechanisms", f"scenario={scenario}",
                             "--cfg", "job"], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, (scenario, r.stderr)
+
+
+def _children_of(pid):
+    from evsim.sweeps import _children
+    return _children(pid)
+
+
+@pytest.mark.parametrize("how", ["ctrl_c", "sigterm_to_the_sweep"])
+def test_an_interrupted_joblib_sweep_keeps_each_jobs_slots(tmp_path, how):
+    """Ctrl-C (SIGINT to the process group) or SIGTERM to the sweep's process: each running job
+    keeps the slots it computed with its reason, no job starts after it, no worker is left."""
+    import signal
+    import time
+
+    from evsim.results import load
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "evsim", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+                             "scenario=workplace_day", "scenario.n_sessions=3000", "mechanism=centralised",
+                             "seed=0,1,2", "output.progress=never", "output.figures=false", f"hydra.sweep.dir={out}"],
+                            cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not all((out / str(j) / "INCOMPLETE").exists() for j in (0, 1)):
+            assert time.time() < deadline and proc.poll() is None, "the jobs did not start"
+            time.sleep(0.05)
+        time.sleep(2.0)
+        workers = _children_of(proc.pid)
+        assert proc.poll() is None and workers
+        if how == "ctrl_c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == (130 if how == "ctrl_c" else 143), err
+    assert "running job(s) kept their slots" in err
+    for j in (0, 1):
+        marker = (out / str(j) / "INCOMPLETE").read_text()
+        assert marker.startswith("interrupted at slot "), marker
+        kept = load(out / str(j), allow_incomplete=True)
+        assert 0 < len(kept.slots) < 96 and f"slot {len(kept.slots)} of 96" in marker
+    third = out / "2"
+    assert not (third / "slots.parquet").exists()
+    if (third / "INCOMPLETE").exists():
+        assert (third / "INCOMPLETE").read_text().startswith("interrupted before it started")
+    time.sleep(0.5)
+    alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "zombie" not in
+             open(f"/proc/{w}/status").read().lower()]
+    assert alive == [], "worker processes outlived the sweep"
