@@ -61,6 +61,12 @@ def main(cfg: DictConfig) -> None:
             _remove_if_empty_run(out)
             raise SystemExit(2) from None
         raise SystemExit(1) from None
+    if study:
+        runs = out / "runs"
+        n = sum(1 for d in runs.iterdir() if d.is_dir()) if runs.is_dir() else 0
+        print(f"evsim: study {res.summary.get('experiment', study)}: {n} runs in {runs}; "
+              f"its page, numbers and figures in {out}")
+        return
     print(f"evsim: {summary_line(res.summary)} -> {out}")
 
 

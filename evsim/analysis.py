@@ -213,33 +213,68 @@ def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "stor
     return out
 
 
+def _short(key: str) -> str:
+    return key.rsplit(".", 1)[-1]
+
+
+def _numeric(values: pd.Series) -> bool:
+    return pd.to_numeric(values, errors="coerce").notna().all()
+
+
 def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
              root: Path | None = None) -> list[Path]:
-    from evsim.plots import new_figure, plot_sessions, save_figure
+    """One figure per metric: against the swept number when a sweep varies one number (fleet
+    size, capacity, ...) besides the mechanism, one line per mechanism; else one bar per group
+    labelled ``key=value``. Whiskers are one standard deviation over the seeds."""
+    from evsim.plots import STYLES, new_figure, plot_sessions, save_figure
     paths = []
     label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
     varying = [c for c in label_cols if table[c].nunique(dropna=False) > 1]
     label_cols = varying or label_cols  # what is the same for every bar goes to the title
-    labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
-              .agg(" / ".join, axis=1) if label_cols else table.index.astype(str))
+    numbers = [c for c in varying if c not in ("mechanism", "scenario") and _numeric(table[c])]
+    others = [c for c in varying if c not in numbers and c != "mechanism"]
+    against = numbers[0] if len(numbers) == 1 and not others else None
+    seeds = int(table["runs"].max()) if "runs" in table else 1
+    spread = f"; whiskers: +-1 std over {seeds} seeds" if seeds > 1 else ""
+    fixed = [f"{_short(c)} = {table[c].iloc[0]}" for c in table.columns
+             if c not in label_cols and not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
     for metric, title in FIGURES.items():
         if f"{metric}_mean" not in table.columns:
             continue
-        fig, ax = new_figure(figsize=(max(5, 0.8 * len(table) + 2), 3.6))
-        ax.bar(range(len(table)), table[f"{metric}_mean"], yerr=table[f"{metric}_std"].fillna(0), capsize=3)
-        ax.set_xticks(range(len(table)), labels, rotation=30, ha="right", fontsize=8)
+        values = table[f"{metric}_mean"].to_numpy(dtype=float)
+        if against is not None:
+            fig, ax = new_figure(figsize=(6.5, 3.8))
+            groups = table.groupby("mechanism", sort=False) if "mechanism" in table.columns else [("", table)]
+            for name, part in groups:
+                part = part.assign(_x=pd.to_numeric(part[against])).sort_values("_x")
+                broke = "limits" in part and (part["limits"] != "kept").any()
+                ax.errorbar(part["_x"], part[f"{metric}_mean"], yerr=part[f"{metric}_std"].fillna(0), capsize=3,
+                            marker="o", label=(name + (" (broke a limit)" if broke else "")) or None,
+                            color=STYLES.get(name, {}).get("color"))
+            ax.set_xlabel(against)
+            if "mechanism" in table.columns:
+                ax.legend(fontsize=8)
+            what = f"mean{spread}" if spread else "one run each"
+        else:
+            fig, ax = new_figure(figsize=(max(5, 0.9 * len(table) + 2), 3.8))
+            labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
+                      if label_cols else pd.DataFrame({"run": table.index.astype(str)}))
+            ticks = [", ".join(f"{_short(c)}={v}" if c not in ("mechanism", "scenario") else str(v)
+                               for c, v in row.items()) for _, row in labels.iterrows()]
+            if "limits" in table:  # a group that went over a limit is not comparable as it stands
+                ticks = [t + ("\n(broke a limit)" if lim != "kept" else "") for t, lim in zip(ticks, table["limits"])]
+            ax.bar(range(len(table)), values, yerr=table[f"{metric}_std"].fillna(0), capsize=3)
+            ax.set_xticks(range(len(table)), ticks, rotation=30, ha="right", fontsize=8)
+            ax.set_xlabel("group: " + ", ".join(label_cols))
+            what = f"bars: mean{spread}" if spread else "bars: one run each"
         ax.set_ylabel(title)
         ax.grid(alpha=0.3, axis="y")
-        values = table[f"{metric}_mean"].to_numpy(dtype=float)
         if np.nanmin(values, initial=0.0) >= 0:
             ax.set_ylim(bottom=0.0)
         if np.all(values == 0):
             ax.set_ylim(0.0, 1.0)
             ax.text(0.5, 0.5, "0 in every run", transform=ax.transAxes, ha="center", va="center")
-        fixed = [f"{c} = {table[c].iloc[0]}" for c in table.columns
-                 if c not in label_cols and not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
-        if fixed:
-            ax.set_title(", ".join(fixed), fontsize=8)
+        ax.set_title(", ".join([*fixed, what]), fontsize=8)
         paths.append(save_figure(fig, out / f"{metric}.png"))
     if frame is not None and root is not None and "mechanism" in frame.columns:
         # per EV, on one scenario and seed: the first complete run of each mechanism there

@@ -244,7 +244,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
                       horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
                       initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
                       departure_stay_bins_h=tuple(m.departure_stay_bins_h),
-                      on_solver_failure=m.on_solver_failure, progress=cfg.output.progress)
+                      on_solver_failure=m.on_solver_failure, progress=cfg.output.progress,
+                      progress_label=f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
     if write:
         world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, recorder, scenario, mechanism, seed)
     try:

@@ -86,6 +86,10 @@ def plot_load(slots: pd.DataFrame, ax=None, label: str = "station load", style: 
     if np.any(slots["storage_kw"].to_numpy() != 0):
         step_slots(ax, slots, slots["grid_kw"], label="grid $P_l - P_s$", lw=1.2, ls="--")
     step_slots(ax, slots, slots["station_limit_kw"], color="k", lw=0.8, ls=":", label="station limit")
+    over = slots["over_limit"].to_numpy(dtype=bool) if "over_limit" in slots.columns else np.zeros(len(slots), bool)
+    if over.any():
+        ax.fill_between(_slot_edges(slots)[0][:-1], slots["station_limit_kw"], slots["load_kw"], where=over,
+                        step="post", color="tab:red", alpha=0.35, label=f"over the limit ({int(over.sum())} slots)")
     format_time_axis(ax, slots)
     ax.set_ylabel("power [kW]")
     ax.legend(loc="upper right", fontsize=8)
@@ -181,29 +185,47 @@ def _busiest_nodes(nodes: pd.DataFrame, most: int) -> list[str]:
 
 def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figure:
     """The network's nodes: each one's load of the setpoints (the highest of each slot) against
-    its limit, and its price (the root's energy price, a node's congestion price) on a second
-    axis; the root and the nodes nearest their limits, at most ``most`` panels."""
+    its limit, the slots over it shaded, and its price on a second axis, one scale for all
+    panels: the root's energy price, a node's congestion price (the extra a kWh drawn below it
+    pays; none where the mechanism sets no congestion prices). The root and the nodes nearest
+    their limits, at most ``most`` panels."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
     show = _busiest_nodes(nodes, most)
+    shown = nodes[nodes["node"].isin(show)]
+    price_all = shown["price_c_per_kwh"].to_numpy(dtype=float)
+    has_price = np.isfinite(price_all).any() and np.nanmax(np.abs(price_all), initial=0.0) > 0
+    p_lo = min(0.0, float(np.nanmin(price_all))) if has_price else 0.0
+    p_hi = max(1.0, 1.1 * float(np.nanmax(price_all))) if has_price else 1.0
     fig, axes = new_figure(len(show), 1, figsize=(8, 1.5 + 1.45 * len(show)), sharex=True, squeeze=False)
-    for ax, name in zip(axes[:, 0], show):
+    any_over = False
+    for i, (ax, name) in enumerate(zip(axes[:, 0], show)):
         part = nodes[nodes["node"] == name].sort_values("slot")
-        step_slots(ax, slots, part["setpoint_load_kw"].to_numpy(), color="tab:blue", lw=1.2, label="load (setpoints)")
-        step_slots(ax, slots, part["limit_kw"].to_numpy(), color="black", lw=1.0, ls="--", label="limit")
+        step_slots(ax, slots, part["setpoint_load_kw"].to_numpy(), color="tab:blue", lw=1.2)
+        step_slots(ax, slots, part["limit_kw"].to_numpy(), color="black", lw=1.0, ls="--")
         over = part["setpoint_load_kw"].to_numpy() > part["limit_kw"].to_numpy() * (1 + 1e-9) + 1e-9
         if over.any():
+            any_over = True
             ax.fill_between(_slot_edges(slots)[0][:-1], part["limit_kw"], part["setpoint_load_kw"], where=over,
-                            step="post", color="tab:red", alpha=0.35, label="over the limit")
+                            step="post", color="tab:red", alpha=0.35)
         price = part["price_c_per_kwh"].to_numpy()
-        if np.isfinite(price).any():
+        if has_price and np.isfinite(price).any():
             tw = ax.twinx()
             step_slots(tw, slots, np.nan_to_num(price), color="tab:orange", lw=0.9, alpha=0.8)
-            tw.set_ylim(min(0.0, float(np.nanmin(price))), max(1.0, 1.1 * float(np.nanmax(price))))
-            tw.set_ylabel("c/kWh", color="tab:orange", fontsize=8)
+            tw.set_ylim(p_lo, p_hi)
+            tw.set_ylabel(("energy" if i == 0 else "congestion") + "\nprice [c/kWh]", color="tab:orange", fontsize=7)
             tw.tick_params(axis="y", labelcolor="tab:orange", labelsize=7)
-        ax.set_ylabel("kW", fontsize=8)
-        ax.set_title(name, fontsize=9, loc="left")
+        ax.set_ylabel("load [kW]", fontsize=8)
+        ax.set_title(name + (" (the station limit)" if i == 0 else ""), fontsize=9, loc="left")
         ax.set_ylim(bottom=0)
-    axes[0, 0].legend(fontsize=7, loc="upper right", ncols=3)
+    handles = [Line2D([], [], color="tab:blue", lw=1.2, label="load of the setpoints"),
+               Line2D([], [], color="black", lw=1.0, ls="--", label="limit")]
+    if any_over:
+        handles.append(Patch(color="tab:red", alpha=0.35, label="over the limit"))
+    if has_price:
+        handles.append(Line2D([], [], color="tab:orange", lw=0.9,
+                              label="price: energy (station), congestion (nodes); one scale"))
+    fig.legend(handles=handles, fontsize=7, loc="outside lower center", ncols=len(handles))
     format_time_axis(axes[-1, 0], slots)
     return fig
 
@@ -238,7 +260,7 @@ def save_run_figures(results: Results, fig_dir: Path, title: str = "") -> list[P
         out.append(save_figure(fig, fig_dir / "convergence.png"))
     if len(results.nodes) and results.nodes["node"].nunique() > 1:
         fig = plot_nodes(results.nodes, slots)
-        fig.suptitle(f"{title} network: load against limit (price in orange)".strip())
+        fig.suptitle(f"{title} network: load against each limit".strip())
         out.append(save_figure(fig, fig_dir / "nodes.png"))
     if len(results.sessions):
         fig, ax = new_figure(figsize=(5, 4.2))

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from evsim.app import run
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["compose_group", "sub_run", "render", "publish"]
+__all__ = ["compose_group", "sub_run", "render", "publish", "SubRuns"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 
@@ -37,10 +37,31 @@ def compose_group(group: str, option: str, overrides: list[str] | None = None) -
         return compose(config_name="config", overrides=ov)[group]
 
 
+class SubRuns:
+    """A study's count of its runs, said on stderr as each one starts (``sub-run k of n: name``,
+    with the time since the study started), unless ``output.progress=never``."""
+
+    def __init__(self, cfg: DictConfig, total: int):
+        import time
+        self.total, self.done, self.t0 = int(total), 0, time.monotonic()
+        self.quiet = str(cfg.output.get("progress", "auto")) == "never"
+
+    def start(self, name: str, mechanism: str) -> None:
+        import sys
+        import time
+        self.done += 1
+        if not self.quiet:
+            elapsed = time.monotonic() - self.t0
+            print(f"evsim: sub-run {self.done} of {self.total}: {name} ({mechanism}), {elapsed:.0f} s so far",
+                  file=sys.stderr, flush=True)
+
+
 def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str, overrides: dict | None = None,
-            scenario: DictConfig | None = None) -> Results:
+            scenario: DictConfig | None = None, progress: SubRuns | None = None) -> Results:
     """One complete evsim run of a study, in ``out/runs/<name>``: the study's config with the
     mechanism ``mechanism`` (composed), optionally another scenario node, and ``overrides``."""
+    if progress is not None:
+        progress.start(name, mechanism)
     c = copy.deepcopy(cfg)
     with open_dict(c):
         c.experiment = None

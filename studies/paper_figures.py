@@ -18,7 +18,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from evsim.results import Results, atomic_write_bytes
-from evsim.studies.common import compose_group, publish, render, sub_run
+from evsim.studies.common import SubRuns, compose_group, publish, render, sub_run
 
 __all__ = ["run", "page"]
 
@@ -49,17 +49,30 @@ def _fig_paper(no_storage_unc, no_storage, storage, out: Path, x_ref_kwh: float,
         ax.grid(alpha=0.3)
     paths.append(save_figure(fig, out / "paper_fig1_no_storage.png"))
 
-    fig, axes = new_figure(2, 1, figsize=(8, 6), sharex=True)
+    fig, axes = new_figure(3, 1, figsize=(8, 8), sharex=True)
     step_slots(axes[0], a, a["load_kw"], label="demand, no storage")
     step_slots(axes[0], b, b["load_kw"], ls="--", label="demand, storage")
     step_slots(axes[0], b, b["grid_kw"], ls="-.", label="offer $P_l - P_s$, storage")
     axes[0].set_ylabel("power [kW]")
     axes[0].legend(fontsize=8)
     step_slots(axes[1], a, a["price_c_per_kwh"], label="price, no storage")
-    step_slots(axes[1], b, b["price_c_per_kwh"], label="price, storage")
+    step_slots(axes[1], b, b["price_c_per_kwh"], ls="--", label="price, storage")
     axes[1].set_ylabel("price [c/kWh]")
-    axes[1].set_xlabel("time [h from start]")
     axes[1].legend(fontsize=8)
+    # the two cases nearly coincide at the paper's storage size: what storage changes, apart
+    d_load = b["load_kw"].to_numpy() - a["load_kw"].to_numpy()
+    d_price = b["price_c_per_kwh"].to_numpy() - a["price_c_per_kwh"].to_numpy()
+    lines = step_slots(axes[2], b, d_load, color="tab:blue", label="demand [kW]")
+    axes[2].set_ylabel("demand, storage\nminus none [kW]", color="tab:blue")
+    axes[2].axhline(0, color="k", lw=0.6)
+    tw = axes[2].twinx()
+    lines += step_slots(tw, b, d_price, color="tab:red", ls="--", label="price [c/kWh]")
+    tw.set_ylabel("price, storage\nminus none [c/kWh]", color="tab:red")
+    for ax_, d in ((axes[2], d_load), (tw, d_price)):  # both axes centred on 0, so their zeros align
+        lim = 1.1 * float(np.max(np.abs(d), initial=0.0)) or 1.0
+        ax_.set_ylim(-lim, lim)
+    axes[2].legend(handles=lines, fontsize=8, loc="upper left")
+    axes[2].set_xlabel("time [h from start]")
     axes[0].set_title("Fig. 2: powers and price, with and without storage")
     for ax in axes:
         ax.grid(alpha=0.3)
@@ -123,14 +136,15 @@ def run(cfg: DictConfig, out: Path) -> Results:
     """The paper's figures and claims, with sweeps over what it leaves unstated, and a real day."""
     exp = cfg.experiment
     fig_dir = out / "figures"
-    runs = _base_cases(cfg, out)
+    progress = SubRuns(cfg, 4 + len(exp.rho_sweep) + 3 * len(exp.energy_scale_sweep) + len(exp.real_day.mechanisms) + 1)
+    runs = _base_cases(cfg, out, progress)
     figures = _fig_paper(runs["uncontrolled_no_storage"], runs["lagrangian_no_storage"], runs["lagrangian_storage"],
                          fig_dir, x_ref_kwh=float(cfg.scenario.storage.x_ref_kwh), dt_h=float(cfg.scenario.dt_h))
     figures.append(_fig_convergence(runs["lagrangian_storage"], fig_dir))
     numbers = _claims(runs)
-    numbers["rho_sweep"] = _rho_sweep(cfg, out, base_std=numbers["price_no_storage"]["std"])
-    numbers["energy_sweep"] = _energy_sweep(cfg, out)
-    real_runs = _real_day_runs(cfg, out)
+    numbers["rho_sweep"] = _rho_sweep(cfg, out, progress, base_std=numbers["price_no_storage"]["std"])
+    numbers["energy_sweep"] = _energy_sweep(cfg, out, progress)
+    real_runs = _real_day_runs(cfg, out, progress)
     figures += _fig_real_day(real_runs, fig_dir)
     numbers["real_day"] = {m: _real_day_numbers(r) for m, r in real_runs.items()}
 
@@ -145,12 +159,12 @@ def run(cfg: DictConfig, out: Path) -> Results:
     return headline
 
 
-def _base_cases(cfg: DictConfig, out: Path) -> dict[str, Results]:
+def _base_cases(cfg: DictConfig, out: Path, progress: SubRuns) -> dict[str, Results]:
     """The paper's base case: uncontrolled and lagrangian_mpc without storage, lagrangian_mpc and
     centralised with it."""
     cases = {"uncontrolled_no_storage": ("uncontrolled", False), "lagrangian_no_storage": ("lagrangian_mpc", False),
              "lagrangian_storage": ("lagrangian_mpc", True), "centralised_storage": ("centralised", True)}
-    return {name: sub_run(cfg, out, name, mech, {"scenario.storage.enabled": storage})
+    return {name: sub_run(cfg, out, name, mech, {"scenario.storage.enabled": storage}, progress=progress)
             for name, (mech, storage) in cases.items()}
 
 
@@ -189,12 +203,12 @@ def _claims(runs: dict[str, Results]) -> dict:
     return numbers
 
 
-def _rho_sweep(cfg: DictConfig, out: Path, base_std: float) -> list[dict]:
+def _rho_sweep(cfg: DictConfig, out: Path, progress: SubRuns, base_std: float) -> list[dict]:
     """The storage penalty rate rho, which the paper does not state, against the price variation."""
     rows = []
     for rho in cfg.experiment.rho_sweep:
         r = sub_run(cfg, out, f"rho_{rho}", "lagrangian_mpc", {"scenario.storage.enabled": True,
-                                                              "scenario.storage.rho": float(rho)})
+                                                              "scenario.storage.rho": float(rho)}, progress=progress)
         ps = _price_stats(r)
         rows.append({"rho": float(rho), "price_std": ps["std"],
                      "price_std_ratio": ps["std"] / base_std if base_std > 0 else float("nan"),
@@ -204,7 +218,7 @@ def _rho_sweep(cfg: DictConfig, out: Path, base_std: float) -> list[dict]:
     return rows
 
 
-def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
+def _energy_sweep(cfg: DictConfig, out: Path, progress: SubRuns) -> list[dict]:
     """The requests, which the paper does not state, scaled: peaks, unmet energy, price variation."""
     rows = []
     lo, hi = (float(x) for x in cfg.scenario.energy_kwh)
@@ -213,7 +227,7 @@ def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
 
         def case(name, mech, storage):
             return sub_run(cfg, out, f"energy_{scale}_{name}", mech,
-                           {"scenario.storage.enabled": storage, "scenario.energy_kwh": rng})
+                           {"scenario.storage.enabled": storage, "scenario.energy_kwh": rng}, progress=progress)
         unc, lag = case("uncontrolled", "uncontrolled", False), case("lagrangian", "lagrangian_mpc", False)
         lag_s = case("lagrangian_storage", "lagrangian_mpc", True)
         rows.append({"energy_kwh": rng, "peak_uncontrolled_kw": unc.summary["peak_load_kw"],
@@ -222,18 +236,20 @@ def _energy_sweep(cfg: DictConfig, out: Path) -> list[dict]:
     return rows
 
 
-def _real_day_runs(cfg: DictConfig, out: Path) -> dict[str, Results]:
+def _real_day_runs(cfg: DictConfig, out: Path, progress: SubRuns) -> dict[str, Results]:
     """Real ACN-Data sessions of one day under a real day-ahead price, per mechanism."""
     rd = cfg.experiment.real_day
     overrides = [f"scenario.date='{rd.date}'", f"scenario.duration_h={float(rd.duration_h)}",
                  f"scenario.dso.price_series='{rd.price_series}'", f"scenario.dso.price_date='{rd.price_date}'",
                  f"scenario.dso.price_tz='{rd.price_tz}'"]
     day = compose_group("scenario", rd.scenario, overrides)
-    runs = {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day) for mech in rd.mechanisms}
+    runs = {mech: sub_run(cfg, out, f"real_day_{mech}", mech, scenario=day, progress=progress)
+            for mech in rd.mechanisms}
     # what the ACN drivers' time preference costs in price response: the same day, drivers
     # indifferent to when they charge (the paper's drivers)
     indifferent = compose_group("scenario", rd.scenario, [*overrides, "scenario.ev.time_preference_c_per_kwh_h=0"])
-    runs[INDIFFERENT] = sub_run(cfg, out, "real_day_lagrangian_mpc_tp0", "lagrangian_mpc", scenario=indifferent)
+    runs[INDIFFERENT] = sub_run(cfg, out, "real_day_lagrangian_mpc_tp0", "lagrangian_mpc", scenario=indifferent,
+                                progress=progress)
     return runs
 
 

@@ -15,7 +15,7 @@ import pandas as pd
 from omegaconf import DictConfig, open_dict
 
 from evsim.results import Results, atomic_write_bytes
-from evsim.studies.common import compose_group, publish, render, sub_run
+from evsim.studies.common import SubRuns, compose_group, publish, render, sub_run
 
 __all__ = ["run", "page", "scenario_settings"]
 
@@ -26,6 +26,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
     payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
     exp = cfg.experiment
     rows, runs = [], {}
+    progress = SubRuns(cfg, len(exp.weeks) * len(exp.mechanisms))
     for week in exp.weeks:
         site, date = str(week.site), str(week.date)
         scenario = _week_scenario(exp, site, date)
@@ -33,7 +34,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
         with open_dict(base):
             base.output.ev_slots = False
         for mech in exp.mechanisms:
-            r = sub_run(base, out, f"{site}_{date}_{mech}", mech, scenario=scenario)
+            r = sub_run(base, out, f"{site}_{date}_{mech}", mech, scenario=scenario, progress=progress)
             runs[(site, date, mech)] = r
             s = r.summary
             rows.append({"site": site, "week": date, "mechanism": mech, "sessions": s["sessions_arrived"],
@@ -58,6 +59,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
 
 
 def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
+    """Per week, each mechanism's shortfall against offline_optimal [% of its energy], from 0."""
     from evsim.plots import STYLES, new_figure, save_figure
     weeks = list(dict.fromkeys(zip(table["site"], table["week"])))
     mechs = [m for m in dict.fromkeys(table["mechanism"]) if m != "offline_optimal"]
@@ -65,19 +67,18 @@ def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
     width = 0.8 / max(len(mechs), 1)
     for j, m in enumerate(mechs):
         sub = table[table["mechanism"] == m].set_index(["site", "week"])
-        vals = [sub["pct_of_offline"].get(w, np.nan) for w in weeks]
+        vals = [100.0 - sub["pct_of_offline"].get(w, np.nan) for w in weeks]
         ax.bar(np.arange(len(weeks)) + (j - (len(mechs) - 1) / 2) * width, vals, width,
                color=STYLES.get(m, {}).get("color", f"C{j}"),
                label=m + (" (over the station limit)" if m == "uncontrolled" else ""))
-    ax.axhline(100, color="k", lw=0.8, ls=":", label="offline_optimal (knows real departures)")
-    ax.axhline(98, color="tab:red", lw=0.8, ls="--", label="98%")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.axhline(2, color="tab:red", lw=0.8, ls="--", label="2 % short (98 % of offline_optimal)")
     ax.set_xticks(range(len(weeks)), [f"{s.replace('acn_', '')}\n{w}" for s, w in weeks], fontsize=8)
-    ax.set_ylabel("energy delivered [% of offline_optimal]")
-    lo = np.nanmin(table["pct_of_offline"].to_numpy())
-    ax.set_ylim(max(0.0, min(lo, 98) - 3), 104)
+    ax.set_ylabel("energy short of offline_optimal\n[% of what it delivers]")
     fig.legend(*ax.get_legend_handles_labels(), fontsize=7, ncol=4, loc="outside lower center")
     ax.grid(alpha=0.3, axis="y")
-    ax.set_title("Real ACN weeks: energy delivered with announced departures", fontsize=10)
+    ax.set_title("Real ACN weeks, announced departures: energy short of offline_optimal "
+                 "(which knows the real departures)", fontsize=9)
     return save_figure(fig, out / "real_weeks.png")
 
 

@@ -59,11 +59,21 @@ class _Applied:
     wall_s: float
 
 
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 else \
+        f"{seconds // 60}:{seconds % 60:02d}"
+
+
 class _Progress:
-    def __init__(self, total: int, mode: str):
+    """A progress bar on stderr: slots done, time elapsed and the time left at the pace so far."""
+
+    def __init__(self, total: int, mode: str, label: str = ""):
         self.total = total
         self.on = mode == "always" or (mode == "auto" and sys.stderr.isatty())
+        self.label = f" {label}" if label else ""
         self._last = -1
+        self._t0 = time.monotonic()
 
     def update(self, k: int) -> None:
         if not self.on:
@@ -72,7 +82,10 @@ class _Progress:
         if pct != self._last:
             self._last = pct
             bar = "#" * (pct // 4)
-            sys.stderr.write(f"\revsim [{bar:<25}] {k}/{self.total} slots")
+            elapsed = time.monotonic() - self._t0
+            left = f", {_duration(elapsed * (self.total - k) / k)} left" if 0 < k < self.total else ""
+            sys.stderr.write(f"\revsim{self.label} [{bar:<25}] {k}/{self.total} slots, "
+                             f"{_duration(elapsed)} elapsed{left}   ")
             sys.stderr.flush()
         if k >= self.total:
             sys.stderr.write("\n")
@@ -93,7 +106,7 @@ class World:
                  horizon: str = "latest_departure", horizon_slots: int = 96,
                  initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH, departure_risk: str = "early_value",
                  departure_stay_bins_h=STAY_BINS_H,
-                 on_solver_failure: str = "fallback", progress: str = "never"):
+                 on_solver_failure: str = "fallback", progress: str = "never", progress_label: str = ""):
         self.sc = scenario
         self.mechanism = mechanism
         self.rec = recorder
@@ -101,7 +114,7 @@ class World:
         self.horizon_slots = int(horizon_slots)
         self.pi_c_per_kwh = float(scenario.pi_c_per_kwh)
         self.on_failure = on_solver_failure
-        self.progress = _Progress(scenario.n_slots, progress)
+        self.progress = _Progress(scenario.n_slots, progress, progress_label)
         s = scenario.sessions
         n = len(s)
         self.arrival = s["arrival_min"].to_numpy(np.int64)
