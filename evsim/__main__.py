@@ -35,9 +35,9 @@ def _remove_if_empty_run(run_dir: Path) -> None:
 @hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from evsim.app import run, run_study
-    from evsim.errors import ConfigError, DataError, RunInterrupted
+    from evsim.errors import ConfigError, DataError, RunDirTaken, RunInterrupted
     from evsim.results import mark_incomplete
-    from evsim.sweeps import STOP_FILE
+    from evsim.sweeps import STOP_FILE, record_refused, runs_in_this_process
 
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
@@ -50,9 +50,16 @@ def main(cfg: DictConfig) -> None:
         res = run_study(cfg, out) if study else run(cfg, out)
     except RunInterrupted as exc:
         print(f"evsim: {exc}", file=sys.stderr)
+        if multirun and not runs_in_this_process(hc.launcher):
+            return  # its marker says so; the sweep stops with its own code (a launcher must not retry it)
         raise SystemExit(143 if exc.signal == "SIGTERM" else 130) from None
     except EvsimError as exc:
         print(f"evsim: error: {exc}", file=sys.stderr)
+        if multirun and isinstance(exc, RunDirTaken):
+            # another run's directory (a launcher's retry of a job, two jobs with one subdir): its
+            # files are not touched; the sweep notes the refusal and fails at its end
+            record_refused(Path(hc.sweep.dir), f"job {hc.job.num} ({out.name})", str(exc))
+            return
         if multirun:
             # one failed job must not abort the sweep: it is marked, and evsim.analysis reports it
             mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")

@@ -11,6 +11,10 @@ class ConfigError(EvsimError, ValueError):
     """A configuration value is invalid; the message names the key, the value and what is allowed."""
 
 
+class RunDirTaken(ConfigError):
+    """The run directory holds a run, or another process has claimed it; nothing of it was touched."""
+
+
 def invalid(key: str, value, allowed: str) -> ConfigError:
     """The one-line error of a bad configuration value: ``key=value is invalid: allowed``."""
     return ConfigError(f"{key}={value!r} is invalid: {allowed}")

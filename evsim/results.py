@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import socket
 import tempfile
 from dataclasses import dataclass, field
@@ -111,20 +112,20 @@ def claim_run_dir(run_dir: Path, key: str = "hydra.run.dir") -> None:
     """Make ``run_dir`` this process's, or refuse it: the marker is created exclusively
     (``O_EXCL``), so of two runs started into one directory exactly one gets it, and the other
     touches nothing. A directory that already holds a run's results is refused too. Raises
-    `ConfigError` naming ``key``; `OutputError` when the directory cannot be written."""
-    from evsim.errors import ConfigError, OutputError
+    `RunDirTaken` (a `ConfigError`) naming ``key``; `OutputError` when the directory cannot be written."""
+    from evsim.errors import OutputError, RunDirTaken
     run_dir = Path(run_dir)
     if owns_run_dir(run_dir):
         return
     found = [name for name in RESULT_FILES if (run_dir / name).exists()]
     if found:
-        raise ConfigError(f"{key}={str(run_dir)!r} is invalid: it already holds a run ({', '.join(found)}); "
+        raise RunDirTaken(f"{key}={str(run_dir)!r} is invalid: it already holds a run ({', '.join(found)}); "
                           "choose another directory or remove that one")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         fd = os.open(run_dir / INCOMPLETE, os.O_WRONLY | os.O_CREAT | os.O_EXCL, _file_mode())
     except FileExistsError:
-        raise ConfigError(f"{key}={str(run_dir)!r} is invalid: another run has just started in it; "
+        raise RunDirTaken(f"{key}={str(run_dir)!r} is invalid: another run has just started in it; "
                           "choose another directory") from None
     except OSError as exc:
         raise OutputError(f"cannot write the run directory {str(run_dir)!r}: {exc}") from None
@@ -132,11 +133,22 @@ def claim_run_dir(run_dir: Path, key: str = "hydra.run.dir") -> None:
         fh.write(f"running ({_owner()})\n")
 
 
+_OWNER = re.compile(r"running \(pid (\d+) on host (.+)\)")  # the marker of a claimed run dir
+
+
+def run_owner(run_dir: Path) -> tuple[int, str] | None:
+    """The pid and host recorded by the process that claimed ``run_dir``, while its marker says running."""
+    try:
+        m = _OWNER.fullmatch((Path(run_dir) / INCOMPLETE).read_text().strip())
+    except OSError:
+        return None
+    return (int(m.group(1)), m.group(2)) if m else None
+
+
 def run_state(run_dir: Path) -> str:
     """``complete``, ``running`` (its process is alive on this host, or it runs on another
     host), ``dead`` (its process on this host is gone: killed), ``failed``, ``interrupted``,
     or ``incomplete`` (no marker and no summary)."""
-    import re
     run_dir = Path(run_dir)
     if is_complete(run_dir):
         return "complete"
@@ -144,12 +156,12 @@ def run_state(run_dir: Path) -> str:
         text = (run_dir / INCOMPLETE).read_text().strip()
     except OSError:
         return "incomplete"
-    m = re.fullmatch(r"running \(pid (\d+) on host (.+)\)", text)
-    if m:
-        if m.group(2) != socket.gethostname():
+    owner = run_owner(run_dir)
+    if owner is not None:
+        if owner[1] != socket.gethostname():
             return "running"
         try:
-            os.kill(int(m.group(1)), 0)
+            os.kill(owner[0], 0)
         except ProcessLookupError:
             return "dead"
         except PermissionError:

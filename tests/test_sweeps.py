@@ -84,6 +84,25 @@ def test_a_second_sweep_into_a_used_dir_is_refused_and_touches_nothing(tmp_path)
     assert sorted(frame["mechanism"]) == ["edf", "llf"] and (frame["status"] == "complete").all()
 
 
+def test_one_directory_for_every_job_is_refused_before_any_job(tmp_path):
+    r = _sweep(tmp_path / "s", "seed=0,1", *SHORT, "hydra.sweep.subdir=same")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "hydra.sweep.subdir='same' is invalid" in r.stderr and not (tmp_path / "s").exists()
+
+
+def test_a_job_whose_directory_holds_another_run_leaves_it_and_fails_the_sweep(tmp_path):
+    """Two jobs into one directory through a pattern that does not name the job (as a launcher's
+    retry of a finished job would): the first run's results are untouched and load as complete;
+    the second job is refused, and the sweep exits 1 naming it."""
+    from evsim.results import load
+    r = _sweep(tmp_path, "seed=0,1", *SHORT, "output.figures=false", "hydra.sweep.subdir=shared_${hydra.job.name}")
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert "1 job(s) of the sweep" in r.stderr and "job 1 (shared_evsim)" in r.stderr
+    assert "already holds a run" in r.stderr
+    kept = load(tmp_path / "shared_evsim")
+    assert kept.summary["seed"] == 0 and not (tmp_path / "shared_evsim" / "INCOMPLETE").exists()
+
+
 def test_two_runs_into_one_run_dir_at_once_leave_the_winner_whole(tmp_path):
     """Of two runs started into the same ``hydra.run.dir`` together, one runs and the other is
     refused with one line (exit 2) without touching the winner's config record or log."""
@@ -165,32 +184,50 @@ def test_the_compare_preset_composes_on_every_scenario():
         assert r.returncode == 0, (scenario, r.stderr)
 
 
-def _children_of(pid):
+def _descendants_of(pid):
     from evsim.sweeps import _children
-    return _children(pid)
+    out, todo = [], [pid]
+    while todo:
+        kids = _children(todo.pop())
+        out += kids
+        todo += kids
+    return out
 
 
-@pytest.mark.parametrize("how", ["ctrl_c", "sigterm_to_the_sweep"])
-def test_an_interrupted_joblib_sweep_keeps_each_jobs_slots(tmp_path, how):
+@pytest.mark.parametrize(("launcher", "how"), [
+    ("joblib", "ctrl_c"), ("joblib", "sigterm_to_the_sweep"), ("submitit_local", "sigterm_to_the_sweep"),
+    pytest.param("ray", "ctrl_c", marks=pytest.mark.ray),
+    pytest.param("ray", "sigterm_to_the_sweep", marks=pytest.mark.ray)])
+def test_an_interrupted_sweep_keeps_each_jobs_slots(tmp_path, launcher, how):
     """Ctrl-C (SIGINT to the process group) or SIGTERM to the sweep's process: each running job
-    keeps the slots it computed with its reason, no job starts after it, no worker is left."""
+    keeps the slots it computed with its reason, no job starts after it, no worker is left.
+    joblib runs two jobs at a time in workers of the sweep; submitit_local all three at once, each
+    in a process of its own that a SIGTERM to the sweep does not reach by itself; Ray (`make
+    test-ray`) two at a time in workers that ignore Ctrl-C, under a SIGTERM handler of Ray's."""
     import signal
     import time
 
+    if launcher != "joblib":
+        pytest.importorskip(f"hydra_plugins.hydra_{launcher.split('_')[0]}_launcher")
     from evsim.results import load
     out = tmp_path / "sweep"
-    proc = subprocess.Popen([sys.executable, "-m", "evsim", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+    launch = {"joblib": ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"],
+              "submitit_local": ["hydra/launcher=submitit_local"],
+              "ray": ["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2",
+                      "+hydra.launcher.ray.init.include_dashboard=false"]}[launcher]
+    running = (0, 1, 2) if launcher == "submitit_local" else (0, 1)
+    proc = subprocess.Popen([sys.executable, "-m", "evsim", "-m", *launch,
                              "scenario=workplace_day", "scenario.n_sessions=3000", "mechanism=centralised",
                              "seed=0,1,2", "output.progress=never", "output.figures=false", f"hydra.sweep.dir={out}"],
                             cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), start_new_session=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 120
-        while not all((out / str(j) / "INCOMPLETE").exists() for j in (0, 1)):
+        while not all((out / str(j) / "INCOMPLETE").exists() for j in running):
             assert time.time() < deadline and proc.poll() is None, "the jobs did not start"
             time.sleep(0.05)
         time.sleep(2.0)
-        workers = _children_of(proc.pid)
+        workers = _descendants_of(proc.pid)
         assert proc.poll() is None and workers
         if how == "ctrl_c":
             os.killpg(proc.pid, signal.SIGINT)
@@ -201,16 +238,17 @@ def test_an_interrupted_joblib_sweep_keeps_each_jobs_slots(tmp_path, how):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == (130 if how == "ctrl_c" else 143), err
-    assert "running job(s) kept their slots" in err
-    for j in (0, 1):
+    assert f"{len(running)} running job(s) kept their slots" in err
+    for j in running:
         marker = (out / str(j) / "INCOMPLETE").read_text()
         assert marker.startswith("interrupted at slot "), marker
         kept = load(out / str(j), allow_incomplete=True)
         assert 0 < len(kept.slots) < 96 and f"slot {len(kept.slots)} of 96" in marker
-    third = out / "2"
-    assert not (third / "slots.parquet").exists()
-    if (third / "INCOMPLETE").exists():
-        assert (third / "INCOMPLETE").read_text().startswith("interrupted before it started")
+    if 2 not in running:
+        third = out / "2"
+        assert not (third / "slots.parquet").exists()
+        if (third / "INCOMPLETE").exists():
+            assert (third / "INCOMPLETE").read_text().startswith("interrupted before it started")
     time.sleep(0.5)
     alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "zombie" not in
              open(f"/proc/{w}/status").read().lower()]
