@@ -22,8 +22,10 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=15 $(ARGS)
 
+# ruff (its rules in pyproject.toml) and mypy over evsim/ and mechanisms/; .pre-commit-config.yaml runs the same
 lint: $(STAMP)
 	$(VENV)/bin/ruff check evsim mechanisms studies tests benchmarks
+	$(VENV)/bin/mypy
 
 # everything: the default suite, the scale tests and the wheel build (slow), the page checks (pages)
 test-all: $(STAMP)

@@ -109,7 +109,7 @@ def bounds_table() -> str:
     from concurrent.futures import ProcessPoolExecutor
     jobs = [(w, r) for w in WEEKS for r in ROWS]
     with ProcessPoolExecutor(max_workers=2) as pool:  # the machine's two cores; each run is independent
-        got = dict(zip(jobs, pool.map(_delivered, jobs)))
+        got = dict(zip(jobs, pool.map(_delivered, jobs), strict=True))
     head = "| JPL week | " + " | ".join(WEEKS) + " |"
     rows = [head, "| --- |" + " --- |" * len(WEEKS)]
     for r in ROWS:

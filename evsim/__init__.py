@@ -4,15 +4,9 @@
 the same configs, runs and run directories as ``python -m evsim OVERRIDES``.
 """
 
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _version
+from evsim._version import __version__
 
-try:
-    __version__ = _version("evsim")
-except PackageNotFoundError:  # a source tree on sys.path that was never installed
-    __version__ = "0+unknown"
-
-__all__ = ["run", "compose", "limit_blas_threads", "__version__"]
+__all__ = ["__version__", "compose", "limit_blas_threads", "run"]
 
 
 def __getattr__(name: str):

@@ -28,7 +28,7 @@ import yaml
 from evsim.errors import EvsimError
 from evsim.results import INCOMPLETE, is_complete, run_state
 
-__all__ = ["find_runs", "load_sweep", "load_slots", "compare", "regret", "METRICS", "main"]
+__all__ = ["METRICS", "compare", "find_runs", "load_slots", "load_sweep", "main", "regret"]
 
 _NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
 METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction",
@@ -166,7 +166,7 @@ def compare(frame: pd.DataFrame, metrics=METRICS) -> pd.DataFrame:
     # is not comparable with that of one that kept them
     broken = g["_over"].sum()
     table.insert(1, "limits", ["kept" if b == 0 else f"BROKEN in {int(b)}/{n} runs"
-                               for b, n in zip(broken, table["runs"])])
+                               for b, n in zip(broken, table["runs"], strict=True)])
     return table.reset_index()
 
 
@@ -209,7 +209,7 @@ def _display(table: pd.DataFrame, metrics=("peak_load_kw", "peak_grid_kw", "stor
             continue  # without storage the grid power is the load
         if f"{m}_mean" in table:
             mean, std = table[f"{m}_mean"], table[f"{m}_std"].fillna(0.0)
-            out[m] = [f"{a:.4g} +- {b:.2g}" for a, b in zip(mean, std)]
+            out[m] = [f"{a:.4g} +- {b:.2g}" for a, b in zip(mean, std, strict=True)]
     return out
 
 
@@ -226,7 +226,7 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
     """One figure per metric: against the swept number when a sweep varies one number (fleet
     size, capacity, ...) besides the mechanism, one line per mechanism; else one bar per group
     labelled ``key=value``. Whiskers are one standard deviation over the seeds."""
-    from evsim.plots import STYLES, new_figure, plot_sessions, save_figure
+    from evsim.plots import new_figure, save_figure
     paths = []
     label_cols = [c for c in table.columns if not c.endswith(("_mean", "_std")) and c not in ("runs", "limits")]
     varying = [c for c in label_cols if table[c].nunique(dropna=False) > 1]
@@ -244,28 +244,11 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
         values = table[f"{metric}_mean"].to_numpy(dtype=float)
         if against is not None:
             fig, ax = new_figure(figsize=(6.5, 3.8))
-            groups = table.groupby("mechanism", sort=False) if "mechanism" in table.columns else [("", table)]
-            for name, part in groups:
-                part = part.assign(_x=pd.to_numeric(part[against])).sort_values("_x")
-                broke = "limits" in part and (part["limits"] != "kept").any()
-                ax.errorbar(part["_x"], part[f"{metric}_mean"], yerr=part[f"{metric}_std"].fillna(0), capsize=3,
-                            marker="o", label=(name + (" (broke a limit)" if broke else "")) or None,
-                            color=STYLES.get(name, {}).get("color"))
-            ax.set_xlabel(against)
-            if "mechanism" in table.columns:
-                ax.legend(fontsize=8)
+            _lines_against(ax, table, metric, against)
             what = f"mean{spread}" if spread else "one run each"
         else:
             fig, ax = new_figure(figsize=(max(5, 0.9 * len(table) + 2), 3.8))
-            labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
-                      if label_cols else pd.DataFrame({"run": table.index.astype(str)}))
-            ticks = [", ".join(f"{_short(c)}={v}" if c not in ("mechanism", "scenario") else str(v)
-                               for c, v in row.items()) for _, row in labels.iterrows()]
-            if "limits" in table:  # a group that went over a limit is not comparable as it stands
-                ticks = [t + ("\n(broke a limit)" if lim != "kept" else "") for t, lim in zip(ticks, table["limits"])]
-            ax.bar(range(len(table)), values, yerr=table[f"{metric}_std"].fillna(0), capsize=3)
-            ax.set_xticks(range(len(table)), ticks, rotation=30, ha="right", fontsize=8)
-            ax.set_xlabel("group: " + ", ".join(label_cols))
+            _bars(ax, table, metric, label_cols)
             what = f"bars: mean{spread}" if spread else "bars: one run each"
         ax.set_ylabel(title)
         ax.grid(alpha=0.3, axis="y")
@@ -277,20 +260,53 @@ def _figures(table: pd.DataFrame, out: Path, frame: pd.DataFrame | None = None,
         ax.set_title(", ".join([*fixed, what]), fontsize=8)
         paths.append(save_figure(fig, out / f"{metric}.png"))
     if frame is not None and root is not None and "mechanism" in frame.columns:
-        # per EV, on one scenario and seed: the first complete run of each mechanism there
-        done = frame[frame["status"] == "complete"].sort_values(["seed", "run"])
-        if len(done):
-            first = done.iloc[0]
-            same = done[(done["scenario"] == first["scenario"]) & (done["seed"] == first["seed"])]
-            runs = same.drop_duplicates("mechanism")
-            if len(runs):
-                sessions = {r["mechanism"]: pd.read_parquet(Path(root) / r["run"] / "sessions.parquet")
-                            for _, r in runs.iterrows()}
-                fig, ax = new_figure(figsize=(5.5, 4.5))
-                plot_sessions(sessions, ax)
-                ax.set_title(f"{first['scenario']}, seed {first['seed']}: each EV", fontsize=10)
-                paths.append(save_figure(fig, out / "sessions.png"))
+        paths += _sessions_figure(frame, Path(root), out)
     return paths
+
+
+def _lines_against(ax, table: pd.DataFrame, metric: str, against: str) -> None:
+    """``metric`` against the one number swept, a line per mechanism (flagged if it broke a limit)."""
+    from evsim.plots import STYLES
+    groups = table.groupby("mechanism", sort=False) if "mechanism" in table.columns else [("", table)]
+    for name, part in groups:
+        part = part.assign(_x=pd.to_numeric(part[against])).sort_values("_x")
+        broke = "limits" in part and (part["limits"] != "kept").any()
+        ax.errorbar(part["_x"], part[f"{metric}_mean"], yerr=part[f"{metric}_std"].fillna(0), capsize=3,
+                    marker="o", label=(name + (" (broke a limit)" if broke else "")) or None,
+                    color=STYLES.get(name, {}).get("color"))
+    ax.set_xlabel(against)
+    if "mechanism" in table.columns:
+        ax.legend(fontsize=8)
+
+
+def _bars(ax, table: pd.DataFrame, metric: str, label_cols: list[str]) -> None:
+    """``metric``, a bar per group labelled ``key=value`` (flagged if it broke a limit)."""
+    labels = (table[label_cols].astype(object).where(table[label_cols].notna(), "-").astype(str)
+              if label_cols else pd.DataFrame({"run": table.index.astype(str)}))
+    ticks = [", ".join(f"{_short(c)}={v}" if c not in ("mechanism", "scenario") else str(v)
+                       for c, v in row.items()) for _, row in labels.iterrows()]
+    if "limits" in table:  # a group that went over a limit is not comparable as it stands
+        ticks = [t + ("\n(broke a limit)" if lim != "kept" else "")
+                 for t, lim in zip(ticks, table["limits"], strict=True)]
+    ax.bar(range(len(table)), table[f"{metric}_mean"].to_numpy(dtype=float),
+           yerr=table[f"{metric}_std"].fillna(0), capsize=3)
+    ax.set_xticks(range(len(table)), ticks, rotation=30, ha="right", fontsize=8)
+    ax.set_xlabel("group: " + ", ".join(label_cols))
+
+
+def _sessions_figure(frame: pd.DataFrame, root: Path, out: Path) -> list[Path]:
+    """Per EV, on one scenario and seed: the first complete run of each mechanism there."""
+    from evsim.plots import new_figure, plot_sessions, save_figure
+    done = frame[frame["status"] == "complete"].sort_values(["seed", "run"])
+    if not len(done):
+        return []
+    first = done.iloc[0]
+    runs = done[(done["scenario"] == first["scenario"]) & (done["seed"] == first["seed"])].drop_duplicates("mechanism")
+    sessions = {r["mechanism"]: pd.read_parquet(root / r["run"] / "sessions.parquet") for _, r in runs.iterrows()}
+    fig, ax = new_figure(figsize=(5.5, 4.5))
+    plot_sessions(sessions, ax)
+    ax.set_title(f"{first['scenario']}, seed {first['seed']}: each EV", fontsize=10)
+    return [save_figure(fig, out / "sessions.png")]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["compose", "run", "default_run_dir"]
+__all__ = ["compose", "default_run_dir", "run"]
 
 
 def compose(overrides: Sequence[str] = (), *, config_dir: str | Path | None = None) -> DictConfig:

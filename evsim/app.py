@@ -29,7 +29,7 @@ from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
-__all__ = ["run", "run_study", "make_mechanism", "provenance"]
+__all__ = ["make_mechanism", "provenance", "run", "run_study"]
 
 log = logging.getLogger(__name__)
 
@@ -40,9 +40,9 @@ def provenance() -> dict:
     ``+dirty`` when the tree had uncommitted changes)."""
     import subprocess
 
-    import evsim
-    info = {"evsim_version": evsim.__version__}
-    root = Path(evsim.__file__).resolve().parent.parent
+    from evsim._version import __version__
+    info = {"evsim_version": __version__}
+    root = Path(__file__).resolve().parent.parent
     if (root / ".git").exists():
         try:
             commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
@@ -101,7 +101,7 @@ def run_study(cfg: DictConfig, out_dir: str | Path) -> Results:
     target = cfg.experiment.get("_target_")
     try:
         study = get_method(target)
-    except Exception as exc:  # noqa: BLE001 - Hydra raises ImportError, ValueError or its own
+    except Exception as exc:
         raise ConfigError(f"experiment._target_={target!r} is invalid: {str(exc).splitlines()[0]}") from None
     out = Path(out_dir)
     claim_run_dir(out)
@@ -172,10 +172,8 @@ def _assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bo
 
 
 def _mark(out: Path, reason: str) -> None:
-    try:
+    with contextlib.suppress(OSError):  # the disk that refused the results may refuse the marker too
         mark_incomplete(out, reason)
-    except OSError:  # the disk that refused the results may refuse the marker too
-        pass
 
 
 def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechanism, seed: int, reason: str) -> None:
@@ -185,7 +183,7 @@ def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechani
         partial = _assemble(recorder, scenario, mechanism, seed, partial=True)
         partial.summary["incomplete"] = reason
         partial.write(out)
-    except Exception as exc:  # noqa: BLE001 - the reason for stopping stays the first fault
+    except Exception as exc:
         reason += f"; the partial results could not be written ({type(exc).__name__}: {exc})"
     _mark(out, reason)
 

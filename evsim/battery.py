@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Batteries", "power_limit_kw", "energy_kwh", "battery_of_sessions"]
+__all__ = ["Batteries", "battery_of_sessions", "energy_kwh", "power_limit_kw"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +74,8 @@ def battery_of_sessions(energy_kwh_requested, capacity_choices_kwh, departure_so
     if capacity_kwh is not None:
         cap = np.asarray(capacity_kwh, dtype=float)
     elif weights:
+        if rng is None:
+            raise TypeError("battery_of_sessions: capacities drawn with weights need an rng")
         order = np.argsort(np.asarray(capacity_choices_kwh, dtype=float), kind="stable")
         w = np.asarray(weights, dtype=float)[order]
         cap = rng.choice(choices, size=e.size, p=w / w.sum())

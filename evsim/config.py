@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -21,8 +21,15 @@ from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, 
 from evsim.scenario.synthetic import ElaadScenarioConfig, PaperScenarioConfig
 from evsim.scenario.traces import AcnScenarioConfig, TraceScenarioConfig
 
-__all__ = ["MarketConfig", "OutputConfig", "NetworkConfig", "EvsimConfig", "register_schemas", "validate",
-           "SCENARIO_SCHEMAS"]
+__all__ = [
+    "SCENARIO_SCHEMAS",
+    "EvsimConfig",
+    "MarketConfig",
+    "NetworkConfig",
+    "OutputConfig",
+    "register_schemas",
+    "validate",
+]
 
 # evsim's scenario sources' schemas, as the scenario YAMLs name them in their defaults
 # (``/scenario_schema/<name>@_here_``); ``common`` is the keys every scenario has, untyped, for a
@@ -57,12 +64,12 @@ class OutputConfig:
 
 @dataclass
 class NodeConfig:
-    """One node of a tree (`evsim.network.tree_network`)."""
+    """One node of a tree (`evsim.network.config.tree_network`)."""
 
     name: str = "node"
-    parent: Optional[str] = None  # the node above it; null: the root (the station limit)
+    parent: str | None = None  # the node above it; null: the root (the station limit)
     limit_kw: Any = None  # a number, or a daily profile of equal steps from local midnight [kW]
-    limit_share: Optional[float] = None  # or a share of the station limit
+    limit_share: float | None = None  # or a share of the station limit
     evses: Any = None  # on a leaf: a count of EVSEs, or a list of station ids
 
 
@@ -72,9 +79,9 @@ class NetworkConfig:
 
     name: str = "single"
     root: str = "site"  # the station limit's node in nodes.parquet
-    source: Optional[str] = None  # where the topology and its ratings come from
+    source: str | None = None  # where the topology and its ratings come from
     # a published site's topology (evsim.network.acn): acn_caltech | acn_jpl, with its options
-    site: Optional[str] = None
+    site: str | None = None
     site_options: dict[str, float] = field(default_factory=dict)
     # or a tree: {name, parent (default: the root), limit_kw (a number or a daily profile) or
     # limit_share (of the station limit), evses (on a leaf: a count or a list of station ids)}

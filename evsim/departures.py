@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DepartureModel", "DEPARTURE_RISKS", "STAY_BINS_H", "DRIVER_PRIOR_SESSIONS"]
+__all__ = ["DEPARTURE_RISKS", "DRIVER_PRIOR_SESSIONS", "STAY_BINS_H", "DepartureModel"]
 
 DEPARTURE_RISKS = ("early_value", "none")  # market.departure_risk
 STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]

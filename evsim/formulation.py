@@ -26,11 +26,31 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "utility_rate", "dso_cost_rate", "marginal_cost", "soc_kwh", "storage_penalty_rate", "unmet_rate",
-    "early_value_rate", "price_cap", "soc_matrix", "storage_qp_blocks", "StorageBlocks", "storage_qp", "StorageQP",
-    "WelfareParts", "welfare_parts", "entry_weights", "stay_slots", "horizon_slots", "over_limit",
-    "time_preference_from_now", "scale_dso_cost", "MARGINAL_COST_AT_LIMIT_C_PER_KWH", "DRIVER_PI_C_PER_KWH",
-    "PAPER_PI_C_PER_KWH", "INITIAL_PRICE_C_PER_KWH",
+    "DRIVER_PI_C_PER_KWH",
+    "INITIAL_PRICE_C_PER_KWH",
+    "MARGINAL_COST_AT_LIMIT_C_PER_KWH",
+    "PAPER_PI_C_PER_KWH",
+    "StorageBlocks",
+    "StorageQP",
+    "WelfareParts",
+    "dso_cost_rate",
+    "early_value_rate",
+    "entry_weights",
+    "horizon_slots",
+    "marginal_cost",
+    "over_limit",
+    "price_cap",
+    "scale_dso_cost",
+    "soc_kwh",
+    "soc_matrix",
+    "stay_slots",
+    "storage_penalty_rate",
+    "storage_qp",
+    "storage_qp_blocks",
+    "time_preference_from_now",
+    "unmet_rate",
+    "utility_rate",
+    "welfare_parts",
 ]
 
 # the paper's DSO at its station limit: 2 * 0.06 * 100 + 0.9 [c/kWh]

@@ -33,22 +33,22 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from evsim import formulation
+import evsim.formulation as formulation
 from evsim.errors import ProblemError
 from evsim.formulation import entry_weights, marginal_cost, soc_kwh, welfare_parts
 from evsim.network import NodeLimits
 
 __all__ = [
-    "StorageState",
-    "SlotProblem",
-    "SlotDiagnostics",
-    "SlotDecision",
     "Mechanism",
     "Plan",
+    "SlotDecision",
+    "SlotDiagnostics",
+    "SlotProblem",
+    "StorageState",
+    "marginal_cost",
     "objective",
     "plan_welfare",
     "storage_trajectory",
-    "marginal_cost",
 ]
 
 _F = np.float64
@@ -285,7 +285,7 @@ class SlotProblem:
         """Some node limit below the station's."""
         return self.nodes is not None and self.nodes.n_nodes > 0
 
-    def replace(self, **changes: Any) -> "SlotProblem":
+    def replace(self, **changes: Any) -> SlotProblem:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 

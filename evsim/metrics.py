@@ -7,7 +7,7 @@ import pandas as pd
 
 from evsim.formulation import WelfareParts, over_limit, price_cap
 
-__all__ = ["summarise", "WALL_TIME_KEYS"]
+__all__ = ["WALL_TIME_KEYS", "summarise"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
                   "mechanism_time_per_slot_ms_max")
@@ -51,7 +51,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
     iters = slots["iterations"].to_numpy()
     mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
     summary = {
-        "sessions_arrived": int(len(sessions)),
+        "sessions_arrived": len(sessions),
         "sessions_served": int(np.sum(sessions["plug_in_min"].to_numpy() >= 0)),
         "sessions_rejected": int(np.sum(status == "rejected")),
         "sessions_left_queue": int(np.sum(status == "left_queue")),
@@ -85,7 +85,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "unmet_penalty_eur": unmet_c / 100.0,
         "social_welfare_eur": WelfareParts(utility_c=utility_c, dso_cost_c=dso_c, storage_penalty_c=storage_c,
                                            unmet_penalty_c=unmet_c).welfare_c / 100.0,
-        "slots": int(len(slots)),
+        "slots": len(slots),
         "slots_not_converged": int(np.sum(~slots["converged"].to_numpy())),
         "slots_fallback": int(np.sum(slots["fallback"].to_numpy())),
         "iterations_median": float(np.median(iters)) if iters.size else 0.0,

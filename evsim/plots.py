@@ -20,9 +20,21 @@ from matplotlib.ticker import MaxNLocator
 
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["plot_load", "plot_price", "plot_storage", "plot_convergence", "plot_sessions", "plot_nodes",
-           "save_run_figures",
-           "save_figure", "new_figure", "time_axis", "step_slots", "format_time_axis", "STYLES"]
+__all__ = [
+    "STYLES",
+    "format_time_axis",
+    "new_figure",
+    "plot_convergence",
+    "plot_load",
+    "plot_nodes",
+    "plot_price",
+    "plot_sessions",
+    "plot_storage",
+    "save_figure",
+    "save_run_figures",
+    "step_slots",
+    "time_axis",
+]
 
 # one look per mechanism wherever runs are compared; the optimisers that agree to 1e-9 are drawn
 # thick and translucent under thin dashed lines, so that neither hides the other
@@ -180,7 +192,7 @@ def _busiest_nodes(nodes: pd.DataFrame, most: int) -> list[str]:
         "node", observed=True)["use"].max()
     below = sorted(names[1:], key=lambda n: (-float(peak.get(n, 0.0) if np.isfinite(peak.get(n, 0.0)) else 0.0),
                                              names.index(n)))
-    return [names[0]] + below[:most - 1]
+    return [names[0], *below[:most - 1]]
 
 
 def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figure:
@@ -189,6 +201,7 @@ def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figur
     panels: the root's energy price, a node's congestion price (the extra a kWh drawn below it
     pays; none where the mechanism sets no congestion prices). The root and the nodes nearest
     their limits, at most ``most`` panels."""
+    from matplotlib.artist import Artist
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     show = _busiest_nodes(nodes, most)
@@ -199,7 +212,7 @@ def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figur
     p_hi = max(1.0, 1.1 * float(np.nanmax(price_all))) if has_price else 1.0
     fig, axes = new_figure(len(show), 1, figsize=(8, 1.5 + 1.45 * len(show)), sharex=True, squeeze=False)
     any_over = False
-    for i, (ax, name) in enumerate(zip(axes[:, 0], show)):
+    for i, (ax, name) in enumerate(zip(axes[:, 0], show, strict=True)):
         part = nodes[nodes["node"] == name].sort_values("slot")
         step_slots(ax, slots, part["setpoint_load_kw"].to_numpy(), color="tab:blue", lw=1.2)
         step_slots(ax, slots, part["limit_kw"].to_numpy(), color="black", lw=1.0, ls="--")
@@ -218,8 +231,8 @@ def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figur
         ax.set_ylabel("load [kW]", fontsize=8)
         ax.set_title(name + (" (the station limit)" if i == 0 else ""), fontsize=9, loc="left")
         ax.set_ylim(bottom=0)
-    handles = [Line2D([], [], color="tab:blue", lw=1.2, label="load of the setpoints"),
-               Line2D([], [], color="black", lw=1.0, ls="--", label="limit")]
+    handles: list[Artist] = [Line2D([], [], color="tab:blue", lw=1.2, label="load of the setpoints"),
+                             Line2D([], [], color="black", lw=1.0, ls="--", label="limit")]
     if any_over:
         handles.append(Patch(color="tab:red", alpha=0.35, label="over the limit"))
     if has_price:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-__all__ = ["Precision", "differences", "frame_differences", "NOT_COMPARED"]
+__all__ = ["NOT_COMPARED", "Precision", "differences", "frame_differences"]
 
 # keys whose values depend on rounding by design: iteration counts and wall times
 NOT_COMPARED = re.compile(r"iteration|rounds|wall|time_s|_ms(_|$)")
@@ -91,7 +91,8 @@ def differences(got, ref, precision: Precision, path: str = "") -> list[str]:
     if isinstance(ref, list):
         if not isinstance(got, list) or len(got) != len(ref):
             return [f"{path}: length {len(got) if isinstance(got, list) else type(got).__name__} != {len(ref)}"]
-        return [d for i, (g, r) in enumerate(zip(got, ref)) for d in differences(g, r, precision, f"{path}[{i}]")]
+        return [d for i, (g, r) in enumerate(zip(got, ref, strict=True))
+                for d in differences(g, r, precision, f"{path}[{i}]")]
     if isinstance(ref, float) or isinstance(got, float):
         if ref is None or got is None:
             return [] if got is ref else [f"{path}: {got!r} != {ref!r}"]
@@ -113,6 +114,6 @@ def frame_differences(got: pd.DataFrame, ref: pd.DataFrame, precision: Precision
     if list(got.columns) != list(ref.columns) or len(got) != len(ref):
         return [f"columns or rows differ: {list(got.columns)} x {len(got)} != {list(ref.columns)} x {len(ref)}"]
     out = []
-    for i, (g, r) in enumerate(zip(got.to_dict("records"), ref.to_dict("records"))):
+    for i, (g, r) in enumerate(zip(got.to_dict("records"), ref.to_dict("records"), strict=True)):
         out += differences(g, r, precision, f"row {i}")
     return out

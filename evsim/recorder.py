@@ -40,7 +40,7 @@ def _unmet(requested: np.ndarray, delivered: np.ndarray) -> np.ndarray:
 
 
 class Recorder:
-    def __init__(self, scenario: "Scenario", keep_ev_slots: bool = True):
+    def __init__(self, scenario: Scenario, keep_ev_slots: bool = True):
         n = scenario.n_slots
         self.sc = scenario
         self.counts: defaultdict[str, int] = defaultdict(int)
@@ -69,7 +69,7 @@ class Recorder:
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
         site = scenario.site
-        self.node_names = ((site.network.root,) + site.network.node_names) if site is not None else ("site",)
+        self.node_names = ((site.network.root, *site.network.node_names)) if site is not None else ("site",)
         self.node = {name: np.full((len(self.node_names), n), np.nan)
                      for name in ("load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh")}
         self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
@@ -212,7 +212,7 @@ class Recorder:
             cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float,
                     "setpoint_kw": float, **({"soc": float} if battery else {})}
             return pd.DataFrame({c: pd.Series([], dtype=t) for c, t in cols.items()})
-        parts = list(zip(*self._ev))
+        parts = list(zip(*self._ev, strict=True))
         frame = pd.DataFrame({
             "slot": np.concatenate(parts[0]), "ev_id": np.concatenate(parts[1]).astype(np.int64),
             "p_kw": np.concatenate(parts[2]), "energy_kwh": np.concatenate(parts[3]),

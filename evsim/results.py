@@ -32,8 +32,20 @@ import pandas as pd
 
 from evsim.errors import EvsimError
 
-__all__ = ["Results", "load", "FRAMES", "INCOMPLETE", "is_complete", "atomic_write_bytes",
-           "mark_incomplete", "claim_run_dir", "owns_run_dir", "run_state", "IncompleteRunError", "summary_line"]
+__all__ = [
+    "FRAMES",
+    "INCOMPLETE",
+    "IncompleteRunError",
+    "Results",
+    "atomic_write_bytes",
+    "claim_run_dir",
+    "is_complete",
+    "load",
+    "mark_incomplete",
+    "owns_run_dir",
+    "run_state",
+    "summary_line",
+]
 
 FRAMES = ("slots", "sessions", "iterations", "ev_slots", "nodes", "timings")
 INCOMPLETE = "INCOMPLETE"

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PENDING", "QUEUED", "PLUGGED", "DEPARTED", "REJECTED", "LEFT_QUEUE", "CODE_NAMES", "result_names"]
+__all__ = ["CODE_NAMES", "DEPARTED", "LEFT_QUEUE", "PENDING", "PLUGGED", "QUEUED", "REJECTED", "result_names"]
 
 # the world's codes, one per session while the run goes on
 PENDING, QUEUED, PLUGGED, DEPARTED, REJECTED, LEFT_QUEUE = range(6)

@@ -22,6 +22,7 @@ in the process that launches the jobs, whatever the launcher:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -36,8 +37,16 @@ from omegaconf import DictConfig
 
 from evsim.results import INCOMPLETE, RESULT_FILES, run_owner, run_state
 
-__all__ = ["SweepGuard", "runs_in", "failed_jobs", "record_refused", "runs_in_this_process", "STOP_FILE",
-           "REFUSED_FILE", "WAIT_FOR_JOBS_S"]
+__all__ = [
+    "REFUSED_FILE",
+    "STOP_FILE",
+    "WAIT_FOR_JOBS_S",
+    "SweepGuard",
+    "failed_jobs",
+    "record_refused",
+    "runs_in",
+    "runs_in_this_process",
+]
 
 STOP_FILE = ".interrupted"  # in the sweep directory: the sweep was stopped; a job still to start does not
 REFUSED_FILE = ".refused"  # in the sweep directory: the jobs refused a directory another run holds, a line each
@@ -92,7 +101,7 @@ def failed_jobs(sweep_dir: Path) -> list[tuple[str, str]]:
         lines = (Path(sweep_dir) / REFUSED_FILE).read_text().splitlines()
     except OSError:
         lines = []
-    out += [tuple(line.split("\t", 1)) for line in lines if "\t" in line]
+    out += [(job, reason) for job, _, reason in (line.partition("\t") for line in lines) if reason]
     return out
 
 
@@ -142,19 +151,15 @@ class _StopWorkers:
             return  # a second Ctrl-C while the jobs save what they computed
         self.stopping = True
         name = signal.Signals(signum).name
-        try:
+        with contextlib.suppress(OSError):
             (self.sweep_dir / STOP_FILE).write_text(f"{name}\n")
-        except OSError:
-            pass
         running = _running_jobs(self.sweep_dir)
-        jobs = {_job_pid(job) for job in running} - {None, os.getpid()}
+        jobs = {pid for pid in map(_job_pid, running) if pid is not None} - {os.getpid()}
         workers = set(_children(os.getpid()) if self.pool else ()) - jobs
         job_signal = signal.SIGTERM if self.ray else signal.SIGINT
         for pid, sig in [(p, job_signal) for p in sorted(jobs)] + [(p, signal.SIGINT) for p in sorted(workers)]:
-            try:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(pid, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
         deadline = time.monotonic() + WAIT_FOR_JOBS_S
         while time.monotonic() < deadline and any(run_state(d) == "running" for d in running):
             time.sleep(0.1)
@@ -180,7 +185,8 @@ def _start_ray(launcher_cfg: Any) -> None:
     import ray
     from omegaconf import OmegaConf
     if not ray.is_initialized():
-        ray.init(**(OmegaConf.to_container(launcher_cfg.ray.init, resolve=True) or {}))
+        init = OmegaConf.to_container(launcher_cfg.ray.init, resolve=True)
+        ray.init(**({str(k): v for k, v in init.items()} if isinstance(init, dict) else {}))
 
 
 class SweepGuard(Callback):
@@ -198,7 +204,8 @@ class SweepGuard(Callback):
                   "choose a new directory", file=sys.stderr)
             raise SystemExit(2)
         from omegaconf import OmegaConf
-        subdir = OmegaConf.to_container(config.hydra.sweep, resolve=False).get("subdir")
+        sweep = OmegaConf.to_container(config.hydra.sweep, resolve=False)
+        subdir = sweep.get("subdir") if isinstance(sweep, dict) else None
         if isinstance(subdir, str) and "${" not in subdir:
             print(f"evsim: error: hydra.sweep.subdir={subdir!r} is invalid: every job would write into one directory; "
                   "allowed: a pattern naming each job, e.g. ${hydra.job.num} (the default) or "

@@ -16,7 +16,7 @@ import numpy as np
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH, time_preference_from_now
 from evsim.market import SlotDecision, SlotProblem, StorageState
 
-__all__ = ["random_slot_problem", "cold_start_problem", "next_slot", "with_feeders", "COLD_START_KINDS"]
+__all__ = ["COLD_START_KINDS", "cold_start_problem", "next_slot", "random_slot_problem", "with_feeders"]
 
 COLD_START_KINDS = ("loose", "tight")
 
@@ -79,7 +79,7 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
 
 def cold_start_problem(rng: np.random.Generator, n_ev: int, kind: str = "loose", *, storage: bool = False,
                        horizon: int = 96, dt_h: float = 0.25) -> SlotProblem:
-    """A day-long slot problem of the kind that is hard from a cold start (issue 16's families).
+    """A day-long slot problem of the kind that is hard from a cold start (the cold-start families).
 
     ``b_tau`` = 0.9 + U(0, 5) c/kWh over the horizon; ``a = 0.06 / (n/20)`` (the paper's DSO per 20
     EVs); ``p_max`` from {7.4, 11, 22} kW; ``eta`` U(0.9, 1); each window uniform in 1..H slots.

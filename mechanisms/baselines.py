@@ -32,8 +32,14 @@ import numpy as np
 from evsim.formulation import marginal_cost
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
 
-__all__ = ["EarliestDeadlineFirst", "LeastLaxityFirst", "RoundRobin", "need_kw", "allocate_in_order",
-           "equal_share"]
+__all__ = [
+    "EarliestDeadlineFirst",
+    "LeastLaxityFirst",
+    "RoundRobin",
+    "allocate_in_order",
+    "equal_share",
+    "need_kw",
+]
 
 
 def need_kw(problem: SlotProblem) -> np.ndarray:

@@ -23,7 +23,7 @@ Price rules (``price_rule``):
   curvature (the Hessian's EV part) and the DSO answers the prices at which its own offer would
   meet that linearised load (`DsoAgent.clearing_prices`), the minimiser of a model of the dual
   whose DSO part is exact: the kinks at the station limits (and the storage's bounds) no longer
-  throw the step out by orders of magnitude (issue 16's families from a cold start: median 81
+  throw the step out by orders of magnitude (the cold-start families of `evsim.testing.cold_start_problem`: median 81
   -> 16 rounds, max 416 -> 58). No step to tune, and a handful of rounds per slot from 1 EV to
   10,000 (docs/mechanisms.md has measurements).
 - ``bb``: spectral projected gradient, Barzilai-Borwein steps with a non-monotone line search
@@ -34,7 +34,7 @@ Warm start (``warm_start``): ``paper`` sets every price to the previous slot's r
 With no previous slot (the first slot of a run, or a problem of one's own), ``cold_start``:
 ``flat`` (default) starts from the single initial price; ``spread`` from the DSO's marginal cost
 at the load of every EV spreading its request over its window (`spread_prices`). With the model
-step: on issue 16's families of 20-1,000 EVs `spread` 7-68 rounds (median 13), `flat` 5-58
+step: on the cold-start families of 20-1,000 EVs `spread` 7-68 rounds (median 13), `flat` 5-58
 (median 15.5); on the benchmark's random 1,000-EV problems `spread` 32-47, `flat` 9-12
 (benchmarks/README.md).
 
@@ -69,7 +69,7 @@ from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
-__all__ = ["LagrangianMPC", "warm_start_prices", "spread_prices", "node_start_prices"]
+__all__ = ["LagrangianMPC", "node_start_prices", "spread_prices", "warm_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
 EV_SEARCHES = ("auto", "numpy", "compiled")  # the EVs' root search (`evsim.agents.ev.EvFleet`)

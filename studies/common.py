@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from evsim.app import run
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["compose_group", "sub_run", "render", "publish", "SubRuns"]
+__all__ = ["SubRuns", "compose_group", "publish", "render", "sub_run"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 

@@ -20,7 +20,7 @@ from omegaconf import DictConfig
 from evsim.results import Results, atomic_write_bytes
 from evsim.studies.common import SubRuns, compose_group, publish, render, sub_run
 
-__all__ = ["run", "page"]
+__all__ = ["page", "run"]
 
 
 def _hours(s):
@@ -225,7 +225,7 @@ def _energy_sweep(cfg: DictConfig, out: Path, progress: SubRuns) -> list[dict]:
     for scale in cfg.experiment.energy_scale_sweep:
         rng = [lo * float(scale), hi * float(scale)]
 
-        def case(name, mech, storage):
+        def case(name, mech, storage, scale=scale, rng=rng):
             return sub_run(cfg, out, f"energy_{scale}_{name}", mech,
                            {"scenario.storage.enabled": storage, "scenario.energy_kwh": rng}, progress=progress)
         unc, lag = case("uncontrolled", "uncontrolled", False), case("lagrangian", "lagrangian_mpc", False)
@@ -284,7 +284,7 @@ def page(n: dict, cfg: DictConfig) -> str:
     s = cfg.scenario
     tp = float(compose_group("scenario", cfg.experiment.real_day.scenario, []).ev.time_preference_c_per_kwh_h)
     return render("paper_reproduction.md", n=n, s=s, rd=cfg.experiment.real_day, seed=cfg.seed, tp=tp, tp3=3 * tp,
-                  n_slots=int(round(s.duration_h / s.dt_h)), slot_min=s.dt_h * 60,
+                  n_slots=round(s.duration_h / s.dt_h), slot_min=s.dt_h * 60,
                   pn=n["price_no_storage"], ps=n["price_storage"], best=best,
                   rho_rows=rho_rows, en_rows=en_rows, rd_rows=rd_rows,
                   demand_matches_offer=_holds(n["demand_minus_offer_max_kw_no_storage"] < 0.01),

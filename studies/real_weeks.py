@@ -17,7 +17,7 @@ from omegaconf import DictConfig, open_dict
 from evsim.results import Results, atomic_write_bytes
 from evsim.studies.common import SubRuns, compose_group, publish, render, sub_run
 
-__all__ = ["run", "page", "scenario_settings"]
+__all__ = ["page", "run", "scenario_settings"]
 
 
 def run(cfg: DictConfig, out: Path) -> Results:
@@ -44,7 +44,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
     table = pd.DataFrame(rows)
     ref = table[table["mechanism"] == "offline_optimal"].set_index(["site", "week"])["delivered_kwh"]
     table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))
-                               for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"])]
+                               for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"], strict=True)]
     fig_path = _fig_real_weeks(table, out / "figures")
     doc = page(table, exp).encode()
     csv = table.to_csv(index=False).encode()
@@ -61,7 +61,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
 def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
     """Per week, each mechanism's shortfall against offline_optimal [% of its energy], from 0."""
     from evsim.plots import STYLES, new_figure, save_figure
-    weeks = list(dict.fromkeys(zip(table["site"], table["week"])))
+    weeks = list(dict.fromkeys(zip(table["site"], table["week"], strict=True)))
     mechs = [m for m in dict.fromkeys(table["mechanism"]) if m != "offline_optimal"]
     fig, ax = new_figure(figsize=(8, 4.4))
     width = 0.8 / max(len(mechs), 1)
@@ -113,7 +113,8 @@ def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
     scenarios' time preferences, utility weights and departure keys)."""
     lag = table[table["mechanism"] == "lagrangian_mpc"]
     llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
-    margin = np.array([d - llf.get((s, w), np.nan) for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"])])
+    margin = np.array([d - llf.get((s, w), np.nan)
+                       for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"], strict=True)])
     margin = np.round(margin, 6) + 0.0  # an equal delivery (to rounding) reads +0.0, not -0.0
     beats = int(np.sum(margin >= -1e-9))
     drivers = "; ".join(f"time preference {tp:g} c/kWh per hour from now, w = {w:g} c/h, "

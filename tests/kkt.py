@@ -92,7 +92,7 @@ def check_dso_optimal(problem, plan, lam, rtol=1e-6):
         {"type": "ineq", "fun": lambda z: st.x_kwh - L @ z[H:]},
         {"type": "ineq", "fun": lambda z: st.capacity_kwh - st.x_kwh + L @ z[H:]},
     ]
-    bounds = [(lo, hi) for lo, hi in zip(problem.p_l_min_kw, problem.p_l_max_kw)] + [(st.p_min_kw, st.p_max_kw)] * H
+    bounds = [*zip(problem.p_l_min_kw, problem.p_l_max_kw, strict=True), *[(st.p_min_kw, st.p_max_kw)] * H]
     res = minimize(lambda z: -dso_value(problem, lam, z[:H], z[H:]), x0, method="SLSQP", bounds=bounds,
                    constraints=cons, options={"ftol": 1e-12, "maxiter": 500})
     ours = dso_value(problem, lam, plan.p_l_kw, plan.p_s_kw)

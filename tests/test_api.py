@@ -45,7 +45,7 @@ def test_compose_and_run_in_a_fresh_interpreter_have_no_import_order_trap(tmp_pa
             f"cfg = evsim.compose(['scenario=acn_jpl', 'mechanism=llf'])\n"
             f"assert cfg.scenario._target_.endswith('AcnSource')\n"
             f"assert cfg.mechanism._target_.endswith('LeastLaxityFirst')\n"
-            f"res = evsim.run({SHORT + ['output.figures=false']!r}, run_dir={str(tmp_path / 'r')!r})\n"
+            f"res = evsim.run({[*SHORT, 'output.figures=false']!r}, run_dir={str(tmp_path / 'r')!r})\n"
             f"print(res.summary['energy_delivered_kwh'])\n"
             f"from hydra import compose, initialize_config_module\n"
             f"with initialize_config_module(config_module='evsim.conf', version_base='1.3'):\n"

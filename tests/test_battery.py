@@ -2,6 +2,7 @@
 numerical integration, and in runs, where no EV ever draws more than its curve allows."""
 
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -108,5 +109,5 @@ def test_a_trace_gives_its_own_batteries(compose, tmp_path):
     assert first["p_kw"] <= 8.25 + 1e-9 and first["soc"] == pytest.approx(0.85)
     assert res.summary["data_treatments"]["batteries_from_the_data"] == 2
     trace.write_text("arrival,departure,energy_kwh,capacity_kwh,soc_arrival\n0,240,20,50,1.5\n")
-    with pytest.raises(DataError, match="row 2, column 'soc_arrival': 1.5 is above 1"):
+    with pytest.raises(DataError, match=re.escape("row 2, column 'soc_arrival': 1.5 is above 1")):
         run(compose(*over), "unused", write=False)

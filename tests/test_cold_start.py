@@ -1,5 +1,7 @@
 """The cold-start families of issue 16 and the rolling-horizon step used to warm-start them."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -75,5 +77,5 @@ def test_either_cold_start_reaches_the_optimum(cold_start):
 
 def test_a_bad_cold_start_is_one_config_error():
     from evsim.errors import ConfigError
-    with pytest.raises(ConfigError, match="mechanism.cold_start='warm' is invalid: allowed: spread, flat"):
+    with pytest.raises(ConfigError, match=re.escape("mechanism.cold_start='warm' is invalid: allowed: spread, flat")):
         LagrangianMPC(cold_start="warm")

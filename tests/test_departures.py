@@ -2,6 +2,7 @@
 from sessions that ended, overstays, and the peers' baselines on real data."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -46,7 +47,7 @@ def test_no_mechanism_sees_a_real_departure_before_it_happens():
     early = make_scenario({**base, "departure_min": [100, 240, 200]}, n_slots=16)
     late = make_scenario({**base, "departure_min": [220, 240, 200]}, n_slots=16)
     a, b = _problems(early), _problems(late)
-    first_diff = next(i for i, (x, y) in enumerate(zip(a, b)) if not _same(x, y))
+    first_diff = next(i for i, (x, y) in enumerate(zip(a, b, strict=True)) if not _same(x, y))
     assert first_diff * 15 >= 100  # only once EV 0 has left in the first run
     # and EV 0, past its announcement (60 min), was still in the market until then
     assert all(0 in p.ev_id and p.window[list(p.ev_id).index(0)] >= 1 for p in a[5:7])
@@ -58,8 +59,8 @@ def test_actual_departure_info_is_the_upper_bound(compose):
     told = run(compose(*over), "unused", write=False).summary
     knows = run(compose(*over, "scenario.departure_info=actual"), "unused", write=False).summary
     assert knows["energy_delivered_kwh"] >= told["energy_delivered_kwh"]
-    with pytest.raises(Exception,
-                       match="scenario.departure_info='noise' is invalid: allowed for scenario source AcnSource"):
+    message = "scenario.departure_info='noise' is invalid: allowed for scenario source AcnSource"
+    with pytest.raises(Exception, match=re.escape(message)):
         run(compose(*over, "scenario.departure_info=noise"), "unused", write=False)
 
 
@@ -142,7 +143,7 @@ def test_a_drivers_history_is_what_has_ended():
         return _problems(dataclasses.replace(sc, history_overrun_min=np.zeros(30)))
 
     early, late = problems(40, [5, -1, 5]), problems(100, [5, -1, 5])
-    first_diff = next(i for i, (x, y) in enumerate(zip(early, late)) if not _same(x, y))
+    first_diff = next(i for i, (x, y) in enumerate(zip(early, late, strict=True)) if not _same(x, y))
     assert first_diff * 15 >= 40
 
     def s_last(probs):  # EV 2's weight of unmet energy at slot 8, when it arrives

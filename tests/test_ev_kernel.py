@@ -267,5 +267,5 @@ def test_auto_search_turns_compiled_once_the_run_has_made_its_passes_in_numpy(mo
     assert runs[1][0] == flags
     made.clear()
     numpy_only = [LagrangianMPC(ev_search="numpy").clear(pb) for pb in problems]
-    for d, ref in zip(decisions, numpy_only):
+    for d, ref in zip(decisions, numpy_only, strict=True):
         assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)

@@ -1,6 +1,8 @@
 """The structured interior-point method: same optimum as SQP + PIQP, exact on small cases,
 and a clean fallback where it does not apply."""
 
+import re
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -94,7 +96,7 @@ def test_fixed_ev_power_is_not_applicable_and_falls_back():
 
 
 def test_bad_solver_names():
-    with pytest.raises(ConfigError, match="mechanism.solver='simplex'"):
+    with pytest.raises(ConfigError, match=re.escape("mechanism.solver='simplex'")):
         Centralised(solver="simplex")
     pb = random_slot_problem(np.random.default_rng(0), 3, 4, storage=False)
     with pytest.raises(ProblemError, match="method='x'"):

@@ -69,7 +69,7 @@ def test_no_import_circle():
             if own(m, t):
                 continue
             if seen.get(t) == 1:
-                cycles.append(stack[stack.index(t):] + [t])
+                cycles.append([*stack[stack.index(t):], t])
             elif t not in seen:
                 visit(t)
         stack.pop()

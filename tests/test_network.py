@@ -4,6 +4,8 @@ limits against reference implementations, the world's enforcement and its record
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,8 +18,9 @@ from evsim.market import SlotProblem, objective
 from evsim.mechanisms.baselines import EarliestDeadlineFirst, RoundRobin, allocate_in_order, equal_share
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-from evsim.network import NodeLimits, build_network, fit_to_limits
+from evsim.network import NodeLimits, fit_to_limits
 from evsim.network.acn import caltech, jpl
+from evsim.network.config import build_network
 from evsim.testing import random_slot_problem
 
 V = 208.0  # the ACN sites' EVSE voltage [V]
@@ -29,7 +32,7 @@ def _kw(amps):
 
 def _node(net, name):
     k = net.node_names.index(name)
-    return net.limit_profile_kw[k, 0], dict(zip(net.evse_ids, net.coeff[k][net.evse_group]))
+    return net.limit_profile_kw[k, 0], dict(zip(net.evse_ids, net.coeff[k][net.evse_group], strict=True))
 
 
 # ---------------------------------------------------------------------------------------- topology
@@ -186,7 +189,7 @@ def test_bad_trees_are_one_line_errors(nodes, match):
 
 
 def test_unknown_site_and_station_are_errors():
-    with pytest.raises(ConfigError, match="network.site='nowhere' is invalid"):
+    with pytest.raises(ConfigError, match=re.escape("network.site='nowhere' is invalid")):
         build_network(OmegaConf.create({"name": "x", "root": "site", "site": "nowhere", "nodes": []}), 1.0)
     net = caltech()
     sessions = pd.DataFrame({"session_id": ["a", "b"], "station_id": ["CA-308", "AG-1F01"]})

@@ -3,6 +3,7 @@ YAML file (or one name), added from a directory outside the repository."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -154,7 +155,8 @@ def test_a_source_that_returns_bad_sessions_is_named(monkeypatch, plugin_dir):
     monkeypatch.syspath_prepend(str(plugin_dir))
     import depot_source
     cfg = OmegaConf.structured(depot_source.DepotConfig(return_h=3.0, leave_h=3.0, duration_h=4.0))
-    with pytest.raises(DataError, match="depot_source.DepotSource: session row 0 departs at or before it arrives"):
+    message = "depot_source.DepotSource: session row 0 departs at or before it arrives"
+    with pytest.raises(DataError, match=re.escape(message)):
         build_scenario(cfg, np.random.default_rng(0))
 
 
@@ -194,9 +196,10 @@ def test_a_bad_solver_method_is_one_config_error(compose):
     from evsim.app import run
     from evsim.errors import ConfigError
     from tests.conftest import TINY
-    with pytest.raises(ConfigError, match="mechanism.solver='nowhere.solve' is invalid: No module named 'nowhere'"):
+    message = "mechanism.solver='nowhere.solve' is invalid: No module named 'nowhere'"
+    with pytest.raises(ConfigError, match=re.escape(message)):
         run(compose(*TINY, "mechanism=centralised", "mechanism.solver=nowhere.solve"), "unused", write=False)
-    with pytest.raises(ConfigError, match="mechanism.solver='magic' is invalid: allowed: ipm, sqp"):
+    with pytest.raises(ConfigError, match=re.escape("mechanism.solver='magic' is invalid: allowed: ipm, sqp")):
         run(compose(*TINY, "mechanism=centralised", "mechanism.solver=magic"), "unused", write=False)
 
 
@@ -220,5 +223,5 @@ def test_a_bad_study_target_is_one_config_error(compose, tmp_path):
     from evsim.app import run_study
     from evsim.errors import ConfigError
     cfg = compose("+experiment=paper_figures", "experiment._target_=nowhere.run")
-    with pytest.raises(ConfigError, match="experiment._target_='nowhere.run' is invalid"):
+    with pytest.raises(ConfigError, match=re.escape("experiment._target_='nowhere.run' is invalid")):
         run_study(cfg, tmp_path)

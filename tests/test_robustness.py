@@ -275,7 +275,7 @@ def _cli(*args, cwd=ROOT):
 def test_two_runs_started_together_get_their_own_directories(tmp_path):
     cmd = [sys.executable, "-m", "evsim", "scenario.duration_h=2", "scenario.arrival_window_h=[0,1]",
            "scenario.dwell_h=[0.5,1]", "output.progress=never", "output.figures=false"]
-    procs = [subprocess.Popen(cmd + [f"seed={s}"], cwd=tmp_path, env=dict(os.environ, MPLBACKEND="Agg"),
+    procs = [subprocess.Popen([*cmd, f"seed={s}"], cwd=tmp_path, env=dict(os.environ, MPLBACKEND="Agg"),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for s in (1, 2)]
     outs = [p.communicate(timeout=300)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
@@ -404,6 +404,6 @@ def test_a_full_disk_at_the_figures_keeps_the_frames(compose, tmp_path, monkeypa
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
     monkeypatch.setattr(plots, "save_run_figures", full)
-    with pytest.raises(OutputError, match="the results are in .*, but its figures could not be written"):
+    with pytest.raises(OutputError, match=r"the results are in .*, but its figures could not be written"):
         run(compose(*TINY[:-2], "output.progress=never"), tmp_path)
     assert len(load(tmp_path).slots) == 16

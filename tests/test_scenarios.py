@@ -80,7 +80,7 @@ def test_an_unclaimed_acn_session_is_planned_on_the_earlier_announcements_not_it
     ]
     text = ACN_HEAD + "".join(f"{a}-07:00,{d}-07:00,10,10,S{i},s{i},{e}-07:00,{c}\n"
                               for i, (a, d, e, c) in enumerate(rows))
-    s, treat, start, _ = load_acn(write(tmp_path, text, "acn.csv"), "2019-06-03", 0, "US/Pacific", 1440, 6.6)
+    s, treat, _start, _ = load_acn(write(tmp_path, text, "acn.csv"), "2019-06-03", 0, "US/Pacific", 1440, 6.6)
     unclaimed = s.set_index("session_id").loc["s3"]
     assert unclaimed["departure_min"] == 17 * 60
     assert unclaimed["announced_departure_min"] == 8 * 60 + 180  # 3 h after its arrival, not 17:00
@@ -173,7 +173,7 @@ def test_missing_trace_file(tmp_path):
 def test_price_loader_on_the_real_file():
     series = load_price_file("nl_day_ahead_2023")
     assert len(series) == 8759 and (series < 0).any()  # one hour missing; negative prices occur
-    b, filled = slot_prices(series, "2023-03-26", "Europe/Amsterdam", 0, 15, 96)  # DST day
+    b, _filled = slot_prices(series, "2023-03-26", "Europe/Amsterdam", 0, 15, 96)  # DST day
     assert b.shape == (96,) and np.isfinite(b).all()
     raw = pd.read_csv("evsim/data/nl_day_ahead_2023.csv")
     first = raw.loc[raw["utc_start"] == "2023-06-01T00:00:00Z", "eur_per_mwh"].item()

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -115,7 +116,7 @@ def test_two_runs_into_one_run_dir_at_once_leave_the_winner_whole(tmp_path):
     results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
     codes = sorted(code for code, _ in results)
     assert codes == [0, 2], results
-    winner = next(k for k, (code, _) in zip((1, 2), results) if code == 0)
+    winner = next(k for k, (code, _) in zip((1, 2), results, strict=True) if code == 0)
     loser_err = next(err for code, err in results if code == 2)
     assert "hydra.run.dir=" in loser_err and ("another run" in loser_err or "already holds a run" in loser_err)
     assert (out / ".hydra" / "overrides.yaml").read_text().count(f"seed={winner}") == 1
@@ -251,5 +252,5 @@ def test_an_interrupted_sweep_keeps_each_jobs_slots(tmp_path, launcher, how):
             assert (third / "INCOMPLETE").read_text().startswith("interrupted before it started")
     time.sleep(0.5)
     alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "zombie" not in
-             open(f"/proc/{w}/status").read().lower()]
+             Path(f"/proc/{w}/status").read_text().lower()]
     assert alive == [], "worker processes outlived the sweep"

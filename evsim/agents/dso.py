@@ -23,7 +23,7 @@ from evsim.formulation import dso_cost_rate, storage_penalty_rate
 from evsim.market import SlotProblem, storage_trajectory
 from evsim.solvers.piqp_qp import ParametricQP
 
-__all__ = ["DsoResponse", "DsoAgent"]
+__all__ = ["DsoAgent", "DsoResponse"]
 
 _MODEL_ITER = 30  # projected Newton steps of `DsoAgent.clearing_prices` without storage
 

@@ -39,7 +39,7 @@ import numpy as np
 from evsim.formulation import early_value_rate, unmet_rate, utility_rate
 from evsim.market import SlotProblem
 
-__all__ = ["FleetResponse", "EvFleet", "fleet_best_response"]
+__all__ = ["EvFleet", "FleetResponse", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
 # active EVs x horizon slots from which the root search is the compiled one: about 500 EVs over a

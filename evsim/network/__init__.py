@@ -21,6 +21,7 @@ node limits: the world applies it to every decision that respects limits.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +30,7 @@ import pandas as pd
 from evsim.errors import ConfigError, DataError, ProblemError
 from evsim.formulation import over_limit
 
-__all__ = ["Network", "NodeLimits", "build_network", "fit_to_limits", "tree_network", "linear_network"]
+__all__ = ["Network", "NodeLimits", "fit_to_limits", "linear_network"]
 
 _DAY_MIN = 1440
 
@@ -105,7 +106,7 @@ class Network:
         if P == 1:
             return np.repeat(self.limit_profile_kw, n_slots, axis=1)
         step = _DAY_MIN // P
-        t0 = int(round(start_hour * 60))
+        t0 = round(start_hour * 60)
         minute = (t0 + np.arange(n_slots * dt_min)) % _DAY_MIN
         per_minute = self.limit_profile_kw[:, minute // step]
         return per_minute.reshape(self.n_nodes, n_slots, dt_min).min(axis=2)
@@ -200,7 +201,7 @@ class NodeLimits:
         ``(K, H)`` of the nodes that carry it, each times its coefficient."""
         return (self.coeff.T @ mu)[self.group]
 
-    def subset(self, rows: np.ndarray) -> "NodeLimits":
+    def subset(self, rows: np.ndarray) -> NodeLimits:
         return NodeLimits(names=self.names, coeff=self.coeff, group=self.group[rows], limit_kw=self.limit_kw,
                           prev_price_c_per_kwh=self.prev_price_c_per_kwh)
 
@@ -237,7 +238,7 @@ def _groups(columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq.T, inverse.reshape(-1).astype(np.int64)
 
 
-def linear_network(name: str, root: str, constraints: list[tuple[str, str, float, dict[str, float]]],
+def linear_network(name: str, root: str, constraints: Sequence[tuple[str, str, float | list[float], dict[str, float]]],
                    evse_ids: list[str], *, named: bool, source: str) -> Network:
     """A network of linear constraints: each ``(name, parent, limit_kw or profile, {evse: coeff})``."""
     col = {e: j for j, e in enumerate(evse_ids)}
@@ -257,89 +258,3 @@ def linear_network(name: str, root: str, constraints: list[tuple[str, str, float
     return Network(name=name, root=root, node_names=tuple(c[0] for c in constraints),
                    node_parents=tuple(c[1] for c in constraints), limit_profile_kw=profile, coeff=coeff,
                    evse_ids=tuple(evse_ids), evse_group=group, named=named, source=source)
-
-
-def tree_network(cfg, station_limit_kw: float) -> Network:
-    """A tree from ``network.nodes``: each node names its ``parent`` (the root when omitted), its
-    ``limit_kw`` (a number, or a daily profile of equal steps) or ``limit_share`` of the station
-    limit, and, on a leaf, its ``evses`` (a count, or a list of station ids). A node carries the
-    EVSEs of every leaf below it."""
-    nodes = list(cfg.nodes)
-    root = str(cfg.root)
-    names = [str(nd["name"]) for nd in nodes]
-    parent = {str(nd["name"]): str(nd.get("parent") or root) for nd in nodes}
-    for i, nd in enumerate(nodes):
-        where = f"network.nodes[{i}]"
-        if parent[names[i]] not in parent and parent[names[i]] != root:
-            raise ConfigError(f"{where}.parent={parent[names[i]]!r} is invalid: allowed: {root!r} or a node of "
-                              f"the network ({', '.join(names)})")
-        given = [k for k in ("limit_kw", "limit_share") if nd.get(k) is not None]
-        if len(given) != 1:
-            raise ConfigError(f"{where} ({names[i]}) is invalid: give exactly one of limit_kw, limit_share")
-        if nd.get("limit_share") is not None and not float(nd["limit_share"]) > 0:
-            raise ConfigError(f"{where}.limit_share={nd['limit_share']!r} is invalid: must be > 0 "
-                              "(a share of the station limit)")
-    for name in names:  # no cycles: every chain of parents reaches the root
-        seen, at = set(), name
-        while at != root:
-            if at in seen:
-                raise ConfigError(f"network.nodes: node {name!r} is in a cycle of parents; each chain must reach "
-                                  f"the root {root!r}")
-            seen.add(at)
-            at = parent[at]
-    leaves, evse_ids, named = {}, [], None
-    for i, nd in enumerate(nodes):
-        ev = nd.get("evses")
-        if ev is None:
-            continue
-        if isinstance(ev, int) and not isinstance(ev, bool):
-            if ev < 1:
-                raise ConfigError(f"network.nodes[{i}].evses={ev!r} is invalid: a count >= 1 or a list of station ids")
-            ids, is_named = [f"{names[i]}-{j + 1:02d}" for j in range(ev)], False
-        else:
-            ids, is_named = [str(x) for x in ev], True
-        if named is not None and named != is_named:
-            raise ConfigError(f"network.nodes[{i}].evses is invalid: give every leaf a count or every leaf a list "
-                              "of station ids, not both")
-        named = is_named
-        leaves[names[i]] = ids
-        evse_ids += ids
-    if not evse_ids and nodes:
-        raise ConfigError("network.nodes is invalid: no node has evses (the leaves must say which EVSEs they carry)")
-    constraints = []
-    for i, nd in enumerate(nodes):
-        below = [leaf for leaf in leaves if _under(leaf, names[i], parent, root)]
-        terms = {e: 1.0 for leaf in below for e in leaves[leaf]}
-        limit = (float(nd["limit_share"]) * station_limit_kw if nd.get("limit_share") is not None
-                 else (list(nd["limit_kw"]) if not isinstance(nd["limit_kw"], (int, float)) else float(nd["limit_kw"])))
-        constraints.append((names[i], parent[names[i]], limit, terms))
-    return linear_network(str(cfg.name), root, constraints, evse_ids, named=bool(named),
-                          source=str(cfg.get("source") or "evsim's configuration"))
-
-
-def _under(node: str, ancestor: str, parent: dict, root: str) -> bool:
-    at = node
-    while at != root:
-        if at == ancestor:
-            return True
-        at = parent[at]
-    return False
-
-
-def build_network(cfg, station_limit_kw: float) -> Network | None:
-    """The run's `Network` from the ``network`` config group; None for a station limit alone."""
-    if cfg is None:
-        return None
-    site = cfg.get("site")
-    if site:
-        from evsim.network import acn
-        builders = {"acn_caltech": acn.caltech, "acn_jpl": acn.jpl}
-        if site not in builders:
-            raise ConfigError(f"network.site={site!r} is invalid: allowed: {', '.join(builders)}, or null with "
-                              "network.nodes")
-        if cfg.get("nodes"):
-            raise ConfigError(f"network.nodes is invalid with network.site={site!r}: give one of them")
-        return builders[site](**dict(cfg.get("site_options") or {}))
-    if not cfg.get("nodes"):
-        return None
-    return tree_network(cfg, station_limit_kw)

@@ -17,7 +17,7 @@ import math
 
 from evsim.network import Network, linear_network
 
-__all__ = ["caltech", "jpl", "ACNPORTAL"]
+__all__ = ["ACNPORTAL", "caltech", "jpl"]
 
 ACNPORTAL = "acnportal (github.com/zach401/acnportal), acnsim/network/sites"
 

@@ -18,13 +18,14 @@ from evsim.errors import ConfigError, DataError
 from evsim.evse import Pilot
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
-from evsim.network import Network, NodeLimits, build_network
+from evsim.network import Network, NodeLimits
+from evsim.network.config import build_network
 from evsim.scenario.base import typed_scenario
 from evsim.scenario.prices import load_price_file, slot_prices
 from evsim.scenario.synthetic import draw_choices
 from evsim.scenario.traces import acn_overruns_min
 
-__all__ = ["Scenario", "Site", "SESSION_COLUMNS", "build_scenario"]
+__all__ = ["SESSION_COLUMNS", "Scenario", "Site", "build_scenario"]
 
 SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
                    "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w", "driver")
@@ -176,8 +177,8 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
     with draws from ``placement_rng`` (a stream of its own: the sessions stay those of the
     station alone)."""
     cfg, source = typed_scenario(cfg)
-    dt_min = int(round(cfg.dt_h * 60))
-    n_slots = int(round(cfg.duration_h / cfg.dt_h))
+    dt_min = round(cfg.dt_h * 60)
+    n_slots = round(cfg.duration_h / cfg.dt_h)
     duration_min = n_slots * dt_min
     got = source().sessions(cfg, rng, duration_min)
     sessions, start, treatments = _source_frame(got.sessions, source), got.start, dict(got.treatments)

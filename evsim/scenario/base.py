@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -29,8 +29,19 @@ import pandas as pd
 from evsim.errors import ConfigError
 from evsim.formulation import DRIVER_PI_C_PER_KWH, MARGINAL_COST_AT_LIMIT_C_PER_KWH
 
-__all__ = ["EvConfig", "EvseConfig", "DsoConfig", "StorageConfig", "ScenarioConfig", "ScenarioSource", "SourceSessions",
-           "source_class", "typed_scenario", "check_timezone", "unknown_keys"]
+__all__ = [
+    "DsoConfig",
+    "EvConfig",
+    "EvseConfig",
+    "ScenarioConfig",
+    "ScenarioSource",
+    "SourceSessions",
+    "StorageConfig",
+    "check_timezone",
+    "source_class",
+    "typed_scenario",
+    "unknown_keys",
+]
 
 
 @dataclass
@@ -78,18 +89,18 @@ class EvseConfig:
 @dataclass
 class DsoConfig:
     # null: scaled with the station, so that its marginal cost at the limit is marginal_cost_at_limit
-    a_c_per_kw2h: Optional[float] = 0.06
+    a_c_per_kw2h: float | None = 0.06
     b_c_per_kwh: float = 0.9
     marginal_cost_at_limit_c_per_kwh: float = MARGINAL_COST_AT_LIMIT_C_PER_KWH  # the paper's: 2 * 0.06 * 100 + 0.9
     # real-time energy price for b_tau: null, a CSV path, or "nl_day_ahead_2023" (bundled)
-    price_series: Optional[str] = None
-    price_date: Optional[str] = None
+    price_series: str | None = None
+    price_date: str | None = None
     price_tz: str = "Europe/Amsterdam"
     price_scale: float = 1.0
     price_offset_c_per_kwh: float = 0.0
     p_l_min_kw: float = 0.0
-    p_l_max_kw: Optional[float] = 100.0
-    p_l_max_kw_per_session: Optional[float] = None
+    p_l_max_kw: float | None = 100.0
+    p_l_max_kw_per_session: float | None = None
     allow_export: bool = False
 
 
@@ -114,7 +125,7 @@ class ScenarioConfig:
     dt_h: float = 0.25
     duration_h: float = 12.0
     start_hour: float = 7.0
-    n_plugs: Optional[int] = None
+    n_plugs: int | None = None
     on_plugs_full: str = "reject"
     # what the market is told of departures: announced (the drivers' estimates; generated
     # sessions announce their real departure), actual (the real departures: an upper bound), noise
@@ -176,7 +187,7 @@ def source_class(cfg) -> type:
                           "e.g. evsim.scenario.synthetic.PaperSource (docs/scenarios.md)")
     try:
         cls = get_class(target)
-    except Exception as exc:  # noqa: BLE001 - Hydra raises ImportError, ValueError or its own
+    except Exception as exc:
         raise ConfigError(f"scenario._target_={target!r} is invalid: {str(exc).splitlines()[0]}") from None
     config = getattr(cls, "Config", None)
     if not (dataclasses.is_dataclass(config) and issubclass(config, ScenarioConfig) and callable(
@@ -192,7 +203,7 @@ def unknown_keys(node, schema, prefix: str) -> None:
 
     from omegaconf import DictConfig
     fields = {f.name: f for f in dataclasses.fields(schema)}
-    for key in node.keys():
+    for key in node:
         if key not in fields:
             near = difflib.get_close_matches(str(key), list(fields), n=1)
             hint = f" (did you mean {prefix}{near[0]}?)" if near else ""

@@ -16,9 +16,17 @@ import pandas as pd
 from evsim.errors import ConfigError, DataError, invalid
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions
 
-__all__ = ["paper_sessions", "elaad_sessions", "elaad_tables", "draw_p_max", "draw_choices", "PaperSource",
-           "PaperScenarioConfig",
-           "ElaadSource", "ElaadScenarioConfig"]
+__all__ = [
+    "ElaadScenarioConfig",
+    "ElaadSource",
+    "PaperScenarioConfig",
+    "PaperSource",
+    "draw_choices",
+    "draw_p_max",
+    "elaad_sessions",
+    "elaad_tables",
+    "paper_sessions",
+]
 
 GENERATED_DEPARTURE_INFOS = ("announced", "actual", "noise")
 
@@ -46,7 +54,7 @@ def paper_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
     request ~ U(energy_kwh). The paper gives no distribution; these are evsim's defaults.
     """
     n = int(cfg.n_sessions)
-    end = int(round(cfg.duration_h * 60))
+    end = round(cfg.duration_h * 60)
     lo, hi = (float(x) * 60 for x in cfg.arrival_window_h)
     arrival = np.floor(rng.uniform(lo, hi, n)).astype(np.int64)
     dwell = rng.uniform(*(float(x) * 60 for x in cfg.dwell_h), n)
@@ -97,7 +105,7 @@ def elaad_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
     arr_pct, conn, energy = elaad_tables(cfg.profile)
     quarter = rng.choice(96, size=n, p=arr_pct / arr_pct.sum())
     clock_min = quarter * 15 + rng.integers(0, 15, size=n)
-    arrival = (clock_min - int(round(cfg.start_hour * 60))) % (24 * 60)
+    arrival = (clock_min - round(cfg.start_hour * 60)) % (24 * 60)
     dwell_h = _sample_exceedance(conn, rng.uniform(size=n))
     stay = np.round(dwell_h * 60).astype(np.int64)
     departure = arrival + np.maximum(stay, 1)

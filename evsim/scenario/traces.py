@@ -11,7 +11,6 @@ import bisect
 import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import pandas as pd
@@ -20,9 +19,21 @@ from evsim.errors import ConfigError, DataError, invalid
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, check_timezone
 from evsim.scenario.synthetic import draw_p_max
 
-__all__ = ["ACN_BUNDLED", "ACN_COLUMNS", "TRACE_COLUMNS", "DEPARTURE_KEYS", "load_acn", "load_trace",
-           "acn_overruns_min", "announced_stays_min", "departure_keys",
-           "AcnSource", "AcnScenarioConfig", "TraceSource", "TraceScenarioConfig"]
+__all__ = [
+    "ACN_BUNDLED",
+    "ACN_COLUMNS",
+    "DEPARTURE_KEYS",
+    "TRACE_COLUMNS",
+    "AcnScenarioConfig",
+    "AcnSource",
+    "TraceScenarioConfig",
+    "TraceSource",
+    "acn_overruns_min",
+    "announced_stays_min",
+    "departure_keys",
+    "load_acn",
+    "load_trace",
+]
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 ACN_BUNDLED = {
@@ -334,8 +345,8 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
 class AcnScenarioConfig(ScenarioConfig):
     _target_: str = "evsim.scenario.traces.AcnSource"
     name: str = "acn_caltech"
-    path: Optional[str] = None  # null: the bundled file of acn_caltech / acn_jpl
-    date: Optional[str] = None  # the first local day, YYYY-MM-DD
+    path: str | None = None  # null: the bundled file of acn_caltech / acn_jpl
+    date: str | None = None  # the first local day, YYYY-MM-DD
     n_days: int = 1
     timezone: str = "US/Pacific"
     request: str = "claimed"  # claimed (the driver's request) or delivered (ACN's delivered energy)
@@ -382,8 +393,8 @@ class AcnSource(ScenarioSource):
 class TraceScenarioConfig(ScenarioConfig):
     _target_: str = "evsim.scenario.traces.TraceSource"
     name: str = "trace"
-    path: Optional[str] = None  # the CSV (TRACE_COLUMNS)
-    date: Optional[str] = None  # with timestamps: the local day the run starts (else the first arrival's)
+    path: str | None = None  # the CSV (TRACE_COLUMNS)
+    date: str | None = None  # with timestamps: the local day the run starts (else the first arrival's)
     timezone: str = "UTC"
 
 

@@ -14,14 +14,22 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
 from evsim.errors import ProblemError
 from evsim.solvers import ipm, sqp
 from evsim.solvers.problem import MethodNotApplicable, SolveOptions, WelfareProblem, WelfareSolution, from_slot_problem
 
-__all__ = ["WelfareProblem", "WelfareSolution", "SolveOptions", "solve_welfare", "from_slot_problem", "METHODS",
-           "register_method", "resolve_method"]
+__all__ = [
+    "METHODS",
+    "SolveOptions",
+    "WelfareProblem",
+    "WelfareSolution",
+    "from_slot_problem",
+    "register_method",
+    "resolve_method",
+    "solve_welfare",
+]
 
 Method = Callable[[WelfareProblem, SolveOptions], WelfareSolution]
 

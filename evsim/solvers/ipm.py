@@ -35,7 +35,7 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from evsim.formulation import marginal_cost, storage_qp_blocks
 from evsim.solvers.problem import MethodNotApplicable, SolveOptions, WelfareProblem, WelfareSolution
 
-__all__ = ["solve_welfare_ipm", "solve", "IpmNotApplicable"]
+__all__ = ["IpmNotApplicable", "solve", "solve_welfare_ipm"]
 
 _FRACTION = 0.995  # fraction-to-boundary factor
 

@@ -16,7 +16,7 @@ import piqp
 
 from evsim.errors import ProblemError
 
-__all__ = ["SolverStatus", "QP", "QPResult", "ParametricQP", "configure", "status_of", "RETRY_LOOSENING"]
+__all__ = ["QP", "RETRY_LOOSENING", "ParametricQP", "QPResult", "SolverStatus", "configure", "status_of"]
 
 # a solve that stalls (max_iter_reached, numerics) is solved again once with tolerances this much
 # looser: the one retry policy of every PIQP solve in evsim

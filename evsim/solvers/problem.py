@@ -17,7 +17,7 @@ from evsim.formulation import entry_weights, unmet_rate, welfare_parts
 from evsim.market import SlotProblem, StorageState
 from evsim.network import NodeLimits
 
-__all__ = ["WelfareProblem", "WelfareSolution", "SolveOptions", "MethodNotApplicable", "from_slot_problem"]
+__all__ = ["MethodNotApplicable", "SolveOptions", "WelfareProblem", "WelfareSolution", "from_slot_problem"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,7 +88,7 @@ class WelfareProblem:
             return None
         return np.asarray(self.early_value_c_per_kwh) * self.eta[:, None] * self.weights
 
-    def rows(self, keep: np.ndarray) -> "WelfareProblem":
+    def rows(self, keep: np.ndarray) -> WelfareProblem:
         """The same problem for the EVs ``keep`` (a boolean mask) only."""
         def sub(x):
             return None if x is None else np.asarray(x)[keep]

@@ -105,8 +105,8 @@ class _Structure:
             G, h_l, h_u = self._node_rows(wp, G, h_l, h_u)
         self.G, self.h_l, self.h_u = G, h_l, h_u
         # utility curvature on the diagonal of the p block comes first, so its values are a prefix
-        self.P_r = np.concatenate([np.arange(m)] + blocks_r)
-        self.P_c = np.concatenate([np.arange(m)] + blocks_c)
+        self.P_r = np.concatenate([np.arange(m), *blocks_r])
+        self.P_c = np.concatenate([np.arange(m), *blocks_c])
         self.P_const = np.concatenate(blocks_v) if blocks_v else np.zeros(0)
         self.c_const = c
         lo = np.concatenate([wp.p_min_kw[rows], np.zeros(n), wp.p_l_min_kw,
@@ -168,10 +168,11 @@ def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
 _NEGLIGIBLE_KWH = 1e-6
 
 
-def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions = SolveOptions()) -> WelfareSolution:
+def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions | None = None) -> WelfareSolution:
     """Maximise welfare exactly (SQP on the log utility); raise `SolverError` on a failed QP.
     EVs whose request is negligible (``<= 1e-6 kWh``) are set aside: nothing planned, the request
     reported unmet, no energy multiplier (nan)."""
+    options = SolveOptions() if options is None else options
     aside = (wp.e_kwh > 0) & (wp.e_kwh <= _NEGLIGIBLE_KWH)
     if not np.any(aside):
         return _solve(wp, options)

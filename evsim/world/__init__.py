@@ -42,8 +42,15 @@ from evsim.status import CODE_NAMES, DEPARTED, LEFT_QUEUE, PENDING, PLUGGED, QUE
 from evsim.world.physics import apply_decision, fallback_decision, integrate_slot
 from evsim.world.plugs import PHASE_ARRIVE, PHASE_DEPART, PHASE_MARKET, PhaseTimeout, Plugs
 
-__all__ = ["World", "PhaseTimeout", "PHASE_DEPART", "PHASE_ARRIVE", "PHASE_MARKET",
-           "fallback_decision", "STATUS"]
+__all__ = [
+    "PHASE_ARRIVE",
+    "PHASE_DEPART",
+    "PHASE_MARKET",
+    "STATUS",
+    "PhaseTimeout",
+    "World",
+    "fallback_decision",
+]
 
 STATUS = CODE_NAMES  # the session status codes (evsim.status)
 
@@ -60,7 +67,7 @@ class _Applied:
 
 
 def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
+    seconds = round(seconds)
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 else \
         f"{seconds // 60}:{seconds % 60:02d}"
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from evsim import battery as curve
+import evsim.battery as curve
 from evsim.formulation import marginal_cost, over_limit
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
 
-__all__ = ["fallback_decision", "apply_decision", "integrate_slot"]
+__all__ = ["apply_decision", "fallback_decision", "integrate_slot"]
 
 _TOL_KW = 1e-7
 

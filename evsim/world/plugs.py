@@ -4,11 +4,11 @@ the station's plugs with the queue of EVs waiting for one."""
 from __future__ import annotations
 
 import simpy
-from simpy.events import Event
+from simpy.events import Event, EventPriority
 
 from evsim.errors import ProblemError
 
-__all__ = ["PhaseTimeout", "Plugs", "PHASE_DEPART", "PHASE_ARRIVE", "PHASE_MARKET"]
+__all__ = ["PHASE_ARRIVE", "PHASE_DEPART", "PHASE_MARKET", "PhaseTimeout", "Plugs"]
 
 # events of one instant run in this order: departures, arrivals, the market clock
 PHASE_DEPART, PHASE_ARRIVE, PHASE_MARKET = 0, 1, 2
@@ -23,7 +23,7 @@ class PhaseTimeout(Event):
         super().__init__(env)
         self._ok = True
         self._value = None
-        env.schedule(self, phase, delay)
+        env.schedule(self, EventPriority(phase), delay)
 
 
 class Plugs:
