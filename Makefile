@@ -9,7 +9,7 @@ export OPENBLAS_NUM_THREADS
 
 .PHONY: run test lint test-all test-pages test-ray bench docs figures clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test,parallel,slurm,bench]"
@@ -36,7 +36,7 @@ test-pages: $(STAMP)
 	$(PY) -m pytest -q -m pages $(ARGS)
 
 # The Ray launcher pins cloudpickle<3, so it lives in its own venv (about 400 MB).
-.venv-ray/.installed: pyproject.toml
+.venv-ray/.installed: pyproject.toml setup.py
 	$(PYTHON) -m venv .venv-ray
 	.venv-ray/bin/python -m pip install --quiet --upgrade pip
 	.venv-ray/bin/python -m pip install --quiet -e ".[test,parallel,ray]"

@@ -20,10 +20,10 @@ WEEKS = ["2019-06-03", "2019-07-22", "2019-08-05"]
 NO_DRIVERS = "scenario.departure_key=none"
 SETTINGS = [
     ("announcements trusted (`departure_risk=none`), no time preference, the paper's w = 10",
-     ["market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0", "scenario.ev.w=10", NO_DRIVERS]),
-    ("+ time preference 9 c/kWh/h from now", ["market.departure_risk=none", "scenario.ev.w=10", NO_DRIVERS]),
-    ("+ early value, one pooled history (`market.departure_stay_bins_h=[]`)",
-     ["market.departure_stay_bins_h=[]", "scenario.ev.w=10", NO_DRIVERS]),
+     ["information.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0", "scenario.ev.w=10", NO_DRIVERS]),
+    ("+ time preference 9 c/kWh/h from now", ["information.departure_risk=none", "scenario.ev.w=10", NO_DRIVERS]),
+    ("+ early value, one pooled history (`information.departure_stay_bins_h=[]`)",
+     ["information.departure_stay_bins_h=[]", "scenario.ev.w=10", NO_DRIVERS]),
     ("+ the history by announced stay", ["scenario.ev.w=10", NO_DRIVERS]),
     ("+ w = 1", [NO_DRIVERS]),
     ("+ each driver's own history (`scenario.departure_key=auto`: the default)", []),
@@ -31,7 +31,8 @@ SETTINGS = [
     ("default, time preference 6 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=6"]),
     ("default, time preference 12 c/kWh/h", ["scenario.ev.time_preference_c_per_kwh_h=12"]),
     ("real departures given (`departure_info=actual`), no risk, no time preference",
-     ["scenario.departure_info=actual", "market.departure_risk=none", "scenario.ev.time_preference_c_per_kwh_h=0"]),
+     ["scenario.departure_info=actual", "information.departure_risk=none",
+      "scenario.ev.time_preference_c_per_kwh_h=0"]),
     ("real departures given, default otherwise", ["scenario.departure_info=actual"]),
     ("`llf` (announced departures)", ["mechanism=llf"]),
 ]

@@ -38,7 +38,7 @@ RUNS = {
     "paper_sqp": ["mechanism=centralised", "mechanism.solver=sqp"],
     "paper_bb": ["mechanism.price_rule=bb"],
     "paper_fixed_rule": ["mechanism.price_rule=fixed"],
-    "paper_fixed_horizon": ["market.horizon=fixed", "market.horizon_h=6", "scenario.dt_h=0.5"],
+    "paper_fixed_horizon": ["information.horizon=fixed", "information.horizon_h=6", "scenario.dt_h=0.5"],
     "workplace_300": ["scenario=workplace_day", "scenario.n_sessions=300"],
     "workplace_plugs_queue": ["scenario=workplace_day", "scenario.n_plugs=40", "scenario.on_plugs_full=queue"],
     "workplace_plugs_reject": ["scenario=workplace_day", "scenario.n_plugs=40", "mechanism=edf"],

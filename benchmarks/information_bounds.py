@@ -1,6 +1,6 @@
 """What the market would gain from information no online market has, on the JPL weeks where
 ``lagrangian_mpc`` falls below 98 % of ``offline_optimal`` (``python -m benchmarks.information_bounds``,
-about a minute; docs/departures.md quotes the table).
+about two minutes on 2 cores; docs/departures.md quotes the table).
 
 Rows of ``lagrangian_mpc`` (defaults, announced departures) with information taken away or given:
 
@@ -22,15 +22,15 @@ from evsim import limit_blas_threads
 
 limit_blas_threads()
 
-import dataclasses
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from benchmarks.departure_knobs import week_config
 from evsim.departures import DepartureModel
-from evsim.world import World
+from evsim.information import AnnouncedDepartures
 
 # the JPL weeks of docs/departures.md's every-week table below 98 % of offline_optimal
 WEEKS = ["2019-05-06", "2019-06-24", "2019-07-01", "2019-07-08", "2019-07-22", "2019-08-05"]
@@ -53,34 +53,41 @@ class _FixedHistory(DepartureModel):
         return None
 
 
-class KnowsDistribution(World):
+class KnowsDistribution(AnnouncedDepartures):
     """The departure model fitted on the run's own sessions' real overruns by announced stay,
     fixed for the run (no driver's own history: with its own session in it, it would know the
     session's departure)."""
 
-    def __init__(self, scenario, *args, **kwargs):
-        super().__init__(scenario, *args, **kwargs)
-        bins = kwargs.get("departure_stay_bins_h")
-        self.departures = _FixedHistory(self.departure - self.announced, self.announced - self.arrival,
-                                        **({} if bins is None else {"stay_bins_h": bins}))
+    def _departure_model(self, scenario) -> DepartureModel:
+        s = scenario.sessions
+        announced = s["announced_departure_min"].to_numpy(np.int64)
+        return _FixedHistory(s["departure_min"].to_numpy(np.int64) - announced,
+                             announced - s["arrival_min"].to_numpy(np.int64), stay_bins_h=self.stay_bins_h)
 
 
-class KnowsArrivals(World):
-    """Each slot problem's future slots have their limit lowered by ``asap_kw`` (sessions x
-    slots: what each session draws under ``uncontrolled``) summed over the sessions that arrive
-    after the slot's start."""
+class KnowsArrivals(AnnouncedDepartures):
+    """Each slot problem's future slots have their limit lowered by what the sessions that
+    arrive after the slot's start draw there under ``uncontrolled``: the ``ev_slots.parquet`` of
+    the ``uncontrolled_run`` directory (the same scenario under ``mechanism=uncontrolled``)."""
 
-    asap_kw: np.ndarray
+    def __init__(self, uncontrolled_run: str, **announced):
+        super().__init__(**announced)
+        self.uncontrolled_run = uncontrolled_run
 
-    def _problem(self, k: int):
-        problem, rows = super()._problem(k)
-        H = problem.horizon
+    def start(self, scenario) -> None:
+        super().start(scenario)
+        ev = pd.read_parquet(f"{self.uncontrolled_run}/ev_slots.parquet", columns=["ev_id", "slot", "p_kw"])
+        self.asap_kw = np.zeros((len(scenario.sessions), scenario.n_slots))  # sessions x slots [kW]
+        self.asap_kw[ev["ev_id"].to_numpy(), ev["slot"].to_numpy()] = ev["p_kw"].to_numpy()
+
+    def revise(self, problem):
+        H, k = problem.horizon, problem.slot
         coming = self.arrival > k * self.sc.dt_min
         reserve = np.zeros(H)
         drawn = self.asap_kw[coming, k:k + H].sum(axis=0)
         reserve[1:drawn.size] = drawn[1:]  # the slot being cleared keeps its physical limit
         limit = np.maximum(problem.p_l_max_kw - reserve, problem.p_l_min_kw)
-        return dataclasses.replace(problem, p_l_max_kw=limit), rows
+        return problem.replace(p_l_max_kw=limit)
 
 
 def _delivered(job: tuple[str, str]) -> float:
@@ -88,20 +95,17 @@ def _delivered(job: tuple[str, str]) -> float:
     from evsim.app import run
 
     week, row = job
+    here = "benchmarks.information_bounds"
     overrides = {"offline_optimal": ["mechanism=offline_optimal"], "llf": ["mechanism=llf"],
                  "departures": ["scenario.departure_info=actual"],
-                 "no_drivers": ["scenario.departure_key=none"]}.get(row, [])
+                 "no_drivers": ["scenario.departure_key=none"],
+                 "distribution": [f"information._target_={here}.KnowsDistribution"]}.get(row, [])
     with tempfile.TemporaryDirectory() as tmp:
-        world_cls = World
-        if row == "distribution":
-            world_cls = KnowsDistribution
-        elif row == "arrivals":
-            unc = run(week_config("acn_jpl", week, ["mechanism=uncontrolled", "output.ev_slots=true"]), Path(tmp) / "u",
-                      write=False)
-            asap = np.zeros((len(unc.sessions), len(unc.slots)))
-            asap[unc.ev_slots["ev_id"].to_numpy(), unc.ev_slots["slot"].to_numpy()] = unc.ev_slots["p_kw"].to_numpy()
-            world_cls = type("KnowsTheseArrivals", (KnowsArrivals,), {"asap_kw": asap})
-        res = run(week_config("acn_jpl", week, overrides), Path(tmp) / "r", write=False, world_cls=world_cls)
+        if row == "arrivals":
+            run(week_config("acn_jpl", week, ["mechanism=uncontrolled", "output.ev_slots=true"]),
+                Path(tmp) / "u")
+            overrides = [f"information._target_={here}.KnowsArrivals", f"+information.uncontrolled_run={tmp}/u"]
+        res = run(week_config("acn_jpl", week, overrides), Path(tmp) / "r", write=False)
         return float(res.summary["energy_delivered_kwh"])
 
 

@@ -5,13 +5,12 @@ defaults:
   - scenario: paper
   - mechanism: lagrangian_mpc
   - network: single          # the limits below the station's: single | feeders | acn_caltech | acn_jpl
+  - information: announced   # what the market is told of departures and the horizon (conf/information/)
   - _self_
 
 seed: 0
 
 market:
-  horizon: latest_departure   # paper method 2; "fixed" = method 1 with horizon_h
-  horizon_h: 24               # H for "fixed"; an upper bound for "latest_departure" [h]
   initial_price_c_per_kwh: 16.0
   on_solver_failure: fallback # fallback (documented, counted) | stop (clear error)
 

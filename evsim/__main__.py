@@ -129,9 +129,10 @@ config groups (choose with GROUP=OPTION):
   mechanism   {options("mechanism")}   (default lagrangian_mpc)
   scenario    {options("scenario")}   (default paper)
   network     {options("network")}   (default single)
+  information {options("information")}   (default announced: what the market is told)
   +experiment {options("experiment")}
 
-main keys: seed, market.horizon, market.horizon_h, scenario.n_sessions, scenario.duration_h,
+main keys: seed, information.horizon, information.horizon_h, scenario.n_sessions, scenario.duration_h,
   scenario.storage.enabled, scenario.dso.price_series, mechanism.<its parameters>,
   output.figures, output.progress, output.checkpoint_s, hydra.run.dir, hydra.sweep.dir
   (every key, its default and allowed values: docs/config.md)
@@ -163,6 +164,7 @@ def cli() -> None:
     try:
         main()
     except KeyboardInterrupt:  # outside the simulation (composing, writing figures)
+        _release_claimed_run_dir(argv)  # a run that had not started leaves no directory
         print("evsim: interrupted", file=sys.stderr)
         raise SystemExit(130) from None
     except Exception as exc:

@@ -21,15 +21,16 @@ from omegaconf import DictConfig, open_dict
 
 from evsim.config import validate
 from evsim.errors import ConfigError, OutputError, RunInterrupted
-from evsim.formulation import horizon_slots
 from evsim.market import Mechanism
 from evsim.metrics import summarise
+from evsim.outlook import InformationModel
+from evsim.progress import Progress
 from evsim.recorder import Recorder
 from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
-__all__ = ["make_mechanism", "provenance", "run", "run_study"]
+__all__ = ["make_information", "make_mechanism", "provenance", "run", "run_study"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +75,19 @@ def _migrated_target(target: str | None) -> str | None:
     return "evsim." + target
 
 
+def _instantiate(node: DictConfig, key: str):
+    """The object that ``<key>._target_`` names, with the node's other keys as arguments; a bad
+    key or value is one `ConfigError`."""
+    target = node.get("_target_")
+    try:
+        return instantiate(node, _convert_="all")
+    except InstantiationException as exc:
+        cause = exc.__cause__ or exc
+        if isinstance(cause, ConfigError):
+            raise cause from None
+        raise ConfigError(f"{key}._target_={target!r} could not be instantiated: {cause}") from None
+
+
 def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
     """Instantiate the mechanism of ``mechanism._target_``; a bad key is a `ConfigError`."""
     target = _migrated_target(mech_cfg.get("_target_"))
@@ -81,16 +95,19 @@ def make_mechanism(mech_cfg: DictConfig) -> Mechanism:
         mech_cfg = mech_cfg.copy()
         with open_dict(mech_cfg):
             mech_cfg._target_ = target
-    try:
-        mech = instantiate(mech_cfg, _convert_="all")
-    except InstantiationException as exc:
-        cause = exc.__cause__ or exc
-        if isinstance(cause, ConfigError):
-            raise cause from None
-        raise ConfigError(f"mechanism._target_={target!r} could not be instantiated: {cause}") from None
+    mech = _instantiate(mech_cfg, "mechanism")
     if not isinstance(mech, Mechanism):
         raise ConfigError(f"mechanism._target_={target!r} is invalid: it must have a name and clear(problem)")
     return mech
+
+
+def make_information(info_cfg: DictConfig) -> InformationModel:
+    """Instantiate the information model of ``information._target_``; a bad key is a `ConfigError`."""
+    info = _instantiate(info_cfg, "information")
+    if not isinstance(info, InformationModel):
+        raise ConfigError(f"information._target_={info_cfg.get('_target_')!r} is invalid: it must have "
+                          "start(scenario), departed(rows, leave_min), plan(k, rows) and revise(problem)")
+    return info
 
 
 def run_study(cfg: DictConfig, out_dir: str | Path) -> Results:
@@ -160,14 +177,17 @@ def _assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bo
     timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
     slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
     nodes = recorder.nodes_frame()
-    sessions = recorder.sessions
+    every_session = recorder.sessions
+    if every_session is None:
+        raise RuntimeError("the run's sessions were not handed to the recorder (World.finish_sessions)")
+    sessions = every_session
     if partial:
         sessions = sessions[sessions["arrival_min"] < recorder.slots_recorded * scenario.dt_min]
     summary = summarise(slots, sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
                         has_storage=scenario.storage is not None, counts=dict(recorder.counts),
                         treatments=scenario.treatments, nodes=nodes)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
-    return Results(slots=slots, sessions=recorder.sessions.reset_index(), iterations=recorder.iterations_frame(),
+    return Results(slots=slots, sessions=every_session.reset_index(), iterations=recorder.iterations_frame(),
                    ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary, nodes=nodes)
 
 
@@ -211,11 +231,11 @@ class _Checkpoints:
         self.last = time.monotonic()
 
 
-def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: type[World] = World) -> Results:
+def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     """Simulate the configured scenario under the configured mechanism and write its results.
 
-    ``world_cls``: a `World` subclass to simulate with, for studies that change what the market
-    is told (benchmarks/information_bounds.py gives it information no online market has).
+    What the market is told is the configured information model (``information._target_``,
+    `evsim.information`).
 
     A run that is interrupted (Ctrl-C, SIGTERM) or fails keeps the slots computed so far in its
     directory, with an ``INCOMPLETE`` marker that says why and where (``interrupted at slot k of
@@ -234,17 +254,14 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
     scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
     mechanism = make_mechanism(cfg.mechanism)
     out = Path(out_dir)
+    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
+    progress = Progress(scenario.n_slots, cfg.output.progress,
+                        f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
+    world = World(scenario, mechanism, recorder, information=make_information(cfg.information),
+                  initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
+                  on_solver_failure=cfg.market.on_solver_failure, progress=progress)
     if write:
         claim_run_dir(out)  # a directory holding a run, or claimed by another process, is refused
-    m = cfg.market
-    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
-    world = world_cls(scenario, mechanism, recorder, horizon=m.horizon,
-                      horizon_slots=horizon_slots(m.horizon_h, scenario.dt_min),
-                      initial_price_c_per_kwh=m.initial_price_c_per_kwh, departure_risk=m.departure_risk,
-                      departure_stay_bins_h=tuple(m.departure_stay_bins_h),
-                      on_solver_failure=m.on_solver_failure, progress=cfg.output.progress,
-                      progress_label=f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
-    if write:
         world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, recorder, scenario, mechanism, seed)
     try:
         with _sigterm_raises():
@@ -254,7 +271,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True, world_cls: 
         interrupted = isinstance(exc, (KeyboardInterrupt, _Terminated))
         sig = "SIGTERM" if isinstance(exc, _Terminated) else "SIGINT"
         reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
-        world.progress.close()
+        progress.close()
         if write:
             with _signals_wait():  # a second Ctrl-C or SIGTERM does not cut the save short
                 _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)

@@ -14,7 +14,6 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from evsim.departures import DEPARTURE_RISKS
 from evsim.errors import invalid
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH
 from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, unknown_keys
@@ -40,17 +39,8 @@ SCENARIO_SCHEMAS = {"paper": PaperScenarioConfig, "elaad": ElaadScenarioConfig, 
 
 @dataclass
 class MarketConfig:
-    horizon: str = "latest_departure"  # paper method 2; "fixed" is method 1
-    horizon_h: float = 24.0  # H for "fixed"; an upper bound for "latest_departure" [h]
     initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH
     on_solver_failure: str = "fallback"  # or "stop"
-    # early_value: a kWh delivered sooner is worth the unmet energy it avoids should the EV leave
-    # early (pi times the drop in its probability of still being plugged in, learned from the
-    # sessions that ended); none: trust the announcements. Overstays are re-estimated either way.
-    departure_risk: str = "early_value"
-    # the departure model conditions on the announced stay, in bins with these edges [h]
-    # (evsim.departures); []: one pooled history
-    departure_stay_bins_h: list[float] = field(default_factory=lambda: [2.0, 4.0, 6.0, 8.0, 10.0])
 
 
 @dataclass
@@ -93,6 +83,7 @@ class EvsimConfig:
     seed: int = 0
     scenario: Any = None  # typed by its source's schema (evsim.scenario.base)
     mechanism: Any = None
+    information: Any = None  # what the market is told (evsim.information; conf/information/)
     market: MarketConfig = field(default_factory=MarketConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
@@ -150,13 +141,16 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     _check_dso(s.dso)
     if s.storage.enabled:
         _check_storage(s.storage)
-    _check_market(c.market, s.dt_h)
+    _check_market(c.market)
     if c.output.progress not in ("auto", "always", "never"):
         raise invalid("output.progress", c.output.progress, "allowed: auto, always, never")
     _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
     if c.mechanism is None or "_target_" not in c.mechanism:
         raise invalid("mechanism", None if c.mechanism is None else OmegaConf.to_container(c.mechanism),
                     "choose one with mechanism=<name> (a file in conf/mechanism/)")
+    if c.get("information") is None or "_target_" not in c.information:
+        raise invalid("information", None if c.get("information") is None else OmegaConf.to_container(c.information),
+                    "choose one with information=<name> (a file in conf/information/)")
     return c
 
 
@@ -264,19 +258,8 @@ def _check_storage(st) -> None:
     _positive("scenario.storage.rho", st.rho, strict=False)
 
 
-def _check_market(m, dt_h: float) -> None:
-    if m.horizon not in ("latest_departure", "fixed"):
-        raise invalid("market.horizon", m.horizon, "allowed: latest_departure (paper method 2), fixed (method 1)")
-    if (not isinstance(m.horizon_h, (int, float)) or not math.isfinite(m.horizon_h)
-            or m.horizon_h < dt_h * (1 - 1e-9)):
-        raise invalid("market.horizon_h", m.horizon_h,
-                    f"must be a number of hours >= scenario.dt_h={dt_h} (a horizon of 0 slots plans nothing)")
+def _check_market(m) -> None:
     _positive("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
-    if m.departure_risk not in DEPARTURE_RISKS:
-        raise invalid("market.departure_risk", m.departure_risk, "allowed: " + ", ".join(DEPARTURE_RISKS))
-    bins = list(m.departure_stay_bins_h)
-    if any(not (isinstance(b, (int, float)) and b > 0) for b in bins) or bins != sorted(set(bins)):
-        raise invalid("market.departure_stay_bins_h", bins, "increasing positive hours, or [] for one pooled history")
     if m.on_solver_failure not in ("stop", "fallback"):
         raise invalid("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")
 

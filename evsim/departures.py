@@ -41,7 +41,7 @@ import numpy as np
 
 __all__ = ["DEPARTURE_RISKS", "DRIVER_PRIOR_SESSIONS", "STAY_BINS_H", "DepartureModel"]
 
-DEPARTURE_RISKS = ("early_value", "none")  # market.departure_risk
+DEPARTURE_RISKS = ("early_value", "none")  # information.departure_risk
 STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]
 # the weight [sessions] of the group's distribution against a driver's own: on the 16 JPL weeks
 # of the bundled file (benchmarks/departure_knobs.py --all-weeks) 2, 5, 10 and 20 delivered

@@ -15,7 +15,11 @@ from collections.abc import Sequence
 
 from evsim.errors import ConfigError
 
-__all__ = ["composition_error"]
+__all__ = ["MOVED_KEYS", "composition_error"]
+
+# keys that moved, with where they are now (an old override names the new key)
+MOVED_KEYS = {f"market.{k}": f"information.{k}" for k in
+              ("horizon", "horizon_h", "departure_risk", "departure_stay_bins_h")}
 
 
 def _value_of(key: str, overrides: Sequence[str]) -> str | None:
@@ -35,6 +39,8 @@ def _unknown_key(full_key: str, object_type: str | None) -> ConfigError:
     """A key the schema does not have: the keys it has, and the nearest one."""
     from dataclasses import fields, is_dataclass
 
+    if full_key in MOVED_KEYS:
+        return ConfigError(f"{full_key} is now {MOVED_KEYS[full_key]} (what the market is told: conf/information/)")
     prefix, _, name = full_key.rpartition(".")
     allowed: list[str] = []
     schema = _schema(object_type) if object_type else None

@@ -17,8 +17,8 @@ BAD = [
     (["scenario.storage.x0_kwh=300"], "scenario.storage.x0_kwh=300"),
     (["scenario.storage.x0_kwh=-1"], "scenario.storage.x0_kwh=-1"),
     (["scenario.n_sessions=0"], "scenario.n_sessions=0.*0 sessions"),
-    (["market.horizon_h=0"], "market.horizon_h=0"),
-    (["market.horizon_h=0.1"], "market.horizon_h=0.1"),
+    (["information.horizon_h=0"], "information.horizon_h=0"),
+    (["information.horizon_h=0.1"], "information.horizon_h=0.1"),
     (["scenario.duration_h=0.1"], "scenario.duration_h"),
     (["scenario.on_plugs_full=wait"], "scenario.on_plugs_full='wait'"),
     (["market.on_solver_failure=retry"], "market.on_solver_failure='retry'"),
@@ -49,7 +49,8 @@ BAD = [
     (["scenario.evse.pilot=magic"], "scenario.evse.pilot='magic' is invalid: allowed: continuous, deadband, steps"),
     (["scenario.evse.voltage_v=0"], "scenario.evse.voltage_v=0"),
     (["scenario.ev.car_p_max_weights=[1]"], "scenario.ev.car_p_max_weights=\\[1.0\\] is invalid"),
-    (["market.departure_stay_bins_h=[4,2]"], "market.departure_stay_bins_h=\\[4.0, 2.0\\] is invalid: increasing"),
+    (["information.departure_stay_bins_h=[4,2]"],
+     "information.departure_stay_bins_h=\\[4, 2\\] is invalid: increasing"),
     (["network=feeders", "network.nodes.0.limit_share=-1"], "network.nodes\\[0\\].limit_share=-1.0 is invalid"),
 ]
 

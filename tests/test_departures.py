@@ -3,11 +3,14 @@ from sessions that ended, overstays, and the peers' baselines on real data."""
 
 import dataclasses
 import re
+from typing import ClassVar
 
 import numpy as np
 import pytest
 
+from benchmarks.information_bounds import KnowsArrivals, KnowsDistribution
 from evsim.departures import DepartureModel
+from evsim.information import AnnouncedDepartures
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.recorder import Recorder
 from evsim.world import World
@@ -28,7 +31,7 @@ class Recording(LagrangianMPC):
 
 def _problems(sc):
     mech = Recording()
-    World(sc, mech, Recorder(sc)).run()
+    World(sc, mech, Recorder(sc), information=AnnouncedDepartures()).run()
     return mech.seen
 
 
@@ -210,36 +213,55 @@ def test_baselines_order_and_limit(name):
         assert np.all(d.p_kw <= rp.p_max_kw + 1e-12)
 
 
-def test_information_bounds_worlds(compose):
-    """benchmarks/information_bounds.py's worlds, through ``app.run(world_cls=...)``: one fits the
-    departure model on the run's own sessions and never adds to it; the other lowers the future
-    slots' limit by the load still to come, and keeps the slot being cleared at its limit."""
-    from benchmarks.information_bounds import KnowsArrivals, KnowsDistribution
+class _WatchedDistribution(KnowsDistribution):
+    """KnowsDistribution, its history's size kept at the start and at every slot."""
+
+    seen: ClassVar[dict] = {}
+
+    def start(self, scenario):
+        super().start(scenario)
+        self.seen.update(start=self.departures.n, sessions=len(scenario.sessions), later=set())
+
+    def plan(self, k, rows):
+        self.seen["later"].add(self.departures.n)
+        return super().plan(k, rows)
+
+
+class _WatchedArrivals(KnowsArrivals):
+    """KnowsArrivals, each revised problem's limits kept with the number of EVs still to come."""
+
+    limits: ClassVar[list] = []
+
+    def revise(self, problem):
+        revised = super().revise(problem)
+        coming = int(np.sum(self.arrival > problem.slot * self.sc.dt_min))
+        self.limits.append((revised.p_l_max_kw[0], revised.p_l_max_kw[1:], coming))
+        return revised
+
+
+def test_information_bounds_models(compose, tmp_path):
+    """benchmarks/information_bounds.py's information models, named by ``information._target_``:
+    one fits the departure model on the run's own sessions and never adds to it; the other lowers
+    the future slots' limit by the load still to come, and keeps the slot being cleared at its
+    limit."""
+    import pandas as pd
+
     from evsim.app import run
 
     over = ["scenario=acn_jpl", "scenario.date=2019-07-22", "output.figures=false", "output.progress=never"]
-    seen = {}
+    run(compose(*over, f"information._target_={__name__}._WatchedDistribution"), "unused", write=False)
+    seen = _WatchedDistribution.seen
+    assert seen["later"] == {seen["start"]} and seen["start"] == seen["sessions"]
 
-    class Watch(KnowsDistribution):
-        def run(self):
-            seen["n0"] = self.departures.n
-            super().run()
-            seen["n1"], seen["sessions"] = self.departures.n, len(self.arrival)
-    run(compose(*over), "unused", write=False, world_cls=Watch)
-    assert seen["n0"] == seen["n1"] == seen["sessions"]
-
-    limits = []
-
-    class Reserve(KnowsArrivals):
-        asap_kw = None
-
-        def _problem(self, k):
-            if self.asap_kw is None:
-                self.asap_kw = np.full((len(self.arrival), self.sc.n_slots), 10.0)  # every EV 10 kW, always
-            problem, rows = super()._problem(k)
-            coming = int(np.sum(self.arrival > k * self.sc.dt_min))
-            limits.append((problem.p_l_max_kw[0], problem.p_l_max_kw[1:], coming))
-            return problem, rows
-    res = run(compose(*over), "unused", write=False, world_cls=Reserve)
+    # a stand-in uncontrolled run: every EV draws 10 kW in every slot
+    plain = run(compose(*over, "mechanism=uncontrolled"), "unused", write=False)
+    n, n_slots = len(plain.sessions), len(plain.slots)
+    (tmp_path / "u").mkdir()
+    pd.DataFrame({"ev_id": np.repeat(np.arange(n), n_slots), "slot": np.tile(np.arange(n_slots), n),
+                  "p_kw": 10.0}).to_parquet(tmp_path / "u" / "ev_slots.parquet")
+    res = run(compose(*over, f"information._target_={__name__}._WatchedArrivals",
+                      f"+information.uncontrolled_run={tmp_path / 'u'}"), "unused", write=False)
     assert res.summary["slots_over_limit"] == 0
-    assert all(first == 150.0 and np.allclose(rest, max(150.0 - 10.0 * coming, 0.0)) for first, rest, coming in limits)
+    limits = _WatchedArrivals.limits
+    assert limits and all(first == 150.0 and np.allclose(rest, max(150.0 - 10.0 * coming, 0.0))
+                          for first, rest, coming in limits)

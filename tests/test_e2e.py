@@ -116,7 +116,7 @@ def test_real_and_user_traces_run_end_to_end(compose, tmp_path, scenario):
                        "b,2024-03-04T09:00:00Z,2024-03-04T17:30:00Z,30,11\n")
         extra = [f"scenario.path={csv}", "scenario.date=2024-03-04"]
     res = run(compose(f"scenario={scenario}", *extra, "output.figures=false", "output.progress=never",
-                      "market.horizon=fixed", "market.horizon_h=12"), tmp_path / "run")
+                      "information.horizon=fixed", "information.horizon_h=12"), tmp_path / "run")
     s = res.summary
     assert s["sessions_arrived"] >= 2 and s["slots_not_converged"] == 0 and s["slots_over_limit"] == 0
     assert_energy_physical(res.sessions)

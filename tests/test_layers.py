@@ -99,3 +99,15 @@ def test_the_test_reads_the_imports_it_should():
     assert "evsim.app" in graph["evsim.__main__"] and "evsim.results" in graph["evsim.__main__"]
     assert "evsim.app" in graph["evsim.studies.common"]
     assert "evsim.solvers.ipm" in graph["evsim.solvers.central"]
+
+
+def test_the_world_only_simulates():
+    """What the market is told is the information model's: the world imports no departure or
+    information code (it is handed a model), and the information model never imports the world."""
+    edges = _project_edges(_imports())
+    world = {m for m in edges if _is(m, ("evsim.world",))}
+    for mod in world:
+        bad = sorted(t for t in edges[mod] if _is(t, ("evsim.departures", "evsim.information")))
+        assert not bad, f"{mod} imports {bad}: the world asks its information model, it does not hold one"
+    assert not any(_is(t, ("evsim.world", "simpy")) for t in edges["evsim.information"])
+    assert "evsim.departures" in edges["evsim.information"]  # the walker sees the model's own imports

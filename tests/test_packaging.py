@@ -39,3 +39,18 @@ def test_the_wheel_holds_configs_plugins_studies_and_data(wheel):
         assert f"evsim/studies/templates/{f.name}" in names
     assert {"evsim/conf/config.yaml", "evsim/data/jpl_2019-05-01_2019-08-31.csv.gz",
             "evsim/data/nl_day_ahead_2023.csv", "evsim/studies/paper_figures.py"} <= names
+
+
+def test_every_module_config_and_template_of_the_tree_is_in_the_wheel(wheel):
+    """The package list is found (setup.py), so a new folder cannot be left out of the wheel."""
+    names = set(wheel)
+    roots = {"evsim": "evsim", "conf": "evsim/conf", "mechanisms": "evsim/mechanisms", "studies": "evsim/studies"}
+    missing = []
+    for folder, package in roots.items():
+        for path in (ROOT / folder).rglob("*"):
+            if path.suffix in (".py", ".yaml", ".md", ".csv") and "__pycache__" not in path.parts:
+                name = f"{package}/{path.relative_to(ROOT / folder).as_posix()}"
+                if name not in names:
+                    missing.append(name)
+    assert missing == []
+

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from evsim.analysis import load_sweep
 from evsim.app import run
 from evsim.errors import OutputError, RunInterrupted, SolverError
+from evsim.information import AnnouncedDepartures
 from evsim.market import Plan, objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
@@ -85,7 +86,7 @@ def test_world_invariants_for_every_mechanism(t, m):
         import dataclasses
         sc = dataclasses.replace(sc, storage=StorageState(50.0, 50.0, 100.0, -40.0, 40.0))
     rec = Recorder(sc)
-    World(sc, MECHS[m](), rec).run()
+    World(sc, MECHS[m](), rec, information=AnnouncedDepartures()).run()
     s, ev, slots = rec.sessions, rec.ev_slots_frame(), rec.slots_frame()
     assert_energy_physical(s, run_end_min=16 * 15)
     merged = ev.merge(s.reset_index(), on="ev_id")
@@ -121,7 +122,7 @@ def _sessions():
 
 def test_solver_fault_falls_back_and_is_counted():
     rec = Recorder(_sessions())
-    World(_sessions(), Broken(), rec, on_solver_failure="fallback").run()
+    World(_sessions(), Broken(), rec, on_solver_failure="fallback", information=AnnouncedDepartures()).run()
     slots = rec.slots_frame()
     assert slots["fallback"].tolist() == [k == 3 for k in range(12)]
     assert rec.counts["slots_fallback"] == 1
@@ -130,15 +131,17 @@ def test_solver_fault_falls_back_and_is_counted():
 
 def test_solver_fault_stops_with_a_clear_error():
     with pytest.raises(SolverError, match=r"slot 3"):
-        World(_sessions(), Broken(), Recorder(_sessions()), on_solver_failure="stop").run()
+        World(_sessions(), Broken(), Recorder(_sessions()), on_solver_failure="stop",
+              information=AnnouncedDepartures()).run()
 
 
 def test_non_convergence_stops_with_a_clear_error_when_asked():
     mech = LagrangianMPC(price_rule="fixed", step_size=1e-6, max_iter=2)
     with pytest.raises(SolverError, match=r"did not converge.*slot"):
-        World(_sessions(), mech, Recorder(_sessions()), on_solver_failure="stop").run()
+        World(_sessions(), mech, Recorder(_sessions()), on_solver_failure="stop",
+              information=AnnouncedDepartures()).run()
     rec = Recorder(_sessions())
-    World(_sessions(), mech, rec, on_solver_failure="fallback").run()
+    World(_sessions(), mech, rec, on_solver_failure="fallback", information=AnnouncedDepartures()).run()
     assert rec.counts["slots_not_converged"] > 0
 
 
@@ -223,13 +226,19 @@ def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
     assert part.sessions["delivered_kwh"].sum() == pytest.approx(part.slots["energy_delivered_kwh"].sum())
 
 
+def _as_in_a_terminal():
+    """A run started from a terminal gets Ctrl-C; one started in the background of a shell (a
+    suite run with ``make test &``) inherits SIGINT ignored, and so would the run under test."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_cli_interrupt_keeps_the_slots_computed(tmp_path, sig, code):
     out = tmp_path / "job"
     proc = subprocess.Popen([sys.executable, "-m", "evsim", "scenario=workplace_day", "scenario.n_sessions=3000",
                              "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never"],
                             cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_as_in_a_terminal)
     try:
         deadline = time.time() + 120
         while not (out / "slots.parquet").exists() and not (out / "INCOMPLETE").exists():
@@ -252,6 +261,24 @@ def test_cli_interrupt_keeps_the_slots_computed(tmp_path, sig, code):
     assert part.slots["slot"].tolist() == list(range(k)) and part.summary["incomplete"] == reason
     with pytest.raises(IncompleteRunError):
         load(out)
+
+
+def test_ctrl_c_before_the_run_started_leaves_no_directory(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while Hydra composes (the explicit run directory already claimed): no directory
+    with a stale claim is left behind to refuse the next run into it."""
+    import evsim.__main__ as entry
+
+    out = tmp_path / "run"
+
+    def composing():
+        assert (out / "INCOMPLETE").exists()  # claimed by this process
+        raise KeyboardInterrupt
+    monkeypatch.setattr(entry, "main", composing)
+    monkeypatch.setattr(sys, "argv", ["evsim", f"hydra.run.dir={out}"])
+    with pytest.raises(SystemExit) as stop:
+        entry.cli()
+    assert stop.value.code == 130 and capsys.readouterr().err.strip() == "evsim: interrupted"
+    assert not out.exists()
 
 
 def test_a_full_disk_is_one_error_and_the_marker_names_it(compose, tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ OVER_LIMIT = {
     "module evsim/agents/ev.py": 541,
     "class evsim/agents/ev.py:EvFleet": 370,
     "function evsim/agents/ev_kernel.py:roots": 110,
-    "function evsim/app.py:run": 76,
+    "function evsim/app.py:run": 73,
     "module evsim/market.py": 404,
     "function evsim/market.py:_check": 61,
     "function evsim/metrics.py:summarise": 84,
@@ -139,6 +139,8 @@ def test_rooms_stay_within_their_size():
     assert grown == {}, "grown since the list was made: (was, now)"
     within = sorted(k for k in OVER_LIMIT if sizes.get(k, 0) <= LIMITS[k.split()[0]])
     assert within == [], "within the limit now: take them off OVER_LIMIT"
+    shrunk = {k: (n, sizes[k]) for k, n in OVER_LIMIT.items() if k in sizes and sizes[k] < n}
+    assert shrunk == {}, "shrunk: lower OVER_LIMIT to the size now (was, now), so that it cannot grow back"
 
 
 # a word of 7-40 hex digits with a letter and a digit in it (a commit, short or long), not 0x...

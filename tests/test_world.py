@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from evsim.app import run
+from evsim.information import AnnouncedDepartures
 from evsim.market import SlotDecision, SlotDiagnostics
 from evsim.recorder import Recorder
 from evsim.scenario import SESSION_COLUMNS, Scenario
@@ -44,7 +45,7 @@ class FullPower:
 def simulate(sc, mech=None):
     mech = mech or FullPower()
     rec = Recorder(sc)
-    World(sc, mech, rec).run()
+    World(sc, mech, rec, information=AnnouncedDepartures()).run()
     return rec, mech
 
 
