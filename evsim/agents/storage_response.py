@@ -6,7 +6,6 @@ for a problem with storage (scipy.sparse costs 0.1 s to import)."""
 from __future__ import annotations
 
 import numpy as np
-import piqp
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -14,7 +13,7 @@ import scipy.sparse.linalg as spla
 from evsim.errors import SolverError
 from evsim.formulation import storage_qp
 from evsim.market import SlotProblem
-from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus, configure, status_of
+from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
 
 __all__ = ["StorageResponse"]
 
@@ -119,7 +118,7 @@ class _ClearingQP:
     """The QP of `DsoAgent.clearing_prices` with storage, in ``[z (3H); w (H); s_lo (H); s_hi
     (H)]``, built once per slot: between rounds only the prices, the load and the curvature's
     Cholesky factor ``L`` change, so PIQP is set up once and then updated in place (the factor's
-    lower triangle is one fixed block of the constraint matrix)."""
+    lower triangle is one fixed block of the constraint matrix; `ParametricQP.update`)."""
 
     def __init__(self, dso: dict, H: int):
         n = 3 * H
@@ -150,7 +149,7 @@ class _ClearingQP:
         self.x_l = np.concatenate([dso["x_l"], np.full(H, -np.inf), np.zeros(2 * H)])
         self.x_u = np.concatenate([dso["x_u"], np.full(3 * H, np.inf)])
         self.b_dyn = dso["b"]
-        self.solver = None
+        self.qp: ParametricQP | None = None
 
     def solve(self, c_z: np.ndarray, lam, load, L, lo, hi) -> np.ndarray | None:
         """``w`` at the optimum (None where PIQP does not solve); ``c_z`` the storage QP's linear term."""
@@ -159,13 +158,14 @@ class _ClearingQP:
         self.A.data[:] = self._vals[self._order]
         c = np.concatenate([c_z, np.zeros(H), lam - lo, hi - lam])
         b = np.concatenate([self.b_dyn, -np.asarray(load, dtype=np.float64)])
-        if self.solver is None:
-            self.solver = piqp.SparseSolver()
-            configure(self.solver, _MODEL_QP_EPS[0], _MODEL_QP_EPS[1], 250, assume_feasible=True)
-            self.solver.setup(sp.triu(self.P, format="csc"), c, self.A, b, self.G, self.h_l, self.h_u, self.x_l,
-                              self.x_u)
+        if self.qp is None:
+            self.qp = ParametricQP(QP(P=self.P, c=c, A=self.A, b=b, G=self.G, h_l=self.h_l, h_u=self.h_u,
+                                      x_l=self.x_l, x_u=self.x_u),
+                                   eps_abs=_MODEL_QP_EPS[0], eps_rel=_MODEL_QP_EPS[1], assume_feasible=True)
+            result = self.qp.solve()
         else:
-            self.solver.update(c=c, A=self.A, b=b)
-        if status_of(self.solver.solve()) is not SolverStatus.SOLVED:
+            self.qp.update(c=c, A=self.A, b=b)
+            result = self.qp.solve()
+        if result.status is not SolverStatus.SOLVED:
             return None
-        return np.array(self.solver.result.x[self.n:self.n + H])
+        return result.x[self.n:self.n + H]

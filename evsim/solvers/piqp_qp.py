@@ -19,7 +19,7 @@ from evsim.errors import ProblemError
 __all__ = ["QP", "RETRY_LOOSENING", "ParametricQP", "QPResult", "SolverStatus", "configure", "status_of"]
 
 # a solve that stalls (max_iter_reached, numerics) is solved again once with tolerances this much
-# looser: the one retry policy of every PIQP solve in evsim
+# looser (`ParametricQP`: the one retry policy of every PIQP solve in evsim)
 RETRY_LOOSENING = 100.0
 
 
@@ -137,54 +137,79 @@ def _vec(v):
 
 
 class ParametricQP:
-    """A QP set up once (PIQP's sparse solver, or its dense one with ``dense``); only the linear
-    term ``c`` changes between solves. ``P`` and the constraint matrices may be dense arrays or
-    scipy-sparse; the sparse solver pays where they are banded (the DSO's storage QP in its
-    state variables: about 14x faster than the same QP dense in ``[P_l; P_s]``)."""
+    """A QP set up once (PIQP's sparse solver, or its dense one with ``dense``); between solves
+    its linear term ``c``, its Hessian ``P`` and equality rows ``A`` (each with the sparsity
+    pattern it was set up with) and ``b`` may change (`update`). ``P`` and the constraint
+    matrices may be dense arrays or scipy-sparse; the sparse solver pays where they are banded
+    (the DSO's storage QP in its state variables: about 14x faster than the same QP dense in
+    ``[P_l; P_s]``).
+
+    The one retry policy of every PIQP solve in evsim: a solve that stalls (``max_iter_reached``,
+    ``numerics``) is solved again once, from scratch, with tolerances `RETRY_LOOSENING` times
+    looser and PIQP's own duality-gap test; `retries` counts them and `iterations` counts the
+    interior-point iterations of every solve, retries included."""
 
     def __init__(self, qp: QP, *, eps_abs: float = 1e-9, eps_rel: float = 1e-10, max_iter: int = 250,
                  assume_feasible: bool = False, dense: bool = False):
-        import scipy.sparse as sp  # here, not at the top: 0.1 s of start-up that runs without QPs skip
-
         qp.check()
         self._dense = dense
-        self._eps = (eps_abs, eps_rel, max_iter, assume_feasible)
-        self._solver = self._new_solver(eps_abs, eps_rel)
-
-        def matrix(m, upper=False):
-            if m is None:
-                return None
-            if dense:
-                m = m.toarray() if sp.issparse(m) else np.asarray(m, dtype=np.float64)
-                return np.asfortranarray(np.triu(m) if upper else m, dtype=np.float64)
-            m = sp.csc_matrix(m, dtype=np.float64)
-            return sp.triu(m, format="csc") if upper else m
-
+        self._settings = (eps_abs, eps_rel, max_iter, assume_feasible)
         self.data = dict(  # the matrices and bounds as given to PIQP (read them, do not change them)
-            P=matrix(qp.P, upper=True), c=_vec(qp.c), A=matrix(qp.A), b=_vec(qp.b), G=matrix(qp.G),
-            h_l=_vec(qp.h_l), h_u=_vec(qp.h_u), x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
+            P=self._matrix(qp.P, upper=True), c=_vec(qp.c), A=self._matrix(qp.A), b=_vec(qp.b),
+            G=self._matrix(qp.G), h_l=_vec(qp.h_l), h_u=_vec(qp.h_u), x_l=_vec(qp.x_l), x_u=_vec(qp.x_u),
         )
+        self._solver = self._new_solver(eps_abs, eps_rel, gap_default=False)
         self._solver.setup(**self.data)
-        self._c = self.data["c"]
         self.retries = 0
+        self.iterations = 0
         self.n = qp.n
 
-    def _new_solver(self, eps_abs: float, eps_rel: float):
+    def _matrix(self, m, upper: bool = False):
+        import scipy.sparse as sp  # here, not at the top: 0.1 s of start-up that runs without QPs skip
+
+        if m is None:
+            return None
+        if self._dense:
+            m = m.toarray() if sp.issparse(m) else np.asarray(m, dtype=np.float64)
+            return np.asfortranarray(np.triu(m) if upper else m, dtype=np.float64)
+        m = sp.csc_matrix(m, dtype=np.float64)
+        return sp.triu(m, format="csc") if upper else m
+
+    def _new_solver(self, eps_abs: float, eps_rel: float, *, gap_default: bool):
         solver = piqp.DenseSolver() if self._dense else piqp.SparseSolver()
-        configure(solver, eps_abs, eps_rel, self._eps[2], self._eps[3])
+        configure(solver, eps_abs, eps_rel, self._settings[2], self._settings[3], gap_default=gap_default)
         return solver
 
-    def solve(self, c: np.ndarray | None = None) -> QPResult:
-        """Solve (with a new linear term); a stalled solve is retried once 100x looser."""
+    def update(self, *, P=None, c: np.ndarray | None = None, A=None, b: np.ndarray | None = None) -> None:
+        """New values of ``P`` or ``A`` (the sparsity pattern they were set up with), ``c`` or ``b``,
+        given to PIQP in one update."""
+        changed = {}
+        if P is not None:
+            changed["P"] = self._matrix(P, upper=True)
         if c is not None:
-            if np.shape(c) != (self.n,):
-                raise ProblemError(f"c has shape {np.shape(c)}, expected ({self.n},)")
-            self._c = _vec(c)
-            self._solver.update(c=self._c)
+            changed["c"] = _vec(c)
+        if A is not None:
+            changed["A"] = self._matrix(A)
+        if b is not None:
+            changed["b"] = _vec(b)
+        for name, value in changed.items():
+            if np.shape(value) != np.shape(self.data[name]):
+                raise ProblemError(f"{name} has shape {np.shape(value)}, expected {np.shape(self.data[name])}")
+        if changed:
+            self.data.update(changed)
+            self._solver.update(**changed)
+
+    def solve(self, c: np.ndarray | None = None) -> QPResult:
+        """Solve (with a new linear term); a stalled solve is retried once, looser."""
+        if c is not None:
+            self.update(c=c)
         res = _result(self._solver, self._solver.solve())
+        self.iterations += res.iterations
         if res.status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
-            loose = self._new_solver(self._eps[0] * RETRY_LOOSENING, self._eps[1] * RETRY_LOOSENING)
-            loose.setup(**{**self.data, "c": self._c})
+            eps_abs, eps_rel = self._settings[0], self._settings[1]
+            loose = self._new_solver(eps_abs * RETRY_LOOSENING, eps_rel * RETRY_LOOSENING, gap_default=True)
+            loose.setup(**self.data)
             res = _result(loose, loose.solve())
+            self.iterations += res.iterations
             self.retries += 1
         return res

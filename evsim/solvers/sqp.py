@@ -15,7 +15,8 @@ load ``P_l`` and (with storage) the storage power ``P_s``. The objective is the 
 
 The log utility is handled exactly by sequential quadratic programming: at the current point
 ``p`` the utility is replaced by its second-order expansion (curvature ``w / (1 + p)^2``), the
-QP is solved with PIQP's ``SparseSolver`` (pattern fixed, only values updated), and a line
+QP is solved with PIQP's sparse solver (`evsim.solvers.piqp_qp.ParametricQP`: pattern fixed,
+only values updated, the one retry policy), and a line
 search on the true objective takes the step. Every iterate after the first is feasible, and at
 the fixed point the QP's multipliers are the true problem's: the balance multipliers are the
 prices ``lambda_tau = 2 a g_tau + b_tau`` (+ storage terms).
@@ -29,12 +30,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import piqp
 import scipy.sparse as sp
 
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import storage_qp_blocks
-from evsim.solvers.piqp_qp import RETRY_LOOSENING, SolverStatus, configure, status_of
+from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
 from evsim.solvers.problem import SolveOptions, WelfareProblem, WelfareSolution
 
 __all__ = ["solve_welfare_sqp"]
@@ -152,16 +152,6 @@ class _Structure:
         return wp.welfare_c(P, z[self.i_u:self.i_u + wp.n_ev], z[self.i_l:self.i_l + wp.horizon], p_s)
 
 
-def _new_solver(eps_abs, eps_rel, max_iter, gap_default=False):
-    """A sparse PIQP solver with evsim's settings (`evsim.solvers.piqp_qp.configure`). Every
-    welfare problem is feasible by construction (u absorbs any request) and bounded, so
-    infeasibility detection is off; the objective is large (the unmet-energy penalty) next to the
-    curves' marginal terms, so the duality-gap test is tied to the tolerances."""
-    solver = piqp.SparseSolver()
-    configure(solver, eps_abs, eps_rel, max_iter, assume_feasible=True, gap_default=gap_default)
-    return solver
-
-
 # requests below this are set aside (p = 0, the request unmet, at most pi * 1e-6 c per EV): energy
 # rows whose feasible powers are that small stall PIQP's interior point (seen at 1e-11..2e-8 kWh,
 # the rounding left of requests that a slot nearly met)
@@ -193,34 +183,24 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     # start: each EV spreads its request evenly over its window (curvature point only)
     win = np.maximum(wp.end - wp.start, 1)
     p = np.clip(wp.e_kwh / (wp.eta * wp.dt_h * win), wp.p_min_kw, wp.p_max_kw)[s.ev_of]
-    solver = _new_solver(eps_abs, eps_rel, qp_max_iter)
-    P0 = s.P(p)
-    solver.setup(P=P0, c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
+    # every welfare problem is feasible by construction (u absorbs any request) and bounded:
+    # infeasibility detection is off (`evsim.solvers.piqp_qp.configure`)
+    qp = ParametricQP(QP(P=s.P(p), c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u),
+                      eps_abs=eps_abs, eps_rel=eps_rel, max_iter=qp_max_iter, assume_feasible=True)
     z = None
     f = -np.inf
-    qp_iters = 0
     converged = False
     it = 0
-    retries = 0
     y = np.zeros(n + H)
     for it in range(1, max_iter + 1):
         if it > 1:
-            solver.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
-        status = status_of(solver.solve())
-        qp_iters += int(solver.result.info.iter)
-        if status in (SolverStatus.MAX_ITER, SolverStatus.NUMERICS):
-            # tight tolerances can stall the interior point: retry this step 100x looser
-            solver = _new_solver(eps_abs * RETRY_LOOSENING, eps_rel * RETRY_LOOSENING, qp_max_iter, gap_default=True)
-            zp = z[:s.m] if z is not None else p
-            solver.setup(P=s.P(zp), c=s.c(zp), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u)
-            status = status_of(solver.solve())
-            qp_iters += int(solver.result.info.iter)
-            retries += 1
-        if status is not SolverStatus.SOLVED:
+            qp.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
+        result = qp.solve()
+        if result.status is not SolverStatus.SOLVED:
             raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
-                              status=status.value, slot=wp.slot, n_ev=n)
-        z_qp = np.array(solver.result.x)
-        y = np.array(solver.result.y)
+                              status=result.status.value, slot=wp.slot, n_ev=n)
+        z_qp = result.x
+        y = result.y
         if z is None:
             z, f = z_qp, s.objective(z_qp)
             continue
@@ -251,10 +231,10 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     node_price = None
     if wp.nodes is not None:
         node_price = np.zeros(wp.nodes.n_nodes * H)
-        node_price[s.node_rows] = np.array(solver.result.z_u)[s.i_nodes:]
+        node_price[s.node_rows] = result.z_u[s.i_nodes:]
         node_price = node_price.reshape(wp.nodes.n_nodes, H)
     return WelfareSolution(
         p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
-        nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp_iters,
-        balance_residual_kw=res, converged=converged, retries=retries, node_price=node_price,
+        nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp.iterations,
+        balance_residual_kw=res, converged=converged, retries=qp.retries, node_price=node_price,
     )
