@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml setup.py
 run: $(STAMP)
 	$(PY) -m evsim $(ARGS)
 
-# the default suite (no scale tests, no whole-study page checks, no network), its 15 slowest tests listed
+# the default suite (no scale tests, no whole-study page checks, no network) on every core
+# (pytest-xdist), its 15 slowest tests listed
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=15 $(ARGS)
+	$(PY) -m pytest -q -n auto --dist worksteal --durations=15 $(ARGS)
 
 # ruff (its rules in pyproject.toml) and mypy over evsim/ and mechanisms/; .pre-commit-config.yaml runs the same
 lint: $(STAMP)
@@ -29,7 +30,7 @@ lint: $(STAMP)
 
 # everything: the default suite, the scale tests and the wheel build (slow), the page checks (pages)
 test-all: $(STAMP)
-	$(PY) -m pytest -q --durations=15 -m "slow or pages or not (slow or pages)" $(ARGS)
+	$(PY) -m pytest -q -n auto --dist worksteal --durations=15 -m "slow or pages or not (slow or pages)" $(ARGS)
 
 # the generated pages re-run by their commands and checked at the solvers' precision (evsim/precision.py)
 test-pages: $(STAMP)

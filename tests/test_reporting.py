@@ -2,6 +2,7 @@
 figures (a line against the one number swept, labelled bars, whiskers said), the node and load
 figures (slots over the limit shaded, one price scale), and the precision of page checks."""
 
+import json
 import os
 import subprocess
 import sys
@@ -37,6 +38,8 @@ def test_a_sweep_says_which_job_a_progress_line_is(tmp_path):
 
 
 def test_a_study_counts_its_sub_runs_and_ends_with_its_own_line(tmp_path):
+    """The paper-figures study, shortened, through the CLI: its account of the sub-runs, then its
+    figures, numbers and page."""
     out = tmp_path / "study"
     r = _evsim("+experiment=paper_figures", "scenario.duration_h=4", "scenario.arrival_window_h=[0,2]",
                "scenario.dwell_h=[1,2]", "scenario.n_sessions=8", "experiment.docs_dir=null",
@@ -51,6 +54,18 @@ def test_a_study_counts_its_sub_runs_and_ends_with_its_own_line(tmp_path):
     last = r.stdout.strip().splitlines()[-1]
     assert last == (f"evsim: study paper_figures: {n_runs} runs in {out / 'runs'}; "
                     f"its page, numbers and figures in {out}")
+    names = {p.name for p in (out / "figures").glob("*.png")}
+    assert {"paper_fig1_no_storage.png", "paper_fig2_storage.png", "paper_fig3_net_power_soc.png",
+            "paper_convergence.png", "real_day_prices.png"} <= names
+    n = json.loads((out / "numbers.json").read_text())
+    assert n["slots_over_limit_controlled"] == 0
+    assert n["demand_minus_offer_max_kw_no_storage"] < 0.01
+    assert n["max_load_gap_lagrangian_vs_centralised_kw"] < 1e-3
+    assert set(n["real_day"]) == {"uncontrolled", "lagrangian_mpc", "lagrangian_mpc, time preference 0"}
+    doc = (out / "paper_reproduction.md").read_text()
+    assert "Figure 1" in doc and "1/5" in doc
+    for sub in ("uncontrolled_no_storage", "lagrangian_storage", "real_day_lagrangian_mpc"):
+        assert (out / "runs" / sub / "summary.json").is_file()
 
 
 @pytest.fixture

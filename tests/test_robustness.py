@@ -236,15 +236,16 @@ def _as_in_a_terminal():
 def test_cli_interrupt_keeps_the_slots_computed(tmp_path, sig, code):
     out = tmp_path / "job"
     proc = subprocess.Popen([sys.executable, "-m", "evsim", "scenario=workplace_day", "scenario.n_sessions=3000",
-                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never"],
+                             "mechanism=centralised", f"hydra.run.dir={out}", "output.progress=never",
+                             "output.checkpoint_s=0.5"],
                             cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=_as_in_a_terminal)
     try:
         deadline = time.time() + 120
-        while not (out / "slots.parquet").exists() and not (out / "INCOMPLETE").exists():
+        while not (out / "slots.parquet").exists():  # its first checkpoint: some slots computed
             assert time.time() < deadline and proc.poll() is None, "run did not start"
             time.sleep(0.05)
-        time.sleep(1.5)
+        time.sleep(0.5)
         assert proc.poll() is None, "the run finished before it could be interrupted"
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
@@ -340,13 +341,29 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["seed=[1"], "cannot read the override 'seed=[1'"),
     (["-m", "mechanism=edf,lagrangian_mcp", "hydra.sweep.dir={tmp}/sweep"], "(did you mean lagrangian_mpc?)"),
 ])
-def test_cli_errors_are_one_line(tmp_path, args, match):
+def test_cli_errors_are_one_line(tmp_path, args, match, monkeypatch, capsys):
+    """Through the console script's function (`evsim.__main__.cli`, what ``evsim`` calls), in
+    this process: the interpreter's start-up is the same for every case, and the first case
+    runs it as a separate ``python -m evsim`` too."""
+    import evsim.__main__ as entry
+
     (tmp_path / "afile").write_text("")
     out = tmp_path / "run"
-    res = _cli(*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}", cwd=tmp_path)
-    assert res.returncode == 2
-    assert len(res.stderr.strip().splitlines()) == 1 and match in res.stderr, res.stderr
-    assert res.stderr.startswith("evsim: error: ") and not out.exists()  # nothing left behind
+    argv = [*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}", "output.progress=never",
+            "output.figures=false"]
+    if args == ["seed=-1"]:
+        res = _cli(*argv, cwd=tmp_path)
+        code, err = res.returncode, res.stderr
+    else:
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(sys, "argv", ["evsim", *argv])
+        monkeypatch.setenv("HYDRA_FULL_ERROR", "0")  # (cli sets it; restored after the test)
+        with pytest.raises(SystemExit) as stop:
+            entry.cli()
+        code, err = stop.value.code, capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and match in err, err
+    assert err.startswith("evsim: error: ") and not out.exists()  # nothing left behind
 
 
 def test_version_and_help_are_evsims():

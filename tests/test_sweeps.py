@@ -32,7 +32,11 @@ def _files(root):
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+# a second launcher for the same preset: make test-all (the joblib launcher's own tests stay in make test)
+SECOND_LAUNCHER = pytest.param("joblib", marks=pytest.mark.slow)
+
+
+@pytest.mark.parametrize("launcher", ["basic", SECOND_LAUNCHER])
 def test_compare_mechanisms_preset(tmp_path, launcher):
     extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
     frame = _multirun(tmp_path, "+experiment=compare_mechanisms", "seed=0,1", *SHORT, *extra)
@@ -45,6 +49,7 @@ def test_compare_mechanisms_preset(tmp_path, launcher):
     assert lag["peak_load_kw"].to_numpy() == pytest.approx(cen["peak_load_kw"].to_numpy(), abs=1e-3)
 
 
+@pytest.mark.slow  # an optional launcher (evsim[slurm]): make test-all
 def test_submitit_local_launcher(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     frame = _multirun(tmp_path, "mechanism=uncontrolled,lagrangian_mpc", *SHORT, "hydra/launcher=submitit_local",
@@ -53,13 +58,16 @@ def test_submitit_local_launcher(tmp_path):
 
 
 def test_joblib_is_deterministic(tmp_path):
-    a = _multirun(tmp_path / "a", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT, "hydra/launcher=joblib")
-    b = _multirun(tmp_path / "b", "mechanism=lagrangian_mpc", "seed=3,4", *SHORT)
+    """The same jobs in joblib's workers and in the sweep's process give the same numbers."""
+    small = ["scenario.n_sessions=15", "scenario.duration_h=6", "scenario.start_hour=6", "output.progress=never",
+             "output.figures=false"]
+    a = _multirun(tmp_path / "a", "mechanism=lagrangian_mpc", "seed=3,4", *small, "hydra/launcher=joblib")
+    b = _multirun(tmp_path / "b", "mechanism=lagrangian_mpc", "seed=3,4", *small)
     cols = ["seed", "peak_load_kw", "social_welfare_eur", "price_std_c_per_kwh"]
     assert a.sort_values("seed")[cols].reset_index(drop=True).equals(b.sort_values("seed")[cols].reset_index(drop=True))
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("launcher", ["basic", SECOND_LAUNCHER])
 def test_a_failing_job_does_not_abort_the_sweep_but_fails_it(tmp_path, launcher):
     """The other jobs run to the end; the sweep exits 1 and names the failed job and its reason."""
     extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
@@ -125,7 +133,7 @@ def test_two_runs_into_one_run_dir_at_once_leave_the_winner_whole(tmp_path):
     assert load(out).summary["seed"] == winner
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("launcher", ["basic", SECOND_LAUNCHER])
 @pytest.mark.parametrize("preset,short,jobs", [
     ("scaling", ["scenario.n_sessions=20,40", "scenario.duration_h=12", "scenario.start_hour=6"], 4),
     ("storage_sensitivity", ["scenario.storage.capacity_kwh=100,400", "seed=0", "scenario.duration_h=6",
@@ -196,7 +204,8 @@ def _descendants_of(pid):
 
 
 @pytest.mark.parametrize(("launcher", "how"), [
-    ("joblib", "ctrl_c"), ("joblib", "sigterm_to_the_sweep"), ("submitit_local", "sigterm_to_the_sweep"),
+    ("joblib", "ctrl_c"), ("joblib", "sigterm_to_the_sweep"),
+    pytest.param("submitit_local", "sigterm_to_the_sweep", marks=pytest.mark.slow),
     pytest.param("ray", "ctrl_c", marks=pytest.mark.ray),
     pytest.param("ray", "sigterm_to_the_sweep", marks=pytest.mark.ray)])
 def test_an_interrupted_sweep_keeps_each_jobs_slots(tmp_path, launcher, how):
