@@ -243,7 +243,7 @@ def test_node_prices_meet_the_centralised_optimum(seed, n, H, kind, storage, par
     """Against centralised on random trees and phase-like networks, with the paper's storage
     (200 kWh, +-100 kW) also behind a station of a few EVs, where it must discharge far more than
     they can take (docs/network.md). ``w_one``: the ACN drivers' w = 1, whose curves go from full
-    power to none within 1 c/kWh (`LagrangianMPC._projected_newton`'s secants)."""
+    power to none within 1 c/kWh (`lagrangian_mpc.node_prices.projected_newton`'s secants)."""
     rng = np.random.default_rng(seed)
     pb = random_slot_problem(rng, n, H, storage=storage, station_limit="binding", partial_fraction=partial)
     pb = pb.replace(nodes=_random_nodes(rng, pb, kind), **({"w": np.ones(n)} if w_one else {}))
@@ -347,14 +347,14 @@ def test_the_node_price_loop_converges_where_the_dual_s_rounding_hides_a_step(mo
     1e-11 of D): the Armijo test cannot confirm it. With the dual made to round at 1e-10 of
     itself, every slot still converges to the centralised optimum (without the rule, 2 of
     these 40 stalled)."""
-    import evsim.mechanisms.lagrangian_mpc as lmpc
-    exact = lmpc._PriceLoop.dual
+    from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+    exact = PriceLoop.dual
 
     def rounded(self, y, fleet, offer):
         D = exact(self, y, fleet, offer)
         return D + 1e-10 * abs(D) * np.sin(1e7 * float(np.sum(y * np.arange(1, y.size + 1))))
 
-    monkeypatch.setattr(lmpc._PriceLoop, "dual", rounded)
+    monkeypatch.setattr(PriceLoop, "dual", rounded)
     for seed in range(40):
         rng = np.random.default_rng(seed)
         n, H = int(rng.integers(5, 40)), int(rng.integers(2, 12))
@@ -369,7 +369,7 @@ def test_the_node_price_loop_converges_where_the_dual_s_rounding_hides_a_step(mo
 def test_drivers_whose_curves_are_nearly_steps_clear_under_node_limits():
     """The ACN drivers' w = 1: an EV's curve goes from full power to none within 1 c/kWh, most
     entries sit at a power limit with no curvature, and the Newton step on the derivatives
-    overshoots (`LagrangianMPC._projected_newton` then takes the secants of the entries at a
+    overshoots (`lagrangian_mpc.node_prices.projected_newton` then takes the secants of the entries at a
     limit). 60 random problems of up to 150 EVs and 48 slots, trees and phase-like networks,
     storage, partial slots and departure risk: every one converges to the centralised optimum
     (before the secants and the flat prices' step rule, 4 of them stopped at max_iter)."""

@@ -29,9 +29,6 @@ OVER_LIMIT = {
     "function evsim/solvers/sqp.py:_solve": 65,
     "function evsim/solvers/sqp.py:__init__": 74,
     "function evsim/world/physics.py:apply_decision": 61,
-    "module mechanisms/lagrangian_mpc.py": 808,
-    "class mechanisms/lagrangian_mpc.py:LagrangianMPC": 501,
-    "function mechanisms/lagrangian_mpc.py:_projected_newton": 79,
 }
 
 

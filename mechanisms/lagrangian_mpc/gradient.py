@@ -1,0 +1,52 @@
+"""The gradient price rules: the paper's projected gradient with a fixed step (``fixed``) and the
+spectral projected gradient with Barzilai-Borwein steps (``bb``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+
+__all__ = ["fixed_step", "spg"]
+
+
+def fixed_step(loop: PriceLoop, step_size: float) -> None:
+    """The paper's rule: ``lambda <- max(lambda - step_size * r, floor)`` until the loop stops."""
+    while not loop.converged and loop.evals < loop.max_iter:
+        new = np.maximum(loop.lam - step_size * loop.r, loop.floor_v)
+        loop.accept(new, *loop.probe(new), record=False)
+
+
+def spg(loop: PriceLoop, alpha: float | None, bb_memory: int) -> float:
+    """Spectral projected gradient on the dual: min D(lambda) s.t. lambda >= floor, from the BB
+    step ``alpha`` (None: ``2a``); returns the last BB step (the mechanism carries it to the
+    next slot)."""
+    problem, floor = loop.problem, loop.floor_v
+    gamma = 1e-4
+    a_min, a_max = 1e-10, 1e10
+    alpha = alpha if alpha is not None else 2.0 * problem.a_c_per_kw2h
+    history = [loop.D]
+    while not loop.converged and loop.evals < loop.max_iter:
+        lam, r, D = loop.lam, loop.r, loop.D
+        d = np.maximum(lam - alpha * r, floor) - lam
+        gd = float(r @ d)
+        if gd >= 0:  # projected step is no descent direction: at a (numerically) optimal point
+            break
+        f_ref = max(history[-bb_memory:])
+        t = 1.0
+        while True:
+            trial = lam + t * d
+            f_t, o_t, r_t, D_t = loop.probe(trial)
+            if D_t <= f_ref + gamma * t * gd or loop.evals >= loop.max_iter or loop.residuals[-1] <= loop.tol_kw:
+                break
+            # safeguarded quadratic interpolation of the step
+            denom = 2.0 * (D_t - D - t * gd)
+            t_new = -gd * t * t / denom if denom > 0 else 0.5 * t
+            t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+        s = trial - lam
+        y = r_t - r
+        sy = float(s @ y)
+        alpha = float(np.clip(float(s @ s) / sy, a_min, a_max)) if sy > 0 else a_max
+        loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
+        history.append(loop.D)
+    return alpha

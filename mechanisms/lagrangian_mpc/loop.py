@@ -1,0 +1,138 @@
+"""One slot's price loop: the market rounds (the agents' answers to a price vector), the traces
+and the stopping rule, which every price rule shares."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evsim.agents.dso import DsoAgent
+from evsim.agents.ev import EvFleet
+from evsim.market import SlotProblem
+
+__all__ = ["PriceLoop"]
+
+_GAP_FLOOR_C_PER_H = 1e-4  # the dual gap that always counts as closed (rate form, c/h)
+
+
+class PriceLoop:
+    """One slot's price loop: the agents, the rounds counted, the traces, the current prices and
+    the responses to them, and the stopping rule.
+
+    The prices are one vector ``y``: the energy prices (H) and, with node limits, the K nodes'
+    congestion prices after them (``lam`` and ``r`` hold the whole vector and its dual gradient:
+    the imbalance, then the nodes' slacks)."""
+
+    def __init__(self, problem: SlotProblem, floor: float, *, price_rule: str, tol_kw: float, gap_tol_rel: float,
+                 max_iter: int, compiled: bool | None):
+        """The stopping rule's ``tol_kw``, ``gap_tol_rel`` and ``max_iter``; ``price_rule``: what
+        the agents report besides their curves; ``compiled``: the EVs' root search
+        (`evsim.agents.ev.EvFleet`)."""
+        self.problem, self.floor = problem, floor
+        self.tol_kw, self.gap_tol_rel, self.max_iter = tol_kw, gap_tol_rel, max_iter
+        self.dso = DsoAgent(problem)
+        self.agents = EvFleet(problem, compiled=compiled)
+        self.sensitivities = price_rule == "newton"
+        self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
+        self.secant_rounds = 0  # node limits: Newton steps on the EVs' secants (`projected_newton`)
+        self.evals = 0
+        self.residuals: list[float] = []
+        self.changes: list[float] = []
+        self.converged = False
+        self.nodes = problem.nodes if problem.has_nodes else None
+        self.K = self.nodes.n_nodes if self.nodes is not None else 0
+        # bb's line search compares dual values, and so does the node limits' Armijo search, for
+        # which the compiled EV search sums them at little cost
+        self.values = price_rule == "bb" or (self.K > 0 and self.agents.compiled)
+        H = problem.horizon
+        self.floor_v = floor if not self.K else np.concatenate([np.full(H, floor), np.zeros(self.K * H)])
+
+    def _node_part(self, y: np.ndarray) -> np.ndarray:
+        return y[self.problem.horizon:].reshape(self.K, self.problem.horizon)
+
+    def evaluate(self, lam: np.ndarray):
+        """One market round: the EVs' and the DSO's responses to ``lam``, the imbalance, D(lam)."""
+        if self.K:
+            return self._evaluate_nodes(lam)
+        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values)
+        offer = self.dso.respond(lam)  # the model step needs no DSO Jacobian (`model_direction`)
+        r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
+        self.evals += 1
+        return fleet, offer, r, fleet.value + offer.value
+
+    def _evaluate_nodes(self, y: np.ndarray):
+        H, nodes = self.problem.horizon, self.nodes
+        lam, mu = y[:H], self._node_part(y)
+        # no node priced: every EV sees the energy price alone (the one-vector water-filling)
+        rows = nodes.ev_price(mu) if mu.any() else None
+        fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values, row_price=rows)
+        offer = self.dso.respond(lam, jacobian=self.sensitivities)
+        slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
+        g = np.concatenate([offer.p_l_kw - fleet.p_kw.sum(axis=0), slack.ravel()])
+        self.evals += 1
+        return fleet, offer, g, fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
+
+    def dual(self, y: np.ndarray, fleet, offer) -> float:
+        """D(y) from the responses to ``y`` (rate form): from the EVs' value where they reported
+        it, else from their curves."""
+        nodes = self.nodes
+        mu = self._node_part(y)
+        if np.isfinite(fleet.value):
+            return fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
+        return (self.agents.value(self.ev_prices(y), fleet.p_kw, fleet.u_kwh) + offer.value
+                + float(np.sum(mu * nodes.limit_kw)))
+
+    def ev_prices(self, y: np.ndarray) -> np.ndarray:
+        """What the EVs pay at ``y``: the energy price, and with a priced node one row per EV with
+        the congestion prices of the nodes above it (`evsim.network.NodeLimits.ev_price`)."""
+        H, mu = self.problem.horizon, self._node_part(y)
+        return y[None, :H] + self.nodes.ev_price(mu) if mu.any() else y[:H]
+
+    def residual(self, y: np.ndarray, g: np.ndarray) -> float:
+        """The largest violation of the optimality conditions [kW]: the imbalance; with node
+        limits also a priced node's slack and an unpriced node's overload."""
+        if not self.K:
+            return float(np.abs(g).max())
+        H = self.problem.horizon
+        slack, mu = g[H:], y[H:]
+        node = np.where(mu > 0, np.abs(slack), np.maximum(-slack, 0.0))
+        return max(float(np.abs(g[:H]).max()), float(node.max(initial=0.0)))
+
+    def probe(self, lam: np.ndarray):
+        """`evaluate` at a trial price vector, recording its residual and its price change from the
+        current prices (the iteration traces)."""
+        fleet, offer, r, D = self.evaluate(lam)
+        self.residuals.append(self.residual(lam, r))
+        self.changes.append(float(np.abs(lam - self.lam).max()))
+        return fleet, offer, r, D
+
+    def start(self, lam: np.ndarray) -> None:
+        self.changes.append(0.0)
+        self.accept(lam, *self.evaluate(lam))
+
+    def accept(self, lam, fleet, offer, r, D, record: bool = True) -> None:
+        """Move to ``lam`` (whose responses were computed); ``record``: append its residual
+        (the line searches record each point they evaluate themselves)."""
+        self.lam, self.fleet, self.offer, self.r, self.D = lam, fleet, offer, r, D
+        if record:
+            self.residuals.append(self.residual(lam, r))
+        self.converged = self.done()
+
+    def done(self) -> bool:
+        """Balanced to ``tol_kw`` and the imbalance worth at most ``gap_tol_rel`` of welfare."""
+        lam, r = self.lam, self.r
+        if self.K:
+            if not self.residual(lam, r) <= self.tol_kw:
+                return False
+        elif not float(np.abs(r).max(initial=0.0)) <= self.tol_kw:
+            return False
+        value_gap = float(np.abs(lam * r).sum())
+        if value_gap == 0.0:
+            return True
+        if self.K:
+            dual = self.D if self.values else self.dual(lam, self.fleet, self.offer)
+        else:
+            dual = self.agents.value(lam, self.fleet.p_kw, self.fleet.u_kwh) + self.offer.value  # D, rate form
+        welfare = dual - float(lam @ r)  # the plan's welfare, rate form
+        # relative to the welfare rate; 1e-4 c/h at least: an empty slot's welfare is about 0,
+        # and the DSO's QP answers P_l to about 1e-7 kW, not exactly 0
+        return value_gap <= max(self.gap_tol_rel * max(abs(welfare), abs(dual)), _GAP_FLOOR_C_PER_H)

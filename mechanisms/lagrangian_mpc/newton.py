@@ -1,0 +1,219 @@
+"""The default price rule (``price_rule=newton``) without node limits: a Newton step on the dual
+(the DSO's answer to the EVs' linearised load, `model_direction`, or the plain damped Newton
+step, `newton_direction`) with a line minimisation on the dual's monotone slope
+(`line_search`), inside a box that contains an optimal price vector (`price_box`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evsim.formulation import marginal_cost, price_cap
+from evsim.market import SlotProblem
+from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
+from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+
+__all__ = ["damping", "line_search", "model_direction", "newton", "newton_direction", "plain_direction", "price_box"]
+
+# the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
+_LINE_SEARCH_C = 0.7
+_MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`model_direction`)
+# a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
+# above _STALL of what it was: the next step is the plain Newton step
+_STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
+_MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`model_direction`)
+
+
+def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
+    """A box that contains an optimal price vector. Where the station draws between its limits
+    the price is the DSO's marginal cost ``2 a g + b``, bounded on the range of ``g``; where it
+    is at its upper limit the price is what the EVs bid for the last kW, at most their price
+    cap (`evsim.formulation.price_cap`); at its lower limit any price up to the marginal cost
+    clears the slot. The storage moves ``g``, not the price, so it adds its power range; and
+    where it must discharge through the station (no export) more than the EVs can take, the
+    price falls to what its penalty makes that power worth, at most ``2 rho capacity delta dt
+    H`` per kW below."""
+    st = problem.storage
+    g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
+    ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
+    if problem.early_value_c_per_kwh is not None:  # an EV pays up to its early value more
+        ev_max += float(np.max(problem.early_value_c_per_kwh * problem.eta[:, None], initial=0.0))
+    pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
+    hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + 1.0
+    dump = 2.0 * st.rho * st.capacity_kwh * st.delta * problem.dt_h * problem.horizon if st else 0.0
+    lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
+                                           - pi_eta - dump - 1.0)
+    return lo, hi
+
+
+def newton(loop: PriceLoop) -> None:
+    """Projected Newton on the dual, with a line minimisation along the Newton direction.
+
+    The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
+    is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
+    regula falsi (Illinois) until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full
+    step passes at once. The direction is the DSO's answer to the EVs' linearised load
+    (`model_direction`); where that fails, the plain Newton step, in which slots where no
+    agent responds to its price (every EV at a power limit, the DSO at a station limit) have
+    no curvature and get the gradient, scaled by the expansion. Prices stay in `price_box`,
+    which contains an optimal price vector.
+    """
+    problem = loop.problem
+    lo, hi = price_box(problem, loop.floor)
+    mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
+    t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
+    alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
+    stalled = False
+    while not loop.converged and loop.evals < loop.max_iter:
+        d, flat = model_direction(loop, lo, hi, mu_rel, alpha, plain=stalled)
+        r_before, lam_before = loop.r, loop.lam
+        slope0 = float(loop.r @ d)
+        if not slope0 < 0:
+            break
+        best, t = line_search(loop, d, slope0, t_first, lo, hi)
+        loop.accept(*best, record=False)  # the line search recorded its points
+        # a model step that moved no price and left the imbalance where it was (the DSO's
+        # clearing solve is only as accurate as its tolerance: seen at a storage's last slot,
+        # 0.014 kW for 7 rounds at 10,000 EVs): the next step is the plain one
+        stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
+                   and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
+        t_first = min(1.0, 3.0 * t)
+        # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
+        # further next time; one that overshot comes back with a quarter of the step
+        same = np.sign(loop.r) == np.sign(r_before)
+        alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
+        alpha = np.clip(alpha, 1e-12, hi - lo)
+        mu_rel = damping(mu_rel, t)
+
+
+def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
+                     alpha: np.ndarray, plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
+    current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
+    of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
+    curvature ``M = sum_i (diag(s_i / f_i) - s_i s_i' / S_i)``, damped as the Newton step,
+    at least ``_MODEL_DAMPING`` of the largest curvature). The DSO's kinks (the station
+    limits, and with storage its power and state-of-charge bounds) are where the plain
+    Newton step fails: a slot at the station limit has only the EVs' curvature, often
+    nearly zero, and the step overshoots by orders of magnitude. The model agrees with the
+    dual's gradient at the current prices, so its step descends the dual; where the DSO's
+    solve fails or the step does not descend (rounding near the optimum), the plain step of
+    `newton_direction` (and with ``plain``: the last model step did not move the imbalance).
+    Returns the step and the flat slots (none for a model step)."""
+    problem, fleet, offer = loop.problem, loop.fleet, loop.offer
+    H = problem.horizon
+    if plain:
+        return plain_direction(loop, lo, hi, mu_rel, alpha)
+    M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
+    M = 0.5 * (M + M.T)
+    scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+    M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
+    x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
+    if x is not None:
+        d = x - loop.lam
+        # near the optimum the DSO's answer is only as accurate as its solver: a step at
+        # right angles to the imbalance (cosine 1e-5 to 1e-9 seen at 10,000 EVs) is noise
+        if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
+            return d, np.zeros(H, dtype=bool)
+    return plain_direction(loop, lo, hi, mu_rel, alpha)
+
+
+def plain_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float, alpha: np.ndarray):
+    """The plain Newton step of `newton_direction`, the DSO's Jacobian asked for first."""
+    if loop.offer.jacobian is None:
+        loop.offer = loop.dso.respond(loop.lam, jacobian=True)
+        loop.dso_jacobians += 1
+    return newton_direction(loop, lo, hi, mu_rel, alpha)
+
+
+def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
+                      alpha: np.ndarray, to_bound: np.ndarray | None = None,
+                      parts=None) -> tuple[np.ndarray, np.ndarray]:
+    """The damped Newton direction on the slots with curvature, a scaled gradient step on the
+    flat ones (none on slots held at the price box; ``to_bound``: entries that go to their
+    bound); and which slots were flat. ``parts``: the Hessian's (`hessian_parts`), when the
+    caller has them."""
+    problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
+    H = problem.horizon
+    diag, block = parts if parts is not None else hessian_parts(loop)
+    scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+    held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
+    if to_bound is not None:
+        held = held | to_bound
+    flat = (diag <= 1e-9 * scale) & ~held
+    curved = ~flat & ~held
+    d = np.zeros(lam.size)
+    rhs = r
+    if to_bound is not None and to_bound.any():
+        # prices sent to their bound move the others' gradient too (substitutes: an energy
+        # price and the congestion price of a node over the same EVs): H_FB d_B
+        d[to_bound] = np.where(r > 0, lo, hi)[to_bound] - lam[to_bound]
+        tb = np.flatnonzero(to_bound)
+        rhs = r.copy()
+        rest = np.flatnonzero(curved)
+        if rest.size:
+            rhs[rest] += block(rest, tb) @ d[tb]
+    if np.any(curved):
+        idx = np.flatnonzero(curved)
+        sub = block(idx) + mu_rel * scale * np.eye(idx.size)
+        try:
+            d[idx] = -np.linalg.solve(sub, rhs[idx])
+        except np.linalg.LinAlgError:
+            d[idx] = -rhs[idx] / np.maximum(diag[idx], 1e-12 * scale)
+    d[flat] = -alpha[flat] * r[flat]
+    if problem.storage is None:
+        # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
+        # sits at a station limit because of it) jumps to that marginal cost, where the DSO
+        # starts to respond; exact for the closed-form DSO, so only without storage
+        mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
+        lam_e, r_e, d_e = lam[:H], r[:H], d[:H]
+        jump = flat[:H] & (((r_e < 0) & (lam_e < mc)) | ((r_e > 0) & (lam_e > mc)))
+        d_e[jump] = mc[jump] - lam_e[jump]
+    return d, flat
+
+
+def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: float,
+                 hi: float) -> tuple[tuple, float]:
+    """Minimise the dual along ``d`` (inside the price box) by bracketing and regula falsi on
+    its monotone slope; returns the last point evaluated (prices and responses) and its step."""
+    lam = loop.lam
+    t_lo, s_lo = 0.0, slope0
+    t_hi, s_hi = None, None
+    best, side = None, 0  # side: the end the last evaluation moved (-1 low, +1 high)
+    for _ in range(60):
+        trial = np.clip(lam + t * d, lo, hi)
+        f_t, o_t, r_t, D_t = loop.probe(trial)
+        slope = float(r_t @ d)
+        best = (trial, f_t, o_t, r_t, D_t)
+        if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= loop.tol_kw
+                or loop.evals >= loop.max_iter):
+            break
+        # Illinois: an end kept twice in a row has its slope halved, so that regula falsi does
+        # not creep towards a kink of phi' from one side (tens of evaluations at tight limits)
+        if slope < 0:
+            t_lo, s_lo = t, slope
+            if side == -1 and s_hi is not None:
+                s_hi *= 0.5
+            side = -1
+            if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
+                break  # against the price box: no further to go along d
+        else:
+            t_hi, s_hi = t, slope
+            if side == 1:
+                s_lo *= 0.5
+            side = 1
+        if t_hi is None:
+            t *= 4.0
+        else:  # regula falsi on the monotone phi'
+            t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
+            if not (t_lo < t < t_hi):
+                t = 0.5 * (t_lo + t_hi)
+    return best, t
+
+
+def damping(mu_rel: float, t: float) -> float:
+    """The next Levenberg-Marquardt damping from the step the line search kept: long steps that
+    had to be cut back mean the local model is poor (kinks ahead), full steps that it is good,
+    and steps that had to be stretched that it is too damped."""
+    if t < 0.5:
+        return min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
+    return max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)

@@ -1,0 +1,159 @@
+"""The default price rule with node limits: projected Newton in the energy and congestion prices
+(`projected_newton`), with an Armijo search along the projected arc.
+
+Once a step has had to be cut below half, the EVs' part of the Hessian takes, for each curve
+entry at a power limit, its secant over half the last step's largest price change either side
+(at least half the previous span; `evsim.agents.ev.EvFleet.secant_response`) instead of its
+derivative, 0. With the ACN drivers' ``w = 1`` an EV's curve goes from full power to none
+within 0.87 c/kWh: most entries sit at a limit, the derivatives see no curvature there, and
+the Newton step overshoots to the price box, to be cut back by Armijo probe after probe. The
+secant is what such an entry moves over a step of the size just taken; near the optimum, as
+the steps shrink, the derivative again (docs/network.md has the rounds it saves).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
+from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+from evsim.mechanisms.lagrangian_mpc.newton import damping, line_search, newton_direction, price_box
+
+__all__ = ["projected_newton"]
+
+_DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding (`_armijo`)
+# the EVs' secants span half the last step's largest price change, and at least this share of the
+# previous span: one step cut back to almost nothing does not bring back the derivative's
+# curvature, whose step the cut was for (measured: `docs/network.md`)
+_SECANT_SHRINK = 0.5
+
+
+def projected_newton(loop: PriceLoop) -> None:
+    """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
+
+    The prices at a bound whose gradient pushes them out (a node with slack and no price)
+    stay there; on the others the damped Newton direction of `newton_direction`. The step
+    follows the projected arc ``P(y + t d)`` (prices kept in `node_price_box`, ``mu >= 0``),
+    from ``t = 1``, cut back by safeguarded quadratic interpolation until the dual falls by
+    ``1e-4`` of its first-order prediction (Armijo): with inequality prices the active set
+    changes along the arc, where the imbalance-only line search of `newton` needs a straight
+    line. Once a step has had to be cut below half, the EVs' part of the Hessian takes the
+    secants at their power limits (the module docstring). A price with no curvature at all gets
+    the gradient step of `newton_direction`, ``alpha r``; while its slack keeps its sign, the
+    next one goes 4x as far as the step it took."""
+    problem = loop.problem
+    H = problem.horizon
+    lo, hi = node_price_box(loop)
+    mu_rel = 1e-8
+    t_first = 1.0
+    alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
+    secant = False  # a step had to be cut back: from then on the secants at the EVs' power limits
+    half_step = 0.0  # half the last step's largest price change [c/kWh]
+    while not loop.converged and loop.evals < loop.max_iter:
+        y, g = loop.lam, loop.r
+        d, flat = _active_direction(loop, lo, hi, mu_rel, alpha, half_step if secant else 0.0)
+        r_before = g
+        if np.all((y[H:] <= 0) & (g[H:] > 0)):
+            # no node priced or overloaded: the step moves the energy prices only, along a
+            # line, and `newton`'s line search (regula falsi on the slope, steps beyond 1
+            # allowed) takes it as it would without nodes
+            slope0 = float(g @ d)
+            if not slope0 < 0:
+                break
+            best, t = line_search(loop, d, slope0, t_first, lo, hi)
+            loop.accept(*best, record=False)
+            half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
+            t_first = min(1.0, 3.0 * t)
+            mu_rel = damping(mu_rel, t)
+            continue
+        D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
+        accepted, t = _armijo(loop, d, D, lo, hi)
+        if accepted is None:
+            # the Newton arc does not descend where the search ends (its entries need not
+            # each descend, and the box cuts them unevenly): the projected gradient's arc,
+            # on which every price moves against its gradient, once
+            accepted, t = _armijo(loop, np.clip(y - alpha * g, lo, hi) - y, D, lo, hi)
+        if accepted is None:
+            break
+        loop.accept(*accepted, record=False)
+        half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
+        secant = secant or t < 0.5
+        # a flat price whose slack kept its sign: 4x further than the step it took (t of
+        # its alpha; growing alpha itself 4x while Armijo cut every step to almost nothing
+        # made that price's step, and so the whole direction, ever longer: a slot stalled)
+        same = np.sign(loop.r) == np.sign(r_before)
+        alpha = np.where(flat & same, alpha * 4.0 * min(t, 1.0), np.where(flat, alpha * 0.25, alpha))
+        alpha = np.clip(alpha, 1e-12, hi - lo)
+        mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
+
+
+
+def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
+    """The box of ``(lambda, mu)``: the energy prices in `price_box`; a node's congestion price
+    between 0 and the span of the energy price over its smallest coefficient (an EV under node
+    k pays ``c_k mu_k`` of its price, at most its price cap); 0 for a node that carries every
+    EV with coefficient 1 and is no tighter than the station, which is the station limit again
+    (its price and the energy price would be perfect substitutes: a flat dual along
+    ``lambda + t, mu - t``)."""
+    problem = loop.problem
+    H, KH = problem.horizon, loop.K * problem.horizon
+    lo_e, hi_e = price_box(problem, loop.floor)
+    c = loop.nodes.coeff
+    c_min = np.where(c > 0, c, np.inf).min(axis=1, initial=np.inf)
+    span = np.where(np.isfinite(c_min), (hi_e - lo_e) / np.where(np.isfinite(c_min), c_min, 1.0), 0.0)
+    every = np.all(loop.nodes.row_coeff == 1.0, axis=1) if problem.n_ev else np.ones(loop.K, dtype=bool)
+    same = every[:, None] & (loop.nodes.limit_kw >= problem.p_l_max_kw[None, :])
+    lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
+    hi = np.concatenate([np.full(H, hi_e), np.where(same, 0.0, span[:, None]).ravel()])
+    return lo, hi
+
+
+def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.ndarray):
+    """Backtracking along the projected arc ``P(y + t d)`` from ``t = 1`` (safeguarded quadratic
+    interpolation) until the dual falls by 1e-4 of its first-order prediction; the accepted
+    point (prices and responses) and its step, or None where the arc stops descending."""
+    y, g = loop.lam, loop.r
+    t = 1.0
+    residual = loop.residual(y, g)
+    rounding = _DUAL_ROUNDING * max(abs(D), 1.0)
+    for _ in range(40):
+        trial = np.clip(y + t * d, lo, hi)
+        pred = float(g @ (trial - y))  # first-order change of D along the arc
+        if not pred < 0:
+            return None, t
+        f_t, o_t, r_t, _ = loop.probe(trial)
+        D_t = loop.dual(trial, f_t, o_t)
+        # a predicted change within D's rounding cannot be checked on D (the EVs' and the
+        # DSO's answers to nearly the same prices differ by 5e-13 to 1e-11 of D): there the
+        # trial is taken if it cuts the largest violation
+        unseen = -pred <= rounding and loop.residuals[-1] < residual
+        if (D_t <= D + 1e-4 * pred or unseen or loop.evals >= loop.max_iter
+                or loop.residuals[-1] <= loop.tol_kw):
+            return (trial, f_t, o_t, r_t, D_t), t
+        denom = 2.0 * (D_t - D - pred)
+        t_new = -pred * t / denom if denom > 0 else 0.5 * t
+        t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+    return None, t
+
+
+def _active_direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray,
+                      secant_c_per_kwh: float = 0.0):
+    """The Newton direction with Bertsekas's active set: prices that the step would push
+    through their bound while their gradient points there too (a node whose slack says its
+    price should fall to 0) go to the bound instead, and the others' step is solved again
+    without them, so that the projected arc descends; a projected gradient step if it still
+    does not. ``secant_c_per_kwh``: the curvature of the EVs' entries at a power limit from
+    their secants over that many c/kWh either side (`evsim.agents.ev.EvFleet.secant_response`);
+    0: the derivatives."""
+    y, g = loop.lam, loop.r
+    to_bound = np.zeros(y.size, dtype=bool)
+    parts = hessian_parts(loop, secant_c_per_kwh)  # one Hessian for the re-solves
+    for _ in range(4):
+        d, flat = newton_direction(loop, lo, hi, mu_rel, alpha, to_bound, parts)
+        cross = ~to_bound & (((y + d < lo) & (g > 0)) | ((y + d > hi) & (g < 0)))
+        if not cross.any():
+            break
+        to_bound |= cross
+    if not (float(g @ d) < 0 and float(g @ (np.clip(y + d, lo, hi) - y)) < 0):
+        d = np.clip(y - alpha * g, lo, hi) - y
+    return d, flat
