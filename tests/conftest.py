@@ -8,6 +8,21 @@ ROOT = Path(__file__).resolve().parent.parent
 CONF = ROOT / "conf"
 
 
+def pytest_configure(config):
+    """Compile the EVs' root search once, before pytest-xdist starts its workers: numba caches
+    the compiled code next to `evsim.agents.ev_kernel`, and on a fresh clone every worker and
+    every run it starts would otherwise compile it at the same time (40 s of the suite on 2
+    cores). A user's first large fleet compiles it once the same way."""
+    if hasattr(config, "workerinput"):  # a worker: the controller has compiled it
+        return
+    import numpy as np
+
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+    from evsim.testing import random_slot_problem
+
+    LagrangianMPC(ev_search="compiled").clear(random_slot_problem(np.random.default_rng(0), 4, 3, storage=False))
+
+
 @pytest.fixture
 def compose():
     """Compose a config through Hydra's compose API, as the CLI does."""
