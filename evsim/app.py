@@ -294,13 +294,16 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                           f"failed writing the results: {type(exc).__name__}: {exc}")
             raise
         if cfg.output.figures:
-            from evsim.plots import save_run_figures
-            try:
-                results.figures = save_run_figures(results, out / "figures",
-                                                   title=f"{scenario.name} / {mechanism.name}")
-            except OSError as exc:
-                raise OutputError(f"the results are in {str(out)!r}, but its figures could not be written: "
-                                  f"{exc}") from None
+            _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
     else:
         summary["wall_time_s"] = time.perf_counter() - t_start
     return results
+
+
+def _write_figures(results: Results, out: Path, title: str) -> None:
+    """The run's figures, once its frames and summary are written (a failure keeps them)."""
+    from evsim.plots import save_run_figures
+    try:
+        results.figures = save_run_figures(results, out / "figures", title=title)
+    except OSError as exc:
+        raise OutputError(f"the results are in {str(out)!r}, but its figures could not be written: {exc}") from None

@@ -11,8 +11,9 @@ CONF = ROOT / "conf"
 def pytest_configure(config):
     """Compile the EVs' root search once, before pytest-xdist starts its workers: numba caches
     the compiled code next to `evsim.agents.ev_kernel`, and on a fresh clone every worker and
-    every run it starts would otherwise compile it at the same time (40 s of the suite on 2
-    cores). A user's first large fleet compiles it once the same way."""
+    every run it starts would otherwise compile it at the same time (on 2 cores the suite took
+    307 s of pytest that way, 286 s with this, 268 s with the cache warm). A user's first large
+    fleet compiles it once the same way."""
     if hasattr(config, "workerinput"):  # a worker: the controller has compiled it
         return
     import numpy as np

@@ -17,7 +17,7 @@ OVER_LIMIT = {
     "module evsim/agents/ev.py": 541,
     "class evsim/agents/ev.py:EvFleet": 370,
     "function evsim/agents/ev_kernel.py:roots": 110,
-    "function evsim/app.py:run": 73,
+    "function evsim/app.py:run": 67,
     "module evsim/market.py": 404,
     "function evsim/market.py:_check": 61,
     "function evsim/metrics.py:summarise": 84,
