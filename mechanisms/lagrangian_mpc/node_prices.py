@@ -8,7 +8,7 @@ derivative, 0. With the ACN drivers' ``w = 1`` an EV's curve goes from full powe
 within 0.87 c/kWh: most entries sit at a limit, the derivatives see no curvature there, and
 the Newton step overshoots to the price box, to be cut back by Armijo probe after probe. The
 secant is what such an entry moves over a step of the size just taken; near the optimum, as
-the steps shrink, the derivative again (docs/network.md has the rounds it saves).
+the steps shrink, the derivative again (docs/network.md).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ __all__ = ["projected_newton"]
 _DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding (`_armijo`)
 # the EVs' secants span half the last step's largest price change, and at least this share of the
 # previous span: one step cut back to almost nothing does not bring back the derivative's
-# curvature, whose step the cut was for (measured: `docs/network.md`)
+# curvature, whose step the cut was for
 _SECANT_SHRINK = 0.5
 
 
