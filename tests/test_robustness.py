@@ -339,6 +339,9 @@ def test_a_run_directory_is_never_reused(tmp_path):
                          "(did you mean feeders?)"),
     (["+experiment=paper_figure"], "(did you mean paper_figures?)"),
     (["seed=[1"], "cannot read the override 'seed=[1'"),
+    (["market.horizon=fixed"], "market.horizon is now information.horizon (what the market is told"),
+    (["information=annouced"], "information='annouced' is invalid: allowed: announced (did you mean announced?)"),
+    (["information.horizon=fix"], "information.horizon='fix' is invalid: allowed: latest_departure"),
     (["-m", "mechanism=edf,lagrangian_mcp", "hydra.sweep.dir={tmp}/sweep"], "(did you mean lagrangian_mpc?)"),
 ])
 def test_cli_errors_are_one_line(tmp_path, args, match, monkeypatch, capsys):
