@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-# single-threaded BLAS for evsim's small matrices (2-4x faster on few cores; see evsim/__main__.py)
+# single-threaded BLAS for evsim's small matrices (2-4x faster on few cores; see evsim.limit_blas_threads)
 OPENBLAS_NUM_THREADS ?= 1
 export OPENBLAS_NUM_THREADS
 

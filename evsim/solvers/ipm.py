@@ -1,6 +1,6 @@
 """A structure-exploiting primal-dual interior-point method for the welfare problem.
 
-Same problem as `evsim.solvers.central` (its module docstring has the formulation), solved
+Same problem as `evsim.solvers.sqp` (its module docstring has the formulation), solved
 directly with the exact log utility instead of by SQP over a generic sparse QP solver. Each
 Newton step of the barrier problem is reduced, without approximation, to one ``H x H``
 symmetric positive-definite system in the balance multipliers (the prices):
