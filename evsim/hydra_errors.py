@@ -12,6 +12,7 @@ from __future__ import annotations
 import difflib
 import re
 from collections.abc import Sequence
+from typing import Any
 
 from evsim.errors import ConfigError
 
@@ -35,21 +36,58 @@ def _near(word: str, options: Sequence[str]) -> str:
     return f" (did you mean {near[0]}?)" if near else ""
 
 
-def _unknown_key(full_key: str, object_type: str | None) -> ConfigError:
-    """A key the schema does not have: the keys it has, and the nearest one."""
+def _unknown_key(full_key: str, object_type: str | None, overrides: Sequence[str] = ()) -> ConfigError:
+    """A key the schema does not have: the keys it has, and the nearest one. A plugin's group
+    (``mechanism``, ``information``) has no schema: its keys are those of the chosen option's
+    file and its class's parameters."""
     from dataclasses import fields, is_dataclass
 
     if full_key in MOVED_KEYS:
         return ConfigError(f"{full_key} is now {MOVED_KEYS[full_key]} (what the market is told: conf/information/)")
     prefix, _, name = full_key.rpartition(".")
     allowed: list[str] = []
+    keys: list[str] | None = None
     schema = _schema(object_type) if object_type else None
     if schema is not None and is_dataclass(schema):
         allowed = [f.name for f in fields(schema)]
+    elif prefix in PLUGIN_GROUPS:
+        keys = _plugin_keys(prefix, overrides)
+        allowed = keys or []
     near = difflib.get_close_matches(name, allowed, n=1, cutoff=0.6)
     hint = f" (did you mean {prefix + '.' if prefix else ''}{near[0]}?)" if near else ""
     listed = f": allowed: {', '.join(allowed)}" if allowed else ""
+    if prefix in PLUGIN_GROUPS and keys == []:
+        listed = f": {prefix} {_value_of(prefix, overrides) or '(the default)'} takes no parameters"
     return ConfigError(f"{full_key} is not a known key{hint}{listed}")
+
+
+PLUGIN_GROUPS = ("mechanism", "information")  # groups whose options name a class by _target_
+
+
+def _plugin_keys(group: str, overrides: Sequence[str]) -> list[str] | None:
+    """The keys of the group's option chosen by the overrides (else the default in
+    conf/config.yaml): its file's and its class's parameters; None where either cannot be read
+    (an option of one's own in a --config-dir)."""
+    import importlib
+    import inspect
+    from importlib.resources import files
+
+    from omegaconf import OmegaConf
+
+    conf = files("evsim.conf")
+    option = _value_of(group, overrides)
+    try:
+        if option is None:
+            top: Any = OmegaConf.to_container(OmegaConf.create(conf.joinpath("config.yaml").read_text()))
+            defaults = top["defaults"]
+            option = next(d[group] for d in defaults if isinstance(d, dict) and group in d)
+        node: Any = OmegaConf.to_container(OmegaConf.create(conf.joinpath(group, f"{option}.yaml").read_text()))
+        keys = [k for k in node if k != "_target_"]
+        module, _, cls = str(node["_target_"]).rpartition(".")
+        params = inspect.signature(getattr(importlib.import_module(module), cls)).parameters
+    except Exception:  # an error message is being built: no suggestion then
+        return None
+    return sorted(set(keys) | {p for p in params if p not in ("self", "args", "kwargs")})
 
 
 def _schema(name: str):
@@ -94,7 +132,7 @@ def composition_error(exc: BaseException, overrides: Sequence[str]) -> ConfigErr
         key = re.search(r"full_key: (\S+)", detail)
         obj = re.search(r"object_type=(\w+)", detail)
         if key and ("not in" in detail or "not in struct" in detail):
-            return _unknown_key(key.group(1), obj.group(1) if obj else None)
+            return _unknown_key(key.group(1), obj.group(1) if obj else None, overrides)
         if key:
             value = _value_of(key.group(1), overrides)
             first = detail.splitlines()[0]
