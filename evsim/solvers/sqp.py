@@ -222,16 +222,24 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
         if t == 1.0 and step <= 1e3 * tol * scale:
             # the QP's optimum was accepted whole and barely moved: one more solve makes it exact
             continue
-    p = z[:s.m]
+    return _solution(s, z, y, result.z_u, it=it, qp=qp, converged=converged)
+
+
+def _solution(s: _Structure, z: np.ndarray, y: np.ndarray, z_u: np.ndarray, *, it: int, qp: ParametricQP,
+              converged: bool) -> WelfareSolution:
+    """The welfare solution of the SQP's last iterate ``z`` with its QP's multipliers (``y`` of
+    the equality rows, ``z_u`` of the upper bounds: the node limits' congestion prices)."""
+    wp = s.wp
+    n, H = wp.n_ev, wp.horizon
     P = np.zeros((n, H))
-    P[s.ev_of, s.tau_of] = p
+    P[s.ev_of, s.tau_of] = z[:s.m]
     p_l = z[s.i_l:s.i_l + H].copy()
     p_s = z[s.i_s:].copy() if s.ns else np.zeros(H)
     res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
     node_price = None
     if wp.nodes is not None:
         node_price = np.zeros(wp.nodes.n_nodes * H)
-        node_price[s.node_rows] = result.z_u[s.i_nodes:]
+        node_price[s.node_rows] = z_u[s.i_nodes:]
         node_price = node_price.reshape(wp.nodes.n_nodes, H)
     return WelfareSolution(
         p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
