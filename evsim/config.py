@@ -145,12 +145,11 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     if c.output.progress not in ("auto", "always", "never"):
         raise invalid("output.progress", c.output.progress, "allowed: auto, always, never")
     _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
-    if c.mechanism is None or "_target_" not in c.mechanism:
-        raise invalid("mechanism", None if c.mechanism is None else OmegaConf.to_container(c.mechanism),
-                    "choose one with mechanism=<name> (a file in conf/mechanism/)")
-    if c.get("information") is None or "_target_" not in c.information:
-        raise invalid("information", None if c.get("information") is None else OmegaConf.to_container(c.information),
-                    "choose one with information=<name> (a file in conf/information/)")
+    for group in ("mechanism", "information"):  # plugins named by _target_
+        node = c.get(group)
+        if node is None or "_target_" not in node:
+            raise invalid(group, None if node is None else OmegaConf.to_container(node),
+                          f"choose one with {group}=<name> (a file in conf/{group}/)")
     return c
 
 

@@ -14,8 +14,8 @@ def pytest_configure(config):
     every run it starts would otherwise compile it at the same time (on 2 cores the suite took
     307 s of pytest that way, 286 s with this, 268 s with the cache warm). A user's first large
     fleet compiles it once the same way."""
-    if hasattr(config, "workerinput"):  # a worker: the controller has compiled it
-        return
+    if hasattr(config, "workerinput") or not config.getoption("numprocesses", default=None):
+        return  # a worker (the controller has compiled it), or no workers: the one process compiles it
     import numpy as np
 
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC

@@ -349,8 +349,8 @@ def test_a_run_directory_is_never_reused(tmp_path):
 ])
 def test_cli_errors_are_one_line(tmp_path, args, match, monkeypatch, capsys):
     """Through the console script's function (`evsim.__main__.cli`, what ``evsim`` calls), in
-    this process: the interpreter's start-up is the same for every case, and the first case
-    runs it as a separate ``python -m evsim`` too."""
+    this process: the interpreter's start-up is the same for every case, so one case
+    (``seed=-1``) runs as a separate ``python -m evsim`` instead."""
     import evsim.__main__ as entry
 
     (tmp_path / "afile").write_text("")

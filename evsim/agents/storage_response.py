@@ -162,10 +162,9 @@ class _ClearingQP:
             self.qp = ParametricQP(QP(P=self.P, c=c, A=self.A, b=b, G=self.G, h_l=self.h_l, h_u=self.h_u,
                                       x_l=self.x_l, x_u=self.x_u),
                                    eps_abs=_MODEL_QP_EPS[0], eps_rel=_MODEL_QP_EPS[1], assume_feasible=True)
-            result = self.qp.solve()
         else:
             self.qp.update(c=c, A=self.A, b=b)
-            result = self.qp.solve()
+        result = self.qp.solve()
         if result.status is not SolverStatus.SOLVED:
             return None
         return result.x[self.n:self.n + H]
