@@ -69,3 +69,48 @@ def assert_energy_physical(sessions, run_end_min=None):
     assert (d >= -1e-12).all()
     assert (d <= sessions["requested_kwh"].to_numpy() * (1 + 1e-12) + 1e-9).all()
     assert (d <= cap * (1 + 1e-12) + 1e-9).all(), "more energy than the stay allows"
+
+
+def evsim_cli(*args: str, cwd=ROOT, timeout=None):
+    """``evsim ARGS`` through the console script's function (`evsim.__main__.cli`) in this process,
+    as a `subprocess.CompletedProcess`: the exit code, and stdout and stderr with each ``\\r`` a line
+    break as in a pipe read in text mode. The same code path as the command; what it saves is the
+    interpreter's start-up and imports (about 1.5 s a run, a quarter of the suite's time when
+    every CLI test started a process). Tests of what only a process shows (signals, two runs at
+    once, an import-order trap, the installed script, a plugin on ``PYTHONPATH``) start one.
+    ``timeout`` is accepted for the subprocess helpers' signature and not enforced."""
+    import contextlib
+    import io
+    import subprocess
+    import sys
+    import traceback
+
+    import evsim.__main__ as entry
+
+    out, err = io.StringIO(), io.StringIO()
+    saved = sys.argv, os.getcwd(), os.environ.get("HYDRA_FULL_ERROR")
+    code = 0
+    try:
+        sys.argv = ["evsim", *map(str, args)]
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                entry.cli()
+            except SystemExit as stop:
+                code = stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
+                if isinstance(stop.code, str):
+                    print(stop.code, file=sys.stderr)
+            except Exception:
+                traceback.print_exc()
+                code = 1
+    finally:
+        sys.argv = saved[0]
+        os.chdir(saved[1])
+        if saved[2] is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = saved[2]
+
+    def text(buf):
+        return buf.getvalue().replace("\r\n", "\n").replace("\r", "\n")
+    return subprocess.CompletedProcess(["evsim", *args], code, text(out), text(err))

@@ -9,7 +9,7 @@ from evsim.analysis import compare, load_slots, load_sweep, main, regret
 from evsim.app import run
 from evsim.errors import EvsimError
 from evsim.results import IncompleteRunError, load
-from tests.conftest import ROOT, TINY
+from tests.conftest import ROOT, TINY, evsim_cli
 
 
 def _hydra_dir(d, overrides):
@@ -112,8 +112,7 @@ def test_analysis_of_a_folder_of_different_single_runs(tmp_path):
              "output.progress=never"]
     for name, extra in (("a", ["output.figures=false"]), ("b", ["mechanism=uncontrolled", "scenario.n_sessions=7"]),
                         ("c", ["scenario.n_sessions=7", "output.ev_slots=false"])):
-        res = subprocess.run([sys.executable, "-m", "evsim", *short, *extra, f"hydra.run.dir={tmp_path / name}"],
-                             cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True)
+        res = evsim_cli(*short, *extra, f"hydra.run.dir={tmp_path / name}")
         assert res.returncode == 0, res.stderr
     res = subprocess.run([sys.executable, "-m", "evsim.analysis", str(tmp_path)], cwd=ROOT,
                          env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True)

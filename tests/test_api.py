@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tests.conftest import ROOT, TINY
+from tests.conftest import TINY, evsim_cli
 
 SHORT = [o for o in TINY if not o.startswith("output.")]
 
@@ -19,9 +19,7 @@ def test_run_writes_what_the_cli_writes(tmp_path):
     from evsim.results import FRAMES
     overrides = ["mechanism=lagrangian_mpc", "seed=3", *SHORT, "output.figures=false"]
     res = evsim.run(overrides, run_dir=tmp_path / "api")
-    cli = subprocess.run([sys.executable, "-m", "evsim", *overrides, "output.progress=never",
-                          f"hydra.run.dir={tmp_path / 'cli'}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ, MPLBACKEND="Agg"))
+    cli = evsim_cli(*overrides, "output.progress=never", f"hydra.run.dir={tmp_path / 'cli'}")
     assert cli.returncode == 0, cli.stderr
     for name in FRAMES:
         if name != "timings":

@@ -1,9 +1,6 @@
 """End-to-end: every mechanism config through Hydra's compose API, and the CLI itself."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -12,7 +9,7 @@ import pytest
 from evsim.app import run
 from evsim.market import Mechanism
 from evsim.results import load
-from tests.conftest import CONF, ROOT, TINY, assert_energy_physical
+from tests.conftest import CONF, ROOT, TINY, assert_energy_physical, evsim_cli
 
 MECHANISMS = sorted(p.stem for p in (CONF / "mechanism").glob("*.yaml"))
 
@@ -24,12 +21,17 @@ def test_all_known_mechanisms_have_configs():
 @pytest.mark.parametrize("mechanism", MECHANISMS)
 @pytest.mark.parametrize("storage", [True, False])
 def test_every_mechanism_runs_end_to_end(compose, tmp_path, mechanism, storage):
-    cfg = compose(f"mechanism={mechanism}", *TINY, f"scenario.storage.enabled={storage}", "output.figures=true")
+    """Every mechanism with and without storage; the figures with storage (they draw every
+    frame the other case has, and the storage's)."""
+    cfg = compose(f"mechanism={mechanism}", *TINY, f"scenario.storage.enabled={storage}",
+                  f"output.figures={storage}")
     res = run(cfg, tmp_path)
     for name in ("slots", "sessions", "iterations", "ev_slots", "timings"):
         assert (tmp_path / f"{name}.parquet").is_file()
     assert (tmp_path / "summary.json").is_file() and not (tmp_path / "INCOMPLETE").exists()
-    assert {"load.png", "price.png"} <= {p.name for p in (tmp_path / "figures").glob("*.png")}
+    if storage:
+        figures = {p.name for p in (tmp_path / "figures").glob("*.png")}
+        assert {"load.png", "price.png", "storage.png", "sessions.png"} <= figures, figures
     back = load(tmp_path)
     pd.testing.assert_frame_equal(back.slots, res.slots)
     s = res.summary
@@ -73,9 +75,7 @@ def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path, scenari
 
 
 def _cli(*args, cwd=ROOT):
-    env = dict(os.environ, MPLBACKEND="Agg")
-    return subprocess.run([sys.executable, "-m", "evsim", *args], cwd=cwd, capture_output=True, text=True, env=env,
-                          timeout=300)
+    return evsim_cli(*args, cwd=cwd)
 
 
 def test_cli_help_and_cfg():

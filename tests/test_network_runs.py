@@ -3,17 +3,14 @@ the ACN sites with every mechanism, and what the results record."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import ROOT
 
 from evsim.app import run
 from evsim.errors import DataError
 from evsim.scenario.traces import ACN_BUNDLED
+from tests.conftest import evsim_cli
 
 QUIET = ["output.figures=false", "output.progress=never"]
 MECHANISMS = ["lagrangian_mpc", "centralised", "offline_optimal", "uncontrolled", "edf", "llf", "round_robin"]
@@ -74,9 +71,8 @@ def test_acn_caltech_network_with_every_mechanism(compose, tmp_path, mechanism):
 def test_acn_caltech_network_through_the_cli(tmp_path):
     """The preset composes from the installed package, and uncontrolled overloads a pod."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "evsim", "scenario=acn_caltech", "network=acn_caltech",
-                           "mechanism=uncontrolled", f"hydra.run.dir={out}", "output.progress=never"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)
+    proc = evsim_cli("scenario=acn_caltech", "network=acn_caltech", "mechanism=uncontrolled", f"hydra.run.dir={out}",
+                     "output.progress=never", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     nodes = pd.read_parquet(out / "nodes.parquet")
     assert set(nodes.columns) == {"node", "slot", "load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh"}
@@ -108,8 +104,7 @@ def test_placement_leaves_the_sessions_as_they_are(compose, tmp_path):
 
 
 def test_a_bad_network_override_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "evsim", "network=feeders", "network.nodes.0.parent=nowhere",
-                           f"hydra.run.dir={tmp_path / 'r'}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = evsim_cli("network=feeders", "network.nodes.0.parent=nowhere", f"hydra.run.dir={tmp_path / 'r'}")
     assert proc.returncode != 0
     err = [x for x in proc.stderr.strip().splitlines() if x]
     assert len(err) == 1 and "network.nodes[0].parent='nowhere' is invalid" in err[0], proc.stderr

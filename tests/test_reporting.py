@@ -3,23 +3,19 @@ figures (a line against the one number swept, labelled bars, whiskers said), the
 figures (slots over the limit shaded, one price scale), and the precision of page checks."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from evsim.precision import Precision, differences
-from tests.conftest import ROOT
+from tests.conftest import evsim_cli
 
 SHORT = ["scenario.n_sessions=20", "scenario.duration_h=6", "scenario.start_hour=6", "output.figures=false"]
 
 
 def _evsim(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "evsim", *args], cwd=ROOT, capture_output=True, text=True,
-                          env=dict(os.environ, MPLBACKEND="Agg"), timeout=timeout)
+    return evsim_cli(*args)
 
 
 def test_the_progress_line_has_elapsed_time_and_time_left(tmp_path):

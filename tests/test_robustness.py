@@ -25,7 +25,7 @@ from evsim.recorder import Recorder
 from evsim.results import IncompleteRunError, load
 from evsim.testing import random_slot_problem
 from evsim.world import World
-from tests.conftest import ROOT, TINY, assert_energy_physical
+from tests.conftest import ROOT, TINY, assert_energy_physical, evsim_cli
 from tests.kkt import check_primal
 from tests.test_world import make_scenario
 
@@ -295,9 +295,14 @@ def test_a_full_disk_is_one_error_and_the_marker_names_it(compose, tmp_path, mon
     assert "No space left on device" in (tmp_path / "INCOMPLETE").read_text()
 
 
-def _cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "evsim", *args, "output.progress=never", "output.figures=false"],
-                          cwd=cwd, env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True, timeout=300)
+def _cli(*args, cwd=ROOT, process=False):
+    """``evsim ARGS`` quietly, in this process, or as ``python -m evsim`` with ``process=True``
+    (for what only a process shows: what a solver's C code prints, the start-up)."""
+    args = (*args, "output.progress=never", "output.figures=false")
+    if not process:
+        return evsim_cli(*args, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "evsim", *args], cwd=cwd, env=dict(os.environ, MPLBACKEND="Agg"),
+                          capture_output=True, text=True, timeout=300)
 
 
 def test_two_runs_started_together_get_their_own_directories(tmp_path):
@@ -358,7 +363,7 @@ def test_cli_errors_are_one_line(tmp_path, args, match, monkeypatch, capsys):
     argv = [*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}", "output.progress=never",
             "output.figures=false"]
     if args == ["seed=-1"]:
-        res = _cli(*argv, cwd=tmp_path)
+        res = _cli(*argv, cwd=tmp_path, process=True)
         code, err = res.returncode, res.stderr
     else:
         monkeypatch.chdir(tmp_path)
@@ -391,9 +396,8 @@ def test_version_and_help_are_evsims():
 
 
 def test_a_failed_sweep_job_keeps_its_reason(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "evsim", "-m", "seed=-1,0", "scenario.duration_h=2",
-                          "scenario.arrival_window_h=[0,1]", f"hydra.sweep.dir={tmp_path}", "output.progress=never",
-                          "output.figures=false"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = _cli("-m", "seed=-1,0", "scenario.duration_h=2", "scenario.arrival_window_h=[0,1]",
+               f"hydra.sweep.dir={tmp_path}")
     assert res.returncode == 1, res.stderr  # the sweep ran every job, and says one failed
     frame = load_sweep(tmp_path).set_index("seed")
     assert frame.loc[-1, "status"] == "failed" and "seed=-1 is invalid" in frame.loc[-1, "reason"]
@@ -403,7 +407,7 @@ def test_a_failed_sweep_job_keeps_its_reason(tmp_path):
 def test_export_allowed_prints_no_solver_warnings(tmp_path):
     for mech in ("lagrangian_mpc", "centralised"):
         res = _cli(f"mechanism={mech}", "scenario.dso.allow_export=true", "scenario.duration_h=4",
-                   "scenario.arrival_window_h=[0,2]", f"hydra.run.dir={tmp_path / mech}")
+                   "scenario.arrival_window_h=[0,2]", f"hydra.run.dir={tmp_path / mech}", process=True)
         assert res.returncode == 0
         assert "infinity" not in res.stdout + res.stderr and len(res.stdout.strip().splitlines()) == 1
 

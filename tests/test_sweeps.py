@@ -9,12 +9,16 @@ from pathlib import Path
 import pytest
 
 from evsim.analysis import compare, load_sweep
-from tests.conftest import ROOT, repo_state
+from tests.conftest import ROOT, evsim_cli, repo_state
 
 SHORT = ["scenario.n_sessions=30", "scenario.duration_h=12", "scenario.start_hour=6", "output.progress=never"]
 
 
 def _sweep(sweep_dir, *args):
+    """A sweep through the CLI: in this process with the basic launcher; a process of its own
+    with another (whose workers and signals are the test's subject)."""
+    if not any(a.startswith("hydra/launcher=") for a in args):
+        return evsim_cli("-m", *args, f"hydra.sweep.dir={sweep_dir}")
     env = dict(os.environ, MPLBACKEND="Agg")
     return subprocess.run([sys.executable, "-m", "evsim", "-m", *args, f"hydra.sweep.dir={sweep_dir}"], cwd=ROOT,
                           capture_output=True, text=True, env=env, timeout=600)
@@ -167,9 +171,8 @@ def test_a_mechanism_that_breaks_the_limit_is_flagged(tmp_path):
     """On the paper's day uncontrolled charging goes over the station limit: the run's own line
     says so, and the analysis flags the mechanism beside its welfare."""
     from evsim.analysis import main as analysis
-    one = subprocess.run([sys.executable, "-m", "evsim", "mechanism=uncontrolled", "output.figures=false",
-                          "output.progress=never", f"hydra.run.dir={tmp_path / 'one'}"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=300)
+    one = evsim_cli("mechanism=uncontrolled", "output.figures=false", "output.progress=never",
+                    f"hydra.run.dir={tmp_path / 'one'}")
     assert one.returncode == 0, one.stderr
     over = json.loads((tmp_path / "one" / "summary.json").read_text())["slots_over_limit"]
     assert over > 0 and f"LIMIT BROKEN: {over} station slot" in one.stdout
@@ -188,8 +191,7 @@ def test_a_mechanism_that_breaks_the_limit_is_flagged(tmp_path):
 
 def test_the_compare_preset_composes_on_every_scenario():
     for scenario in ("paper", "workplace_day", "acn_caltech", "acn_jpl", "trace"):
-        r = subprocess.run([sys.executable, "-m", "evsim", "+experiment=compare_mechanisms", f"scenario={scenario}",
-                            "--cfg", "job"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        r = evsim_cli("+experiment=compare_mechanisms", f"scenario={scenario}", "--cfg", "job")
         assert r.returncode == 0, (scenario, r.stderr)
 
 
