@@ -184,7 +184,7 @@ def _assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bo
     if partial:
         sessions = sessions[sessions["arrival_min"] < recorder.slots_recorded * scenario.dt_min]
     summary = summarise(slots, sessions, timings, dt_h=scenario.dt_h, pi_c_per_kwh=scenario.pi_c_per_kwh,
-                        has_storage=scenario.storage is not None, counts=dict(recorder.counts),
+                        has_storage=scenario.storage is not None, counts=recorder.counts,
                         treatments=scenario.treatments, nodes=nodes)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
     return Results(slots=slots, sessions=every_session.reset_index(), iterations=recorder.iterations_frame(),

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 import pandas as pd
 
-from evsim.formulation import WelfareParts, over_limit, price_cap
+from evsim.formulation import WelfareParts, dso_cost_rate, over_limit, price_cap, storage_penalty_rate, utility_rate
 
-__all__ = ["WALL_TIME_KEYS", "summarise"]
+if TYPE_CHECKING:  # pragma: no cover
+    from evsim.counts import RunCounts
+    from evsim.outcome import SlotOutcome
+    from evsim.scenario import Scenario
+
+__all__ = ["WALL_TIME_KEYS", "SlotMoney", "summarise", "value_slot"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
                   "mechanism_time_per_slot_ms_max")
@@ -23,8 +31,35 @@ def _f(x) -> float:
     return x if np.isfinite(x) else float("nan")
 
 
+@dataclass(frozen=True)
+class SlotMoney:
+    """A realised slot in money [c] (docs/formulation.md, "Welfare"): the EVs' utility for the
+    share of the slot each charged, the DSO's cost of the slot's mean net power, the storage's
+    penalty at its state of charge after the slot, and what each EV pays at the slot's price for
+    the energy it drew."""
+
+    utility_c: float
+    dso_cost_c: float
+    storage_penalty_c: float
+    paid_c: np.ndarray  # per EV of the slot's problem
+
+
+def value_slot(scenario: Scenario, outcome: SlotOutcome) -> SlotMoney:
+    """What slot ``outcome`` was worth, term by term (`evsim.formulation`'s rates times the slot)."""
+    dt = scenario.dt_h
+    g = outcome.load_kw - outcome.p_s_kw
+    b = float(outcome.problem.b_c_per_kwh[0])
+    st = scenario.storage
+    return SlotMoney(
+        utility_c=dt * float(np.sum(utility_rate(outcome.problem.w, outcome.p_kw, outcome.present))),
+        dso_cost_c=dt * float(dso_cost_rate(scenario.a_c_per_kw2h, g, b)),
+        storage_penalty_c=dt * float(storage_penalty_rate(st.rho, outcome.x_kwh, st.x_ref_kwh)) if st is not None
+        else 0.0,
+        paid_c=outcome.mean_kw * dt * outcome.price_c_per_kwh)
+
+
 def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame, *, dt_h: float,
-              pi_c_per_kwh: float, has_storage: bool, counts: dict[str, int],
+              pi_c_per_kwh: float, has_storage: bool, counts: RunCounts,
               treatments: dict[str, int], nodes: pd.DataFrame | None = None) -> dict:
     """Metrics of a run: sessions, energy, load, grid, price, money, storage, welfare, solver."""
     load = slots["load_kw"].to_numpy()
@@ -50,7 +85,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
     at_cap = int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - 1e-9)))
     iters = slots["iterations"].to_numpy()
     mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
-    summary = {
+    summary: dict[str, Any] = {
         "sessions_arrived": len(sessions),
         "sessions_served": int(np.sum(sessions["plug_in_min"].to_numpy() >= 0)),
         "sessions_rejected": int(np.sum(status == "rejected")),
@@ -99,12 +134,8 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
     }
     summary.update(_node_metrics(nodes))
-    counts = dict(counts)
-    # energies (not counts): what the battery curve refused, what rounding to the pilot's currents cost
-    for key in ("battery_curve_shortfall_kwh", "pilot_rounding_kwh"):
-        if key in counts:
-            summary[key] = float(counts.pop(key))
-    summary["counts"] = {k: int(v) for k, v in sorted(counts.items())}
+    summary.update(counts.amounts_kwh())
+    summary["counts"] = counts.counts()
     summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
     return summary
 

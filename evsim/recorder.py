@@ -14,14 +14,15 @@ Frames (column names carry units):
 
 from __future__ import annotations
 
-from collections import defaultdict
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
-from evsim.formulation import dso_cost_rate, marginal_cost, over_limit, storage_penalty_rate, utility_rate
-from evsim.market import SlotDecision, SlotProblem
+from evsim.counts import RunCounts
+from evsim.formulation import marginal_cost, over_limit
+from evsim.metrics import value_slot
+from evsim.outcome import SlotOutcome
 from evsim.status import result_names
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -40,10 +41,13 @@ def _unmet(requested: np.ndarray, delivered: np.ndarray) -> np.ndarray:
 
 
 class Recorder:
+    """A run's record: one `SlotOutcome` a slot into preallocated arrays, the sessions at the
+    end, the counters the world and its information model keep (`RunCounts`); frames on request."""
+
     def __init__(self, scenario: Scenario, keep_ev_slots: bool = True):
         n = scenario.n_slots
         self.sc = scenario
-        self.counts: defaultdict[str, int] = defaultdict(int)
+        self.counts = RunCounts()
         self.keep_ev_slots = keep_ev_slots
 
         def f():
@@ -74,41 +78,35 @@ class Recorder:
                      for name in ("load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh")}
         self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
 
-    def record_slot(self, k: int, problem: SlotProblem, decision: SlotDecision, *, rows: np.ndarray,
-                    p_kw: np.ndarray, present: np.ndarray, energy_kwh: np.ndarray, load_kw: float, p_s_kw: float,
-                    x_kwh: float, price: float, wall_s: float, n_plugged: int, soc: np.ndarray | None = None,
-                    p_avg_kw: np.ndarray | None = None) -> None:
-        sc = self.sc
+    def record(self, outcome: SlotOutcome) -> None:
+        """Slot ``outcome.k`` as it happened, and what it was worth (`evsim.metrics.value_slot`)."""
+        sc, o = self.sc, outcome
+        k, problem, p_kw, load_kw = o.k, o.problem, o.p_kw, o.load_kw
         s, si, sb = self.s, self.si, self.sb
         self.slots_recorded = k + 1
-        g = load_kw - p_s_kw
+        g = load_kw - o.p_s_kw
         b = float(problem.b_c_per_kwh[0])
-        a = sc.a_c_per_kw2h
         s["load_kw"][k] = load_kw
-        s["storage_kw"][k] = p_s_kw
+        s["storage_kw"][k] = o.p_s_kw
         s["grid_kw"][k] = g
-        s["price_c_per_kwh"][k] = price
-        s["dso_marginal_cost_c_per_kwh"][k] = marginal_cost(a, g, b)
-        s["storage_soc_kwh"][k] = x_kwh if sc.storage is not None else np.nan
+        s["price_c_per_kwh"][k] = o.price_c_per_kwh
+        s["dso_marginal_cost_c_per_kwh"][k] = marginal_cost(sc.a_c_per_kw2h, g, b)
+        s["storage_soc_kwh"][k] = o.x_kwh if sc.storage is not None else np.nan
         s["station_limit_kw"][k] = sc.p_l_max_kw
         s["b_c_per_kwh"][k] = b
-        s["energy_delivered_kwh"][k] = float(energy_kwh.sum())
-        # welfare terms of the realised slot in money [c] (evsim.formulation): each EV's utility
-        # rate for the share of the slot it was there, the DSO's cost of the slot's mean net power
-        dt = sc.dt_h
-        p_avg_kw = p_kw * present
-        s["utility_c"][k] = dt * float(np.sum(utility_rate(problem.w, p_kw, present)))  # rows are problem.ev_id
-        self.paid_c[rows] += p_avg_kw * dt * price
-        s["dso_cost_c"][k] = dt * float(dso_cost_rate(a, g, b))
-        s["storage_penalty_c"][k] = (dt * float(storage_penalty_rate(sc.storage.rho, x_kwh, sc.storage.x_ref_kwh))
-                                     if sc.storage is not None else 0.0)
-        d = decision.diagnostics
+        s["energy_delivered_kwh"][k] = float(o.energy_kwh.sum())
+        money = value_slot(sc, o)
+        s["utility_c"][k] = money.utility_c
+        s["dso_cost_c"][k] = money.dso_cost_c
+        s["storage_penalty_c"][k] = money.storage_penalty_c
+        self.paid_c[o.rows] += money.paid_c
+        d = o.decision.diagnostics
         s["residual_kw"][k] = d.residual_kw
         s["mechanism_wall_s"][k] = d.wall_s
-        s["wall_s"][k] = wall_s
-        s["planned_load_kw"][k] = float(decision.p_kw.sum())
+        s["wall_s"][k] = o.wall_s
+        s["planned_load_kw"][k] = float(o.decision.p_kw.sum())
         si["n_active"][k] = problem.n_ev
-        si["n_plugged"][k] = n_plugged
+        si["n_plugged"][k] = o.n_plugged
         si["horizon_slots"][k] = problem.horizon
         si["iterations"][k] = d.iterations
         si["messages"][k] = d.messages
@@ -116,22 +114,8 @@ class Recorder:
         sb["converged"][k] = d.converged
         sb["fallback"][k] = d.fallback
         sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
-        nd = self.node
-        nd["load_kw"][0, k], nd["limit_kw"][0, k], nd["price_c_per_kwh"][0, k] = load_kw, sc.p_l_max_kw, price
-        nd["setpoint_load_kw"][0, k] = float(p_kw.sum())
-        if problem.has_nodes:  # the nodes' loads of the slot's mean powers and of its setpoints
-            nodes = problem.nodes
-            mean_kw = p_avg_kw if p_avg_kw is not None else p_kw * present
-            nd["load_kw"][1:, k] = nodes.loads(mean_kw) if mean_kw.size else 0.0
-            nd["setpoint_load_kw"][1:, k] = nodes.loads(p_kw) if p_kw.size else 0.0
-            nd["limit_kw"][1:, k] = nodes.limit_kw[:, 0]
-            if decision.node_price_c_per_kwh is not None:
-                nd["price_c_per_kwh"][1:, k] = decision.node_price_c_per_kwh[:, 0]
         self.status[k] = d.status
-        if d.fallback:
-            self.counts["slots_fallback"] += 1
-        if not d.converged:
-            self.counts["slots_not_converged"] += 1
+        self._record_nodes(o)
         if d.residual_trace_kw is not None and len(d.residual_trace_kw):
             r = np.asarray(d.residual_trace_kw, dtype=float)
             dp = (np.asarray(d.price_change_trace, dtype=float) if d.price_change_trace is not None
@@ -140,10 +124,26 @@ class Recorder:
                 "slot": np.full(r.size, k, dtype=np.int64), "iteration": np.arange(1, r.size + 1, dtype=np.int64),
                 "residual_kw": r, "max_price_change_c_per_kwh": dp}))
         if self.keep_ev_slots:
-            nz = p_avg_kw > 0
-            self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), rows[nz], p_avg_kw[nz],
-                             energy_kwh[nz], np.full(int(nz.sum()), price), p_kw[nz])
-                            + ((soc[nz],) if soc is not None else ()))
+            mean_kw = o.mean_kw
+            nz = mean_kw > 0
+            self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), o.rows[nz], mean_kw[nz],
+                             o.energy_kwh[nz], np.full(int(nz.sum()), o.price_c_per_kwh), p_kw[nz])
+                            + ((o.soc[nz],) if o.soc is not None else ()))
+
+    def _record_nodes(self, o: SlotOutcome) -> None:
+        """The root's load, limit and energy price; each node's load of the slot's mean powers and
+        of its setpoints, its limit and its congestion price (where the mechanism has one)."""
+        nd, k = self.node, o.k
+        nd["load_kw"][0, k], nd["limit_kw"][0, k], nd["price_c_per_kwh"][0, k] = (o.load_kw, self.sc.p_l_max_kw,
+                                                                                  o.price_c_per_kwh)
+        nd["setpoint_load_kw"][0, k] = float(o.p_kw.sum())
+        nodes = o.problem.nodes
+        if nodes is not None and nodes.n_nodes:
+            nd["load_kw"][1:, k] = nodes.loads(o.mean_kw) if o.p_kw.size else 0.0
+            nd["setpoint_load_kw"][1:, k] = nodes.loads(o.p_kw) if o.p_kw.size else 0.0
+            nd["limit_kw"][1:, k] = nodes.limit_kw[:, 0]
+            if o.decision.node_price_c_per_kwh is not None:
+                nd["price_c_per_kwh"][1:, k] = o.decision.node_price_c_per_kwh[:, 0]
 
     def finish_sessions(self, *, status: np.ndarray, arrival_min: np.ndarray, departure_min: np.ndarray,
                         announced_min: np.ndarray, plug_in_min: np.ndarray, p_max_kw: np.ndarray, eta: np.ndarray,
@@ -163,8 +163,8 @@ class Recorder:
         })
         if self.sc.site is not None:  # the EVSE each session was placed on (network)
             self.sessions["evse"] = np.asarray(self.sc.site.network.evse_ids, dtype=object)[self.sc.site.evse]
-        if soc is not None:  # scenario.ev.battery=taper: the batteries and their states of charge
-            bat = self.sc.battery
+        bat = self.sc.battery
+        if soc is not None and bat is not None:  # scenario.ev.battery=taper: the batteries and their states
             self.sessions["capacity_kwh"] = bat.capacity_kwh
             self.sessions["soc_arrival"] = bat.soc_arrival
             self.sessions["soc_departure"] = soc.copy()

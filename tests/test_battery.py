@@ -89,7 +89,7 @@ def test_the_curve_costs_energy_the_ideal_battery_gets(compose):
     ideal = run(compose(*base), "unused", write=False)
     taper = run(compose(*base, "scenario.ev.battery=taper", "scenario.ev.taper_soc=0.5"), "unused", write=False)
     assert taper.summary["energy_delivered_kwh"] < ideal.summary["energy_delivered_kwh"]
-    assert "soc" not in ideal.ev_slots.columns and "battery_curve_shortfall_kwh" not in ideal.summary
+    assert "soc" not in ideal.ev_slots.columns and ideal.summary["battery_curve_shortfall_kwh"] == 0.0
 
 
 def test_a_trace_gives_its_own_batteries(compose, tmp_path):

@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
+from evsim.counts import RunCounts
 from evsim.errors import ConfigError, DataError
 from evsim.market import SlotProblem, objective
 from evsim.mechanisms.baselines import EarliestDeadlineFirst, RoundRobin, allocate_in_order, equal_share
@@ -324,9 +325,9 @@ def test_baselines_respect_nodes_in_a_slot():
 def test_fit_to_limits_cuts_only_the_overloaded_nodes():
     nodes = NodeLimits(names=("a", "b"), coeff=np.eye(2), group=np.array([0, 0, 1, 1]), limit_kw=np.array([[5.0],
                                                                                                         [50.0]]))
-    counts = {"slots_node_limit_enforced_by_world": 0}
+    counts = RunCounts()
     p = fit_to_limits(np.array([4.0, 6.0, 3.0, 3.0]), nodes, counts)
-    assert p.tolist() == [2.0, 3.0, 3.0, 3.0] and counts["slots_node_limit_enforced_by_world"] == 1
+    assert p.tolist() == [2.0, 3.0, 3.0, 3.0] and counts.slots_node_limit_enforced_by_world == 1
 
 
 def test_feeders_preset_is_its_yaml(compose):

@@ -125,7 +125,7 @@ def test_solver_fault_falls_back_and_is_counted():
     World(_sessions(), Broken(), rec, on_solver_failure="fallback", information=AnnouncedDepartures()).run()
     slots = rec.slots_frame()
     assert slots["fallback"].tolist() == [k == 3 for k in range(12)]
-    assert rec.counts["slots_fallback"] == 1
+    assert slots["fallback"].sum() == 1 and slots.loc[3, "status"] == "fallback"
     assert slots.loc[3, "load_kw"] <= 15.0 + 1e-9  # the fallback still respects the station limit
 
 
@@ -142,7 +142,7 @@ def test_non_convergence_stops_with_a_clear_error_when_asked():
               information=AnnouncedDepartures()).run()
     rec = Recorder(_sessions())
     World(_sessions(), mech, rec, on_solver_failure="fallback", information=AnnouncedDepartures()).run()
-    assert rec.counts["slots_not_converged"] > 0
+    assert (~rec.slots_frame()["converged"]).sum() > 0
 
 
 def test_failed_run_leaves_a_marked_directory(compose, tmp_path, monkeypatch):

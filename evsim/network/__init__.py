@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from evsim.counts import RunCounts
 from evsim.errors import ConfigError, DataError, ProblemError
 from evsim.formulation import over_limit
 
@@ -206,7 +207,7 @@ class NodeLimits:
                           prev_price_c_per_kwh=self.prev_price_c_per_kwh)
 
 
-def fit_to_limits(p_kw: np.ndarray, nodes: NodeLimits | None, counts=None) -> np.ndarray:
+def fit_to_limits(p_kw: np.ndarray, nodes: NodeLimits | None, counts: RunCounts | None = None) -> np.ndarray:
     """Setpoints ``p_kw`` ``(n,)`` cut to the node limits of the slot (column 0 of
     ``nodes.limit_kw``): the EVs under an overloaded node are scaled down by the same factor, node
     after node. Scaling only lowers loads, so one pass leaves every node within its limit.
@@ -225,7 +226,7 @@ def fit_to_limits(p_kw: np.ndarray, nodes: NodeLimits | None, counts=None) -> np
             under = rc[k] > 0
             p[under] *= limit[k] / load
     if over and counts is not None:
-        counts["slots_node_limit_enforced_by_world"] += 1
+        counts.slots_node_limit_enforced_by_world += 1
     return p
 
 

@@ -35,6 +35,7 @@ from evsim.battery import power_limit_kw
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost
 from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
+from evsim.outcome import SlotOutcome
 from evsim.outlook import InformationModel
 from evsim.recorder import Recorder
 from evsim.scenario import Scenario
@@ -170,7 +171,7 @@ class World:
             self._ended.clear()
         told = self.information.plan(k, rows)
         if told.overstay_reestimates:  # (a count never incremented is not in the summary)
-            self.rec.counts["overstay_reestimates"] += told.overstay_reestimates
+            self.rec.counts.overstay_reestimates += told.overstay_reestimates
         H, window, frac = told.horizon, told.window, told.last_fraction
         e = self.remaining[rows]
         eta = self.eta[rows]
@@ -227,7 +228,7 @@ class World:
         soc_start = None if self.soc is None else self.soc[rows].copy()
         battery = {} if cells is None else {"soc": soc_start, "capacity_kwh": cells.capacity_kwh[rows],
                                             "p_max_kw": self.p_max[rows]}
-        energy, p_avg, frac, load, p_s, self.x_kwh = integrate_slot(
+        energy, frac, load, p_s, self.x_kwh = integrate_slot(
             sc, k, a.p_kw, a.p_s_kw, self.leave[rows], self.eta[rows], self.remaining[rows], self.x_kwh,
             self.rec.counts, **battery)
         self.delivered[rows] += energy
@@ -239,11 +240,11 @@ class World:
             # the station drew nothing: any price up to the DSO's marginal cost clears the slot,
             # and the mechanism's multiplier there is arbitrary; report the marginal cost
             price = marginal_cost(sc.a_c_per_kw2h, load - p_s, float(a.problem.b_c_per_kwh[0]))
-            self.rec.counts["slots_price_set_to_marginal_cost"] += 1
-        self.rec.record_slot(k, a.problem, a.decision, rows=rows, p_kw=a.p_kw, present=frac, energy_kwh=energy,
-                             load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh, price=price, wall_s=a.wall_s,
-                             n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start,
-                             p_avg_kw=p_avg)
+            self.rec.counts.slots_price_set_to_marginal_cost += 1
+        self.rec.record(SlotOutcome(k=k, problem=a.problem, decision=a.decision, rows=rows, p_kw=a.p_kw, present=frac,
+                                    energy_kwh=energy, load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh,
+                                    price_c_per_kwh=price, wall_s=a.wall_s,
+                                    n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start))
 
     def finish_sessions(self) -> None:
         """Hand the sessions' state to the recorder (at the end, or when the run stops)."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 import evsim.battery as curve
+from evsim.counts import RunCounts
 from evsim.formulation import marginal_cost, over_limit
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
@@ -35,7 +36,7 @@ def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
 
 
 def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh: float,
-                   counts) -> tuple[np.ndarray, float]:
+                   counts: RunCounts) -> tuple[np.ndarray, float]:
     """The setpoints the world applies: each EV within its power limits; the station within its
     limit (when the decision asks for it); the storage within its power and state-of-charge
     limits and never turning the station into an exporter. Returns the EVs' powers and the
@@ -49,7 +50,7 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     neg = p < -_TOL_KW
     over = p > problem.p_max_kw + _TOL_KW
     if neg.any() or over.any():
-        counts["setpoints_clipped_to_power_limits"] += int(neg.sum() + over.sum())
+        counts.setpoints_clipped_to_power_limits += int(neg.sum() + over.sum())
     p = np.clip(p, 0.0, problem.p_max_kw)
     limit = sc.p_l_max_kw
     if decision.enforce_station_limit:  # the nodes' limits, then the station's (both only lower p)
@@ -57,7 +58,7 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     total = p.sum()
     if decision.enforce_station_limit and total > limit:
         if over_limit(total, limit):  # more than rounding: the mechanism overdrew
-            counts["slots_station_limit_enforced_by_world"] += 1
+            counts.slots_station_limit_enforced_by_world += 1
         p *= limit / total
     pilot = sc.pilot
     if pilot is not None:
@@ -79,9 +80,9 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
                 ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + 1e-9, axis=0)
             rounded = np.where(ok, lowest, rounded)
         cut = p - rounded > _TOL_KW
-        counts["setpoints_rounded_down_by_pilot"] += int(cut.sum())
+        counts.setpoints_rounded_down_by_pilot += int(cut.sum())
         # the energy the rounding costs, were the EV there the whole slot
-        counts["pilot_rounding_kwh"] += float(np.sum((p - rounded) * problem.eta * sc.dt_h * f0))
+        counts.pilot_rounding_kwh += float(np.sum((p - rounded) * problem.eta * sc.dt_h * f0))
         p = rounded
     p_s = decision.p_s_kw
     if sc.storage is not None:
@@ -90,7 +91,7 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
         hi = min(st.p_max_kw, x_kwh / (st.delta * sc.dt_h), p.sum() - sc.g_min_kw)
         hi = max(hi, lo)
         if p_s < lo - _TOL_KW or p_s > hi + _TOL_KW:
-            counts["storage_setpoints_clipped"] += 1
+            counts.storage_setpoints_clipped += 1
         p_s = float(min(max(p_s, lo), hi))
     else:
         p_s = 0.0
@@ -98,14 +99,15 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
 
 
 def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min: np.ndarray, eta: np.ndarray,
-                   remaining_kwh: np.ndarray, x_kwh: float, counts, soc: np.ndarray | None = None,
+                   remaining_kwh: np.ndarray, x_kwh: float, counts: RunCounts, soc: np.ndarray | None = None,
                    capacity_kwh: np.ndarray | None = None, p_max_kw: np.ndarray | None = None):
     """Slot ``k`` as it happened: an EV that left at ``t_leave`` inside the slot charged until
     then, and none more than it still requested (its charger stops) nor, with a battery curve
     (``soc`` given), more than the curve lets it take (`evsim.battery.energy_kwh`); the storage
     followed its setpoint, reduced where departures would have turned its discharge into export.
-    Returns each EV's energy [kWh], average power [kW] and share of the slot it charged, the
-    station load, the storage power and the storage's state of charge after the slot."""
+    Returns each EV's energy [kWh] and the share of the slot it charged at its setpoint (its
+    mean power over the slot is setpoint times share), the station load [kW], the storage power
+    [kW] and the storage's state of charge after the slot [kWh]."""
     sc = scenario
     t0, t1 = k * sc.dt_min, (k + 1) * sc.dt_min
     end = np.where((leave_min >= 0) & (leave_min < t1), leave_min, t1)
@@ -114,7 +116,7 @@ def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min:
     energy = np.minimum(eta * p_kw * frac * sc.dt_h, remaining_kwh)
     if soc is not None:
         on_curve = curve.energy_kwh(soc, p_kw, p_max_kw, eta, capacity_kwh, sc.battery.taper_soc, frac * sc.dt_h)
-        counts["battery_curve_shortfall_kwh"] += float(np.maximum(energy - on_curve, 0.0).sum())
+        counts.battery_curve_shortfall_kwh += float(np.maximum(energy - on_curve, 0.0).sum())
         energy = np.minimum(energy, on_curve)
     p_avg = energy / (eta * sc.dt_h)  # average power over the slot [kW]
     frac = np.minimum(frac, p_avg / np.maximum(p_kw, 1e-300))  # share of the slot it charged
@@ -122,8 +124,8 @@ def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min:
     p_s = p_s_kw
     if sc.storage is not None:
         if load - p_s < sc.g_min_kw - _TOL_KW:  # departures mid-slot: do not export
-            counts["storage_reduced_after_early_departures"] += 1
+            counts.storage_reduced_after_early_departures += 1
             p_s = load - sc.g_min_kw
         x_kwh = x_kwh - sc.storage.delta * sc.dt_h * p_s
         x_kwh = min(max(x_kwh, 0.0), sc.storage.capacity_kwh)
-    return energy, p_avg, frac, load, p_s, x_kwh
+    return energy, frac, load, p_s, x_kwh
