@@ -1,4 +1,4 @@
-"""Slot clearing from a cold start on the hard families of issue 16, and the slot after it (warm).
+"""Slot clearing from a cold start on hard families of problems, and the slot after it (warm).
 
 ``python -m benchmarks.cold_start [--sizes 20,200,1000] [--seeds 3]`` (``make bench`` runs it
 too). Families: loose / tight x storage off / on x fleet sizes (`evsim.testing.cold_start_problem`).
@@ -86,7 +86,7 @@ def format_row(r: dict) -> str:
 
 
 def summary(rows: list[dict]) -> dict:
-    """The issue's targets over the families of 20 to 1,000 EVs."""
+    """The targets over the families of 20 to 1,000 EVs (results/bench.md)."""
     small = [r for r in rows if r["n_ev"] <= 1000]
     rounds = [x for r in small for x in r["cold_rounds"]]
     out = {"rounds_median": float(np.median(rounds)) if rounds else float("nan"),

@@ -1,9 +1,10 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
-(``python -m benchmarks.departure_knobs``, about a minute): ``lagrangian_mpc``'s delivered
-energy and its share of ``offline_optimal``'s, one row per setting, one column per week; with
-``--calibrate``, the grid on other weeks that chose the ACN scenarios' ``w`` and time preference;
-with ``--all-weeks``, every whole week of the bundled months of both sites (about a minute and a half).
-docs/departures.md quotes the three tables.
+(``python -m benchmarks.departure_knobs``, about two minutes on 2 cores): ``lagrangian_mpc``'s
+delivered energy and its share of ``offline_optimal``'s, one row per setting, one column per
+week; with ``--calibrate`` (about three minutes), the grid on other weeks that chose the ACN
+scenarios' ``w`` and time preference; with ``--all-weeks`` (about three and a half minutes),
+every whole week of the bundled months of both sites.
+docs/departure_results.md shows the three tables.
 """
 
 from __future__ import annotations

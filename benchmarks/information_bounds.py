@@ -1,6 +1,6 @@
 """What the market would gain from information no online market has, on the JPL weeks where
 ``lagrangian_mpc`` falls below 98 % of ``offline_optimal`` (``python -m benchmarks.information_bounds``,
-about two minutes on 2 cores; docs/departures.md quotes the table).
+about two minutes on 2 cores; docs/departure_results.md shows the table).
 
 Rows of ``lagrangian_mpc`` (defaults, announced departures) with information taken away or given:
 
@@ -32,7 +32,7 @@ from benchmarks.departure_knobs import week_config
 from evsim.departures import DepartureModel
 from evsim.information import AnnouncedDepartures
 
-# the JPL weeks of docs/departures.md's every-week table below 98 % of offline_optimal
+# the JPL weeks of docs/departure_results.md's every-week table below 98 % of offline_optimal
 WEEKS = ["2019-05-06", "2019-06-24", "2019-07-01", "2019-07-08", "2019-07-22", "2019-08-05"]
 ROWS = ["offline_optimal", "lagrangian_mpc", "no_drivers", "distribution", "arrivals", "departures", "llf"]
 LABELS = {

@@ -1,5 +1,5 @@
 """The table of docs/network.md: every mechanism on one day of each ACN site with its network, and
-the feeders preset on a workplace day (``python -m benchmarks.network_table``, about a minute).
+the feeders preset on a workplace day (``python -m benchmarks.network_table``, about 40 s on 2 cores).
 
 Prints a markdown table: delivered energy, welfare, node-slots over their limit and at it, the
 station's slots over its limit, and the mechanism's time. ``--docs`` writes it into

@@ -213,8 +213,8 @@ TARGETS = [
     ("cold start, families of 20-1,000 EVs: max rounds", "cold", "rounds_max", 60.0, "rounds"),
     ("cold start, storage, 200 and 1,000 EVs: time / centralised's (max)", "cold", "storage_ratio_max", 1.0, "x"),
     ("cold start, no storage, loose, 1,000 EVs", "cold", "loose_1000_ms", 50.0, "ms"),
-    # issue 15: network=feeders in a run, slots of 1,000 active EVs (the cold random problems with
-    # feeders are in the network section's table: a cold start, issue 16's question)
+    # network=feeders in a run, slots of 1,000 active EVs (the cold random problems with feeders
+    # are in the network section's table, without a target)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
 ]
 
@@ -235,10 +235,10 @@ def main(argv=None) -> int:
     slot_rows = slot_clearing(sizes, reps, storage=False, with_central_max=50 if args.smoke else 1000)
     slot_rows += slot_clearing([20] if args.smoke else [100, 1000], reps, storage=True,
                                with_central_max=50 if args.smoke else 1000)
-    print("== cold-start families (issue 16) ==", flush=True)
+    print("== cold-start families ==", flush=True)
     cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000], 1 if args.smoke else reps)
     cold = summary(cold_rows)
-    print("== network of limits (issue 15) ==", flush=True)
+    print("== network of limits ==", flush=True)
     net_cold = network_clearing(50 if args.smoke else 1000, 1 if args.smoke else max(reps, 5))
     net_run = None if args.smoke else network_in_run(2500, 1000)
     print("== full runs (whole process) ==", flush=True)
@@ -293,13 +293,13 @@ def main(argv=None) -> int:
         md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} "
                   f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
                   f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
-    md += ["", "## Cold start on the hard families (issue 16; `python -m benchmarks.cold_start`)", "",
+    md += ["", "## Cold start on the hard families (`python -m benchmarks.cold_start`)", "",
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
-    md += ["", "## Network of limits (issue 15)", "",
+    md += ["", "## Network of limits", "",
            "In-run (the target row): `workplace_day` with `network=feeders network.nodes.0.limit_share=0.2` "
            "against `single`, the median over the slots with at least 1,000 active EVs, best of 3 runs each. "
-           "Cold (no target; a cold start is issue 16's question): the slot-clearing problems above with three "
+           "Cold (no target): the slot-clearing problems above with three "
            "feeders (`evsim.testing.with_feeders`), median over seeds of the per-problem time ratio (best of 3 "
            "each).", "",
            "| case | feeders [ms] | single [ms] | ratio | rounds feeders / single |", "| --- | --- | --- | --- | --- |"]
