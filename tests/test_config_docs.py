@@ -1,0 +1,52 @@
+"""docs/config.md names every key of the schemas and of the default information model, and no
+key that does not exist."""
+
+import dataclasses
+import inspect
+import re
+import typing
+
+from evsim.config import SCENARIO_SCHEMAS, MarketConfig, NetworkConfig, OutputConfig
+from evsim.information import AnnouncedDepartures
+from tests.conftest import ROOT
+
+
+def _keys(schema, prefix=""):
+    """The dotted keys of a schema, nested dataclasses flattened (``ev.p_max_kw``)."""
+    hints = typing.get_type_hints(schema)
+    out = set()
+    for f in dataclasses.fields(schema):
+        kind = hints[f.name]
+        out |= _keys(kind, f"{prefix}{f.name}.") if dataclasses.is_dataclass(kind) else {prefix + f.name}
+    return out
+
+
+def _documented():
+    """The keys in the first column of each table of docs/config.md, by section: a cell lists one
+    or more keys in backticks; a key without a dot after the first takes the first's prefix
+    (`storage.capacity_kwh`, `x0_kwh` is storage.x0_kwh)."""
+    sections: dict[str, set[str]] = {}
+    section = ""
+    for line in (ROOT / "docs" / "config.md").read_text().splitlines():
+        if line.startswith("## "):
+            section = line[3:]
+            sections[section] = set()
+        elif line.startswith("| `") and section:
+            names = re.findall(r"`([^`]+)`", line.split("|")[1])
+            prefix = names[0].rsplit(".", 1)[0] + "." if "." in names[0] else ""
+            sections[section] |= {n if "." in n or i == 0 else prefix + n for i, n in enumerate(names)}
+    return sections
+
+
+def test_every_key_is_documented_and_every_documented_key_exists():
+    docs = _documented()
+    section = {name.split()[0]: keys for name, keys in docs.items()}
+    top = ({"seed"} | {f"market.{k}" for k in _keys(MarketConfig)} | {f"output.{k}" for k in _keys(OutputConfig)})
+    assert section["Top"] == top
+    scenario = set().union(*(_keys(schema) for schema in SCENARIO_SCHEMAS.values()))
+    assert section["`scenario.*`"] == scenario, (sorted(scenario - section["`scenario.*`"]),
+                                                 sorted(section["`scenario.*`"] - scenario))
+    network = {f"network.{f.name}" for f in dataclasses.fields(NetworkConfig)}
+    assert section["`network.*`"] == network
+    information = {f"information.{p}" for p in inspect.signature(AnnouncedDepartures).parameters}
+    assert section["`information.*`"] == information
