@@ -50,3 +50,16 @@ def test_every_key_is_documented_and_every_documented_key_exists():
     assert section["`network.*`"] == network
     information = {f"information.{p}" for p in inspect.signature(AnnouncedDepartures).parameters}
     assert section["`information.*`"] == information
+
+
+def test_every_mechanism_parameter_is_documented():
+    """Each key of conf/mechanism/*.yaml in a table of the mechanism's section of docs/mechanisms.md."""
+    from omegaconf import OmegaConf
+    page = (ROOT / "docs" / "mechanisms.md").read_text()
+    sections = dict(re.findall(r"^## (.*?)\n(.*?)(?=^## |\Z)", page, re.S | re.M))
+    for path in sorted((ROOT / "conf" / "mechanism").glob("*.yaml")):
+        keys = set(OmegaConf.load(path)) - {"_target_"}
+        section = next(body for title, body in sections.items() if f"`{path.stem}`" in title)
+        rows = {n for line in section.splitlines() if line.startswith("| `")
+                for n in re.findall(r"`([^`]+)`", line.split("|")[1])}
+        assert keys <= rows, (path.stem, sorted(keys - rows))
