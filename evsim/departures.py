@@ -43,9 +43,8 @@ __all__ = ["DEPARTURE_RISKS", "DRIVER_PRIOR_SESSIONS", "STAY_BINS_H", "Departure
 
 DEPARTURE_RISKS = ("early_value", "none")  # information.departure_risk
 STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]
-# the weight [sessions] of the group's distribution against a driver's own: on the 16 JPL weeks
-# of the bundled file (benchmarks/departure_knobs.py --all-weeks) 2, 5, 10 and 20 delivered
-# 117,104, 117,122, 117,099 and 117,067 kWh in all (chosen on those weeks: 5)
+# the weight [sessions] of the group's distribution against a driver's own history: the driver's
+# share of overruns above x is (n_d Fbar_d + 5 Fbar_group) / (n_d + 5) over its n_d ended sessions
 DRIVER_PRIOR_SESSIONS = 5.0
 _REMAINING_GRID_MIN = 24 * 60  # how far [min] a driver's remaining stay is searched
 

@@ -24,6 +24,12 @@ def pytest_configure(config):
     LagrangianMPC(ev_search="compiled").clear(random_slot_problem(np.random.default_rng(0), 4, 3, storage=False))
 
 
+def pytest_collection_modifyitems(config, items):
+    """The tests marked ``long`` (10 s or more) first, each file's order kept otherwise: with the
+    longest tests started last, one worker ran the tutorial's 30 s while the other had finished."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
+
+
 @pytest.fixture
 def compose():
     """Compose a config through Hydra's compose API, as the CLI does."""

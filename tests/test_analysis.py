@@ -100,6 +100,7 @@ def test_readme_plugin_example_works(compose, tmp_path, monkeypatch):
     assert res.summary["energy_delivered_kwh"] > 0
 
 
+@pytest.mark.long
 def test_analysis_of_a_folder_of_different_single_runs(tmp_path):
     """Runs with different overrides (and output options) side by side: one table, no crash;
     output.* keys are not study parameters; a key a run did not set groups as its default."""

@@ -69,6 +69,7 @@ def test_api_errors_are_evsims_and_name_the_run_dir(tmp_path):
     assert sorted(p.name for p in (tmp_path / "done").iterdir()) == before
 
 
+@pytest.mark.long
 def test_a_study_preset_through_the_api(tmp_path):
     import evsim
     res = evsim.run(["+experiment=paper_figures", "scenario.duration_h=4", "scenario.arrival_window_h=[0,2]",

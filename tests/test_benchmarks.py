@@ -1,8 +1,11 @@
 """The benchmark suite runs (smoke cases only: CI never checks timings)."""
 
+import pytest
+
 from benchmarks.run import main
 
 
+@pytest.mark.long
 def test_benchmark_smoke(tmp_path):
     assert main(["--smoke", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "bench_smoke.md").read_text()

@@ -367,6 +367,7 @@ def test_the_node_price_loop_converges_where_the_dual_s_rounding_hides_a_step(mo
         assert abs(objective(pb, d.plan) - wc) <= 1e-6 * max(1.0, abs(wc)) + 1e-4
 
 
+@pytest.mark.long
 def test_drivers_whose_curves_are_nearly_steps_clear_under_node_limits():
     """The ACN drivers' w = 1: an EV's curve goes from full power to none within 1 c/kWh, most
     entries sit at a power limit with no curvature, and the Newton step on the derivatives

@@ -22,6 +22,7 @@ def _over(nodes: pd.DataFrame) -> np.ndarray:
     return (below["setpoint_load_kw"] > below["limit_kw"] * (1 + 1e-9) + 1e-9).to_numpy()
 
 
+@pytest.mark.long
 def test_feeders_on_a_workplace_day(compose, tmp_path):
     """lagrangian_mpc and centralised deliver the same energy (0.1 %) and welfare (1e-6); no node
     is ever above its limit; some feeder binds, and the transformer never does."""

@@ -33,6 +33,7 @@ def test_a_sweep_says_which_job_a_progress_line_is(tmp_path):
     assert "evsim job 0 [" in r.stderr and "evsim job 1 [" in r.stderr
 
 
+@pytest.mark.long
 def test_a_study_counts_its_sub_runs_and_ends_with_its_own_line(tmp_path):
     """The paper-figures study, shortened, through the CLI: its account of the sub-runs, then its
     figures, numbers and page."""

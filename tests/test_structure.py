@@ -26,7 +26,6 @@ OVER_LIMIT = {
     "function evsim/scenario/traces.py:load_acn": 81,
     "function evsim/scenario/traces.py:load_trace": 71,
     "function evsim/solvers/sqp.py:__init__": 74,
-    "function evsim/world/physics.py:apply_decision": 61,
 }
 
 

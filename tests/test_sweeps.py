@@ -40,6 +40,7 @@ def _files(root):
 SECOND_LAUNCHER = pytest.param("joblib", marks=pytest.mark.slow)
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("launcher", ["basic", SECOND_LAUNCHER])
 def test_compare_mechanisms_preset(tmp_path, launcher):
     extra = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
@@ -61,6 +62,7 @@ def test_submitit_local_launcher(tmp_path):
     assert len(frame) == 2 and (frame["status"] == "complete").all()
 
 
+@pytest.mark.long
 def test_joblib_is_deterministic(tmp_path):
     """The same jobs in joblib's workers and in the sweep's process give the same numbers."""
     small = ["scenario.n_sessions=15", "scenario.duration_h=6", "scenario.start_hour=6", "output.progress=never",

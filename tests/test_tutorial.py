@@ -6,11 +6,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import ROOT
 
 BLOCK = re.compile(r"^```(bash|python)\n(.*?)^```$", re.S | re.M)
 
 
+@pytest.mark.long
 def test_the_tutorial_runs_end_to_end(tmp_path):
     blocks = BLOCK.findall((ROOT / "docs" / "tutorial.md").read_text())
     assert [lang for lang, _ in blocks].count("python") >= 2 and len(blocks) >= 5

@@ -102,6 +102,7 @@ def _dt_runs(compose, tmp_path, mechanism):
                     tmp_path / f"{mechanism}_{dt}", write=False) for dt in (5, 15, 30)}
 
 
+@pytest.mark.long
 def test_slot_length_invariance_on_a_real_day_with_a_binding_limit(compose, tmp_path):
     """The same ACN sessions at 5, 15 and 30 min: the price cap is pi (+ at most w), wherever the
     limit binds, and the energy delivered moves only by what alignment explains."""

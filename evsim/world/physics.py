@@ -43,8 +43,7 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     storage power. A setpoint above what fills the request stands: the charger stops once the
     request is met (`integrate_slot`). Lowered to fill it over the part of the slot the EV is
     *planned* to stay, it would leave energy undelivered whenever the EV leaves earlier in the
-    slot (`offline_optimal`'s plan, which knows the real departure, lost 4 kWh of a Caltech week
-    so)."""
+    slot than planned."""
     sc = scenario
     p = np.asarray(decision.p_kw, dtype=float).copy()
     neg = p < -_TOL_KW

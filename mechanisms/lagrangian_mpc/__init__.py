@@ -8,8 +8,8 @@ imbalance ``r = P_l - sum_i p_i`` (the gradient of the dual function D). It stop
 ``max_tau |r_tau| <= tol_kw`` and the value of the imbalance at the prices, ``sum_tau
 |lambda_tau r_tau|`` (which bounds the dual gap ``D(lambda) - W(plan) = lambda . r``), is at most
 ``gap_tol_rel`` of the plan's welfare (or 1e-4 c/h), or after ``max_iter`` rounds. The kW test alone is not
-enough where the station limit binds: prices there are near the unmet-energy penalty, and 1e-3 kW
-at 1,000 c/kWh left the welfare 1e-6 to 7e-6 (relative) off the optimum.
+enough where the station limit binds: prices there are near the unmet-energy penalty, and an
+imbalance of ``tol_kw`` there is worth ``tol_kw`` times that price.
 
 Price rules (``price_rule``):
 
@@ -22,10 +22,9 @@ Price rules (``price_rule``):
   plain step is taken): the aggregator sends the DSO the EVs' load and
   curvature (the Hessian's EV part) and the DSO answers the prices at which its own offer would
   meet that linearised load (`DsoAgent.clearing_prices`), the minimiser of a model of the dual
-  whose DSO part is exact: the kinks at the station limits (and the storage's bounds) no longer
-  throw the step out by orders of magnitude (the cold-start families of `evsim.testing.cold_start_problem`: median 81
-  -> 16 rounds, max 416 -> 58). No step to tune, and a handful of rounds per slot from 1 EV to
-  10,000 (docs/mechanisms.md has measurements).
+  whose DSO part is exact, so that the kinks at the station limits (and the storage's bounds)
+  do not throw the step out. No step to tune; benchmarks/results/bench.md has the rounds per
+  slot from 10 EVs to 10,000.
 - ``bb``: spectral projected gradient, Barzilai-Borwein steps with a non-monotone line search
   on D (Birgin, Martinez & Raydan 2000): curves only, no tuning, but many more rounds.
 
@@ -33,10 +32,8 @@ Warm start (``warm_start``): ``paper`` sets every price to the previous slot's r
 ``shift`` uses the previous slot's price vector shifted by one slot (its last entry repeated).
 With no previous slot (the first slot of a run, or a problem of one's own), ``cold_start``:
 ``flat`` (default) starts from the single initial price; ``spread`` from the DSO's marginal cost
-at the load of every EV spreading its request over its window (`spread_prices`). With the model
-step: on the cold-start families of 20-1,000 EVs `spread` 7-68 rounds (median 13), `flat` 5-58
-(median 15.5); on the benchmark's random 1,000-EV problems `spread` 32-47, `flat` 9-12
-(benchmarks/README.md).
+at the load of every EV spreading its request over its window (`spread_prices`); docs/mechanisms.md
+says why `flat` is the default.
 
 Node limits (``network`` other than ``single``, `evsim.network`): each node's limit
 ``sum_i c_k,i p_i,tau <= limit_k,tau`` is relaxed with its own congestion price ``mu_k,tau >= 0``
