@@ -25,10 +25,11 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from evsim.augmentation import resource_augmentation
 from evsim.errors import EvsimError
 from evsim.results import INCOMPLETE, is_complete, run_state
 
-__all__ = ["METRICS", "compare", "find_runs", "load_slots", "load_sweep", "main", "regret"]
+__all__ = ["METRICS", "compare", "find_runs", "load_slots", "load_sweep", "main", "regret", "resource_augmentation"]
 
 _NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
 METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction",
