@@ -16,12 +16,16 @@ comes from the same banded KKT system with the active constraints held (a sparse
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evsim.formulation import dso_cost_rate, storage_penalty_rate
 from evsim.market import SlotProblem, storage_trajectory
 from evsim.solvers.piqp_qp import ParametricQP
+
+if TYPE_CHECKING:  # pragma: no cover
+    from evsim.agents.storage_response import StorageResponse
 
 __all__ = ["DsoAgent", "DsoResponse"]
 
@@ -43,7 +47,7 @@ class DsoAgent:
         self.problem = problem
         self.lo = np.maximum(problem.p_l_min_kw, problem.g_min_kw)
         self.qp: ParametricQP | None = None  # the storage QP's solver (its retries are reported)
-        self._storage = None
+        self._storage: StorageResponse | None = None
         if problem.storage is None:
             return
         # the storage QP and its solvers live in their own module: scipy.sparse costs 0.1 s to
@@ -58,7 +62,7 @@ class DsoAgent:
         pb = self.problem
         lam = np.asarray(lam, dtype=np.float64)
         jac = None
-        if self.qp is None:
+        if self._storage is None:
             p_l, slope = self._closed_form(lam)
             p_s = np.zeros_like(p_l)
             if jacobian:
@@ -101,7 +105,7 @@ class DsoAgent:
         L' v`` with ``curvature = L L'`` (one triangular block instead of two dense ones: 3x
         faster)."""
         lam = np.asarray(lam, dtype=np.float64)
-        if self.qp is None:
+        if self._storage is None:
             return self._clearing_closed_form(lam, load_kw, curvature, lo, hi)
         return self._storage.clearing_prices(lam, load_kw, curvature, lo, hi)
 
