@@ -21,6 +21,7 @@ from evsim.scenario.synthetic import ElaadScenarioConfig, PaperScenarioConfig
 from evsim.scenario.traces import AcnScenarioConfig, TraceScenarioConfig
 
 __all__ = [
+    "PLUGIN_GROUPS",
     "SCENARIO_SCHEMAS",
     "EvsimConfig",
     "MarketConfig",
@@ -33,6 +34,9 @@ __all__ = [
 # evsim's scenario sources' schemas, as the scenario YAMLs name them in their defaults
 # (``/scenario_schema/<name>@_here_``); ``common`` is the keys every scenario has, untyped, for a
 # source of one's own (typed by its Config when the run is validated)
+# the config groups whose options name a class by ``_target_``, with its parameters (no schema)
+PLUGIN_GROUPS = ("mechanism", "information")
+
 SCENARIO_SCHEMAS = {"paper": PaperScenarioConfig, "elaad": ElaadScenarioConfig, "acn": AcnScenarioConfig,
                     "trace": TraceScenarioConfig}
 
@@ -145,7 +149,7 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     if c.output.progress not in ("auto", "always", "never"):
         raise invalid("output.progress", c.output.progress, "allowed: auto, always, never")
     _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
-    for group in ("mechanism", "information"):  # plugins named by _target_
+    for group in PLUGIN_GROUPS:
         node = c.get(group)
         if node is None or "_target_" not in node:
             raise invalid(group, None if node is None else OmegaConf.to_container(node),

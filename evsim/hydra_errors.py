@@ -42,6 +42,8 @@ def _unknown_key(full_key: str, object_type: str | None, overrides: Sequence[str
     file and its class's parameters."""
     from dataclasses import fields, is_dataclass
 
+    from evsim.config import PLUGIN_GROUPS
+
     if full_key in MOVED_KEYS:
         return ConfigError(f"{full_key} is now {MOVED_KEYS[full_key]} (what the market is told: conf/information/)")
     prefix, _, name = full_key.rpartition(".")
@@ -59,9 +61,6 @@ def _unknown_key(full_key: str, object_type: str | None, overrides: Sequence[str
     if prefix in PLUGIN_GROUPS and keys == []:
         listed = f": {prefix} {_value_of(prefix, overrides) or '(the default)'} takes no parameters"
     return ConfigError(f"{full_key} is not a known key{hint}{listed}")
-
-
-PLUGIN_GROUPS = ("mechanism", "information")  # groups whose options name a class by _target_
 
 
 def _plugin_keys(group: str, overrides: Sequence[str]) -> list[str] | None:

@@ -77,14 +77,13 @@ def assert_energy_physical(sessions, run_end_min=None):
     assert (d <= cap * (1 + 1e-12) + 1e-9).all(), "more energy than the stay allows"
 
 
-def evsim_cli(*args: str, cwd=ROOT, timeout=None):
+def evsim_cli(*args: str, cwd=ROOT):
     """``evsim ARGS`` through the console script's function (`evsim.__main__.cli`) in this process,
     as a `subprocess.CompletedProcess`: the exit code, and stdout and stderr with each ``\\r`` a line
     break as in a pipe read in text mode. The same code path as the command; what it saves is the
     interpreter's start-up and imports (about 1.5 s a run, a quarter of the suite's time when
     every CLI test started a process). Tests of what only a process shows (signals, two runs at
-    once, an import-order trap, the installed script, a plugin on ``PYTHONPATH``) start one.
-    ``timeout`` is accepted for the subprocess helpers' signature and not enforced."""
+    once, an import-order trap, the installed script, a plugin on ``PYTHONPATH``) start one."""
     import contextlib
     import io
     import subprocess

@@ -9,7 +9,7 @@ import pytest
 from evsim.app import run
 from evsim.market import Mechanism
 from evsim.results import load
-from tests.conftest import CONF, ROOT, TINY, assert_energy_physical, evsim_cli
+from tests.conftest import CONF, TINY, assert_energy_physical, evsim_cli
 
 MECHANISMS = sorted(p.stem for p in (CONF / "mechanism").glob("*.yaml"))
 
@@ -74,24 +74,20 @@ def test_offline_optimum_bounds_the_online_mechanisms(compose, tmp_path, scenari
         assert welfare["offline_optimal"] >= welfare[m] - 1e-6 * abs(welfare[m]), (m, welfare)
 
 
-def _cli(*args, cwd=ROOT):
-    return evsim_cli(*args, cwd=cwd)
-
-
 def test_cli_help_and_cfg():
-    r = _cli("--help")
+    r = evsim_cli("--help")
     assert r.returncode == 0 and "mechanism" in r.stdout
-    r = _cli("--cfg", "job", "mechanism=uncontrolled")
+    r = evsim_cli("--cfg", "job", "mechanism=uncontrolled")
     assert r.returncode == 0 and "Uncontrolled" in r.stdout
 
 
 def test_cli_run_and_bad_value(tmp_path):
     out = tmp_path / "run"
-    r = _cli("mechanism=uncontrolled", "scenario=paper", f"hydra.run.dir={out}", "output.figures=false")
+    r = evsim_cli("mechanism=uncontrolled", "scenario=paper", f"hydra.run.dir={out}", "output.figures=false")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["mechanism"] == "uncontrolled"
     bad = tmp_path / "bad"
-    r = _cli("scenario.ev.p_max_kw=-1", f"hydra.run.dir={bad}")
+    r = evsim_cli("scenario.ev.p_max_kw=-1", f"hydra.run.dir={bad}")
     assert r.returncode != 0
     assert "scenario.ev.p_max_kw=-1" in r.stderr and "Traceback" not in r.stderr
     assert not bad.exists()

@@ -14,12 +14,8 @@ from tests.conftest import evsim_cli
 SHORT = ["scenario.n_sessions=20", "scenario.duration_h=6", "scenario.start_hour=6", "output.figures=false"]
 
 
-def _evsim(*args, timeout=300):
-    return evsim_cli(*args)
-
-
 def test_the_progress_line_has_elapsed_time_and_time_left(tmp_path):
-    r = _evsim(*SHORT, "output.progress=always", f"hydra.run.dir={tmp_path / 'run'}")
+    r = evsim_cli(*SHORT, "output.progress=always", f"hydra.run.dir={tmp_path / 'run'}")
     assert r.returncode == 0, r.stderr
     updates = [u for u in r.stderr.splitlines() if u.startswith("evsim [")]  # each \r a line in text mode
     mid = [u for u in updates if " left" in u]
@@ -28,7 +24,7 @@ def test_the_progress_line_has_elapsed_time_and_time_left(tmp_path):
 
 
 def test_a_sweep_says_which_job_a_progress_line_is(tmp_path):
-    r = _evsim("-m", *SHORT, "seed=0,1", "output.progress=always", f"hydra.sweep.dir={tmp_path / 's'}")
+    r = evsim_cli("-m", *SHORT, "seed=0,1", "output.progress=always", f"hydra.sweep.dir={tmp_path / 's'}")
     assert r.returncode == 0, r.stderr
     assert "evsim job 0 [" in r.stderr and "evsim job 1 [" in r.stderr
 
@@ -38,11 +34,11 @@ def test_a_study_counts_its_sub_runs_and_ends_with_its_own_line(tmp_path):
     """The paper-figures study, shortened, through the CLI: its account of the sub-runs, then its
     figures, numbers and page."""
     out = tmp_path / "study"
-    r = _evsim("+experiment=paper_figures", "scenario.duration_h=4", "scenario.arrival_window_h=[0,2]",
-               "scenario.dwell_h=[1,2]", "scenario.n_sessions=8", "experiment.docs_dir=null",
-               "experiment.rho_sweep=[1.0]", "experiment.energy_scale_sweep=[1.0]",
-               "experiment.real_day.duration_h=8", "experiment.real_day.mechanisms=[uncontrolled,lagrangian_mpc]",
-               "output.progress=auto", f"hydra.run.dir={out}", timeout=600)  # no bar (no terminal), the counts
+    r = evsim_cli("+experiment=paper_figures", "scenario.duration_h=4", "scenario.arrival_window_h=[0,2]",
+                  "scenario.dwell_h=[1,2]", "scenario.n_sessions=8", "experiment.docs_dir=null",
+                  "experiment.rho_sweep=[1.0]", "experiment.energy_scale_sweep=[1.0]",
+                  "experiment.real_day.duration_h=8", "experiment.real_day.mechanisms=[uncontrolled,lagrangian_mpc]",
+                  "output.progress=auto", f"hydra.run.dir={out}")  # no bar (no terminal), the counts
     assert r.returncode == 0, r.stderr[-2000:]
     counted = [line for line in r.stderr.splitlines() if line.startswith("evsim: sub-run ")]
     n_runs = len([d for d in (out / "runs").iterdir() if d.is_dir()])

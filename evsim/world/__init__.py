@@ -170,8 +170,7 @@ class World:
             self.information.departed(done, self.leave[done])
             self._ended.clear()
         told = self.information.plan(k, rows)
-        if told.overstay_reestimates:  # (a count never incremented is not in the summary)
-            self.rec.counts.overstay_reestimates += told.overstay_reestimates
+        self.rec.counts.overstay_reestimates += told.overstay_reestimates
         H, window, frac = told.horizon, told.window, told.last_fraction
         e = self.remaining[rows]
         eta = self.eta[rows]
