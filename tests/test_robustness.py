@@ -352,26 +352,15 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["information.horizon=fix"], "information.horizon='fix' is invalid: allowed: latest_departure"),
     (["-m", "mechanism=edf,lagrangian_mcp", "hydra.sweep.dir={tmp}/sweep"], "(did you mean lagrangian_mpc?)"),
 ])
-def test_cli_errors_are_one_line(tmp_path, args, match, monkeypatch, capsys):
+def test_cli_errors_are_one_line(tmp_path, args, match):
     """Through the console script's function (`evsim.__main__.cli`, what ``evsim`` calls), in
     this process: the interpreter's start-up is the same for every case, so one case
     (``seed=-1``) runs as a separate ``python -m evsim`` instead."""
-    import evsim.__main__ as entry
-
     (tmp_path / "afile").write_text("")
     out = tmp_path / "run"
-    argv = [*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}", "output.progress=never",
-            "output.figures=false"]
-    if args == ["seed=-1"]:
-        res = _cli(*argv, cwd=tmp_path, process=True)
-        code, err = res.returncode, res.stderr
-    else:
-        monkeypatch.chdir(tmp_path)
-        monkeypatch.setattr(sys, "argv", ["evsim", *argv])
-        monkeypatch.setenv("HYDRA_FULL_ERROR", "0")  # (cli sets it; restored after the test)
-        with pytest.raises(SystemExit) as stop:
-            entry.cli()
-        code, err = stop.value.code, capsys.readouterr().err
+    argv = [*[a.format(tmp=tmp_path) for a in args], f"hydra.run.dir={out}"]
+    res = _cli(*argv, cwd=tmp_path, process=args == ["seed=-1"])
+    code, err = res.returncode, res.stderr
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and match in err, err
     assert err.startswith("evsim: error: ") and not out.exists()  # nothing left behind
