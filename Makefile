@@ -53,6 +53,7 @@ bench: $(STAMP)
 docs: $(STAMP)
 	$(PY) -m evsim +experiment=paper_figures experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=real_weeks experiment.docs_dir=docs output.progress=never
+	$(PY) -m evsim +experiment=value_of_information experiment.docs_dir=docs output.progress=never
 
 figures: docs
 

@@ -5,7 +5,9 @@ is to be planned (an `Outlook`): over how many slots (the horizon rule), up to w
 and with what share of the last one (its departure as the market believes it), and what a kWh
 delivered in each slot is worth on top of the energy it charges (departure risk and the
 drivers' time preference). The model never sees a session's real departure before that session
-has left, unless it is a model made to (the value-of-information benchmarks').
+has left, unless it is a model made to: `Revealed` (``information=actual_departures``,
+``actual_requests``) hands the planner the real departures or the energy each session really
+takes (the value-of-information study's variants).
 
 `AnnouncedDepartures` (``information=announced``, the default) plans each EV up to its
 announced departure, corrects the announcements with a departure model learned from the
@@ -17,6 +19,7 @@ exported here).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -28,13 +31,14 @@ from evsim.market import SlotProblem
 from evsim.outlook import InformationModel, Outlook
 from evsim.scenario import Scenario
 
-__all__ = ["HORIZONS", "AnnouncedDepartures", "InformationModel", "Outlook"]
+__all__ = ["HORIZONS", "REVEALABLE", "AnnouncedDepartures", "InformationModel", "Outlook", "Revealed"]
 
 HORIZONS = ("latest_departure", "fixed")  # information.horizon: paper method 2, method 1
 
 
 class AnnouncedDepartures:
-    """The announced departures, corrected by what the sessions that ended teach.
+    """The announced departures, corrected by what the sessions that ended teach, and the
+    announced requests.
 
     Parameters (``conf/information/announced.yaml``)
     ----------
@@ -86,6 +90,10 @@ class AnnouncedDepartures:
         self.end_slot, self.end_fraction = stay_slots(self.announced, scenario.dt_min, scenario.n_slots)
         self.horizon_slots = horizon_slots(self.horizon_h, scenario.dt_min)
         self.departures = self._departure_model(scenario)
+        # what each session takes, and what its driver announced it would
+        self.need_kwh = s["energy_kwh"].to_numpy(float)
+        self.announced_kwh = s["announced_kwh"].to_numpy(float) if "announced_kwh" in s.columns else self.need_kwh
+        self.tells_announced_requests = bool(np.any(self.announced_kwh != self.need_kwh))
 
     def _departure_model(self, scenario: Scenario) -> DepartureModel:
         """The departure model at the start of the run: the sessions that ended before it."""
@@ -173,6 +181,57 @@ class AnnouncedDepartures:
         return (value if np.any(value != 0) else None), unmet_weight
 
     def revise(self, problem: SlotProblem) -> SlotProblem:
-        """The slot problem as the market is told it; this model leaves the world's limits and
-        prices as they are (a forecast of its own would change them here)."""
-        return problem
+        """The slot problem as the market is told it: each EV's remaining request is what its
+        driver announced less what it has been delivered, where the announcement is not what
+        the session takes (``announced_kwh``: a request of ACN-Data with
+        ``scenario.request=delivered``, a trace's column); the world's limits and prices as they
+        are (a forecast of its own would change them here)."""
+        if not self.tells_announced_requests or not problem.n_ev:
+            return problem
+        rows = problem.ev_id
+        delivered = self.need_kwh[rows] - problem.e_kwh
+        told = np.maximum(self.announced_kwh[rows] - delivered, 0.0)
+        # p_min cannot force more than the market believes is requested
+        planned = np.maximum(problem.eta * problem.dt_h * problem.planned_slots, 1e-300)
+        return dataclasses.replace(problem, e_kwh=told, p_min_kw=np.minimum(problem.p_min_kw, told / planned))
+
+
+REVEALABLE = ("departures", "requests")  # information.reveal
+
+
+class Revealed(AnnouncedDepartures):
+    """The announced model with pieces of what no online market knows revealed to it (the
+    value-of-information study, `evsim.studies.value_of_information`).
+
+    Parameters (``conf/information/actual_departures.yaml``, ``actual_requests.yaml``): those of
+    `AnnouncedDepartures`, and
+
+    reveal : what the planner is told as it is, a list of
+        ``departures``: each session's real departure as its announcement (no departure risk,
+        no overstay: the departure model is not used);
+        ``requests``: the energy each session really takes as its request (``energy_kwh``),
+        where the driver announced another (``announced_kwh``).
+    """
+
+    def __init__(self, reveal=("departures",), **announced):
+        super().__init__(**announced)
+        got = list(reveal) if not isinstance(reveal, str) else [reveal]
+        bad = [r for r in got if r not in REVEALABLE]
+        if bad or not got or len(set(got)) != len(got):
+            raise invalid("information.reveal", got, "a non-empty list of distinct: " + ", ".join(REVEALABLE))
+        self.reveal = tuple(got)
+        if "departures" in self.reveal:
+            self.departure_risk = "none"
+
+    def start(self, scenario: Scenario) -> None:
+        super().start(scenario)
+        if "departures" in self.reveal:
+            self.announced = scenario.sessions["departure_min"].to_numpy(np.int64)
+            self.end_slot, self.end_fraction = stay_slots(self.announced, scenario.dt_min, scenario.n_slots)
+        if "requests" in self.reveal:
+            self.tells_announced_requests = False
+
+    def _departure_model(self, scenario: Scenario) -> DepartureModel:
+        if "departures" in self.reveal:  # nothing to learn: every announcement is exact
+            return DepartureModel(np.zeros(0), None, stay_bins_h=self.stay_bins_h)
+        return super()._departure_model(scenario)

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from evsim.app import run
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["SubRuns", "compose_group", "publish", "render", "sub_run"]
+__all__ = ["SubRuns", "compose_group", "finish", "mechanism_name", "publish", "render", "sub_run"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 
@@ -56,16 +56,18 @@ class SubRuns:
                   file=sys.stderr, flush=True)
 
 
-def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str, overrides: dict | None = None,
+def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str | None, overrides: dict | None = None,
             scenario: DictConfig | None = None, progress: SubRuns | None = None) -> Results:
     """One complete evsim run of a study, in ``out/runs/<name>``: the study's config with the
-    mechanism ``mechanism`` (composed), optionally another scenario node, and ``overrides``."""
+    mechanism ``mechanism`` (composed; None: the study's own ``mechanism`` node, with the
+    user's overrides), optionally another scenario node, and ``overrides``."""
     if progress is not None:
-        progress.start(name, mechanism)
+        progress.start(name, mechanism or mechanism_name(cfg))
     c = copy.deepcopy(cfg)
     with open_dict(c):
         c.experiment = None
-        c.mechanism = compose_group("mechanism", mechanism)
+        if mechanism is not None:
+            c.mechanism = compose_group("mechanism", mechanism)
         if scenario is not None:
             c.scenario = scenario
         c.output.figures = False
@@ -74,11 +76,32 @@ def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str, overrides: di
     return run(c, out / "runs" / name)
 
 
+def mechanism_name(cfg: DictConfig) -> str:
+    """The name of the config's mechanism, as its class gives it (``lagrangian_mpc``, ``llf``...)."""
+    from evsim.app import make_mechanism
+    return str(make_mechanism(cfg.mechanism).name)
+
+
 def render(template: str, **fields) -> str:
     """The document ``templates/<template>`` with its fields filled: Python format fields
     (``{n[peak_kw]:.1f}``), so that the template says how each number is written; a field
     that is not given is an error."""
     return (TEMPLATES / template).read_text().format_map(fields)
+
+
+def finish(cfg: DictConfig, out: Path, name: str, table, files: dict[str, bytes], figures: list[Path],
+           results: Results, digits: int = 1) -> Results:
+    """The end of a study of one table: its ``files`` (document and numbers) written into ``out``,
+    the table printed (``digits`` decimals), everything copied into ``experiment.docs_dir``
+    when one is given, and ``results`` (one of its runs) written as the study's own run,
+    marked with its name."""
+    for fname, data in files.items():
+        atomic_write_bytes(out / fname, data)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.{digits}f}"))
+    publish(cfg.experiment.get("docs_dir"), files, figures)
+    results.summary = {**results.summary, "experiment": name}
+    results.write(out)
+    return results
 
 
 def publish(docs_dir: str | None, files: dict[str, bytes], figures: list[Path]) -> None:

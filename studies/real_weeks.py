@@ -14,8 +14,9 @@ import numpy as np
 import pandas as pd
 from omegaconf import DictConfig, open_dict
 
-from evsim.results import Results, atomic_write_bytes
-from evsim.studies.common import SubRuns, compose_group, publish, render, sub_run
+from evsim.errors import ConfigError
+from evsim.results import Results
+from evsim.studies.common import SubRuns, compose_group, finish, render, sub_run
 
 __all__ = ["page", "run", "scenario_settings"]
 
@@ -25,6 +26,10 @@ def run(cfg: DictConfig, out: Path) -> Results:
     energy against ``offline_optimal`` (which knows the real departures), peaks, limit violations,
     payments; a table (``real_weeks.csv``, ``real_weeks.md``) and a figure."""
     exp = cfg.experiment
+    missing = [m for m in ("offline_optimal", "lagrangian_mpc", "llf") if m not in exp.mechanisms]
+    if missing:
+        raise ConfigError(f"experiment.mechanisms={list(exp.mechanisms)} is invalid: the page compares "
+                          f"lagrangian_mpc and llf with offline_optimal; add {', '.join(missing)}")
     rows, runs = [], {}
     progress = SubRuns(cfg, len(exp.weeks) * len(exp.mechanisms))
     for week in exp.weeks:
@@ -46,16 +51,8 @@ def run(cfg: DictConfig, out: Path) -> Results:
     table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))
                                for si, wk, d in zip(table["site"], table["week"], table["delivered_kwh"], strict=True)]
     fig_path = _fig_real_weeks(table, out / "figures")
-    doc = page(table, exp).encode()
-    csv = table.to_csv(index=False).encode()
-    atomic_write_bytes(out / "real_weeks.md", doc)
-    atomic_write_bytes(out / "real_weeks.csv", csv)
-    print(table.to_string(index=False, float_format=lambda v: f"{v:.1f}"))
-    publish(exp.get("docs_dir"), {"real_weeks.md": doc, "real_weeks.csv": csv}, [fig_path])
-    first = next(iter(runs.values()))
-    first.summary = {**first.summary, "experiment": "real_weeks"}
-    first.write(out)
-    return first
+    files = {"real_weeks.md": page(table, exp).encode(), "real_weeks.csv": table.to_csv(index=False).encode()}
+    return finish(cfg, out, "real_weeks", table, files, [fig_path], next(iter(runs.values())))
 
 
 def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:

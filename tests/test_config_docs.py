@@ -1,4 +1,4 @@
-"""docs/config.md names every key of the schemas and of the default information model, and no
+"""docs/config.md names every key of the schemas and of evsim's information models, and no
 key that does not exist."""
 
 import dataclasses
@@ -7,7 +7,7 @@ import re
 import typing
 
 from evsim.config import SCENARIO_SCHEMAS, MarketConfig, NetworkConfig, OutputConfig
-from evsim.information import AnnouncedDepartures
+from evsim.information import AnnouncedDepartures, Revealed
 from tests.conftest import ROOT
 
 
@@ -48,7 +48,8 @@ def test_every_key_is_documented_and_every_documented_key_exists():
                                                  sorted(section["`scenario.*`"] - scenario))
     network = {f"network.{f.name}" for f in dataclasses.fields(NetworkConfig)}
     assert section["`network.*`"] == network
-    information = {f"information.{p}" for p in inspect.signature(AnnouncedDepartures).parameters}
+    information = {f"information.{name}" for model in (AnnouncedDepartures, Revealed)
+                   for name, p in inspect.signature(model).parameters.items() if p.kind != p.VAR_KEYWORD}
     assert section["`information.*`"] == information
 
 

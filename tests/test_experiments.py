@@ -82,3 +82,28 @@ def test_committed_real_weeks_page_matches_its_command(compose, tmp_path):
     assert page(committed, cfg.experiment) == (ROOT / "docs" / "real_weeks.md").read_text()
     # what the study reports: no mechanism but uncontrolled over the station limit
     assert (got.loc[got["mechanism"] != "uncontrolled", "slots_over_limit"] == 0).all()
+
+
+@pytest.mark.pages
+def test_committed_value_of_information_page_matches_its_command(compose, tmp_path):
+    """The value-of-information study, run as a user runs it, reproduces the committed
+    docs/value_of_information.csv within the solvers' precision, and the committed page is that
+    table rendered; what the page reads from it holds: both revealed, lagrangian_mpc delivers
+    what offline_optimal delivers to within 0.5 % of it."""
+    import pandas as pd
+
+    from evsim.precision import frame_differences
+    from evsim.studies.value_of_information import decompose, page
+    from tests.conftest import ROOT
+    out = tmp_path / "voi"
+    _run_preset("value_of_information", out, timeout=900)
+    got = pd.read_csv(out / "value_of_information.csv")
+    committed = pd.read_csv(ROOT / "docs" / "value_of_information.csv")
+    cfg = compose("+experiment=value_of_information")
+    # money at the DSO's lowest price's precision (its constant term b): the coarsest it can be
+    precision = _page_precision(cfg, committed["delivered_kwh"].min(), float(cfg.scenario.dso.b_c_per_kwh),
+                                24.0 * int(cfg.scenario.n_days))
+    assert frame_differences(got, committed, precision) == []
+    assert page(committed, cfg) == (ROOT / "docs" / "value_of_information.md").read_text()
+    terms = decompose(got)
+    assert abs(terms["mechanism"]) <= 0.005 * got.set_index("variant").loc["offline_optimal", "delivered_kwh"]

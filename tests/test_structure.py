@@ -24,7 +24,6 @@ OVER_LIMIT = {
     "function evsim/scenario/__init__.py:build_scenario": 81,
     "module evsim/scenario/traces.py": 419,
     "function evsim/scenario/traces.py:load_acn": 81,
-    "function evsim/scenario/traces.py:load_trace": 71,
     "function evsim/solvers/sqp.py:__init__": 74,
 }
 

@@ -22,6 +22,8 @@ def make_scenario(sessions, n_slots=8, dt_min=15, n_plugs=None, on_full="reject"
             df[col] = val
     if "announced_departure_min" not in df:
         df["announced_departure_min"] = df["departure_min"]
+    if "announced_kwh" not in df:
+        df["announced_kwh"] = df["energy_kwh"]
     df["session_id"] = [f"s{i}" for i in range(len(df))]
     return Scenario(name="t", dt_min=dt_min, n_slots=n_slots, sessions=df[list(SESSION_COLUMNS)],
                     n_plugs=n_plugs or len(df),

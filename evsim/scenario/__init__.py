@@ -28,7 +28,7 @@ from evsim.scenario.traces import acn_overruns_min
 __all__ = ["SESSION_COLUMNS", "Scenario", "Site", "build_scenario"]
 
 SESSION_COLUMNS = ("session_id", "arrival_min", "departure_min", "announced_departure_min",
-                   "energy_kwh", "p_max_kw", "p_min_kw", "eta", "w", "driver")
+                   "energy_kwh", "announced_kwh", "p_max_kw", "p_min_kw", "eta", "w", "driver")
 _PRICE_PAD_H = 48  # hours of price entries kept past the end of the run, for long MPC horizons
 
 
@@ -107,6 +107,8 @@ def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
     s["w"] = float(ev_cfg.w)
     if "driver" not in s.columns:
         s["driver"] = np.int64(-1)
+    if "announced_kwh" not in s.columns:  # the driver announced what the session takes
+        s["announced_kwh"] = s["energy_kwh"]
     s = s[list(SESSION_COLUMNS)]
     return s.reset_index(drop=True)
 
@@ -155,7 +157,9 @@ def _source_frame(sessions, source) -> pd.DataFrame:
     if bad.size:
         raise DataError(f"{where}: session row {bad[0]} departs at or before it arrives "
                         "(departure_min must be > arrival_min)")
-    for col, low in (("energy_kwh", 0.0), ("p_max_kw", 0.0)):
+    for col, low in (("energy_kwh", 0.0), ("p_max_kw", 0.0), ("announced_kwh", 0.0)):
+        if col not in sessions.columns:  # announced_kwh is optional
+            continue
         v = sessions[col].to_numpy(dtype=float)
         if not (np.isfinite(v).all() and (v >= low).all()):
             raise DataError(f"{where}: column {col!r} must be finite and >= {low:g}")

@@ -141,7 +141,9 @@ class ScenarioConfig:
 class SourceSessions:
     """What a source gives: the sessions (integer minutes from the start of the run; columns
     ``arrival_min``, ``departure_min``, ``announced_departure_min``, ``energy_kwh``, ``p_max_kw``,
-    optionally ``session_id`` and ``driver``, an integer per driver, -1: unknown), the plugs at
+    optionally ``session_id``, ``driver``, an integer per driver, -1: unknown, and
+    ``announced_kwh``, the energy the driver announced when ``energy_kwh``, what the session
+    takes, differs from it; absent: the announcement is what it takes), the plugs at
     the site (when the config leaves ``n_plugs`` null),
     the local start time, the departure model's history and the data treatments counted."""
 

@@ -41,7 +41,7 @@ ACN_BUNDLED = {
     "acn_jpl": _DATA / "jpl_2019-05-01_2019-08-31.csv.gz",
 }
 ACN_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "estimated_departure", "station_id")
-TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional: session_id, announced_departure, p_max_kw
+TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional columns: load_trace
 ACN_USER_COLUMNS = ("userID", "user_id")  # ACN-Data's API names the driver of a claimed session userID
 DEPARTURE_KEYS = ("auto", "user", "announced_stay", "none")  # scenario.departure_key
 
@@ -177,7 +177,8 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     Announced departure = ``estimated_departure`` where the driver claimed the session (else the
     median announced stay before it, `announced_stays_min`), actual departure = ``departure``, request =
     ``requested_energy (kWh)`` (``request="claimed"``) or ``delivered_energy (kWh)``
-    (``"delivered"``, what ACN's own controller delivered, as peers evaluate on). Returns
+    (``"delivered"``, what the session really took, as peers evaluate on; the market is told the
+    request, ``announced_kwh``, unless its information model reveals it). Returns
     (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
     ["history_overrun_min"]`` holds ``departure - estimated_departure`` [min] of the file's sessions
     that ended before the run starts (the departure model's history, `evsim.departures`),
@@ -187,13 +188,12 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     path = Path(path)
     df = _read(path)
     _require(df, ACN_COLUMNS, path)
-    arrival = _times(df, "arrival", path)
-    departure = _times(df, "departure", path)
-    estimate = _times(df, "estimated_departure", path)
+    arrival, departure, estimate = (_times(df, c, path) for c in ("arrival", "departure", "estimated_departure"))
     column = {"claimed": "requested_energy (kWh)", "delivered": "delivered_energy (kWh)"}[request]
     if column not in df.columns:
         raise DataError(f"{path}: scenario.request={request!r} needs the column {column!r}; found {list(df.columns)}")
     energy = _floats(df, column, path, min_value=0.0)
+    claim = energy if request == "claimed" else _floats(df, "requested_energy (kWh)", path, min_value=0.0)
     _check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
     try:
         day = pd.Timestamp(date)
@@ -240,7 +240,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     sessions = pd.DataFrame({
         "session_id": np.asarray(ids, dtype=str),
         "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
-        "energy_kwh": e, "p_max_kw": p_max.copy(),
+        "energy_kwh": e, "announced_kwh": claim[sub], "p_max_kw": p_max.copy(),
         "station_id": df["station_id"].iloc[sub].astype(str).to_numpy(),  # the EVSE (network=acn_*)
         "driver": driver[sub],
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
@@ -268,13 +268,31 @@ def acn_overruns_min() -> np.ndarray:
     return out
 
 
+def _optional(df: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
+    """A trace's optional session columns, checked (`load_trace`); ``driver_id`` as ``driver``."""
+    out = {}
+    for col, strict in (("announced_kwh", False), ("capacity_kwh", True), ("soc_arrival", False)):
+        if col in df.columns:
+            out[col] = _floats(df, col, path, min_value=0.0, strict=strict)
+    bad = np.flatnonzero(out.get("soc_arrival", np.zeros(0)) > 1.0)
+    if bad.size:
+        raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'soc_arrival': {float(out['soc_arrival'][bad[0]])!r} "
+                        "is above 1 (a state of charge, 0..1)")
+    if "station_id" in df.columns:
+        out["station_id"] = df["station_id"].astype(str).to_numpy()
+    if "driver_id" in df.columns:
+        out["driver"] = _drivers(df["driver_id"])
+    return out
+
+
 def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: np.ndarray | float
                ) -> tuple[pd.DataFrame, pd.Timestamp | None]:
-    """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional
-    ``session_id``, ``announced_departure``, ``p_max_kw``, ``station_id`` (the EVSE, for a network
-    whose EVSEs are named), ``driver_id`` (whose session it is, for the departure model's
-    per-driver histories; empty: unknown), and for ``scenario.ev.battery=taper`` ``capacity_kwh``
-    and ``soc_arrival``, the battery and its state of charge at arrival, 0..1).
+    """A user trace: columns ``arrival``, ``departure``, ``energy_kwh`` (+ optional ``session_id``,
+    ``announced_departure``, ``announced_kwh`` (the driver's request, where ``energy_kwh``, what the
+    session takes, differs), ``p_max_kw``, ``station_id`` (the EVSE, for a network whose EVSEs are
+    named), ``driver_id`` (whose session it is, for the departure model's per-driver histories;
+    empty: unknown), and for ``scenario.ev.battery=taper`` ``capacity_kwh`` and ``soc_arrival``,
+    the battery and its state of charge at arrival, 0..1).
 
     Times are either numbers (minutes from the start of the run) or ISO 8601 timestamps (then
     counted from ``start``, or from midnight of the first arrival's day when ``start`` is None).
@@ -290,8 +308,7 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     mins: dict[str, np.ndarray] = {}
     if numeric:
         for col in cols:
-            v = _floats(df, col, path, min_value=0.0)
-            mins[col] = np.floor(v).astype(np.int64)
+            mins[col] = np.floor(_floats(df, col, path, min_value=0.0)).astype(np.int64)
     else:
         ts = {col: _times(df, col, path) for col in cols}
         if start is None:
@@ -302,40 +319,23 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
             mins[col] = _minutes(ts[col], start)
         bad = np.flatnonzero(mins["arrival"] < 0)
         if bad.size:
-            r = int(bad[0])
-            raise DataError(f"{path}: row {r + 2}, column 'arrival': arrives before the start of the run ({start})")
+            raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'arrival': arrives before the start of the run "
+                            f"({start})")
     _check_order(mins["arrival"], mins["departure"], path, "departure")
     announced = mins.get("announced_departure", mins["departure"])
     if "announced_departure" in mins:
         _check_order(mins["arrival"], announced, path, "announced_departure")
     energy = _floats(df, "energy_kwh", path, min_value=0.0)
-    if "p_max_kw" in df.columns:
-        p_max = _floats(df, "p_max_kw", path, min_value=0.0, strict=True)
-    else:
-        p_max = np.broadcast_to(np.asarray(default_p_max_kw, dtype=float), energy.shape).copy()
+    p_max = (_floats(df, "p_max_kw", path, min_value=0.0, strict=True) if "p_max_kw" in df.columns
+             else np.broadcast_to(np.asarray(default_p_max_kw, dtype=float), energy.shape).copy())
     ids = df["session_id"].astype(str).to_numpy() if "session_id" in df.columns else \
         np.array([f"t{i:06d}" for i in range(len(df))])
     if pd.Index(ids).has_duplicates:
         r = int(np.flatnonzero(pd.Index(ids).duplicated())[0])
         raise DataError(f"{path}: row {r + 2}, column 'session_id': duplicate id {ids[r]!r}")
-    battery = {}
-    if "capacity_kwh" in df.columns:
-        battery["capacity_kwh"] = _floats(df, "capacity_kwh", path, min_value=0.0, strict=True)
-    if "soc_arrival" in df.columns:
-        soc = _floats(df, "soc_arrival", path, min_value=0.0)
-        bad = np.flatnonzero(soc > 1.0)
-        if bad.size:
-            r = int(bad[0])
-            raise DataError(f"{path}: row {r + 2}, column 'soc_arrival': {float(soc[r])!r} is above 1 "
-                            "(a state of charge, 0..1)")
-        battery["soc_arrival"] = soc
-    if "station_id" in df.columns:
-        battery["station_id"] = df["station_id"].astype(str).to_numpy()
-    if "driver_id" in df.columns:
-        battery["driver"] = _drivers(df["driver_id"])
     sessions = pd.DataFrame({
         "session_id": ids, "arrival_min": mins["arrival"], "departure_min": mins["departure"],
-        "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max, **battery,
+        "announced_departure_min": announced, "energy_kwh": energy, "p_max_kw": p_max, **_optional(df, path),
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     sessions.attrs["p_max_kw_from_file"] = "p_max_kw" in df.columns
     return sessions, start
@@ -349,7 +349,7 @@ class AcnScenarioConfig(ScenarioConfig):
     date: str | None = None  # the first local day, YYYY-MM-DD
     n_days: int = 1
     timezone: str = "US/Pacific"
-    request: str = "claimed"  # claimed (the driver's request) or delivered (ACN's delivered energy)
+    request: str = "claimed"  # what a session takes: claimed (the driver's request) or delivered (what it took)
     departure_key: str = "auto"  # whose session: auto, user (userID column), announced_stay, none
 
 

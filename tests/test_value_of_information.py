@@ -1,0 +1,172 @@
+"""What the market is told of requests, the models that reveal what it is not told
+(`evsim.information.Revealed`), and the value-of-information study built on them."""
+
+import json
+from typing import ClassVar
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evsim.errors import ConfigError
+from evsim.information import AnnouncedDepartures, Revealed
+from tests.conftest import evsim_cli
+
+# three drivers on a 12 kW station for 8 h: one asks for four times what its car takes, one for
+# half of it, one for what it takes; two leave before their announcement, one after
+TRACE = """session_id,arrival,departure,announced_departure,energy_kwh,announced_kwh,p_max_kw
+a,0,300,420,8.0,32.0,11.0
+b,30,240,240,30.0,15.0,11.0
+c,60,420,360,20.0,20.0,11.0
+d,90,200,300,12.0,12.0,11.0
+"""
+
+
+def _trace(tmp_path):
+    path = tmp_path / "sessions.csv"
+    path.write_text(TRACE)
+    return path
+
+
+def _over(path, *extra):
+    return ["scenario=trace", f"scenario.path={path}", "scenario.duration_h=8", "scenario.dso.p_l_max_kw=12",
+            "output.figures=false", "output.progress=never", *extra]
+
+
+class _Told(AnnouncedDepartures):
+    """The announced model, every slot problem as it tells it kept."""
+
+    problems: ClassVar[list] = []
+
+    def revise(self, problem):
+        told = super().revise(problem)
+        self.problems.append(told)
+        return told
+
+
+class _ToldRequests(Revealed):
+    problems: ClassVar[list] = []
+
+    def revise(self, problem):
+        told = super().revise(problem)
+        self.problems.append(told)
+        return told
+
+
+def test_reveal_is_checked():
+    with pytest.raises(ConfigError, match=r"^information.reveal=\['arrivals'\] is invalid: a non-empty list"):
+        Revealed(reveal=["arrivals"])
+    with pytest.raises(ConfigError, match=r"^information.reveal=\[\] is invalid"):
+        Revealed(reveal=[])
+    with pytest.raises(ConfigError, match=r"^information.reveal=\['requests', 'requests'\] is invalid"):
+        Revealed(reveal=["requests", "requests"])
+
+
+def test_the_market_is_told_the_announced_request_less_what_was_delivered(compose, tmp_path):
+    """Each slot problem's request is the driver's announcement less the energy the world's
+    record says was delivered before the slot (until the car takes no more: it then leaves the
+    problem); with the requests revealed, it is what the car still takes; the world delivers no
+    car more than it takes either way."""
+    from evsim.app import run
+
+    path = _trace(tmp_path)
+    announced = pd.read_csv(path).set_index("session_id")
+    for model, reveal in ((_Told, None), (_ToldRequests, "requests")):
+        model.problems.clear()
+        extra = [f"information._target_={__name__}.{model.__name__}", "output.ev_slots=true"]
+        if reveal:
+            extra.append(f"+information.reveal=[{reveal}]")
+        res = run(compose(*_over(path, *extra), "mechanism=lagrangian_mpc"), "unused", write=False)
+        ids = res.sessions.set_index("ev_id")["session_id"]
+        taken = res.sessions.set_index("session_id")["delivered_kwh"]
+        assert (taken <= announced["energy_kwh"] + 1e-9).all()
+        ev = res.ev_slots
+        for problem in model.problems:
+            before = ev[ev["slot"] < problem.slot].groupby("ev_id")["energy_kwh"].sum()
+            done = before.reindex(problem.ev_id, fill_value=0.0).to_numpy()
+            sid = ids.loc[problem.ev_id].to_numpy()
+            own = announced.loc[sid, "energy_kwh" if reveal else "announced_kwh"].to_numpy()
+            np.testing.assert_allclose(problem.e_kwh, np.maximum(own - done, 0.0), atol=1e-9)
+            # no car that takes no more is in the problem
+            assert (announced.loc[sid, "energy_kwh"].to_numpy() - done > 1e-12).all()
+        # the first slot: the drivers' requests, or what the cars take
+        first = model.problems[0]
+        col = "energy_kwh" if reveal else "announced_kwh"
+        np.testing.assert_allclose(first.e_kwh, announced.loc[ids.loc[first.ev_id], col].to_numpy())
+
+
+def test_revealed_departures_plan_up_to_the_real_departure(compose, tmp_path):
+    """With the departures revealed, every EV is planned up to its real departure: the
+    planned load of the last slot problem before it leaves ends inside the slot it leaves in."""
+    from evsim.app import run
+
+    path = _trace(tmp_path)
+    _ToldRequests.problems.clear()
+    run(compose(*_over(path, f"information._target_={__name__}._ToldRequests",
+                       "+information.reveal=[departures]")), "unused", write=False)
+    trace = pd.read_csv(path)
+    dt_min = 15
+    for problem in _ToldRequests.problems:
+        leave = trace["departure"].to_numpy()[problem.ev_id]
+        # the window ends at the slot holding the departure, with the share of it the EV stays
+        np.testing.assert_array_equal(problem.window, np.minimum(-(-leave // dt_min) - problem.slot, problem.horizon))
+        part = leave % dt_min != 0
+        inside = problem.window == -(-leave // dt_min) - problem.slot
+        np.testing.assert_allclose(problem.last_fraction[part & inside], (leave % dt_min / dt_min)[part & inside])
+        assert problem.unmet_weight is None
+
+
+def test_the_study_changes_only_what_it_reveals(tmp_path):
+    """The study through the CLI on a trace of one's own, with another mechanism: every variant
+    runs on the same sessions, limits and prices; the table is each run's summary; the
+    decomposition's terms add up to the gap; offline_optimal's welfare is the highest."""
+    from evsim.studies.value_of_information import VARIANTS, decompose
+
+    path = _trace(tmp_path)
+    out = tmp_path / "voi"
+    res = evsim_cli("+experiment=value_of_information", *_over(path, "mechanism=llf"), f"hydra.run.dir={out}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    table = pd.read_csv(out / "value_of_information.csv")
+    assert list(table.columns) == ["variant", "mechanism", "sessions", "requested_kwh", "delivered_kwh",
+                                   "welfare_eur", "share_of_offline_delivered", "share_of_offline_welfare"]
+    assert list(table["variant"]) == [*VARIANTS, "offline_optimal"]
+    assert list(table["mechanism"]) == ["llf"] * len(VARIANTS) + ["offline_optimal"]
+    sessions, slots, summaries = {}, {}, {}
+    for v in table["variant"]:
+        run_dir = out / "runs" / v
+        sessions[v] = pd.read_parquet(run_dir / "sessions.parquet")
+        slots[v] = pd.read_parquet(run_dir / "slots.parquet")
+        summaries[v] = json.loads((run_dir / "summary.json").read_text())
+    world = ["session_id", "arrival_min", "departure_min", "announced_departure_min", "p_max_kw", "requested_kwh"]
+    for v in table["variant"]:
+        pd.testing.assert_frame_equal(sessions[v][world], sessions["announced"][world])
+        pd.testing.assert_frame_equal(slots[v][["t_min", "station_limit_kw", "b_c_per_kwh"]],
+                                      slots["announced"][["t_min", "station_limit_kw", "b_c_per_kwh"]])
+    # the runs differ: each revealed piece changes what llf does on this trace
+    delivered = {v: s["energy_delivered_kwh"] for v, s in summaries.items()}
+    assert len({round(d, 6) for d in delivered.values()}) >= 3
+    t = table.set_index("variant")
+    for v, s in summaries.items():
+        assert t.loc[v, "delivered_kwh"] == pytest.approx(s["energy_delivered_kwh"], rel=1e-12)
+        assert t.loc[v, "welfare_eur"] == pytest.approx(s["social_welfare_eur"], rel=1e-12)
+        assert s["slots_over_limit"] == 0
+    terms = decompose(table)
+    gap = delivered["offline_optimal"] - delivered["announced"]
+    assert sum(v for k, v in terms.items() if k != "total") == pytest.approx(gap, abs=1e-9)
+    assert terms["mechanism"] == pytest.approx(delivered["offline_optimal"] - delivered["all"], abs=1e-9)
+    welfare = {v: s["social_welfare_eur"] for v, s in summaries.items()}
+    assert welfare["offline_optimal"] >= max(welfare.values()) - 1e-6
+    assert (out / "figures" / "value_of_information.png").stat().st_size > 10_000
+    text = (out / "value_of_information.md").read_text()
+    assert "`llf` delivers" in text and "{" not in text
+
+
+def test_the_study_refuses_what_it_cannot_vary(tmp_path):
+    path = _trace(tmp_path)
+    res = evsim_cli("+experiment=value_of_information", *_over(path, "mechanism=offline_optimal"),
+                    f"hydra.run.dir={tmp_path / 'x'}")
+    assert res.returncode != 0
+    assert res.stderr.strip().splitlines() == [
+        "evsim: error: mechanism=offline_optimal is invalid for experiment=value_of_information: it is the "
+        "study's reference; choose an online mechanism (lagrangian_mpc, llf, ...)"]
+    assert not (tmp_path / "x" / "runs").exists()
