@@ -2,7 +2,7 @@
 (``python -m benchmarks.departure_knobs``, about two minutes on 2 cores): ``lagrangian_mpc``'s
 delivered energy and its share of ``offline_optimal``'s, one row per setting, one column per
 week; with ``--calibrate`` (about three minutes), the grid on other weeks that chose the ACN
-scenarios' ``w`` and time preference; with ``--all-weeks`` (about three and a half minutes),
+scenarios' ``w`` and time preference; with ``--all-weeks`` (about eight minutes),
 every whole week of the bundled months of both sites.
 docs/departure_results.md shows the three tables.
 """
@@ -122,25 +122,30 @@ ALL_WEEKS = [str(date(2019, 5, 6) + timedelta(days=7 * k)) for k in range(16)]
 def all_weeks_table() -> str:
     """``offline_optimal``, ``lagrangian_mpc`` and ``llf`` on every whole week of the bundled months
     of both sites (defaults, announced departures): delivered energy, share of the optimum, and
-    ``lagrangian_mpc`` less ``llf``; a last row per site counts the weeks at 98 % and at ``llf``."""
+    ``lagrangian_mpc`` less ``llf``; then ``lagrangian_mpc`` told the real departures
+    (``information=actual_departures``); a last row per site counts the weeks at 98 % and at
+    ``llf``, and with the real departures at 99.5 %."""
     mechanisms = [("offline_optimal", ("mechanism=offline_optimal",)), ("lagrangian_mpc", ()),
-                  ("llf", ("mechanism=llf",))]
+                  ("llf", ("mechanism=llf",)), ("departures", ("information=actual_departures",))]
     sites = ("acn_jpl", "acn_caltech")
     jobs = [(site, w, o) for site in sites for w in ALL_WEEKS for _, o in mechanisms]
     got = iter(_run_all(jobs))
     rows = ["| site | week | `offline_optimal` [kWh] | `lagrangian_mpc` [kWh] (%) | `llf` [kWh] (%) "
-            "| `lagrangian_mpc` less `llf` [kWh] |", "| --- | --- | --- | --- | --- | --- |"]
+            "| `lagrangian_mpc` less `llf` [kWh] | `lagrangian_mpc`, real departures [kWh] (%) |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
     for site in sites:
-        at_98 = at_llf = 0
+        at_98 = at_llf = at_995 = 0
         for w in ALL_WEEKS:
-            off, mpc, llf = (next(got) for _ in mechanisms)
+            off, mpc, llf, told = (next(got) for _ in mechanisms)
             margin = round(mpc - llf, 2) + 0.0  # + 0.0: an equal delivery reads +0.00, not -0.00
             at_98 += mpc >= 0.98 * off
             at_llf += mpc - llf > -LLF_TOLERANCE_KWH
+            at_995 += told >= 0.995 * off
             rows.append(f"| {site} | {w} | {off:,.1f} | {mpc:,.1f} ({100 * mpc / off:.1f}) "
-                        f"| {llf:,.1f} ({100 * llf / off:.1f}) | {margin:+.2f} |")
+                        f"| {llf:,.1f} ({100 * llf / off:.1f}) | {margin:+.2f} "
+                        f"| {told:,.1f} ({100 * told / off:.1f}) |")
         rows.append(f"| {site} | {len(ALL_WEEKS)} weeks | | at 98 %: {at_98} | | at least `llf` (short by under "
-                    f"{LLF_TOLERANCE_KWH} kWh): {at_llf} |")
+                    f"{LLF_TOLERANCE_KWH} kWh): {at_llf} | at 99.5 %: {at_995} |")
     return "\n".join(rows)
 
 
@@ -150,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="the held-out grid of w and time preference against llf (about a minute)")
     ap.add_argument("--all-weeks", action="store_true",
-                    help="every whole week of the bundled months, both sites (about a minute and a half)")
+                    help="every whole week of the bundled months, both sites (about eight minutes)")
     args = ap.parse_args(argv)
     print(calibration_table() if args.calibrate else all_weeks_table() if args.all_weeks else knob_table())
     return 0

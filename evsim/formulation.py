@@ -179,11 +179,16 @@ def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: floa
     return StorageQP(P=P, c_l=b.copy(), c_s=-b, c_x=np.full(H, -2.0 * storage.rho * storage.x_ref_kwh), A=A, b=rhs)
 
 
-def entry_weights(window, last_fraction, horizon: int) -> np.ndarray:
+def entry_weights(window, last_fraction, horizon: int, start=None) -> np.ndarray:
     """``(n, H)`` share of each slot an EV is planned to be plugged in: 1 inside its window
-    (``tau < window``), its ``last_fraction`` in the window's last slot, 0 outside."""
+    (``start <= tau < window``; ``start`` None: 0), its ``last_fraction`` in the window's last
+    slot, 0 outside."""
     window = np.asarray(window, dtype=np.int64)
-    wt = (np.arange(horizon)[None, :] < window[:, None]).astype(np.float64)
+    tau = np.arange(horizon)[None, :]
+    inside = tau < window[:, None]
+    if start is not None:
+        inside &= tau >= np.asarray(start, dtype=np.int64)[:, None]
+    wt = inside.astype(np.float64)
     rows = np.flatnonzero(window > 0)
     wt[rows, window[rows] - 1] = np.asarray(last_fraction, dtype=np.float64)[rows]
     return wt

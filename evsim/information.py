@@ -82,6 +82,7 @@ class AnnouncedDepartures:
         self.sc = scenario
         s = scenario.sessions
         self.arrival = s["arrival_min"].to_numpy(np.int64)
+        self.join_slot = -(-self.arrival // scenario.dt_min)  # the slot boundary each session joins at
         self.announced = s["announced_departure_min"].to_numpy(np.int64)
         # whose session it is (-1: unknown): the departure model's per-driver histories
         self.driver = (s["driver"].to_numpy(np.int64) if "driver" in s.columns
@@ -108,7 +109,8 @@ class AnnouncedDepartures:
 
     # ---------------------------------------------------------------- the plan of a slot
     def plan(self, k: int, rows: np.ndarray) -> Outlook:
-        """How the EVs of ``rows`` (plugged in, with energy to charge) are planned at slot ``k``."""
+        """How the EVs of ``rows`` (plugged in, with energy to charge, then any still to come of
+        `arrivals`) are planned at slot ``k``."""
         end_slot, end_fraction, reestimated = self._planned_ends(k, rows)
         # the run's end is a hard horizon: nothing can be planned past the last slot
         rel = end_slot - k
@@ -116,9 +118,17 @@ class AnnouncedDepartures:
         H = self.horizon_slots if self.horizon == "fixed" else int(min(max(1, rel.max(initial=1)), self.horizon_slots))
         window = np.clip(rel, 0, H)
         frac = np.where(rel <= H, end_fraction, 1.0)  # a horizon cut ends on a whole slot
-        early_value, unmet_weight = self._departure_risk(k, rows, H, window)
+        # 0 for a plugged-in EV; for one still to come, the slot boundary it joins at
+        start = np.maximum(self.join_slot[rows] - k, 0)
+        early_value, unmet_weight = self._departure_risk(k, rows, H, window, start)
         return Outlook(horizon=H, window=window, last_fraction=frac, early_value_c_per_kwh=early_value,
-                       unmet_weight=unmet_weight, overstay_reestimates=reestimated)
+                       unmet_weight=unmet_weight, overstay_reestimates=reestimated,
+                       window_start=start if np.any(start > 0) else None)
+
+    def arrivals(self, k: int) -> np.ndarray:
+        """The sessions still to come planned at slot ``k``: none (`Revealed` with ``arrivals``
+        plans those that join within the horizon)."""
+        return np.zeros(0, dtype=np.int64)
 
     def _planned_ends(self, k: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """Each EV's planned window end and last fraction: its announcement, or, for an EV
@@ -151,8 +161,8 @@ class AnnouncedDepartures:
                                                         driver=self.driver[r])
         return end, frac, int(over.sum())
 
-    def _departure_risk(self, k: int, rows: np.ndarray, H: int,
-                        window: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _departure_risk(self, k: int, rows: np.ndarray, H: int, window: np.ndarray,
+                        start: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
         """What a kWh delivered in each slot of the horizon is worth on top of the unmet energy it
         avoids [c/kWh] (``early_value_c_per_kwh``) and what share of ``pi`` a kWh unmet at the end
         costs (``unmet_weight``). With ``S_tau`` the probability that the EV is still plugged in
@@ -161,23 +171,26 @@ class AnnouncedDepartures:
         that a kWh at tau is worth ``pi S_tau`` to an EV that falls short. The drivers' time
         preference takes its value per hour from now off every later slot
         (`evsim.formulation.time_preference_from_now`), so the price cap stays ``pi eta + U'``.
-        None where a term is zero for every EV."""
+        An EV still to come (``start > 0``) has no departure risk. None where a term is zero for
+        every EV."""
         if not rows.size:
             return None, None
         sc = self.sc
         unmet_weight = None
         last = np.clip(window - 1, 0, H - 1)
         value = time_preference_from_now(float(sc.time_preference_c_per_kwh_h), window, H, sc.dt_h)
-        if self.departure_risk == "early_value" and self.departures.trusted():
-            now = k * sc.dt_min
-            s = self.departures.survival(now - self.announced[rows], np.arange(H) * sc.dt_min,
-                                         stay_min=self.announced[rows] - self.arrival[rows],
-                                         driver=self.driver[rows])
+        here = start == 0
+        if self.departure_risk == "early_value" and self.departures.trusted() and here.any():
+            now, r = k * sc.dt_min, rows[here]
+            s = np.ones((rows.size, H))
+            s[here] = self.departures.survival(now - self.announced[r], np.arange(H) * sc.dt_min,
+                                               stay_min=self.announced[r] - self.arrival[r], driver=self.driver[r])
             s_last = np.clip(s[np.arange(rows.size), last], 1e-3, 1.0)
             value += np.maximum(float(sc.pi_c_per_kwh) * (s - s_last[:, None]), 0.0)
             if np.any(s_last < 1.0):
                 unmet_weight = s_last
-        value *= np.arange(H)[None, :] < window[:, None]
+        tau = np.arange(H)[None, :]
+        value *= (tau < window[:, None]) & (tau >= start[:, None])
         return (value if np.any(value != 0) else None), unmet_weight
 
     def revise(self, problem: SlotProblem) -> SlotProblem:
@@ -196,7 +209,7 @@ class AnnouncedDepartures:
         return dataclasses.replace(problem, e_kwh=told, p_min_kw=np.minimum(problem.p_min_kw, told / planned))
 
 
-REVEALABLE = ("departures", "requests")  # information.reveal
+REVEALABLE = ("departures", "requests", "arrivals")  # information.reveal
 
 
 class Revealed(AnnouncedDepartures):
@@ -210,7 +223,11 @@ class Revealed(AnnouncedDepartures):
         ``departures``: each session's real departure as its announcement (no departure risk,
         no overstay: the departure model is not used);
         ``requests``: the energy each session really takes as its request (``energy_kwh``),
-        where the driver announced another (``announced_kwh``).
+        where the driver announced another (``announced_kwh``);
+        ``arrivals``: the sessions still to come enter the slot problems from the start of the
+        horizon, each with its window from the slot boundary it will join at (`arrivals`), as
+        it will announce its departure and request (a clairvoyant online planner: it plans for
+        them, it does not hold plugs for them).
     """
 
     def __init__(self, reveal=("departures",), **announced):
@@ -230,6 +247,14 @@ class Revealed(AnnouncedDepartures):
             self.end_slot, self.end_fraction = stay_slots(self.announced, scenario.dt_min, scenario.n_slots)
         if "requests" in self.reveal:
             self.tells_announced_requests = False
+
+    def arrivals(self, k: int) -> np.ndarray:
+        """With ``arrivals`` revealed, the sessions that join after slot ``k`` and inside the
+        horizon, with a slot to draw in before their planned departure."""
+        if "arrivals" not in self.reveal:
+            return super().arrivals(k)
+        j = self.join_slot
+        return np.flatnonzero((j > k) & (j - k < self.horizon_slots) & (self.end_slot > j))
 
     def _departure_model(self, scenario: Scenario) -> DepartureModel:
         if "departures" in self.reveal:  # nothing to learn: every announcement is exact

@@ -37,6 +37,7 @@ import evsim.formulation as formulation
 from evsim.errors import ProblemError
 from evsim.formulation import entry_weights, marginal_cost, soc_kwh, welfare_parts
 from evsim.network import NodeLimits
+from evsim.problem_checks import shape_errors, value_errors
 
 __all__ = [
     "Mechanism",
@@ -135,6 +136,10 @@ class SlotProblem:
         previous slot's real-time price) [c/kWh]
     nodes : the limits of the network's nodes below the station (`evsim.network.NodeLimits`:
         ``sum_i c_k,i p_i,tau <= limit_k,tau``), or None: the station limit alone
+    window_start : ``(n_ev,)`` the first slot each EV may draw in, ``< window``: 0 for an EV that
+        is plugged in, later for one that has not arrived (a planner told the arrivals to come,
+        `evsim.information.Revealed`; its ``p_min_kw`` is 0 and it draws nothing this slot), or
+        None: 0 for every EV
     """
 
     slot: int
@@ -159,6 +164,7 @@ class SlotProblem:
     early_value_c_per_kwh: np.ndarray | None = None
     unmet_weight: np.ndarray | None = None
     nodes: NodeLimits | None = None
+    window_start: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -176,6 +182,8 @@ class SlotProblem:
             set_(self, "early_value_c_per_kwh", _frozen_array(self.early_value_c_per_kwh))
         if self.unmet_weight is not None:
             set_(self, "unmet_weight", _frozen_array(self.unmet_weight).reshape(-1))
+        if self.window_start is not None:
+            set_(self, "window_start", _frozen_array(self.window_start, np.int64).reshape(-1))
         for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
             arr = np.asarray(getattr(self, name), dtype=_F)
             if arr.ndim == 0:
@@ -189,64 +197,9 @@ class SlotProblem:
         self._check()
 
     def _check(self) -> None:
-        errors: list[str] = []
-        H, n = self.horizon, self.ev_id.shape[0]
-        if H < 1:
-            errors.append(f"horizon ({H}) must be >= 1")
-        if not self.dt_h > 0:
-            errors.append(f"dt_h ({self.dt_h}) must be > 0")
-        for name in ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window", "last_fraction"):
-            if getattr(self, name).shape != (n,):
-                errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({n},) = (n_ev,)")
-        for name in ("b_c_per_kwh", "p_l_min_kw", "p_l_max_kw"):
-            if getattr(self, name).shape != (H,):
-                errors.append(f"{name} has shape {getattr(self, name).shape}, expected ({H},) = (horizon,)")
-        ev = self.early_value_c_per_kwh
-        if ev is not None and ev.shape != (n, H):
-            errors.append(f"early_value_c_per_kwh has shape {ev.shape}, expected ({n}, {H}) = (n_ev, horizon)")
-        if self.prev_price_c_per_kwh.size < 1:
-            errors.append("prev_price_c_per_kwh must have at least one entry")
-        nd = self.nodes
-        if nd is not None and (nd.group.shape != (n,) or nd.limit_kw.shape != (nd.n_nodes, H)):
-            errors.append(f"nodes has groups of shape {nd.group.shape} and limits of shape {nd.limit_kw.shape}, "
-                          f"expected ({n},) and ({nd.n_nodes}, {H})")
-        if errors:  # shape errors first: value checks below need consistent shapes
-            raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
-        for name, arr in (("e_kwh", self.e_kwh), ("p_max_kw", self.p_max_kw), ("p_min_kw", self.p_min_kw),
-                          ("eta", self.eta), ("w", self.w), ("b_c_per_kwh", self.b_c_per_kwh)):
-            if not np.all(np.isfinite(arr)):
-                errors.append(f"{name} has non-finite entries at rows {np.flatnonzero(~np.isfinite(arr))[:5].tolist()}")
-        if errors:
-            raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
-        checks = (
-            (self.e_kwh >= 0, "e_kwh must be >= 0"),
-            (self.p_max_kw > 0, "p_max_kw must be > 0"),
-            (self.p_min_kw >= 0, "p_min_kw must be >= 0"),
-            (self.p_min_kw <= self.p_max_kw, "p_min_kw must be <= p_max_kw"),
-            ((self.eta > 0) & (self.eta <= 1), "eta must be in (0, 1]"),
-            (self.w > 0, "w must be > 0"),
-            ((self.window >= 0) & (self.window <= H), f"window must be in [0, horizon={H}]"),
-            ((self.last_fraction > 0) & (self.last_fraction <= 1), "last_fraction must be in (0, 1]"),
-            (self.p_min_kw * self.eta * self.dt_h * self.planned_slots <= self.e_kwh * (1 + 1e-12) + 1e-12,
-             "p_min_kw * eta * dt_h * planned_slots must not exceed e_kwh (the request would be infeasible)"),
-        )
-        for ok, msg in checks:
-            bad = np.flatnonzero(~ok)
-            if bad.size:
-                errors.append(f"{msg}: ev_id {self.ev_id[bad[:5]].tolist()}")
-        if ev is not None and not np.all(np.isfinite(ev)):
-            errors.append("early_value_c_per_kwh must be finite")
-        uw = self.unmet_weight
-        if uw is not None and (uw.shape != (n,) or not np.all((uw > 0) & (uw <= 1))):
-            errors.append(f"unmet_weight must have shape ({n},) and entries in (0, 1]")
-        if not self.a_c_per_kw2h > 0:
-            errors.append(f"a_c_per_kw2h ({self.a_c_per_kw2h}) must be > 0")
-        if np.any(self.p_l_min_kw > self.p_l_max_kw):
-            errors.append("p_l_min_kw must be <= p_l_max_kw at every tau")
-        if not self.pi_c_per_kwh > 0:
-            errors.append(f"pi_c_per_kwh ({self.pi_c_per_kwh}) must be > 0")
-        if np.unique(self.ev_id).size != n:
-            errors.append("ev_id must be unique")
+        errors = shape_errors(self)  # shapes first: the value checks need consistent shapes
+        if not errors:
+            errors = value_errors(self)
         if errors:
             raise ProblemError("invalid SlotProblem: " + "; ".join(errors))
 
@@ -256,20 +209,43 @@ class SlotProblem:
         return int(self.ev_id.shape[0])
 
     @property
+    def start(self) -> np.ndarray:
+        """``(n_ev,)`` each EV's ``window_start`` (0 where None)."""
+        return np.zeros(self.n_ev, dtype=np.int64) if self.window_start is None else self.window_start
+
+    @property
+    def arrived(self) -> np.ndarray:
+        """``(n_ev,)`` booleans: the EV is plugged in (it may draw this slot)."""
+        return self.start == 0
+
+    @property
     def mask(self) -> np.ndarray:
-        """``(n_ev, H)`` booleans: EV i may draw at tau (``tau < window_i``)."""
-        return np.arange(self.horizon)[None, :] < self.window[:, None]
+        """``(n_ev, H)`` booleans: EV i may draw at tau (``start_i <= tau < window_i``)."""
+        tau = np.arange(self.horizon)[None, :]
+        return (tau >= self.start[:, None]) & (tau < self.window[:, None])
 
     @property
     def weights(self) -> np.ndarray:
         """``(n_ev, H)`` share of each slot each EV is planned to be plugged in (`mask`, with
         ``last_fraction`` in the window's last slot)."""
-        return entry_weights(self.window, self.last_fraction, self.horizon)
+        return entry_weights(self.window, self.last_fraction, self.horizon, self.window_start)
 
     @property
     def planned_slots(self) -> np.ndarray:
-        """Slots each EV is planned to be plugged in, ``window - 1 + last_fraction`` (0 without a window)."""
-        return np.where(self.window > 0, self.window - 1 + self.last_fraction, 0.0)
+        """Slots each EV is planned to be plugged in, ``window - start - 1 + last_fraction`` (0
+        without a window)."""
+        return np.where(self.window > 0, self.window - self.start - 1 + self.last_fraction, 0.0)
+
+    def take(self, rows: np.ndarray) -> SlotProblem:
+        """The problem of the EVs ``rows`` (indices into its rows) alone, the rest as it is."""
+        rows = np.asarray(rows, dtype=np.int64)
+        per_ev = {name: getattr(self, name)[rows] for name in
+                  ("ev_id", "e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window", "last_fraction")}
+        for name in ("early_value_c_per_kwh", "unmet_weight", "window_start"):
+            value = getattr(self, name)
+            per_ev[name] = None if value is None else value[rows]
+        nodes = None if self.nodes is None else dataclasses.replace(self.nodes, group=self.nodes.group[rows])
+        return dataclasses.replace(self, nodes=nodes, **per_ev)
 
     @property
     def has_partial_slots(self) -> bool:
@@ -357,6 +333,9 @@ class SlotDecision:
             errors.append("p_kw has non-finite entries")
         if not np.isfinite(self.p_s_kw):
             errors.append(f"p_s_kw ({self.p_s_kw}) is not finite")
+        elif np.any(np.abs(self.p_kw[~problem.arrived]) > 1e-9):
+            errors.append(f"p_kw is not 0 for an EV not yet arrived: ev_id "
+                          f"{problem.ev_id[~problem.arrived & (np.abs(self.p_kw) > 1e-9)][:5].tolist()}")
         if self.price_c_per_kwh.size < 1 or not np.all(np.isfinite(self.price_c_per_kwh)):
             errors.append("price_c_per_kwh must be a non-empty finite vector")
         npr = self.node_price_c_per_kwh

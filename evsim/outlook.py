@@ -30,6 +30,7 @@ class Outlook:
     early_value_c_per_kwh: np.ndarray | None = None  # (n_ev, horizon)
     unmet_weight: np.ndarray | None = None  # (n_ev,)
     overstay_reestimates: int = 0
+    window_start: np.ndarray | None = None  # (n_ev,) first slot each EV may draw in; None: 0 for all
 
 
 @runtime_checkable
@@ -40,7 +41,9 @@ class InformationModel(Protocol):
     tells it which sessions have left since the last slot and when; ``plan(k, rows)`` answers
     how the EVs of ``rows`` (session rows, plugged in with energy to charge) are planned at slot
     ``k``; ``revise(problem)`` returns the slot problem as the market is told it (the world's
-    limits and prices, or a forecast's).
+    limits and prices, or a forecast's). Optionally ``arrivals(k)``: the sessions still to come
+    that are to be planned at slot ``k`` too (their rows follow the plugged-in ones' in
+    ``plan``'s ``rows``, and its `Outlook` gives their ``window_start``).
     """
 
     def start(self, scenario: Any) -> None: ...

@@ -43,9 +43,11 @@ __all__ = [
 
 
 def need_kw(problem: SlotProblem) -> np.ndarray:
-    """The power that fills each EV's request in this slot, at most ``p_max`` [kW]."""
+    """The power that fills each EV's request in this slot, at most ``p_max`` [kW]; 0 for an EV
+    that has not arrived (``SlotProblem.window_start``)."""
     f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
-    return np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h * f0))
+    need = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h * f0))
+    return np.where(problem.arrived, need, 0.0)
 
 
 def _limits(problem: SlotProblem, limit_kw: float) -> tuple[np.ndarray, np.ndarray]:

@@ -6,8 +6,9 @@ One world (the composed scenario: sessions, limits, prices), one online mechanis
 (``announced``: the configured `evsim.information.AnnouncedDepartures`) and with pieces of what no
 online market knows revealed to its planner (`evsim.information.Revealed`), everything else
 equal; and ``offline_optimal``, which knows everything. The gap to ``offline_optimal`` splits into
-what each piece is worth (the variant less ``announced``), their interaction (what revealing all
-of them adds beyond the pieces) and what remains with everything revealed: the mechanism's own loss.
+what each piece is worth (the variant less ``announced``: the real departures, the real requests,
+the arrivals to come), their interaction (what revealing all of them adds beyond the pieces) and
+what remains with everything revealed: the mechanism's own loss.
 """
 
 from __future__ import annotations
@@ -27,12 +28,13 @@ __all__ = ["COLUMNS", "VARIANTS", "decompose", "page", "run"]
 ANNOUNCED_TARGET = "evsim.information.AnnouncedDepartures"
 # each variant: what its planner is told as it is (`evsim.information.Revealed`'s reveal)
 VARIANTS = {"announced": (), "actual_departures": ("departures",), "actual_requests": ("requests",),
-            "all": ("departures", "requests")}
-PIECES = ("actual_departures", "actual_requests")
+            "known_arrivals": ("arrivals",), "all": ("departures", "requests", "arrivals")}
+PIECES = ("actual_departures", "actual_requests", "known_arrivals")
+UNHURRIED = "all_without_time_preference"  # not a piece of information: beside the decomposition
 COLUMNS = ["variant", "mechanism", "sessions", "requested_kwh", "delivered_kwh", "welfare_eur",
            "share_of_offline_delivered", "share_of_offline_welfare"]
-LABELS = {"actual_departures": "departures", "actual_requests": "requests", "interaction": "interaction",
-          "mechanism": "left with all revealed"}
+LABELS = {"actual_departures": "departures", "actual_requests": "requests", "known_arrivals": "arrivals",
+          "interaction": "interaction", "time_preference": "time preference", "mechanism": "mechanism"}
 
 
 def run(cfg: DictConfig, out: Path) -> Results:
@@ -49,22 +51,30 @@ def run(cfg: DictConfig, out: Path) -> Results:
     base = copy.deepcopy(cfg)
     with open_dict(base):
         base.output.ev_slots = False
-    progress = SubRuns(cfg, len(VARIANTS) + 1)
+    progress = SubRuns(cfg, len(VARIANTS) + 2)
     runs: dict[str, Results] = {}
     for variant, reveal in VARIANTS.items():
-        over = {}
-        if reveal:
-            told = copy.deepcopy(cfg.information)
-            with open_dict(told):
-                told._target_, told.reveal = "evsim.information.Revealed", list(reveal)
-            over = {"information": told}
-        runs[variant] = sub_run(base, out, variant, None, overrides=over, progress=progress)
+        runs[variant] = sub_run(base, out, variant, None, overrides=_told(cfg, reveal), progress=progress)
+    # what the welfare left with all revealed owes to the drivers' time preference, which the
+    # online planner weighs and the welfare does not count: `all` without it
+    runs[UNHURRIED] = sub_run(base, out, UNHURRIED, None, progress=progress,
+                              overrides={**_told(cfg, VARIANTS["all"]), "scenario.ev.time_preference_c_per_kwh_h": 0.0})
     runs["offline_optimal"] = sub_run(base, out, "offline_optimal", "offline_optimal", progress=progress)
     table = _table(runs)
     fig = _fig_waterfall(table, out / "figures")
     files = {"value_of_information.md": page(table, cfg).encode(),
              "value_of_information.csv": table.to_csv(index=False).encode()}
     return finish(cfg, out, "value_of_information", table, files, [fig], runs["announced"], digits=4)
+
+
+def _told(cfg: DictConfig, reveal: tuple[str, ...]) -> dict:
+    """The overrides of a variant: the configured information model with ``reveal`` revealed."""
+    if not reveal:
+        return {}
+    told = copy.deepcopy(cfg.information)
+    with open_dict(told):
+        told._target_, told.reveal = "evsim.information.Revealed", list(reveal)
+    return {"information": told}
 
 
 def _table(runs: dict[str, Results]) -> pd.DataFrame:
@@ -93,11 +103,15 @@ def _gross_welfare_eur(summary: dict) -> float:
 def decompose(table: pd.DataFrame, column: str = "delivered_kwh") -> dict[str, float]:
     """The gap ``offline_optimal - announced`` of ``column`` in its terms: what each piece of
     information is worth (its variant less ``announced``), the interaction (``all - announced``
-    less the pieces) and the mechanism's own loss (``offline_optimal - all``); with ``total``."""
+    less the pieces), what the drivers' time preference costs with all revealed (the objective
+    the online planner weighs and ``offline_optimal`` does not: ``all`` without it less
+    ``all``) and the mechanism's own loss (``offline_optimal`` less ``all`` without the time
+    preference); with ``total``."""
     v = table.set_index("variant")[column]
     terms = {p: float(v[p] - v["announced"]) for p in PIECES}
     terms["interaction"] = float(v["all"] - v["announced"]) - sum(terms.values())
-    terms["mechanism"] = float(v["offline_optimal"] - v["all"])
+    terms["time_preference"] = float(v[UNHURRIED] - v["all"])
+    terms["mechanism"] = float(v["offline_optimal"] - v[UNHURRIED])
     terms["total"] = float(v["offline_optimal"] - v["announced"])
     return terms
 
@@ -111,7 +125,7 @@ def _fig_waterfall(table: pd.DataFrame, out: Path) -> Path:
     panels = [(decompose(table), float(ref["delivered_kwh"]) / 100.0,
                "energy short of offline_optimal\n[% of what it delivers]"),
               (decompose(table, "welfare_eur"), 1.0, "welfare short of offline_optimal [EUR]")]
-    fig, axes = new_figure(1, 2, figsize=(9, 3.8))
+    fig, axes = new_figure(1, 2, figsize=(11, 4.2))
     names = [*LABELS, "total"]
     for ax, (terms, scale, ylabel) in zip(axes, panels, strict=True):
         level = 0.0
@@ -121,7 +135,7 @@ def _fig_waterfall(table: pd.DataFrame, out: Path) -> Path:
                 bottom, height, color = 0.0, value, "tab:gray"
             else:
                 bottom, height = level, value
-                color = "tab:green" if name != "mechanism" else "tab:blue"
+                color = {"mechanism": "tab:blue", "time_preference": "tab:orange"}.get(name, "tab:green")
                 if value < 0:
                     color = "tab:red"
                 level += value
@@ -131,12 +145,14 @@ def _fig_waterfall(table: pd.DataFrame, out: Path) -> Path:
             if name != "total" and j + 1 < len(names):
                 ax.plot([j + 0.3, j + 0.7], [level, level], color="k", lw=0.6)
         ax.axhline(0, color="k", lw=0.8)
-        ax.set_xticks(range(len(names)), [LABELS.get(n, "total gap").replace(" with ", "\nwith ") for n in names],
-                      fontsize=7)
+        ax.set_xticks(range(len(names)), [LABELS.get(n, "total gap").replace(" ", "\n") for n in names], fontsize=7)
+        low, high = ax.get_ylim()
+        ax.set_ylim(low, high + 0.08 * (high - low))  # room for the values above the bars
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(alpha=0.3, axis="y")
-    fig.suptitle(f"{mech}: the gap to offline_optimal, and what each piece of information is worth "
-                 "(green: revealing it closes the gap, red: it widens it)", fontsize=8)
+    fig.suptitle(f"{mech}: the gap to offline_optimal, term by term\n(green: a piece of information revealed, "
+                 "red: one that widens the gap, orange: the drivers' time preference, blue: the mechanism's own loss)",
+                 fontsize=8)
     return save_figure(fig, out / "value_of_information.png")
 
 
@@ -167,7 +183,7 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
     w = {k: round(v, 6) + 0.0 for k, v in decompose(table, "welfare_eur").items()}
     ref = table.set_index("variant").loc["offline_optimal"]
     pct = {k: round(100.0 * v / float(ref["delivered_kwh"]), 6) + 0.0 for k, v in e.items()}
-    closed = e["total"] - e["mechanism"]
+    closed = e["total"] - e["mechanism"] - e["time_preference"]
     share_info = 100.0 * closed / e["total"] if abs(e["total"]) > 1e-9 else float("nan")
     return render("value_of_information.md", table="\n".join(lines), mech=mech, world=_world(cfg.scenario, table),
                   e=e, w=w, pct=pct,

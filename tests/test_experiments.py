@@ -89,7 +89,8 @@ def test_committed_value_of_information_page_matches_its_command(compose, tmp_pa
     """The value-of-information study, run as a user runs it, reproduces the committed
     docs/value_of_information.csv within the solvers' precision, and the committed page is that
     table rendered; what the page reads from it holds: both revealed, lagrangian_mpc delivers
-    what offline_optimal delivers to within 0.5 % of it."""
+    what offline_optimal delivers to within 0.5 % of it, and without the drivers' time preference
+    (the objective offline_optimal maximises) its welfare, to the solvers' precision."""
     import pandas as pd
 
     from evsim.precision import frame_differences
@@ -105,5 +106,7 @@ def test_committed_value_of_information_page_matches_its_command(compose, tmp_pa
                                 24.0 * int(cfg.scenario.n_days))
     assert frame_differences(got, committed, precision) == []
     assert page(committed, cfg) == (ROOT / "docs" / "value_of_information.md").read_text()
-    terms = decompose(got)
-    assert abs(terms["mechanism"]) <= 0.005 * got.set_index("variant").loc["offline_optimal", "delivered_kwh"]
+    terms, v = decompose(got), got.set_index("variant")
+    assert abs(terms["mechanism"]) <= 0.005 * v.loc["offline_optimal", "delivered_kwh"]
+    welfare = v.loc["offline_optimal", "welfare_eur"]
+    assert abs(decompose(got, "welfare_eur")["mechanism"]) <= precision.tolerance("welfare_eur", welfare)

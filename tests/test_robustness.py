@@ -349,7 +349,7 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["information.horizn=fixed"], "information.horizn is not a known key (did you mean information.horizon?)"),
     (["mechanism=llf", "mechanism.foo=1"], "mechanism.foo is not a known key: mechanism llf takes no parameters"),
     (["information=annouced"], "information='annouced' is invalid: allowed: actual_departures, actual_requests, "
-                               "announced (did you mean announced?)"),
+                               "announced, known_arrivals (did you mean announced?)"),
     (["information.horizon=fix"], "information.horizon='fix' is invalid: allowed: latest_departure"),
     (["-m", "mechanism=edf,lagrangian_mcp", "hydra.sweep.dir={tmp}/sweep"], "(did you mean lagrangian_mpc?)"),
 ])

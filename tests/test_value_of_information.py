@@ -54,8 +54,8 @@ class _ToldRequests(Revealed):
 
 
 def test_reveal_is_checked():
-    with pytest.raises(ConfigError, match=r"^information.reveal=\['arrivals'\] is invalid: a non-empty list"):
-        Revealed(reveal=["arrivals"])
+    with pytest.raises(ConfigError, match=r"^information.reveal=\['weather'\] is invalid: a non-empty list"):
+        Revealed(reveal=["weather"])
     with pytest.raises(ConfigError, match=r"^information.reveal=\[\] is invalid"):
         Revealed(reveal=[])
     with pytest.raises(ConfigError, match=r"^information.reveal=\['requests', 'requests'\] is invalid"):
@@ -120,7 +120,7 @@ def test_the_study_changes_only_what_it_reveals(tmp_path):
     """The study through the CLI on a trace of one's own, with another mechanism: every variant
     runs on the same sessions, limits and prices; the table is each run's summary; the
     decomposition's terms add up to the gap; offline_optimal's welfare is the highest."""
-    from evsim.studies.value_of_information import VARIANTS, decompose
+    from evsim.studies.value_of_information import UNHURRIED, VARIANTS, decompose
 
     path = _trace(tmp_path)
     out = tmp_path / "voi"
@@ -129,8 +129,8 @@ def test_the_study_changes_only_what_it_reveals(tmp_path):
     table = pd.read_csv(out / "value_of_information.csv")
     assert list(table.columns) == ["variant", "mechanism", "sessions", "requested_kwh", "delivered_kwh",
                                    "welfare_eur", "share_of_offline_delivered", "share_of_offline_welfare"]
-    assert list(table["variant"]) == [*VARIANTS, "offline_optimal"]
-    assert list(table["mechanism"]) == ["llf"] * len(VARIANTS) + ["offline_optimal"]
+    assert list(table["variant"]) == [*VARIANTS, UNHURRIED, "offline_optimal"]
+    assert list(table["mechanism"]) == ["llf"] * (len(VARIANTS) + 1) + ["offline_optimal"]
     sessions, slots, summaries = {}, {}, {}
     for v in table["variant"]:
         run_dir = out / "runs" / v
@@ -153,7 +153,7 @@ def test_the_study_changes_only_what_it_reveals(tmp_path):
     terms = decompose(table)
     gap = delivered["offline_optimal"] - delivered["announced"]
     assert sum(v for k, v in terms.items() if k != "total") == pytest.approx(gap, abs=1e-9)
-    assert terms["mechanism"] == pytest.approx(delivered["offline_optimal"] - delivered["all"], abs=1e-9)
+    assert terms["mechanism"] == pytest.approx(delivered["offline_optimal"] - delivered[UNHURRIED], abs=1e-9)
     welfare = {v: s["social_welfare_eur"] for v, s in summaries.items()}
     assert welfare["offline_optimal"] >= max(welfare.values()) - 1e-6
     assert (out / "figures" / "value_of_information.png").stat().st_size > 10_000
@@ -170,3 +170,79 @@ def test_the_study_refuses_what_it_cannot_vary(tmp_path):
         "evsim: error: mechanism=offline_optimal is invalid for experiment=value_of_information: it is the "
         "study's reference; choose an online mechanism (lagrangian_mpc, llf, ...)"]
     assert not (tmp_path / "x" / "runs").exists()
+
+
+ARRIVALS = """session_id,arrival,departure,energy_kwh,p_max_kw
+first,0,120,10.0,11.0
+second,60,120,10.0,11.0
+"""
+
+
+@pytest.mark.parametrize("mechanism", ["lagrangian_mpc", "centralised"])
+def test_a_planner_that_knows_the_arrivals_leaves_room_for_them(compose, tmp_path, mechanism):
+    """Hand-solvable: a 10 kW station, one EV for 2 h and a second that arrives after 1 h, each
+    asking 10 kWh. Told nothing of the second, the planner spreads the first over its 2 h (5 kW),
+    and the last hour has 15 kWh to deliver at 10 kW: 15 kWh in all. Told of it, it charges the
+    first in the first hour: 20 kWh, what offline_optimal delivers."""
+    from evsim.app import run
+
+    path = tmp_path / "two.csv"
+    path.write_text(ARRIVALS)
+    over = ["scenario=trace", f"scenario.path={path}", "scenario.duration_h=2", "scenario.dso.p_l_max_kw=10",
+            "scenario.ev.time_preference_c_per_kwh_h=0", "output.figures=false", "output.progress=never",
+            f"mechanism={mechanism}"]
+    blind = run(compose(*over), "unused", write=False).summary
+    told = run(compose(*over, "information=known_arrivals"), "unused", write=False).summary
+    best = run(compose(*over[:-1], "mechanism=offline_optimal"), "unused", write=False).summary
+    assert blind["energy_delivered_kwh"] == pytest.approx(15.0, abs=0.05)
+    assert told["energy_delivered_kwh"] == pytest.approx(20.0, abs=1e-3)
+    assert best["energy_delivered_kwh"] == pytest.approx(20.0, abs=1e-3)
+    assert told["slots_over_limit"] == blind["slots_over_limit"] == 0
+
+
+def test_sessions_to_come_enter_the_problem_from_the_slot_they_join_at(compose, tmp_path):
+    """With the arrivals revealed, each slot problem holds the plugged-in EVs, then every session
+    that joins inside the horizon, its window starting at the boundary after its arrival; none of
+    them is given power before it arrives, and the world records the plugged-in ones only."""
+    from evsim.app import run
+
+    path = _trace(tmp_path)
+    _ToldRequests.problems.clear()
+    res = run(compose(*_over(path, f"information._target_={__name__}._ToldRequests",
+                             "+information.reveal=[arrivals]", "output.ev_slots=true")), "unused", write=False)
+    arrival = pd.read_csv(path)["arrival"].to_numpy()
+    saw_future = False
+    for problem in _ToldRequests.problems:
+        now = problem.slot * 15
+        future = arrival[problem.ev_id] > now
+        saw_future |= bool(future.any())
+        joins = -(-arrival[problem.ev_id] // 15)  # the slot boundary after the arrival
+        np.testing.assert_array_equal(problem.start, np.where(future, joins - problem.slot, 0))
+        assert (problem.p_min_kw[future] == 0).all()
+        # the plugged-in EVs first, in the world's order
+        assert not np.any(np.diff(future.astype(int)) < 0)
+    assert saw_future
+    ev = res.ev_slots.merge(res.sessions[["ev_id", "arrival_min"]], on="ev_id")
+    assert (ev["slot"] * 15 + 15 > ev["arrival_min"]).all()  # no energy in a slot before the arrival
+    assert (res.slots["n_active"] <= res.slots["n_plugged"]).all()
+
+
+def test_slot_problem_window_start_is_checked_and_kept_by_take():
+    from evsim.errors import ProblemError
+    from evsim.market import SlotDecision
+    from evsim.testing import random_slot_problem
+
+    rng = np.random.default_rng(3)
+    base = random_slot_problem(rng, 4, 6, storage=False)
+    p = base.replace(window=np.array([6, 6, 6, 6]), p_min_kw=np.zeros(4), window_start=np.array([0, 2, 0, 5]))
+    np.testing.assert_array_equal(p.mask.sum(axis=1), [6, 4, 6, 1])
+    np.testing.assert_allclose(p.planned_slots, [6 - 1 + f for f in p.last_fraction] - p.start)
+    sub = p.take(np.array([3, 0]))
+    np.testing.assert_array_equal(sub.window_start, [5, 0])
+    np.testing.assert_array_equal(sub.ev_id, p.ev_id[[3, 0]])
+    with pytest.raises(ProblemError, match="window_start must be in"):
+        p.replace(window_start=np.array([0, 6, 0, 0]))
+    with pytest.raises(ProblemError, match="p_min_kw must be 0 for an EV not yet arrived"):
+        p.replace(p_min_kw=np.full(4, 0.1 * p.p_max_kw.min()))
+    with pytest.raises(ProblemError, match="p_kw is not 0 for an EV not yet arrived"):
+        SlotDecision(p_kw=np.array([1.0, 1.0, 0.0, 0.0]), p_s_kw=0.0, price_c_per_kwh=np.ones(6)).check_against(p)

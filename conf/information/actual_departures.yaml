@@ -5,4 +5,4 @@ defaults:
   - _self_
 
 _target_: evsim.information.Revealed
-reveal: [departures]   # departures | requests (the energy each session really takes), one or both
+reveal: [departures]   # departures | requests (the energy each session really takes) | arrivals, any of them

@@ -6,4 +6,4 @@ defaults:
   - _self_
 
 _target_: evsim.information.Revealed
-reveal: [requests]     # departures | requests, one or both
+reveal: [requests]     # departures | requests | arrivals, any of them

@@ -2,11 +2,11 @@
 
 EV i, given prices ``lambda``, solves (the rate form of `evsim.formulation`: money / dt)::
 
-    max  sum_{tau < window_i} f_tau w_i log(1 + p_tau) + v_tau eta f_tau p_tau - lambda_tau p_tau  -  (pi / dt) u
+    max  sum_{tau in window_i} f_tau w_i log(1 + p_tau) + v_tau eta f_tau p_tau - lambda_tau p_tau  -  (pi / dt) u
     s.t. p_min <= p_tau <= p_max,   eta dt sum_tau f_tau p_tau + u = e,   u >= 0
 
-where ``f_tau`` is 1 except in the window's last slot, where it is the share of that slot the EV
-is planned to stay (``last_fraction``). Its KKT conditions give the water-filling curve
+where the window is ``start_i <= tau < window_i`` and ``f_tau`` is 1 except in its last slot, the
+share of that slot the EV is planned to stay (``last_fraction``). Its KKT conditions give the water-filling curve
 ``p_tau(nu) = clip(w / (lambda_tau / f_tau - eta v_tau + nu) - 1, p_min, p_max)`` (``v``: the
 early value of energy, `SlotProblem.early_value_c_per_kwh`, 0 unless given; ``p_max`` where
 ``lambda_tau / f_tau + nu <= w / (1 + p_max)``) with one scalar ``nu`` per EV,
@@ -22,12 +22,10 @@ EV's multiplier and price sensitivity, so that the next round's root search star
 first-order prediction ``nu - s.(lambda_new - lambda) / sum(s)`` (exact while no curve entry
 crosses a power limit): one or two passes over the curves per round near the equilibrium.
 
-From `KERNEL_MIN_ENTRIES` active EV x slot entries on (about 500 EVs over a day), the root
-search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) runs compiled
-(`evsim.agents.ev_kernel`, numba): the same steps, EV by EV over its own window, 3-4x faster at
-1,000 EVs; a smaller fleet keeps the numpy search, so that a small run does not pay numba's
-start-up (about 0.45 s once per process), until the run's numpy search has made
-`COMPILED_AFTER_NUMPY_PASSES` passes (the mechanism counts them: `LagrangianMPC.compiled_search`).
+From `KERNEL_MIN_ENTRIES` active EV x slot entries on, or once a run's numpy search has made
+`COMPILED_AFTER_NUMPY_PASSES` passes (`LagrangianMPC.compiled_search`), the root search (and the
+EVs' rank-one curvature, `EvFleet.add_curvature`) runs compiled (`evsim.agents.ev_kernel`, numba):
+the same steps, EV by EV over its own window, 3-4x faster at 1,000 EVs (the constants say when it pays).
 """
 
 from __future__ import annotations
@@ -52,6 +50,7 @@ KERNEL_MIN_ENTRIES = 50_000
 # in numpy, 1.6 s compiled), so that this many cost about numba's start-up (0.36-0.45 s); the
 # paper's run makes 423, a 1,000-session workplace day 1,392
 COMPILED_AFTER_NUMPY_PASSES = 4_000
+NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
 _TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
@@ -88,13 +87,15 @@ class EvFleet:
         self._u_idle = np.where((e > 0) & (window == 0), e, 0.0)
         idx = np.flatnonzero(active)
         self._idx, self._all = idx, idx.size == n
-        mask = problem.mask[idx]
-        self._mask = mask
+        self._mask = mask = problem.mask[idx]
         p_min = problem.p_min_kw[idx]
         self._w = problem.w[idx][:, None]
         # energy now is worth more than at the window's end: a per-entry price discount eta * v
         ev = problem.early_value_c_per_kwh
         self._early = None if ev is None else np.where(mask, ev[idx], 0.0) * problem.eta[idx][:, None]
+        if problem.window_start is not None:  # not arrived: the prefix the root search runs over costs more
+            self._early = np.where(np.arange(H) < problem.window_start[idx][:, None], -NOT_ARRIVED_C_PER_KWH,
+                                   0.0 if self._early is None else self._early)
         self._lo1 = (1.0 + p_min)[:, None]
         self._hi1 = (1.0 + problem.p_max_kw[idx])[:, None]
         self._c, self._e, self._win = c[idx], e[idx], window[idx]
@@ -103,8 +104,7 @@ class EvFleet:
         self._nu_min = -self._pi_rate * self._c * self._uw[idx]  # = -pi eta (times the unmet weight)
         # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
         frac = problem.last_fraction[idx]
-        self._last = self._win - 1
-        self._part = np.flatnonzero(frac < 1.0)
+        self._last, self._part = self._win - 1, np.flatnonzero(frac < 1.0)
         self._f_part = frac[self._part]
         # outside its window an entry sees an infinite price: R = w / inf = 0, clipped to 1 + p_min
         self._off = np.where(mask, 0.0, np.inf)
@@ -114,8 +114,7 @@ class EvFleet:
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
         self.numpy_passes = 0  # passes of the numpy root search over all answers so far
-        self._weights = None  # the entries' weights, when value() needs them
-        self._short = None
+        self._weights = self._short = None  # the entries' weights (when value() needs them); who fell short
         # large fleets: the compiled search (`evsim.agents.ev_kernel`), the same steps EV by EV
         self._compiled = idx.size * H >= KERNEL_MIN_ENTRIES if compiled is None else bool(compiled)
         if self._compiled:  # its per-EV constants, as contiguous arrays of fixed types

@@ -129,10 +129,9 @@ class WelfareSolution:
 
 
 def from_slot_problem(problem: SlotProblem) -> WelfareProblem:
-    n = problem.n_ev
     return WelfareProblem(
         dt_h=problem.dt_h, horizon=problem.horizon, e_kwh=problem.e_kwh, p_min_kw=problem.p_min_kw,
-        p_max_kw=problem.p_max_kw, eta=problem.eta, w=problem.w, start=np.zeros(n, dtype=np.int64),
+        p_max_kw=problem.p_max_kw, eta=problem.eta, w=problem.w, start=problem.start.astype(np.int64),
         end=problem.window.astype(np.int64), a_c_per_kw2h=problem.a_c_per_kw2h,
         b_c_per_kwh=problem.b_c_per_kwh,
         p_l_min_kw=problem.p_l_min_kw, p_l_max_kw=problem.p_l_max_kw, g_min_kw=problem.g_min_kw,

@@ -24,6 +24,7 @@ At each slot boundary ``k`` the market clock
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +55,11 @@ __all__ = [
 ]
 
 STATUS = CODE_NAMES  # the session status codes (evsim.status)
+
+
+def _no_arrivals(k: int) -> np.ndarray:
+    """An information model without ``arrivals``: no session still to come is planned."""
+    return np.zeros(0, dtype=np.int64)
 
 
 @dataclass
@@ -169,14 +175,22 @@ class World:
             done = np.asarray(self._ended)
             self.information.departed(done, self.leave[done])
             self._ended.clear()
+        # sessions still to come that the information model plans too (a clairvoyant planner's)
+        coming = np.asarray(getattr(self.information, "arrivals", _no_arrivals)(k), dtype=np.int64)
+        coming = coming[(self.status[coming] == PENDING) & (self.remaining[coming] > 1e-12)]
+        if coming.size:
+            rows, p_max = np.concatenate([rows, coming]), np.concatenate([p_max, self._power_limit(coming)])
         told = self.information.plan(k, rows)
         self.rec.counts.overstay_reestimates += told.overstay_reestimates
         H, window, frac = told.horizon, told.window, told.last_fraction
         e = self.remaining[rows]
         eta = self.eta[rows]
-        # p_min cannot force more energy than requested: it is lowered where it would
-        planned = np.where(window > 0, window - 1 + frac, 1.0)
+        start = np.zeros(rows.size, dtype=np.int64) if told.window_start is None else told.window_start
+        # p_min cannot force more energy than requested: it is lowered where it would (and is 0
+        # for an EV still to come)
+        planned = np.where(window > start, window - start - 1 + frac, 1.0)
         p_min = np.minimum.reduce([self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300), p_max])
+        p_min = np.where(start > 0, 0.0, p_min)
         storage = None
         if sc.storage is not None:
             st = sc.storage
@@ -190,7 +204,7 @@ class World:
             p_l_max_kw=np.full(H, sc.p_l_max_kw), g_min_kw=sc.g_min_kw, storage=storage,
             pi_c_per_kwh=float(sc.pi_c_per_kwh), prev_price_c_per_kwh=self.prev_price, last_fraction=frac,
             nodes=sc.node_limits(rows, k, H, self.prev_node_price), early_value_c_per_kwh=told.early_value_c_per_kwh,
-            unmet_weight=told.unmet_weight,
+            unmet_weight=told.unmet_weight, window_start=told.window_start,
         )
         return self.information.revise(problem), rows
 
@@ -211,6 +225,12 @@ class World:
             raise SolverError(f"mechanism {getattr(self.mechanism, 'name', '?')} did not converge "
                               f"(residual {diag.residual_kw:.3g} kW after {diag.iterations} iterations)",
                               status="not_converged", slot=k, n_ev=problem.n_ev)
+        here = problem.arrived
+        if not here.all():  # the EVs still to come drew nothing (check_against): the world keeps
+            # the plugged-in ones, their problem and their setpoints
+            keep = np.flatnonzero(here)
+            problem, rows = problem.take(keep), rows[keep]
+            decision = dataclasses.replace(decision, p_kw=decision.p_kw[keep])
         p, p_s = apply_decision(problem, decision, self.sc, self.x_kwh, self.rec.counts)
         self.prev_price = np.asarray(decision.price_c_per_kwh, dtype=float)
         self.prev_node_price = decision.node_price_c_per_kwh

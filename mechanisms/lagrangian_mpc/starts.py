@@ -16,9 +16,8 @@ def spread_prices(problem: SlotProblem) -> np.ndarray:
     """A cold start's prices: the DSO's marginal cost at the load the EVs would draw if each spread
     its request evenly over its window (at most its power limit), the station's limit at most.
     Each EV reports its request, window, power limit and efficiency once for it."""
-    H = problem.horizon
-    inside = np.arange(H)[None, :] < problem.window[:, None]
-    even = problem.e_kwh / (problem.eta * problem.dt_h * np.maximum(problem.window, 1))
+    inside = problem.mask
+    even = problem.e_kwh / (problem.eta * problem.dt_h * np.maximum(inside.sum(axis=1), 1))
     load = (np.minimum(even, problem.p_max_kw)[:, None] * inside).sum(axis=0)
     return marginal_cost(problem.a_c_per_kw2h, np.minimum(load, problem.p_l_max_kw), problem.b_c_per_kwh)
 
