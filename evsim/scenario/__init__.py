@@ -21,6 +21,7 @@ from evsim.market import StorageState
 from evsim.network import Network, NodeLimits
 from evsim.network.config import build_network
 from evsim.scenario.base import typed_scenario
+from evsim.scenario.chargers import rate_stations
 from evsim.scenario.prices import load_price_file, slot_prices
 from evsim.scenario.synthetic import draw_choices
 from evsim.scenario.traces import acn_overruns_min
@@ -100,8 +101,11 @@ class Scenario:
         return self.b_c_per_kwh[idx]
 
 
-def _complete(sessions: pd.DataFrame, ev_cfg) -> pd.DataFrame:
-    s = sessions.copy()
+def _complete(sessions: pd.DataFrame, ev_cfg, treatments: dict[str, int]) -> pd.DataFrame:
+    """The sessions as the world needs them: the EVs' parameters, each station at the power its
+    sessions show (`evsim.scenario.chargers`, unless the powers are drawn), `SESSION_COLUMNS`."""
+    s = sessions if ev_cfg.p_max_choices_kw else rate_stations(sessions, float(ev_cfg.p_max_kw), treatments)
+    s = s.copy()
     s["p_min_kw"] = float(ev_cfg.p_min_kw)
     s["eta"] = float(ev_cfg.eta)
     s["w"] = float(ev_cfg.w)
@@ -206,7 +210,7 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
     treatments["sessions_still_plugged_at_end"] = int(np.sum(sessions["departure_min"].to_numpy() > duration_min))
     given = {c: sessions[c].to_numpy(float) for c in ("capacity_kwh", "soc_arrival") if c in sessions.columns}
     located = sessions[["session_id", "station_id"] if "station_id" in sessions.columns else ["session_id"]]
-    sessions = _complete(sessions, cfg.ev)
+    sessions = _complete(sessions, cfg.ev, treatments)
 
     d = cfg.dso
     n_b = n_slots + int(_PRICE_PAD_H * 60 // dt_min)

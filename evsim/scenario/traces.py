@@ -175,25 +175,25 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
 
     Announced departure = ``estimated_departure`` where the driver claimed the session (else the
-    median announced stay before it, `announced_stays_min`), actual departure = ``departure``, request =
-    ``requested_energy (kWh)`` (``request="claimed"``) or ``delivered_energy (kWh)``
-    (``"delivered"``, what the session really took, as peers evaluate on; the market is told the
-    request, ``announced_kwh``, unless its information model reveals it). Returns
-    (sessions, treatments, local start time, plugs at the site); ``sessions.attrs
-    ["history_overrun_min"]`` holds ``departure - estimated_departure`` [min] of the file's sessions
-    that ended before the run starts (the departure model's history, `evsim.departures`),
-    ``["history_announced_stay_min"]`` their ``estimated_departure - arrival`` and
-    ``["history_driver"]`` whose they were (`departure_keys`, as the sessions' ``driver``).
+    median announced stay before it, `announced_stays_min`), actual departure = ``departure``;
+    what a session takes = ``requested_energy`` (``request="claimed"``) or ``delivered_energy``
+    (``"delivered"``, as peers evaluate on), the market told ``announced_kwh``, the request;
+    ``delivered_kwh`` = ``delivered_energy`` (`evsim.scenario.chargers`). Returns (sessions,
+    treatments, local start time, plugs at the site); ``sessions.attrs["history_overrun_min"]``
+    holds ``departure - estimated_departure`` [min] of the file's sessions that ended before the
+    run starts (the departure model's history, `evsim.departures`), ``["history_announced_stay_min"]``
+    their ``estimated_departure - arrival`` and ``["history_driver"]`` whose they were (`departure_keys`).
     """
     path = Path(path)
     df = _read(path)
     _require(df, ACN_COLUMNS, path)
     arrival, departure, estimate = (_times(df, c, path) for c in ("arrival", "departure", "estimated_departure"))
-    column = {"claimed": "requested_energy (kWh)", "delivered": "delivered_energy (kWh)"}[request]
-    if column not in df.columns:
-        raise DataError(f"{path}: scenario.request={request!r} needs the column {column!r}; found {list(df.columns)}")
-    energy = _floats(df, column, path, min_value=0.0)
-    claim = energy if request == "claimed" else _floats(df, "requested_energy (kWh)", path, min_value=0.0)
+    cols = {"claimed": "requested_energy (kWh)", "delivered": "delivered_energy (kWh)"}
+    got = {k: _floats(df, c, path, min_value=0.0) for k, c in cols.items() if c in df.columns}
+    if request not in got:
+        raise DataError(f"{path}: scenario.request={request!r} needs the column {cols[request]!r}; "
+                        f"found {list(df.columns)}")
+    energy, claim = got[request], got["claimed"]
     _check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
     try:
         day = pd.Timestamp(date)
@@ -242,7 +242,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         "arrival_min": arr_min, "departure_min": dep_min, "announced_departure_min": announced,
         "energy_kwh": e, "announced_kwh": claim[sub], "p_max_kw": p_max.copy(),
         "station_id": df["station_id"].iloc[sub].astype(str).to_numpy(),  # the EVSE (network=acn_*)
-        "driver": driver[sub],
+        "driver": driver[sub], **({"delivered_kwh": got["delivered"][sub]} if "delivered" in got else {}),
     }).sort_values(["arrival_min", "session_id"], kind="stable").reset_index(drop=True)
     ended = (departure < start).to_numpy()  # announced as in the run: a median where none
     sessions.attrs["history_overrun_min"] = (departure[ended] - planned[ended]).dt.total_seconds().to_numpy() / 60.0
@@ -269,11 +269,11 @@ def acn_overruns_min() -> np.ndarray:
 
 
 def _optional(df: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
-    """A trace's optional session columns, checked (`load_trace`); ``driver_id`` as ``driver``."""
+    """A trace's optional columns, checked (`load_trace`, and ``delivered_kwh``: `evsim.scenario.chargers`)."""
     out = {}
-    for col, strict in (("announced_kwh", False), ("capacity_kwh", True), ("soc_arrival", False)):
+    for col, strict in (("announced_kwh", 0), ("delivered_kwh", 0), ("capacity_kwh", 1), ("soc_arrival", 0)):
         if col in df.columns:
-            out[col] = _floats(df, col, path, min_value=0.0, strict=strict)
+            out[col] = _floats(df, col, path, min_value=0.0, strict=bool(strict))
     bad = np.flatnonzero(out.get("soc_arrival", np.zeros(0)) > 1.0)
     if bad.size:
         raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'soc_arrival': {float(out['soc_arrival'][bad[0]])!r} "
