@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import math
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from evsim.errors import ConfigError
 
-__all__ = ["Augmentation", "resource_augmentation"]
+__all__ = ["Augmentation", "augmented_limit", "resource_augmentation", "smallest_factor", "stopping_slack_kwh"]
 
 _QUIET = ("output.figures=false", "output.progress=never", "output.ev_slots=false")
 
@@ -54,7 +54,6 @@ def resource_augmentation(overrides: Sequence[str] = (), *, mechanism: str = "la
         raise ConfigError(f"max_factor={max_factor!r} is invalid: must be a finite number > 1")
     from evsim.api import compose
     from evsim.app import run
-    from evsim.formulation import scale_dso_cost
 
     base = [*overrides, *_QUIET]
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,37 +61,58 @@ def resource_augmentation(overrides: Sequence[str] = (), *, mechanism: str = "la
     target = float(offline.summary["energy_delivered_kwh"])
     limit = float(offline.slots["station_limit_kw"].iloc[0])
     cfg = compose([*base, f"mechanism={mechanism}"], config_dir=config_dir)
-    dso = cfg.scenario.dso
-    a = (float(dso.a_c_per_kw2h) if dso.a_c_per_kw2h is not None
-         else scale_dso_cost(limit, float(dso.b_c_per_kwh), float(dso.marginal_cost_at_limit_c_per_kwh)))
-    hours = float(offline.summary["slots"]) * float(cfg.scenario.dt_h)
-    slack = float(cfg.mechanism.get("tol_kw", 1e-3)) * hours
+    slack = stopping_slack_kwh(cfg, int(offline.summary["slots"]))
     steps: list[tuple[float, float]] = []
 
     def delivered(factor: float) -> float:
-        at = [*base, f"mechanism={mechanism}", f"scenario.dso.p_l_max_kw={factor * limit!r}",
-              "scenario.dso.p_l_max_kw_per_session=null", f"scenario.dso.a_c_per_kw2h={a!r}"]
+        limit_at = augmented_limit(cfg.scenario.dso, limit, factor)
+        at = [*base, f"mechanism={mechanism}", *(f"{k}={'null' if v is None else repr(v)}" for k, v in
+                                                  limit_at.items())]
         with tempfile.TemporaryDirectory() as tmp:
             kwh = float(run(compose(at, config_dir=config_dir), Path(tmp), write=False).summary["energy_delivered_kwh"])
         steps.append((factor, kwh))
         return kwh
 
-    def result(factor: float | None, kwh: float | None) -> Augmentation:
-        return Augmentation(mechanism=mechanism, factor=factor, limit_kw=limit, offline_delivered_kwh=target,
-                            delivered_kwh=kwh, tolerance_kwh=slack, steps=steps)
+    factor, kwh = smallest_factor(delivered, target - slack, tol, max_factor)
+    return Augmentation(mechanism=mechanism, factor=factor, limit_kw=limit, offline_delivered_kwh=target,
+                        delivered_kwh=kwh, tolerance_kwh=slack, steps=steps)
 
+
+def augmented_limit(dso, limit_kw: float, factor: float) -> dict[str, float | None]:
+    """The settings (dotted keys) of the station limit ``limit_kw`` times ``factor``, everything
+    else equal: the DSO's cost coefficient ``a`` that of the original limit (where the scenario
+    derives it from its limit, `evsim.formulation.scale_dso_cost`: more capacity is not also
+    cheaper energy). ``dso``: the scenario's ``dso`` config node."""
+    from evsim.formulation import scale_dso_cost
+    a = (float(dso.a_c_per_kw2h) if dso.a_c_per_kw2h is not None
+         else scale_dso_cost(limit_kw, float(dso.b_c_per_kwh), float(dso.marginal_cost_at_limit_c_per_kwh)))
+    return {"scenario.dso.p_l_max_kw": factor * limit_kw, "scenario.dso.p_l_max_kw_per_session": None,
+            "scenario.dso.a_c_per_kw2h": a}
+
+
+def stopping_slack_kwh(cfg, n_slots: int) -> float:
+    """How far below a target the online mechanism's energy still counts as reaching it: what its
+    stopping rule leaves open, ``tol_kw`` (1e-3 kW where it has none) over the run's hours."""
+    return float(cfg.mechanism.get("tol_kw", 1e-3)) * n_slots * float(cfg.scenario.dt_h)
+
+
+def smallest_factor(delivered: Callable[[float], float], target_kwh: float, tol: float,
+                    max_factor: float) -> tuple[float | None, float | None]:
+    """The smallest factor in [1, ``max_factor``] (bisected to ``tol``) at which ``delivered``
+    (the energy at a factor) reaches ``target_kwh``, and that energy; (None, None) where
+    ``max_factor`` does not. Assumes the energy does not fall as the factor grows."""
     reached = delivered(1.0)
-    if reached >= target - slack:
-        return result(1.0, reached)
+    if reached >= target_kwh:
+        return 1.0, reached
     hi_kwh = delivered(max_factor)
-    if hi_kwh < target - slack:
-        return result(None, None)
+    if hi_kwh < target_kwh:
+        return None, None
     lo, hi = 1.0, float(max_factor)
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         kwh = delivered(mid)
-        if kwh >= target - slack:
+        if kwh >= target_kwh:
             hi, hi_kwh = mid, kwh
         else:
             lo = mid
-    return result(hi, hi_kwh)
+    return hi, hi_kwh

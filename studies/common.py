@@ -39,11 +39,13 @@ def compose_group(group: str, option: str, overrides: list[str] | None = None) -
 
 class SubRuns:
     """A study's count of its runs, said on stderr as each one starts (``sub-run k of n: name``,
-    with the time since the study started), unless ``output.progress=never``."""
+    ``of at most n`` where a search may stop sooner, with the time since the study started),
+    unless ``output.progress=never``."""
 
-    def __init__(self, cfg: DictConfig, total: int):
+    def __init__(self, cfg: DictConfig, total: int, at_most: bool = False):
         import time
         self.total, self.done, self.t0 = int(total), 0, time.monotonic()
+        self.of = "of at most" if at_most else "of"
         self.quiet = str(cfg.output.get("progress", "auto")) == "never"
 
     def start(self, name: str, mechanism: str) -> None:
@@ -52,7 +54,7 @@ class SubRuns:
         self.done += 1
         if not self.quiet:
             elapsed = time.monotonic() - self.t0
-            print(f"evsim: sub-run {self.done} of {self.total}: {name} ({mechanism}), {elapsed:.0f} s so far",
+            print(f"evsim: sub-run {self.done} {self.of} {self.total}: {name} ({mechanism}), {elapsed:.0f} s so far",
                   file=sys.stderr, flush=True)
 
 

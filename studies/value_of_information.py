@@ -14,11 +14,13 @@ what remains with everything revealed: the mechanism's own loss.
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 
 import pandas as pd
 from omegaconf import DictConfig, open_dict
 
+from evsim.augmentation import augmented_limit, smallest_factor, stopping_slack_kwh
 from evsim.errors import ConfigError
 from evsim.results import Results
 from evsim.studies.common import SubRuns, finish, mechanism_name, render, sub_run
@@ -31,8 +33,9 @@ VARIANTS = {"announced": (), "actual_departures": ("departures",), "actual_reque
             "known_arrivals": ("arrivals",), "all": ("departures", "requests", "arrivals")}
 PIECES = ("actual_departures", "actual_requests", "known_arrivals")
 UNHURRIED = "all_without_time_preference"  # not a piece of information: beside the decomposition
-COLUMNS = ["variant", "mechanism", "sessions", "requested_kwh", "delivered_kwh", "welfare_eur",
-           "share_of_offline_delivered", "share_of_offline_welfare"]
+AUGMENTED = "augmented_limit"  # the market's information at a larger station limit: beside it too
+COLUMNS = ["variant", "mechanism", "station_limit_factor", "sessions", "requested_kwh", "delivered_kwh",
+           "welfare_eur", "share_of_offline_delivered", "share_of_offline_welfare", "delivers_offline_energy"]
 LABELS = {"actual_departures": "departures", "actual_requests": "requests", "known_arrivals": "arrivals",
           "interaction": "interaction", "time_preference": "time preference", "mechanism": "mechanism"}
 
@@ -51,7 +54,9 @@ def run(cfg: DictConfig, out: Path) -> Results:
     base = copy.deepcopy(cfg)
     with open_dict(base):
         base.output.ev_slots = False
-    progress = SubRuns(cfg, len(VARIANTS) + 2)
+    exp = cfg.experiment
+    tol, max_factor = float(exp.augmentation_tol), float(exp.augmentation_max_factor)
+    progress = SubRuns(cfg, len(VARIANTS) + 4 + math.ceil(math.log2((max_factor - 1) / tol)), at_most=True)
     runs: dict[str, Results] = {}
     for variant, reveal in VARIANTS.items():
         runs[variant] = sub_run(base, out, variant, None, overrides=_told(cfg, reveal), progress=progress)
@@ -60,11 +65,36 @@ def run(cfg: DictConfig, out: Path) -> Results:
     runs[UNHURRIED] = sub_run(base, out, UNHURRIED, None, progress=progress,
                               overrides={**_told(cfg, VARIANTS["all"]), "scenario.ev.time_preference_c_per_kwh_h": 0.0})
     runs["offline_optimal"] = sub_run(base, out, "offline_optimal", "offline_optimal", progress=progress)
-    table = _table(runs)
+    factor, augmented = _augmentation(base, out, runs, tol, max_factor, progress)
+    table = _table(runs, augmented, factor, _target_kwh(base, runs["offline_optimal"]))
     fig = _fig_waterfall(table, out / "figures")
     files = {"value_of_information.md": page(table, cfg).encode(),
              "value_of_information.csv": table.to_csv(index=False).encode()}
     return finish(cfg, out, "value_of_information", table, files, [fig], runs["announced"], digits=4)
+
+
+def _augmentation(base: DictConfig, out: Path, runs: dict[str, Results], tol: float, max_factor: float,
+                  progress: SubRuns) -> tuple[float, Results]:
+    """Resource augmentation (`evsim.augmentation`): the smallest station-limit factor at which the
+    mechanism, with the market's information, delivers what ``offline_optimal`` delivers at the
+    original limit, and its run there; where ``max_factor`` is not enough, that factor's run."""
+    limit = float(runs["offline_optimal"].slots["station_limit_kw"].iloc[0])
+    at: dict[float, Results] = {1.0: runs["announced"]}
+
+    def delivered(f: float) -> float:
+        if f not in at:
+            at[f] = sub_run(base, out, f"limit_x{f:.4f}", None, overrides=augmented_limit(base.scenario.dso, limit, f),
+                            progress=progress)
+        return float(at[f].summary["energy_delivered_kwh"])
+
+    factor, _ = smallest_factor(delivered, _target_kwh(base, runs["offline_optimal"]), tol, max_factor)
+    return (factor, at[factor]) if factor is not None else (max_factor, at[max_factor])
+
+
+def _target_kwh(cfg: DictConfig, offline: Results) -> float:
+    """What a run must deliver to count as delivering offline_optimal's energy (less the slack its
+    stopping rule leaves, `evsim.augmentation.stopping_slack_kwh`)."""
+    return offline.summary["energy_delivered_kwh"] - stopping_slack_kwh(cfg, len(offline.slots))
 
 
 def _told(cfg: DictConfig, reveal: tuple[str, ...]) -> dict:
@@ -77,21 +107,26 @@ def _told(cfg: DictConfig, reveal: tuple[str, ...]) -> dict:
     return {"information": told}
 
 
-def _table(runs: dict[str, Results]) -> pd.DataFrame:
-    """One row per variant: energy delivered, social welfare (`evsim.metrics`), and their shares
-    of offline_optimal's. The welfare share is of the welfare counted from the value of the
-    energy delivered (``pi`` a kWh) rather than from the penalty of the energy unmet, ``welfare +
-    pi x requested``: the same differences (every variant has the same requests), on a base that
-    is positive where the social welfare itself is negative."""
+def _table(runs: dict[str, Results], augmented: Results, factor: float, target_kwh: float) -> pd.DataFrame:
+    """One row per run: energy delivered, social welfare (`evsim.metrics`), their shares of
+    offline_optimal's, and whether it delivers offline_optimal's energy (``target_kwh``), at the
+    original station limit (``station_limit_factor`` 1); then ``augmented_limit``, the mechanism
+    with the market's information at the smallest limit factor that delivers it (or at the
+    largest tried). The welfare share is of the welfare counted from the value of the energy
+    delivered (``pi`` a kWh) rather than from the penalty of the energy unmet, ``welfare + pi x
+    requested``: the same differences (every run has the same requests), on a base that is
+    positive where the social welfare itself is negative."""
     ref = runs["offline_optimal"].summary
     rows = []
-    for variant, r in runs.items():
+    for variant, r in [*runs.items(), (AUGMENTED, augmented)]:
         s = r.summary
-        rows.append({"variant": variant, "mechanism": s["mechanism"], "sessions": s["sessions_arrived"],
-                     "requested_kwh": s["energy_requested_kwh"], "delivered_kwh": s["energy_delivered_kwh"],
-                     "welfare_eur": s["social_welfare_eur"],
+        rows.append({"variant": variant, "mechanism": s["mechanism"],
+                     "station_limit_factor": factor if variant == AUGMENTED else 1.0,
+                     "sessions": s["sessions_arrived"], "requested_kwh": s["energy_requested_kwh"],
+                     "delivered_kwh": s["energy_delivered_kwh"], "welfare_eur": s["social_welfare_eur"],
                      "share_of_offline_delivered": s["energy_delivered_kwh"] / ref["energy_delivered_kwh"],
-                     "share_of_offline_welfare": _gross_welfare_eur(s) / _gross_welfare_eur(ref)})
+                     "share_of_offline_welfare": _gross_welfare_eur(s) / _gross_welfare_eur(ref),
+                     "delivers_offline_energy": bool(s["energy_delivered_kwh"] >= target_kwh)})
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
@@ -172,19 +207,31 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
     table and the study's scenario config alone, so that a committed page can be checked against
     its committed table."""
     mech = str(table.set_index("variant").loc["announced", "mechanism"])
-    lines = ["| variant | delivered [kWh] | % of offline_optimal | welfare [EUR] "
+    lines = ["| variant | station limit | delivered [kWh] | % of offline_optimal | welfare [EUR] "
              "| % of offline_optimal's welfare (energy valued at pi) |",
-             "| --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- |"]
     for r in table.itertuples():
-        lines.append(f"| {r.variant} | {r.delivered_kwh:,.1f} | {100 * r.share_of_offline_delivered:.2f} | "
-                     f"{r.welfare_eur:,.2f} | {100 * r.share_of_offline_welfare:.2f} |")
+        lines.append(f"| {r.variant} | x{r.station_limit_factor:.2f} | {r.delivered_kwh:,.1f} | "
+                     f"{100 * r.share_of_offline_delivered:.2f} | {r.welfare_eur:,.2f} | "
+                     f"{100 * r.share_of_offline_welfare:.2f} |")
     # rounded at the printed digits' precision, so that an equal delivery reads 0.0, not -0.0
     e = {k: round(v, 6) + 0.0 for k, v in decompose(table).items()}
     w = {k: round(v, 6) + 0.0 for k, v in decompose(table, "welfare_eur").items()}
     ref = table.set_index("variant").loc["offline_optimal"]
     pct = {k: round(100.0 * v / float(ref["delivered_kwh"]), 6) + 0.0 for k, v in e.items()}
     closed = e["total"] - e["mechanism"] - e["time_preference"]
+    aug = table.set_index("variant").loc[AUGMENTED]
+    factor = float(aug["station_limit_factor"])
+    told = f"With the market's information, `{mech}`"
+    augmentation = (f"{told} delivers what `offline_optimal` delivers at the station's limit once that limit is "
+                    f"{100 * (factor - 1):.0f} % larger (x{factor:.2f}): that capacity stands in for what it does "
+                    "not know." if bool(aug["delivers_offline_energy"]) else
+                    f"{told} does not deliver what `offline_optimal` delivers at the station's limit at any limit "
+                    f"up to x{factor:g} of it: there it delivers {float(aug['delivered_kwh']):,.1f} kWh "
+                    f"({100 * float(aug['share_of_offline_delivered']):.2f} % of `offline_optimal`'s energy); "
+                    "capacity alone does not make up for what it is not told.")
     share_info = 100.0 * closed / e["total"] if abs(e["total"]) > 1e-9 else float("nan")
     return render("value_of_information.md", table="\n".join(lines), mech=mech, world=_world(cfg.scenario, table),
                   e=e, w=w, pct=pct,
-                  share_info=share_info, largest=LABELS[max(PIECES, key=lambda p: e[p])])
+                  share_info=share_info, largest=LABELS[max(PIECES, key=lambda p: e[p])], augmentation=augmentation,
+                  tol_pct=100 * float(cfg.experiment.augmentation_tol))

@@ -11,7 +11,8 @@ from evsim.scenario.chargers import rate_stations
 
 # ACN-Data's columns: a DC station whose sessions averaged 40 and 20 kW, two 6.6 kW EVSEs, one
 # of them with a session at 7.0 kW on average (within 10 % of the model: not rated, counted)
-ACN_FILE = """session_id,arrival,departure,estimated_departure,requested_energy (kWh),delivered_energy (kWh),station_id,claimed
+ACN_FILE = """session_id,arrival,departure,estimated_departure,requested_energy (kWh),delivered_energy (kWh),\
+station_id,claimed
 dc1,2019-06-03 16:00:00+00:00,2019-06-03 17:00:00+00:00,2019-06-03 17:00:00+00:00,40.0,40.0,DC-1,True
 dc2,2019-06-03 18:00:00+00:00,2019-06-03 19:00:00+00:00,2019-06-03 19:00:00+00:00,20.0,20.0,DC-1,True
 ac1,2019-06-03 16:00:00+00:00,2019-06-03 18:00:00+00:00,2019-06-03 18:00:00+00:00,6.0,6.0,AC-1,True

@@ -1,6 +1,7 @@
 """What the market is told of requests, the models that reveal what it is not told
 (`evsim.information.Revealed`), and the value-of-information study built on them."""
 
+import io
 import json
 from typing import ClassVar
 
@@ -119,18 +120,22 @@ def test_revealed_departures_plan_up_to_the_real_departure(compose, tmp_path):
 def test_the_study_changes_only_what_it_reveals(tmp_path):
     """The study through the CLI on a trace of one's own, with another mechanism: every variant
     runs on the same sessions, limits and prices; the table is each run's summary; the
-    decomposition's terms add up to the gap; offline_optimal's welfare is the highest."""
-    from evsim.studies.value_of_information import UNHURRIED, VARIANTS, decompose
+    decomposition's terms add up to the gap; offline_optimal's welfare is the highest; the
+    augmented limit is the smallest that delivers offline_optimal's energy, to the tolerance."""
+    from evsim.studies.value_of_information import AUGMENTED, UNHURRIED, VARIANTS, decompose
 
     path = _trace(tmp_path)
     out = tmp_path / "voi"
     res = evsim_cli("+experiment=value_of_information", *_over(path, "mechanism=llf"), f"hydra.run.dir={out}")
     assert res.returncode == 0, res.stderr[-2000:]
     table = pd.read_csv(out / "value_of_information.csv")
-    assert list(table.columns) == ["variant", "mechanism", "sessions", "requested_kwh", "delivered_kwh",
-                                   "welfare_eur", "share_of_offline_delivered", "share_of_offline_welfare"]
-    assert list(table["variant"]) == [*VARIANTS, UNHURRIED, "offline_optimal"]
-    assert list(table["mechanism"]) == ["llf"] * (len(VARIANTS) + 1) + ["offline_optimal"]
+    assert list(table.columns) == ["variant", "mechanism", "station_limit_factor", "sessions", "requested_kwh",
+                                   "delivered_kwh", "welfare_eur", "share_of_offline_delivered",
+                                   "share_of_offline_welfare", "delivers_offline_energy"]
+    assert list(table["variant"]) == [*VARIANTS, UNHURRIED, "offline_optimal", AUGMENTED]
+    assert list(table["mechanism"]) == ["llf"] * (len(VARIANTS) + 1) + ["offline_optimal", "llf"]
+    augmented = table.iloc[-1]
+    table = table.iloc[:-1]
     sessions, slots, summaries = {}, {}, {}
     for v in table["variant"]:
         run_dir = out / "runs" / v
@@ -159,6 +164,34 @@ def test_the_study_changes_only_what_it_reveals(tmp_path):
     assert (out / "figures" / "value_of_information.png").stat().st_size > 10_000
     text = (out / "value_of_information.md").read_text()
     assert "`llf` delivers" in text and "{" not in text
+    # told less than some cars take, llf never delivers offline_optimal's energy: not at twice the limit
+    assert not augmented["delivers_offline_energy"] and augmented["station_limit_factor"] == 2.0
+    assert "does not deliver what `offline_optimal` delivers at the station's limit at any limit up to x2" in text
+
+
+def test_the_augmented_limit_is_the_smallest_that_delivers_offlines_energy(tmp_path):
+    """On the trace with truthful requests, llf with the announced departures needs a larger
+    station limit: the study's factor is the smallest of its runs that delivers offline_optimal's
+    energy (less the stopping slack), the next smaller one tried within 1 % of the limit short of
+    it, and every run's limit the factor times the station's."""
+    path = tmp_path / "sessions.csv"
+    pd.read_csv(io.StringIO(TRACE)).drop(columns="announced_kwh").to_csv(path, index=False)
+    out = tmp_path / "voi"
+    res = evsim_cli("+experiment=value_of_information", *_over(path, "mechanism=llf"), f"hydra.run.dir={out}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    table = pd.read_csv(out / "value_of_information.csv").set_index("variant")
+    tried = {float(d.name.removeprefix("limit_x")): pd.read_parquet(d / "slots.parquet")
+             for d in (out / "runs").glob("limit_x*")}
+    # (a run's directory names its factor to 4 decimals)
+    assert all(s["station_limit_kw"].iloc[0] == pytest.approx(12.0 * f, abs=1e-3) for f, s in tried.items())
+    target = table.loc["offline_optimal", "delivered_kwh"] - 1e-3 * 8  # tol_kw over the run's hours
+    reached = sorted(f for f, s in tried.items() if s["energy_delivered_kwh"].sum() >= target)
+    factor = table.loc["augmented_limit", "station_limit_factor"]
+    assert table.loc["augmented_limit", "delivers_offline_energy"]
+    assert 1.0 < factor == pytest.approx(reached[0], abs=1e-4)
+    assert 0 < reached[0] - max(f for f in tried if f < reached[0]) <= 0.01 + 1e-4
+    assert not table.loc["announced", "delivers_offline_energy"]
+    assert f"once that limit is {100 * (factor - 1):.0f} % larger" in (out / "value_of_information.md").read_text()
 
 
 def test_the_study_refuses_what_it_cannot_vary(tmp_path):

@@ -11,6 +11,8 @@ defaults:
 experiment:
   _target_: evsim.studies.value_of_information.run   # studies/value_of_information.py
   docs_dir: null                 # null: the run dir only; `make docs` passes docs
+  augmentation_tol: 0.01         # resource augmentation: the station-limit factor bisected to this share
+  augmentation_max_factor: 2.0   # ... up to this factor
 
 output:
   figures: false
