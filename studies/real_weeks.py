@@ -20,6 +20,9 @@ from evsim.studies.common import SubRuns, compose_group, finish, render, sub_run
 
 __all__ = ["page", "run", "scenario_settings"]
 
+TOLD = {"actual_departures": "the real departures", "actual_requests": "the energy each session takes",
+        "known_arrivals": "the sessions still to come"}
+
 
 def run(cfg: DictConfig, out: Path) -> Results:
     """Every mechanism on real ACN-Data weeks of both sites (announced departures): delivered
@@ -31,18 +34,23 @@ def run(cfg: DictConfig, out: Path) -> Results:
         raise ConfigError(f"experiment.mechanisms={list(exp.mechanisms)} is invalid: the page compares "
                           f"lagrangian_mpc and llf with offline_optimal; add {', '.join(missing)}")
     rows, runs = [], {}
-    progress = SubRuns(cfg, len(exp.weeks) * len(exp.mechanisms))
+    told = list(exp.get("information", []))  # lagrangian_mpc told more: information=...
+    progress = SubRuns(cfg, len(exp.weeks) * (len(exp.mechanisms) + len(told)))
     for week in exp.weeks:
         site, date = str(week.site), str(week.date)
         scenario = _week_scenario(exp, site, date)
         base = copy.deepcopy(cfg)
         with open_dict(base):
             base.output.ev_slots = False
-        for mech in exp.mechanisms:
-            r = sub_run(base, out, f"{site}_{date}_{mech}", mech, scenario=scenario, progress=progress)
-            runs[(site, date, mech)] = r
+        jobs = [(m, "perfect foresight" if m == "offline_optimal" else "announced", {}) for m in exp.mechanisms]
+        jobs += [("lagrangian_mpc", info, {"information": compose_group("information", info)}) for info in told]
+        for mech, info, over in jobs:
+            name = f"{site}_{date}_{mech}" + (f"_{info}" if over else "")
+            r = sub_run(base, out, name, mech, overrides=over, scenario=scenario, progress=progress)
+            runs[(site, date, mech, info)] = r
             s = r.summary
-            rows.append({"site": site, "week": date, "mechanism": mech, "sessions": s["sessions_arrived"],
+            rows.append({"site": site, "week": date, "mechanism": mech, "information": info,
+                         "sessions": s["sessions_arrived"],
                          "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
                          "slots_over_limit": s["slots_over_limit"],
                          "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
@@ -59,7 +67,8 @@ def _fig_real_weeks(table: pd.DataFrame, out: Path) -> Path:
     """Per week, each mechanism's shortfall against offline_optimal [% of its energy], from 0."""
     from evsim.plots import STYLES, new_figure, save_figure
     weeks = list(dict.fromkeys(zip(table["site"], table["week"], strict=True)))
-    mechs = [m for m in dict.fromkeys(table["mechanism"]) if m != "offline_optimal"]
+    table = table[table["information"] == "announced"]  # the mechanisms as the market is told
+    mechs = list(dict.fromkeys(table["mechanism"]))
     fig, ax = new_figure(figsize=(8, 4.4))
     width = 0.8 / max(len(mechs), 1)
     for j, m in enumerate(mechs):
@@ -97,19 +106,29 @@ def scenario_settings(exp) -> set[tuple[float, float, str]]:
 def page(table: pd.DataFrame, exp) -> str:
     """The page (``templates/real_weeks.md``) of a table of the study: a function of the table
     and the preset alone, so that a committed page can be checked against its committed table."""
-    lines = ["| site | week | mechanism | sessions | delivered [kWh] | % of offline_optimal | peak [kW] | "
-             "slots over the limit | paid [c/kWh] |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| site | week | mechanism | information | sessions | delivered [kWh] | % of offline_optimal | "
+             "peak [kW] | slots over the limit | paid [c/kWh] |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in table.itertuples():
-        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.sessions} | {r.delivered_kwh:.1f} | "
-                     f"{r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | {r.paid_c_per_kwh:.1f} |")
+        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.information} | {r.sessions} | "
+                     f"{r.delivered_kwh:.1f} | {r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | "
+                     f"{r.paid_c_per_kwh:.1f} |")
     return _document("\n".join(lines), table, exp, scenario_settings(exp))
 
 
 def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
     """``templates/real_weeks.md`` filled with the table and what it shows (``settings``: the
     scenarios' time preferences, utility weights and departure keys)."""
-    lag = table[table["mechanism"] == "lagrangian_mpc"]
-    llf = table[table["mechanism"] == "llf"].set_index(["site", "week"])["delivered_kwh"]
+    online = table["information"] == "announced"
+    lag = table[online & (table["mechanism"] == "lagrangian_mpc")]
+    llf = table[online & (table["mechanism"] == "llf")].set_index(["site", "week"])["delivered_kwh"]
+    told = []
+    for info in dict.fromkeys(table.loc[~online & (table["mechanism"] == "lagrangian_mpc"), "information"]):
+        pct = table.loc[table["information"] == info, "pct_of_offline"]
+        told.append(f"with `information={info}` ({TOLD.get(info, info)}) `lagrangian_mpc` delivers "
+                    f"{pct.min():.1f}-{pct.max():.1f}%")
+    told_text = ("Told more than the market knows, " + "; ".join(told) + " (the rows marked so; the figure shows "
+                 "the mechanisms as the market is told).") if told else ""
     margin = np.array([d - llf.get((s, w), np.nan)
                        for s, w, d in zip(lag["site"], lag["week"], lag["delivered_kwh"], strict=True)])
     margin = np.round(margin, 6) + 0.0  # an equal delivery (to rounding) reads +0.0, not -0.0
@@ -118,4 +137,4 @@ def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:
                         f"drivers' own histories `departure_key={key}`" for tp, w, key in sorted(settings))
     return render("real_weeks.md", table=table_md, n_days=int(exp.n_days), lag_min=lag["pct_of_offline"].min(),
                   lag_max=lag["pct_of_offline"].max(), beats=beats, weeks=margin.size, drivers=drivers,
-                  margin_min=np.nanmin(margin), margin_max=np.nanmax(margin))
+                  margin_min=np.nanmin(margin), margin_max=np.nanmax(margin), told=told_text)

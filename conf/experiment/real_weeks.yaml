@@ -16,6 +16,7 @@ experiment:
     - {site: acn_caltech, date: "2019-07-01"}
     - {site: acn_caltech, date: "2019-08-05"}
   mechanisms: [offline_optimal, lagrangian_mpc, llf, edf, round_robin, uncontrolled]
+  information: [actual_departures, known_arrivals]   # lagrangian_mpc told more, beside (information=...)
 
 output:
   figures: false

@@ -18,7 +18,8 @@ delivered. The rule (`rate_stations`):
 Counted in the run's ``data_treatments``: the stations rated from their sessions
 (``stations_rated_from_their_sessions``) and the sessions that delivered more in their stay than
 their modelled charger could, by more than ``OVER_TOLERANCE`` (1 %,
-``sessions_delivered_more_than_their_charger_could``), with one warning line when either is not 0.
+``sessions_delivered_more_than_their_charger_could``), with one warning line when either is not 0
+(once a process for the same sessions: a study's runs of one week say it once).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import pandas as pd
 __all__ = ["INFER_ABOVE", "OVER_TOLERANCE", "STANDARD_RATINGS_KW", "rate_stations"]
 
 log = logging.getLogger(__name__)
+_SAID: set[str] = set()  # the warnings said in this process
 
 INFER_ABOVE = 0.10  # a station's sessions may average this share above the modelled power
 # a session counts as delivering more than its charger could above this share (the data's
@@ -65,7 +67,10 @@ def rate_stations(sessions: pd.DataFrame, modelled_kw: float, treatments: dict[s
     treatments["sessions_delivered_more_than_their_charger_could"] = int(over.sum())
     if rated or over.any():
         named = ", ".join(f"{st} {kw:g} kW" for st, kw in sorted(rated.items())[:5]) + (", ..." * (len(rated) > 5))
-        log.warning("%d station(s) rated from the average power of their sessions (%s); %d session(s) delivered "
-                    "more than their modelled charger could in their stay (up to %.2f kW on average; "
-                    "evsim.scenario.chargers)", len(rated), named or "none", int(over.sum()), float(average.max()))
+        message = (f"{len(rated)} station(s) rated from the average power of their sessions ({named or 'none'}); "
+                   f"{int(over.sum())} session(s) delivered more than their modelled charger could in their stay "
+                   f"(up to {float(average.max()):.2f} kW on average; evsim.scenario.chargers)")
+        if message not in _SAID:  # once a process: a study's runs of one week would repeat it
+            _SAID.add(message)
+            log.warning(message)
     return out
