@@ -6,8 +6,8 @@ and with what share of the last one (its departure as the market believes it), a
 delivered in each slot is worth on top of the energy it charges (departure risk and the
 drivers' time preference). The model never sees a session's real departure before that session
 has left, unless it is a model made to: `Revealed` (``information=actual_departures``,
-``actual_requests``) hands the planner the real departures or the energy each session really
-takes (the value-of-information study's variants).
+``actual_requests``, ``known_arrivals``) hands the planner the real departures, the energy each
+session really takes or the sessions still to come (the value-of-information study's variants).
 
 `AnnouncedDepartures` (``information=announced``, the default) plans each EV up to its
 announced departure, corrects the announcements with a departure model learned from the
@@ -216,8 +216,8 @@ class Revealed(AnnouncedDepartures):
     """The announced model with pieces of what no online market knows revealed to it (the
     value-of-information study, `evsim.studies.value_of_information`).
 
-    Parameters (``conf/information/actual_departures.yaml``, ``actual_requests.yaml``): those of
-    `AnnouncedDepartures`, and
+    Parameters (``conf/information/actual_departures.yaml``, ``actual_requests.yaml``,
+    ``known_arrivals.yaml``): those of `AnnouncedDepartures`, and
 
     reveal : what the planner is told as it is, a list of
         ``departures``: each session's real departure as its announcement (no departure risk,

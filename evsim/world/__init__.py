@@ -178,8 +178,9 @@ class World:
         # sessions still to come that the information model plans too (a clairvoyant planner's)
         coming = np.asarray(getattr(self.information, "arrivals", _no_arrivals)(k), dtype=np.int64)
         coming = coming[(self.status[coming] == PENDING) & (self.remaining[coming] > 1e-12)]
-        if coming.size:
-            rows, p_max = np.concatenate([rows, coming]), np.concatenate([p_max, self._power_limit(coming)])
+        limit = self._power_limit(coming)
+        if np.any(limit > 0):  # (a battery full on arrival takes nothing, as a plugged-in one)
+            rows, p_max = np.concatenate([rows, coming[limit > 0]]), np.concatenate([p_max, limit[limit > 0]])
         told = self.information.plan(k, rows)
         self.rec.counts.overstay_reestimates += told.overstay_reestimates
         H, window, frac = told.horizon, told.window, told.last_fraction
