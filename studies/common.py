@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from evsim.app import run
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["SubRuns", "compose_group", "finish", "mechanism_name", "publish", "render", "sub_run"]
+__all__ = ["SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "publish", "render", "sub_run"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 
@@ -82,6 +82,12 @@ def mechanism_name(cfg: DictConfig) -> str:
     """The name of the config's mechanism, as its class gives it (``lagrangian_mpc``, ``llf``...)."""
     from evsim.app import make_mechanism
     return str(make_mechanism(cfg.mechanism).name)
+
+
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    """A Markdown table of the cells ``rows`` (each already written as the page wants it)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    return "\n".join([*lines, *("| " + " | ".join(row) + " |" for row in rows)])
 
 
 def render(template: str, **fields) -> str:

@@ -16,7 +16,7 @@ from omegaconf import DictConfig, open_dict
 
 from evsim.errors import ConfigError
 from evsim.results import Results
-from evsim.studies.common import SubRuns, compose_group, finish, render, sub_run
+from evsim.studies.common import SubRuns, compose_group, finish, markdown_table, render, sub_run
 
 __all__ = ["page", "run", "scenario_settings"]
 
@@ -106,14 +106,12 @@ def scenario_settings(exp) -> set[tuple[float, float, str]]:
 def page(table: pd.DataFrame, exp) -> str:
     """The page (``templates/real_weeks.md``) of a table of the study: a function of the table
     and the preset alone, so that a committed page can be checked against its committed table."""
-    lines = ["| site | week | mechanism | information | sessions | delivered [kWh] | % of offline_optimal | "
-             "peak [kW] | slots over the limit | paid [c/kWh] |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in table.itertuples():
-        lines.append(f"| {r.site} | {r.week} | {r.mechanism} | {r.information} | {r.sessions} | "
-                     f"{r.delivered_kwh:.1f} | {r.pct_of_offline:.1f} | {r.peak_kw:.1f} | {r.slots_over_limit} | "
-                     f"{r.paid_c_per_kwh:.1f} |")
-    return _document("\n".join(lines), table, exp, scenario_settings(exp))
+    md = markdown_table(["site", "week", "mechanism", "information", "sessions", "delivered [kWh]",
+                         "% of offline_optimal", "peak [kW]", "slots over the limit", "paid [c/kWh]"],
+                        [[r.site, r.week, r.mechanism, r.information, str(r.sessions), f"{r.delivered_kwh:.1f}",
+                          f"{r.pct_of_offline:.1f}", f"{r.peak_kw:.1f}", str(r.slots_over_limit),
+                          f"{r.paid_c_per_kwh:.1f}"] for r in table.itertuples()])
+    return _document(md, table, exp, scenario_settings(exp))
 
 
 def _document(table_md: str, table: pd.DataFrame, exp, settings: set) -> str:

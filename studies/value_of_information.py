@@ -23,7 +23,7 @@ from omegaconf import DictConfig, open_dict
 from evsim.augmentation import augmented_limit, smallest_factor, stopping_slack_kwh
 from evsim.errors import ConfigError
 from evsim.results import Results
-from evsim.studies.common import SubRuns, finish, mechanism_name, render, sub_run
+from evsim.studies.common import SubRuns, finish, markdown_table, mechanism_name, render, sub_run
 
 __all__ = ["COLUMNS", "VARIANTS", "decompose", "page", "run"]
 
@@ -207,13 +207,11 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
     table and the study's scenario config alone, so that a committed page can be checked against
     its committed table."""
     mech = str(table.set_index("variant").loc["announced", "mechanism"])
-    lines = ["| variant | station limit | delivered [kWh] | % of offline_optimal | welfare [EUR] "
-             "| % of offline_optimal's welfare (energy valued at pi) |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    for r in table.itertuples():
-        lines.append(f"| {r.variant} | x{r.station_limit_factor:.2f} | {r.delivered_kwh:,.1f} | "
-                     f"{100 * r.share_of_offline_delivered:.2f} | {r.welfare_eur:,.2f} | "
-                     f"{100 * r.share_of_offline_welfare:.2f} |")
+    md = markdown_table(["variant", "station limit", "delivered [kWh]", "% of offline_optimal", "welfare [EUR]",
+                         "% of offline_optimal's welfare (energy valued at pi)"],
+                        [[r.variant, f"x{r.station_limit_factor:.2f}", f"{r.delivered_kwh:,.1f}",
+                          f"{100 * r.share_of_offline_delivered:.2f}", f"{r.welfare_eur:,.2f}",
+                          f"{100 * r.share_of_offline_welfare:.2f}"] for r in table.itertuples()])
     # rounded at the printed digits' precision, so that an equal delivery reads 0.0, not -0.0
     e = {k: round(v, 6) + 0.0 for k, v in decompose(table).items()}
     w = {k: round(v, 6) + 0.0 for k, v in decompose(table, "welfare_eur").items()}
@@ -231,7 +229,7 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
                     f"({100 * float(aug['share_of_offline_delivered']):.2f} % of `offline_optimal`'s energy); "
                     "capacity alone does not make up for what it is not told.")
     share_info = 100.0 * closed / e["total"] if abs(e["total"]) > 1e-9 else float("nan")
-    return render("value_of_information.md", table="\n".join(lines), mech=mech, world=_world(cfg.scenario, table),
+    return render("value_of_information.md", table=md, mech=mech, world=_world(cfg.scenario, table),
                   e=e, w=w, pct=pct,
                   share_info=share_info, largest=LABELS[max(PIECES, key=lambda p: e[p])], augmentation=augmentation,
                   tol_pct=100 * float(cfg.experiment.augmentation_tol))

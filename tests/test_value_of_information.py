@@ -34,24 +34,23 @@ def _over(path, *extra):
             "output.figures=false", "output.progress=never", *extra]
 
 
-class _Told(AnnouncedDepartures):
-    """The announced model, every slot problem as it tells it kept."""
+class _Keeps:
+    """An information model's every slot problem, as it tells it, kept in ``problems``."""
 
-    problems: ClassVar[list] = []
+    problems: ClassVar[list]
 
     def revise(self, problem):
-        told = super().revise(problem)
+        told = super().revise(problem)  # type: ignore[misc]
         self.problems.append(told)
         return told
 
 
-class _ToldRequests(Revealed):
+class _Told(_Keeps, AnnouncedDepartures):
     problems: ClassVar[list] = []
 
-    def revise(self, problem):
-        told = super().revise(problem)
-        self.problems.append(told)
-        return told
+
+class _ToldRequests(_Keeps, Revealed):
+    problems: ClassVar[list] = []
 
 
 def test_reveal_is_checked():
