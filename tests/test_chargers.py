@@ -33,6 +33,11 @@ def test_the_rule_by_hand():
                           "sessions_delivered_more_than_their_charger_could": 1}
     faster = s.assign(delivered_kwh=[40.0, 8.0, 8.0, 6.7])  # 40 kW -> 50, 8 kW (21 % above) -> 11
     np.testing.assert_allclose(rate_stations(faster, 6.6, {})["p_max_kw"], [50.0, 6.6, 11.0, 11.0])
+    # a station on the source's own 11 kW chargers whose session averaged 40 kW: not rated, counted
+    own = s.assign(delivered_kwh=[6.0, 6.0, 6.0, 40.0])
+    counts: dict[str, int] = {}
+    np.testing.assert_allclose(rate_stations(own, 6.6, counts)["p_max_kw"], [6.6, 6.6, 6.6, 11.0])
+    assert counts == {"stations_rated_from_their_sessions": 0, "sessions_delivered_more_than_their_charger_could": 1}
 
 
 def test_a_fast_station_in_a_file_is_rated_and_said(compose, tmp_path, caplog):

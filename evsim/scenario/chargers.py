@@ -57,11 +57,14 @@ def rate_stations(sessions: pd.DataFrame, modelled_kw: float, treatments: dict[s
     stay_h = (sessions["departure_min"].to_numpy() - sessions["arrival_min"].to_numpy()) / 60.0
     average = sessions["delivered_kwh"].to_numpy(float) / stay_h
     highest = pd.Series(average).groupby(sessions["station_id"].to_numpy()).max()
-    rated = {str(st): _rating_kw(kw) for st, kw in highest.items() if kw > modelled_kw * (1 + INFER_ABOVE)}
+    faster = {str(st): _rating_kw(kw) for st, kw in highest.items() if kw > modelled_kw * (1 + INFER_ABOVE)}
     out = sessions.copy()
-    modelled = np.isclose(out["p_max_kw"].to_numpy(float), modelled_kw)
-    station_kw = out["station_id"].map(rated).to_numpy(float)
-    out["p_max_kw"] = np.where(modelled & np.isfinite(station_kw), station_kw, out["p_max_kw"].to_numpy(float))
+    station = out["station_id"].astype(str)
+    station_kw = station.map(faster).to_numpy(float)
+    rerate = np.isclose(out["p_max_kw"].to_numpy(float), modelled_kw) & np.isfinite(station_kw)
+    out["p_max_kw"] = np.where(rerate, station_kw, out["p_max_kw"].to_numpy(float))
+    # the stations rated: those with a session on the modelled charger (the source's own powers stand)
+    rated = {st: faster[st] for st in dict.fromkeys(station[rerate])}
     over = average > out["p_max_kw"].to_numpy(float) * (1 + OVER_TOLERANCE)
     treatments["stations_rated_from_their_sessions"] = len(rated)
     treatments["sessions_delivered_more_than_their_charger_could"] = int(over.sum())
