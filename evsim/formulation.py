@@ -184,12 +184,10 @@ def entry_weights(window, last_fraction, horizon: int, start=None) -> np.ndarray
     (``start <= tau < window``; ``start`` None: 0), its ``last_fraction`` in the window's last
     slot, 0 outside."""
     window = np.asarray(window, dtype=np.int64)
+    start = np.zeros_like(window) if start is None else np.asarray(start, dtype=np.int64)
     tau = np.arange(horizon)[None, :]
-    inside = tau < window[:, None]
-    if start is not None:
-        inside &= tau >= np.asarray(start, dtype=np.int64)[:, None]
-    wt = inside.astype(np.float64)
-    rows = np.flatnonzero(window > 0)
+    wt = ((tau >= start[:, None]) & (tau < window[:, None])).astype(np.float64)
+    rows = np.flatnonzero(window > start)  # those with a window
     wt[rows, window[rows] - 1] = np.asarray(last_fraction, dtype=np.float64)[rows]
     return wt
 

@@ -236,6 +236,12 @@ class SlotProblem:
         without a window)."""
         return np.where(self.window > 0, self.window - self.start - 1 + self.last_fraction, 0.0)
 
+    @property
+    def full_power_kw(self) -> np.ndarray:
+        """``(n_ev,)`` the most each EV takes this slot: the power that fills its request over the
+        whole slot, at most ``p_max_kw``; 0 for an EV not yet arrived."""
+        return np.where(self.arrived, np.minimum(self.p_max_kw, self.e_kwh / (self.eta * self.dt_h)), 0.0)
+
     def take(self, rows: np.ndarray) -> SlotProblem:
         """The problem of the EVs ``rows`` (indices into its rows) alone, the rest as it is."""
         rows = np.asarray(rows, dtype=np.int64)

@@ -19,7 +19,7 @@ class Uncontrolled:
 
     def clear(self, problem: SlotProblem) -> SlotDecision:
         t0 = time.perf_counter()
-        p = np.where(problem.arrived, np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h)), 0.0)
+        p = problem.full_power_kw
         g = float(p.sum())
         price = marginal_cost(problem.a_c_per_kw2h, g, problem.b_c_per_kwh[0])
         diag = SlotDiagnostics(iterations=0, residual_kw=0.0, converged=True,

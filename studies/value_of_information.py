@@ -65,19 +65,21 @@ def run(cfg: DictConfig, out: Path) -> Results:
     runs[UNHURRIED] = sub_run(base, out, UNHURRIED, None, progress=progress,
                               overrides={**_told(cfg, VARIANTS["all"]), "scenario.ev.time_preference_c_per_kwh_h": 0.0})
     runs["offline_optimal"] = sub_run(base, out, "offline_optimal", "offline_optimal", progress=progress)
-    factor, augmented = _augmentation(base, out, runs, tol, max_factor, progress)
-    table = _table(runs, augmented, factor, _target_kwh(base, runs["offline_optimal"]))
+    target = _target_kwh(base, runs["offline_optimal"])
+    factor, augmented = _augmentation(base, out, runs, target, tol, max_factor, progress)
+    table = _table(runs, augmented, factor, target)
     fig = _fig_waterfall(table, out / "figures")
     files = {"value_of_information.md": page(table, cfg).encode(),
              "value_of_information.csv": table.to_csv(index=False).encode()}
     return finish(cfg, out, "value_of_information", table, files, [fig], runs["announced"], digits=4)
 
 
-def _augmentation(base: DictConfig, out: Path, runs: dict[str, Results], tol: float, max_factor: float,
-                  progress: SubRuns) -> tuple[float, Results]:
+def _augmentation(base: DictConfig, out: Path, runs: dict[str, Results], target_kwh: float, tol: float,
+                  max_factor: float, progress: SubRuns) -> tuple[float, Results]:
     """Resource augmentation (`evsim.augmentation`): the smallest station-limit factor at which the
     mechanism, with the market's information, delivers what ``offline_optimal`` delivers at the
-    original limit, and its run there; where ``max_factor`` is not enough, that factor's run."""
+    original limit (``target_kwh``, `_target_kwh`), and its run there; where ``max_factor`` is not
+    enough, that factor's run."""
     limit = float(runs["offline_optimal"].slots["station_limit_kw"].iloc[0])
     at: dict[float, Results] = {1.0: runs["announced"]}
 
@@ -87,7 +89,7 @@ def _augmentation(base: DictConfig, out: Path, runs: dict[str, Results], tol: fl
                             progress=progress)
         return float(at[f].summary["energy_delivered_kwh"])
 
-    factor, _ = smallest_factor(delivered, _target_kwh(base, runs["offline_optimal"]), tol, max_factor)
+    factor, _ = smallest_factor(delivered, target_kwh, tol, max_factor)
     return (factor, at[factor]) if factor is not None else (max_factor, at[max_factor])
 
 

@@ -271,9 +271,9 @@ def acn_overruns_min() -> np.ndarray:
 def _optional(df: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
     """A trace's optional columns, checked (`load_trace`, and ``delivered_kwh``: `evsim.scenario.chargers`)."""
     out = {}
-    for col, strict in (("announced_kwh", 0), ("delivered_kwh", 0), ("capacity_kwh", 1), ("soc_arrival", 0)):
-        if col in df.columns:
-            out[col] = _floats(df, col, path, min_value=0.0, strict=bool(strict))
+    for col in ("announced_kwh", "delivered_kwh", "capacity_kwh", "soc_arrival"):
+        if col in df.columns:  # a battery holds more than 0 kWh
+            out[col] = _floats(df, col, path, min_value=0.0, strict=col == "capacity_kwh")
     bad = np.flatnonzero(out.get("soc_arrival", np.zeros(0)) > 1.0)
     if bad.size:
         raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'soc_arrival': {float(out['soc_arrival'][bad[0]])!r} "

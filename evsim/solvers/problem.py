@@ -74,8 +74,7 @@ class WelfareProblem:
         """``(n, H)``: 1 in the window, ``last_fraction`` in its last slot, 0 outside."""
         if self.last_fraction is None:
             return self.mask.astype(np.float64)
-        wt = entry_weights(self.end, self.last_fraction, self.horizon)
-        return np.where(np.arange(self.horizon)[None, :] >= self.start[:, None], wt, 0.0)
+        return entry_weights(self.end, self.last_fraction, self.horizon, self.start)
 
     @property
     def pi_rate(self) -> float:

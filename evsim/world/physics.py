@@ -19,8 +19,7 @@ _TOL_KW = 1e-7
 def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
     """The documented fallback when a mechanism fails: every EV at the most it can take, scaled
     down to the station limit, storage idle, price = DSO marginal cost of the load."""
-    p = np.minimum(problem.p_max_kw, problem.e_kwh / (problem.eta * problem.dt_h))
-    p = np.where((problem.window > 0) & problem.arrived, p, 0.0)
+    p = np.where(problem.window > 0, problem.full_power_kw, 0.0)
     p = fit_to_limits(p, problem.nodes)
     total = p.sum()
     limit = problem.p_l_max_kw[0]
