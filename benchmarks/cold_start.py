@@ -29,7 +29,7 @@ def load_compiled_search() -> None:
     from evsim.agents.ev import EvFleet
     from evsim.testing import random_slot_problem
     pb = random_slot_problem(np.random.default_rng(0), 2, 4, storage=False)
-    EvFleet(pb, compiled=True).respond(np.full(4, 16.0), sensitivities=True)
+    EvFleet(pb).respond(np.full(4, 16.0), sensitivities=True)
 
 
 def _clear(mech, problem):

@@ -12,8 +12,8 @@ def pytest_configure(config):
     """Compile the EVs' root search once, before pytest-xdist starts its workers: numba caches
     the compiled code next to `evsim.agents.ev_kernel`, and on a fresh clone every worker and
     every run it starts would otherwise compile it at the same time (on 2 cores the suite took
-    307 s of pytest that way, 286 s with this, 268 s with the cache warm). A user's first large
-    fleet compiles it once the same way."""
+    307 s of pytest that way, 286 s with this, 268 s with the cache warm). A user's first fleet
+    compiles it once the same way."""
     if hasattr(config, "workerinput") or not config.getoption("numprocesses", default=None):
         return  # a worker (the controller has compiled it), or no workers: the one process compiles it
     import numpy as np
@@ -21,7 +21,7 @@ def pytest_configure(config):
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
     from evsim.testing import random_slot_problem
 
-    LagrangianMPC(ev_search="compiled").clear(random_slot_problem(np.random.default_rng(0), 4, 3, storage=False))
+    LagrangianMPC().clear(random_slot_problem(np.random.default_rng(0), 4, 3, storage=False))
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,4 +1,6 @@
-"""The compiled root search (`evsim.agents.ev_kernel`) against the numpy one, and on its own."""
+"""The EVs' root search (`evsim.agents.ev_kernel`, through `evsim.agents.ev.EvFleet`) against the
+model: a scalar root finder per EV (scipy's brentq on its energy), the curve formula, the energy
+balance, the EVs' objective and the curvature formula, computed here from the problem alone."""
 
 from __future__ import annotations
 
@@ -8,8 +10,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.optimize import brentq
 
-import evsim.agents.ev as ev_module
 from evsim.agents.ev import EvFleet
 from evsim.market import objective
 from evsim.mechanisms.centralised import Centralised
@@ -35,52 +37,114 @@ def _problem(seed: int):
     return rng, pb
 
 
-def _close(a, b, scale):
-    return np.abs(a - b).max(initial=0.0) <= 1e-9 * max(1.0, scale)
+def _shares(pb) -> np.ndarray:
+    """Each entry's share of its slot: 1 in the window, the last fraction in its last slot."""
+    f = np.zeros((pb.n_ev, pb.horizon))
+    for i in range(pb.n_ev):
+        f[i, :pb.window[i]] = 1.0
+        if pb.window[i] > 0:
+            f[i, pb.window[i] - 1] = pb.last_fraction[i]
+    return f
+
+
+def _reference(pb, price: np.ndarray):
+    """Each EV's best response to ``price`` (one row per EV), one EV at a time: the curve
+    ``clip(w / (price / f - eta v + nu) - 1, p_min, p_max)`` over its window, ``nu`` the root of
+    its delivered energy less its request (brentq), or ``nu_min = -pi eta`` (times its unmet
+    weight) with the energy it cannot get as unmet. Returns ``p``, ``u``, ``nu`` (inf for an EV
+    with nothing to charge)."""
+    f = _shares(pb)
+    early = pb.early_value_c_per_kwh if pb.early_value_c_per_kwh is not None else np.zeros_like(f)
+    weight = pb.unmet_weight if pb.unmet_weight is not None else np.ones(pb.n_ev)
+    p, u, nu = np.zeros_like(f), np.where((pb.e_kwh > 0) & (pb.window == 0), pb.e_kwh, 0.0), np.full(pb.n_ev, np.inf)
+    for i in np.flatnonzero((pb.e_kwh > 0) & (pb.window > 0)):
+        n_w, fi = pb.window[i], f[i, :pb.window[i]]
+        L = price[i, :n_w] / fi - pb.eta[i] * early[i, :n_w]
+        lo1, hi1 = 1.0 + pb.p_min_kw[i], 1.0 + pb.p_max_kw[i]
+
+        def curve(x, L=L, lo1=lo1, hi1=hi1, w=pb.w[i]):
+            q = L + x
+            return np.where(q > 0, np.clip(w / np.where(q > 0, q, 1.0), lo1, hi1), hi1) - 1.0
+
+        def energy(x, curve=curve, fi=fi, i=i):
+            return pb.eta[i] * pb.dt_h * float(fi @ curve(x))
+
+        nu_min = -pb.pi_c_per_kwh * pb.eta[i] * weight[i]
+        if energy(nu_min) <= pb.e_kwh[i]:
+            nu[i], u[i] = nu_min, pb.e_kwh[i] - energy(nu_min)
+        else:
+            hi = max(pb.w[i] / lo1 - L.min(), nu_min) + 1.0  # every entry at p_min: at most the request
+            nu[i] = brentq(lambda x, i=i, energy=energy: energy(x) - pb.e_kwh[i], nu_min, hi, xtol=1e-13, rtol=1e-15)
+        p[i, :n_w] = curve(nu[i])
+    return p, u, nu
+
+
+def _check_against_the_model(pb, price: np.ndarray, r) -> None:
+    """``r`` (a response with sensitivities to ``price``, one row per EV) against `_reference`:
+    curves to 1e-7 kW, unmet energy to 1e-8 kWh, each binding EV's multiplier to 1e-7 of its
+    scale; its sensitivities the formula's on its own free entries; energy balanced to 1e-9 kWh."""
+    p, u, nu = _reference(pb, price)
+    assert np.abs(r.p_kw - p).max(initial=0.0) <= 1e-7
+    assert np.abs(r.u_kwh - u).max(initial=0.0) <= 1e-8
+    assert np.array_equal(np.isfinite(r.nu), np.isfinite(nu))
+    free = pb.mask & (r.p_kw > pb.p_min_kw[:, None] + 1e-6) & (r.p_kw < pb.p_max_kw[:, None] - 1e-6)
+    moves = free.any(axis=1) & (u == 0)
+    assert np.all(np.abs(r.nu - nu)[moves] <= 1e-7 * np.maximum(1.0, np.abs(nu[moves])))
+    f = _shares(pb)
+    assert np.allclose(r.sens[free], ((1.0 + r.p_kw) ** 2 / pb.w[:, None])[free], rtol=1e-12)
+    assert np.all(r.sens[~pb.mask] == 0.0)
+    assert np.allclose(r.sens_energy, (f * r.sens).sum(axis=1), rtol=1e-12, atol=1e-15)
+    assert np.allclose(r.sens_price, (r.sens / np.where(f > 0, f, 1.0)).sum(axis=0), rtol=1e-12, atol=1e-15)
+    active = (pb.e_kwh > 0) & (pb.window > 0)
+    balance = pb.eta * pb.dt_h * (f * r.p_kw).sum(axis=1) + r.u_kwh - pb.e_kwh
+    assert np.abs(balance[active]).max(initial=0.0) <= 1e-9 * max(1.0, pb.e_kwh.max(initial=1.0))
+    assert np.all(r.u_kwh >= 0.0)
+
+
+def _value(pb, price: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
+    """The EVs' summed local objective, rate form: ``f w log(1 + p) + eta v f p - price p`` over
+    the entries, less ``pi / dt`` (times the unmet weight) a kWh unmet."""
+    f = _shares(pb)
+    early = pb.early_value_c_per_kwh if pb.early_value_c_per_kwh is not None else np.zeros_like(f)
+    weight = pb.unmet_weight if pb.unmet_weight is not None else np.ones(pb.n_ev)
+    per_entry = f * pb.w[:, None] * np.log1p(p) + pb.eta[:, None] * early * f * p - price * p
+    return float(per_entry.sum() - pb.pi_c_per_kwh / pb.dt_h * np.sum(weight * u))
 
 
 @pytest.mark.parametrize("seed", range(24))
-def test_compiled_and_numpy_search_give_the_same_answers(seed):
+def test_the_search_answers_what_the_model_says_round_after_round(seed):
+    """One fleet answering five rounds of prices (warm-started from each answer; a price row per
+    EV; the caller's multipliers found at other prices): each answer is `_reference`'s, its
+    objective the model's."""
     rng, pb = _problem(seed)
-    numpy_fleet, compiled_fleet = EvFleet(pb, compiled=False), EvFleet(pb, compiled=True)
+    fleet = EvFleet(pb)
     lam = rng.uniform(-5.0, 200.0, size=pb.horizon)
     first = None
     for round_ in range(5):
-        kw = {}
+        kw, rows = {}, np.zeros((pb.n_ev, pb.horizon))
         if round_ == 3:  # a price row per EV (node congestion prices)
-            kw["row_price"] = rng.uniform(0.0, 30.0, size=(pb.n_ev, pb.horizon))
+            rows = rng.uniform(0.0, 30.0, size=(pb.n_ev, pb.horizon))
+            kw["row_price"] = rows
         if round_ == 4:  # the caller's multipliers, found at other prices
             kw.update(nu0=first.nu, lam0=lam * 0.8)
-        a = numpy_fleet.respond(lam, sensitivities=True, value=True, **kw)
-        b = compiled_fleet.respond(lam, sensitivities=True, value=True, **kw)
-        first = first or a
-        assert _close(a.p_kw, b.p_kw, pb.p_max_kw.max(initial=1.0))
-        assert _close(a.u_kwh, b.u_kwh, pb.e_kwh.max(initial=1.0))
-        finite = np.isfinite(a.nu)
-        assert np.array_equal(finite, np.isfinite(b.nu))
-        assert _close(a.nu[finite], b.nu[finite], np.abs(a.nu[finite]).max(initial=1.0))
-        assert _close(a.sens, b.sens, a.sens.max(initial=1.0))
-        assert _close(a.sens_energy, b.sens_energy, a.sens_energy.max(initial=1.0))
-        assert _close(a.sens_price, b.sens_price, a.sens_price.max(initial=1.0))
-        assert np.array_equal(a.binding, b.binding)
-        assert abs(a.value - b.value) <= 1e-9 * max(1.0, abs(a.value))
+        r = fleet.respond(lam, sensitivities=True, value=True, **kw)
+        first = first or r
+        price = lam[None, :] + rows
+        _check_against_the_model(pb, price, r)
+        want = _value(pb, price, r.p_kw, r.u_kwh)
+        assert abs(r.value - want) <= 1e-9 * max(1.0, abs(want))
         lam = lam + rng.normal(0.0, 25.0, size=pb.horizon)
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_compiled_search_meets_every_request_and_the_curve_formula(seed):
-    """Checked against the model, not the numpy search: energy balance to 1e-9 kWh, power limits,
-    and each free entry on ``w / (lambda / f - eta v + nu) - 1``; an EV short exactly at nu_min."""
+def test_each_free_entry_is_on_its_curve_and_a_short_ev_at_nu_min(seed):
+    """Energy balance to 1e-9 kWh, power limits, each free entry on ``w / (lambda / f - eta v +
+    nu) - 1`` at the EV's own ``nu``; an EV short exactly at nu_min."""
     rng, pb = _problem(seed)
     lam = rng.uniform(0.0, 300.0, size=pb.horizon)
-    r = EvFleet(pb, compiled=True).respond(lam, sensitivities=True)
+    r = EvFleet(pb).respond(lam, sensitivities=True)
     m = pb.mask
-    f = m.astype(float)
-    has = pb.window > 0
-    f[np.flatnonzero(has), pb.window[has] - 1] = pb.last_fraction[has]
-    active = (pb.e_kwh > 0) & has
-    delivered = pb.eta * pb.dt_h * (f * r.p_kw).sum(axis=1)
-    assert np.abs(delivered + r.u_kwh - pb.e_kwh)[active].max(initial=0.0) <= 1e-9
+    f = _shares(pb)
     assert np.all(r.p_kw[~m] == 0.0)
     assert np.all(r.p_kw >= pb.p_min_kw[:, None] * m - 1e-12) and np.all(r.p_kw <= pb.p_max_kw[:, None] + 1e-12)
     early = pb.early_value_c_per_kwh if pb.early_value_c_per_kwh is not None else np.zeros_like(r.p_kw)
@@ -96,8 +160,7 @@ def test_compiled_search_meets_every_request_and_the_curve_formula(seed):
 
 @pytest.mark.parametrize("n,H,storage,limit", [(5, 8, False, "binding"), (60, 96, True, "tight"),
                                                (120, 96, False, "binding"), (40, 48, False, "loose")])
-def test_decomposition_on_the_compiled_search_reaches_the_centralised_optimum(n, H, storage, limit, monkeypatch):
-    monkeypatch.setattr(ev_module, "KERNEL_MIN_ENTRIES", 0)
+def test_decomposition_reaches_the_centralised_optimum(n, H, storage, limit):
     pb = random_slot_problem(np.random.default_rng(n + H), n, H, storage=storage, station_limit=limit,
                              infeasible_fraction=0.2, partial_fraction=0.3)
     lag = LagrangianMPC().clear(pb)
@@ -107,101 +170,71 @@ def test_decomposition_on_the_compiled_search_reaches_the_centralised_optimum(n,
     assert abs(w_c - w_l) <= 1e-6 * abs(w_c) + 1e-3 * pb.horizon * (1.0 + np.abs(cen.price_c_per_kwh).max())
 
 
-def test_large_fleets_take_the_compiled_search_small_ones_numpy():
-    small = random_slot_problem(np.random.default_rng(0), 10, 96, storage=False)
-    large = random_slot_problem(np.random.default_rng(0), ev_module.KERNEL_MIN_ENTRIES // 96 + 1, 96, storage=False)
-    assert not EvFleet(small)._compiled and EvFleet(large)._compiled
+def _curvature(r, f: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``diag(sum_i s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` over the EVs ``rows``,
+    from the response's sensitivities."""
+    s = r.sens[rows]
+    M = np.diag((s / np.where(f[rows] > 0, f[rows], 1.0)).sum(axis=0))
+    for i, si in zip(rows, s, strict=True):
+        S = float(f[i] @ r.sens[i])
+        if r.binding[i] and S > 0:
+            M -= np.outer(si, si) / S
+    return M
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_compiled_and_numpy_curvature_agree(seed):
-    """`EvFleet.add_curvature` adds the same matrix either way, onto a matrix that is not
+def test_curvature_is_the_formula(seed):
+    """`EvFleet.add_curvature` adds the formula's matrix (`_curvature`) onto one that is not
     symmetric (as the DSO's Jacobian with storage need not be exactly)."""
     rng, pb = _problem(seed)
     lam = rng.uniform(0.0, 300.0, size=pb.horizon)
     base = rng.normal(size=(pb.horizon, pb.horizon))
-    out = []
-    for compiled in (False, True):
-        fleet = EvFleet(pb, compiled=compiled)
-        out.append(fleet.add_curvature(base.copy(), fleet.respond(lam, sensitivities=True)))
-    scale = np.abs(out[0]).max()
-    assert np.abs(out[0] - out[1]).max() <= 1e-12 * scale
-    assert np.abs((out[1] - base) - (out[1] - base).T).max() <= 1e-12 * scale
+    fleet = EvFleet(pb)
+    r = fleet.respond(lam, sensitivities=True)
+    got = fleet.add_curvature(base.copy(), r)
+    want = base + _curvature(r, _shares(pb), np.arange(pb.n_ev))
+    assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_compiled_and_numpy_group_curvature_agree_with_the_station_sum(seed):
-    """Per group of the node limits' EVs, `EvFleet.group_curvature` either way, and its groups
-    summed are the station's curvature (every EV in exactly one group)."""
+def test_group_curvature_is_the_formula_per_group(seed):
+    """Per group of the node limits' EVs, `EvFleet.group_curvature` is the formula over the
+    group's EVs alone."""
     from evsim.testing import with_feeders
     rng, pb = _problem(seed)
     pb = with_feeders(pb, rng)
     lam = rng.uniform(0.0, 300.0, size=pb.horizon)
     rows = rng.uniform(0.0, 20.0, size=(pb.n_ev, pb.horizon))
-    got = []
-    for compiled in (False, True):
-        fleet = EvFleet(pb, compiled=compiled)
-        r = fleet.respond(lam, sensitivities=True, row_price=rows)
-        got.append((fleet.group_curvature(r), fleet.add_curvature(np.zeros((pb.horizon, pb.horizon)), r)))
-    scale = np.abs(got[0][1]).max(initial=1.0)
-    assert np.abs(got[0][0] - got[1][0]).max() <= 1e-12 * scale
-    for J, M in got:
-        assert np.abs(J.sum(axis=0) - M).max() <= 1e-12 * scale
-
-
-def _searches_made(monkeypatch) -> list:
-    """Which root search (compiled or not) each `EvFleet` made from now on takes, in order."""
-    made = []
-    original = EvFleet.__init__
-
-    def spy(self, *args, **kw):
-        original(self, *args, **kw)
-        made.append(self.compiled)
-    monkeypatch.setattr(EvFleet, "__init__", spy)
-    return made
-
-
-@pytest.mark.parametrize("ev_search", ["numpy", "compiled"])
-def test_the_mechanism_s_ev_search_switch_picks_the_search_and_both_clear_alike(ev_search, monkeypatch):
-    """``mechanism.ev_search`` overrides the size rule; the two searches clear a slot to the same
-    prices (within the loop's tolerance)."""
-    made = _searches_made(monkeypatch)
-    pb = random_slot_problem(np.random.default_rng(3), 40, 48, storage=False, station_limit="binding")
-    d = LagrangianMPC(ev_search=ev_search).clear(pb)
-    ref = LagrangianMPC().clear(pb)  # 40 x 48 entries: below KERNEL_MIN_ENTRIES, numpy
-    assert made == [ev_search == "compiled", False]
-    assert d.diagnostics.converged
-    assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)
+    fleet = EvFleet(pb)
+    r = fleet.respond(lam, sensitivities=True, row_price=rows)
+    J, f = fleet.group_curvature(r), _shares(pb)
+    scale = max(np.abs(J).max(initial=0.0), 1.0)
+    for g in range(J.shape[0]):
+        want = _curvature(r, f, np.flatnonzero(pb.nodes.group == g))
+        assert np.abs(J[g] - want).max() <= 1e-12 * scale
 
 
 @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 30), H=st.integers(1, 24),
        level=st.floats(-50.0, 2000.0), spread=st.floats(0.0, 500.0), partial=st.booleans(), risk=st.booleans())
-def test_compiled_search_property_same_answers_and_every_request_accounted(seed, n, H, level, spread, partial, risk):
-    """Any fleet and any prices (negative, at the price cap, far above it): both searches agree and
-    each EV's delivered plus unmet energy is its request, with the unmet energy never negative."""
+def test_property_any_fleet_any_prices_the_model_s_answer(seed, n, H, level, spread, partial, risk):
+    """Any fleet and any prices (negative, at the price cap, far above it): `_reference`'s answer,
+    each EV's delivered plus unmet energy its request, the unmet energy never negative."""
     rng = np.random.default_rng(seed)
     pb = random_slot_problem(rng, n, H, storage=False, partial_fraction=0.5 * partial, departure_risk=risk,
                              infeasible_fraction=0.3)
     lam = level + spread * rng.uniform(-1.0, 1.0, size=H)
-    a = EvFleet(pb, compiled=False).respond(lam, sensitivities=True)
-    b = EvFleet(pb, compiled=True).respond(lam, sensitivities=True)
-    assert _close(a.p_kw, b.p_kw, pb.p_max_kw.max())
-    assert _close(a.u_kwh, b.u_kwh, pb.e_kwh.max(initial=1.0))
-    f = pb.weights
-    active = (pb.e_kwh > 0) & (pb.window > 0)
-    balance = pb.eta * pb.dt_h * (f * b.p_kw).sum(axis=1) + b.u_kwh - pb.e_kwh
-    assert np.abs(balance[active]).max(initial=0.0) <= 1e-9 * max(1.0, pb.e_kwh.max(initial=1.0))
-    assert np.all(b.u_kwh >= 0.0)
+    r = EvFleet(pb).respond(lam, sensitivities=True)
+    _check_against_the_model(pb, np.broadcast_to(lam, (pb.n_ev, H)), r)
 
 
 @pytest.mark.parametrize("seed", range(12))
 def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
     """`EvFleet.secant_response`: for an EV whose request its window cannot meet (its multiplier
     stays at its floor whatever the prices) an entry at a power limit gets the secant over
-    +-h, which is what the root search itself answers at the prices moved by -h and +h,
+    +-h, which is what the model answers (`_reference`) at the prices moved by -h and +h,
     divided by 2h (on its full-slot entries, where a price is the entry's ``lambda / f``); an
-    entry between its limits keeps its derivative. Node prices per EV row; both searches."""
+    entry between its limits keeps its derivative. Node prices per EV row."""
     from evsim.testing import with_feeders
     rng, pb = _problem(seed)
     pb = with_feeders(pb, rng)
@@ -219,53 +252,22 @@ def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
     kink = (pb.w / (1.0 + pb.p_max_kw) - nu_min)[:, None] + early
     rows = np.where(short[:, None], kink - lam[None, :] + rng.uniform(-3.0, 3.0, size=rows.shape), rows)
     price = lam[None, :] + rows
-    for compiled in (False, True):
-        fleet = EvFleet(pb, compiled=compiled)
-        r = fleet.respond(lam, sensitivities=True, row_price=rows)
-        assert np.allclose(r.nu[short], nu_min[short])
-        at_limit = pb.mask & (r.sens == 0)
-        sel = short[:, None] & (f == 1.0) & at_limit
-        assert sel.any() and (pb.mask & (r.sens > 0)).any()
-        moved = 0
-        for h in (0.05, 0.8, 7.0):
-            sec = fleet.secant_response(r, price, h)
-            down = EvFleet(pb, compiled=compiled).respond(lam - h, row_price=rows)
-            up = EvFleet(pb, compiled=compiled).respond(lam + h, row_price=rows)
-            want = (down.p_kw - up.p_kw) / (2 * h)
-            assert np.allclose(sec.sens[sel], want[sel], rtol=1e-9, atol=1e-9)
-            moved += int((want[sel] > 1e-9).sum())
-            assert np.array_equal(sec.sens[~at_limit], r.sens[~at_limit])
-            assert np.all(sec.sens >= 0)
-            # the energy sums and the fleet's sums are the secants', as for the derivatives
-            assert np.allclose(sec.sens_energy, (f * sec.sens).sum(axis=1))
-            assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
-        assert moved > 0  # some entries at a limit lie within h of their kink
-        assert fleet.secant_response(r, price, 0.0) is r
-
-
-def test_auto_search_turns_compiled_once_the_run_has_made_its_passes_in_numpy(monkeypatch):
-    """``ev_search=auto``: small fleets take the numpy search until the mechanism's slots have made
-    `COMPILED_AFTER_NUMPY_PASSES` passes of it, the compiled one from the next slot on; the same
-    sequence of slots switches at the same slot in a new mechanism, and clears to the prices of
-    the numpy search (within the loop's tolerance)."""
-    import evsim.mechanisms.lagrangian_mpc as lmpc
-    monkeypatch.setattr(lmpc, "COMPILED_AFTER_NUMPY_PASSES", 40)
-    made = _searches_made(monkeypatch)
-    problems = [random_slot_problem(np.random.default_rng(s), 20, 12, storage=False, station_limit="binding")
-                for s in range(12)]
-    runs = []
-    for _ in range(2):
-        made.clear()
-        mech, passes, decisions = LagrangianMPC(), [], []
-        for pb in problems:
-            passes.append(mech._numpy_passes)
-            decisions.append(mech.clear(pb))
-        runs.append((list(made), passes, decisions))
-    flags, passes, decisions = runs[0]
-    assert flags == [p >= 40 for p in passes]  # compiled exactly from the slot after the count
-    assert not flags[0] and flags[-1]
-    assert runs[1][0] == flags
-    made.clear()
-    numpy_only = [LagrangianMPC(ev_search="numpy").clear(pb) for pb in problems]
-    for d, ref in zip(decisions, numpy_only, strict=True):
-        assert np.allclose(d.price_c_per_kwh, ref.price_c_per_kwh, rtol=1e-6, atol=1e-6)
+    fleet = EvFleet(pb)
+    r = fleet.respond(lam, sensitivities=True, row_price=rows)
+    assert np.allclose(r.nu[short], nu_min[short])
+    at_limit = pb.mask & (r.sens == 0)
+    sel = short[:, None] & (f == 1.0) & at_limit
+    assert sel.any() and (pb.mask & (r.sens > 0)).any()
+    moved = 0
+    for h in (0.05, 0.8, 7.0):
+        sec = fleet.secant_response(r, price, h)
+        want = (_reference(pb, price - h)[0] - _reference(pb, price + h)[0]) / (2 * h)
+        assert np.allclose(sec.sens[sel], want[sel], rtol=1e-9, atol=1e-9)
+        moved += int((want[sel] > 1e-9).sum())
+        assert np.array_equal(sec.sens[~at_limit], r.sens[~at_limit])
+        assert np.all(sec.sens >= 0)
+        # the energy sums and the fleet's sums are the secants', as for the derivatives
+        assert np.allclose(sec.sens_energy, (f * sec.sens).sum(axis=1))
+        assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
+    assert moved > 0  # some entries at a limit lie within h of their kink
+    assert fleet.secant_response(r, price, 0.0) is r

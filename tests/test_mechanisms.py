@@ -145,7 +145,7 @@ def test_uncontrolled_fills_at_full_power():
 
 @pytest.mark.parametrize("kwargs,key", [({"price_rule": "magic"}, "price_rule"), ({"tol_kw": 0}, "tol_kw"),
                                         ({"warm_start": "x"}, "warm_start"), ({"max_iter": 0}, "max_iter"),
-                                        ({"step_size": -1}, "step_size"), ({"ev_search": "fast"}, "ev_search")])
+                                        ({"step_size": -1}, "step_size"), ({"cold_start": "hot"}, "cold_start")])
 def test_bad_mechanism_parameters(kwargs, key):
     from evsim.errors import ConfigError
     with pytest.raises(ConfigError, match=key):

@@ -14,8 +14,6 @@ LIMITS = {"module": 400, "class": 300, "function": 60}  # lines
 # now and may not grow; an entry that falls within its limit must leave this list, and nothing
 # else may go over. The list only shrinks.
 OVER_LIMIT = {
-    "module evsim/agents/ev.py": 540,
-    "class evsim/agents/ev.py:EvFleet": 370,
     "function evsim/agents/ev_kernel.py:roots": 110,
     "function evsim/app.py:run": 67,
     "function evsim/metrics.py:summarise": 80,

@@ -10,4 +10,3 @@ price_floor_c_per_kwh: auto  # auto: 0 for fixed (the paper's projection), none 
 bb_memory: 10             # non-monotone line-search memory of the bb rule
 record_iterations: true   # write iterations.parquet
 cold_start: flat          # no previous slot: flat (the initial price) | spread (DSO marginal cost of evenly spread requests)
-ev_search: auto           # the EVs' root search: auto (compiled from 50,000 EV x slot entries, or after 4,000 numpy passes in the run) | numpy | compiled

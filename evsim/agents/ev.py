@@ -22,10 +22,10 @@ EV's multiplier and price sensitivity, so that the next round's root search star
 first-order prediction ``nu - s.(lambda_new - lambda) / sum(s)`` (exact while no curve entry
 crosses a power limit): one or two passes over the curves per round near the equilibrium.
 
-From `KERNEL_MIN_ENTRIES` active EV x slot entries on, or once a run's numpy search has made
-`COMPILED_AFTER_NUMPY_PASSES` passes (`LagrangianMPC.compiled_search`), the root search (and the
-EVs' rank-one curvature, `EvFleet.add_curvature`) runs compiled (`evsim.agents.ev_kernel`, numba):
-the same steps, EV by EV over its own window, 3-4x faster at 1,000 EVs (the constants say when it pays).
+The root search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) is compiled
+(`evsim.agents.ev_kernel`, numba): EV after EV over its own window only, one pass over memory per
+iteration. A process loads it once, with its first fleet (numba's import and its compiler's
+set-up, about 0.5 s, then the cached code).
 """
 
 from __future__ import annotations
@@ -40,18 +40,7 @@ from evsim.market import SlotProblem
 __all__ = ["EvFleet", "FleetResponse", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
-# active EVs x horizon slots from which the root search is the compiled one: about 500 EVs over a
-# day-long horizon, where a day of such slots saves about what numba's start-up costs (0.45 s
-# once per process); a 1,000-session workplace day (at most 30,000) stays on numpy
-KERNEL_MIN_ENTRIES = 50_000
-# passes of the numpy root search after which a run's later slots take the compiled one whatever
-# their size (`evsim.mechanisms.lagrangian_mpc`, ``ev_search=auto``): a pass over a small fleet
-# costs about 0.07 ms more in numpy than compiled (a JPL week: 26,954 passes, the mechanism 3.3 s
-# in numpy, 1.6 s compiled), so that this many cost about numba's start-up (0.36-0.45 s); the
-# paper's run makes 423, a 1,000-session workplace day 1,392
-COMPILED_AFTER_NUMPY_PASSES = 4_000
 NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
-_TINY = 1e-100  # lambda + nu <= 0: the EV wants unlimited power, w / _TINY is clipped to p_max
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -60,7 +49,7 @@ class FleetResponse:
     u_kwh: np.ndarray  # (n,) unmet energy
     nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
     value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
-    root_iterations: int  # passes over the curves of the root search (the output pass excluded)
+    root_iterations: int  # the most passes of the root search an EV took (the output pass excluded)
     sens: np.ndarray | None = None  # (n, H) (1 + p)^2 / w = -dp/d(lambda / f) at fixed nu, free entries, else 0
     binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
     sens_price: np.ndarray | None = None  # (H,) sum_i -dp_i/dlambda at fixed nu: sum_i sens_i / f_i
@@ -72,13 +61,11 @@ class EvFleet:
     """The active EVs of one slot problem, answering price vectors (see the module docstring).
 
     Only EVs with energy to charge and a non-empty window take part; the others report
-    ``p = 0`` and, with a request but no window, ``u = e``. ``compiled``: the root search of
-    `evsim.agents.ev_kernel` (the same steps, compiled, EV by EV over its window only) or the
-    numpy one; by default the compiled one from `KERNEL_MIN_ENTRIES` active EVs x slots on (a
-    smaller fleet does not pay numba's start-up).
+    ``p = 0`` and, with a request but no window, ``u = e``. The root search is
+    `evsim.agents.ev_kernel`'s.
     """
 
-    def __init__(self, problem: SlotProblem, energy_tol_kwh: float = 1e-11, compiled: bool | None = None):
+    def __init__(self, problem: SlotProblem, energy_tol_kwh: float = 1e-11):
         self.problem = problem
         n, H = problem.n_ev, problem.horizon
         e, window = problem.e_kwh, problem.window
@@ -87,7 +74,7 @@ class EvFleet:
         self._u_idle = np.where((e > 0) & (window == 0), e, 0.0)
         idx = np.flatnonzero(active)
         self._idx, self._all = idx, idx.size == n
-        self._mask = mask = problem.mask[idx]
+        mask = problem.mask[idx]
         p_min = problem.p_min_kw[idx]
         self._w = problem.w[idx][:, None]
         # energy now is worth more than at the window's end: a per-entry price discount eta * v
@@ -106,31 +93,26 @@ class EvFleet:
         frac = problem.last_fraction[idx]
         self._last, self._part = self._win - 1, np.flatnonzero(frac < 1.0)
         self._f_part = frac[self._part]
-        # outside its window an entry sees an infinite price: R = w / inf = 0, clipped to 1 + p_min
+        # outside its window an entry sees an infinite price (`_entry_prices`)
         self._off = np.where(mask, 0.0, np.inf)
-        self._const = H + (H - self._win) * p_min  # sum_tau clip(R) - const = sum over the window of p
-        self._zero_outside = bool(np.any(p_min > 0))
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
-        self.numpy_passes = 0  # passes of the numpy root search over all answers so far
         self._weights = self._short = None  # the entries' weights (when value() needs them); who fell short
-        # large fleets: the compiled search (`evsim.agents.ev_kernel`), the same steps EV by EV
-        self._compiled = idx.size * H >= KERNEL_MIN_ENTRIES if compiled is None else bool(compiled)
-        if self._compiled:  # its per-EV constants, as contiguous arrays of fixed types
-            f_row = np.ones(idx.size)
-            f_row[self._part] = self._f_part
-            c64 = np.ascontiguousarray
-            self._kernel_args = (
-                c64(self._early) if self._early is not None else np.zeros((1, 1)), self._early is not None,
-                c64(self._win, dtype=np.int64), f_row, c64(self._w[:, 0]), c64(self._lo1[:, 0]),
-                c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
-                c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
-            self._all_win = c64(window, dtype=np.int64)
-            # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
-            # (a writable int64 copy of their read-only array: numba compiles read-only ones apart)
-            self._kernel_groups = (np.zeros(n, dtype=np.int64),
-                                   problem.nodes.group.astype(np.int64) if problem.has_nodes else None)
+        # the kernel's per-EV constants, as contiguous arrays of fixed types
+        f_row = np.ones(idx.size)
+        f_row[self._part] = self._f_part
+        c64 = np.ascontiguousarray
+        self._kernel_args = (
+            c64(self._early) if self._early is not None else np.zeros((1, 1)), self._early is not None,
+            c64(self._win, dtype=np.int64), f_row, c64(self._w[:, 0]), c64(self._lo1[:, 0]),
+            c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
+            c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
+        self._all_win = c64(window, dtype=np.int64)
+        # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
+        # (a writable int64 copy of their read-only array: numba compiles read-only ones apart)
+        self._kernel_groups = (np.zeros(n, dtype=np.int64),
+                               problem.nodes.group.astype(np.int64) if problem.has_nodes else None)
 
     # -- warm start --------------------------------------------------------------------------
     def _free_guess(self, lam):
@@ -184,14 +166,7 @@ class EvFleet:
         price = lam if row_price is None else lam[None, :] + np.asarray(row_price, dtype=np.float64)[self._idx]
         if k:
             start = self._start(price, nu0, lam0)
-            if self._compiled:
-                nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._compiled_roots(price, start, value)
-            else:
-                nu_k, u_k, p_k, s_k, passes = self._roots(price, start)
-                self.numpy_passes += passes
-                if self._zero_outside:
-                    p_k *= self._mask
-                S_k = self._energy_sens(s_k)
+            nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._roots(price, start, value)
             short = u_k > 0
             self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
         sens = binding = sens_price = sens_energy = groups = None
@@ -212,10 +187,8 @@ class EvFleet:
                 if sensitivities:
                     sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
         val = float("nan")
-        if value and k and self._compiled:  # the kernel's sums, plus the unmet energy's term
-            val = float(v_k.sum()) - self._pi_rate * float(np.sum(self._uw * u))
-        elif value:
-            val = self.value(lam if row_price is None else lam[None, :] + row_price, p, u)
+        if value:  # the kernel's sums, plus the unmet energy's term
+            val = (float(v_k.sum()) if k else 0.0) - self._pi_rate * float(np.sum(self._uw * u))
         return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
 
@@ -302,22 +275,12 @@ class EvFleet:
         in group 0 without ``group``)."""
         if not np.any(response.binding):
             return
-        if self._compiled:  # over each window only
-            from evsim.agents.ev_kernel import subtract_rank_one
-            S = response.sens_energy
-            weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
-            part = np.zeros_like(J)
-            subtract_rank_one(part, response.sens, weight, self._all_win, self._kernel_groups[group is not None])
-            J += part
-            return
-        rows, V = _rank_one_rows(response)
-        if group is None:
-            J[0] -= V.T @ V
-            return
-        grp = group[rows]
-        for g in np.unique(grp):  # a handful of groups, each one matrix product over its EVs
-            Vg = V[grp == g]
-            J[g] -= Vg.T @ Vg
+        from evsim.agents.ev_kernel import subtract_rank_one
+        S = response.sens_energy
+        weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
+        part = np.zeros_like(J)  # over each window only
+        subtract_rank_one(part, response.sens, weight, self._all_win, self._kernel_groups[group is not None])
+        J += part
 
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
         """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
@@ -341,112 +304,23 @@ class EvFleet:
             v += float(np.sum(early_value_rate(early, pb.eta, p, wt)))
         return v
 
-    def _roots(self, lam, start):
-        """Safeguarded Newton on ``E(nu) = e``, every row at once, with ``nu >= nu_min``.
-
-        Each row keeps a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)``; ``lo`` starts at
-        ``nu_min`` with ``E(nu_min)`` unknown, ``hi`` at the level where every entry is at
-        ``p_min``. A Newton step below ``lo`` tries ``nu_min`` (the EV may be short); one that
-        leaves the bracket otherwise is a regula-falsi step with the Illinois modification.
-        A row is done when its energy is met to its tolerance, when ``E(nu_min) <= e`` (short:
-        ``u = e - E(nu_min)``) or when its bracket has collapsed to machine precision; its curve
-        and sensitivities are taken from the pass that finished it.
-
-        Returns ``nu``, ``u``, the curves ``p`` (``p_min`` outside the windows) and the
-        sensitivities ``s`` (``(1 + p)^2 / w`` on free entries, else 0), and the number of passes.
-        """
-        H = lam.shape[-1]
-        rows = self._root_rows(lam, start)
-        k = rows.nu.size
-        out_nu = np.empty_like(rows.nu)
-        out_u = np.zeros_like(rows.nu)
-        out_p = out_s = None
-        index = np.arange(k)
-        buf, buf_c = np.empty_like(rows.L), np.empty_like(rows.L)
-        it = 0
-        while True:
-            it += 1
-            Rc, R, short = rows.evaluate(buf[:index.size], buf_c[:index.size])
-            done = ((np.abs(rows.err) <= rows.tol) | short
-                    | (rows.hi - rows.lo <= 4 * np.finfo(float).eps * np.maximum(1.0, np.abs(rows.nu))))
-            if it == _MAX_ROOT_ITER:  # bracket exhausted without meeting the tolerance: take this iterate
-                done[:] = True
-            if np.any(done):
-                if out_p is None and done.all():  # every row done in the first pass: no copies
-                    Rc -= 1.0
-                    R /= rows.w
-                    out_nu, out_u, out_p, out_s = rows.nu, np.where(short, -rows.err, 0.0), Rc, R
-                    break
-                if out_p is None:
-                    out_p, out_s = np.empty((k, H)), np.empty((k, H))
-                d_rows = index[done]
-                out_nu[d_rows] = rows.nu[done]
-                out_u[d_rows] = np.where(short[done], -rows.err[done], 0.0)
-                out_p[d_rows] = Rc[done] - 1.0
-                out_s[d_rows] = R[done] / rows.w[done]
-                keep = ~done
-                index = index[keep]
-                if not index.size:
-                    break
-                rows.keep(keep)
-            rows.step()
-        return out_nu, out_u, out_p, out_s, it
-
-    def _compiled_roots(self, lam, start, value: bool):
-        """`_roots` by `evsim.agents.ev_kernel.roots` (``lam``: one price vector, or one row per
-        active EV); also returns each EV's ``sum(f s)`` and, with ``value``, its local objective
+    def _roots(self, lam, start, value: bool):
+        """Safeguarded Newton on ``E(nu) = e`` for every active EV (`evsim.agents.ev_kernel.roots`;
+        ``lam``: one price vector, or one row per active EV), with ``nu >= nu_min``: each EV keeps
+        a bracket ``[lo, hi]`` with ``E(lo) > e >= E(hi)`` (``lo`` from ``nu_min``, ``hi`` where
+        every entry is at ``p_min``); a Newton step (on 1 / the free energy) that would leave it
+        is a regula-falsi step with the Illinois modification, one below ``lo`` tries ``nu_min``
+        (the EV may be short). An EV is done when its energy is met to its tolerance, when
+        ``E(nu_min) <= e`` (short: ``u = e - E(nu_min)``) or when its bracket has collapsed to
+        machine precision. Returns ``nu``, ``u``, the curves ``p`` and sensitivities ``s``
+        (``(1 + p)^2 / w`` on free entries, else 0; both 0 outside the windows), each EV's
+        ``sum(f s)``, the most passes an EV took and, with ``value``, each EV's local objective
         without the unmet energy's term."""
         from evsim.agents.ev_kernel import roots
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
         return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER,
                      bool(value))
-
-    @property
-    def compiled(self) -> bool:
-        """Whether the root search is the compiled one (`evsim.agents.ev_kernel`)."""
-        return self._compiled
-
-    def _root_rows(self, lam, start) -> _RootRows:
-        """The rows of the root search for prices ``lam``: each EV's effective prices, its
-        bracket and its first ``nu`` (``start`` where it lies inside the bracket)."""
-        win = self._win
-        nu_lo = self._nu_min
-        rows = lam.ndim == 2  # one price row per EV (node congestion prices)
-        lam_min = (np.minimum.accumulate(lam, axis=1)[np.arange(win.size), win - 1] if rows
-                   else np.minimum.accumulate(lam)[win - 1])
-        part, last = self._part, self._last
-        if part.size:  # the partial entry's price lambda / f may be the window's lowest
-            at_last = lam[part, last[part]] if rows else lam[last[part]]
-            lam_min[part] = np.minimum(lam_min[part], at_last / self._f_part)
-        if self._early is not None:  # a lower bound of the window's lowest effective price
-            lam_min = lam_min - np.maximum(self._early.max(axis=1), 0.0)
-        nu_hi = np.maximum(self._w[:, 0] / self._lo1[:, 0] - lam_min, nu_lo)
-        nu = np.where(np.isfinite(start) & (start > nu_lo) & (start < nu_hi), start,
-                      np.where(start <= nu_lo, nu_lo, 0.5 * (nu_lo + nu_hi)))
-        nu = np.where(np.isnan(start), 0.5 * (nu_lo + nu_hi), nu)
-        L = self._entry_prices(lam)
-        g1 = jl = None
-        if part.size:
-            g1 = np.zeros(nu.size)  # 1 - f: the share of the entry's energy that does not count
-            g1[part] = 1.0 - self._f_part
-            jl = last.copy()
-        # where E(nu_min) turns out above the request (an EV that was short last round and is not
-        # now), Newton from nu_min sees a flat E (entries at p_max): restart from every entry free
-        # at the window's mean price instead
-        return _RootRows(nu=nu, lo=nu_lo.copy(), hi=nu_hi.copy(), f_lo=np.full(nu.size, np.nan),
-                         f_hi=self._e_floor - self._e, side=np.zeros(nu.size, dtype=np.int8),
-                         guess=self._free_guess(lam), c=self._c, e=self._e, const=self._const, tol=self._tol,
-                         numin=nu_lo, L=L, w=self._w, lo1=self._lo1, hi1=self._hi1, g1=g1, jl=jl)
-
-
-def _rank_one_rows(response: FleetResponse) -> tuple[np.ndarray, np.ndarray]:
-    """The binding EVs with a curve that moves (``S > 0``) and their rank-one terms of the dual
-    Hessian, ``s_i / sqrt(S_i)`` (one row each)."""
-    rows = np.flatnonzero(response.binding)
-    S = response.sens_energy[rows]
-    ok = S > 0
-    return rows[ok], response.sens[rows[ok]] / np.sqrt(S[ok])[:, None]
 
 
 def _window_mean(x: np.ndarray, win: np.ndarray) -> np.ndarray:
@@ -455,80 +329,6 @@ def _window_mean(x: np.ndarray, win: np.ndarray) -> np.ndarray:
     if x.ndim == 2:
         return np.cumsum(x, axis=1)[np.arange(win.size), win - 1] / win
     return np.concatenate([[0.0], np.cumsum(x)])[win] / win
-
-
-class _RootRows:
-    """The rows still searching for their root: per row its iterate ``nu``, bracket ``[lo, hi]``
-    (with ``E - e`` at its ends, ``nan`` where not evaluated), the side the last step moved, the
-    restart guess, its constants and curve arrays; and the last pass's error, slope and free
-    energy. `keep` drops the rows that are done."""
-
-    _PER_ROW = ("nu", "lo", "hi", "f_lo", "f_hi", "side", "guess", "c", "e", "const", "tol", "numin", "L", "w",
-                "lo1", "hi1", "err", "slope", "F_free", "at_min")
-
-    def __init__(self, **arrays):
-        self.err = self.slope = self.F_free = self.at_min = None
-        self.__dict__.update(arrays)
-        self.partial = self.g1 is not None
-
-    def evaluate(self, buf: np.ndarray, buf_c: np.ndarray):
-        """One pass over the rows' curves at their ``nu``: the energy error, the slope of the
-        energy and the free entries' share (kept for `step`); returns the clipped curves plus 1
-        (``Rc``), the free entries' ``((1 + p) / w)^2 w`` (``R``) and which rows are short."""
-        Q = np.add(self.L, self.nu[:, None], out=buf)
-        np.maximum(Q, _TINY, out=Q)
-        R = np.divide(self.w, Q, out=Q)
-        Rc = np.maximum(R, self.lo1, out=buf_c)  # cheaper than np.clip with array bounds
-        np.minimum(Rc, self.hi1, out=Rc)
-        F = Rc.sum(axis=1)
-        if self.partial:
-            ar = np.arange(self.nu.size)
-            F -= self.g1 * (Rc[ar, self.jl] - 1.0)
-        self.err = self.c * (F - self.const) - self.e
-        R *= Rc == R  # free entries only
-        self.F_free = R.sum(axis=1)
-        if self.partial:
-            self.F_free -= self.g1 * R[ar, self.jl]
-        R *= R
-        R2 = R.sum(axis=1)
-        if self.partial:
-            R2 -= self.g1 * R[ar, self.jl]
-        self.slope = -self.c * R2 / self.w[:, 0]
-        self.at_min = self.nu <= self.numin
-        return Rc, R, self.at_min & (self.err <= 0)
-
-    def keep(self, keep: np.ndarray) -> None:
-        for name in self._PER_ROW:
-            setattr(self, name, getattr(self, name)[keep])
-        if self.partial:
-            self.g1, self.jl = self.g1[keep], self.jl[keep]
-
-    def step(self) -> None:
-        """Shrink each bracket with the last pass and take the next ``nu``: Newton (on 1 / the
-        free energy), regula falsi where it would leave the bracket, ``nu_min`` once."""
-        err, lo, hi, nu = self.err, self.lo, self.hi, self.nu
-        above = err > 0  # too much energy: the root lies at larger nu
-        # Illinois: halve the function value kept at the end that did not move twice in a row
-        f_hi = np.where(above & (self.side == 1), 0.5 * self.f_hi, self.f_hi)
-        f_lo = np.where(~above & (self.side == -1), 0.5 * self.f_lo, self.f_lo)
-        lo = np.where(above, nu, lo)
-        f_lo = np.where(above, err, f_lo)
-        hi = np.where(above, hi, nu)
-        f_hi = np.where(above, f_hi, err)
-        self.side = np.where(above, 1, -1).astype(np.int8)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            # Newton on 1 / F_free, F_free = sum of f w / (lambda / f + nu) over the free entries:
-            # exact for equal prices and full slots, as long as no entry crosses a power limit
-            target = self.F_free - err / self.c
-            newton = nu - err / self.slope * np.where(target > 0, self.F_free / target, 1.0)
-            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
-        falsi = np.where(np.isfinite(falsi) & (falsi > lo) & (falsi < hi), falsi, 0.5 * (lo + hi))
-        try_min = ~above & np.isnan(f_lo) & ~(newton > lo)  # heading below nu_min, never tried there
-        bad = ~np.isfinite(newton) | (newton <= lo) | (newton >= hi)
-        nu = np.where(try_min, self.numin, np.where(bad, falsi, newton))
-        restart = self.at_min & above & (self.guess > lo) & (self.guess < hi)
-        self.nu = np.where(restart, self.guess, nu)
-        self.lo, self.hi, self.f_lo, self.f_hi = lo, hi, f_lo, f_hi
 
 
 def fleet_best_response(problem: SlotProblem, lam: np.ndarray, nu0: np.ndarray | None = None,

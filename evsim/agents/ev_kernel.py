@@ -1,15 +1,13 @@
-"""The EVs' root search compiled (numba): the same safeguarded Newton as `evsim.agents.ev._RootRows`,
-EV after EV over its own window only, in one pass over memory per iteration.
+"""The EVs' root search and their rank-one curvature, compiled (numba): EV after EV over its own
+window only, in one pass over memory per iteration (`evsim.agents.ev.EvFleet`, the one caller).
 
-`evsim.agents.ev.EvFleet` calls it for large fleets (`KERNEL_MIN_ENTRIES` active EV x slot
-entries or more) and, in a run, once the numpy search has made `COMPILED_AFTER_NUMPY_PASSES`
-passes; small fleets keep the numpy search until then, so that a small, short run never imports
-numba (about 0.45 s of start-up with the cached code). ``tests/test_ev_kernel.py`` checks that both
-give the same answers, and the compiled one against the model. The sums are reassociated (so
-vectorised): the last bits of a result may differ between processors, as numpy's own do.
+``tests/test_ev_kernel.py`` checks it against the model: a scalar root finder per EV, the EVs'
+KKT conditions, the curvature formula. The sums are reassociated (so vectorised): the last bits
+of a result may differ between processors, as numpy's own do.
 
-The compiled code is cached next to this module (numba's ``cache=True``): the first large fleet on
-a new install compiles it once (about 2 s).
+The compiled code is cached next to this module (numba's ``cache=True``): the first fleet on a new
+install compiles it once (about 2 s); a process then loads it once (about 0.5 s: numba's import and its
+compiler's set-up, then the cached code).
 """
 
 from __future__ import annotations
@@ -20,7 +18,7 @@ import numpy as np
 __all__ = ["roots", "subtract_rank_one"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
-_TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max (as `evsim.agents.ev`)
+_TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "nsz"})
@@ -43,7 +41,7 @@ def _sums(L, n_w, nu, w, lo1, hi1):
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
           max_iter, want_value):
-    """Every EV's root of ``E(nu) = e`` (see `evsim.agents.ev.EvFleet._roots`): returns ``nu``, ``u``,
+    """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
     the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
     largest number of passes an EV took, and with ``want_value`` each EV's local objective
     without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0)."""

@@ -65,7 +65,6 @@ import time
 
 import numpy as np
 
-from evsim.agents.ev import COMPILED_AFTER_NUMPY_PASSES
 from evsim.errors import ConfigError
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.mechanisms.lagrangian_mpc.gradient import fixed_step, spg
@@ -79,7 +78,6 @@ from evsim.solvers.piqp_qp import RETRY_LOOSENING
 __all__ = ["LagrangianMPC", "node_start_prices", "price_box", "spread_prices", "warm_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
-EV_SEARCHES = ("auto", "numpy", "compiled")  # the EVs' root search (`evsim.agents.ev.EvFleet`)
 WARM_STARTS = ("shift", "paper")
 COLD_STARTS = ("spread", "flat")
 
@@ -92,15 +90,13 @@ class LagrangianMPC:
     def __init__(self, price_rule: str = "newton", step_size: float = 0.01, tol_kw: float = 1e-3,
                  gap_tol_rel: float = 1e-7, max_iter: int = 2000, warm_start: str = "shift",
                  price_floor_c_per_kwh: float | str | None = "auto", bb_memory: int = 10,
-                 record_iterations: bool = True, cold_start: str = "flat", ev_search: str = "auto"):
+                 record_iterations: bool = True, cold_start: str = "flat"):
         if price_rule not in PRICE_RULES:
             raise ConfigError(f"mechanism.price_rule={price_rule!r} is invalid: allowed: {', '.join(PRICE_RULES)}")
         if warm_start not in WARM_STARTS:
             raise ConfigError(f"mechanism.warm_start={warm_start!r} is invalid: allowed: {', '.join(WARM_STARTS)}")
         if cold_start not in COLD_STARTS:
             raise ConfigError(f"mechanism.cold_start={cold_start!r} is invalid: allowed: {', '.join(COLD_STARTS)}")
-        if ev_search not in EV_SEARCHES:
-            raise ConfigError(f"mechanism.ev_search={ev_search!r} is invalid: allowed: {', '.join(EV_SEARCHES)}")
         if not (isinstance(step_size, (int, float)) and step_size > 0):
             raise ConfigError(f"mechanism.step_size={step_size!r} is invalid: must be > 0")
         if not (isinstance(tol_kw, (int, float)) and tol_kw > 0):
@@ -122,23 +118,10 @@ class LagrangianMPC:
         self.max_iter = int(max_iter)
         self.warm_start = warm_start
         self.cold_start = cold_start
-        self.ev_search = ev_search
         self.price_floor = price_floor_c_per_kwh
         self.bb_memory = int(bb_memory)
         self.record_iterations = bool(record_iterations)
         self._alpha: float | None = None  # the last BB step, carried to the next slot
-        self._numpy_passes = 0  # the numpy root search's passes in the slots cleared so far
-
-    def compiled_search(self) -> bool | None:
-        """The EVs' root search for the next slot (`evsim.agents.ev.EvFleet`'s ``compiled``):
-        ``ev_search=auto`` leaves it to the fleet's size (None: compiled from
-        `evsim.agents.ev.KERNEL_MIN_ENTRIES` entries) until this mechanism's slots have made
-        `evsim.agents.ev.COMPILED_AFTER_NUMPY_PASSES` passes of the numpy search, the compiled one
-        from then on: a long run of small fleets pays numba's start-up once it has cost as much in
-        numpy. Counted, not timed: the same run switches at the same slot every time."""
-        if self.ev_search != "auto":
-            return self.ev_search == "compiled"
-        return True if self._numpy_passes >= COMPILED_AFTER_NUMPY_PASSES else None
 
     def _floor(self, problem: SlotProblem) -> float:
         if self.price_floor is None:
@@ -152,7 +135,7 @@ class LagrangianMPC:
         n, H = problem.n_ev, problem.horizon
         floor = self._floor(problem)
         loop = PriceLoop(problem, floor, price_rule=self.price_rule, tol_kw=self.tol_kw, gap_tol_rel=self.gap_tol_rel,
-                         max_iter=self.max_iter, compiled=self.compiled_search())
+                         max_iter=self.max_iter)
         cold = spread_start(problem, self.warm_start, self.cold_start)
         start = np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor)
         loop.start(start if not loop.K else np.concatenate([start, node_start_prices(problem, self.warm_start)]))
@@ -162,7 +145,6 @@ class LagrangianMPC:
             (projected_newton if loop.K else newton)(loop)
         else:
             self._alpha = spg(loop, self._alpha, self.bb_memory)
-        self._numpy_passes += loop.agents.numpy_passes
         fleet, offer, lam = loop.fleet, loop.offer, loop.lam[:H]
         node_price = loop.lam[H:].reshape(loop.K, H) if loop.K else None
         p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)

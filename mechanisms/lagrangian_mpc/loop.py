@@ -23,14 +23,13 @@ class PriceLoop:
     the imbalance, then the nodes' slacks)."""
 
     def __init__(self, problem: SlotProblem, floor: float, *, price_rule: str, tol_kw: float, gap_tol_rel: float,
-                 max_iter: int, compiled: bool | None):
+                 max_iter: int):
         """The stopping rule's ``tol_kw``, ``gap_tol_rel`` and ``max_iter``; ``price_rule``: what
-        the agents report besides their curves; ``compiled``: the EVs' root search
-        (`evsim.agents.ev.EvFleet`)."""
+        the agents report besides their curves."""
         self.problem, self.floor = problem, floor
         self.tol_kw, self.gap_tol_rel, self.max_iter = tol_kw, gap_tol_rel, max_iter
         self.dso = DsoAgent(problem)
-        self.agents = EvFleet(problem, compiled=compiled)
+        self.agents = EvFleet(problem)
         self.sensitivities = price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
         self.secant_rounds = 0  # node limits: Newton steps on the EVs' secants (`projected_newton`)
@@ -41,8 +40,8 @@ class PriceLoop:
         self.nodes = problem.nodes if problem.has_nodes else None
         self.K = self.nodes.n_nodes if self.nodes is not None else 0
         # bb's line search compares dual values, and so does the node limits' Armijo search, for
-        # which the compiled EV search sums them at little cost
-        self.values = price_rule == "bb" or (self.K > 0 and self.agents.compiled)
+        # which the EVs' root search sums them at little cost
+        self.values = price_rule == "bb" or self.K > 0
         H = problem.horizon
         self.floor_v = floor if not self.K else np.concatenate([np.full(H, floor), np.zeros(self.K * H)])
 
