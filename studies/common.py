@@ -11,17 +11,28 @@ documentation folder.
 from __future__ import annotations
 
 import copy
+import multiprocessing
+import os
 import shutil
+import signal
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.app import run
+from evsim.errors import ConfigError
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "publish", "render", "sub_run"]
+__all__ = ["SubRun", "SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "n_jobs", "publish",
+           "render", "sub_config", "sub_run", "sub_runs"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
+_GRACE_S = 60.0  # how long a worker of a study that is gone has to save its run's slots
+_study_pid: int | None = None  # in a study's worker: the study's process (`_watch_study`)
 
 
 def compose_group(group: str, option: str, overrides: list[str] | None = None) -> DictConfig:
@@ -38,24 +49,24 @@ def compose_group(group: str, option: str, overrides: list[str] | None = None) -
 
 
 class SubRuns:
-    """A study's count of its runs, said on stderr as each one starts (``sub-run k of n: name``,
+    """A study's count of its runs, said on stderr as each one starts (``sub-run k of n: name``;
+    where runs go in parallel, as each one ends: ``sub-run k of n ended: name``;
     ``of at most n`` where a search may stop sooner, with the time since the study started),
     unless ``output.progress=never``."""
 
     def __init__(self, cfg: DictConfig, total: int, at_most: bool = False):
-        import time
         self.total, self.done, self.t0 = int(total), 0, time.monotonic()
         self.of = "of at most" if at_most else "of"
         self.quiet = str(cfg.output.get("progress", "auto")) == "never"
 
-    def start(self, name: str, mechanism: str) -> None:
+    def start(self, name: str, mechanism: str, ended: bool = False) -> None:
+        """Count the run ``name`` and say so (``ended``: said as it ends, where runs go in parallel)."""
         import sys
-        import time
         self.done += 1
         if not self.quiet:
             elapsed = time.monotonic() - self.t0
-            print(f"evsim: sub-run {self.done} {self.of} {self.total}: {name} ({mechanism}), {elapsed:.0f} s so far",
-                  file=sys.stderr, flush=True)
+            print(f"evsim: sub-run {self.done} {self.of} {self.total}{' ended' if ended else ''}: {name} "
+                  f"({mechanism}), {elapsed:.0f} s so far", file=sys.stderr, flush=True)
 
 
 def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str | None, overrides: dict | None = None,
@@ -65,6 +76,95 @@ def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str | None, overri
     user's overrides), optionally another scenario node, and ``overrides``."""
     if progress is not None:
         progress.start(name, mechanism or mechanism_name(cfg))
+    return run(sub_config(cfg, mechanism, overrides, scenario), out / "runs" / name)
+
+
+@dataclass(frozen=True)
+class SubRun:
+    """One run of a study, as `sub_run` takes it: its name (its directory ``out/runs/<name>``),
+    the mechanism (None: the study's own), config overrides and another scenario node."""
+
+    name: str
+    mechanism: str | None
+    overrides: dict = field(default_factory=dict)
+    scenario: DictConfig | None = None
+
+
+def sub_runs(cfg: DictConfig, out: Path, jobs: list[SubRun], progress: SubRuns | None = None,
+             n_jobs: int | None = 1) -> dict[str, Results]:
+    """The runs ``jobs`` of a study, each as `sub_run` runs it, by name; ``n_jobs`` at a time in
+    worker processes (None: one a core this process may use; 1: one after the other, here). The
+    configs are composed here, so that a worker needs no Hydra; each run writes its own directory
+    and is the same whichever process runs it, so the study's files do not depend on ``n_jobs``.
+    A failed run stops the study with its error once the runs under way have ended (their
+    directories are kept). A worker whose study's process is gone (killed) interrupts its run (the
+    run keeps its slots, marked ``INCOMPLETE``) and ends: none writes on after the study."""
+    names = [j.name for j in jobs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"sub-run names repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
+    workers = min(len(jobs), n_jobs if n_jobs is not None else len(os.sched_getaffinity(0)))
+    if workers <= 1:
+        return {j.name: sub_run(cfg, out, j.name, j.mechanism, j.overrides, j.scenario, progress) for j in jobs}
+    configs = {j.name: sub_config(cfg, j.mechanism, j.overrides, j.scenario) for j in jobs}
+    done: dict[str, Results] = {}
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_watch_study,
+                             initargs=(os.getpid(),)) as pool:
+        futures = {pool.submit(_run_in_worker, configs[j.name], out / "runs" / j.name): j for j in jobs}
+        try:
+            for fut in as_completed(futures):
+                j = futures[fut]
+                done[j.name] = fut.result()
+                if progress is not None:
+                    progress.start(j.name, j.mechanism or mechanism_name(cfg), ended=True)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return {name: done[name] for name in names}
+
+
+def n_jobs(value) -> int | None:
+    """A study's ``experiment.n_jobs``, checked: null (one run a core) or a positive whole number."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"experiment.n_jobs={value!r} is invalid: allowed: null (one run a core) or a positive "
+                          "whole number of runs at a time")
+    return value
+
+
+def _watch_study(study_pid: int) -> None:
+    """A worker's start: a thread that, once the study's process ``study_pid`` is gone, sends the
+    worker SIGTERM: its run (`evsim.app.run`) keeps what it computed, says so and ends the worker
+    (`_run_in_worker`); an idle worker ends at once."""
+    global _study_pid
+    _study_pid = study_pid
+    threading.Thread(target=_end_with_the_study, name="evsim-watch-study", daemon=True).start()
+
+
+def _end_with_the_study() -> None:
+    while os.getppid() == _study_pid:
+        time.sleep(0.5)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(_GRACE_S)  # a run that does not end on its own
+    os._exit(1)
+
+
+def _run_in_worker(cfg: DictConfig, out: Path) -> Results:
+    """`evsim.app.run` in a study's worker; interrupted because the study is gone, it ends the worker."""
+    from evsim.errors import RunInterrupted
+    try:
+        return run(cfg, out)
+    except RunInterrupted:
+        if os.getppid() != _study_pid:
+            os._exit(1)
+        raise
+
+
+def sub_config(cfg: DictConfig, mechanism: str | None, overrides: dict | None = None,
+               scenario: DictConfig | None = None) -> DictConfig:
+    """The config of one run of a study (`sub_run`): the study's, without the study, with the
+    mechanism ``mechanism`` composed (None: the study's own), another scenario node and
+    ``overrides``; no figures."""
     c = copy.deepcopy(cfg)
     with open_dict(c):
         c.experiment = None
@@ -75,7 +175,7 @@ def sub_run(cfg: DictConfig, out: Path, name: str, mechanism: str | None, overri
         c.output.figures = False
         for key, value in (overrides or {}).items():
             OmegaConf.update(c, key, value, merge=True)
-    return run(c, out / "runs" / name)
+    return c
 
 
 def mechanism_name(cfg: DictConfig) -> str:

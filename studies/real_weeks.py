@@ -16,7 +16,7 @@ from omegaconf import DictConfig, open_dict
 
 from evsim.errors import ConfigError
 from evsim.results import Results
-from evsim.studies.common import SubRuns, compose_group, finish, markdown_table, render, sub_run
+from evsim.studies.common import SubRun, SubRuns, compose_group, finish, markdown_table, n_jobs, render, sub_runs
 
 __all__ = ["page", "run", "scenario_settings"]
 
@@ -33,27 +33,29 @@ def run(cfg: DictConfig, out: Path) -> Results:
     if missing:
         raise ConfigError(f"experiment.mechanisms={list(exp.mechanisms)} is invalid: the page compares "
                           f"lagrangian_mpc and llf with offline_optimal; add {', '.join(missing)}")
-    rows, runs = [], {}
     told = list(exp.get("information", []))  # lagrangian_mpc told more: information=...
-    progress = SubRuns(cfg, len(exp.weeks) * (len(exp.mechanisms) + len(told)))
+    base = copy.deepcopy(cfg)
+    with open_dict(base):
+        base.output.ev_slots = False
+    keys, jobs = [], []
     for week in exp.weeks:
         site, date = str(week.site), str(week.date)
         scenario = _week_scenario(exp, site, date)
-        base = copy.deepcopy(cfg)
-        with open_dict(base):
-            base.output.ev_slots = False
-        jobs = [(m, "perfect foresight" if m == "offline_optimal" else "announced", {}) for m in exp.mechanisms]
-        jobs += [("lagrangian_mpc", info, {"information": compose_group("information", info)}) for info in told]
-        for mech, info, over in jobs:
-            name = f"{site}_{date}_{mech}" + (f"_{info}" if over else "")
-            r = sub_run(base, out, name, mech, overrides=over, scenario=scenario, progress=progress)
-            runs[(site, date, mech, info)] = r
-            s = r.summary
-            rows.append({"site": site, "week": date, "mechanism": mech, "information": info,
-                         "sessions": s["sessions_arrived"],
-                         "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
-                         "slots_over_limit": s["slots_over_limit"],
-                         "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
+        each = [(m, "perfect foresight" if m == "offline_optimal" else "announced", {}) for m in exp.mechanisms]
+        each += [("lagrangian_mpc", info, {"information": compose_group("information", info)}) for info in told]
+        for mech, info, over in each:
+            keys.append((site, date, mech, info))
+            jobs.append(SubRun(f"{site}_{date}_{mech}" + (f"_{info}" if over else ""), mech, over, scenario))
+    done = sub_runs(base, out, jobs, SubRuns(cfg, len(jobs)), n_jobs=n_jobs(exp.get("n_jobs")))
+    runs = {key: done[job.name] for key, job in zip(keys, jobs, strict=True)}
+    rows = []
+    for (site, date, mech, info), r in runs.items():
+        s = r.summary
+        rows.append({"site": site, "week": date, "mechanism": mech, "information": info,
+                     "sessions": s["sessions_arrived"],
+                     "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
+                     "slots_over_limit": s["slots_over_limit"],
+                     "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
     table = pd.DataFrame(rows)
     ref = table[table["mechanism"] == "offline_optimal"].set_index(["site", "week"])["delivered_kwh"]
     table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))

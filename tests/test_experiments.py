@@ -19,7 +19,7 @@ def compose_mechanism(name):
     return compose_group("mechanism", name)
 
 
-def _run_preset(preset: str, out, timeout: int):
+def _run_preset(preset: str, out, timeout: int, *overrides: str):
     import os
     import subprocess
     import sys
@@ -30,8 +30,8 @@ def _run_preset(preset: str, out, timeout: int):
     # problem (another start price for every price loop), as another CPU's rounding does
     extra = os.environ.get("EVSIM_PAGE_ARGS", "").split()
     res = subprocess.run([sys.executable, "-m", "evsim", f"+experiment={preset}", f"hydra.run.dir={out}",
-                          "output.progress=never", *extra], cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"),
-                         capture_output=True, text=True, timeout=timeout)
+                          "output.progress=never", *overrides, *extra], cwd=ROOT,
+                         env=dict(os.environ, MPLBACKEND="Agg"), capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, res.stderr[-2000:]
     assert repo_state() == before, "running the preset changed files of the repository"
 
@@ -110,3 +110,33 @@ def test_committed_value_of_information_page_matches_its_command(compose, tmp_pa
     assert abs(terms["mechanism"]) <= 0.005 * v.loc["offline_optimal", "delivered_kwh"]
     welfare = v.loc["offline_optimal", "welfare_eur"]
     assert abs(decompose(got, "welfare_eur")["mechanism"]) <= precision.tolerance("welfare_eur", welfare)
+
+
+@pytest.mark.pages
+def test_committed_capacity_sweep_matches_its_command(compose, tmp_path):
+    """Rows of the capacity sweep re-run by its command (the whole sweep takes longer than the
+    page checks may: two capacities, one binding, of offline_optimal, lagrangian_mpc and llf)
+    reproduce the committed docs/capacity_sweep.csv's within the solvers' precision, and the
+    committed page is that table rendered; what the issue asks of it holds there: with the
+    real departures lagrangian_mpc delivers at least 99.8 % of offline_optimal at every capacity,
+    and no mechanism but uncontrolled goes over a limit."""
+    import pandas as pd
+
+    from evsim.precision import frame_differences
+    from evsim.studies.capacity_sweep import page
+    from tests.conftest import ROOT
+    out = tmp_path / "sweep"
+    _run_preset("capacity_sweep", out, 1200, "experiment.capacities_kw=[10,55]",
+                "experiment.mechanisms=[offline_optimal,lagrangian_mpc,llf]")
+    got = pd.read_csv(out / "capacity_sweep.csv")
+    committed = pd.read_csv(ROOT / "docs" / "capacity_sweep.csv")
+    cfg = compose("+experiment=capacity_sweep")
+    keys = ["capacity_kw", "mechanism", "departure_info"]
+    ref = got[keys].merge(committed, on=keys, how="left")
+    precision = _page_precision(cfg, committed["delivered_kwh"].min(), float(cfg.scenario.dso.b_c_per_kwh),
+                                24.0 * int(cfg.scenario.n_days))
+    assert frame_differences(got, ref, precision) == []
+    assert page(committed, cfg) == (ROOT / "docs" / "capacity_sweep.md").read_text()
+    lag = committed[(committed["mechanism"] == "lagrangian_mpc") & (committed["departure_info"] == "actual")]
+    assert len(lag) >= 8 and (lag["pct_of_offline"] >= 99.8).all()
+    assert (committed.loc[committed["mechanism"] != "uncontrolled", "slots_over_limit"] == 0).all()

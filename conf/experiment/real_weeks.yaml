@@ -17,6 +17,7 @@ experiment:
     - {site: acn_caltech, date: "2019-08-05"}
   mechanisms: [offline_optimal, lagrangian_mpc, llf, edf, round_robin, uncontrolled]
   information: [actual_departures, known_arrivals]   # lagrangian_mpc told more, beside (information=...)
+  n_jobs: null                   # runs at a time (null: one a core)
 
 output:
   figures: false
