@@ -49,11 +49,12 @@ test-ray: .venv-ray/.installed
 bench: $(STAMP)
 	$(PY) -m benchmarks.run $(ARGS)
 
-# regenerate the generated pages (docs/paper_reproduction.{md,json}, docs/figures/) from the code
+# regenerate the generated pages (docs/paper_reproduction.{md,json}, the studies' pages, docs/figures/) from the code
 docs: $(STAMP)
 	$(PY) -m evsim +experiment=paper_figures experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=real_weeks experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=value_of_information experiment.docs_dir=docs output.progress=never
+	$(PY) -m evsim +experiment=capacity_sweep experiment.docs_dir=docs output.progress=never
 
 figures: docs
 

@@ -116,39 +116,52 @@ def _shares(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def _fig_sweep(table: pd.DataFrame, out: Path) -> Path:
-    """Per departure_info, the % of the requested energy each mechanism delivers against the
-    capacity, one line per mechanism (uncontrolled marked: it goes over the limits)."""
+    """Per departure_info (a column each): the % of the requested energy each mechanism delivers
+    against the capacity (top, one line per mechanism; uncontrolled dotted: it goes over the
+    limits) and how far each mechanism that keeps the limits falls short of offline_optimal
+    there, in % of what offline_optimal delivers (bottom)."""
     from evsim.plots import STYLES, new_figure, save_figure
-    infos = list(dict.fromkeys(table["departure_info"]))
-    fig, axes = new_figure(1, len(infos), figsize=(5.2 * len(infos), 4.4), sharey=True)
-    axes = np.atleast_1d(axes)
-    for ax, info in zip(axes, infos, strict=True):
+    infos = sorted(dict.fromkeys(table["departure_info"]), key=lambda i: i != "actual")
+    fig, axes = new_figure(2, len(infos), figsize=(5.4 * len(infos), 7.2), sharex=True, sharey="row", squeeze=False)
+    for col, info in enumerate(infos):
+        top, bottom = axes[0, col], axes[1, col]
         sub = table[table["departure_info"] == info]
         for j, mech in enumerate(dict.fromkeys(sub["mechanism"])):
             m = sub[sub["mechanism"] == mech].sort_values("capacity_kw")
-            style = STYLES.get(mech, {})
+            style = {"color": COLORS.get(mech, f"C{j}"), "lw": 1.2, "ls": "-", **STYLES.get(mech, {})}
             over = int(m["slots_over_limit"].sum())
-            ax.plot(m["capacity_kw"], m["pct_of_requested"], marker="o", ms=3, lw=1.2,
-                    ls=":" if over else "-", color=style.get("color", COLORS.get(mech, f"C{j}")),
-                    label=mech + (" (over the limits)" if over else ""))
-        ax.set_xlabel("transformer capacity [kW]")
-        ax.set_title(f"departure_info={info}" + (" (the drivers' announcements)" if info == "announced"
-                                                  else " (the real departures)"), fontsize=9)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("energy delivered [% of requested]")
-    handles, labels = axes[-1].get_legend_handles_labels()
+            if over:
+                style["ls"] = ":"
+            top.plot(m["capacity_kw"], m["pct_of_requested"], marker="o", ms=3, **style,
+                     label=mech + (" (over the limits)" if over else ""))
+            if not over:
+                bottom.plot(m["capacity_kw"], 100.0 - m["pct_of_offline"], marker="o", ms=3, **style)
+        top.set_title(f"departure_info={info}" + (" (the real departures)" if info == "actual"
+                                                  else " (the drivers' announcements)"), fontsize=9)
+        bottom.set_xlabel("transformer capacity [kW]")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("energy delivered [% of requested]")
+    axes[1, 0].set_ylabel("short of offline_optimal\n[% of what it delivers]")
+    handles, labels = axes[0, -1].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7, ncol=4, loc="outside lower center")
-    fig.suptitle("Caltech ACN, three-phase network: energy delivered against the transformer's capacity", fontsize=9)
+    fig.suptitle("Caltech ACN, three-phase network: energy delivered against the transformer's capacity "
+                 "(lagrangian_mpc under centralised's dashes where they agree)", fontsize=9)
     return save_figure(fig, out / "capacity_sweep.png")
 
 
 def means(table: pd.DataFrame) -> pd.DataFrame:
-    """Per mechanism and departure_info, the means over the sweep of the % of requested and the
-    % of offline_optimal, the worst % of offline_optimal, and the slots over a limit in all."""
+    """Per mechanism and departure_info, over the sweep: the mean % of requested, that mean in %
+    of offline_optimal's (a ratio of means, as the published comparison's), the worst % of
+    offline_optimal at one capacity, and the slots over a limit in all."""
     g = table.groupby(["departure_info", "mechanism"], sort=False)
-    return pd.DataFrame({"pct_of_requested": g["pct_of_requested"].mean(), "pct_of_offline": g["pct_of_offline"].mean(),
-                         "worst_pct_of_offline": g["pct_of_offline"].min(),
-                         "slots_over_limit": g["slots_over_limit"].sum()}).reset_index()
+    out = pd.DataFrame({"pct_of_requested": g["pct_of_requested"].mean(),
+                        "worst_pct_of_offline": g["pct_of_offline"].min(),
+                        "slots_over_limit": g["slots_over_limit"].sum()}).reset_index()
+    ref = float(table.loc[table["mechanism"] == "offline_optimal", "pct_of_requested"].groupby(
+        table["capacity_kw"]).first().mean())
+    out.insert(3, "pct_of_offline", 100.0 * out["pct_of_requested"] / ref)
+    return out
 
 
 def _read_order(table: pd.DataFrame) -> list[tuple[str, str]]:
@@ -182,25 +195,43 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
         rows.append([*_label(info, mech), f"{r.pct_of_requested:.2f}", f"{r.pct_of_offline:.2f}",
                      f"{r.worst_pct_of_offline:.2f}", str(int(r.slots_over_limit)),
                      f"{a:.2f}" if a is not None else "", f"{100 * a / a_off:.1f}" if a is not None and a_off else ""])
-    summary = markdown_table(["departure_info", "mechanism", "% of requested (mean)", "% of offline_optimal (mean)",
+    summary = markdown_table(["departure_info", "mechanism", "% of requested (mean)", "% of offline_optimal's mean",
                               "% of offline_optimal (worst capacity)", "slots over a limit (all capacities)",
-                              "anchor: % of requested", "anchor: % of offline_optimal"], rows)
+                              "anchor: % of requested", "anchor: % of offline_optimal's mean"], rows)
     wide = table.set_index(["capacity_kw", "departure_info", "mechanism"])["pct_of_requested"]
     caps = list(dict.fromkeys(table["capacity_kw"]))
     detail = markdown_table(["capacity [kW]", *(f"{mech} ({_label(info, mech)[0]})" for info, mech in order)],
                             [[f"{c:g}", *(f"{wide.loc[(c, *o)]:.2f}" for o in order)] for c in caps])
-    lag = table[table["mechanism"] == "lagrangian_mpc"]
-    worst = [f"{float(lag.loc[lag['departure_info'] == i, 'pct_of_offline'].min()):.2f} % with the "
-             + ("real departures" if i == "actual" else "announced ones")
-             for i in sorted(dict.fromkeys(lag["departure_info"]), key=lambda i: i != "actual")]
-    lag_text = (f"At every capacity `lagrangian_mpc` delivers at least {' and at least '.join(worst)} of what "
-                "`offline_optimal` delivers there. " if worst else "")
+    lag_text = _lagrangian_text(table)
     ref = float(m.xs("offline_optimal", level="mechanism")["pct_of_requested"].iloc[0])
     first = table.iloc[0]
     return render("capacity_sweep.md", summary=summary, detail=detail, ref=ref, lag_text=lag_text,
                   caps=", ".join(f"{c:g}" for c in caps), date=sc.get("date"), n_days=int(sc.n_days),
                   dt_min=round(60 * float(sc.dt_h)), sessions=int(first["sessions"]),
                   requested=float(first["requested_kwh"]), key=str(exp.capacity_key), n_runs=_n_runs(table))
+
+
+def _lagrangian_text(table: pd.DataFrame) -> str:
+    """What the table says of lagrangian_mpc: its worst share of offline_optimal per
+    departure_info and where, and how far centralised's energy is from it."""
+    lag = table[table["mechanism"] == "lagrangian_mpc"]
+    if not len(lag):
+        return ""
+    parts = []
+    for info in sorted(dict.fromkeys(lag["departure_info"]), key=lambda i: i != "actual"):
+        r = lag[lag["departure_info"] == info].sort_values("pct_of_offline").iloc[0]
+        told = "the real departures" if info == "actual" else "the announced ones"
+        parts.append(f"{r.pct_of_offline:.2f} % with {told} (at {r.capacity_kw:g} kW)")
+    text = ("Against `offline_optimal` at the same capacity `lagrangian_mpc` delivers at least "
+            + " and at least ".join(parts) + ".")
+    cen = table[table["mechanism"] == "centralised"].set_index(["capacity_kw", "departure_info"])["delivered_kwh"]
+    if len(cen):
+        both = lag.set_index(["capacity_kw", "departure_info"])["delivered_kwh"]
+        gap = float((both - cen.reindex(both.index)).abs().max())
+        text += (f" `centralised`, the same slot problems solved by one optimiser, delivers the same to within "
+                 f"{gap:.2g} kWh at every capacity: the shortfall is that of planning online with this "
+                 "information, not the decomposition's.")
+    return text + " "
 
 
 def _n_runs(table: pd.DataFrame) -> int:
