@@ -6,7 +6,10 @@ each session taking the energy it really took and the market told it, with the t
 capacity swept (``experiment.capacities_kw`` of the key ``experiment.capacity_key``) under every
 mechanism, with the drivers' announced departures and with the real ones
 (``scenario.departure_info``): what share of the requested energy each delivers, its peak and the
-slots over a limit, against the published comparison's means (``experiment.anchor``).
+slots over a limit, against the published comparison's means (``experiment.anchor``). The
+mechanisms of ``experiment.clairvoyant`` run a third way (``departure_info`` ``clairvoyant``): told
+what ``offline_optimal`` knows (the real departures and the sessions still to come) and with its
+objective (no time preference of the drivers), what is left of the gap is the mechanism's own.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from evsim.errors import ConfigError
 from evsim.formulation import over_limit
 from evsim.results import Results
-from evsim.studies.common import SubRun, SubRuns, finish, markdown_table, n_jobs, render, sub_runs
+from evsim.studies.common import SubRun, SubRuns, finish, markdown_table, n_jobs, render, revealed, sub_runs
 
 __all__ = ["COLUMNS", "DEPARTURE_BLIND", "page", "run", "slots_over_any_limit"]
 
@@ -31,6 +34,7 @@ COLUMNS = ["capacity_kw", "mechanism", "departure_info", "sessions", "requested_
 # capacity and its row stands for every departure_info (tests/test_capacity_sweep.py checks that).
 DEPARTURE_BLIND = ("offline_optimal", "uncontrolled")
 DEPARTURE_INFOS = ("announced", "actual")
+CLAIRVOYANT = "clairvoyant"  # the departure_info of the rows told what offline_optimal knows, with its objective
 # the published comparison's MPC (Caltech's) beside both of evsim's optimisers of the same problem
 ANCHOR_OF = {"lagrangian_mpc": "mpc", "centralised": "mpc"}
 COLORS = {"llf": "tab:purple", "edf": "tab:brown", "round_robin": "tab:pink"}  # beside evsim.plots.STYLES
@@ -41,12 +45,16 @@ def run(cfg: DictConfig, out: Path) -> Results:
     figure (% of the requested energy delivered against capacity) and the page."""
     exp = cfg.experiment
     capacities, mechanisms, infos = _settings(cfg)
+    clairvoyant = _clairvoyant(cfg, mechanisms)
     jobs = []
     for cap in capacities:
         for mech in mechanisms:
             for info in (infos[:1] if mech in DEPARTURE_BLIND else infos):
                 jobs.append(SubRun(_name(cap, mech, info), mech,
                                    {str(exp.capacity_key): cap, "scenario.departure_info": info}))
+            if mech in clairvoyant:
+                told = {str(exp.capacity_key): cap, **clairvoyant[mech]}
+                jobs.append(SubRun(_name(cap, mech, CLAIRVOYANT), mech, told))
     base = cfg.copy()
     with open_dict(base):
         base.output.ev_slots = False
@@ -54,7 +62,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
     rows = []
     for cap in capacities:
         for mech in mechanisms:
-            for info in infos:
+            for info in [*infos, *([CLAIRVOYANT] if mech in clairvoyant else [])]:
                 r = runs[_name(cap, mech, infos[0] if mech in DEPARTURE_BLIND else info)]
                 s = r.summary
                 rows.append({"capacity_kw": cap, "mechanism": mech, "departure_info": info,
@@ -91,6 +99,22 @@ def _settings(cfg: DictConfig) -> tuple[list[float], list[str], list[str]]:
     return capacities, mechanisms, infos
 
 
+def _clairvoyant(cfg: DictConfig, mechanisms: list[str]) -> dict[str, dict]:
+    """Per mechanism of ``experiment.clairvoyant`` that the study runs, the overrides of its
+    clairvoyant runs: the real departures, the sessions still to come revealed besides what the
+    information model reveals, and no time preference (the objective offline_optimal maximises)."""
+    names = [str(m) for m in cfg.experiment.get("clairvoyant") or []]
+    if len(set(names)) < len(names) or any(m in DEPARTURE_BLIND for m in names):
+        raise ConfigError(f"experiment.clairvoyant={names} is invalid: allowed: distinct mechanisms that plan "
+                          "with what they are told (not offline_optimal, uncontrolled)")
+    names = [m for m in names if m in mechanisms]
+    info = cfg.information
+    reveal = list(info.get("reveal", [])) if str(info.get("_target_")) == "evsim.information.Revealed" else []
+    over = {**revealed(cfg, [*dict.fromkeys([*reveal, "arrivals"])]), "scenario.departure_info": "actual",
+            "scenario.ev.time_preference_c_per_kwh_h": 0.0}
+    return {m: over for m in names}
+
+
 def _name(capacity_kw: float, mechanism: str, info: str) -> str:
     return f"{capacity_kw:g}kW_{mechanism}_{info}"
 
@@ -121,7 +145,7 @@ def _fig_sweep(table: pd.DataFrame, out: Path) -> Path:
     limits) and how far each mechanism that keeps the limits falls short of offline_optimal
     there, in % of what offline_optimal delivers (bottom)."""
     from evsim.plots import STYLES, new_figure, save_figure
-    infos = sorted(dict.fromkeys(table["departure_info"]), key=lambda i: i != "actual")
+    infos = sorted((i for i in dict.fromkeys(table["departure_info"]) if i != CLAIRVOYANT), key=lambda i: i != "actual")
     fig, axes = new_figure(2, len(infos), figsize=(5.4 * len(infos), 7.2), sharex=True, sharey="row", squeeze=False)
     for col, info in enumerate(infos):
         top, bottom = axes[0, col], axes[1, col]
@@ -136,6 +160,13 @@ def _fig_sweep(table: pd.DataFrame, out: Path) -> Path:
                      label=mech + (" (over the limits)" if over else ""))
             if not over:
                 bottom.plot(m["capacity_kw"], 100.0 - m["pct_of_offline"], marker="o", ms=3, **style)
+        if info == "actual":  # the clairvoyant rows beside the real departures'
+            told = table[table["departure_info"] == CLAIRVOYANT]
+            for mech in dict.fromkeys(told["mechanism"]):
+                m = told[told["mechanism"] == mech].sort_values("capacity_kw")
+                style = {"color": "k", "lw": 1.0, "ls": "--", "marker": "x", "ms": 4}
+                top.plot(m["capacity_kw"], m["pct_of_requested"], **style, label=f"{mech}, clairvoyant")
+                bottom.plot(m["capacity_kw"], 100.0 - m["pct_of_offline"], **style)
         top.set_title(f"departure_info={info}" + (" (the real departures)" if info == "actual"
                                                   else " (the drivers' announcements)"), fontsize=9)
         bottom.set_xlabel("transformer capacity [kW]")
@@ -143,7 +174,7 @@ def _fig_sweep(table: pd.DataFrame, out: Path) -> Path:
             ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("energy delivered [% of requested]")
     axes[1, 0].set_ylabel("short of offline_optimal\n[% of what it delivers]")
-    handles, labels = axes[0, -1].get_legend_handles_labels()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7, ncol=4, loc="outside lower center")
     fig.suptitle("Caltech ACN, three-phase network: energy delivered against the transformer's capacity "
                  "(lagrangian_mpc under centralised's dashes where they agree)", fontsize=9)
@@ -166,10 +197,13 @@ def means(table: pd.DataFrame) -> pd.DataFrame:
 
 def _read_order(table: pd.DataFrame) -> list[tuple[str, str]]:
     """The (departure_info, mechanism) pairs as the page lists them: the real departures first
-    (the anchor's setting), a departure-blind mechanism once (under the first departure_info)."""
-    infos = sorted(dict.fromkeys(table["departure_info"]), key=lambda i: i != "actual")
+    (the anchor's setting), then the announced ones, then the clairvoyant rows; a
+    departure-blind mechanism once (under the first departure_info)."""
+    infos = sorted(dict.fromkeys(table["departure_info"]), key=lambda i: {"actual": 0, CLAIRVOYANT: 2}.get(i, 1))
+    present = set(zip(table["departure_info"], table["mechanism"], strict=True))
     mechs = list(dict.fromkeys(table["mechanism"]))
-    return [(i, m) for i in infos for m in mechs if m not in DEPARTURE_BLIND or i == infos[0]]
+    return [(i, m) for i in infos for m in mechs
+            if (i, m) in present and (m not in DEPARTURE_BLIND or i == infos[0])]
 
 
 def _label(info: str, mech: str) -> tuple[str, str]:
@@ -213,17 +247,20 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
 
 def _lagrangian_text(table: pd.DataFrame) -> str:
     """What the table says of lagrangian_mpc: its worst share of offline_optimal per
-    departure_info and where, and how far centralised's energy is from it."""
+    departure_info and where, how far centralised's energy is from it, and its worst share
+    clairvoyant (its own loss)."""
     lag = table[table["mechanism"] == "lagrangian_mpc"]
     if not len(lag):
         return ""
-    parts = []
-    for info in sorted(dict.fromkeys(lag["departure_info"]), key=lambda i: i != "actual"):
+
+    def worst(info: str) -> str:
         r = lag[lag["departure_info"] == info].sort_values("pct_of_offline").iloc[0]
-        told = "the real departures" if info == "actual" else "the announced ones"
-        parts.append(f"{r.pct_of_offline:.2f} % with {told} (at {r.capacity_kw:g} kW)")
+        return f"{r.pct_of_offline:.2f} % (at {r.capacity_kw:g} kW)"
+
+    infos = [i for i in ("actual", "announced") if i in set(lag["departure_info"])]
+    told = {"actual": "with the real departures", "announced": "with the announced ones"}
     text = ("Against `offline_optimal` at the same capacity `lagrangian_mpc` delivers at least "
-            + " and at least ".join(parts) + ".")
+            + " and at least ".join(f"{worst(i)} {told[i]}" for i in infos) + ".")
     cen = table[table["mechanism"] == "centralised"].set_index(["capacity_kw", "departure_info"])["delivered_kwh"]
     if len(cen):
         both = lag.set_index(["capacity_kw", "departure_info"])["delivered_kwh"]
@@ -231,6 +268,9 @@ def _lagrangian_text(table: pd.DataFrame) -> str:
         text += (f" `centralised`, the same slot problems solved by one optimiser, delivers the same to within "
                  f"{gap:.2g} kWh at every capacity: the shortfall is that of planning online with this "
                  "information, not the decomposition's.")
+    if CLAIRVOYANT in set(lag["departure_info"]):
+        text += (f" Told what `offline_optimal` knows and with its objective (`clairvoyant`), it delivers at least "
+                 f"{worst(CLAIRVOYANT)}: what is left is the mechanism's own loss.")
     return text + " "
 
 

@@ -28,7 +28,7 @@ from evsim.errors import ConfigError
 from evsim.results import Results, atomic_write_bytes
 
 __all__ = ["SubRun", "SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "n_jobs", "publish",
-           "render", "sub_config", "sub_run", "sub_runs"]
+           "render", "revealed", "sub_config", "sub_run", "sub_runs"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 _GRACE_S = 60.0  # how long a worker of a study that is gone has to save its run's slots
@@ -120,6 +120,17 @@ def sub_runs(cfg: DictConfig, out: Path, jobs: list[SubRun], progress: SubRuns |
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     return {name: done[name] for name in names}
+
+
+def revealed(cfg: DictConfig, reveal: tuple[str, ...] | list[str]) -> dict:
+    """The overrides of a run whose planner is told ``reveal`` as it is: the configured information
+    model as `evsim.information.Revealed` with that ``reveal`` (nothing to override for none)."""
+    if not reveal:
+        return {}
+    told = copy.deepcopy(cfg.information)
+    with open_dict(told):
+        told._target_, told.reveal = "evsim.information.Revealed", list(reveal)
+    return {"information": told}
 
 
 def n_jobs(value) -> int | None:

@@ -23,7 +23,7 @@ from omegaconf import DictConfig, open_dict
 from evsim.augmentation import augmented_limit, smallest_factor, stopping_slack_kwh
 from evsim.errors import ConfigError
 from evsim.results import Results
-from evsim.studies.common import SubRuns, finish, markdown_table, mechanism_name, render, sub_run
+from evsim.studies.common import SubRuns, finish, markdown_table, mechanism_name, render, revealed, sub_run
 
 __all__ = ["COLUMNS", "VARIANTS", "decompose", "page", "run"]
 
@@ -59,11 +59,11 @@ def run(cfg: DictConfig, out: Path) -> Results:
     progress = SubRuns(cfg, len(VARIANTS) + 4 + math.ceil(math.log2((max_factor - 1) / tol)), at_most=True)
     runs: dict[str, Results] = {}
     for variant, reveal in VARIANTS.items():
-        runs[variant] = sub_run(base, out, variant, None, overrides=_told(cfg, reveal), progress=progress)
+        runs[variant] = sub_run(base, out, variant, None, overrides=revealed(cfg, reveal), progress=progress)
     # what the welfare left with all revealed owes to the drivers' time preference, which the
     # online planner weighs and the welfare does not count: `all` without it
-    runs[UNHURRIED] = sub_run(base, out, UNHURRIED, None, progress=progress,
-                              overrides={**_told(cfg, VARIANTS["all"]), "scenario.ev.time_preference_c_per_kwh_h": 0.0})
+    unhurried = {**revealed(cfg, VARIANTS["all"]), "scenario.ev.time_preference_c_per_kwh_h": 0.0}
+    runs[UNHURRIED] = sub_run(base, out, UNHURRIED, None, progress=progress, overrides=unhurried)
     runs["offline_optimal"] = sub_run(base, out, "offline_optimal", "offline_optimal", progress=progress)
     target = _target_kwh(base, runs["offline_optimal"])
     factor, augmented = _augmentation(base, out, runs, target, tol, max_factor, progress)
@@ -97,16 +97,6 @@ def _target_kwh(cfg: DictConfig, offline: Results) -> float:
     """What a run must deliver to count as delivering offline_optimal's energy (less the slack its
     stopping rule leaves, `evsim.augmentation.stopping_slack_kwh`)."""
     return offline.summary["energy_delivered_kwh"] - stopping_slack_kwh(cfg, len(offline.slots))
-
-
-def _told(cfg: DictConfig, reveal: tuple[str, ...]) -> dict:
-    """The overrides of a variant: the configured information model with ``reveal`` revealed."""
-    if not reveal:
-        return {}
-    told = copy.deepcopy(cfg.information)
-    with open_dict(told):
-        told._target_, told.reveal = "evsim.information.Revealed", list(reveal)
-    return {"information": told}
 
 
 def _table(runs: dict[str, Results], augmented: Results, factor: float, target_kwh: float) -> pd.DataFrame:

@@ -30,16 +30,18 @@ def _over_any_limit(run_dir) -> int:
 def test_the_table_is_what_the_runs_wrote(tmp_path):
     """Each row's energy, peak and slots over a limit are those of its run's files; the shares
     are of the row's own requests and of offline_optimal's energy at its capacity; the limits
-    hold but for uncontrolled, which goes over them where they bind."""
+    hold but for uncontrolled, which goes over them where they bind; lagrangian_mpc clairvoyant
+    (told what offline_optimal knows, with its objective) delivers what offline_optimal does."""
     out = tmp_path / "sweep"
     table = _sweep(out, "experiment.capacities_kw=[10,60]",
                    "experiment.mechanisms=[offline_optimal,lagrangian_mpc,llf,uncontrolled]", "experiment.n_jobs=2")
     assert list(table.columns) == ["capacity_kw", "mechanism", "departure_info", "sessions", "requested_kwh",
                                    "delivered_kwh", "pct_of_requested", "pct_of_offline", "peak_kw",
                                    "slots_over_limit"]
-    assert len(table) == 2 * 4 * 2
-    # offline_optimal and uncontrolled run once a capacity, the others once a departure_info
-    assert len(list((out / "runs").iterdir())) == 2 * (2 + 2 * 2)
+    assert len(table) == 2 * (4 * 2 + 1)
+    # offline_optimal and uncontrolled run once a capacity, the others once a departure_info,
+    # lagrangian_mpc once more clairvoyant
+    assert len(list((out / "runs").iterdir())) == 2 * (2 + 2 * 2 + 1)
     for r in table.itertuples():
         blind = r.mechanism in ("offline_optimal", "uncontrolled")
         d = out / "runs" / f"{r.capacity_kw:g}kW_{r.mechanism}_{'announced' if blind else r.departure_info}"
@@ -58,6 +60,8 @@ def test_the_table_is_what_the_runs_wrote(tmp_path):
     kept = table[table["mechanism"] != "uncontrolled"].pivot_table(index=["mechanism", "departure_info"],
                                                                      columns="capacity_kw", values="delivered_kwh")
     assert (kept[10.0] < kept[60.0]).all()
+    told = table[table["departure_info"] == "clairvoyant"]
+    assert list(told["mechanism"]) == ["lagrangian_mpc"] * 2 and (told["pct_of_offline"] >= 99.9).all()
     page = (out / "capacity_sweep.md").read_text()
     assert "{" not in page and "capacity_sweep.png" in page
     assert (out / "figures" / "capacity_sweep.png").stat().st_size > 10_000
@@ -110,6 +114,7 @@ def test_a_users_file(tmp_path):
     ("experiment.mechanisms=[llf,edf]", "experiment.mechanisms=['llf', 'edf'] is invalid: distinct mechanisms, "
                                         "offline_optimal among them"),
     ("experiment.departure_info=[psychic]", "experiment.departure_info=['psychic'] is invalid: allowed: distinct"),
+    ("experiment.clairvoyant=[uncontrolled]", "experiment.clairvoyant=['uncontrolled'] is invalid: allowed: distinct"),
     ("experiment.n_jobs=0", "experiment.n_jobs=0 is invalid: allowed: null (one run a core) or a positive"),
     ("experiment.capacity_key=network.site_options.pod_kw", "experiment.capacity_key='network.site_options.pod_kw' "
                                                             "is invalid: no such key"),

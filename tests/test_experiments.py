@@ -139,8 +139,10 @@ def test_committed_capacity_sweep_matches_its_command(compose, tmp_path):
     assert frame_differences(got, ref, precision) == []
     assert page(committed, cfg) == (ROOT / "docs" / "capacity_sweep.md").read_text()
     by = committed.set_index(["mechanism", "departure_info", "capacity_kw"])["delivered_kwh"]
-    gap = (by["lagrangian_mpc"] - by["centralised"]).abs()
+    gap = (by["lagrangian_mpc"] - by["centralised"]).abs().dropna()  # (centralised runs no clairvoyant rows)
     assert len(gap) >= 16 and (gap <= precision.energy_kwh).all()
+    told = committed[committed["departure_info"] == "clairvoyant"]  # what the page says of them
+    assert len(told) >= 8 and (told["pct_of_offline"] >= 99.8).all()
     mean = committed.groupby(["mechanism", "departure_info"])["delivered_kwh"].mean()
     for info in ("announced", "actual"):
         assert all(mean["lagrangian_mpc", info] > mean[m, info] for m in ("llf", "edf", "round_robin"))

@@ -24,6 +24,7 @@ experiment:
   capacities_kw: [10, 25, 40, 55, 70, 85, 100, 115]   # every third capacity of the published sweep (10-125 kW by 5)
   mechanisms: [offline_optimal, lagrangian_mpc, centralised, llf, edf, round_robin, uncontrolled]
   departure_info: [announced, actual]   # scenario.departure_info of each run
+  clairvoyant: [lagrangian_mpc]  # also run told what offline_optimal knows, with its objective (departure_info clairvoyant)
   n_jobs: null                   # runs at a time (null: one a core)
   # the published comparison (ACN-Sim, caltech-netlab/acnportal-experiments; Caltech, March 2019, 5-minute
   # periods, three-phase, departures known to the planners): % of the requested energy, means over its sweep

@@ -31,11 +31,15 @@ set-up, about 0.5 s, then the cached code).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from evsim.formulation import early_value_rate, unmet_rate, utility_rate
 from evsim.market import SlotProblem
+
+if TYPE_CHECKING:
+    from evsim.network import NodeLimits
 
 __all__ = ["EvFleet", "FleetResponse", "fleet_best_response"]
 
@@ -80,8 +84,8 @@ class EvFleet:
         # energy now is worth more than at the window's end: a per-entry price discount eta * v
         ev = problem.early_value_c_per_kwh
         self._early = None if ev is None else np.where(mask, ev[idx], 0.0) * problem.eta[idx][:, None]
-        if problem.window_start is not None:  # not arrived: the prefix the root search runs over costs more
-            self._early = np.where(np.arange(H) < problem.window_start[idx][:, None], -NOT_ARRIVED_C_PER_KWH,
+        if (window_start := problem.window_start) is not None:  # not arrived: the prefix it runs over costs more
+            self._early = np.where(np.arange(H) < window_start[idx][:, None], -NOT_ARRIVED_C_PER_KWH,
                                    0.0 if self._early is None else self._early)
         self._lo1 = (1.0 + p_min)[:, None]
         self._hi1 = (1.0 + problem.p_max_kw[idx])[:, None]
@@ -90,15 +94,18 @@ class EvFleet:
         self._uw = np.ones(n) if problem.unmet_weight is None else problem.unmet_weight
         self._nu_min = -self._pi_rate * self._c * self._uw[idx]  # = -pi eta (times the unmet weight)
         # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
-        frac = problem.last_fraction[idx]
+        frac = cast(np.ndarray, problem.last_fraction)[idx]  # an array once the problem is made
         self._last, self._part = self._win - 1, np.flatnonzero(frac < 1.0)
         self._f_part = frac[self._part]
         # outside its window an entry sees an infinite price (`_entry_prices`)
         self._off = np.where(mask, 0.0, np.inf)
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
-        self._nu = self._lam = self._s = self._S = None  # the last answer, for the next warm start
-        self._weights = self._short = None  # the entries' weights (when value() needs them); who fell short
+        # the last answer, for the next warm start
+        self._nu: np.ndarray | None = None
+        self._lam = self._s = self._S = np.zeros(0)
+        self._weights: np.ndarray | None = None  # the entries' weights (when value() needs them)
+        self._short = np.zeros(0, dtype=bool)  # who fell short in the last answer
         # the kernel's per-EV constants, as contiguous arrays of fixed types
         f_row = np.ones(idx.size)
         f_row[self._part] = self._f_part
@@ -109,10 +116,11 @@ class EvFleet:
             c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
             c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
         self._all_win = c64(window, dtype=np.int64)
+        self._nodes = problem.nodes if problem.has_nodes else None  # the node limits, if any
         # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
         # (a writable int64 copy of their read-only array: numba compiles read-only ones apart)
         self._kernel_groups = (np.zeros(n, dtype=np.int64),
-                               problem.nodes.group.astype(np.int64) if problem.has_nodes else None)
+                               self._nodes.group.astype(np.int64) if self._nodes is not None else None)
 
     # -- warm start --------------------------------------------------------------------------
     def _free_guess(self, lam):
@@ -169,22 +177,26 @@ class EvFleet:
             nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._roots(price, start, value)
             short = u_k > 0
             self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
-        sens = binding = sens_price = sens_energy = groups = None
+        sens: np.ndarray | None = None
+        binding: np.ndarray | None = None
+        sens_price: np.ndarray | None = None
+        sens_energy: np.ndarray | None = None
+        groups: np.ndarray | None = None
         if sensitivities:
             sens_price = self._price_sens(s_k) if k else np.zeros(H)
             if pb.has_nodes:  # the same sums per group of the nodes' EVs
-                groups = self._group_sens(s_k) if k else np.zeros((pb.nodes.coeff.shape[1], H))
+                groups = self._group_sens(s_k) if k else np.zeros((cast("NodeLimits", self._nodes).coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
             p, nu, u = p_k, nu_k, u_k
             if sensitivities:
                 sens, binding, sens_energy = s_k, ~short, S_k
         else:
             p, nu, u = np.zeros((n, H)), np.full(n, np.inf), self._u_idle.copy()
-            if sensitivities:
-                sens, binding, sens_energy = np.zeros((n, H)), np.zeros(n, dtype=bool), np.zeros(n)
             if k:
                 p[self._idx], nu[self._idx], u[self._idx] = p_k, nu_k, u_k
-                if sensitivities:
+            if sensitivities:
+                sens, binding, sens_energy = np.zeros((n, H)), np.zeros(n, dtype=bool), np.zeros(n)
+                if k:
                     sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
         val = float("nan")
         if value:  # the kernel's sums, plus the unmet energy's term
@@ -218,7 +230,7 @@ class EvFleet:
         with np.errstate(divide="ignore", invalid="ignore"):
             R = np.clip(np.where(z > 0, self._w / np.where(z > 0, z, 1.0), np.inf), self._lo1, self._hi1)
         s_k = np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width)
-        derivative = response.sens[self._idx]
+        derivative = _reported(response.sens)[self._idx]
         s_k = np.where(derivative > 0, derivative, s_k)  # between the limits: the derivative
         S_k = self._energy_sens(s_k)
         sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
@@ -265,21 +277,23 @@ class EvFleet:
         """``(G, H, H)``: per group of the node limits' EVs (`evsim.network.NodeLimits.group`), the
         same as `add_curvature` over the group's EVs alone."""
         H = self.problem.horizon
-        J = np.zeros((response.sens_price_groups.shape[0], H, H))
-        J[:, np.arange(H), np.arange(H)] = response.sens_price_groups
-        self._subtract_rank_one(J, response, self.problem.nodes.group)
+        groups = _reported(response.sens_price_groups)
+        J = np.zeros((groups.shape[0], H, H))
+        J[:, np.arange(H), np.arange(H)] = groups
+        self._subtract_rank_one(J, response, cast("NodeLimits", self._nodes).group)
         return J
 
     def _subtract_rank_one(self, J: np.ndarray, response: FleetResponse, group: np.ndarray | None) -> None:
         """``J[g] -= sum_{i in g, binding} s_i s_i' / S_i`` (``J``: ``(G, H, H)``, in place; every EV
         in group 0 without ``group``)."""
-        if not np.any(response.binding):
+        binding = _reported(response.binding)
+        if not np.any(binding):
             return
         from evsim.agents.ev_kernel import subtract_rank_one
-        S = response.sens_energy
-        weight = np.where(response.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
+        S = _reported(response.sens_energy)
+        weight = np.where(binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
         part = np.zeros_like(J)  # over each window only
-        subtract_rank_one(part, response.sens, weight, self._all_win, self._kernel_groups[group is not None])
+        subtract_rank_one(part, _reported(response.sens), weight, self._all_win, self._kernel_groups[group is not None])
         J += part
 
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
@@ -288,7 +302,7 @@ class EvFleet:
         if self._part.size:
             sf = s_k.copy()
             sf[self._part, self._last[self._part]] /= self._f_part
-        return self.problem.nodes.group_sums(sf, rows=self._idx)
+        return cast("NodeLimits", self._nodes).group_sums(sf, rows=self._idx)
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``, at
@@ -321,6 +335,13 @@ class EvFleet:
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
         return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER,
                      bool(value))
+
+
+def _reported(x: np.ndarray | None) -> np.ndarray:
+    """A sensitivity a response carries only when asked for (``respond(..., sensitivities=True)``)."""
+    if x is None:
+        raise ValueError("the response carries no sensitivities: it was not asked for them (sensitivities=True)")
+    return x
 
 
 def _window_mean(x: np.ndarray, win: np.ndarray) -> np.ndarray:
