@@ -102,7 +102,7 @@ def sub_runs(cfg: DictConfig, out: Path, jobs: list[SubRun], progress: SubRuns |
     names = [j.name for j in jobs]
     if len(set(names)) != len(names):
         raise ValueError(f"sub-run names repeat: {sorted(n for n in set(names) if names.count(n) > 1)}")
-    workers = min(len(jobs), n_jobs if n_jobs is not None else len(os.sched_getaffinity(0)))
+    workers = min(len(jobs), n_jobs if n_jobs is not None else _cores())
     if workers <= 1:
         return {j.name: sub_run(cfg, out, j.name, j.mechanism, j.overrides, j.scenario, progress) for j in jobs}
     configs = {j.name: sub_config(cfg, j.mechanism, j.overrides, j.scenario) for j in jobs}
@@ -120,6 +120,13 @@ def sub_runs(cfg: DictConfig, out: Path, jobs: list[SubRun], progress: SubRuns |
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     return {name: done[name] for name in names}
+
+
+def _cores() -> int:
+    """The cores this process may use (its affinity where the system has one: Linux)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def revealed(cfg: DictConfig, reveal: tuple[str, ...] | list[str]) -> dict:

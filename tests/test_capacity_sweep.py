@@ -2,6 +2,8 @@
 from the runs' own frames, the departure-blind mechanisms run once, its runs alike however many
 run at a time, its errors."""
 
+from pathlib import Path
+
 import pandas as pd
 import pytest
 
@@ -136,6 +138,7 @@ def _alive(pid: str) -> bool:
         return False
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the workers' state from Linux's /proc")
 def test_killed_study_leaves_no_worker_writing(tmp_path):
     """The study's process killed (SIGKILL: no handler runs) while its workers run: each worker
     interrupts its run, which keeps its slots marked INCOMPLETE, and ends; no run starts after."""
