@@ -44,39 +44,40 @@ def run(cfg: DictConfig, out: Path) -> Results:
     """Every mechanism at every capacity with every departure_info: ``capacity_sweep.csv``, the
     figure (% of the requested energy delivered against capacity) and the page."""
     exp = cfg.experiment
-    capacities, mechanisms, infos = _settings(cfg)
+    capacities, mechanisms, infos, workers = _settings(cfg)
     clairvoyant = _clairvoyant(cfg, mechanisms)
-    jobs = []
+    jobs: dict[str, SubRun] = {}
+    cells = []  # each row of the table: its capacity, mechanism, departure_info and run
     for cap in capacities:
         for mech in mechanisms:
-            for info in (infos[:1] if mech in DEPARTURE_BLIND else infos):
-                jobs.append(SubRun(_name(cap, mech, info), mech,
-                                   {str(exp.capacity_key): cap, "scenario.departure_info": info}))
+            told = {info: {"scenario.departure_info": info} for info in infos}
             if mech in clairvoyant:
-                told = {str(exp.capacity_key): cap, **clairvoyant[mech]}
-                jobs.append(SubRun(_name(cap, mech, CLAIRVOYANT), mech, told))
+                told[CLAIRVOYANT] = clairvoyant[mech]
+            for info, over in told.items():
+                # a departure-blind mechanism's one run stands for every departure_info
+                name = _name(cap, mech, infos[0] if mech in DEPARTURE_BLIND else info)
+                jobs.setdefault(name, SubRun(name, mech, {str(exp.capacity_key): cap, **over}))
+                cells.append((cap, mech, info, name))
     base = cfg.copy()
     with open_dict(base):
         base.output.ev_slots = False
-    runs = sub_runs(base, out, jobs, SubRuns(cfg, len(jobs)), n_jobs=n_jobs(exp.get("n_jobs")))
+    runs = sub_runs(base, out, list(jobs.values()), SubRuns(cfg, len(jobs)), n_jobs=workers)
     rows = []
-    for cap in capacities:
-        for mech in mechanisms:
-            for info in [*infos, *([CLAIRVOYANT] if mech in clairvoyant else [])]:
-                r = runs[_name(cap, mech, infos[0] if mech in DEPARTURE_BLIND else info)]
-                s = r.summary
-                rows.append({"capacity_kw": cap, "mechanism": mech, "departure_info": info,
-                             "sessions": int(s["sessions_arrived"]), "requested_kwh": s["energy_requested_kwh"],
-                             "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
-                             "slots_over_limit": slots_over_any_limit(r)})
+    for cap, mech, info, name in cells:
+        r = runs[name]
+        s = r.summary
+        rows.append({"capacity_kw": cap, "mechanism": mech, "departure_info": info,
+                     "sessions": int(s["sessions_arrived"]), "requested_kwh": s["energy_requested_kwh"],
+                     "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
+                     "slots_over_limit": slots_over_any_limit(r)})
     table = _shares(pd.DataFrame(rows))
     fig = _fig_sweep(table, out / "figures")
     files = {"capacity_sweep.md": page(table, cfg).encode(), "capacity_sweep.csv": table.to_csv(index=False).encode()}
-    return finish(cfg, out, "capacity_sweep", table[COLUMNS], files, [fig], runs[jobs[0].name], digits=2)
+    return finish(cfg, out, "capacity_sweep", table[COLUMNS], files, [fig], runs[cells[0][3]], digits=2)
 
 
-def _settings(cfg: DictConfig) -> tuple[list[float], list[str], list[str]]:
-    """The study's capacities, mechanisms and departure_infos, checked."""
+def _settings(cfg: DictConfig) -> tuple[list[float], list[str], list[str], int | None]:
+    """The study's capacities, mechanisms, departure_infos and runs at a time, checked."""
     exp = cfg.experiment
     capacities = [float(c) for c in exp.capacities_kw]
     positive = all(np.isfinite(c) and c > 0 for c in capacities)
@@ -91,12 +92,12 @@ def _settings(cfg: DictConfig) -> tuple[list[float], list[str], list[str]]:
     if "offline_optimal" not in mechanisms or len(set(mechanisms)) < len(mechanisms):
         raise ConfigError(f"experiment.mechanisms={mechanisms} is invalid: distinct mechanisms, offline_optimal "
                           "among them (the reference of pct_of_offline)")
-    n_jobs(exp.get("n_jobs"))
+    workers = n_jobs(exp.get("n_jobs"))
     infos = [str(i) for i in exp.departure_info]
     if not infos or any(i not in DEPARTURE_INFOS for i in infos) or len(set(infos)) < len(infos):
         raise ConfigError(f"experiment.departure_info={infos} is invalid: allowed: distinct values of "
                           + ", ".join(DEPARTURE_INFOS))
-    return capacities, mechanisms, infos
+    return capacities, mechanisms, infos, workers
 
 
 def _clairvoyant(cfg: DictConfig, mechanisms: list[str]) -> dict[str, dict]:
@@ -145,7 +146,7 @@ def _fig_sweep(table: pd.DataFrame, out: Path) -> Path:
     limits) and how far each mechanism that keeps the limits falls short of offline_optimal
     there, in % of what offline_optimal delivers (bottom)."""
     from evsim.plots import STYLES, new_figure, save_figure
-    infos = sorted((i for i in dict.fromkeys(table["departure_info"]) if i != CLAIRVOYANT), key=lambda i: i != "actual")
+    infos = [i for i in _info_order(table["departure_info"]) if i != CLAIRVOYANT]
     fig, axes = new_figure(2, len(infos), figsize=(5.4 * len(infos), 7.2), sharex=True, sharey="row", squeeze=False)
     for col, info in enumerate(infos):
         top, bottom = axes[0, col], axes[1, col]
@@ -195,11 +196,16 @@ def means(table: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def _info_order(infos) -> list[str]:
+    """The departure_infos as the page and the figure take them: the real departures first (the
+    anchor's setting), then the announced ones, then the clairvoyant rows."""
+    return sorted(dict.fromkeys(infos), key=lambda i: {"actual": 0, CLAIRVOYANT: 2}.get(i, 1))
+
+
 def _read_order(table: pd.DataFrame) -> list[tuple[str, str]]:
-    """The (departure_info, mechanism) pairs as the page lists them: the real departures first
-    (the anchor's setting), then the announced ones, then the clairvoyant rows; a
+    """The (departure_info, mechanism) pairs as the page lists them (`_info_order`), a
     departure-blind mechanism once (under the first departure_info)."""
-    infos = sorted(dict.fromkeys(table["departure_info"]), key=lambda i: {"actual": 0, CLAIRVOYANT: 2}.get(i, 1))
+    infos = _info_order(table["departure_info"])
     present = set(zip(table["departure_info"], table["mechanism"], strict=True))
     mechs = list(dict.fromkeys(table["mechanism"]))
     return [(i, m) for i in infos for m in mechs
@@ -257,7 +263,7 @@ def _lagrangian_text(table: pd.DataFrame) -> str:
         r = lag[lag["departure_info"] == info].sort_values("pct_of_offline").iloc[0]
         return f"{r.pct_of_offline:.2f} % (at {r.capacity_kw:g} kW)"
 
-    infos = [i for i in ("actual", "announced") if i in set(lag["departure_info"])]
+    infos = [i for i in _info_order(lag["departure_info"]) if i != CLAIRVOYANT]
     told = {"actual": "with the real departures", "announced": "with the announced ones"}
     text = ("Against `offline_optimal` at the same capacity `lagrangian_mpc` delivers at least "
             + " and at least ".join(f"{worst(i)} {told[i]}" for i in infos) + ".")
