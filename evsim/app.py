@@ -248,18 +248,9 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                           "evsim.app.run_study (python -m evsim +experiment=NAME), not app.run")
     cfg = validate(cfg)
     seed = int(cfg.seed)
-    # the scenario's stream is the first child of the run's seed; the second places the sessions
-    # on the network's EVSEs (so that a network leaves the sessions as they are)
-    rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
-    scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
-    mechanism = make_mechanism(cfg.mechanism)
     out = Path(out_dir)
-    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
-    progress = Progress(scenario.n_slots, cfg.output.progress,
-                        f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
-    world = World(scenario, mechanism, recorder, information=make_information(cfg.information),
-                  initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
-                  on_solver_failure=cfg.market.on_solver_failure, progress=progress)
+    world, progress = _world(cfg, out)
+    scenario, mechanism, recorder = world.sc, world.mechanism, world.rec
     if write:
         claim_run_dir(out)  # a directory holding a run, or claimed by another process, is refused
         world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, recorder, scenario, mechanism, seed)
@@ -280,24 +271,40 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                                  signal=sig) from None
         raise
     results = _assemble(recorder, scenario, mechanism, seed)
-    summary = results.summary
-    if write:
-        try:  # the frames first (a full disk keeps them rather than the figures), the summary last
-            summary["wall_time_s"] = time.perf_counter() - t_start
-            results.write(out)
-            (out / INCOMPLETE).unlink(missing_ok=True)
-        except OSError as exc:
-            _mark(out, f"failed: {type(exc).__name__}: {exc}")
-            raise OutputError(f"cannot write the results to {str(out)!r}: {exc}") from None
-        except BaseException as exc:  # the frames are computed: keep them, say what failed
-            _keep_partial(out, recorder, world, scenario, mechanism, seed,
-                          f"failed writing the results: {type(exc).__name__}: {exc}")
-            raise
-        if cfg.output.figures:
-            _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
-    else:
-        summary["wall_time_s"] = time.perf_counter() - t_start
+    if not write:
+        results.summary["wall_time_s"] = time.perf_counter() - t_start
+        return results
+    try:  # the frames first (a full disk keeps them rather than the figures), the summary last
+        results.summary["wall_time_s"] = time.perf_counter() - t_start
+        results.write(out)
+        (out / INCOMPLETE).unlink(missing_ok=True)
+    except OSError as exc:
+        _mark(out, f"failed: {type(exc).__name__}: {exc}")
+        raise OutputError(f"cannot write the results to {str(out)!r}: {exc}") from None
+    except BaseException as exc:  # the frames are computed: keep them, say what failed
+        _keep_partial(out, recorder, world, scenario, mechanism, seed,
+                      f"failed writing the results: {type(exc).__name__}: {exc}")
+        raise
+    if cfg.output.figures:
+        _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
     return results
+
+
+def _world(cfg: DictConfig, out: Path) -> tuple[World, Progress]:
+    """The validated configuration's world: its scenario, mechanism, information model and
+    recorder, with a progress bar."""
+    # the scenario's stream is the first child of the run's seed; the second places the sessions
+    # on the network's EVSEs (so that a network leaves the sessions as they are)
+    rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(int(cfg.seed)).spawn(2))
+    scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
+    mechanism = make_mechanism(cfg.mechanism)
+    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
+    progress = Progress(scenario.n_slots, cfg.output.progress,
+                        f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
+    world = World(scenario, mechanism, recorder, information=make_information(cfg.information),
+                  initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
+                  on_solver_failure=cfg.market.on_solver_failure, progress=progress)
+    return world, progress
 
 
 def _write_figures(results: Results, out: Path, title: str) -> None:

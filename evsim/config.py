@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -100,7 +100,7 @@ def register_schemas() -> None:
     cs.store(name="evsim_schema", node=EvsimConfig)
     for name, schema in SCENARIO_SCHEMAS.items():
         cs.store(group="scenario_schema", name=name, node=schema)
-    common = OmegaConf.to_container(OmegaConf.structured(ScenarioConfig))
+    common = cast("dict[str, Any]", OmegaConf.to_container(OmegaConf.structured(ScenarioConfig)))
     del common["_target_"]
     cs.store(group="scenario_schema", name="common", node=common)
 

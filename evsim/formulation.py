@@ -22,8 +22,12 @@ the price in c/kWh whatever the slot length, and an EV that cannot get its energ
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # scipy.sparse is imported where a storage QP is built (start-up without storage skips it)
+    import scipy.sparse
 
 __all__ = [
     "DRIVER_PI_C_PER_KWH",
@@ -151,11 +155,11 @@ class StorageQP:
     ``P = 2 [[a I, -a I, 0], [-a I, a I, 0], [0, 0, rho I]]`` (``a g^2`` with ``g = P_l - P_s``,
     ``rho (x - x_ref)^2``), ``c_l = b``, ``c_s = -b``, ``c_x = -2 rho x_ref``."""
 
-    P: object  # scipy.sparse.csc_matrix (3H, 3H)
+    P: scipy.sparse.csc_matrix  # (3H, 3H)
     c_l: np.ndarray  # (H,)
     c_s: np.ndarray  # (H,)
     c_x: np.ndarray  # (H,)
-    A: object  # scipy.sparse.csc_matrix (H, 3H), the state-of-charge dynamics
+    A: scipy.sparse.csc_matrix  # (H, 3H), the state-of-charge dynamics
     b: np.ndarray  # (H,)
 
 

@@ -160,7 +160,7 @@ class SlotProblem:
     storage: StorageState | None = None
     pi_c_per_kwh: float = formulation.PAPER_PI_C_PER_KWH
     prev_price_c_per_kwh: np.ndarray = field(default_factory=lambda: np.array([formulation.INITIAL_PRICE_C_PER_KWH]))
-    last_fraction: np.ndarray | None = None
+    last_fraction: np.ndarray = None  # type: ignore[assignment]  # None: 1 for every EV (set in __post_init__)
     early_value_c_per_kwh: np.ndarray | None = None
     unmet_weight: np.ndarray | None = None
     nodes: NodeLimits | None = None
@@ -345,7 +345,7 @@ class SlotDecision:
         if self.price_c_per_kwh.size < 1 or not np.all(np.isfinite(self.price_c_per_kwh)):
             errors.append("price_c_per_kwh must be a non-empty finite vector")
         npr = self.node_price_c_per_kwh
-        if npr is not None and (not problem.has_nodes or npr.shape[0] != problem.nodes.n_nodes
+        if npr is not None and (problem.nodes is None or npr.shape[0] != problem.nodes.n_nodes
                                 or not np.all(np.isfinite(npr))):
             errors.append(f"node_price_c_per_kwh must be finite with one row per node of the problem, "
                           f"got shape {npr.shape}")

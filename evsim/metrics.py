@@ -62,30 +62,26 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
               pi_c_per_kwh: float, has_storage: bool, counts: RunCounts,
               treatments: dict[str, int], nodes: pd.DataFrame | None = None) -> dict:
     """Metrics of a run: sessions, energy, load, grid, price, money, storage, welfare, solver."""
-    load = slots["load_kw"].to_numpy()
-    grid = slots["grid_kw"].to_numpy()
-    price = slots["price_c_per_kwh"].to_numpy()
-    limit = slots["station_limit_kw"].to_numpy()
+    summary: dict[str, Any] = {
+        **_session_metrics(sessions),
+        **_load_metrics(slots),
+        **_price_metrics(slots, sessions, pi_c_per_kwh),
+        **_money_metrics(slots, sessions, pi_c_per_kwh, dt_h=dt_h, has_storage=has_storage),
+        **_solver_metrics(slots, timings),
+    }
+    summary.update(_node_metrics(nodes))
+    summary.update(counts.amounts_kwh())
+    summary["counts"] = counts.counts()
+    summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
+    return summary
+
+
+def _session_metrics(sessions: pd.DataFrame) -> dict[str, Any]:
+    """How the sessions went, and the energy requested, delivered and unmet [kWh]."""
     requested = float(sessions["requested_kwh"].sum())
     delivered = float(sessions["delivered_kwh"].sum())
-    unmet = float(sessions["unmet_kwh"].sum())
     status = sessions["status"]
-    peak = float(load.max()) if load.size else 0.0
-    mean = float(load.mean()) if load.size else 0.0
-    over = load - limit
-    soc = slots["storage_soc_kwh"].to_numpy()
-    utility_c = float(slots["utility_c"].sum())
-    dso_c = float(slots["dso_cost_c"].sum())
-    storage_c = float(slots["storage_penalty_c"].sum())
-    unmet_c = pi_c_per_kwh * unmet
-    eta = sessions["eta"].to_numpy(float) if len(sessions) else np.ones(1)
-    w = sessions["w"].to_numpy(float) if len(sessions) else np.zeros(1)
-    # an EV short of energy bids pi * eta + U'(p): at or above pi * eta the penalty sets the price
-    cap = float(np.max(price_cap(pi_c_per_kwh, eta, w)))
-    at_cap = int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - 1e-9)))
-    iters = slots["iterations"].to_numpy()
-    mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
-    summary: dict[str, Any] = {
+    return {
         "sessions_arrived": len(sessions),
         "sessions_served": int(np.sum(sessions["plug_in_min"].to_numpy() >= 0)),
         "sessions_rejected": int(np.sum(status == "rejected")),
@@ -94,8 +90,19 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "sessions_fully_charged": int(np.sum(sessions["unmet_kwh"].to_numpy() <= 1e-6)),
         "energy_requested_kwh": requested,
         "energy_delivered_kwh": delivered,
-        "energy_unmet_kwh": unmet,
+        "energy_unmet_kwh": float(sessions["unmet_kwh"].sum()),
         "delivered_fraction": delivered / requested if requested > 0 else 1.0,
+    }
+
+
+def _load_metrics(slots: pd.DataFrame) -> dict[str, Any]:
+    """The station's load against its limit, and the grid's draw [kW]."""
+    load = slots["load_kw"].to_numpy()
+    grid = slots["grid_kw"].to_numpy()
+    peak = float(load.max()) if load.size else 0.0
+    mean = float(load.mean()) if load.size else 0.0
+    over = load - slots["station_limit_kw"].to_numpy()
+    return {
         "peak_load_kw": peak,
         "mean_load_kw": mean,
         "load_factor": mean / peak if peak > 0 else 0.0,
@@ -103,13 +110,36 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "max_over_limit_kw": float(max(over.max(initial=0.0), 0.0)),
         "peak_grid_kw": float(grid.max()) if grid.size else 0.0,
         "min_grid_kw": float(grid.min()) if grid.size else 0.0,
+    }
+
+
+def _price_metrics(slots: pd.DataFrame, sessions: pd.DataFrame, pi_c_per_kwh: float) -> dict[str, Any]:
+    """The energy price's statistics [c/kWh], and how often it sat at the price cap."""
+    price = slots["price_c_per_kwh"].to_numpy()
+    eta = sessions["eta"].to_numpy(float) if len(sessions) else np.ones(1)
+    w = sessions["w"].to_numpy(float) if len(sessions) else np.zeros(1)
+    # an EV short of energy bids pi * eta + U'(p): at or above pi * eta the penalty sets the price
+    return {
         "price_mean_c_per_kwh": _stat(np.mean, price),
         "price_std_c_per_kwh": _stat(np.std, price),
         "price_min_c_per_kwh": _stat(np.min, price),
         "price_max_c_per_kwh": _stat(np.max, price),
         "pi_c_per_kwh": float(pi_c_per_kwh),
-        "price_cap_c_per_kwh": cap,
-        "slots_at_price_cap": at_cap,
+        "price_cap_c_per_kwh": float(np.max(price_cap(pi_c_per_kwh, eta, w))),
+        "slots_at_price_cap": int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - 1e-9))),
+    }
+
+
+def _money_metrics(slots: pd.DataFrame, sessions: pd.DataFrame, pi_c_per_kwh: float, *, dt_h: float,
+                   has_storage: bool) -> dict[str, Any]:
+    """Payments, the welfare's parts and the welfare [EUR]; the storage's throughput and state of
+    charge [kWh]."""
+    soc = slots["storage_soc_kwh"].to_numpy()
+    utility_c = float(slots["utility_c"].sum())
+    dso_c = float(slots["dso_cost_c"].sum())
+    storage_c = float(slots["storage_penalty_c"].sum())
+    unmet_c = pi_c_per_kwh * float(sessions["unmet_kwh"].sum())
+    return {
         "paid_by_drivers_eur": float(sessions["paid_c"].sum()) / 100.0,
         "dso_cost_eur": dso_c / 100.0,
         "storage_throughput_kwh": float(np.sum(np.abs(slots["storage_kw"].to_numpy())) * dt_h) if has_storage else 0.0,
@@ -120,6 +150,14 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "unmet_penalty_eur": unmet_c / 100.0,
         "social_welfare_eur": WelfareParts(utility_c=utility_c, dso_cost_c=dso_c, storage_penalty_c=storage_c,
                                            unmet_penalty_c=unmet_c).welfare_c / 100.0,
+    }
+
+
+def _solver_metrics(slots: pd.DataFrame, timings: pd.DataFrame) -> dict[str, Any]:
+    """The mechanism's convergence, rounds, messages and time."""
+    iters = slots["iterations"].to_numpy()
+    mech_ms = timings["mechanism_wall_s"].to_numpy() * 1e3 if len(timings) else np.zeros(0)
+    return {
         "slots": len(slots),
         "slots_not_converged": int(np.sum(~slots["converged"].to_numpy())),
         "slots_fallback": int(np.sum(slots["fallback"].to_numpy())),
@@ -133,11 +171,6 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         "mechanism_time_per_slot_ms_median": float(np.median(mech_ms)) if mech_ms.size else 0.0,
         "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
     }
-    summary.update(_node_metrics(nodes))
-    summary.update(counts.amounts_kwh())
-    summary["counts"] = counts.counts()
-    summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
-    return summary
 
 
 def _node_metrics(nodes: pd.DataFrame | None) -> dict:

@@ -71,7 +71,8 @@ def random_slot_problem(rng: np.random.Generator, n_ev: int, horizon: int, *, st
     return SlotProblem(
         slot=slot, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max,
         p_min_kw=np.zeros(n), eta=eta, w=w, window=window, a_c_per_kw2h=0.06, b_c_per_kwh=b,
-        p_l_min_kw=0.0, p_l_max_kw=limit, storage=st, prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]),
+        p_l_min_kw=np.zeros(H), p_l_max_kw=np.full(H, limit), storage=st,
+        prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]),
         last_fraction=frac,
         **risk,
     )
@@ -107,8 +108,8 @@ def cold_start_problem(rng: np.random.Generator, n_ev: int, kind: str = "loose",
                           p_max_kw=100.0 * scale, delta=1.0, rho=1.0)
     return SlotProblem(
         slot=0, dt_h=dt_h, horizon=H, ev_id=np.arange(n), e_kwh=e, p_max_kw=p_max, p_min_kw=np.zeros(n), eta=eta,
-        w=np.full(n, 10.0), window=window, a_c_per_kw2h=0.06 / scale, b_c_per_kwh=b, p_l_min_kw=0.0,
-        p_l_max_kw=limit, storage=st, pi_c_per_kwh=PAPER_PI_C_PER_KWH,
+        w=np.full(n, 10.0), window=window, a_c_per_kw2h=0.06 / scale, b_c_per_kwh=b, p_l_min_kw=np.zeros(H),
+        p_l_max_kw=np.full(H, limit), storage=st, pi_c_per_kwh=PAPER_PI_C_PER_KWH,
         prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]))
 
 

@@ -53,16 +53,25 @@ def need_kw(problem: SlotProblem) -> np.ndarray:
 def _limits(problem: SlotProblem, limit_kw: float) -> tuple[np.ndarray, np.ndarray]:
     """The slot's constraints as rows: the station (every EV, coefficient 1) and each node."""
     nodes = problem.nodes
+    if nodes is None:
+        return np.ones((1, problem.n_ev)), np.array([limit_kw])
     A = np.vstack([np.ones(problem.n_ev), nodes.row_coeff])
     return A, np.concatenate([[limit_kw], nodes.limit_kw[:, 0]])
+
+
+def _rows(A: np.ndarray | None, L: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    if A is None or L is None:
+        raise ValueError(f"constraint rows need both A and L: got A={'absent' if A is None else 'given'}, "
+                         f"L={'absent' if L is None else 'given'}")
+    return A, L
 
 
 def allocate_in_order(need: np.ndarray, order: np.ndarray, limit_kw: float, A: np.ndarray | None = None,
                       L: np.ndarray | None = None) -> np.ndarray:
     """Each EV in ``order`` takes its need while ``limit_kw`` lasts (the last one what is left);
     with constraint rows ``A p <= L`` (`_limits`), the most that every row it is on leaves it."""
-    if A is not None:
-        return _in_order_rows(need, order, A, L)
+    if A is not None or L is not None:
+        return _in_order_rows(need, order, *_rows(A, L))
     p = np.zeros_like(need)
     sorted_need = need[order]
     before = np.cumsum(sorted_need) - sorted_need
@@ -112,7 +121,7 @@ def _fair_rows(need: np.ndarray, A: np.ndarray, L: np.ndarray) -> np.ndarray:
         if not free.any():
             break
         room = L - A @ np.where(frozen, p, 0.0)
-        on = (A[:, free] > 0).any(axis=1)
+        on = np.asarray((A[:, free] > 0).any(axis=1))
         levels = np.array([_level(need[free], A[r, free], max(room[r], 0.0)) if on[r] else np.inf
                            for r in range(A.shape[0])])  # one per constraint row (K + 1), not per EV
         t = float(levels.min())
@@ -126,8 +135,8 @@ def equal_share(need: np.ndarray, limit_kw: float, A: np.ndarray | None = None,
                 L: np.ndarray | None = None) -> np.ndarray:
     """Max-min fair shares: ``min(need, level)`` with the level that uses the whole limit; with
     constraint rows ``A p <= L`` (`_limits`), by progressive filling."""
-    if A is not None:
-        return _fair_rows(need, A, L)
+    if A is not None or L is not None:
+        return _fair_rows(need, *_rows(A, L))
     if need.sum() <= limit_kw:
         return need.copy()
     s = np.sort(need)

@@ -19,13 +19,17 @@ delivered energy: docs/departures.md).
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evsim.errors import ConfigError, EvsimError
 from evsim.formulation import stay_slots
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
-from evsim.solvers.central import WelfareProblem, solve_welfare
+from evsim.solvers.central import WelfareProblem, WelfareSolution, solve_welfare
+
+if TYPE_CHECKING:
+    from evsim.scenario import Scenario
 
 __all__ = ["OfflineOptimal"]
 
@@ -39,16 +43,15 @@ class OfflineOptimal:
         if not (isinstance(max_iter, int) and max_iter >= 1):
             raise ConfigError(f"mechanism.max_iter={max_iter!r} is invalid: must be an integer >= 1")
         self.tol, self.max_iter = float(tol), int(max_iter)
-        self._scenario = None
-        self._sol = None
+        self._scenario: Scenario | None = None
+        self._sol: WelfareSolution | None = None
         self.solve_s = 0.0
 
-    def prepare(self, scenario) -> None:
+    def prepare(self, scenario: Scenario) -> None:
         self._scenario = scenario
         self._sol = None
 
-    def _solve(self, pi: float) -> None:
-        sc = self._scenario
+    def _solve(self, sc: Scenario, pi: float) -> WelfareSolution:
         s = sc.sessions
         dt = sc.dt_min
         start = -(-s["arrival_min"].to_numpy() // dt)  # next boundary at or after arrival
@@ -66,16 +69,17 @@ class OfflineOptimal:
             nodes=sc.node_limits(np.arange(len(s)), 0, H),  # every node limit of the site, over the run
         )
         t0 = time.perf_counter()
-        self._sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)
+        sol = solve_welfare(wp, tol=self.tol, max_iter=self.max_iter)
         self.solve_s = time.perf_counter() - t0
+        return sol
 
     def clear(self, problem: SlotProblem) -> SlotDecision:
         if self._scenario is None:
             raise EvsimError("offline_optimal needs prepare(scenario) before the first slot")
         t0 = time.perf_counter()
         first = self._sol is None
-        if first:
-            self._solve(problem.pi_c_per_kwh)
+        if self._sol is None:
+            self._sol = self._solve(self._scenario, problem.pi_c_per_kwh)
         sol = self._sol
         k = problem.slot
         H = problem.horizon

@@ -10,18 +10,6 @@ from tests.conftest import ROOT
 # the package each source folder is installed as (pyproject.toml's package-dir)
 PACKAGES = {"evsim": "evsim", "mechanisms": "evsim.mechanisms", "studies": "evsim.studies"}
 LIMITS = {"module": 400, "class": 300, "function": 60}  # lines
-# What the restructuring still has to split (docs/architecture.md): each entry is over its limit
-# now and may not grow; an entry that falls within its limit must leave this list, and nothing
-# else may go over. The list only shrinks.
-OVER_LIMIT = {
-    "function evsim/agents/ev_kernel.py:roots": 110,
-    "function evsim/app.py:run": 67,
-    "function evsim/metrics.py:summarise": 80,
-    "function evsim/scenario/__init__.py:build_scenario": 81,
-    "module evsim/scenario/traces.py": 419,
-    "function evsim/scenario/traces.py:load_acn": 81,
-    "function evsim/solvers/sqp.py:__init__": 74,
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -121,15 +109,9 @@ def _sizes() -> dict[str, int]:
 
 def test_rooms_stay_within_their_size():
     sizes = _sizes()
+    assert sizes, "no module measured: the scan found no source"
     over = {k: n for k, n in sizes.items() if n > LIMITS[k.split()[0]]}
-    new = {k: n for k, n in over.items() if k not in OVER_LIMIT}
-    assert new == {}, f"over the limits {LIMITS} (lines): split them"
-    grown = {k: (OVER_LIMIT[k], n) for k, n in over.items() if k in OVER_LIMIT and n > OVER_LIMIT[k]}
-    assert grown == {}, "grown since the list was made: (was, now)"
-    within = sorted(k for k in OVER_LIMIT if sizes.get(k, 0) <= LIMITS[k.split()[0]])
-    assert within == [], "within the limit now: take them off OVER_LIMIT"
-    shrunk = {k: (n, sizes[k]) for k, n in OVER_LIMIT.items() if k in sizes and sizes[k] < n}
-    assert shrunk == {}, "shrunk: lower OVER_LIMIT to the size now (was, now), so that it cannot grow back"
+    assert over == {}, f"over the limits {LIMITS} (lines): split them"
 
 
 # a word of 7-40 hex digits with a letter and a digit in it (a commit, short or long), not 0x...

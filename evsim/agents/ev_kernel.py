@@ -39,6 +39,116 @@ def _sums(L, n_w, nu, w, lo1, hi1):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
+def _effective_prices(lam, i, row_prices, early, has_early, n_w, f_i, L):
+    """EV ``i``'s effective prices into ``L[:n_w]`` (a partial last entry's lambda / f, less the
+    early value); returns the lowest less the largest early value (the bracket's end where every
+    entry is at ``p_min``), and the prices' sum."""
+    lam_min = np.inf
+    mean = 0.0
+    emax = 0.0
+    for t in range(n_w):
+        x = lam[i, t] if row_prices else lam[0, t]
+        mean += x
+        lam_min = min(lam_min, x)
+        L[t] = x
+    if 1.0 - f_i > 0.0:
+        L[n_w - 1] /= f_i
+        lam_min = min(lam_min, L[n_w - 1])
+    if has_early:
+        for t in range(n_w):
+            emax = max(emax, early[i, t])
+            L[t] -= early[i, t]
+    return lam_min - emax, mean
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _first_point(st, lo, hi):
+    """Where the search starts: the restart value ``st`` inside the bracket, else its end or middle."""
+    mid = 0.5 * (lo + hi)
+    if np.isnan(st):
+        return mid
+    if st > lo and st < hi:
+        return st
+    if st <= lo:
+        return lo
+    return mid
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _energy_error(L, n_w, nu, wi, lo1_i, hi1_i, g1, c_i, e_i):
+    """``E(nu) - e`` of one EV with the sums Newton's step needs (a partial last entry counts the
+    share ``1 - g1`` of its energy)."""
+    F, Ff, R2 = _sums(L, n_w, nu, wi, lo1_i, hi1_i)
+    if g1 > 0.0:
+        r = wi / max(L[n_w - 1] + nu, _TINY)
+        rc = min(max(r, lo1_i), hi1_i)
+        F -= g1 * (rc - 1.0)
+        if rc == r:
+            Ff -= g1 * r
+            R2 -= g1 * r * r
+    return c_i * (F - n_w) - e_i, Ff, R2
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _root(L, n_w, wi, c_i, e_i, g1, lo1_i, hi1_i, tol_i, lo, hi, nu, guess, f_hi, max_iter):
+    """One EV's root of ``E(nu) = e`` in ``[lo, hi]`` from ``nu``: a Newton step on the free
+    entries' curve where it stays in the bracket, else Illinois regula falsi; restarted at
+    ``guess`` when ``E`` at ``nu_min = lo`` is above the request. Returns ``nu``, the error, whether
+    the EV is short at ``nu_min``, the free entries' ``sum r^2`` and the passes taken."""
+    numin = lo
+    f_lo = np.nan
+    side = 0
+    it = 0
+    while True:
+        it += 1
+        err, Ff, R2 = _energy_error(L, n_w, nu, wi, lo1_i, hi1_i, g1, c_i, e_i)
+        at_min = nu <= numin
+        short = at_min and err <= 0.0
+        if abs(err) <= tol_i or short or hi - lo <= _EPS4 * max(1.0, abs(nu)) or it == max_iter:
+            return nu, err, short, R2, it
+        above = err > 0.0
+        if above and side == 1:  # Illinois
+            f_hi *= 0.5
+        if (not above) and side == -1:
+            f_lo *= 0.5
+        if above:
+            lo, f_lo = nu, err
+        else:
+            hi, f_hi = nu, err
+        side = 1 if above else -1
+        slope = -c_i * R2 / wi
+        target = Ff - err / c_i
+        newton = nu - err / slope * (Ff / target if target > 0.0 else 1.0)
+        falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
+        if not (np.isfinite(falsi) and falsi > lo and falsi < hi):
+            falsi = 0.5 * (lo + hi)
+        if (not above) and np.isnan(f_lo) and not (newton > lo):
+            nu = numin  # heading below nu_min, never tried there
+        elif not np.isfinite(newton) or newton <= lo or newton >= hi:
+            nu = falsi
+        else:
+            nu = newton
+        if at_min and above and guess > lo and guess < hi:
+            nu = guess  # E(nu_min) above the request: restart with every entry free
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _curve(L, n_w, nu, wi, lo1_i, hi1_i, f_i, p_i, s_i, want_value):
+    """One EV's curve ``p`` and sensitivities ``s`` at ``nu`` into its rows; returns its local
+    objective (with ``want_value``, else 0): ``f L p = lambda p - f eta v p``, L the effective price."""
+    value = 0.0
+    for t in range(n_w):
+        r = wi / max(L[t] + nu, _TINY)
+        rc = min(max(r, lo1_i), hi1_i)
+        p_i[t] = rc - 1.0
+        s_i[t] = r * r / wi if rc == r else 0.0
+        if want_value:
+            ft = f_i if t == n_w - 1 else 1.0
+            value += ft * (wi * np.log1p(rc - 1.0) - L[t] * (rc - 1.0))
+    return value
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
           max_iter, want_value):
     """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
@@ -58,95 +168,17 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
     for i in range(k):
         n_w = win[i]
         wi, c_i, e_i, f_i, lo1_i, hi1_i = w[i], c[i], e[i], part_f[i], lo1[i], hi1[i]
-        g1 = 1.0 - f_i
-        # the effective prices (a partial last entry's lambda / f, less the early value), the
-        # bracket from nu_min to the level where every entry is at p_min, the restart guess
-        lam_min = np.inf
-        mean = 0.0
-        emax = 0.0
-        for t in range(n_w):
-            x = lam[i, t] if row_prices else lam[0, t]
-            mean += x
-            lam_min = min(lam_min, x)
-            L[t] = x
-        if g1 > 0.0:
-            L[n_w - 1] /= f_i
-            lam_min = min(lam_min, L[n_w - 1])
-        if has_early:
-            for t in range(n_w):
-                emax = max(emax, early[i, t])
-                L[t] -= early[i, t]
-        lam_min -= emax
+        lam_min, mean = _effective_prices(lam, i, row_prices, early, has_early, n_w, f_i, L)
+        # the bracket from nu_min to the level where every entry is at p_min, the restart guess
         lo = nu_lo[i]
-        numin = lo
         hi = max(wi / lo1_i - lam_min, lo)
         guess = wi / (e_i / (c_i * n_w) + 1.0) - mean / n_w
-        st = start[i]
-        mid = 0.5 * (lo + hi)
-        if np.isnan(st):
-            nu = mid
-        elif st > lo and st < hi:
-            nu = st
-        elif st <= lo:
-            nu = lo
-        else:
-            nu = mid
-        f_lo = np.nan
-        f_hi = e_floor[i] - e_i
-        side = 0
-        it = 0
-        while True:
-            it += 1
-            F, Ff, R2 = _sums(L, n_w, nu, wi, lo1_i, hi1_i)
-            if g1 > 0.0:  # the partial entry counts f of its energy
-                r = wi / max(L[n_w - 1] + nu, _TINY)
-                rc = min(max(r, lo1_i), hi1_i)
-                F -= g1 * (rc - 1.0)
-                if rc == r:
-                    Ff -= g1 * r
-                    R2 -= g1 * r * r
-            err = c_i * (F - n_w) - e_i
-            at_min = nu <= numin
-            short = at_min and err <= 0.0
-            if abs(err) <= tol[i] or short or hi - lo <= _EPS4 * max(1.0, abs(nu)) or it == max_iter:
-                break
-            above = err > 0.0
-            if above and side == 1:  # Illinois
-                f_hi *= 0.5
-            if (not above) and side == -1:
-                f_lo *= 0.5
-            if above:
-                lo, f_lo = nu, err
-            else:
-                hi, f_hi = nu, err
-            side = 1 if above else -1
-            slope = -c_i * R2 / wi
-            target = Ff - err / c_i
-            newton = nu - err / slope * (Ff / target if target > 0.0 else 1.0)
-            falsi = lo - f_lo * (hi - lo) / (f_hi - f_lo)
-            if not (np.isfinite(falsi) and falsi > lo and falsi < hi):
-                falsi = 0.5 * (lo + hi)
-            if (not above) and np.isnan(f_lo) and not (newton > lo):
-                nu = numin  # heading below nu_min, never tried there
-            elif not np.isfinite(newton) or newton <= lo or newton >= hi:
-                nu = falsi
-            else:
-                nu = newton
-            if at_min and above and guess > lo and guess < hi:
-                nu = guess  # E(nu_min) above the request: restart with every entry free
+        nu, err, short, R2, it = _root(L, n_w, wi, c_i, e_i, 1.0 - f_i, lo1_i, hi1_i, tol[i], lo, hi,
+                                       _first_point(start[i], lo, hi), guess, e_floor[i] - e_i, max_iter)
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
-        value = 0.0
-        for t in range(n_w):  # the curve of the last pass
-            r = wi / max(L[t] + nu, _TINY)
-            rc = min(max(r, lo1_i), hi1_i)
-            p[i, t] = rc - 1.0
-            s[i, t] = r * r / wi if rc == r else 0.0
-            if want_value:  # f L p = lambda p - f eta v p: L is the effective price
-                ft = f_i if t == n_w - 1 else 1.0
-                value += ft * (wi * np.log1p(rc - 1.0) - L[t] * (rc - 1.0))
-        out_v[i] = value
+        out_v[i] = _curve(L, n_w, nu, wi, lo1_i, hi1_i, f_i, p[i], s[i], want_value)
         passes = max(passes, it)
     return out_nu, out_u, p, s, out_S, passes, out_v
 

@@ -26,6 +26,8 @@ class StorageResponse:
 
     def __init__(self, problem: SlotProblem, *, eps_abs: float, eps_rel: float):
         st = problem.storage
+        if st is None:
+            raise ValueError(f"slot {problem.slot}: the DSO + storage QP needs a storage unit, the problem has none")
         H = problem.horizon
         self.problem = problem
         q = storage_qp(st, problem.a_c_per_kw2h, problem.b_c_per_kwh, problem.dt_h)
@@ -85,10 +87,10 @@ class StorageResponse:
         c_c.append(var)
         v_c.append(np.ones(var.size))
         k += var.size
-        r_c, c_c, v_c = np.concatenate(r_c), np.concatenate(c_c), np.concatenate(v_c)
+        row, col, val = np.concatenate(r_c), np.concatenate(c_c), np.concatenate(v_c)
         P = self._P_coo
-        K = sp.csc_matrix((np.concatenate([P.data, v_c, v_c]),
-                           (np.concatenate([P.row, n + r_c, c_c]), np.concatenate([P.col, c_c, n + r_c]))),
+        K = sp.csc_matrix((np.concatenate([P.data, val, val]),
+                           (np.concatenate([P.row, n + row, col]), np.concatenate([P.col, col, n + row]))),
                           shape=(n + k, n + k))
         rhs = np.zeros((n + k, H))
         rhs[:H] = np.eye(H)

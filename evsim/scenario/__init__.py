@@ -214,51 +214,66 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
 
     d = cfg.dso
     n_b = n_slots + int(_PRICE_PAD_H * 60 // dt_min)
-    if d.price_series:
-        series = load_price_file(d.price_series)
-        b, filled = slot_prices(series, d.price_date, d.price_tz, cfg.start_hour, dt_min, n_b)
-        b = b * float(d.price_scale) + float(d.price_offset_c_per_kwh)
-        treatments["price_hours_filled_from_previous"] = filled
-    else:
-        b = np.full(n_b, float(d.b_c_per_kwh))
+    b = _dso_prices(d, float(cfg.start_hour), dt_min, n_b, treatments)
     p_l_max = (float(d.p_l_max_kw_per_session) * len(sessions) if d.p_l_max_kw_per_session is not None
                else float(d.p_l_max_kw))
     if d.p_l_min_kw > p_l_max:
         raise ConfigError(f"scenario.dso.p_l_min_kw={d.p_l_min_kw} is invalid: must be <= the station limit {p_l_max}")
-    st = cfg.storage
-    storage = None
-    if st.enabled:
-        storage = StorageState(x_kwh=float(st.x0_kwh), x_ref_kwh=float(st.x_ref_kwh),
-                               capacity_kwh=float(st.capacity_kwh), p_min_kw=float(st.p_min_kw),
-                               p_max_kw=float(st.p_max_kw), delta=float(st.delta), rho=float(st.rho))
     n_plugs = int(cfg.n_plugs) if cfg.n_plugs is not None else int(n_plugs_default)
     # a station of any size as congested at its limit as the paper's, unless a is given
     a = (float(d.a_c_per_kw2h) if d.a_c_per_kw2h is not None
          else scale_dso_cost(p_l_max, float(d.b_c_per_kwh), float(d.marginal_cost_at_limit_c_per_kwh)))
-    if cfg.ev.car_p_max_choices_kw:  # the cars' onboard chargers cap the chargers' power
-        car = draw_choices(rng, len(sessions), list(cfg.ev.car_p_max_choices_kw), list(cfg.ev.car_p_max_weights))
-        treatments["sessions_limited_by_their_car"] = int(np.sum(car < sessions["p_max_kw"].to_numpy()))
-        sessions["p_max_kw"] = np.minimum(sessions["p_max_kw"].to_numpy(), car)
-    battery = None
-    if cfg.ev.battery == "taper":
-        battery = battery_of_sessions(sessions["energy_kwh"].to_numpy(), list(cfg.ev.battery_capacity_choices_kwh),
-                                      float(cfg.ev.departure_soc), float(cfg.ev.taper_soc),
-                                      weights=list(cfg.ev.battery_capacity_weights), rng=rng, **given)
-        if given:
-            treatments["batteries_from_the_data"] = len(sessions)
-        treatments["battery_requests_above_what_the_battery_holds"] = int(np.sum(
-            sessions["energy_kwh"].to_numpy() > battery.capacity_kwh * (1.0 - battery.soc_arrival) + 1e-9))
-    site = _site(network, located, p_l_max, dt_min, n_slots + int(_PRICE_PAD_H * 60 // dt_min), float(cfg.start_hour),
-                 placement_rng, treatments)
+    battery = _cars_and_batteries(cfg.ev, sessions, rng, given, treatments)
+    site = _site(network, located, p_l_max, dt_min, n_b, float(cfg.start_hour), placement_rng, treatments)
     return Scenario(
         name=str(cfg.name), dt_min=dt_min, n_slots=n_slots, sessions=sessions, n_plugs=n_plugs,
         on_plugs_full=str(cfg.on_plugs_full), a_c_per_kw2h=a, b_c_per_kwh=b,
-        p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max,
-        g_min_kw=-np.inf if d.allow_export else 0.0, storage=storage, pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
+        p_l_min_kw=float(d.p_l_min_kw), p_l_max_kw=p_l_max, g_min_kw=-np.inf if d.allow_export else 0.0,
+        storage=_storage(cfg.storage), pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
         history_overrun_min=history, history_announced_stay_min=stays, history_driver=drivers,
         time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
         start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
     )
+
+
+def _dso_prices(d, start_hour: float, dt_min: int, n_b: int, treatments: dict) -> np.ndarray:
+    """The DSO's linear cost ``b`` over ``n_b`` slots [c/kWh]: the price series of the day, scaled
+    and shifted, or the flat ``b_c_per_kwh``."""
+    if not d.price_series:
+        return np.full(n_b, float(d.b_c_per_kwh))
+    series = load_price_file(d.price_series)
+    b, filled = slot_prices(series, d.price_date, d.price_tz, start_hour, dt_min, n_b)
+    treatments["price_hours_filled_from_previous"] = filled
+    return b * float(d.price_scale) + float(d.price_offset_c_per_kwh)
+
+
+def _storage(st) -> StorageState | None:
+    """The storage unit of ``scenario.storage``; None when it is not enabled."""
+    if not st.enabled:
+        return None
+    return StorageState(x_kwh=float(st.x0_kwh), x_ref_kwh=float(st.x_ref_kwh), capacity_kwh=float(st.capacity_kwh),
+                        p_min_kw=float(st.p_min_kw), p_max_kw=float(st.p_max_kw), delta=float(st.delta),
+                        rho=float(st.rho))
+
+
+def _cars_and_batteries(ev, sessions: pd.DataFrame, rng: np.random.Generator, given: dict,
+                        treatments: dict) -> Batteries | None:
+    """The cars' onboard chargers (they cap ``sessions.p_max_kw``, in place) and, with
+    ``ev.battery=taper``, the batteries (from the data where ``given`` has them)."""
+    if ev.car_p_max_choices_kw:
+        car = draw_choices(rng, len(sessions), list(ev.car_p_max_choices_kw), list(ev.car_p_max_weights))
+        treatments["sessions_limited_by_their_car"] = int(np.sum(car < sessions["p_max_kw"].to_numpy()))
+        sessions["p_max_kw"] = np.minimum(sessions["p_max_kw"].to_numpy(), car)
+    if ev.battery != "taper":
+        return None
+    battery = battery_of_sessions(sessions["energy_kwh"].to_numpy(), list(ev.battery_capacity_choices_kwh),
+                                  float(ev.departure_soc), float(ev.taper_soc),
+                                  weights=list(ev.battery_capacity_weights), rng=rng, **given)
+    if given:
+        treatments["batteries_from_the_data"] = len(sessions)
+    treatments["battery_requests_above_what_the_battery_holds"] = int(np.sum(
+        sessions["energy_kwh"].to_numpy() > battery.capacity_kwh * (1.0 - battery.soc_arrival) + 1e-9))
+    return battery
 
 
 def _site(network_cfg, located: pd.DataFrame, station_limit_kw: float, dt_min: int, n_limit_slots: int,

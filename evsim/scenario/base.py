@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, cast
 
 import numpy as np
 import pandas as pd
@@ -35,6 +35,7 @@ __all__ = [
     "EvseConfig",
     "ScenarioConfig",
     "ScenarioSource",
+    "Source",
     "SourceSessions",
     "StorageConfig",
     "check_timezone",
@@ -180,7 +181,19 @@ def check_timezone(key: str, value) -> None:
                           "Europe/Amsterdam, UTC") from None
 
 
-def source_class(cfg) -> type:
+class Source(Protocol):
+    """What `source_class` returns: the four members of the contract (module docstring)."""
+
+    Config: type[ScenarioConfig]
+    departure_infos: tuple[str, ...]
+
+    @classmethod
+    def check(cls, cfg) -> None: ...
+
+    def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions: ...
+
+
+def source_class(cfg) -> type[Source]:
     """The source class that ``scenario._target_`` names; a bad name is one `ConfigError`."""
     from hydra.utils import get_class
     target = cfg.get("_target_") if hasattr(cfg, "get") else None
@@ -192,11 +205,11 @@ def source_class(cfg) -> type:
     except Exception as exc:
         raise ConfigError(f"scenario._target_={target!r} is invalid: {str(exc).splitlines()[0]}") from None
     config = getattr(cls, "Config", None)
-    if not (dataclasses.is_dataclass(config) and issubclass(config, ScenarioConfig) and callable(
-            getattr(cls, "sessions", None))):
+    if not (isinstance(config, type) and dataclasses.is_dataclass(config) and issubclass(config, ScenarioConfig)
+            and callable(getattr(cls, "sessions", None))):
         raise ConfigError(f"scenario._target_={target!r} is invalid: a scenario source has a Config (a dataclass "
                           "extending evsim.scenario.base.ScenarioConfig) and sessions(cfg, rng, duration_min)")
-    return cls
+    return cast("type[Source]", cls)
 
 
 def unknown_keys(node, schema, prefix: str) -> None:
@@ -215,7 +228,7 @@ def unknown_keys(node, schema, prefix: str) -> None:
             unknown_keys(node[key], sub, f"{prefix}{key}.")
 
 
-def typed_scenario(cfg) -> tuple[Any, type]:
+def typed_scenario(cfg) -> tuple[Any, type[Source]]:
     """The scenario node typed by its source's ``Config`` (defaults filled, types checked, an
     unknown key refused with the key's name), and the source class."""
     from omegaconf import OmegaConf

@@ -7,8 +7,10 @@ scenario sources (`PaperSource`, `ElaadSource`; `evsim.scenario.base`) wrap them
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -57,11 +59,11 @@ def paper_sessions(cfg, rng: np.random.Generator) -> pd.DataFrame:
     end = round(cfg.duration_h * 60)
     lo, hi = (float(x) * 60 for x in cfg.arrival_window_h)
     arrival = np.floor(rng.uniform(lo, hi, n)).astype(np.int64)
-    dwell = rng.uniform(*(float(x) * 60 for x in cfg.dwell_h), n)
+    dwell = rng.uniform(float(cfg.dwell_h[0]) * 60, float(cfg.dwell_h[1]) * 60, n)
     departure = np.minimum(arrival + np.round(dwell).astype(np.int64), end)
     short = departure <= arrival  # a stay under a minute, or cut to nothing at the end
     departure = np.where(short, arrival + 1, departure)
-    energy = rng.uniform(*(float(x) for x in cfg.energy_kwh), n)
+    energy = rng.uniform(float(cfg.energy_kwh[0]), float(cfg.energy_kwh[1]), n)
     s = _frame(arrival, departure, departure, energy, draw_p_max(rng, n, cfg.ev))
     s.attrs["treatments"] = {"stays_under_a_minute_set_to_one_minute": int(short.sum())}
     return s
@@ -145,7 +147,8 @@ class _GeneratedSource(ScenarioSource):
     generated sessions announce their real departure unless ``departure_info=noise``."""
 
     departure_infos = GENERATED_DEPARTURE_INFOS
-    generate = None  # a function (cfg, rng) -> sessions frame, set by each source
+    # the generator (cfg, rng) -> sessions frame, set by each source
+    generate: Callable[[Any, np.random.Generator], pd.DataFrame]
 
     @classmethod
     def check(cls, cfg) -> None:

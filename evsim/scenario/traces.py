@@ -17,6 +17,7 @@ import pandas as pd
 
 from evsim.errors import ConfigError, DataError, invalid
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, check_timezone
+from evsim.scenario.columns import check_order, floats, minutes, read_csv, require, times
 from evsim.scenario.synthetic import draw_p_max
 
 __all__ = [
@@ -44,59 +45,6 @@ ACN_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "estimated_depa
 TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional columns: load_trace
 ACN_USER_COLUMNS = ("userID", "user_id")  # ACN-Data's API names the driver of a claimed session userID
 DEPARTURE_KEYS = ("auto", "user", "announced_stay", "none")  # scenario.departure_key
-
-
-def _read(path: Path) -> pd.DataFrame:
-    if not path.is_file():
-        raise DataError(f"trace file {str(path)!r} does not exist")
-    try:
-        return pd.read_csv(path, dtype=str, keep_default_na=False)
-    except Exception as exc:  # pandas raises several parser error types
-        raise DataError(f"{path}: cannot be read as CSV: {exc}") from exc
-
-
-def _require(df: pd.DataFrame, cols, path: Path) -> None:
-    missing = [c for c in cols if c not in df.columns]
-    if missing:
-        raise DataError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
-
-
-def _times(df: pd.DataFrame, col: str, path: Path) -> pd.Series:
-    raw = df[col]
-    ts = pd.to_datetime(raw, utc=True, errors="coerce", format="ISO8601")
-    bad = np.flatnonzero(ts.isna().to_numpy())
-    if bad.size:
-        r = int(bad[0])
-        raise DataError(f"{path}: row {r + 2}, column {col!r}: cannot parse {raw.iloc[r]!r} as a time")
-    return ts
-
-
-def _floats(df: pd.DataFrame, col: str, path: Path, *, min_value: float | None = None,
-            strict: bool = False) -> np.ndarray:
-    raw = df[col]
-    v = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float, na_value=np.nan)
-    bad = np.flatnonzero(~np.isfinite(v))
-    if bad.size:
-        r = int(bad[0])
-        raise DataError(f"{path}: row {r + 2}, column {col!r}: {raw.iloc[r]!r} is not a finite number")
-    if min_value is not None:
-        bad = np.flatnonzero(v <= min_value if strict else v < min_value)
-        if bad.size:
-            r = int(bad[0])
-            op = ">" if strict else ">="
-            raise DataError(f"{path}: row {r + 2}, column {col!r}: {v[r]} must be {op} {min_value}")
-    return v
-
-
-def _check_order(arr_min: np.ndarray, dep_min: np.ndarray, path: Path, dep_col: str) -> None:
-    bad = np.flatnonzero(dep_min <= arr_min)
-    if bad.size:
-        r = int(bad[0])
-        raise DataError(f"{path}: row {r + 2}, column {dep_col!r}: departure is not after arrival")
-
-
-def _minutes(ts: pd.Series, start: pd.Timestamp) -> np.ndarray:
-    return np.floor((ts - start).dt.total_seconds().to_numpy() / 60.0).astype(np.int64)
 
 
 def _claimed(df: pd.DataFrame) -> np.ndarray:
@@ -168,33 +116,21 @@ def departure_keys(df: pd.DataFrame, own: np.ndarray, stay_min: np.ndarray, key:
     return np.where(own, np.rint(np.nan_to_num(stay_min)), -1).astype(np.int64)
 
 
-def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
-             p_max_kw: np.ndarray | float, request: str = "claimed", departure_key: str = "auto"
-             ) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
-    """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
-    ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
-
-    Announced departure = ``estimated_departure`` where the driver claimed the session (else the
-    median announced stay before it, `announced_stays_min`), actual departure = ``departure``;
-    what a session takes = ``requested_energy`` (``request="claimed"``) or ``delivered_energy``
-    (``"delivered"``, as peers evaluate on), the market told ``announced_kwh``, the request;
-    ``delivered_kwh`` = ``delivered_energy`` (`evsim.scenario.chargers`). Returns (sessions,
-    treatments, local start time, plugs at the site); ``sessions.attrs["history_overrun_min"]``
-    holds ``departure - estimated_departure`` [min] of the file's sessions that ended before the
-    run starts (the departure model's history, `evsim.departures`), ``["history_announced_stay_min"]``
-    their ``estimated_departure - arrival`` and ``["history_driver"]`` whose they were (`departure_keys`).
-    """
-    path = Path(path)
-    df = _read(path)
-    _require(df, ACN_COLUMNS, path)
-    arrival, departure, estimate = (_times(df, c, path) for c in ("arrival", "departure", "estimated_departure"))
+def _energies(df: pd.DataFrame, request: str, path: Path) -> dict[str, np.ndarray]:
+    """The energy columns the file has [kWh], by what they are (``claimed``, ``delivered``);
+    `DataError` if the one ``scenario.request`` names is missing."""
     cols = {"claimed": "requested_energy (kWh)", "delivered": "delivered_energy (kWh)"}
-    got = {k: _floats(df, c, path, min_value=0.0) for k, c in cols.items() if c in df.columns}
+    got = {k: floats(df, c, path, min_value=0.0) for k, c in cols.items() if c in df.columns}
     if request not in got:
         raise DataError(f"{path}: scenario.request={request!r} needs the column {cols[request]!r}; "
                         f"found {list(df.columns)}")
-    energy, claim = got[request], got["claimed"]
-    _check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
+    return got
+
+
+def _run_window(arrival: pd.Series, date: str, start_hour: float, tz: str, duration_min: int,
+                path: Path) -> tuple[pd.Timestamp, np.ndarray]:
+    """The run's local start, and the rows of the sessions that arrive in its ``duration_min``;
+    `DataError` if none does, `ConfigError` if the run goes past the file's last day."""
     try:
         day = pd.Timestamp(date)
     except ValueError as exc:
@@ -214,18 +150,44 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
         raise ConfigError(f"scenario.n_days={n_days:g} is invalid: the run ({start.date()} to "
                           f"{(end - pd.Timedelta(minutes=1)).date()}) goes past the file's last day ({last.date()}, "
                           f"{path.name}): at most {days} day(s) from {start.date()}")
+    return start, np.flatnonzero(sel.to_numpy())
+
+
+def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_min: int,
+             p_max_kw: np.ndarray | float, request: str = "claimed", departure_key: str = "auto"
+             ) -> tuple[pd.DataFrame, dict[str, int], pd.Timestamp, int]:
+    """Sessions of an ACN-Data export that arrive in the run's window (``duration_min`` from
+    ``date`` at ``start_hour`` local time; the ACN scenarios set it to 24 h x ``n_days``).
+
+    Announced departure = ``estimated_departure`` where the driver claimed the session (else the
+    median announced stay before it, `announced_stays_min`), actual departure = ``departure``;
+    what a session takes = ``requested_energy`` (``request="claimed"``) or ``delivered_energy``
+    (``"delivered"``, as peers evaluate on), the market told ``announced_kwh``, the request;
+    ``delivered_kwh`` = ``delivered_energy`` (`evsim.scenario.chargers`). Returns (sessions,
+    treatments, local start time, plugs at the site); ``sessions.attrs["history_overrun_min"]``
+    holds ``departure - estimated_departure`` [min] of the file's sessions that ended before the
+    run starts (the departure model's history, `evsim.departures`), ``["history_announced_stay_min"]``
+    their ``estimated_departure - arrival`` and ``["history_driver"]`` whose they were (`departure_keys`).
+    """
+    path = Path(path)
+    df = read_csv(path)
+    require(df, ACN_COLUMNS, path)
+    arrival, departure, estimate = (times(df, c, path) for c in ("arrival", "departure", "estimated_departure"))
+    got = _energies(df, request, path)
+    energy, claim = got[request], got["claimed"]
+    check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
+    start, sub = _run_window(arrival, date, start_hour, tz, duration_min, path)
     n_plugs = int(df["station_id"].nunique())
-    sub = np.flatnonzero(sel.to_numpy())
     claimed = _claimed(df)
     stay_min, none = announced_stays_min(arrival, estimate, claimed)
     driver = departure_keys(df, ~none, stay_min, departure_key, path)
-    arr_min = _minutes(arrival.iloc[sub], start)
-    dep_min = _minutes(departure.iloc[sub], start)
+    arr_min = minutes(arrival.iloc[sub], start)
+    dep_min = minutes(departure.iloc[sub], start)
     sub_minute = dep_min < arr_min + 1
     dep_min = np.maximum(dep_min, arr_min + 1)  # sub-minute stays: at least one minute (counted)
     # the driver's estimate, or the arrival plus the median stay; at least a minute after the arrival
     planned = estimate.mask(none, arrival + pd.to_timedelta(stay_min, unit="min"))
-    announced = np.maximum(_minutes(planned.iloc[sub], start), arr_min + 1)
+    announced = np.maximum(minutes(planned.iloc[sub], start), arr_min + 1)
     e = energy[sub]
     p_max = np.broadcast_to(np.asarray(p_max_kw, dtype=float), e.shape)
     treatments = {
@@ -258,8 +220,8 @@ def acn_overruns_min() -> np.ndarray:
     others' estimate is their real departure): the calibration of ``departure_info=noise``."""
     parts = []
     for path in ACN_BUNDLED.values():
-        df = _read(Path(path))
-        arrival, departure, estimate = (_times(df, c, Path(path))
+        df = read_csv(Path(path))
+        arrival, departure, estimate = (times(df, c, Path(path))
                                         for c in ("arrival", "departure", "estimated_departure"))
         ok = (estimate > arrival).to_numpy() & _claimed(df)
         parts.append((departure[ok] - estimate[ok]).dt.total_seconds().to_numpy() / 60.0)
@@ -273,7 +235,7 @@ def _optional(df: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
     out = {}
     for col in ("announced_kwh", "delivered_kwh", "capacity_kwh", "soc_arrival"):
         if col in df.columns:  # a battery holds more than 0 kWh
-            out[col] = _floats(df, col, path, min_value=0.0, strict=col == "capacity_kwh")
+            out[col] = floats(df, col, path, min_value=0.0, strict=col == "capacity_kwh")
     bad = np.flatnonzero(out.get("soc_arrival", np.zeros(0)) > 1.0)
     if bad.size:
         raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'soc_arrival': {float(out['soc_arrival'][bad[0]])!r} "
@@ -299,8 +261,8 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     ``sessions.attrs["p_max_kw_from_file"]`` tells whether the charger powers came from the file.
     """
     path = Path(path).expanduser()
-    df = _read(path)
-    _require(df, TRACE_COLUMNS, path)
+    df = read_csv(path)
+    require(df, TRACE_COLUMNS, path)
     if len(df) == 0:
         raise DataError(f"{path}: the trace has no sessions")
     numeric = pd.to_numeric(df["arrival"], errors="coerce").notna().all()
@@ -308,25 +270,25 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     mins: dict[str, np.ndarray] = {}
     if numeric:
         for col in cols:
-            mins[col] = np.floor(_floats(df, col, path, min_value=0.0)).astype(np.int64)
+            mins[col] = np.floor(floats(df, col, path, min_value=0.0)).astype(np.int64)
     else:
-        ts = {col: _times(df, col, path) for col in cols}
+        ts = {col: times(df, col, path) for col in cols}
         if start is None:
             start = ts["arrival"].min().floor("D")
         elif start.tzinfo is None:
             start = start.tz_localize("UTC")
         for col in cols:
-            mins[col] = _minutes(ts[col], start)
+            mins[col] = minutes(ts[col], start)
         bad = np.flatnonzero(mins["arrival"] < 0)
         if bad.size:
             raise DataError(f"{path}: row {int(bad[0]) + 2}, column 'arrival': arrives before the start of the run "
                             f"({start})")
-    _check_order(mins["arrival"], mins["departure"], path, "departure")
+    check_order(mins["arrival"], mins["departure"], path, "departure")
     announced = mins.get("announced_departure", mins["departure"])
     if "announced_departure" in mins:
-        _check_order(mins["arrival"], announced, path, "announced_departure")
-    energy = _floats(df, "energy_kwh", path, min_value=0.0)
-    p_max = (_floats(df, "p_max_kw", path, min_value=0.0, strict=True) if "p_max_kw" in df.columns
+        check_order(mins["arrival"], announced, path, "announced_departure")
+    energy = floats(df, "energy_kwh", path, min_value=0.0)
+    p_max = (floats(df, "p_max_kw", path, min_value=0.0, strict=True) if "p_max_kw" in df.columns
              else np.broadcast_to(np.asarray(default_p_max_kw, dtype=float), energy.shape).copy())
     ids = df["session_id"].astype(str).to_numpy() if "session_id" in df.columns else \
         np.array([f"t{i:06d}" for i in range(len(df))])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import piqp
@@ -44,15 +45,24 @@ _STATUS = {
 }
 
 
+if TYPE_CHECKING:  # scipy.sparse is imported where a QP is set up: start-up without QPs skips it
+    from typing import TypeAlias
+
+    import scipy.sparse
+
+    # a matrix as PIQP takes it: dense, or scipy-sparse (converted to CSC before setup)
+    Matrix: TypeAlias = np.ndarray | scipy.sparse.spmatrix | scipy.sparse.sparray
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class QP:
     """A QP in PIQP's names. ``P`` may be dense or scipy-sparse; None means absent."""
 
-    P: object
+    P: Matrix
     c: np.ndarray
-    A: object = None
+    A: Matrix | None = None
     b: np.ndarray | None = None
-    G: object = None
+    G: Matrix | None = None
     h_l: np.ndarray | None = None
     h_u: np.ndarray | None = None
     x_l: np.ndarray | None = None
@@ -73,7 +83,9 @@ class QP:
             if mat.shape[1] != n:
                 errs.append(f"{name} has {mat.shape[1]} columns, expected {n}")
             for v in vecs:
-                if v is None or np.shape(v) != (mat.shape[0],):
+                if v is None:
+                    errs.append(f"a bound of {name} is absent, expected shape ({mat.shape[0]},)")
+                elif np.shape(v) != (mat.shape[0],):
                     errs.append(f"a bound of {name} has shape {np.shape(v)}, expected ({mat.shape[0]},)")
         for name in ("x_l", "x_u"):
             v = getattr(self, name)

@@ -34,7 +34,8 @@ import scipy.sparse as sp
 
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import storage_qp_blocks
-from evsim.solvers.piqp_qp import QP, ParametricQP, SolverStatus
+from evsim.network import NodeLimits
+from evsim.solvers.piqp_qp import QP, ParametricQP, QPResult, SolverStatus
 from evsim.solvers.problem import SolveOptions, WelfareProblem, WelfareSolution
 
 __all__ = ["solve_welfare_sqp"]
@@ -57,57 +58,20 @@ class _Structure:
         self.i_l = m + n
         self.i_s = m + n + H
         self.nz = m + n + H + self.ns
-        dt = wp.dt_h
-        # equality rows: n energy rows, then H balance rows
-        e_rows = np.concatenate([rows, np.arange(n)])
-        e_cols = np.concatenate([np.arange(m), self.i_u + np.arange(n)])
-        e_vals = np.concatenate([wp.eta[rows] * dt * self.f_m, np.ones(n)])
-        b_rows = n + np.concatenate([cols, np.arange(H)])
-        b_cols = np.concatenate([np.arange(m), self.i_l + np.arange(H)])
-        b_vals = np.concatenate([np.ones(m), -np.ones(H)])
-        self.A = sp.csc_matrix((np.concatenate([e_vals, b_vals]),
-                                (np.concatenate([e_rows, b_rows]), np.concatenate([e_cols, b_cols]))),
-                               shape=(n + H, self.nz))
-        self.beq = np.concatenate([wp.e_kwh, np.zeros(H)])
-        # constant part of the Hessian (upper triangle) and linear term
-        I = sp.identity(H, format="coo")
-        blocks_r, blocks_c, blocks_v = [], [], []
-
-        def add(mat, r0, c0):
-            mat = sp.coo_matrix(mat)
-            blocks_r.append(mat.row + r0)
-            blocks_c.append(mat.col + c0)
-            blocks_v.append(mat.data)
-
-        add(2 * wp.a_c_per_kw2h * I, self.i_l, self.i_l)
-        c = np.zeros(self.nz)
-        c[self.i_u:self.i_u + n] = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight))
-        c[self.i_l:self.i_l + H] = wp.b_c_per_kwh
-        g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
-        h_l = [np.full(H, wp.g_min_kw)]
-        h_u = [np.full(H, np.inf)]
-        if st is not None:
-            blocks = storage_qp_blocks(st, wp.a_c_per_kw2h, wp.b_c_per_kwh, dt)
-            K = blocks.K
-            add(blocks.P[:H, H:], self.i_l, self.i_s)
-            add(np.triu(blocks.P[H:, H:]), self.i_s, self.i_s)
-            c[self.i_s:] = blocks.c_s
-            g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), -sp.identity(H)]),
-                      sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(K)])]
-            h_l.append(np.full(H, st.x_kwh - st.capacity_kwh))
-            h_u.append(np.full(H, st.x_kwh))
-        h_l, h_u = np.concatenate(h_l), np.concatenate(h_u)
+        self.A, self.beq = self._equalities()
+        blocks, c, g_rows, lower, upper = self._objective_and_storage_rows()
+        h_l, h_u = np.concatenate(lower), np.concatenate(upper)
         keep = np.isfinite(h_l) | np.isfinite(h_u)  # export allowed: no row g >= -inf (PIQP warns of it)
         G = sp.vstack(g_rows, format="csc")[np.flatnonzero(keep)].tocsc()
         h_l, h_u = h_l[keep], h_u[keep]
         self.i_nodes = G.shape[0]  # the node rows come last
         if wp.nodes is not None:
-            G, h_l, h_u = self._node_rows(wp, G, h_l, h_u)
+            G, h_l, h_u = self._node_rows(wp.nodes, H, G, h_l, h_u)
         self.G, self.h_l, self.h_u = G, h_l, h_u
         # utility curvature on the diagonal of the p block comes first, so its values are a prefix
-        self.P_r = np.concatenate([np.arange(m), *blocks_r])
-        self.P_c = np.concatenate([np.arange(m), *blocks_c])
-        self.P_const = np.concatenate(blocks_v) if blocks_v else np.zeros(0)
+        self.P_r = np.concatenate([np.arange(m), *blocks[0]])
+        self.P_c = np.concatenate([np.arange(m), *blocks[1]])
+        self.P_const = np.concatenate(blocks[2]) if blocks[2] else np.zeros(0)
         self.c_const = c
         lo = np.concatenate([wp.p_min_kw[rows], np.zeros(n), wp.p_l_min_kw,
                              np.full(self.ns, st.p_min_kw if st is not None else 0.0)])
@@ -118,18 +82,67 @@ class _Structure:
         early = wp.early_rate()
         self.early_m = early[rows, cols] if early is not None else 0.0
 
-    def _node_rows(self, wp: WelfareProblem, G, h_l, h_u):
+    def _equalities(self) -> tuple[sp.csc_matrix, np.ndarray]:
+        """The equality rows: n energy rows (``sum eta dt f p + u = e``), then H balance rows
+        (``sum p - P_l = 0``)."""
+        wp, m = self.wp, self.m
+        n, H = wp.n_ev, wp.horizon
+        rows, cols = self.ev_of, self.tau_of
+        e_rows = np.concatenate([rows, np.arange(n)])
+        e_cols = np.concatenate([np.arange(m), self.i_u + np.arange(n)])
+        e_vals = np.concatenate([wp.eta[rows] * wp.dt_h * self.f_m, np.ones(n)])
+        b_rows = n + np.concatenate([cols, np.arange(H)])
+        b_cols = np.concatenate([np.arange(m), self.i_l + np.arange(H)])
+        b_vals = np.concatenate([np.ones(m), -np.ones(H)])
+        A = sp.csc_matrix((np.concatenate([e_vals, b_vals]),
+                           (np.concatenate([e_rows, b_rows]), np.concatenate([e_cols, b_cols]))),
+                          shape=(n + H, self.nz))
+        return A, np.concatenate([wp.e_kwh, np.zeros(H)])
+
+    def _objective_and_storage_rows(self):
+        """The Hessian's constant part (upper triangle, as (rows, cols, values) blocks), the
+        constant linear term, and the inequality rows of ``g = P_l - P_s`` and of the storage's
+        state of charge with their bounds."""
+        wp = self.wp
+        n, H, st = wp.n_ev, wp.horizon, wp.storage
+        I = sp.identity(H, format="coo")
+        blocks: tuple[list, list, list] = ([], [], [])
+
+        def add(mat, r0, c0):
+            mat = sp.coo_matrix(mat)
+            blocks[0].append(mat.row + r0)
+            blocks[1].append(mat.col + c0)
+            blocks[2].append(mat.data)
+
+        add(2 * wp.a_c_per_kw2h * I, self.i_l, self.i_l)
+        c = np.zeros(self.nz)
+        c[self.i_u:self.i_u + n] = wp.pi_rate * (1.0 if wp.unmet_weight is None else np.asarray(wp.unmet_weight))
+        c[self.i_l:self.i_l + H] = wp.b_c_per_kwh
+        g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), sp.csc_matrix((H, self.ns))])]
+        lower = [np.full(H, wp.g_min_kw)]
+        upper = [np.full(H, np.inf)]
+        if st is not None:
+            sb = storage_qp_blocks(st, wp.a_c_per_kw2h, wp.b_c_per_kwh, wp.dt_h)
+            add(sb.P[:H, H:], self.i_l, self.i_s)
+            add(np.triu(sb.P[H:, H:]), self.i_s, self.i_s)
+            c[self.i_s:] = sb.c_s
+            g_rows = [sp.hstack([sp.csc_matrix((H, self.i_l)), sp.identity(H), -sp.identity(H)]),
+                      sp.hstack([sp.csc_matrix((H, self.i_s)), sp.csc_matrix(sb.K)])]
+            lower.append(np.full(H, st.x_kwh - st.capacity_kwh))
+            upper.append(np.full(H, st.x_kwh))
+        return blocks, c, g_rows, lower, upper
+
+    def _node_rows(self, nodes: NodeLimits, H: int, G, h_l, h_u):
         """Append one row per node and slot that carries some entry (``node_rows``, flat
         ``k H + tau``): ``sum_m c_k,ev(m) p_m [tau(m) = tau] <= limit_k,tau``. A node without EVs
         in a slot has no row (an empty row stalls PIQP) and no price."""
-        H = wp.horizon
-        rc = wp.nodes.row_coeff[:, self.ev_of]  # (K, m) each entry's coefficient on each node
+        rc = nodes.row_coeff[:, self.ev_of]  # (K, m) each entry's coefficient on each node
         k_idx, m_idx = np.nonzero(rc)
         flat = k_idx * H + self.tau_of[m_idx]
         self.node_rows, rows = np.unique(flat, return_inverse=True)
         N = sp.csc_matrix((rc[k_idx, m_idx], (rows.reshape(-1), m_idx)), shape=(self.node_rows.size, self.nz))
         return (sp.vstack([G, N], format="csc"), np.concatenate([h_l, np.full(self.node_rows.size, -np.inf)]),
-                np.concatenate([h_u, wp.nodes.limit_kw.ravel()[self.node_rows]]))
+                np.concatenate([h_u, nodes.limit_kw.ravel()[self.node_rows]]))
 
     def P(self, p: np.ndarray) -> sp.csc_matrix:
         h = self.w_m / (1.0 + p) ** 2
@@ -176,7 +189,7 @@ def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions | None = None) -
 def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     tol, max_iter, qp_max_iter = options.tol, options.max_iter, options.qp_max_iter
     eps_abs, eps_rel = options.eps_abs, options.eps_rel
-    n, H = wp.n_ev, wp.horizon
+    H = wp.horizon
     if H < 1:
         raise ProblemError("horizon must be >= 1")
     s = _Structure(wp)
@@ -187,23 +200,15 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     # infeasibility detection is off (`evsim.solvers.piqp_qp.configure`)
     qp = ParametricQP(QP(P=s.P(p), c=s.c(p), A=s.A, b=s.beq, G=s.G, h_l=s.h_l, h_u=s.h_u, x_l=s.x_l, x_u=s.x_u),
                       eps_abs=eps_abs, eps_rel=eps_rel, max_iter=qp_max_iter, assume_feasible=True)
-    z = None
-    f = -np.inf
+    result = _qp_step(qp, s, wp, 1)
+    z, y = result.x, result.y
+    f = s.objective(z)
     converged = False
-    it = 0
-    y = np.zeros(n + H)
-    for it in range(1, max_iter + 1):
-        if it > 1:
-            qp.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
-        result = qp.solve()
-        if result.status is not SolverStatus.SOLVED:
-            raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
-                              status=result.status.value, slot=wp.slot, n_ev=n)
-        z_qp = result.x
-        y = result.y
-        if z is None:
-            z, f = z_qp, s.objective(z_qp)
-            continue
+    it = 1
+    for it in range(2, max_iter + 1):
+        qp.update(P=s.P(z[:s.m]), c=s.c(z[:s.m]))  # same sparsity pattern
+        result = _qp_step(qp, s, wp, it)
+        z_qp, y = result.x, result.y
         d = z_qp - z
         step = float(np.max(np.abs(d[:s.m]), initial=0.0))
         scale = 1.0 + float(np.max(np.abs(z), initial=0.0))
@@ -225,6 +230,15 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
     return _solution(s, z, y, result.z_u, it=it, qp=qp, converged=converged)
 
 
+def _qp_step(qp: ParametricQP, s: _Structure, wp: WelfareProblem, it: int) -> QPResult:
+    """The QP of SQP step ``it``, solved; `SolverError` if PIQP did not solve it."""
+    result = qp.solve()
+    if result.status is not SolverStatus.SOLVED:
+        raise SolverError(f"PIQP did not solve the centralised QP ({s.nz} variables, SQP step {it})",
+                          status=result.status.value, slot=wp.slot, n_ev=wp.n_ev)
+    return result
+
+
 def _solution(s: _Structure, z: np.ndarray, y: np.ndarray, z_u: np.ndarray, *, it: int, qp: ParametricQP,
               converged: bool) -> WelfareSolution:
     """The welfare solution of the SQP's last iterate ``z`` with its QP's multipliers (``y`` of
@@ -238,9 +252,9 @@ def _solution(s: _Structure, z: np.ndarray, y: np.ndarray, z_u: np.ndarray, *, i
     res = float(np.max(np.abs(P.sum(axis=0) - p_l), initial=0.0))
     node_price = None
     if wp.nodes is not None:
-        node_price = np.zeros(wp.nodes.n_nodes * H)
-        node_price[s.node_rows] = z_u[s.i_nodes:]
-        node_price = node_price.reshape(wp.nodes.n_nodes, H)
+        flat = np.zeros(wp.nodes.n_nodes * H)
+        flat[s.node_rows] = z_u[s.i_nodes:]
+        node_price = flat.reshape(wp.nodes.n_nodes, H)
     return WelfareSolution(
         p_kw=P, u_kwh=z[s.i_u:s.i_u + n].copy(), p_l_kw=p_l, p_s_kw=p_s, price=y[n:].copy(),
         nu=y[:n].copy(), objective=s.objective(z), iterations=it, qp_iterations=qp.iterations,

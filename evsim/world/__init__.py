@@ -145,7 +145,7 @@ class World:
     def _clock(self):
         env, sc = self.env, self.sc
         for k in range(sc.n_slots + 1):
-            delay = k * sc.dt_min - env.now
+            delay = k * sc.dt_min - int(env.now)  # the world's clock is in integer minutes
             yield PhaseTimeout(env, delay, PHASE_MARKET)
             if k > 0:
                 self._integrate(k - 1)

@@ -7,6 +7,7 @@ import numpy as np
 
 import evsim.battery as curve
 from evsim.counts import RunCounts
+from evsim.evse import Pilot
 from evsim.formulation import marginal_cost, over_limit
 from evsim.market import SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.network import fit_to_limits
@@ -58,30 +59,9 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
         if over_limit(total, limit):  # more than rounding: the mechanism overdrew
             counts.slots_station_limit_enforced_by_world += 1
         p *= limit / total
-    pilot = sc.pilot
-    if pilot is not None:
-        # the power that fills the request in the part of this slot the EV is planned to be there
-        f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
-        full = problem.e_kwh / (problem.eta * sc.dt_h * f0)
-        rounded = pilot.round_down(p)
-        # an EV that the lowest current finishes: set to it where the station (and every node
-        # above it) has room
-        lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
-        lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + 1e-9))
-        if lift.any():
-            room = limit - rounded.sum() if decision.enforce_station_limit else np.inf
-            extra = np.where(lift, lowest, 0.0)
-            ok = lift & (np.cumsum(extra) <= room + 1e-9)
-            if decision.enforce_station_limit and problem.has_nodes:
-                rc = problem.nodes.row_coeff
-                node_room = problem.nodes.limit_kw[:, 0] - rc @ rounded
-                ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + 1e-9, axis=0)
-            rounded = np.where(ok, lowest, rounded)
-        cut = p - rounded > _TOL_KW
-        counts.setpoints_rounded_down_by_pilot += int(cut.sum())
-        # the energy the rounding costs, were the EV there the whole slot
-        counts.pilot_rounding_kwh += float(np.sum((p - rounded) * problem.eta * sc.dt_h * f0))
-        p = rounded
+    if sc.pilot is not None:
+        p = _round_to_pilot(problem, p, sc.pilot, limit if decision.enforce_station_limit else None, sc.dt_h,
+                            counts)
     p_s = decision.p_s_kw
     if sc.storage is not None:
         st = sc.storage
@@ -94,6 +74,35 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     else:
         p_s = 0.0
     return p, p_s
+
+
+def _round_to_pilot(problem: SlotProblem, p: np.ndarray, pilot: Pilot, limit_kw: float | None, dt_h: float,
+                    counts: RunCounts) -> np.ndarray:
+    """The setpoints rounded down to the pilot signals the chargers can take (`evsim.evse`);
+    ``limit_kw``: the station's limit, when it is enforced (then every node's too)."""
+    # the power that fills the request in the part of this slot the EV is planned to be there
+    f0 = np.where(problem.window == 1, problem.last_fraction, 1.0)
+    full = problem.e_kwh / (problem.eta * dt_h * f0)
+    rounded = pilot.round_down(p)
+    # an EV that the lowest current finishes: set to it where the station (and every node
+    # above it) has room
+    lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
+    lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + 1e-9))
+    if lift.any():
+        room = np.inf if limit_kw is None else limit_kw - rounded.sum()
+        extra = np.where(lift, lowest, 0.0)
+        ok = lift & (np.cumsum(extra) <= room + 1e-9)
+        nodes = problem.nodes
+        if limit_kw is not None and nodes is not None and nodes.n_nodes:
+            rc = nodes.row_coeff
+            node_room = nodes.limit_kw[:, 0] - rc @ rounded
+            ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + 1e-9, axis=0)
+        rounded = np.where(ok, lowest, rounded)
+    cut = p - rounded > _TOL_KW
+    counts.setpoints_rounded_down_by_pilot += int(cut.sum())
+    # the energy the rounding costs, were the EV there the whole slot
+    counts.pilot_rounding_kwh += float(np.sum((p - rounded) * problem.eta * dt_h * f0))
+    return rounded
 
 
 def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min: np.ndarray, eta: np.ndarray,

@@ -58,8 +58,14 @@ class PriceLoop:
         self.evals += 1
         return fleet, offer, r, fleet.value + offer.value
 
+    def _node_term(self, mu: np.ndarray) -> float:
+        """The node limits' part of the dual, ``sum mu * limit`` (0 without node limits)."""
+        return 0.0 if self.nodes is None else float(np.sum(mu * self.nodes.limit_kw))
+
     def _evaluate_nodes(self, y: np.ndarray):
         H, nodes = self.problem.horizon, self.nodes
+        if nodes is None:
+            raise ValueError("the node-limits round needs node limits: the problem has none")
         lam, mu = y[:H], self._node_part(y)
         # no node priced: every EV sees the energy price alone (the one-vector water-filling)
         rows = nodes.ev_price(mu) if mu.any() else None
@@ -68,23 +74,21 @@ class PriceLoop:
         slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
         g = np.concatenate([offer.p_l_kw - fleet.p_kw.sum(axis=0), slack.ravel()])
         self.evals += 1
-        return fleet, offer, g, fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
+        return fleet, offer, g, fleet.value + offer.value + self._node_term(mu)
 
     def dual(self, y: np.ndarray, fleet, offer) -> float:
         """D(y) from the responses to ``y`` (rate form): from the EVs' value where they reported
         it, else from their curves."""
-        nodes = self.nodes
         mu = self._node_part(y)
         if np.isfinite(fleet.value):
-            return fleet.value + offer.value + float(np.sum(mu * nodes.limit_kw))
-        return (self.agents.value(self.ev_prices(y), fleet.p_kw, fleet.u_kwh) + offer.value
-                + float(np.sum(mu * nodes.limit_kw)))
+            return fleet.value + offer.value + self._node_term(mu)
+        return self.agents.value(self.ev_prices(y), fleet.p_kw, fleet.u_kwh) + offer.value + self._node_term(mu)
 
     def ev_prices(self, y: np.ndarray) -> np.ndarray:
         """What the EVs pay at ``y``: the energy price, and with a priced node one row per EV with
         the congestion prices of the nodes above it (`evsim.network.NodeLimits.ev_price`)."""
         H, mu = self.problem.horizon, self._node_part(y)
-        return y[None, :H] + self.nodes.ev_price(mu) if mu.any() else y[:H]
+        return y[None, :H] + self.nodes.ev_price(mu) if self.nodes is not None and mu.any() else y[:H]
 
     def residual(self, y: np.ndarray, g: np.ndarray) -> float:
         """The largest violation of the optimality conditions [kW]: the imbalance; with node

@@ -177,8 +177,10 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
     its monotone slope; returns the last point evaluated (prices and responses) and its step."""
     lam = loop.lam
     t_lo, s_lo = 0.0, slope0
-    t_hi, s_hi = None, None
-    best, side = None, 0  # side: the end the last evaluation moved (-1 low, +1 high)
+    t_hi: float | None = None  # no upper end yet (its slope s_hi is set with it)
+    s_hi = 0.0
+    best: tuple = ()
+    side = 0  # the end the last evaluation moved (-1 low, +1 high)
     for _ in range(60):
         trial = np.clip(lam + t * d, lo, hi)
         f_t, o_t, r_t, D_t = loop.probe(trial)
@@ -191,7 +193,7 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
         # not creep towards a kink of phi' from one side (tens of evaluations at tight limits)
         if slope < 0:
             t_lo, s_lo = t, slope
-            if side == -1 and s_hi is not None:
+            if side == -1 and t_hi is not None:
                 s_hi *= 0.5
             side = -1
             if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):

@@ -84,7 +84,7 @@ def projected_newton(loop: PriceLoop) -> None:
         same = np.sign(loop.r) == np.sign(r_before)
         alpha = np.where(flat & same, alpha * 4.0 * min(t, 1.0), np.where(flat, alpha * 0.25, alpha))
         alpha = np.clip(alpha, 1e-12, hi - lo)
-        mu_rel = min(mu_rel * 10.0 / max(t, 1e-3), 1.0) if t < 0.5 else max(mu_rel * 0.1, 1e-12)
+        mu_rel = damping(mu_rel, t)
 
 
 

@@ -48,6 +48,8 @@ def node_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
     slot's, shifted by one slot as the energy prices (``shift``) or at their first entry
     (``paper``); 0 without a previous slot."""
     nodes = problem.nodes
+    if nodes is None:
+        return np.zeros(0)
     K, H = nodes.n_nodes, problem.horizon
     prev = nodes.prev_price_c_per_kwh
     if prev is None or prev.shape[0] != K:
