@@ -12,7 +12,8 @@ from evsim.market import SlotProblem
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 
-__all__ = ["damping", "line_search", "model_direction", "newton", "newton_direction", "plain_direction", "price_box"]
+__all__ = ["damping", "flat_steps", "line_search", "model_direction", "newton", "newton_direction", "plain_direction",
+           "price_box"]
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
@@ -77,11 +78,7 @@ def newton(loop: PriceLoop) -> None:
         stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
                    and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
         t_first = min(1.0, 3.0 * t)
-        # a flat slot whose imbalance kept its sign is still short of the next kink: go 4x
-        # further next time; one that overshot comes back with a quarter of the step
-        same = np.sign(loop.r) == np.sign(r_before)
-        alpha = np.where(flat & same, alpha * 4.0, np.where(flat, alpha * 0.25, alpha))
-        alpha = np.clip(alpha, 1e-12, hi - lo)
+        alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
 
@@ -210,6 +207,16 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
             if not (t_lo < t < t_hi):
                 t = 0.5 * (t_lo + t_hi)
     return best, t
+
+
+def flat_steps(alpha: np.ndarray, flat: np.ndarray, same: np.ndarray, t: float, lo, hi) -> np.ndarray:
+    """The next gradient steps ``alpha`` of the prices with no curvature (``flat``, whose Newton
+    step is ``-alpha r``) after a step ``t`` along the direction: one whose imbalance (or slack)
+    kept its sign (``same``) is still short of the next kink and goes 4x as far as the step it
+    took, ``4 min(t, 1) alpha``; one that overshot comes back with a quarter; each kept in
+    ``[1e-12, hi - lo]``."""
+    grow = 4.0 * min(t, 1.0)
+    return np.clip(np.where(flat & same, alpha * grow, np.where(flat, alpha * 0.25, alpha)), 1e-12, hi - lo)
 
 
 def damping(mu_rel: float, t: float) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
-from evsim.mechanisms.lagrangian_mpc.newton import damping, line_search, newton_direction, price_box
+from evsim.mechanisms.lagrangian_mpc.newton import damping, flat_steps, line_search, newton_direction, price_box
 
 __all__ = ["projected_newton"]
 
@@ -78,12 +78,7 @@ def projected_newton(loop: PriceLoop) -> None:
         loop.accept(*accepted, record=False)
         half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
         secant = secant or t < 0.5
-        # a flat price whose slack kept its sign: 4x further than the step it took (t of
-        # its alpha; growing alpha itself 4x while Armijo cut every step to almost nothing
-        # made that price's step, and so the whole direction, ever longer: a slot stalled)
-        same = np.sign(loop.r) == np.sign(r_before)
-        alpha = np.where(flat & same, alpha * 4.0 * min(t, 1.0), np.where(flat, alpha * 0.25, alpha))
-        alpha = np.clip(alpha, 1e-12, hi - lo)
+        alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
 
