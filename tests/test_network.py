@@ -373,8 +373,7 @@ def test_drivers_whose_curves_are_nearly_steps_clear_under_node_limits():
     entries sit at a power limit with no curvature, and the Newton step on the derivatives
     overshoots (`lagrangian_mpc.node_prices.projected_newton` then takes the secants of the entries at a
     limit). 60 random problems of up to 150 EVs and 48 slots, trees and phase-like networks,
-    storage, partial slots and departure risk: every one converges to the centralised optimum
-    (before the secants and the flat prices' step rule, 4 of them stopped at max_iter)."""
+    storage, partial slots and departure risk: every one converges to the centralised optimum."""
     for seed in range(1000, 1060):
         rng = np.random.default_rng(seed)
         n, H = int(rng.integers(1, 150)), int(rng.integers(1, 49))

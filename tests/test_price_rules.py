@@ -11,9 +11,26 @@ this day (rounds a slot, with the rule / without it):
   imbalance where it was is followed by the plain Newton step): slots 48 and 50 clear in 5 rounds;
   without it in 15.
 
-And the one flat-price rule (`newton.flat_steps`, used by both loops): a slot with feeders and the
-storage unit whose prices with no curvature keep their first gradient step clears in 1,250 rounds,
-in 75 with the steps adapted.
+The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,000 sessions on
+`network=feeders`: a step that moves no node price (none priced, none overloaded) takes
+`newton`'s line search along a line; slot 3 clears in 2 rounds so, in 173 through the Armijo arc.
+Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
+(`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 96
+rounds, in 262 on the derivatives alone. On the Caltech garage's network with a 25 kW
+transformer (2019-07-02), a flat slot without storage whose price is on the wrong side of the
+DSO's marginal cost jumps to it (`newton_direction`): slots 40-42, 70 and 73 take 310 rounds with
+the jump, 394 without.
+
+And on random slot problems (`evsim.testing`), each of 100 EVs over 48 slots with the storage unit
+and a tight station limit:
+
+- the one flat-price rule (`newton.flat_steps`, used by both loops): with feeders, a slot whose
+  prices with no curvature keep their first gradient step clears in 1,250 rounds, in 75 with the
+  steps adapted;
+- the line search's Illinois rule (an end kept twice has its slope halved): 54 rounds with it, 233
+  without;
+- the first trial step of `newton`, three times the last step kept (at most 1): 137 rounds with
+  it, 500 with every search started at the full step.
 """
 
 import numpy as np
@@ -25,19 +42,21 @@ from evsim.mechanisms.lagrangian_mpc.newton import flat_steps
 from evsim.testing import random_slot_problem, with_feeders
 
 
-@pytest.fixture(scope="module")
-def storage_day_slots():
-    """The slots frame of the day (about 10 s: the module's tests that use it are marked long)."""
+def _day_slots(*overrides: str):
     from hydra import compose, initialize_config_dir
 
     import evsim.config  # noqa: F401  (schemas and resolvers)
     from tests.conftest import CONF
 
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[
-            "scenario=workplace_day", "scenario.n_sessions=10000", "scenario.storage.enabled=true",
-            "output.figures=false", "output.progress=never"])
+        cfg = compose(config_name="config", overrides=[*overrides, "output.figures=false", "output.progress=never"])
     return run(cfg, "unused", write=False).slots
+
+
+@pytest.fixture(scope="module")
+def storage_day_slots():
+    """The slots frame of the day (about 10 s: the module's tests that use it are marked long)."""
+    return _day_slots("scenario=workplace_day", "scenario.n_sessions=10000", "scenario.storage.enabled=true")
 
 
 @pytest.mark.long
@@ -59,11 +78,49 @@ def test_the_stall_rule_takes_the_plain_step(storage_day_slots):
     assert max(rounds[48], rounds[50]) <= 10, rounds[46:52]  # without the rule: 15 each
 
 
+def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
+    pb = with_feeders(random_slot_problem(np.random.default_rng(55), 60, 48, storage=True, station_limit="binding"),
+                      np.random.default_rng(2005), load_share=0.3)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 170  # on the derivatives: 262
+
+
 def test_flat_prices_steps_adapt():
     pb = with_feeders(random_slot_problem(np.random.default_rng(53), 60, 48, storage=True, station_limit="binding"),
                       np.random.default_rng(2003), load_share=0.3)
     d = LagrangianMPC().clear(pb)
     assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # with alpha fixed: 1,250
+
+
+@pytest.mark.long
+def test_a_step_that_moves_no_node_price_takes_the_line_search():
+    s = _day_slots("scenario=workplace_day", "scenario.n_sessions=10000", "network=feeders")
+    assert s["converged"].all()
+    assert s["iterations"].iloc[3] <= 20  # through the Armijo arc: 173
+
+
+@pytest.mark.long
+def test_a_flat_slot_jumps_to_the_dsos_marginal_cost():
+    s = _day_slots("scenario=acn_caltech", "scenario.date=2019-07-02", "network=acn_caltech",
+                   "network.site_options.transformer_kw=25", "scenario.request=delivered",
+                   "information=actual_requests")
+    assert s["converged"].all()
+    assert int(s["iterations"].iloc[[40, 41, 42, 70, 73]].sum()) <= 350  # without the jump: 394
+
+
+def _tight_storage_slot(seed: int):
+    return random_slot_problem(np.random.default_rng(seed), 100, 48, storage=True, station_limit="tight",
+                               partial_fraction=0.3, departure_risk=seed % 2 == 1)
+
+
+def test_the_line_search_halves_the_slope_of_an_end_kept_twice():
+    d = LagrangianMPC().clear(_tight_storage_slot(2))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 120  # without Illinois: 233
+
+
+def test_the_first_trial_step_follows_the_last_one_kept():
+    d = LagrangianMPC().clear(_tight_storage_slot(1))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 300  # from the full step each time: 500
 
 
 def test_flat_steps_grow_by_the_step_taken_and_come_back_by_a_quarter():

@@ -12,8 +12,8 @@ from evsim.market import SlotProblem
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 
-__all__ = ["damping", "flat_steps", "line_search", "model_direction", "newton", "newton_direction", "plain_direction",
-           "price_box"]
+__all__ = ["FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "damping", "flat_steps", "line_search", "model_direction", "newton",
+           "newton_direction", "plain_direction", "price_box"]
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
@@ -21,6 +21,10 @@ _MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`model_directi
 # a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
 # above _STALL of what it was: the next step is the plain Newton step
 _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
+# an end of the line search's bracket kept twice in a row has its slope scaled by this (Illinois)
+ILLINOIS_SHRINK = 0.5
+# a search's first trial step: this times the last step kept, at most the full step
+FIRST_STEP_GROWTH = 3.0
 _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`model_direction`)
 
 
@@ -61,7 +65,7 @@ def newton(loop: PriceLoop) -> None:
     problem = loop.problem
     lo, hi = price_box(problem, loop.floor)
     mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
-    t_first = 1.0  # first trial step: three times the last accepted one, at most the full step
+    t_first = 1.0  # first trial step (FIRST_STEP_GROWTH)
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
     stalled = False
     while not loop.converged and loop.evals < loop.max_iter:
@@ -77,7 +81,7 @@ def newton(loop: PriceLoop) -> None:
         # 0.014 kW for 7 rounds at 10,000 EVs): the next step is the plain one
         stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
                    and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
-        t_first = min(1.0, 3.0 * t)
+        t_first = min(1.0, FIRST_STEP_GROWTH * t)
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
@@ -191,14 +195,14 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
         if slope < 0:
             t_lo, s_lo = t, slope
             if side == -1 and t_hi is not None:
-                s_hi *= 0.5
+                s_hi *= ILLINOIS_SHRINK
             side = -1
             if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
                 break  # against the price box: no further to go along d
         else:
             t_hi, s_hi = t, slope
             if side == 1:
-                s_lo *= 0.5
+                s_lo *= ILLINOIS_SHRINK
             side = 1
         if t_hi is None:
             t *= 4.0

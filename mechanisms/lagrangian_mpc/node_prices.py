@@ -17,7 +17,14 @@ import numpy as np
 
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
-from evsim.mechanisms.lagrangian_mpc.newton import damping, flat_steps, line_search, newton_direction, price_box
+from evsim.mechanisms.lagrangian_mpc.newton import (
+    FIRST_STEP_GROWTH,
+    damping,
+    flat_steps,
+    line_search,
+    newton_direction,
+    price_box,
+)
 
 __all__ = ["projected_newton"]
 
@@ -63,7 +70,7 @@ def projected_newton(loop: PriceLoop) -> None:
             best, t = line_search(loop, d, slope0, t_first, lo, hi)
             loop.accept(*best, record=False)
             half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
-            t_first = min(1.0, 3.0 * t)
+            t_first = min(1.0, FIRST_STEP_GROWTH * t)
             mu_rel = damping(mu_rel, t)
             continue
         D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
