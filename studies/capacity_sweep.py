@@ -109,9 +109,7 @@ def _clairvoyant(cfg: DictConfig, mechanisms: list[str]) -> dict[str, dict]:
         raise ConfigError(f"experiment.clairvoyant={names} is invalid: allowed: distinct mechanisms that plan "
                           "with what they are told (not offline_optimal, uncontrolled)")
     names = [m for m in names if m in mechanisms]
-    info = cfg.information
-    reveal = list(info.get("reveal", [])) if str(info.get("_target_")) == "evsim.information.Revealed" else []
-    over = {**revealed(cfg, [*dict.fromkeys([*reveal, "arrivals"])]), "scenario.departure_info": "actual",
+    over = {**revealed(cfg, ["arrivals"], added=True), "scenario.departure_info": "actual",
             "scenario.ev.time_preference_c_per_kwh_h": 0.0}
     return {m: over for m in names}
 

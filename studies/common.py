@@ -25,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.app import run
 from evsim.errors import ConfigError
+from evsim.information import Revealed
 from evsim.results import Results, atomic_write_bytes
 
 __all__ = ["SubRun", "SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "n_jobs", "publish",
@@ -129,14 +130,19 @@ def _cores() -> int:
     return os.cpu_count() or 1
 
 
-def revealed(cfg: DictConfig, reveal: tuple[str, ...] | list[str]) -> dict:
+def revealed(cfg: DictConfig, reveal: tuple[str, ...] | list[str], *, added: bool = False) -> dict:
     """The overrides of a run whose planner is told ``reveal`` as it is: the configured information
-    model as `evsim.information.Revealed` with that ``reveal`` (nothing to override for none)."""
+    model as `evsim.information.Revealed` with that ``reveal`` (nothing to override for none);
+    with ``added``, what the configured model reveals (where it is a `Revealed`) and ``reveal``."""
+    target = f"{Revealed.__module__}.{Revealed.__qualname__}"
+    info = cfg.information
+    if added and str(info.get("_target_")) == target:
+        reveal = list(dict.fromkeys([*info.get("reveal", []), *reveal]))
     if not reveal:
         return {}
-    told = copy.deepcopy(cfg.information)
+    told = copy.deepcopy(info)
     with open_dict(told):
-        told._target_, told.reveal = "evsim.information.Revealed", list(reveal)
+        told._target_, told.reveal = target, list(reveal)
     return {"information": told}
 
 

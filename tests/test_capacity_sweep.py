@@ -173,3 +173,15 @@ def test_killed_study_leaves_no_worker_writing(tmp_path):
         assert (d / "summary.json").exists()
         if (d / "INCOMPLETE").exists():
             assert "SIGTERM" in (d / "INCOMPLETE").read_text()
+
+
+def test_the_clairvoyant_runs_add_the_arrivals_to_what_the_model_reveals(compose):
+    from evsim.studies.capacity_sweep import _clairvoyant
+
+    for information, told in (("announced", ["arrivals"]), ("actual_requests", ["requests", "arrivals"]),
+                              ("known_arrivals", ["arrivals"])):
+        cfg = compose("+experiment=capacity_sweep", f"information={information}")
+        over = _clairvoyant(cfg, ["lagrangian_mpc"])["lagrangian_mpc"]
+        assert over["information"]._target_ == "evsim.information.Revealed"
+        assert list(over["information"].reveal) == told, information
+        assert over["scenario.departure_info"] == "actual" and over["scenario.ev.time_preference_c_per_kwh_h"] == 0.0
