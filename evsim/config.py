@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, cast
 
 from hydra.core.config_store import ConfigStore
@@ -16,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.errors import invalid
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH
-from evsim.scenario.base import ScenarioConfig, check_timezone, typed_scenario, unknown_keys
+from evsim.scenario.base import ScenarioConfig, check_timezone, typed_node, typed_scenario, unknown_keys
 from evsim.scenario.synthetic import ElaadScenarioConfig, PaperScenarioConfig
 from evsim.scenario.traces import AcnScenarioConfig, TraceScenarioConfig
 
@@ -27,6 +28,8 @@ __all__ = [
     "MarketConfig",
     "NetworkConfig",
     "OutputConfig",
+    "ProgressMode",
+    "SolverFailure",
     "register_schemas",
     "validate",
 ]
@@ -41,16 +44,31 @@ SCENARIO_SCHEMAS = {"paper": PaperScenarioConfig, "elaad": ElaadScenarioConfig, 
                     "trace": TraceScenarioConfig}
 
 
+class SolverFailure(StrEnum):
+    """``market.on_solver_failure``: what the world does when the mechanism fails in a slot."""
+
+    stop = "stop"  # the run stops (what was computed is kept)
+    fallback = "fallback"  # the slot is cleared by the fallback rule and the run goes on
+
+
+class ProgressMode(StrEnum):
+    """``output.progress``: the progress bar."""
+
+    auto = "auto"  # on a terminal
+    always = "always"
+    never = "never"
+
+
 @dataclass
 class MarketConfig:
     initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH
-    on_solver_failure: str = "fallback"  # or "stop"
+    on_solver_failure: SolverFailure = SolverFailure.fallback
 
 
 @dataclass
 class OutputConfig:
     figures: bool = True
-    progress: str = "auto"  # auto | always | never
+    progress: ProgressMode = ProgressMode.auto
     ev_slots: bool = True
     # every this many seconds of wall time the frames computed so far are written (0: never)
     checkpoint_s: float = 60.0
@@ -100,7 +118,7 @@ def register_schemas() -> None:
     cs.store(name="evsim_schema", node=EvsimConfig)
     for name, schema in SCENARIO_SCHEMAS.items():
         cs.store(group="scenario_schema", name=name, node=schema)
-    common = cast("dict[str, Any]", OmegaConf.to_container(OmegaConf.structured(ScenarioConfig)))
+    common = cast("dict[str, Any]", OmegaConf.to_container(OmegaConf.structured(ScenarioConfig), enum_to_str=True))
     del common["_target_"]
     cs.store(group="scenario_schema", name="common", node=common)
 
@@ -125,6 +143,13 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     for key, schema in (("market", MarketConfig), ("output", OutputConfig), ("network", NetworkConfig)):
         if isinstance(c.get(key), DictConfig):
             unknown_keys(c[key], schema, f"{key}.")
+    typed = {key: typed_node(c[key], schema, f"{key}.") for key, schema in (("market", MarketConfig),
+                                                                            ("output", OutputConfig))}
+    if any(node is not c[key] for key, node in typed.items()):
+        c = c.copy()
+        with open_dict(c):
+            for key, node in typed.items():
+                c[key] = node
     if not isinstance(c.seed, int) or isinstance(c.seed, bool) or c.seed < 0:
         raise invalid("seed", c.seed, "must be an integer >= 0")
     if not isinstance(c.get("scenario"), DictConfig):
@@ -146,8 +171,6 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     if s.storage.enabled:
         _check_storage(s.storage)
     _check_market(c.market)
-    if c.output.progress not in ("auto", "always", "never"):
-        raise invalid("output.progress", c.output.progress, "allowed: auto, always, never")
     _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
     for group in PLUGIN_GROUPS:
         node = c.get(group)
@@ -168,8 +191,6 @@ def _check_time_and_plugs(s) -> None:
         raise invalid("scenario.duration_h", s.duration_h, "must give a horizon of at least 1 slot")
     if s.n_plugs is not None and s.n_plugs < 1:
         raise invalid("scenario.n_plugs", s.n_plugs, "must be >= 1, or null for one plug per session")
-    if s.on_plugs_full not in ("reject", "queue"):
-        raise invalid("scenario.on_plugs_full", s.on_plugs_full, "allowed: reject, queue")
 
 
 def _check_ev(ev) -> None:
@@ -189,8 +210,6 @@ def _check_ev(ev) -> None:
         _positive(f"scenario.ev.p_max_choices_kw[{i}]", p)
     if ev.p_max_weights and (min(ev.p_max_weights) < 0 or sum(ev.p_max_weights) <= 0):
         raise invalid("scenario.ev.p_max_weights", list(ev.p_max_weights), "must be >= 0 with a positive sum")
-    if ev.battery not in ("ideal", "taper"):
-        raise invalid("scenario.ev.battery", ev.battery, "allowed: ideal, taper")
     if not (isinstance(ev.taper_soc, (int, float)) and 0 < ev.taper_soc < 1):
         raise invalid("scenario.ev.taper_soc", ev.taper_soc, "must be in (0, 1)")
     if not ev.battery_capacity_choices_kwh:
@@ -214,8 +233,6 @@ def _check_ev(ev) -> None:
 
 
 def _check_evse(e) -> None:
-    if e.pilot not in ("continuous", "deadband", "steps"):
-        raise invalid("scenario.evse.pilot", e.pilot, "allowed: continuous, deadband, steps")
     _positive("scenario.evse.voltage_v", e.voltage_v)
     _positive("scenario.evse.min_current_a", e.min_current_a, strict=False)
     if e.pilot == "steps" and not e.currents_a:
@@ -263,8 +280,6 @@ def _check_storage(st) -> None:
 
 def _check_market(m) -> None:
     _positive("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
-    if m.on_solver_failure not in ("stop", "fallback"):
-        raise invalid("market.on_solver_failure", m.on_solver_failure, "allowed: stop, fallback")
 
 
 def _mul(a: float, b: float) -> float:

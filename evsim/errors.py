@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 
 class EvsimError(Exception):
     """Base class of all evsim errors."""
@@ -18,6 +20,20 @@ class RunDirTaken(ConfigError):
 def invalid(key: str, value, allowed: str) -> ConfigError:
     """The one-line error of a bad configuration value: ``key=value is invalid: allowed``."""
     return ConfigError(f"{key}={value!r} is invalid: {allowed}")
+
+
+def schema_reason(message: str) -> str:
+    """What OmegaConf's validation message (its first line) says is allowed, in evsim's words:
+    an Enum field's ``expected one of [a, b]`` as ``allowed: a, b``, a type's as ``must be ...``."""
+    first = message.splitlines()[0] if message else ""
+    m = re.search(r"expected one of \[([^\]]*)\]", first)
+    if m:
+        return f"allowed: {m.group(1)}"
+    if "could not be converted to" in first:
+        kind = first.rsplit("converted to ", 1)[1]
+        words = {"integer": "an integer", "float": "a number", "bool": "true or false"}
+        return "must be " + words.get(kind.lower(), kind)
+    return first
 
 
 class DataError(EvsimError, ValueError):

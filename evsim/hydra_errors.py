@@ -14,7 +14,7 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
-from evsim.errors import ConfigError
+from evsim.errors import ConfigError, schema_reason
 
 __all__ = ["MOVED_KEYS", "composition_error"]
 
@@ -134,11 +134,6 @@ def composition_error(exc: BaseException, overrides: Sequence[str]) -> ConfigErr
             return _unknown_key(key.group(1), obj.group(1) if obj else None, overrides)
         if key:
             value = _value_of(key.group(1), overrides)
-            first = detail.splitlines()[0]
-            if "could not be converted to" in first:
-                kind = {"integer": "an integer", "float": "a number", "bool": "true or false"}.get(
-                    first.rsplit("converted to ", 1)[1].lower(), first.rsplit("converted to ", 1)[1])
-                return ConfigError(f"{key.group(1)}={value!r} is invalid: must be {kind}")
-            return ConfigError(f"{key.group(1)}={value!r} is invalid: {first}")
+            return ConfigError(f"{key.group(1)}={value!r} is invalid: {schema_reason(detail)}")
         return ConfigError(text.splitlines()[0])
     return None

@@ -20,8 +20,6 @@ BAD = [
     (["information.horizon_h=0"], "information.horizon_h=0"),
     (["information.horizon_h=0.1"], "information.horizon_h=0.1"),
     (["scenario.duration_h=0.1"], "scenario.duration_h"),
-    (["scenario.on_plugs_full=wait"], "scenario.on_plugs_full='wait'"),
-    (["market.on_solver_failure=retry"], "market.on_solver_failure='retry'"),
     (["scenario._target_=nowhere.Source"], "scenario._target_='nowhere.Source' is invalid"),
     (["scenario._target_=evsim.market.SlotProblem"],
      "scenario._target_='evsim.market.SlotProblem' is invalid: a scenario source"),
@@ -43,10 +41,8 @@ BAD = [
      "scenario.timezone='Mars/Olympus' is invalid: must be an IANA"),
     (["scenario.dso.price_tz=Nowhere/Else"], "scenario.dso.price_tz='Nowhere/Else'"),
     (["scenario=acn_caltech", "scenario.n_days=200"], "scenario.n_days=200 is invalid: .* at most 62 day"),
-    (["scenario.ev.battery=magic"], "scenario.ev.battery='magic' is invalid: allowed: ideal, taper"),
     (["scenario.ev.taper_soc=1.2"], "scenario.ev.taper_soc=1.2 is invalid: must be in \\(0, 1\\)"),
     (["scenario.ev.battery_capacity_weights=[1,2]"], "scenario.ev.battery_capacity_weights=\\[1.0, 2.0\\] is invalid"),
-    (["scenario.evse.pilot=magic"], "scenario.evse.pilot='magic' is invalid: allowed: continuous, deadband, steps"),
     (["scenario.evse.voltage_v=0"], "scenario.evse.voltage_v=0"),
     (["scenario.ev.car_p_max_weights=[1]"], "scenario.ev.car_p_max_weights=\\[1.0\\] is invalid"),
     (["information.departure_stay_bins_h=[4,2]"],
@@ -62,6 +58,35 @@ def test_bad_values_raise_config_error_and_write_nothing(compose, tmp_path, over
     with pytest.raises(ConfigError, match=match):
         run(cfg, out)
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("key,value,allowed", [
+    ("scenario.on_plugs_full", "wait", "reject, queue"),
+    ("market.on_solver_failure", "retry", "stop, fallback"),
+    ("scenario.ev.battery", "magic", "ideal, taper"),
+    ("scenario.evse.pilot", "magic", "continuous, deadband, steps"),
+    ("output.progress", "sometimes", "auto, always, never"),
+])
+def test_a_choice_outside_its_enum_is_refused_by_the_schema(compose, tmp_path, key, value, allowed):
+    """Composed (Hydra checks the Enum fields of the registered schemas), and given as a plain
+    config that no schema typed (`evsim.config.validate` types it): one line either way."""
+    from hydra.errors import ConfigCompositionException
+    from omegaconf import OmegaConf
+
+    from evsim.hydra_errors import composition_error
+
+    with pytest.raises(ConfigCompositionException) as exc:
+        compose(f"{key}={value}")
+    assert str(composition_error(exc.value, [f"{key}={value}"])) == f"{key}={value!r} is invalid: allowed: {allowed}"
+    plain = OmegaConf.to_container(compose(), enum_to_str=True)
+    node = plain
+    *parents, name = key.split(".")
+    for part in parents:
+        node = node[part]
+    node[name] = value
+    with pytest.raises(ConfigError, match=f"^{key}={value!r} is invalid: allowed: {allowed}$"):
+        run(OmegaConf.create(plain), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
 
 
 def test_unknown_group_option_is_a_composition_error(compose):

@@ -21,18 +21,22 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Protocol, cast
 
 import numpy as np
 import pandas as pd
 
-from evsim.errors import ConfigError
+from evsim.errors import ConfigError, schema_reason
 from evsim.formulation import DRIVER_PI_C_PER_KWH, MARGINAL_COST_AT_LIMIT_C_PER_KWH
 
 __all__ = [
+    "BatteryModel",
     "DsoConfig",
     "EvConfig",
     "EvseConfig",
+    "PilotRule",
+    "PlugsFull",
     "ScenarioConfig",
     "ScenarioSource",
     "Source",
@@ -40,9 +44,32 @@ __all__ = [
     "StorageConfig",
     "check_timezone",
     "source_class",
+    "typed_node",
     "typed_scenario",
     "unknown_keys",
 ]
+
+
+class BatteryModel(StrEnum):
+    """``scenario.ev.battery``: the battery's charging curve (`evsim.battery`)."""
+
+    ideal = "ideal"  # full power until the request is met
+    taper = "taper"  # full power up to taper_soc, then falling linearly to zero at full
+
+
+class PilotRule(StrEnum):
+    """``scenario.evse.pilot``: what currents the chargers can set (`evsim.evse.Pilot`)."""
+
+    continuous = "continuous"  # any power up to p_max
+    deadband = "deadband"  # nothing between 0 and min_current_a
+    steps = "steps"  # only the currents of currents_a, and 0
+
+
+class PlugsFull(StrEnum):
+    """``scenario.on_plugs_full``: a session that finds every plug taken."""
+
+    reject = "reject"  # leaves
+    queue = "queue"  # waits for a plug until its departure
 
 
 @dataclass
@@ -61,7 +88,7 @@ class EvConfig:
     p_max_weights: list[float] = field(default_factory=list)
     # the battery's charging curve (evsim.battery): ideal (full power until the request is met) or
     # taper (full power up to taper_soc, then falling linearly to zero at full)
-    battery: str = "ideal"
+    battery: BatteryModel = BatteryModel.ideal
     taper_soc: float = 0.8
     # the sessions' batteries (evsim.battery.battery_of_sessions): capacities drawn from these with
     # these weights, or without weights the smallest that holds the request at departure_soc; the
@@ -81,7 +108,7 @@ class EvseConfig:
 
     # continuous: any power up to p_max; deadband: nothing between 0 and min_current_a (J1772's
     # 6 A); steps: only the currents of currents_a (and 0)
-    pilot: str = "continuous"
+    pilot: PilotRule = PilotRule.continuous
     voltage_v: float = 230.0  # P [kW] = voltage_v * I / 1000 (three-phase: give 3 x 230)
     min_current_a: float = 6.0
     currents_a: list[float] = field(default_factory=lambda: [8.0, 16.0, 24.0, 32.0])
@@ -127,7 +154,7 @@ class ScenarioConfig:
     duration_h: float = 12.0
     start_hour: float = 7.0
     n_plugs: int | None = None
-    on_plugs_full: str = "reject"
+    on_plugs_full: PlugsFull = PlugsFull.reject  # a session that finds every plug taken leaves, or queues
     # what the market is told of departures: announced (the drivers' estimates; generated
     # sessions announce their real departure), actual (the real departures: an upper bound), noise
     # (generated sessions: announcements off by the ACN-Data sessions' own overruns)
@@ -232,15 +259,22 @@ def typed_scenario(cfg) -> tuple[Any, type[Source]]:
     """The scenario node typed by its source's ``Config`` (defaults filled, types checked, an
     unknown key refused with the key's name), and the source class."""
     from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
     cls = source_class(cfg)
     node = cfg if OmegaConf.is_config(cfg) else OmegaConf.create(cfg)
     unknown_keys(node, cls.Config, "scenario.")
-    if OmegaConf.get_type(node) is cls.Config:
-        return node, cls
+    return typed_node(node, cls.Config, "scenario."), cls
+
+
+def typed_node(node, schema: type, prefix: str):
+    """``node`` typed by the dataclass ``schema``: defaults filled, types and an Enum field's
+    allowed values checked; a bad value is one `ConfigError` naming ``prefix`` and the key."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+    if OmegaConf.get_type(node) is schema:
+        return node
     try:
-        return OmegaConf.merge(OmegaConf.structured(cls.Config), node), cls
+        return OmegaConf.merge(OmegaConf.structured(schema), node)
     except OmegaConfBaseException as exc:
-        key = getattr(exc, "full_key", None) or "scenario"
-        raise ConfigError(f"scenario.{key}={getattr(exc, 'value', None)!r} is invalid: "
-                          f"{str(exc).splitlines()[0]}") from None
+        key = getattr(exc, "full_key", None)
+        raise ConfigError(f"{prefix}{key}={getattr(exc, 'value', None)!r} is invalid: {schema_reason(str(exc))}"
+                          if key else f"{prefix.rstrip('.')} is invalid: {schema_reason(str(exc))}") from None
