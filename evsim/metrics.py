@@ -15,10 +15,15 @@ if TYPE_CHECKING:  # pragma: no cover
     from evsim.outcome import SlotOutcome
     from evsim.scenario import Scenario
 
-__all__ = ["WALL_TIME_KEYS", "SlotMoney", "summarise", "value_slot"]
+__all__ = ["FULLY_CHARGED_KWH", "WALL_TIME_KEYS", "SlotMoney", "summarise", "value_slot"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
                   "mechanism_time_per_slot_ms_max")
+# a session short of its request by at most this counts as fully charged (sessions_fully_charged)
+FULLY_CHARGED_KWH = 1e-6
+_AT_CAP_REL = 1e-9  # a price within this share below the price cap is at it (slots_at_price_cap)
+# a node's load within this share (and this many kW) below its limit is at it (node_slots_at_limit)
+_AT_LIMIT_REL, _AT_LIMIT_KW = 1e-6, 1e-9
 
 
 def _stat(f, x) -> float:
@@ -87,7 +92,7 @@ def _session_metrics(sessions: pd.DataFrame) -> dict[str, Any]:
         "sessions_rejected": int(np.sum(status == "rejected")),
         "sessions_left_queue": int(np.sum(status == "left_queue")),
         "sessions_plugged_at_end": int(np.sum(status == "plugged_at_end")),
-        "sessions_fully_charged": int(np.sum(sessions["unmet_kwh"].to_numpy() <= 1e-6)),
+        "sessions_fully_charged": int(np.sum(sessions["unmet_kwh"].to_numpy() <= FULLY_CHARGED_KWH)),
         "energy_requested_kwh": requested,
         "energy_delivered_kwh": delivered,
         "energy_unmet_kwh": float(sessions["unmet_kwh"].sum()),
@@ -126,7 +131,7 @@ def _price_metrics(slots: pd.DataFrame, sessions: pd.DataFrame, pi_c_per_kwh: fl
         "price_max_c_per_kwh": _stat(np.max, price),
         "pi_c_per_kwh": float(pi_c_per_kwh),
         "price_cap_c_per_kwh": float(np.max(price_cap(pi_c_per_kwh, eta, w))),
-        "slots_at_price_cap": int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - 1e-9))),
+        "slots_at_price_cap": int(np.sum(price >= pi_c_per_kwh * float(np.min(eta)) * (1 - _AT_CAP_REL))),
     }
 
 
@@ -177,14 +182,14 @@ def _node_metrics(nodes: pd.DataFrame | None) -> dict:
     """The nodes below the station (``nodes`` frame without its root), on the load of the slots'
     setpoints (the highest of each slot): node-slots over their limit (the test
     `evsim.formulation.over_limit`) and by how much at most, node-slots at their limit (within
-    1e-6 relative), and which nodes reached it."""
+    ``_AT_LIMIT_REL`` relative), and which nodes reached it."""
     if nodes is None or not len(nodes):
         return {}
     below = nodes[nodes["node"] != nodes["node"].cat.categories[0]]
     if not len(below):
         return {}
     load, limit = below["setpoint_load_kw"].to_numpy(), below["limit_kw"].to_numpy()
-    at = load >= limit * (1 - 1e-6) - 1e-9
+    at = load >= limit * (1 - _AT_LIMIT_REL) - _AT_LIMIT_KW
     return {
         "node_slots_over_limit": int(np.sum(over_limit(load, limit))),
         "max_node_over_limit_kw": float(max(np.max(load - limit, initial=0.0), 0.0)),

@@ -162,7 +162,9 @@ def test_killed_study_leaves_no_worker_writing(tmp_path):
     workers = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    deadline = time.monotonic() + 30
+    # a worker inside one solver call (offline_optimal's QP of the three days) takes the signal
+    # when the call returns: seconds, tens of seconds on a loaded machine
+    deadline = time.monotonic() + 180
     while any(map(_alive, workers)) and time.monotonic() < deadline:
         time.sleep(0.2)
     started = sorted(d.name for d in runs.iterdir())

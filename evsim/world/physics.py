@@ -15,6 +15,8 @@ from evsim.network import fit_to_limits
 __all__ = ["apply_decision", "fallback_decision", "integrate_slot"]
 
 _TOL_KW = 1e-7
+_ROUNDING = 1e-9  # a comparison of powers [kW] passes within this (relative, or absolute in kW)
+_NO_POWER_KW = 1e-300  # a setpoint of 0 divides as this: the share of the slot it charged stays 1
 
 
 def fallback_decision(problem: SlotProblem, reason: str) -> SlotDecision:
@@ -87,16 +89,16 @@ def _round_to_pilot(problem: SlotProblem, p: np.ndarray, pilot: Pilot, limit_kw:
     # an EV that the lowest current finishes: set to it where the station (and every node
     # above it) has room
     lowest = np.minimum(pilot.lowest_kw, problem.p_max_kw)
-    lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + 1e-9))
+    lift = (rounded == 0) & (p > _TOL_KW) & (full <= lowest * (1 + _ROUNDING))
     if lift.any():
         room = np.inf if limit_kw is None else limit_kw - rounded.sum()
         extra = np.where(lift, lowest, 0.0)
-        ok = lift & (np.cumsum(extra) <= room + 1e-9)
+        ok = lift & (np.cumsum(extra) <= room + _ROUNDING)
         nodes = problem.nodes
         if limit_kw is not None and nodes is not None and nodes.n_nodes:
             rc = nodes.row_coeff
             node_room = nodes.limit_kw[:, 0] - rc @ rounded
-            ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + 1e-9, axis=0)
+            ok &= np.all(np.cumsum(rc * extra, axis=1) <= node_room[:, None] + _ROUNDING, axis=0)
         rounded = np.where(ok, lowest, rounded)
     cut = p - rounded > _TOL_KW
     counts.setpoints_rounded_down_by_pilot += int(cut.sum())
@@ -126,7 +128,7 @@ def integrate_slot(scenario, k: int, p_kw: np.ndarray, p_s_kw: float, leave_min:
         counts.battery_curve_shortfall_kwh += float(np.maximum(energy - on_curve, 0.0).sum())
         energy = np.minimum(energy, on_curve)
     p_avg = energy / (eta * sc.dt_h)  # average power over the slot [kW]
-    frac = np.minimum(frac, p_avg / np.maximum(p_kw, 1e-300))  # share of the slot it charged
+    frac = np.minimum(frac, p_avg / np.maximum(p_kw, _NO_POWER_KW))  # share of the slot it charged
     load = float(p_avg.sum())
     p_s = p_s_kw
     if sc.storage is not None:
