@@ -31,7 +31,7 @@ set-up, about 0.5 s, then the cached code).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -94,7 +94,7 @@ class EvFleet:
         self._uw = np.ones(n) if problem.unmet_weight is None else problem.unmet_weight
         self._nu_min = -self._pi_rate * self._c * self._uw[idx]  # = -pi eta (times the unmet weight)
         # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
-        frac = cast(np.ndarray, problem.last_fraction)[idx]  # an array once the problem is made
+        frac = problem.last_fraction[idx]
         self._last, self._part = self._win - 1, np.flatnonzero(frac < 1.0)
         self._f_part = frac[self._part]
         # outside its window an entry sees an infinite price (`_entry_prices`)
@@ -184,8 +184,8 @@ class EvFleet:
         groups: np.ndarray | None = None
         if sensitivities:
             sens_price = self._price_sens(s_k) if k else np.zeros(H)
-            if pb.has_nodes:  # the same sums per group of the nodes' EVs
-                groups = self._group_sens(s_k) if k else np.zeros((cast("NodeLimits", self._nodes).coeff.shape[1], H))
+            if self._nodes is not None:  # the same sums per group of the nodes' EVs
+                groups = self._group_sens(s_k) if k else np.zeros((self._nodes.coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
             p, nu, u = p_k, nu_k, u_k
             if sensitivities:
@@ -235,7 +235,7 @@ class EvFleet:
         S_k = self._energy_sens(s_k)
         sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
         sens[self._idx], sens_energy[self._idx] = s_k, S_k
-        groups = self._group_sens(s_k) if pb.has_nodes else None
+        groups = self._group_sens(s_k) if self._nodes is not None else None
         return replace(response, sens=sens, sens_energy=sens_energy, sens_price=self._price_sens(s_k),
                        sens_price_groups=groups)
 
@@ -280,7 +280,7 @@ class EvFleet:
         groups = _reported(response.sens_price_groups)
         J = np.zeros((groups.shape[0], H, H))
         J[:, np.arange(H), np.arange(H)] = groups
-        self._subtract_rank_one(J, response, cast("NodeLimits", self._nodes).group)
+        self._subtract_rank_one(J, response, self._node_limits().group)
         return J
 
     def _subtract_rank_one(self, J: np.ndarray, response: FleetResponse, group: np.ndarray | None) -> None:
@@ -296,13 +296,18 @@ class EvFleet:
         subtract_rank_one(part, _reported(response.sens), weight, self._all_win, self._kernel_groups[group is not None])
         J += part
 
+    def _node_limits(self) -> NodeLimits:
+        if self._nodes is None:
+            raise ValueError("the fleet's problem has no node limits: its answers have no node groups")
+        return self._nodes
+
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
         """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
         sf = s_k
         if self._part.size:
             sf = s_k.copy()
             sf[self._part, self._last[self._part]] /= self._f_part
-        return cast("NodeLimits", self._nodes).group_sums(sf, rows=self._idx)
+        return self._node_limits().group_sums(sf, rows=self._idx)
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``, at
