@@ -51,6 +51,7 @@ bench: $(STAMP)
 
 # regenerate the generated pages (docs/paper_reproduction.{md,json}, the studies' pages, docs/figures/) from the code
 docs: $(STAMP)
+	$(PY) -m evsim.config_reference docs/config.md
 	$(PY) -m evsim +experiment=paper_figures experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=real_weeks experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=value_of_information experiment.docs_dir=docs output.progress=never

@@ -61,17 +61,29 @@ class ProgressMode(StrEnum):
 
 @dataclass
 class MarketConfig:
+    """How the world runs the market (``market.*``)."""
+
     initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH
+    """>= 0 [c/kWh]: the price before the first slot."""
     on_solver_failure: SolverFailure = SolverFailure.fallback
+    """`fallback`: a slot whose mechanism fails is cleared by the fallback rule (every EV at what
+    it can take, scaled to the station limit, storage idle) and counted; `stop`: the run stops with
+    an error naming the slot (what was computed is kept)."""
 
 
 @dataclass
 class OutputConfig:
+    """What a run writes (``output.*``)."""
+
     figures: bool = True
+    """write ``figures/*.png``."""
     progress: ProgressMode = ProgressMode.auto
+    """the progress bar: `auto` (on a terminal), `always`, `never`."""
     ev_slots: bool = True
-    # every this many seconds of wall time the frames computed so far are written (0: never)
+    """write ``ev_slots.parquet`` (a row per EV and slot)."""
     checkpoint_s: float = 60.0
+    """>= 0 [s]: every this many seconds of wall time, write the frames of the slots computed so
+    far (a run killed outright keeps them); 0: never."""
 
 
 @dataclass
@@ -79,10 +91,15 @@ class NodeConfig:
     """One node of a tree (`evsim.network.config.tree_network`)."""
 
     name: str = "node"
-    parent: str | None = None  # the node above it; null: the root (the station limit)
-    limit_kw: Any = None  # a number, or a daily profile of equal steps from local midnight [kW]
-    limit_share: float | None = None  # or a share of the station limit
-    evses: Any = None  # on a leaf: a count of EVSEs, or a list of station ids
+    """its name in ``nodes.parquet``"""
+    parent: str | None = None
+    """the node above it (null: the root, the station limit)"""
+    limit_kw: Any = None
+    """[kW]: its rating, a number or a daily profile of equal steps from local midnight"""
+    limit_share: float | None = None
+    """or its rating as a share of the station limit"""
+    evses: Any = None
+    """on a leaf: a count of EVSEs, or a list of station ids."""
 
 
 @dataclass
@@ -90,26 +107,36 @@ class NetworkConfig:
     """The limits below the station limit (`evsim.network`; conf/network/ has the presets)."""
 
     name: str = "single"
-    root: str = "site"  # the station limit's node in nodes.parquet
-    source: str | None = None  # where the topology and its ratings come from
-    # a published site's topology (evsim.network.acn): acn_caltech | acn_jpl, with its options
+    """the preset's name."""
+    root: str = "site"
+    """the station limit's name in ``nodes.parquet``."""
+    source: str | None = None
+    """where the topology and its ratings come from (a citation, for the results)."""
     site: str | None = None
+    """a published site's topology (`evsim.network.acn`): `acn_caltech` or `acn_jpl`; null: the
+    tree of ``nodes``."""
     site_options: dict[str, float] = field(default_factory=dict)
-    # or a tree: {name, parent (default: the root), limit_kw (a number or a daily profile) or
-    # limit_share (of the station limit), evses (on a leaf: a count or a list of station ids)}
+    """the site's ratings: ``transformer_kw``, ``voltage_v``, ``pod_a`` (Caltech);
+    ``first_transformer_kw``, ``third_fourth_transformer_kw``, ``voltage_v`` (JPL)."""
     nodes: list[NodeConfig] = field(default_factory=list)
+    """a tree of nodes under the root (overrides such as ``network.nodes.0.limit_share=0.2``)."""
 
 
 @dataclass
 class EvsimConfig:
     seed: int = 0
-    scenario: Any = None  # typed by its source's schema (evsim.scenario.base)
+    """>= 0: seeds every random draw (the scenario's and the mechanism's streams are spawned from it)."""
+    scenario: Any = None
+    """the scenario (``scenario=NAME``), typed by its source's schema (`evsim.scenario.base`)."""
     mechanism: Any = None
-    information: Any = None  # what the market is told (evsim.information; conf/information/)
+    """the market mechanism (``mechanism=NAME``), a class and its parameters."""
+    information: Any = None
+    """what the market is told (``information=NAME``, `evsim.information`), a class and its parameters."""
     market: MarketConfig = field(default_factory=MarketConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
-    experiment: Any = None  # a preset of conf/experiment/ (python -m evsim +experiment=NAME)
+    experiment: Any = None
+    """a study preset (``+experiment=NAME``)."""
 
 
 def register_schemas() -> None:
@@ -161,10 +188,6 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
             c.scenario = s
     _check_time_and_plugs(s)
     source.check(s)
-    infos = tuple(source.departure_infos)
-    if s.departure_info not in infos:
-        raise invalid("scenario.departure_info", s.departure_info,
-                    f"allowed for scenario source {source.__name__}: {', '.join(infos)}")
     _check_ev(s.ev)
     _check_evse(s.evse)
     _check_dso(s.dso)

@@ -29,7 +29,7 @@ sessions that ended, their overruns tell more than any group: ``Fbar`` is
 ``n_d`` ended sessions, shrunk towards that of the EV's group (bin or pool) with the weight of
 ``m = DRIVER_PRIOR_SESSIONS`` sessions: one session moves it a little, twenty mostly decide.
 On the bundled ACN files the drivers are not named; sessions that announced the same stay to
-the minute stand in for them (`evsim.scenario.traces.departure_keys`).
+the minute stand in for them (`evsim.scenario.announcements.departure_keys`).
 
 It never sees a session's departure before that session has left. Without history (the first
 sessions of a run with no earlier data) it trusts the announcements: ``S = 1`` up to ``A``.

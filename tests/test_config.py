@@ -31,12 +31,6 @@ BAD = [
     (["+market.pi_c_per_kwh=50"], "market.pi_c_per_kwh is not a known key"),
     (["scenario=acn_jpl", "+scenario.n_sessions=500"], "scenario.n_sessions is not a known key"),
     (["+scenario.date=2019-07-01"], "scenario.date is not a known key"),
-    (["scenario=acn_jpl", "scenario.request=guessed"],
-     "scenario.request='guessed' is invalid: allowed: claimed, delivered"),
-    (["scenario=acn_jpl", "scenario.departure_key=plate"],
-     "scenario.departure_key='plate' is invalid: allowed: auto, user, announced_stay, none"),
-    (["scenario=workplace_day", "scenario.departure_info=psychic"],
-     "scenario.departure_info='psychic' is invalid: allowed for scenario source ElaadSource: announced, actual, noise"),
     (["scenario=acn_jpl", "scenario.timezone=Mars/Olympus"],
      "scenario.timezone='Mars/Olympus' is invalid: must be an IANA"),
     (["scenario.dso.price_tz=Nowhere/Else"], "scenario.dso.price_tz='Nowhere/Else'"),
@@ -60,25 +54,30 @@ def test_bad_values_raise_config_error_and_write_nothing(compose, tmp_path, over
     assert not out.exists() or not any(out.iterdir())
 
 
-@pytest.mark.parametrize("key,value,allowed", [
-    ("scenario.on_plugs_full", "wait", "reject, queue"),
-    ("market.on_solver_failure", "retry", "stop, fallback"),
-    ("scenario.ev.battery", "magic", "ideal, taper"),
-    ("scenario.evse.pilot", "magic", "continuous, deadband, steps"),
-    ("output.progress", "sometimes", "auto, always, never"),
+@pytest.mark.parametrize("scenario,key,value,allowed", [
+    ("paper", "scenario.on_plugs_full", "wait", "reject, queue"),
+    ("paper", "market.on_solver_failure", "retry", "stop, fallback"),
+    ("paper", "scenario.ev.battery", "magic", "ideal, taper"),
+    ("paper", "scenario.evse.pilot", "magic", "continuous, deadband, steps"),
+    ("paper", "output.progress", "sometimes", "auto, always, never"),
+    ("acn_jpl", "scenario.request", "guessed", "claimed, delivered"),
+    ("acn_jpl", "scenario.departure_key", "plate", "auto, user, announced_stay, none"),
+    ("workplace_day", "scenario.departure_info", "psychic", "announced, actual, noise"),
+    ("acn_jpl", "scenario.departure_info", "noise", "announced, actual"),  # generated scenarios only
 ])
-def test_a_choice_outside_its_enum_is_refused_by_the_schema(compose, tmp_path, key, value, allowed):
+def test_a_choice_outside_its_enum_is_refused_by_the_schema(compose, tmp_path, scenario, key, value, allowed):
     """Composed (Hydra checks the Enum fields of the registered schemas), and given as a plain
-    config that no schema typed (`evsim.config.validate` types it): one line either way."""
+    config that no schema typed (`evsim.config.validate` types it by its source's): one line either way."""
     from hydra.errors import ConfigCompositionException
     from omegaconf import OmegaConf
 
     from evsim.hydra_errors import composition_error
 
+    over = [f"scenario={scenario}", f"{key}={value}"]
     with pytest.raises(ConfigCompositionException) as exc:
-        compose(f"{key}={value}")
-    assert str(composition_error(exc.value, [f"{key}={value}"])) == f"{key}={value!r} is invalid: allowed: {allowed}"
-    plain = OmegaConf.to_container(compose(), enum_to_str=True)
+        compose(*over)
+    assert str(composition_error(exc.value, over)) == f"{key}={value!r} is invalid: allowed: {allowed}"
+    plain = OmegaConf.to_container(compose(f"scenario={scenario}"), enum_to_str=True)
     node = plain
     *parents, name = key.split(".")
     for part in parents:

@@ -1,10 +1,13 @@
-"""docs/config.md names every key of the schemas and of evsim's information models, and no
-key that does not exist."""
+"""docs/config.md is the page `evsim.config_reference` generates from the schemas; it names every
+key of the schemas and of evsim's information models, and no key that does not exist."""
 
 import dataclasses
+import enum
 import inspect
 import re
 import typing
+
+import pytest
 
 from evsim.config import SCENARIO_SCHEMAS, MarketConfig, NetworkConfig, OutputConfig
 from evsim.information import AnnouncedDepartures, Revealed
@@ -51,6 +54,46 @@ def test_every_key_is_documented_and_every_documented_key_exists():
     information = {f"information.{name}" for model in (AnnouncedDepartures, Revealed)
                    for name, p in inspect.signature(model).parameters.items() if p.kind != p.VAR_KEYWORD}
     assert section["`information.*`"] == information
+
+
+def test_the_page_is_the_one_the_schemas_generate():
+    """`make docs` writes it; a field added, renamed or documented anew without regenerating fails."""
+    from evsim.config_reference import config_page
+    assert (ROOT / "docs" / "config.md").read_text() == config_page(), "run: python -m evsim.config_reference"
+
+
+class _Colour(enum.StrEnum):
+    red = "red"
+    blue = "blue"
+
+
+@dataclasses.dataclass
+class _Documented:
+    size_kw: float = 1.0
+    """> 0 [kW]: the size."""
+    colour: _Colour = _Colour.red
+    """`red` or `blue`."""
+
+
+@dataclasses.dataclass
+class _Undocumented(_Documented):
+    weight_kg: float = 2.0
+
+
+@dataclasses.dataclass
+class _ChoiceUnnamed(_Documented):
+    colour: _Colour = _Colour.blue
+    """red or blue, not in backticks."""
+
+
+def test_the_generator_reads_docstrings_and_refuses_a_key_it_cannot_document():
+    from evsim.config_reference import schema_rows
+    assert schema_rows(_Documented, "x.") == [("x.size_kw", 1.0, "> 0 [kW]: the size"),
+                                              ("x.colour", _Colour.red, "`red` or `blue`")]
+    with pytest.raises(ValueError, match=r"_Undocumented.weight_kg has no docstring"):
+        schema_rows(_Undocumented)
+    with pytest.raises(ValueError, match=r"_ChoiceUnnamed.colour's docstring does not name \['red', 'blue'\]"):
+        schema_rows(_ChoiceUnnamed)
 
 
 def test_every_mechanism_parameter_is_documented():

@@ -2,7 +2,6 @@
 from sessions that ended, overstays, and the peers' baselines on real data."""
 
 import dataclasses
-import re
 from typing import ClassVar
 
 import numpy as np
@@ -62,9 +61,6 @@ def test_actual_departure_info_is_the_upper_bound(compose):
     told = run(compose(*over), "unused", write=False).summary
     knows = run(compose(*over, "scenario.departure_info=actual"), "unused", write=False).summary
     assert knows["energy_delivered_kwh"] >= told["energy_delivered_kwh"]
-    message = "scenario.departure_info='noise' is invalid: allowed for scenario source AcnSource"
-    with pytest.raises(Exception, match=re.escape(message)):
-        run(compose(*over, "scenario.departure_info=noise"), "unused", write=False)
 
 
 def test_noise_announcements_are_calibrated_on_acn(compose):

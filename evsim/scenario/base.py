@@ -6,7 +6,6 @@ is one class, named by the scenario config's ``_target_``, with
 - ``Config``: its schema, a dataclass that extends `ScenarioConfig` (the keys every scenario
   has: slots, station, DSO, storage, the EVs' parameters) with the keys the source reads;
 - ``check(cfg)`` (optional): value checks of its own keys, raising `ConfigError`;
-- ``departure_infos``: the values of ``scenario.departure_info`` it supports;
 - ``sessions(cfg, rng, duration_min) -> SourceSessions``: the sessions, drawn from ``rng`` only.
 
 `evsim.scenario.build_scenario` does the rest (departure information, the station, prices,
@@ -32,6 +31,7 @@ from evsim.formulation import DRIVER_PI_C_PER_KWH, MARGINAL_COST_AT_LIMIT_C_PER_
 
 __all__ = [
     "BatteryModel",
+    "DepartureInfo",
     "DsoConfig",
     "EvConfig",
     "EvseConfig",
@@ -65,6 +65,13 @@ class PilotRule(StrEnum):
     steps = "steps"  # only the currents of currents_a, and 0
 
 
+class DepartureInfo(StrEnum):
+    """``scenario.departure_info``: what the market is told of departures (every source)."""
+
+    announced = "announced"  # the drivers' estimates (generated sessions announce their real departure)
+    actual = "actual"  # the real departures: an upper bound
+
+
 class PlugsFull(StrEnum):
     """``scenario.on_plugs_full``: a session that finds every plug taken."""
 
@@ -74,91 +81,144 @@ class PlugsFull(StrEnum):
 
 @dataclass
 class EvConfig:
+    """The sessions' cars and drivers (``scenario.ev.*``)."""
+
     p_max_kw: float = 22.0
+    """> 0 [kW]: each session's charging power limit (its charger's)."""
     p_min_kw: float = 0.0
+    """[kW], at most ``p_max_kw``: each session's least power while plugged in."""
     eta: float = 1.0
+    """(0, 1]: the charging efficiency (kWh stored per kWh drawn)."""
     w: float = 10.0
-    # what a driver loses per kWh not delivered by departure [c/kWh] (evsim.formulation)
+    """> 0 [c/h]: the utility weight of ``w log(1 + p)``."""
     pi_c_per_kwh: float = DRIVER_PI_C_PER_KWH
-    # what a kWh delivered an hour sooner is worth to a driver [c/kWh per h], counted from now:
-    # charge early, in case plans change (0: indifferent, the paper's model; the ACN scenarios: 9)
+    """> 0 [c/kWh]: what a driver loses per kWh not delivered by departure, the market's price cap
+    (the paper's 1000; `evsim.formulation`)."""
     time_preference_c_per_kwh_h: float = 3.0
-    # optional mix of charger powers: p_max drawn from these with these weights
+    """>= 0 [c/kWh per h]: what a kWh delivered an hour sooner is worth to the online planners,
+    counted from now (charge early, in case plans change; 0: indifferent, the paper's model); not
+    in the welfare ([departures.md](departures.md))."""
     p_max_choices_kw: list[float] = field(default_factory=list)
+    """[kW]: a mix of charger powers, each session's drawn from these (``[]``: ``p_max_kw``)."""
     p_max_weights: list[float] = field(default_factory=list)
-    # the battery's charging curve (evsim.battery): ideal (full power until the request is met) or
-    # taper (full power up to taper_soc, then falling linearly to zero at full)
+    """the weights of ``p_max_choices_kw`` (``[]``: equal)."""
     battery: BatteryModel = BatteryModel.ideal
+    """the battery's charging curve (`evsim.battery`): `ideal` (full power until the request is
+    met), `taper` (full power up to ``taper_soc``, then falling linearly to zero at full;
+    [scenarios.md](scenarios.md))."""
     taper_soc: float = 0.8
-    # the sessions' batteries (evsim.battery.battery_of_sessions): capacities drawn from these with
-    # these weights, or without weights the smallest that holds the request at departure_soc; the
-    # state of charge at arrival is what the request brings to departure_soc
+    """(0, 1): where the taper starts."""
     battery_capacity_choices_kwh: list[float] = field(default_factory=lambda: [24.0, 40.0, 60.0, 75.0, 100.0])
+    """[kWh], ``taper``: the sessions' battery capacities, drawn with ``battery_capacity_weights``;
+    without weights each session's is the smallest that holds its request at ``departure_soc``."""
     battery_capacity_weights: list[float] = field(default_factory=list)
+    """the weights of ``battery_capacity_choices_kwh`` (``[]``: the smallest that holds the request)."""
     departure_soc: float = 0.9
-    # the cars' onboard chargers: a draw from these (with these weights) caps each session's power
-    # below its charger's (p_max = min(EVSE, car)); [] : the charger's power alone
+    """(0, 1]: the state of charge the request brings the battery to (it sets the state of charge at
+    arrival)."""
     car_p_max_choices_kw: list[float] = field(default_factory=list)
+    """[kW]: the cars' onboard chargers, a draw from these caps each session's power below its
+    charger's, ``p_max = min(charger, car)`` (``[]``: the charger's alone)."""
     car_p_max_weights: list[float] = field(default_factory=list)
+    """the weights of ``car_p_max_choices_kw`` (``[]``: equal)."""
 
 
 @dataclass
 class EvseConfig:
-    """The chargers' pilot signal: what currents the hardware can set (evsim.world.physics)."""
+    """The chargers' pilot signal: what currents the hardware can set (``scenario.evse.*``,
+    `evsim.world.physics`); the world rounds each setpoint down to it."""
 
-    # continuous: any power up to p_max; deadband: nothing between 0 and min_current_a (J1772's
-    # 6 A); steps: only the currents of currents_a (and 0)
     pilot: PilotRule = PilotRule.continuous
-    voltage_v: float = 230.0  # P [kW] = voltage_v * I / 1000 (three-phase: give 3 x 230)
+    """`continuous` (any power up to ``p_max``), `deadband` (nothing between 0 and
+    ``min_current_a``, J1772's 6 A), `steps` (only the currents of ``currents_a``, and 0)."""
+    voltage_v: float = 230.0
+    """> 0 [V]: ``P [kW] = voltage_v I / 1000`` (three-phase: 3 x 230)."""
     min_current_a: float = 6.0
+    """> 0 [A], ``deadband``: the least current but 0."""
     currents_a: list[float] = field(default_factory=lambda: [8.0, 16.0, 24.0, 32.0])
+    """[A], ``steps``: the currents the charger can set (and 0)."""
 
 
 @dataclass
 class DsoConfig:
-    # null: scaled with the station, so that its marginal cost at the limit is marginal_cost_at_limit
+    """The DSO's cost ``C(g) = a g^2 + b g`` and the station's limits (``scenario.dso.*``)."""
+
     a_c_per_kw2h: float | None = 0.06
+    """>= 0 [c/(kW^2 h)]: ``a``; null: set so that the marginal cost at the station limit,
+    ``2 a p_l_max + b``, is ``marginal_cost_at_limit_c_per_kwh`` (a station of any size as
+    congested at its limit as the paper's)."""
     b_c_per_kwh: float = 0.9
-    marginal_cost_at_limit_c_per_kwh: float = MARGINAL_COST_AT_LIMIT_C_PER_KWH  # the paper's: 2 * 0.06 * 100 + 0.9
-    # real-time energy price for b_tau: null, a CSV path, or "nl_day_ahead_2023" (bundled)
+    """[c/kWh]: ``b``, the energy price (replaced by ``price_series`` where one is given)."""
+    marginal_cost_at_limit_c_per_kwh: float = MARGINAL_COST_AT_LIMIT_C_PER_KWH
+    """> ``b_c_per_kwh`` [c/kWh], with ``a_c_per_kw2h: null``: the DSO's marginal cost at the
+    station limit (the paper's: 2 x 0.06 x 100 + 0.9)."""
     price_series: str | None = None
+    """a real-time price for ``b``: `nl_day_ahead_2023` (bundled) or a CSV (``utc_start``,
+    ``eur_per_mwh``); null: the constant ``b_c_per_kwh``."""
     price_date: str | None = None
+    """YYYY-MM-DD: the day of ``price_series`` the run starts on (needed with a price series)."""
     price_tz: str = "Europe/Amsterdam"
+    """an IANA time zone: the price series' local time."""
     price_scale: float = 1.0
+    """``b_tau = price_scale * price + price_offset_c_per_kwh``."""
     price_offset_c_per_kwh: float = 0.0
+    """[c/kWh]: added to the scaled price series."""
     p_l_min_kw: float = 0.0
+    """[kW]: the station's least load."""
     p_l_max_kw: float | None = 100.0
+    """> 0 [kW]: the station limit (null: ``p_l_max_kw_per_session`` times the sessions)."""
     p_l_max_kw_per_session: float | None = None
+    """> 0 [kW]: if set, the station limit is this times the number of sessions."""
     allow_export: bool = False
+    """false: the grid's load ``g = P_l - P_s >= 0`` (the storage does not sell to the grid)."""
 
 
 @dataclass
 class StorageConfig:
+    """The station's storage unit (``scenario.storage.*``)."""
+
     enabled: bool = True
+    """false: no storage unit."""
     capacity_kwh: float = 200.0
+    """> 0 [kWh]."""
     x0_kwh: float = 100.0
+    """[kWh], in [0, ``capacity_kwh``]: the energy stored at the start."""
     x_ref_kwh: float = 100.0
+    """[kWh], in [0, ``capacity_kwh``]: the level the storage is held towards."""
     p_min_kw: float = -100.0
+    """<= 0 [kW]: the largest charging power (negative)."""
     p_max_kw: float = 100.0
+    """>= 0 [kW]: the largest discharging power (> 0 discharges)."""
     delta: float = 1.0
-    rho: float = 4.0  # [c/(kWh^2 h)]; the paper's 1 per 15-min slot
+    """(0, 1]: the storage's efficiency."""
+    rho: float = 4.0
+    """>= 0 [c/(kWh^2 h)]: the weight of ``(x - x_ref)^2`` (the paper's 1 per 15-min slot)."""
 
 
 @dataclass
 class ScenarioConfig:
     """The keys every scenario has, whatever its source."""
 
-    _target_: str = "???"  # the scenario source: a ScenarioSource class
+    _target_: str = "???"
+    """the scenario source, a class (`evsim.scenario.synthetic.PaperSource`, `...ElaadSource`,
+    `evsim.scenario.traces.AcnSource`, `...TraceSource`, or one of your own:
+    [scenarios.md](scenarios.md))."""
     name: str = "scenario"
+    """the run's label."""
     dt_h: float = 0.25
+    """> 0 [h], a whole number of minutes: the slot length."""
     duration_h: float = 12.0
+    """> 0 [h], a whole number of slots: the run's length."""
     start_hour: float = 7.0
+    """[h]: the clock time of the first slot (prices, an ACN day's window)."""
     n_plugs: int | None = None
-    on_plugs_full: PlugsFull = PlugsFull.reject  # a session that finds every plug taken leaves, or queues
-    # what the market is told of departures: announced (the drivers' estimates; generated
-    # sessions announce their real departure), actual (the real departures: an upper bound), noise
-    # (generated sessions: announcements off by the ACN-Data sessions' own overruns)
-    departure_info: str = "announced"
+    """>= 1: the plugs at the site; null: one per session (ACN: the site's real number)."""
+    on_plugs_full: PlugsFull = PlugsFull.reject
+    """a session that finds every plug taken: `reject` (leaves) or `queue` (waits for a plug until
+    its departure)."""
+    departure_info: DepartureInfo = DepartureInfo.announced
+    """what the market is told of departures: `announced` (the drivers' estimates), `actual` (the
+    real departures: an upper bound) ([departures.md](departures.md))."""
     ev: EvConfig = field(default_factory=EvConfig)
     evse: EvseConfig = field(default_factory=EvseConfig)
     dso: DsoConfig = field(default_factory=DsoConfig)
@@ -185,10 +245,9 @@ class SourceSessions:
 
 
 class ScenarioSource:
-    """Base of the scenario sources (subclassing it is optional: the four members are the contract)."""
+    """Base of the scenario sources (subclassing it is optional: the three members are the contract)."""
 
     Config: type = ScenarioConfig
-    departure_infos: tuple[str, ...] = ("announced", "actual")
 
     @classmethod
     def check(cls, cfg) -> None:
@@ -209,10 +268,9 @@ def check_timezone(key: str, value) -> None:
 
 
 class Source(Protocol):
-    """What `source_class` returns: the four members of the contract (module docstring)."""
+    """What `source_class` returns: the three members of the contract (module docstring)."""
 
     Config: type[ScenarioConfig]
-    departure_infos: tuple[str, ...]
 
     @classmethod
     def check(cls, cfg) -> None: ...

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,8 @@ from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions
 __all__ = [
     "ElaadScenarioConfig",
     "ElaadSource",
+    "GeneratedDepartureInfo",
+    "GeneratedScenarioConfig",
     "PaperScenarioConfig",
     "PaperSource",
     "draw_choices",
@@ -30,7 +33,15 @@ __all__ = [
     "paper_sessions",
 ]
 
-GENERATED_DEPARTURE_INFOS = ("announced", "actual", "noise")
+
+
+class GeneratedDepartureInfo(StrEnum):
+    """``scenario.departure_info`` of a generated scenario: `evsim.scenario.base.DepartureInfo` and
+    ``noise``."""
+
+    announced = "announced"  # generated sessions announce their real departure
+    actual = "actual"
+    noise = "noise"  # announcements off by the ACN-Data sessions' own overruns
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 
@@ -133,20 +144,33 @@ def _frame(arrival, departure, announced, energy, p_max) -> pd.DataFrame:
 
 
 @dataclass
-class PaperScenarioConfig(ScenarioConfig):
+class GeneratedScenarioConfig(ScenarioConfig):
+    """The keys of a generated scenario."""
+
+    # the generated sources allow one more value than every source's DepartureInfo
+    departure_info: GeneratedDepartureInfo = GeneratedDepartureInfo.announced  # type: ignore[assignment]
+    """`announced` (each session announces its real departure), `actual` (the same), or `noise` (the
+    announcements off by the ACN-Data sessions' own overruns) ([departures.md](departures.md))."""
+    n_sessions: int = 20
+    """>= 1: the sessions of the run."""
+
+
+@dataclass
+class PaperScenarioConfig(GeneratedScenarioConfig):
     _target_: str = "evsim.scenario.synthetic.PaperSource"
     name: str = "paper"
-    n_sessions: int = 20
     arrival_window_h: list[float] = field(default_factory=lambda: [0.0, 6.0])
+    """[low, high] h from the start, ending by ``duration_h``: the arrivals, uniform."""
     dwell_h: list[float] = field(default_factory=lambda: [2.0, 6.0])
+    """[low, high] h: the stays, uniform."""
     energy_kwh: list[float] = field(default_factory=lambda: [10.0, 30.0])
+    """[low, high] kWh: the requests, uniform."""
 
 
 class _GeneratedSource(ScenarioSource):
     """A source that draws ``n_sessions`` sessions with a generator ``generate(cfg, rng)``;
     generated sessions announce their real departure unless ``departure_info=noise``."""
 
-    departure_infos = GENERATED_DEPARTURE_INFOS
     # the generator (cfg, rng) -> sessions frame, set by each source
     generate: Callable[[Any, np.random.Generator], pd.DataFrame]
 
@@ -180,11 +204,13 @@ class PaperSource(_GeneratedSource):
 
 
 @dataclass
-class ElaadScenarioConfig(ScenarioConfig):
+class ElaadScenarioConfig(GeneratedScenarioConfig):
     _target_: str = "evsim.scenario.synthetic.ElaadSource"
     name: str = "workplace_day"
     n_sessions: int = 200
-    profile: str = "workplace"  # workplace, public, private
+    profile: str = "workplace"
+    """the ElaadNL statistics' profile: `workplace`, `public` or `private` (the columns of the
+    bundled tables)."""
 
 
 class ElaadSource(_GeneratedSource):

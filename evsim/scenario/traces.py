@@ -7,15 +7,22 @@ kept and counted in ``treatments`` (reported in the run's summary), never repair
 
 from __future__ import annotations
 
-import bisect
 import functools
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from evsim.errors import ConfigError, DataError, invalid
+from evsim.scenario.announcements import (
+    DepartureKey,
+    announced_stays_min,
+    claimed_sessions,
+    departure_keys,
+    driver_codes,
+)
 from evsim.scenario.base import ScenarioConfig, ScenarioSource, SourceSessions, check_timezone
 from evsim.scenario.columns import check_order, floats, minutes, read_csv, require, times
 from evsim.scenario.synthetic import draw_p_max
@@ -23,15 +30,13 @@ from evsim.scenario.synthetic import draw_p_max
 __all__ = [
     "ACN_BUNDLED",
     "ACN_COLUMNS",
-    "DEPARTURE_KEYS",
     "TRACE_COLUMNS",
+    "AcnRequest",
     "AcnScenarioConfig",
     "AcnSource",
     "TraceScenarioConfig",
     "TraceSource",
     "acn_overruns_min",
-    "announced_stays_min",
-    "departure_keys",
     "load_acn",
     "load_trace",
 ]
@@ -43,77 +48,6 @@ ACN_BUNDLED = {
 }
 ACN_COLUMNS = ("arrival", "departure", "requested_energy (kWh)", "estimated_departure", "station_id")
 TRACE_COLUMNS = ("arrival", "departure", "energy_kwh")  # optional columns: load_trace
-ACN_USER_COLUMNS = ("userID", "user_id")  # ACN-Data's API names the driver of a claimed session userID
-DEPARTURE_KEYS = ("auto", "user", "announced_stay", "none")  # scenario.departure_key
-
-
-def _claimed(df: pd.DataFrame) -> np.ndarray:
-    """Which sessions a driver claimed in the app (entered a request and a departure); a file
-    without the column: all."""
-    if "claimed" not in df.columns:
-        return np.ones(len(df), dtype=bool)
-    return (df["claimed"].astype(str).str.strip().str.lower() == "true").to_numpy()
-
-
-def announced_stays_min(arrival: pd.Series, estimate: pd.Series, claimed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each session's announced stay [min] and which sessions announced none of their own.
-
-    A driver who claimed the session announced ``estimated_departure - arrival`` (where that is
-    after the arrival). The others announced nothing: in ACN-Data their request columns,
-    ``estimated_departure`` with them, are filled from what happened (the real departure), so
-    their estimate is never read. Such a session is planned on the median announced stay of
-    the sessions with an announcement that arrived before it (known at its arrival: nothing
-    from its future), or on one minute where none did (it is then re-estimated as an overstay).
-    """
-    stay = (estimate - arrival).dt.total_seconds().to_numpy() / 60.0
-    own = np.asarray(claimed, dtype=bool) & (stay > 0)
-    out = np.where(own, stay, np.nan)
-    order = np.argsort(arrival.to_numpy(), kind="stable")
-    seen: list[float] = []  # the announced stays so far, sorted
-    for i in order:
-        if own[i]:
-            bisect.insort(seen, stay[i])
-            continue
-        m = len(seen)
-        out[i] = 1.0 if m == 0 else (seen[m // 2] if m % 2 else 0.5 * (seen[m // 2 - 1] + seen[m // 2]))
-    return out, ~own
-
-
-def _drivers(values: pd.Series) -> np.ndarray:
-    """A driver column as integers (in order of first appearance), -1 where it is empty."""
-    raw = values.astype(str).str.strip()
-    known = ~raw.str.lower().isin(["", "none", "null", "nan"])
-    codes, _ = pd.factorize(raw.where(known), use_na_sentinel=True)
-    return codes.astype(np.int64)
-
-
-def departure_keys(df: pd.DataFrame, own: np.ndarray, stay_min: np.ndarray, key: str, path: Path) -> np.ndarray:
-    """Whose session each row of an ACN-Data export is, for the departure model's per-driver
-    histories (`evsim.departures`; -1: unknown), by ``scenario.departure_key``:
-
-    - ``user``: the driver named by the file's ``userID`` (or ``user_id``) column, as ACN-Data's
-      API gives it for claimed sessions;
-    - ``announced_stay``: a session that announced a departure of its own is keyed by its
-      announced stay to the minute. The bundled files name no driver, but announcements repeat:
-      at JPL a stay of 574 min was announced 76 times in the four months, about once a working
-      day, as a driver's saved setting would be; on the file's sessions after 2019-06-15 with
-      three earlier ones of the same stay (83 % of them), the median overrun of those earlier
-      ones predicts theirs with a correlation of 0.51 and misses by 108 min on average, the
-      announced-stay bins' by 121;
-    - ``auto``: ``user`` where the file has the column, else ``announced_stay``; ``none``: no
-      per-driver history.
-    """
-    col = next((c for c in ACN_USER_COLUMNS if c in df.columns), None)
-    if key == "auto":
-        key = "user" if col is not None else "announced_stay"
-    if key == "none":
-        return np.full(len(df), -1, dtype=np.int64)
-    if key == "user":
-        if col is None:
-            raise DataError(f"{path}: scenario.departure_key='user' needs a column {' or '.join(ACN_USER_COLUMNS)}; "
-                            f"found {list(df.columns)}")
-        return _drivers(df[col])
-    return np.where(own, np.rint(np.nan_to_num(stay_min)), -1).astype(np.int64)
 
 
 def _energies(df: pd.DataFrame, request: str, path: Path) -> dict[str, np.ndarray]:
@@ -178,7 +112,7 @@ def load_acn(path: str | Path, date: str, start_hour: float, tz: str, duration_m
     check_order(arrival.to_numpy(), departure.to_numpy(), path, "departure")
     start, sub = _run_window(arrival, date, start_hour, tz, duration_min, path)
     n_plugs = int(df["station_id"].nunique())
-    claimed = _claimed(df)
+    claimed = claimed_sessions(df)
     stay_min, none = announced_stays_min(arrival, estimate, claimed)
     driver = departure_keys(df, ~none, stay_min, departure_key, path)
     arr_min = minutes(arrival.iloc[sub], start)
@@ -223,7 +157,7 @@ def acn_overruns_min() -> np.ndarray:
         df = read_csv(Path(path))
         arrival, departure, estimate = (times(df, c, Path(path))
                                         for c in ("arrival", "departure", "estimated_departure"))
-        ok = (estimate > arrival).to_numpy() & _claimed(df)
+        ok = (estimate > arrival).to_numpy() & claimed_sessions(df)
         parts.append((departure[ok] - estimate[ok]).dt.total_seconds().to_numpy() / 60.0)
     out = np.concatenate(parts)
     out.setflags(write=False)
@@ -243,7 +177,7 @@ def _optional(df: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
     if "station_id" in df.columns:
         out["station_id"] = df["station_id"].astype(str).to_numpy()
     if "driver_id" in df.columns:
-        out["driver"] = _drivers(df["driver_id"])
+        out["driver"] = driver_codes(df["driver_id"])
     return out
 
 
@@ -303,16 +237,32 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
     return sessions, start
 
 
+class AcnRequest(StrEnum):
+    """``scenario.request`` (`AcnScenarioConfig`): what energy an ACN session takes."""
+
+    claimed = "claimed"
+    delivered = "delivered"
+
+
 @dataclass
 class AcnScenarioConfig(ScenarioConfig):
     _target_: str = "evsim.scenario.traces.AcnSource"
     name: str = "acn_caltech"
-    path: str | None = None  # null: the bundled file of acn_caltech / acn_jpl
-    date: str | None = None  # the first local day, YYYY-MM-DD
+    path: str | None = None
+    """an ACN-Data CSV (null: the bundled file of `acn_caltech` / `acn_jpl`)."""
+    date: str | None = None
+    """YYYY-MM-DD: the first local day of the run (needed)."""
     n_days: int = 1
+    """>= 1: the days of the run (``duration_h`` = 24 ``n_days``)."""
     timezone: str = "US/Pacific"
-    request: str = "claimed"  # what a session takes: claimed (the driver's request) or delivered (what it took)
-    departure_key: str = "auto"  # whose session: auto, user (userID column), announced_stay, none
+    """an IANA time zone: the site's."""
+    request: AcnRequest = AcnRequest.claimed
+    """what each session takes: `claimed` (its driver's request) or `delivered` (what it really
+    took; the market is still told the driver's request unless ``information=actual_requests``)."""
+    departure_key: DepartureKey = DepartureKey.auto
+    """whose session each is, for the departure model's per-driver histories: `auto` (the file's
+    ``userID`` column, else a claimed session's announced stay to the minute), `user`,
+    `announced_stay`, `none` ([departures.md](departures.md))."""
 
 
 class AcnSource(ScenarioSource):
@@ -327,10 +277,6 @@ class AcnSource(ScenarioSource):
             raise invalid("scenario.date", cfg.date, "an ACN scenario needs a date (YYYY-MM-DD)")
         if cfg.n_days < 1:
             raise invalid("scenario.n_days", cfg.n_days, "must be >= 1")
-        if cfg.request not in ("claimed", "delivered"):
-            raise invalid("scenario.request", cfg.request, "allowed: claimed, delivered")
-        if cfg.departure_key not in DEPARTURE_KEYS:
-            raise invalid("scenario.departure_key", cfg.departure_key, "allowed: " + ", ".join(DEPARTURE_KEYS))
         check_timezone("scenario.timezone", cfg.timezone)
 
     def sessions(self, cfg, rng: np.random.Generator, duration_min: int) -> SourceSessions:
@@ -355,9 +301,12 @@ class AcnSource(ScenarioSource):
 class TraceScenarioConfig(ScenarioConfig):
     _target_: str = "evsim.scenario.traces.TraceSource"
     name: str = "trace"
-    path: str | None = None  # the CSV (TRACE_COLUMNS)
-    date: str | None = None  # with timestamps: the local day the run starts (else the first arrival's)
+    path: str | None = None
+    """the CSV: columns ``arrival``, ``departure``, ``energy_kwh`` ([scenarios.md](scenarios.md))."""
+    date: str | None = None
+    """YYYY-MM-DD, with timestamps: the local day the run starts (null: the first arrival's)."""
     timezone: str = "UTC"
+    """an IANA time zone: the trace's timestamps'."""
 
 
 class TraceSource(ScenarioSource):
