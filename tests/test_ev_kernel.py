@@ -115,7 +115,7 @@ def _value(pb, price: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
 def test_the_search_answers_what_the_model_says_round_after_round(seed):
     """One fleet answering five rounds of prices (warm-started from each answer; a price row per
     EV; the caller's multipliers found at other prices): each answer is `_reference`'s, its
-    objective the model's."""
+    objective (and `EvFleet.value` of its curves) the model's."""
     rng, pb = _problem(seed)
     fleet = EvFleet(pb)
     lam = rng.uniform(-5.0, 200.0, size=pb.horizon)
@@ -133,6 +133,9 @@ def test_the_search_answers_what_the_model_says_round_after_round(seed):
         _check_against_the_model(pb, price, r)
         want = _value(pb, price, r.p_kw, r.u_kwh)
         assert abs(r.value - want) <= 1e-9 * max(1.0, abs(want))
+        # the objective of given curves (the dual's EV part): the same sums, one vector or a row per EV
+        given_prices = price if round_ == 3 else lam
+        assert abs(fleet.value(given_prices, r.p_kw, r.u_kwh) - want) <= 1e-9 * max(1.0, abs(want))
         lam = lam + rng.normal(0.0, 25.0, size=pb.horizon)
 
 

@@ -31,6 +31,16 @@ and a tight station limit:
   without;
 - the first trial step of `newton`, three times the last step kept (at most 1): 137 rounds with
   it, 500 with every search started at the full step.
+
+The flat-price rule's growth by the step taken (``4 min(t, 1)``, not 4x whatever the step): on a
+cold start of 80 EVs with the storage unit, a tight station limit and feeders at 30 % of the
+fleet's power, 124 rounds; 4x the step size stops at 300 rounds unconverged. The two safeguards
+of the method: a line search against the price box with the slope still negative stops there
+(a station whose least load the fleet cannot take: 2 rounds, 61 without); where the Newton arc
+does not descend (the Hessian's active set leaves it ascending after the box cuts it), Armijo's
+search along it returns nothing at its first trial and the projected gradient's arc is taken (a
+cold start with feeders at 20 % of the fleet's power: 8 rounds; without it the loop stops after
+the first, unconverged).
 """
 
 import numpy as np
@@ -39,7 +49,7 @@ import pytest
 from evsim.app import run
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.mechanisms.lagrangian_mpc.newton import flat_steps
-from evsim.testing import random_slot_problem, with_feeders
+from evsim.testing import cold_start_problem, random_slot_problem, with_feeders
 
 
 def _day_slots(*overrides: str):
@@ -121,6 +131,29 @@ def test_the_line_search_halves_the_slope_of_an_end_kept_twice():
 def test_the_first_trial_step_follows_the_last_one_kept():
     d = LagrangianMPC().clear(_tight_storage_slot(1))
     assert d.diagnostics.converged and d.diagnostics.iterations <= 300  # from the full step each time: 500
+
+
+def test_flat_steps_grow_by_the_step_taken_not_by_their_size():
+    pb = with_feeders(cold_start_problem(np.random.default_rng(11), 80, "tight", storage=True),
+                      np.random.default_rng(1011), load_share=0.3)
+    d = LagrangianMPC(max_iter=300).clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # 4x whatever the step: 300, unconverged
+
+
+def test_the_line_search_stops_at_the_price_box():
+    """The DSO must deliver 90 kW at every price, which five EVs cannot take: the prices fall to the
+    box's floor and the slot cannot clear; the search ends there, not after 60 probes."""
+    pb = random_slot_problem(np.random.default_rng(0), 5, 8, storage=False)
+    pb = pb.replace(p_l_max_kw=np.full(8, 100.0), p_l_min_kw=np.full(8, 90.0))
+    d = LagrangianMPC(max_iter=300).clear(pb)
+    assert not d.diagnostics.converged and d.diagnostics.iterations <= 5  # without the stop: 61
+
+
+def test_a_newton_arc_that_does_not_descend_gives_way_to_the_projected_gradient():
+    pb = with_feeders(cold_start_problem(np.random.default_rng(5), 30, "loose", horizon=24),
+                      np.random.default_rng(1005), load_share=0.2)
+    d = LagrangianMPC(max_iter=300).clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 20  # without the retry: 1 round, unconverged
 
 
 def test_flat_steps_grow_by_the_step_taken_and_come_back_by_a_quarter():

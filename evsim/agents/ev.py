@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from evsim.formulation import early_value_rate, unmet_rate, utility_rate
+from evsim.formulation import unmet_rate
 from evsim.market import SlotProblem
 
 if TYPE_CHECKING:
@@ -104,7 +104,6 @@ class EvFleet:
         # the last answer, for the next warm start
         self._nu: np.ndarray | None = None
         self._lam = self._s = self._S = np.zeros(0)
-        self._weights: np.ndarray | None = None  # the entries' weights (when value() needs them)
         self._short = np.zeros(0, dtype=bool)  # who fell short in the last answer
         # the kernel's per-EV constants, as contiguous arrays of fixed types
         f_row = np.ones(idx.size)
@@ -311,17 +310,18 @@ class EvFleet:
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
         """The EVs' summed local objective (rate form) for curves ``p`` and unmet energy ``u``, at
-        prices ``lam`` (one vector, or one row per EV of the problem)."""
-        pb = self.problem
-        early = pb.early_value_c_per_kwh
-        if self._weights is None and (pb.has_partial_slots or early is not None):
-            self._weights = pb.weights  # fixed for the slot: computed once
-        wt = self._weights
-        paid = lam * p if lam.ndim == 2 else lam[None, :] * p
-        v = float(np.sum(utility_rate(pb.w[:, None], p, wt) - paid) - self._pi_rate * np.sum(self._uw * u))
-        if early is not None:
-            v += float(np.sum(early_value_rate(early, pb.eta, p, wt)))
-        return v
+        prices ``lam`` (one vector, or one row per EV of the problem): the kernel's sums
+        (`evsim.agents.ev_kernel.values`, as `respond` with ``value`` gives them) and the unmet
+        energy's term."""
+        from evsim.agents.ev_kernel import values
+        unmet = self._pi_rate * float(np.sum(self._uw * u))
+        if not self._idx.size:
+            return -unmet
+        lam = np.asarray(lam, dtype=np.float64)
+        rows = lam.ndim == 2
+        prices = np.ascontiguousarray(lam[self._idx] if rows else lam[None, :])
+        own = np.ascontiguousarray(np.asarray(p, dtype=np.float64)[self._idx])
+        return float(values(prices, rows, *self._kernel_args[:5], own).sum()) - unmet
 
     def _roots(self, lam, start, value: bool):
         """Safeguarded Newton on ``E(nu) = e`` for every active EV (`evsim.agents.ev_kernel.roots`;

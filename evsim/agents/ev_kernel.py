@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["roots", "subtract_rank_one"]
+__all__ = ["roots", "subtract_rank_one", "values"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
@@ -133,19 +133,38 @@ def _root(L, n_w, wi, c_i, e_i, g1, lo1_i, hi1_i, tol_i, lo, hi, nu, guess, f_hi
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _curve(L, n_w, nu, wi, lo1_i, hi1_i, f_i, p_i, s_i, want_value):
-    """One EV's curve ``p`` and sensitivities ``s`` at ``nu`` into its rows; returns its local
-    objective (with ``want_value``, else 0): ``f L p = lambda p - f eta v p``, L the effective price."""
-    value = 0.0
+def _curve(L, n_w, nu, wi, lo1_i, hi1_i, p_i, s_i):
+    """One EV's curve ``p`` and sensitivities ``s`` at ``nu`` into its rows."""
     for t in range(n_w):
         r = wi / max(L[t] + nu, _TINY)
         rc = min(max(r, lo1_i), hi1_i)
         p_i[t] = rc - 1.0
         s_i[t] = r * r / wi if rc == r else 0.0
-        if want_value:
-            ft = f_i if t == n_w - 1 else 1.0
-            value += ft * (wi * np.log1p(rc - 1.0) - L[t] * (rc - 1.0))
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _objective(L, n_w, wi, f_i, p_i):
+    """One EV's local objective without its unmet energy's term over its effective prices ``L``,
+    ``sum_tau f (w log(1 + p) - L p) = sum_tau f w log(1 + p) - lambda p + eta v f p``."""
+    value = 0.0
+    for t in range(n_w):
+        ft = f_i if t == n_w - 1 else 1.0
+        value += ft * (wi * np.log1p(p_i[t]) - L[t] * p_i[t])
     return value
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def values(lam, row_prices, early, has_early, win, part_f, w, p):
+    """Each EV's local objective (`_objective`) for its curve ``p`` at the prices ``lam`` (one row,
+    or with ``row_prices`` one per EV): the sums `roots` returns with ``want_value``."""
+    k = w.size
+    out = np.zeros(k)
+    L = np.empty(lam.shape[1])
+    for i in range(k):
+        n_w = win[i]
+        _effective_prices(lam, i, row_prices, early, has_early, n_w, part_f[i], L)
+        out[i] = _objective(L, n_w, w[i], part_f[i], p[i])
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -178,7 +197,9 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
-        out_v[i] = _curve(L, n_w, nu, wi, lo1_i, hi1_i, f_i, p[i], s[i], want_value)
+        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p[i], s[i])
+        if want_value:
+            out_v[i] = _objective(L, n_w, wi, f_i, p[i])
         passes = max(passes, it)
     return out_nu, out_u, p, s, out_S, passes, out_v
 

@@ -143,10 +143,11 @@ def _active_direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray,
     """The Newton direction with Bertsekas's active set: prices that the step would push
     through their bound while their gradient points there too (a node whose slack says its
     price should fall to 0) go to the bound instead, and the others' step is solved again
-    without them, so that the projected arc descends; a projected gradient step if it still
-    does not. ``secant_c_per_kwh``: the curvature of the EVs' entries at a power limit from
-    their secants over that many c/kWh either side (`evsim.agents.ev.EvFleet.secant_response`);
-    0: the derivatives."""
+    without them, so that the projected arc descends (where it still does not, `_armijo` finds
+    so at its first trial and `projected_newton` takes the projected gradient's arc).
+    ``secant_c_per_kwh``: the curvature of the EVs' entries at a power limit from their secants
+    over that many c/kWh either side (`evsim.agents.ev.EvFleet.secant_response`); 0: the
+    derivatives."""
     y, g = loop.lam, loop.r
     to_bound = np.zeros(y.size, dtype=bool)
     parts = hessian_parts(loop, secant_c_per_kwh)  # one Hessian for the re-solves
@@ -156,6 +157,4 @@ def _active_direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray,
         if not cross.any():
             break
         to_bound |= cross
-    if not (float(g @ d) < 0 and float(g @ (np.clip(y + d, lo, hi) - y)) < 0):
-        d = np.clip(y - alpha * g, lo, hi) - y
     return d, flat
