@@ -6,8 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+from evsim.mechanisms.lagrangian_mpc.newton import SUFFICIENT_DECREASE, backtrack
 
 __all__ = ["fixed_step", "spg"]
+
+_BB_STEP_MIN, _BB_STEP_MAX = 1e-10, 1e10  # the Barzilai-Borwein step's bounds [(c/kWh)/kW]
 
 
 def fixed_step(loop: PriceLoop, step_size: float) -> None:
@@ -22,8 +25,6 @@ def spg(loop: PriceLoop, alpha: float | None, bb_memory: int) -> float:
     step ``alpha`` (None: ``2a``); returns the last BB step (the mechanism carries it to the
     next slot)."""
     problem, floor = loop.problem, loop.floor_v
-    gamma = 1e-4
-    a_min, a_max = 1e-10, 1e10
     alpha = alpha if alpha is not None else 2.0 * problem.a_c_per_kw2h
     history = [loop.D]
     while not loop.converged and loop.evals < loop.max_iter:
@@ -37,16 +38,14 @@ def spg(loop: PriceLoop, alpha: float | None, bb_memory: int) -> float:
         while True:
             trial = lam + t * d
             f_t, o_t, r_t, D_t = loop.probe(trial)
-            if D_t <= f_ref + gamma * t * gd or loop.evals >= loop.max_iter or loop.residuals[-1] <= loop.tol_kw:
+            if (D_t <= f_ref + SUFFICIENT_DECREASE * t * gd or loop.evals >= loop.max_iter
+                    or loop.residuals[-1] <= loop.tol_kw):
                 break
-            # safeguarded quadratic interpolation of the step
-            denom = 2.0 * (D_t - D - t * gd)
-            t_new = -gd * t * t / denom if denom > 0 else 0.5 * t
-            t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+            t = backtrack(t, t * gd, D_t, D)
         s = trial - lam
         y = r_t - r
         sy = float(s @ y)
-        alpha = float(np.clip(float(s @ s) / sy, a_min, a_max)) if sy > 0 else a_max
+        alpha = float(np.clip(float(s @ s) / sy, _BB_STEP_MIN, _BB_STEP_MAX)) if sy > 0 else _BB_STEP_MAX
         loop.accept(trial, f_t, o_t, r_t, D_t, record=False)
         history.append(loop.D)
     return alpha

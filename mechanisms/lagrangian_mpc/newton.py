@@ -12,8 +12,8 @@ from evsim.market import SlotProblem
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 
-__all__ = ["FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "damping", "flat_steps", "line_search", "model_direction", "newton",
-           "newton_direction", "plain_direction", "price_box"]
+__all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "backtrack", "damping", "flat_steps",
+           "line_search", "model_direction", "newton", "newton_direction", "plain_direction", "price_box"]
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
@@ -25,6 +25,27 @@ _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
 ILLINOIS_SHRINK = 0.5
 # a search's first trial step: this times the last step kept, at most the full step
 FIRST_STEP_GROWTH = 3.0
+# the line search: at most this many evaluations; before the bracket has an upper end each
+# trial goes this much further than the last
+_LINE_TRIALS, _BRACKET_GROWTH = 60, 4.0
+# a step the search kept below this share of the full one was cut back (`damping`, the secants)
+CUT_BACK = 0.5
+# the Levenberg-Marquardt damping, relative to the largest curvature: its first value, its bounds,
+# and after a step: grown by this over the step (one cut back), shrunk by these (a full step; one
+# stretched beyond _STRETCHED)
+MU_REL_START, _MU_REL_MIN, _MU_REL_MAX = 1e-8, 1e-12, 1.0
+_DAMPING_UP, _DAMPING_DOWN, _DAMPING_DOWN_STRETCHED, _STRETCHED = 10.0, 0.1, 1e-3, 2.0
+_T_MIN = 1e-3  # the least step `damping` divides by
+# the prices with no curvature (`flat_steps`): their gradient step goes this many times as far as
+# the step taken while their imbalance keeps its sign, comes back by this after an overshoot, and
+# is at least _ALPHA_MIN
+_FLAT_GROWTH, _FLAT_BACK, _ALPHA_MIN = 4.0, 0.25, 1e-12
+# a slot is flat where its curvature is at most this share of the largest one; where the Newton
+# system is singular each slot's step divides by its curvature, at least _CURVATURE_MIN of it
+_FLAT_CURVATURE, _CURVATURE_MIN = 1e-9, 1e-12
+# Armijo's sufficient decrease (a share of the first-order prediction) and the interpolated
+# step's bounds (shares of the last trial step) in `backtrack`
+SUFFICIENT_DECREASE, _BACKTRACK_MIN, _BACKTRACK_MAX = 1e-4, 0.1, 0.5
 
 
 def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
@@ -63,7 +84,7 @@ def newton(loop: PriceLoop) -> None:
     """
     problem = loop.problem
     lo, hi = price_box(problem, loop.floor)
-    mu_rel = 1e-8  # Levenberg-Marquardt damping, relative to the largest curvature
+    mu_rel = MU_REL_START  # Levenberg-Marquardt damping, relative to the largest curvature
     t_first = 1.0  # first trial step (FIRST_STEP_GROWTH)
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
     stalled = False
@@ -139,7 +160,7 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
     if to_bound is not None:
         held = held | to_bound
-    flat = (diag <= 1e-9 * scale) & ~held
+    flat = (diag <= _FLAT_CURVATURE * scale) & ~held
     curved = ~flat & ~held
     d = np.zeros(lam.size)
     rhs = r
@@ -158,7 +179,7 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
         try:
             d[idx] = -np.linalg.solve(sub, rhs[idx])
         except np.linalg.LinAlgError:
-            d[idx] = -rhs[idx] / np.maximum(diag[idx], 1e-12 * scale)
+            d[idx] = -rhs[idx] / np.maximum(diag[idx], _CURVATURE_MIN * scale)
     d[flat] = -alpha[flat] * r[flat]
     if problem.storage is None:
         # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
@@ -181,7 +202,7 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
     s_hi = 0.0
     best: tuple = ()
     side = 0  # the end the last evaluation moved (-1 low, +1 high)
-    for _ in range(60):
+    for _ in range(_LINE_TRIALS):
         trial = np.clip(lam + t * d, lo, hi)
         f_t, o_t, r_t, D_t = loop.probe(trial)
         slope = float(r_t @ d)
@@ -204,7 +225,7 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
                 s_lo *= ILLINOIS_SHRINK
             side = 1
         if t_hi is None:
-            t *= 4.0
+            t *= _BRACKET_GROWTH
         else:  # regula falsi on the monotone phi'
             t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
             if not (t_lo < t < t_hi):
@@ -218,14 +239,23 @@ def flat_steps(alpha: np.ndarray, flat: np.ndarray, same: np.ndarray, t: float, 
     kept its sign (``same``) is still short of the next kink and goes 4x as far as the step it
     took, ``4 min(t, 1) alpha``; one that overshot comes back with a quarter; each kept in
     ``[1e-12, hi - lo]``."""
-    grow = 4.0 * min(t, 1.0)
-    return np.clip(np.where(flat & same, alpha * grow, np.where(flat, alpha * 0.25, alpha)), 1e-12, hi - lo)
+    grow = _FLAT_GROWTH * min(t, 1.0)
+    return np.clip(np.where(flat & same, alpha * grow, np.where(flat, alpha * _FLAT_BACK, alpha)), _ALPHA_MIN, hi - lo)
 
 
 def damping(mu_rel: float, t: float) -> float:
     """The next Levenberg-Marquardt damping from the step the line search kept: long steps that
     had to be cut back mean the local model is poor (kinks ahead), full steps that it is good,
     and steps that had to be stretched that it is too damped."""
-    if t < 0.5:
-        return min(mu_rel * 10.0 / max(t, 1e-3), 1.0)
-    return max(mu_rel * (0.1 if t <= 2.0 else 1e-3), 1e-12)
+    if t < CUT_BACK:
+        return min(mu_rel * _DAMPING_UP / max(t, _T_MIN), _MU_REL_MAX)
+    return max(mu_rel * (_DAMPING_DOWN if t <= _STRETCHED else _DAMPING_DOWN_STRETCHED), _MU_REL_MIN)
+
+
+def backtrack(t: float, pred: float, D_t: float, D: float) -> float:
+    """Armijo's next trial step after ``t`` failed: the minimiser of the quadratic through the
+    dual ``D`` at 0, its first-order change ``pred`` over the step (a descent: < 0) and ``D_t`` at
+    ``t``, kept within [0.1, 0.5] of ``t`` (half of ``t`` where the quadratic has no minimum)."""
+    denom = 2.0 * (D_t - D - pred)
+    t_new = -pred * t / denom if denom > 0 else _BACKTRACK_MAX * t
+    return float(np.clip(t_new, _BACKTRACK_MIN * t, _BACKTRACK_MAX * t))

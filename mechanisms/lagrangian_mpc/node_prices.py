@@ -18,7 +18,11 @@ import numpy as np
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.mechanisms.lagrangian_mpc.newton import (
+    CUT_BACK,
     FIRST_STEP_GROWTH,
+    MU_REL_START,
+    SUFFICIENT_DECREASE,
+    backtrack,
     damping,
     flat_steps,
     line_search,
@@ -28,6 +32,7 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
 
 __all__ = ["projected_newton"]
 
+_ARMIJO_TRIALS = 40  # evaluations along one arc at most (`_armijo`)
 _DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding (`_armijo`)
 # the EVs' secants span half the last step's largest price change, and at least this share of the
 # previous span: one step cut back to almost nothing does not bring back the derivative's
@@ -51,7 +56,7 @@ def projected_newton(loop: PriceLoop) -> None:
     problem = loop.problem
     H = problem.horizon
     lo, hi = node_price_box(loop)
-    mu_rel = 1e-8
+    mu_rel = MU_REL_START
     t_first = 1.0
     alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
     secant = False  # a step had to be cut back: from then on the secants at the EVs' power limits
@@ -84,7 +89,7 @@ def projected_newton(loop: PriceLoop) -> None:
             break
         loop.accept(*accepted, record=False)
         half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
-        secant = secant or t < 0.5
+        secant = secant or t < CUT_BACK
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
@@ -111,14 +116,14 @@ def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.ndarray):
-    """Backtracking along the projected arc ``P(y + t d)`` from ``t = 1`` (safeguarded quadratic
-    interpolation) until the dual falls by 1e-4 of its first-order prediction; the accepted
+    """Backtracking along the projected arc ``P(y + t d)`` from ``t = 1`` (`backtrack`) until the
+    dual falls by ``SUFFICIENT_DECREASE`` of its first-order prediction; the accepted
     point (prices and responses) and its step, or None where the arc stops descending."""
     y, g = loop.lam, loop.r
     t = 1.0
     residual = loop.residual(y, g)
     rounding = _DUAL_ROUNDING * max(abs(D), 1.0)
-    for _ in range(40):
+    for _ in range(_ARMIJO_TRIALS):
         trial = np.clip(y + t * d, lo, hi)
         pred = float(g @ (trial - y))  # first-order change of D along the arc
         if not pred < 0:
@@ -129,12 +134,10 @@ def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.nda
         # DSO's answers to nearly the same prices differ by 5e-13 to 1e-11 of D): there the
         # trial is taken if it cuts the largest violation
         unseen = -pred <= rounding and loop.residuals[-1] < residual
-        if (D_t <= D + 1e-4 * pred or unseen or loop.evals >= loop.max_iter
+        if (D_t <= D + SUFFICIENT_DECREASE * pred or unseen or loop.evals >= loop.max_iter
                 or loop.residuals[-1] <= loop.tol_kw):
             return (trial, f_t, o_t, r_t, D_t), t
-        denom = 2.0 * (D_t - D - pred)
-        t_new = -pred * t / denom if denom > 0 else 0.5 * t
-        t = float(np.clip(t_new, 0.1 * t, 0.5 * t))
+        t = backtrack(t, pred, D_t, D)
     return None, t
 
 
