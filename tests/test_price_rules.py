@@ -32,6 +32,11 @@ and a tight station limit:
 - the first trial step of `newton`, three times the last step kept (at most 1): 137 rounds with
   it, 500 with every search started at the full step.
 
+The model step's least damping of the EVs' curvature (`_MODEL_DAMPING`, 1e-6 of the largest):
+the cold-start benchmark's tight families (`benchmarks.cold_start`) take at most 58 rounds with
+it, 69 without (a tight slot of 200 EVs: 40 rounds, 52 without), though their median falls
+without it (29 to 24 rounds).
+
 The flat-price rule's growth by the step taken (``4 min(t, 1)``, not 4x whatever the step): on a
 cold start of 80 EVs with the storage unit, a tight station limit and feeders at 30 % of the
 fleet's power, 124 rounds; 4x the step size stops at 300 rounds unconverged. The two safeguards
@@ -131,6 +136,12 @@ def test_the_line_search_halves_the_slope_of_an_end_kept_twice():
 def test_the_first_trial_step_follows_the_last_one_kept():
     d = LagrangianMPC().clear(_tight_storage_slot(1))
     assert d.diagnostics.converged and d.diagnostics.iterations <= 300  # from the full step each time: 500
+
+
+def test_the_model_steps_least_damping_bounds_a_cold_starts_rounds():
+    """The cold-start benchmark's tight family (`benchmarks.cold_start`): its worst case of 200 EVs."""
+    d = LagrangianMPC().clear(cold_start_problem(np.random.default_rng(2), 200, "tight"))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 46  # damped only as the Newton step: 52
 
 
 def test_flat_steps_grow_by_the_step_taken_not_by_their_size():

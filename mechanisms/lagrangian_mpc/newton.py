@@ -46,6 +46,7 @@ _FLAT_CURVATURE, _CURVATURE_MIN = 1e-9, 1e-12
 # Armijo's sufficient decrease (a share of the first-order prediction) and the interpolated
 # step's bounds (shares of the last trial step) in `backtrack`
 SUFFICIENT_DECREASE, _BACKTRACK_MIN, _BACKTRACK_MAX = 1e-4, 0.1, 0.5
+_MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`model_direction`)
 
 
 def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
@@ -111,8 +112,8 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
     current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
     of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
-    curvature ``M = sum_i (diag(s_i / f_i) - s_i s_i' / S_i)``, damped as the Newton step).
-    The DSO's kinks (the station
+    curvature ``M = sum_i (diag(s_i / f_i) - s_i s_i' / S_i)``, damped as the Newton step,
+    at least ``_MODEL_DAMPING`` of the largest curvature). The DSO's kinks (the station
     limits, and with storage its power and state-of-charge bounds) are where the plain
     Newton step fails: a slot at the station limit has only the EVs' curvature, often
     nearly zero, and the step overshoots by orders of magnitude. The model agrees with the
@@ -127,7 +128,7 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
     M = 0.5 * (M + M.T)
     scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
-    M.flat[::H + 1] += mu_rel * scale
+    M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
     x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
     if x is not None:
         d = x - loop.lam
