@@ -5,6 +5,7 @@ too). Families: loose / tight x storage off / on x fleet sizes (`evsim.testing.c
 Per case: ``lagrangian_mpc``'s price rounds, time and convergence from the flat initial price
 (cold), the same for the next slot warm-started from the cold slot's prices
 (`evsim.testing.next_slot`), and ``centralised``'s time on the cold problem, with the welfare gap.
+Then the rounds of ``make bench``'s random 1,000-EV slot problems from the same cold start.
 """
 
 from __future__ import annotations
@@ -110,6 +111,16 @@ def table(rows: list[dict]) -> list[str]:
     return md
 
 
+def random_rounds(n: int, seeds: int, cold_start: str) -> list[int]:
+    """The rounds of ``make bench``'s slot-clearing problems (`evsim.testing.random_slot_problem`,
+    ``n`` EVs, H = 96, no storage) from a cold start, one per seed."""
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+    from evsim.testing import random_slot_problem
+    return [LagrangianMPC(cold_start=cold_start).clear(random_slot_problem(np.random.default_rng(seed), n, 96,
+                                                                              storage=False)).diagnostics.iterations
+            for seed in range(seeds)]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.cold_start", description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="20,200,1000")
@@ -121,6 +132,8 @@ def main(argv=None) -> int:
     rows = families([int(x) for x in args.sizes.split(",")], args.seeds, cold_start=args.cold_start)
     print("\n".join(table(rows)))
     print(summary(rows))
+    print(f"random 1,000-EV problems (make bench's slot clearing, no storage): rounds "
+          f"{random_rounds(1000, args.seeds, args.cold_start)}")
     return 0
 
 
