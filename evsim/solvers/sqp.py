@@ -166,8 +166,8 @@ class _Structure:
 
 
 # requests below this are set aside (p = 0, the request unmet, at most pi * 1e-6 c per EV): energy
-# rows whose feasible powers are that small stall PIQP's interior point (seen at 1e-11..2e-8 kWh,
-# the rounding left of requests that a slot nearly met)
+# rows whose feasible powers are that small stall PIQP's interior point (the rounding left of
+# requests that a slot nearly met is of that size)
 _NEGLIGIBLE_KWH = 1e-6
 
 

@@ -98,8 +98,7 @@ def newton(loop: PriceLoop) -> None:
         best, t = line_search(loop, d, slope0, t_first, lo, hi)
         loop.accept(*best, record=False)  # the line search recorded its points
         # a model step that moved no price and left the imbalance where it was (the DSO's
-        # clearing solve is only as accurate as its tolerance: seen at a storage's last slot,
-        # 0.014 kW for 7 rounds at 10,000 EVs): the next step is the plain one
+        # clearing solve is only as accurate as its tolerance): the next step is the plain one
         stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
                    and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
         t_first = min(1.0, FIRST_STEP_GROWTH * t)
@@ -133,7 +132,7 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     if x is not None:
         d = x - loop.lam
         # near the optimum the DSO's answer is only as accurate as its solver: a step at
-        # right angles to the imbalance (cosine 1e-5 to 1e-9 seen at 10,000 EVs) is noise
+        # right angles to the imbalance is noise
         if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
             return d, np.zeros(H, dtype=bool)
     return plain_direction(loop, lo, hi, mu_rel, alpha)

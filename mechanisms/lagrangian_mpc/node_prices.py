@@ -131,8 +131,8 @@ def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.nda
         f_t, o_t, r_t, _ = loop.probe(trial)
         D_t = loop.dual(trial, f_t, o_t)
         # a predicted change within D's rounding cannot be checked on D (the EVs' and the
-        # DSO's answers to nearly the same prices differ by 5e-13 to 1e-11 of D): there the
-        # trial is taken if it cuts the largest violation
+        # DSO's answers to nearly the same prices differ in D's last digits): there the trial
+        # is taken if it cuts the largest violation
         unseen = -pred <= rounding and loop.residuals[-1] < residual
         if (D_t <= D + SUFFICIENT_DECREASE * pred or unseen or loop.evals >= loop.max_iter
                 or loop.residuals[-1] <= loop.tol_kw):
