@@ -29,7 +29,13 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = ["DsoAgent", "DsoResponse"]
 
-_MODEL_ITER = 30  # projected Newton steps of `DsoAgent.clearing_prices` without storage
+# `DsoAgent.clearing_prices` without storage, a projected Newton on its model: at most _MODEL_ITER
+# steps, done once the model's gradient on the free prices is within _MODEL_GRAD_TOL of the load's
+# largest entry [kW]; a slot with no curvature of its own gets _MODEL_CURVATURE_MIN of the largest;
+# each step backtracks (halving, at most _MODEL_TRIALS times) until the model falls by
+# _MODEL_DECREASE of its first-order prediction, or that prediction is within _MODEL_ROUNDING of it
+_MODEL_ITER, _MODEL_TRIALS = 30, 40
+_MODEL_GRAD_TOL, _MODEL_CURVATURE_MIN, _MODEL_DECREASE, _MODEL_ROUNDING = 1e-9, 1e-12, 1e-4, 1e-12
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -119,8 +125,8 @@ class DsoAgent:
 
         x = lam.copy()
         m_x, p_l, slope = model(x)
-        tol = 1e-9 * max(1.0, float(np.abs(load).max(initial=0.0)))
-        tiny = 1e-12 * max(float(np.diag(M).max(initial=0.0)), 1.0 / (2.0 * self.problem.a_c_per_kw2h))
+        tol = _MODEL_GRAD_TOL * max(1.0, float(np.abs(load).max(initial=0.0)))
+        tiny = _MODEL_CURVATURE_MIN * max(float(np.diag(M).max(initial=0.0)), 1.0 / (2.0 * self.problem.a_c_per_kw2h))
         for _ in range(_MODEL_ITER):
             grad = p_l - load + M @ (x - lam)
             free = ~(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)))  # not pushed out of the box
@@ -133,14 +139,14 @@ class DsoAgent:
             step = np.zeros_like(x)
             step[idx] = -np.linalg.solve(J, grad if every else grad[idx])
             t, moved = 1.0, False
-            for _ in range(40):
+            for _ in range(_MODEL_TRIALS):
                 trial = np.clip(x + t * step, lo, hi)
                 m_t, p_t, s_t = model(trial)
                 pred = float(grad @ (trial - x))
-                if pred > -1e-12 * max(1.0, abs(m_x)):  # below the model's rounding: take the step
+                if pred > -_MODEL_ROUNDING * max(1.0, abs(m_x)):  # below the model's rounding: take the step
                     moved = pred < 0
                     break
-                if m_t <= m_x + 1e-4 * pred:
+                if m_t <= m_x + _MODEL_DECREASE * pred:
                     moved = m_t < m_x
                     break
                 t *= 0.5

@@ -38,6 +38,13 @@ from evsim.solvers.problem import MethodNotApplicable, SolveOptions, WelfareProb
 __all__ = ["IpmNotApplicable", "solve", "solve_welfare_ipm"]
 
 _FRACTION = 0.995  # fraction-to-boundary factor
+_SPD_RIDGE = 1e-14  # added to the unit diagonal of a scaled SPD matrix before its Cholesky factor
+# the start: each EV's power a share of its range within [_START_LO, _START_HI], its unmet energy
+# _START_UNMET of its request (at least _START_UNMET x _START_KWH kWh) above what that plan leaves
+_START_LO, _START_HI, _START_UNMET, _START_KWH = 0.05, 0.95, 0.1, 1e-3
+# Mehrotra's centring: sigma = (affine gap / gap)^_CENTRING; the barrier target at least
+# _MU_FLOOR of the tolerance
+_CENTRING, _MU_FLOOR = 3, 0.1
 
 
 class IpmNotApplicable(MethodNotApplicable):
@@ -96,7 +103,7 @@ def _spd_factor(A: np.ndarray):
     of magnitude (active rows near the solution), computed on the unit-diagonal scaled matrix."""
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / d[:, None] / d[None, :]
-    As[np.diag_indices(A.shape[0])] += 1e-14
+    As[np.diag_indices(A.shape[0])] += _SPD_RIDGE
     return cho_factor(As), d
 
 
@@ -175,9 +182,9 @@ class _Ipm:
         """Each EV spreads its request; unmet energy and slacks strictly positive."""
         lo, hi, Mk, e, H = self.lo, self.hi, self.Mk, self.e, self.H
         width = hi - lo
-        theta = np.clip(((e - c * pmin * win) / (c * np.maximum(win, 1e-3)))[:, None] / width, 0.05, 0.95)
+        theta = np.clip(((e - c * pmin * win) / (c * np.maximum(win, 1e-3)))[:, None] / width, _START_LO, _START_HI)
         self.p = p = (lo + theta * width) * Mk
-        self.u = u = np.maximum(e - (self.C * p).sum(axis=1), 0.0) + 0.1 * np.maximum(e, 1e-3)
+        self.u = u = np.maximum(e - (self.C * p).sum(axis=1), 0.0) + _START_UNMET * np.maximum(e, _START_KWH)
         self.z2 = z2 = np.zeros(self.nz2)
         z2[:H] = p.sum(axis=0) + self.P_fix
         self.s = np.maximum(self.G @ z2 - self.h, 1.0)
@@ -289,10 +296,10 @@ class _Ipm:
                          + np.sum((dh - a_p * aff[2]) * (zh + a_d * aff[7]))
                          + (u + a_p * aff[3]) @ (zu + a_d * aff[8]) + (s + a_p * aff[5]) @ (zeta + a_d * aff[9]))
                    ) / max(self.n_compl, 1)
-        sigma = min(1.0, max(gap_aff / max(self.gap, 1e-300), 0.0) ** 3)
+        sigma = min(1.0, max(gap_aff / max(self.gap, 1e-300), 0.0) ** _CENTRING)
         # the barrier target stays above a tenth of the tolerance: slacks far below the rounding
         # level of G z2 - h (about 1e-13 kWh on the storage rows) would spoil the dual step
-        mu = max(sigma * self.gap, 0.1 * self.tol)
+        mu = max(sigma * self.gap, _MU_FLOOR * self.tol)
         d = self.direction(mu - aff[2] * aff[6], mu + aff[2] * aff[7], mu - aff[3] * aff[8], mu - aff[5] * aff[9])
         a_p, a_d = self.steps(d)
         d_lam, d_nu, d_p, d_u, d_z2, d_s, d_zl, d_zh, d_zu, d_zeta = d

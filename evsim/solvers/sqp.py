@@ -169,6 +169,10 @@ class _Structure:
 # rows whose feasible powers are that small stall PIQP's interior point (the rounding left of
 # requests that a slot nearly met is of that size)
 _NEGLIGIBLE_KWH = 1e-6
+# the backtracking on the welfare along a step: it stops once the welfare does not fall by more
+# than _ROUNDING of it, or the step is below _LEAST_STEP; a whole step below _CLOSE times the
+# tolerance is solved once more
+_ROUNDING, _LEAST_STEP, _CLOSE = 1e-14, 1e-6, 1e3
 
 
 def solve_welfare_sqp(wp: WelfareProblem, options: SolveOptions | None = None) -> WelfareSolution:
@@ -220,11 +224,11 @@ def _solve(wp: WelfareProblem, options: SolveOptions) -> WelfareSolution:
         while True:  # backtracking on the true (concave) welfare along the feasible segment
             z_t = z + t * d
             f_t = s.objective(z_t)
-            if f_t >= f - 1e-14 * max(1.0, abs(f)) or t < 1e-6:
+            if f_t >= f - _ROUNDING * max(1.0, abs(f)) or t < _LEAST_STEP:
                 break
             t *= 0.5
         z, f = z_t, f_t
-        if t == 1.0 and step <= 1e3 * tol * scale:
+        if t == 1.0 and step <= _CLOSE * tol * scale:
             # the QP's optimum was accepted whole and barely moved: one more solve makes it exact
             continue
     return _solution(s, z, y, result.z_u, it=it, qp=qp, converged=converged)
