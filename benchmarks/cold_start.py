@@ -25,7 +25,7 @@ OUT = Path(__file__).resolve().parent / "results"
 
 def load_compiled_search() -> None:
     """Load the compiled root search (`evsim.agents.ev_kernel`) before anything is timed: numba's
-    import and the cached code take about 0.45 s once per process, which a run pays once (the
+    import and the cached code take 0.5-1.5 s once per process, which a run pays once (the
     full-run rows of ``make bench`` include it) and a slot-clearing row should not."""
     from evsim.agents.ev import EvFleet
     from evsim.testing import random_slot_problem
