@@ -45,16 +45,17 @@ SCENARIO_SCHEMAS = {"paper": PaperScenarioConfig, "elaad": ElaadScenarioConfig, 
 
 
 class SolverFailure(StrEnum):
-    """``market.on_solver_failure``: what the world does when the mechanism fails in a slot."""
+    """``market.on_solver_failure``: what the world does when the mechanism fails in a slot (the
+    values: `MarketConfig.on_solver_failure`'s docstring)."""
 
-    stop = "stop"  # the run stops (what was computed is kept)
-    fallback = "fallback"  # the slot is cleared by the fallback rule and the run goes on
+    stop = "stop"
+    fallback = "fallback"
 
 
 class ProgressMode(StrEnum):
-    """``output.progress``: the progress bar."""
+    """``output.progress``: the progress bar (the values: `OutputConfig.progress`'s docstring)."""
 
-    auto = "auto"  # on a terminal
+    auto = "auto"
     always = "always"
     never = "never"
 

@@ -241,16 +241,12 @@ def _information() -> str:
             if name not in docs:
                 raise ValueError(f"{cls.__qualname__}'s docstring does not document its parameter {name}")
             who = "" if cls is AnnouncedDepartures else f"`{cls.__name__}`: "
-            set_by = {n: node.get(name, _MISSING) for n, node in presets.items()}
-            set_by = {n: v for n, v in set_by.items() if v is not _MISSING and _plain(v) != _plain(p.default)}
             rows.append((f"`information.{name}`", _fmt(p.default),
-                         "; ".join(f"{n}: {_fmt(v)}" for n, v in set_by.items()), who + docs[name]))
-    listing = "\n".join(f"- `information={name}`: {_header(_CONF / 'information' / f'{name}.yaml')}"
-                        for name in presets)
+                         _differing(presets, name, lambda _n, d=p.default: d), who + docs[name]))
     own = f"evsim.information.{InformationModel.__name__}"
     return (f"## `information.*`\n\nWhat the market is told of the plugged-in EVs (`evsim.information`); "
             f"`information._target_` names a model of one's own (`{own}`). The presets "
-            f"(`conf/information/`):\n\n{listing}\n\n"
+            f"(`conf/information/`):\n\n{_listing('information')}\n\n"
             + _table(("key", "default", "in the presets", "meaning"), rows))
 
 
@@ -273,9 +269,8 @@ def _scenario() -> str:
                      _differing(presets, key, lambda name, k=key: defaults[name].get(k, _MISSING)), meaning))
     sources = "\n".join(f"- `{name}`: `{schema.__module__}.{schema.__qualname__}`"
                         for name, schema in SCENARIO_SCHEMAS.items())
-    listing = "\n".join(f"- `scenario={name}`: {_header(_CONF / 'scenario' / f'{name}.yaml')}" for name in presets)
     return ("## `scenario.*`\n\nThe sources and their schemas (the column `sources`: the ones that have a key, "
-            f"where not all do):\n\n{sources}\n\nThe presets (`conf/scenario/`):\n\n{listing}\n\n"
+            f"where not all do):\n\n{sources}\n\nThe presets (`conf/scenario/`):\n\n{_listing('scenario')}\n\n"
             + _table(("key", "sources", "default", "in the presets", "meaning"), rows))
 
 
@@ -285,20 +280,20 @@ def _network() -> str:
     defaults = {k: d for k, d, _ in schema_rows(NetworkConfig)}
     rows = [(f"`network.{k}`", _fmt(d), _differing(presets, k, lambda _n, k=k: defaults[k]), doc)
             for k, d, doc in schema_rows(NetworkConfig)]
-    listing = "\n".join(f"- `network={name}`: {_header(_CONF / 'network' / f'{name}.yaml')}" for name in presets)
     return ("## `network.*`\n\nThe limits below the station ([network.md](network.md)). The presets "
-            f"(`conf/network/`):\n\n{listing}\n\n"
+            f"(`conf/network/`):\n\n{_listing('network')}\n\n"
             + _table(("key", "default", "in the presets", "meaning"), rows))
 
 
-def _listing(group: str, keys_of: str | None = None) -> str:
-    """Each preset of a group and its header; with ``keys_of``, the keys its file sets under that node."""
+def _listing(group: str, choose: str = "{group}={name}", keys_of: str | None = None) -> str:
+    """Each preset of a group as it is chosen (``choose``) with its header; with ``keys_of``, the
+    keys its file sets under that node."""
     lines = []
     for p in sorted((_CONF / group).glob("*.yaml")):
         data = OmegaConf.to_container(OmegaConf.load(p))
         node = data.get(keys_of) if keys_of and isinstance(data, dict) else None
         keys = f" Keys: {', '.join(f'`{keys_of}.{k}`' for k in node)}." if node else ""
-        lines.append(f"- `{p.stem}`: {_header(p)}{keys}")
+        lines.append(f"- `{choose.format(group=group, name=p.stem)}`: {_header(p)}{keys}")
     return "\n".join(lines)
 
 
@@ -308,7 +303,8 @@ def config_page() -> str:
              "## `mechanism.*`\n\nEach mechanism's parameters: [mechanisms.md](mechanisms.md). The presets "
              f"(`conf/mechanism/`):\n\n{_listing('mechanism')}",
              "## `experiment` (presets, `+experiment=NAME`)\n\nThe presets (`conf/experiment/`; each key's "
-             f"meaning is in its file and on the study's page):\n\n{_listing('experiment', 'experiment')}"]
+             "meaning is in its file and on the study's page):\n\n"
+             + _listing("experiment", "+{group}={name}", keys_of="experiment")]
     return "\n\n".join(parts) + "\n"
 
 

@@ -91,8 +91,8 @@ def departure_keys(df: pd.DataFrame, own: np.ndarray, stay_min: np.ndarray, key:
 
 
 class DepartureKey(StrEnum):
-    """``scenario.departure_key`` (`evsim.scenario.traces.AcnScenarioConfig`): whose session each
-    is, for the per-driver departure histories (`departure_keys`)."""
+    """``scenario.departure_key``: whose session each is, for the per-driver departure histories
+    (`departure_keys`; the values: `evsim.scenario.traces.AcnScenarioConfig.departure_key`'s docstring)."""
 
     auto = "auto"
     user = "user"

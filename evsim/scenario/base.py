@@ -51,32 +51,36 @@ __all__ = [
 
 
 class BatteryModel(StrEnum):
-    """``scenario.ev.battery``: the battery's charging curve (`evsim.battery`)."""
+    """``scenario.ev.battery``: the battery's charging curve (`evsim.battery`; the values:
+    `EvConfig.battery`'s docstring)."""
 
-    ideal = "ideal"  # full power until the request is met
-    taper = "taper"  # full power up to taper_soc, then falling linearly to zero at full
+    ideal = "ideal"
+    taper = "taper"
 
 
 class PilotRule(StrEnum):
-    """``scenario.evse.pilot``: what currents the chargers can set (`evsim.evse.Pilot`)."""
+    """``scenario.evse.pilot``: what currents the chargers can set (`evsim.evse.Pilot`; the
+    values: `EvseConfig.pilot`'s docstring)."""
 
-    continuous = "continuous"  # any power up to p_max
-    deadband = "deadband"  # nothing between 0 and min_current_a
-    steps = "steps"  # only the currents of currents_a, and 0
+    continuous = "continuous"
+    deadband = "deadband"
+    steps = "steps"
 
 
 class DepartureInfo(StrEnum):
-    """``scenario.departure_info``: what the market is told of departures (every source)."""
+    """``scenario.departure_info``: what the market is told of departures, for every source (the
+    values: `ScenarioConfig.departure_info`'s docstring)."""
 
-    announced = "announced"  # the drivers' estimates (generated sessions announce their real departure)
-    actual = "actual"  # the real departures: an upper bound
+    announced = "announced"
+    actual = "actual"
 
 
 class PlugsFull(StrEnum):
-    """``scenario.on_plugs_full``: a session that finds every plug taken."""
+    """``scenario.on_plugs_full``: a session that finds every plug taken (the values:
+    `ScenarioConfig.on_plugs_full`'s docstring)."""
 
-    reject = "reject"  # leaves
-    queue = "queue"  # waits for a plug until its departure
+    reject = "reject"
+    queue = "queue"
 
 
 @dataclass

@@ -37,11 +37,11 @@ __all__ = [
 
 class GeneratedDepartureInfo(StrEnum):
     """``scenario.departure_info`` of a generated scenario: `evsim.scenario.base.DepartureInfo` and
-    ``noise``."""
+    ``noise`` (the values: `GeneratedScenarioConfig.departure_info`'s docstring)."""
 
-    announced = "announced"  # generated sessions announce their real departure
+    announced = "announced"
     actual = "actual"
-    noise = "noise"  # announcements off by the ACN-Data sessions' own overruns
+    noise = "noise"
 
 _DATA = Path(__file__).resolve().parent.parent / "data"
 

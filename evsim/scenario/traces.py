@@ -238,7 +238,8 @@ def load_trace(path: str | Path, start: pd.Timestamp | None, default_p_max_kw: n
 
 
 class AcnRequest(StrEnum):
-    """``scenario.request`` (`AcnScenarioConfig`): what energy an ACN session takes."""
+    """``scenario.request``: what energy an ACN session takes (the values:
+    `AcnScenarioConfig.request`'s docstring)."""
 
     claimed = "claimed"
     delivered = "delivered"
