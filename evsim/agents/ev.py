@@ -105,15 +105,19 @@ class EvFleet:
         self._nu: np.ndarray | None = None
         self._lam = self._s = self._S = np.zeros(0)
         self._short = np.zeros(0, dtype=bool)  # who fell short in the last answer
-        # the kernel's per-EV constants, as contiguous arrays of fixed types
+        # the kernel's per-EV constants, as contiguous arrays of fixed types: those that make each
+        # EV's effective prices and its objective (`ev_kernel.values` takes these alone), then
+        # those of its root search
         f_row = np.ones(idx.size)
         f_row[self._part] = self._f_part
         c64 = np.ascontiguousarray
-        self._kernel_args = (
+        self._price_args = (
             c64(self._early) if self._early is not None else np.zeros((1, 1)), self._early is not None,
-            c64(self._win, dtype=np.int64), f_row, c64(self._w[:, 0]), c64(self._lo1[:, 0]),
-            c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64), c64(self._e, dtype=np.float64), c64(self._tol),
-            c64(self._nu_min, dtype=np.float64), c64(self._e_floor, dtype=np.float64))
+            c64(self._win, dtype=np.int64), f_row, c64(self._w[:, 0]))
+        self._search_args = (
+            c64(self._lo1[:, 0]), c64(self._hi1[:, 0]), c64(self._c, dtype=np.float64),
+            c64(self._e, dtype=np.float64), c64(self._tol), c64(self._nu_min, dtype=np.float64),
+            c64(self._e_floor, dtype=np.float64))
         self._all_win = c64(window, dtype=np.int64)
         self._nodes = problem.nodes if problem.has_nodes else None  # the node limits, if any
         # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
@@ -321,7 +325,7 @@ class EvFleet:
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam[self._idx] if rows else lam[None, :])
         own = np.ascontiguousarray(np.asarray(p, dtype=np.float64)[self._idx])
-        return float(values(prices, rows, *self._kernel_args[:5], own).sum()) - unmet
+        return float(values(prices, rows, *self._price_args, own).sum()) - unmet
 
     def _roots(self, lam, start, value: bool):
         """Safeguarded Newton on ``E(nu) = e`` for every active EV (`evsim.agents.ev_kernel.roots`;
@@ -338,8 +342,8 @@ class EvFleet:
         from evsim.agents.ev_kernel import roots
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
-        return roots(prices, rows, *self._kernel_args, np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER,
-                     bool(value))
+        return roots(prices, rows, *self._price_args, *self._search_args,
+                     np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER, bool(value))
 
 
 def _reported(x: np.ndarray | None) -> np.ndarray:
