@@ -23,6 +23,15 @@ import numpy as np
 OUT = Path(__file__).resolve().parent / "results"
 
 
+def bench_problem(seed: int, n: int, storage: bool = False):
+    """The benchmarks' random slot problem (`evsim.testing.random_slot_problem`): ``n`` EVs over
+    H = 96 slots from the seed's own stream, the previous price the market's initial one (a cold
+    start), with or without the storage unit. ``make bench``'s slot clearing, the price rules'
+    table and the fingerprint clear these."""
+    from evsim.testing import random_slot_problem
+    return random_slot_problem(np.random.default_rng(seed), n, 96, storage=storage)
+
+
 def load_compiled_search() -> None:
     """Load the compiled root search (`evsim.agents.ev_kernel`) before anything is timed: numba's
     import and the cached code take 0.5-1.5 s once per process, which a run pays once (the
@@ -112,12 +121,10 @@ def table(rows: list[dict]) -> list[str]:
 
 
 def random_rounds(n: int, seeds: int, cold_start: str) -> list[int]:
-    """The rounds of ``make bench``'s slot-clearing problems (`evsim.testing.random_slot_problem`,
-    ``n`` EVs, H = 96, no storage) from a cold start, one per seed."""
+    """The rounds of ``make bench``'s slot-clearing problems (`bench_problem`, ``n`` EVs, no
+    storage) from a cold start, one per seed."""
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-    from evsim.testing import random_slot_problem
-    return [LagrangianMPC(cold_start=cold_start).clear(random_slot_problem(np.random.default_rng(seed), n, 96,
-                                                                              storage=False)).diagnostics.iterations
+    return [LagrangianMPC(cold_start=cold_start).clear(bench_problem(seed, n)).diagnostics.iterations
             for seed in range(seeds)]
 
 

@@ -74,13 +74,13 @@ def _runs(tmp: Path) -> dict:
 
 
 def _slot_problems() -> dict:
+    from benchmarks.cold_start import bench_problem
     from evsim.mechanisms.centralised import Centralised
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-    from evsim.testing import random_slot_problem
     out = {}
     for n, storage in ((10, False), (100, False), (1000, False), (20, True), (100, True)):
         for seed in range(2):
-            pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=storage)
+            pb = bench_problem(seed, n, storage)
             d = LagrangianMPC().clear(pb)
             c = Centralised().clear(pb)
             out[f"n{n}{'_storage' if storage else ''}_seed{seed}"] = {

@@ -1,7 +1,7 @@
 """The three price rules of ``lagrangian_mpc`` from a cold start, by fleet size (docs/mechanisms.md).
 
 ``python -m benchmarks.price_rules [--sizes 1,10,100,1000,10000] [--seeds 3]``: random slot
-problems (`evsim.testing.random_slot_problem`: H = 96, no storage, loose station limit, 10 % of
+problems (`benchmarks.cold_start.bench_problem`: H = 96, no storage, loose station limit, 10 % of
 the requests beyond what their window allows, the previous price the market's initial one), each
 cleared by ``newton``, ``bb`` and ``fixed`` (gamma 0.01) with ``max_iter`` 2000 and ``tol_kw``
 1e-3. Per size and rule: the median rounds and wall time over the seeds, and how many converged.
@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from benchmarks.cold_start import load_compiled_search
+from benchmarks.cold_start import bench_problem, load_compiled_search
 
 RULES = ("newton", "bb", "fixed")
 _LARGEST_FOR_GRADIENT_RULES = 1000  # bb and fixed: not run on larger fleets
@@ -28,12 +28,11 @@ _LARGEST_FOR_GRADIENT_RULES = 1000  # bb and fixed: not run on larger fleets
 def cell(n: int, rule: str, seeds: int) -> str:
     """The table's cell for ``n`` EVs and one rule: median rounds and time, converged count."""
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-    from evsim.testing import random_slot_problem
     if rule != "newton" and n > _LARGEST_FOR_GRADIENT_RULES:
         return "not run"
     rounds, times, converged = [], [], 0
     for seed in range(seeds):
-        pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=False)
+        pb = bench_problem(seed, n)
         mech = LagrangianMPC(price_rule=rule, max_iter=2000)
         t0 = time.perf_counter()
         d = mech.clear(pb)

@@ -59,15 +59,15 @@ def _stats(xs):
 
 
 def slot_clearing(sizes, repeats, storage, with_central_max):
+    from benchmarks.cold_start import bench_problem
     from evsim.market import objective
     from evsim.mechanisms.centralised import Centralised
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-    from evsim.testing import random_slot_problem
     rows = []
     for n in sizes:
         t_l, t_c, rounds, resid, gaps = [], [], [], [], []
         for seed in range(repeats):
-            pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=storage)
+            pb = bench_problem(seed, n, storage)
             t0 = time.perf_counter()
             d = LagrangianMPC().clear(pb)
             t_l.append(time.perf_counter() - t0)
@@ -97,11 +97,12 @@ def network_clearing(n: int, repeats: int) -> dict:
     cold) with three feeders (`evsim.testing.with_feeders`) against the same problems without
     them; the median of the per-problem time ratios, the rounds and how many feeder entries
     carried a price."""
+    from benchmarks.cold_start import bench_problem
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-    from evsim.testing import random_slot_problem, with_feeders
+    from evsim.testing import with_feeders
     ratios, t_single, t_nodes, r_single, r_nodes, priced = [], [], [], [], [], []
     for seed in range(repeats):
-        pb = random_slot_problem(np.random.default_rng(seed), n, 96, storage=False)
+        pb = bench_problem(seed, n)
         pf = with_feeders(pb, np.random.default_rng(1000 + seed))
         ts, tf = [], []
         for _ in range(3):  # interleaved, best of 3 each
