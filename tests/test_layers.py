@@ -88,9 +88,11 @@ def test_upward_imports():
             assert not any(_is(n, PLUGINS) for n in names), f"{mod}: the library imports a plugin or a study"
         if _is(mod, ("evsim.mechanisms",)):
             assert not any(_is(n, ("evsim.studies",)) for n in names), f"{mod}: a mechanism imports a study"
-        if _is(mod, ("evsim.mechanisms", "evsim.agents", "evsim.solvers", "evsim.formulation", "evsim.market")):
-            bad = [n for n in names if n.split(".")[0] == "simpy" or n.startswith(("evsim.world", "evsim.app"))]
-            assert not bad, f"{mod} imports {bad}: mechanisms, agents and solvers never see the world"
+        if _is(mod, ("evsim.mechanisms", "evsim.agents", "evsim.solvers", "evsim.formulation", "evsim.market",
+                       "evsim.negotiation")):
+            bad = [n for n in names if n.split(".")[0] == "simpy"
+                   or n.startswith(("evsim.world", "evsim.app", "evsim.comms"))]
+            assert not bad, f"{mod} imports {bad}: mechanisms, agents and solvers never see the world or its clocks"
 
 
 def test_the_test_reads_the_imports_it_should():

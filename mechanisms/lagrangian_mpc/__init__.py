@@ -67,15 +67,17 @@ import numpy as np
 
 from evsim.errors import ConfigError
 from evsim.market import Plan, SlotDecision, SlotDiagnostics, SlotProblem
+from evsim.mechanisms.lagrangian_mpc.asynchronous import asynchronous_gradient
 from evsim.mechanisms.lagrangian_mpc.gradient import fixed_step, spg
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.mechanisms.lagrangian_mpc.newton import newton, price_box
 from evsim.mechanisms.lagrangian_mpc.node_prices import projected_newton
 from evsim.mechanisms.lagrangian_mpc.starts import node_start_prices, spread_prices, spread_start, warm_start_prices
+from evsim.negotiation import negotiate_instantly
 from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
-__all__ = ["LagrangianMPC", "node_start_prices", "price_box", "spread_prices", "warm_start_prices"]
+__all__ = ["LagrangianMPC", "SlotNegotiation", "node_start_prices", "price_box", "spread_prices", "warm_start_prices"]
 
 PRICE_RULES = ("newton", "bb", "fixed")
 WARM_STARTS = ("shift", "paper")
@@ -131,20 +133,61 @@ class LagrangianMPC:
         return float(self.price_floor)
 
     def clear(self, problem: SlotProblem) -> SlotDecision:
-        t0 = time.perf_counter()
+        return negotiate_instantly(self.negotiation(problem))
+
+    def negotiation(self, problem: SlotProblem, asynchronous: bool = False) -> SlotNegotiation:
+        """The slot's negotiation step by step (`evsim.negotiation.Negotiation`): synchronous, the
+        configured price rule; ``asynchronous``, the projected gradient of `asynchronous_gradient`
+        on each agent's latest reply."""
+        return SlotNegotiation(self, problem, asynchronous)
+
+    def _extra_floats(self, problem: SlotProblem, window_floats: int, K: int) -> int:
+        """Floats sent per round beyond prices and curves: the agents' objective values (bb);
+        the EVs' sensitivities and binding flags (newton), and with node limits the DSO's
+        Jacobian (plus its marginal cost without storage) and the agents' objective values
+        (which the Armijo search compares), without them the EVs' load and curvature to the DSO
+        (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
         n, H = problem.n_ev, problem.horizon
-        floor = self._floor(problem)
-        loop = PriceLoop(problem, floor, price_rule=self.price_rule, tol_kw=self.tol_kw, gap_tol_rel=self.gap_tol_rel,
-                         max_iter=self.max_iter)
-        cold = spread_start(problem, self.warm_start, self.cold_start)
-        start = np.maximum(warm_start_prices(problem, self.warm_start, self.cold_start), floor)
-        loop.start(start if not loop.K else np.concatenate([start, node_start_prices(problem, self.warm_start)]))
-        if self.price_rule == "fixed":
-            fixed_step(loop, self.step_size)
-        elif self.price_rule == "newton":
-            (projected_newton if loop.K else newton)(loop)
+        if self.price_rule == "bb":
+            return n + 1
+        if self.price_rule == "newton":
+            if K:
+                return window_floats + n + (H * H if problem.storage is not None else 2 * H) + n + 1
+            return window_floats + n + 2 * H + H * (H + 1) // 2
+        return 0
+
+
+class SlotNegotiation:
+    """One slot's negotiation under `LagrangianMPC` (`evsim.negotiation.Negotiation`)."""
+
+    def __init__(self, mechanism: LagrangianMPC, problem: SlotProblem, asynchronous: bool):
+        self.t0 = time.perf_counter()
+        self.mechanism, self.problem, self.asynchronous = mechanism, problem, asynchronous
+        m = mechanism
+        self.loop = PriceLoop(problem, m._floor(problem), price_rule=m.price_rule, tol_kw=m.tol_kw,
+                              gap_tol_rel=m.gap_tol_rel, max_iter=m.max_iter)
+
+    def steps(self):
+        m, problem, loop = self.mechanism, self.problem, self.loop
+        start = np.maximum(warm_start_prices(problem, m.warm_start, m.cold_start), loop.floor)
+        start = start if not loop.K else np.concatenate([start, node_start_prices(problem, m.warm_start)])
+        if self.asynchronous:
+            yield from asynchronous_gradient(loop, start, m.step_size)
+            return
+        yield from loop.start(start)
+        if m.price_rule == "fixed":
+            yield from fixed_step(loop, m.step_size)
+        elif m.price_rule == "newton":
+            yield from (projected_newton if loop.K else newton)(loop)
         else:
-            self._alpha = spg(loop, self._alpha, self.bb_memory)
+            m._alpha = yield from spg(loop, m._alpha, m.bb_memory)
+
+    def decision(self) -> SlotDecision | None:
+        """The decision at the loop's last accepted iterate (None before the first round)."""
+        m, problem, loop = self.mechanism, self.problem, self.loop
+        if not loop.started:
+            return None
+        n, H = problem.n_ev, problem.horizon
         fleet, offer, lam = loop.fleet, loop.offer, loop.lam[:H]
         node_price = loop.lam[H:].reshape(loop.K, H) if loop.K else None
         p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
@@ -166,33 +209,19 @@ class LagrangianMPC:
             retried = f"DSO QP solved again {RETRY_LOOSENING:g}x looser in {dso.qp.retries} round(s)"
             note = "; ".join(x for x in (note, retried) if x)
         window_floats = int(problem.window.sum())
+        cold = spread_start(problem, m.warm_start, m.cold_start)
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
-            wall_s=time.perf_counter() - t0, messages=iters * 2 * (n + 1),
-            floats=iters * (H * (n + 1) + window_floats + H + self._extra_floats(problem, window_floats, loop.K)
+            wall_s=time.perf_counter() - self.t0, messages=iters * 2 * (n + 1),
+            floats=iters * (H * (n + 1) + window_floats + H + m._extra_floats(problem, window_floats, loop.K)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
             + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # plain Newton steps' DSO Jacobians
             + loop.secant_rounds * n,  # node limits: the secants' half width, sent to every EV
             status="converged" if loop.converged else "max_iter", note=note,
-            residual_trace_kw=np.asarray(loop.residuals) if self.record_iterations else None,
-            price_change_trace=np.asarray(loop.changes) if self.record_iterations else None,
+            residual_trace_kw=np.asarray(loop.residuals) if m.record_iterations else None,
+            price_change_trace=np.asarray(loop.changes) if m.record_iterations else None,
         )
         plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
         return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan,
                             diagnostics=diag, node_price_c_per_kwh=node_price)
-
-    def _extra_floats(self, problem: SlotProblem, window_floats: int, K: int) -> int:
-        """Floats sent per round beyond prices and curves: the agents' objective values (bb);
-        the EVs' sensitivities and binding flags (newton), and with node limits the DSO's
-        Jacobian (plus its marginal cost without storage) and the agents' objective values
-        (which the Armijo search compares), without them the EVs' load and curvature to the DSO
-        (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
-        n, H = problem.n_ev, problem.horizon
-        if self.price_rule == "bb":
-            return n + 1
-        if self.price_rule == "newton":
-            if K:
-                return window_floats + n + (H * H if problem.storage is not None else 2 * H) + n + 1
-            return window_floats + n + 2 * H + H * (H + 1) // 2
-        return 0

@@ -13,17 +13,18 @@ __all__ = ["fixed_step", "spg"]
 _BB_STEP_MIN, _BB_STEP_MAX = 1e-10, 1e10  # the Barzilai-Borwein step's bounds [(c/kWh)/kW]
 
 
-def fixed_step(loop: PriceLoop, step_size: float) -> None:
-    """The paper's rule: ``lambda <- max(lambda - step_size * r, floor)`` until the loop stops."""
+def fixed_step(loop: PriceLoop, step_size: float):
+    """The paper's rule: ``lambda <- max(lambda - step_size * r, floor)`` until the loop stops (a
+    generator of the rounds' exchanges, as every price rule)."""
     while not loop.converged and loop.evals < loop.max_iter:
         new = np.maximum(loop.lam - step_size * loop.r, loop.floor_v)
-        loop.accept(new, *loop.probe(new), record=False)
+        loop.accept(new, *(yield from loop.probe(new)), record=False)
 
 
-def spg(loop: PriceLoop, alpha: float | None, bb_memory: int) -> float:
+def spg(loop: PriceLoop, alpha: float | None, bb_memory: int):
     """Spectral projected gradient on the dual: min D(lambda) s.t. lambda >= floor, from the BB
-    step ``alpha`` (None: ``2a``); returns the last BB step (the mechanism carries it to the
-    next slot)."""
+    step ``alpha`` (None: ``2a``); returns (as a generator) the last BB step (the mechanism carries
+    it to the next slot)."""
     problem, floor = loop.problem, loop.floor_v
     alpha = alpha if alpha is not None else 2.0 * problem.a_c_per_kw2h
     history = [loop.D]
@@ -37,7 +38,7 @@ def spg(loop: PriceLoop, alpha: float | None, bb_memory: int) -> float:
         t = 1.0
         while True:
             trial = lam + t * d
-            f_t, o_t, r_t, D_t = loop.probe(trial)
+            f_t, o_t, r_t, D_t = yield from loop.probe(trial)
             if (D_t <= f_ref + SUFFICIENT_DECREASE * t * gd or loop.evals >= loop.max_iter
                     or loop.residuals[-1] <= loop.tol_kw):
                 break

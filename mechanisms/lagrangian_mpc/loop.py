@@ -1,5 +1,9 @@
 """One slot's price loop: the market rounds (the agents' answers to a price vector), the traces
-and the stopping rule, which every price rule shares."""
+and the stopping rule, which every price rule shares.
+
+A round is a message exchange: `probe` and `start` are generators that yield the `Exchange`
+(`evsim.market`) before the agents' answers are read, so that a clock of simulated time
+(`evsim.comms`) can deliver it; every price rule that uses them is a generator too."""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import numpy as np
 from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import EvFleet
 from evsim.market import SlotProblem
+from evsim.negotiation import Exchange
 
 __all__ = ["PriceLoop"]
 
@@ -101,16 +106,24 @@ class PriceLoop:
         return max(float(np.abs(g[:H]).max()), float(node.max(initial=0.0)))
 
     def probe(self, lam: np.ndarray):
-        """`evaluate` at a trial price vector, recording its residual and its price change from the
-        current prices (the iteration traces)."""
+        """A round at a trial price vector (a generator: the broadcast's `Exchange`, then `evaluate`),
+        recording its residual and its price change from the current prices (the iteration traces)."""
+        yield Exchange()
         fleet, offer, r, D = self.evaluate(lam)
         self.residuals.append(self.residual(lam, r))
         self.changes.append(float(np.abs(lam - self.lam).max()))
         return fleet, offer, r, D
 
-    def start(self, lam: np.ndarray) -> None:
+    def start(self, lam: np.ndarray):
+        """The first round, at ``lam`` (a generator, as `probe`)."""
+        yield Exchange()
         self.changes.append(0.0)
         self.accept(lam, *self.evaluate(lam))
+
+    @property
+    def started(self) -> bool:
+        """The first round has been answered: there is an iterate."""
+        return hasattr(self, "lam")
 
     def accept(self, lam, fleet, offer, r, D, record: bool = True) -> None:
         """Move to ``lam`` (whose responses were computed); ``record``: append its residual

@@ -11,6 +11,7 @@ from evsim.formulation import marginal_cost, price_cap
 from evsim.market import SlotProblem
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
+from evsim.negotiation import Exchange
 
 __all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "backtrack", "damping", "flat_steps",
            "line_search", "model_direction", "newton", "newton_direction", "plain_direction", "price_box"]
@@ -71,7 +72,7 @@ def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
     return lo, hi
 
 
-def newton(loop: PriceLoop) -> None:
+def newton(loop: PriceLoop):
     """Projected Newton on the dual, with a line minimisation along the Newton direction.
 
     The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
@@ -90,12 +91,12 @@ def newton(loop: PriceLoop) -> None:
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
     stalled = False
     while not loop.converged and loop.evals < loop.max_iter:
-        d, flat = model_direction(loop, lo, hi, mu_rel, alpha, plain=stalled)
+        d, flat = yield from model_direction(loop, lo, hi, mu_rel, alpha, plain=stalled)
         r_before, lam_before = loop.r, loop.lam
         slope0 = float(loop.r @ d)
         if not slope0 < 0:
             break
-        best, t = line_search(loop, d, slope0, t_first, lo, hi)
+        best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
         loop.accept(*best, record=False)  # the line search recorded its points
         # a model step that moved no price and left the imbalance where it was (the DSO's
         # clearing solve is only as accurate as its tolerance): the next step is the plain one
@@ -107,7 +108,7 @@ def newton(loop: PriceLoop) -> None:
 
 
 def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
-                     alpha: np.ndarray, plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     alpha: np.ndarray, plain: bool = False):
     """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
     current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
     of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
@@ -119,15 +120,17 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     dual's gradient at the current prices, so its step descends the dual; where the DSO's
     solve fails or the step does not descend (rounding near the optimum), the plain step of
     `newton_direction` (and with ``plain``: the last model step did not move the imbalance).
-    Returns the step and the flat slots (none for a model step)."""
+    Returns (as a generator: the DSO queries' exchanges) the step and the flat slots (none for a
+    model step)."""
     problem, fleet, offer = loop.problem, loop.fleet, loop.offer
     H = problem.horizon
     if plain:
-        return plain_direction(loop, lo, hi, mu_rel, alpha)
+        return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
     M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
     M = 0.5 * (M + M.T)
     scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
     M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
+    yield Exchange(evs=False)  # the EVs' load and curvature to the DSO, its clearing prices back
     x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
     if x is not None:
         d = x - loop.lam
@@ -135,12 +138,14 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
         # right angles to the imbalance is noise
         if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
             return d, np.zeros(H, dtype=bool)
-    return plain_direction(loop, lo, hi, mu_rel, alpha)
+    return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
 
 
 def plain_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float, alpha: np.ndarray):
-    """The plain Newton step of `newton_direction`, the DSO's Jacobian asked for first."""
+    """The plain Newton step of `newton_direction`, the DSO's Jacobian asked for first (a generator:
+    that query's exchange)."""
     if loop.offer.jacobian is None:
+        yield Exchange(evs=False)
         loop.offer = loop.dso.respond(loop.lam, jacobian=True)
         loop.dso_jacobians += 1
     return newton_direction(loop, lo, hi, mu_rel, alpha)
@@ -193,9 +198,10 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
 
 
 def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: float,
-                 hi: float) -> tuple[tuple, float]:
+                 hi: float):
     """Minimise the dual along ``d`` (inside the price box) by bracketing and regula falsi on
-    its monotone slope; returns the last point evaluated (prices and responses) and its step."""
+    its monotone slope; returns (as a generator) the last point evaluated (prices and
+    responses) and its step."""
     lam = loop.lam
     t_lo, s_lo = 0.0, slope0
     t_hi: float | None = None  # no upper end yet (its slope s_hi is set with it)
@@ -204,7 +210,7 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
     side = 0  # the end the last evaluation moved (-1 low, +1 high)
     for _ in range(_LINE_TRIALS):
         trial = np.clip(lam + t * d, lo, hi)
-        f_t, o_t, r_t, D_t = loop.probe(trial)
+        f_t, o_t, r_t, D_t = yield from loop.probe(trial)
         slope = float(r_t @ d)
         best = (trial, f_t, o_t, r_t, D_t)
         if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= loop.tol_kw

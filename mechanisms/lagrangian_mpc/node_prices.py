@@ -40,7 +40,7 @@ _DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding
 _SECANT_SHRINK = 0.5
 
 
-def projected_newton(loop: PriceLoop) -> None:
+def projected_newton(loop: PriceLoop):
     """Projected Newton on the dual in ``(lambda, mu)`` (Bertsekas 1982), for node limits.
 
     The prices at a bound whose gradient pushes them out (a node with slack and no price)
@@ -72,19 +72,19 @@ def projected_newton(loop: PriceLoop) -> None:
             slope0 = float(g @ d)
             if not slope0 < 0:
                 break
-            best, t = line_search(loop, d, slope0, t_first, lo, hi)
+            best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
             loop.accept(*best, record=False)
             half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
             t_first = min(1.0, FIRST_STEP_GROWTH * t)
             mu_rel = damping(mu_rel, t)
             continue
         D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
-        accepted, t = _armijo(loop, d, D, lo, hi)
+        accepted, t = yield from _armijo(loop, d, D, lo, hi)
         if accepted is None:
             # the Newton arc does not descend where the search ends (its entries need not
             # each descend, and the box cuts them unevenly): the projected gradient's arc,
             # on which every price moves against its gradient, once
-            accepted, t = _armijo(loop, np.clip(y - alpha * g, lo, hi) - y, D, lo, hi)
+            accepted, t = yield from _armijo(loop, np.clip(y - alpha * g, lo, hi) - y, D, lo, hi)
         if accepted is None:
             break
         loop.accept(*accepted, record=False)
@@ -117,8 +117,8 @@ def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
 
 def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.ndarray):
     """Backtracking along the projected arc ``P(y + t d)`` from ``t = 1`` (`backtrack`) until the
-    dual falls by ``SUFFICIENT_DECREASE`` of its first-order prediction; the accepted
-    point (prices and responses) and its step, or None where the arc stops descending."""
+    dual falls by ``SUFFICIENT_DECREASE`` of its first-order prediction; returns (as a generator)
+    the accepted point (prices and responses) and its step, or None where the arc stops descending."""
     y, g = loop.lam, loop.r
     t = 1.0
     residual = loop.residual(y, g)
@@ -128,7 +128,7 @@ def _armijo(loop: PriceLoop, d: np.ndarray, D: float, lo: np.ndarray, hi: np.nda
         pred = float(g @ (trial - y))  # first-order change of D along the arc
         if not pred < 0:
             return None, t
-        f_t, o_t, r_t, _ = loop.probe(trial)
+        f_t, o_t, r_t, _ = yield from loop.probe(trial)
         D_t = loop.dual(trial, f_t, o_t)
         # a predicted change within D's rounding cannot be checked on D (the EVs' and the
         # DSO's answers to nearly the same prices differ in D's last digits): there the trial
