@@ -217,7 +217,9 @@ TARGETS = [
     # network=feeders in a run, slots of 1,000 active EVs (the cold random problems with feeders
     # are in the network section's table, without a target)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
+    ("comms=lan, workplace_day, 1,000 sessions: wall time / comms=ideal's", "comms lan", "ratio", 3.0, "x"),
 ]
+_LAN_DAY = ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=lagrangian_mpc"]
 
 
 def main(argv=None) -> int:
@@ -245,7 +247,7 @@ def main(argv=None) -> int:
     print("== full runs (whole process) ==", flush=True)
     cases = ([["scenario.duration_h=3", "scenario.arrival_window_h=[0,2]", "scenario.dwell_h=[1,2]"]] if args.smoke else
              [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
-              ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=lagrangian_mpc"],
+              _LAN_DAY, [*_LAN_DAY, "comms=lan"],
               ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=uncontrolled"],
               ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=lagrangian_mpc"]])
     run_rows = []
@@ -273,6 +275,9 @@ def main(argv=None) -> int:
     by_case["network cold"] = net_cold
     if net_run is not None:
         by_case["network in-run"] = net_run
+    ideal_day, lan_day = (by_case.get(" ".join(["python -m evsim", *c])) for c in (_LAN_DAY, [*_LAN_DAY, "comms=lan"]))
+    if ideal_day is not None and lan_day is not None:
+        by_case["comms lan"] = {"ratio": lan_day["wall_s"] / ideal_day["wall_s"]}
     lines = ["| target | measured | target | met |", "| --- | --- | --- | --- |"]
     for label, case, key, target, unit in TARGETS:
         r = by_case.get(case)

@@ -6,6 +6,7 @@ defaults:
   - mechanism: lagrangian_mpc
   - network: single          # the limits below the station's: single | feeders | acn_caltech | acn_jpl
   - information: announced   # what the market is told of departures and the horizon (conf/information/)
+  - comms: ideal             # how the agents talk: ideal (at once) | lan | cellular (conf/comms/, docs/comms.md)
   - _self_
 
 seed: 0

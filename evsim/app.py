@@ -19,6 +19,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, open_dict
 
+from evsim.comms import make_comms
 from evsim.config import validate
 from evsim.errors import ConfigError, OutputError, RunInterrupted
 from evsim.market import Mechanism
@@ -271,6 +272,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
                                  signal=sig) from None
         raise
     results = _assemble(recorder, scenario, mechanism, seed)
+    if world.comms.simulated:
+        results.summary["comms_deadline_s"] = float(cfg.comms.deadline_s)
     if not write:
         results.summary["wall_time_s"] = time.perf_counter() - t_start
         return results
@@ -298,12 +301,13 @@ def _world(cfg: DictConfig, out: Path) -> tuple[World, Progress]:
     rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(int(cfg.seed)).spawn(2))
     scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
     mechanism = make_mechanism(cfg.mechanism)
-    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots))
+    comms = make_comms(cfg.comms, int(cfg.seed), scenario.dt_min)
+    recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots), comms=comms.simulated)
     progress = Progress(scenario.n_slots, cfg.output.progress,
                         f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
     world = World(scenario, mechanism, recorder, information=make_information(cfg.information),
                   initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
-                  on_solver_failure=cfg.market.on_solver_failure, progress=progress)
+                  on_solver_failure=cfg.market.on_solver_failure, progress=progress, comms=comms)
     return world, progress
 
 

@@ -15,6 +15,7 @@ from typing import Any, cast
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from evsim.comms.config import CommsConfig
 from evsim.errors import invalid
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH
 from evsim.scenario.base import ScenarioConfig, check_timezone, typed_node, typed_scenario, unknown_keys
@@ -135,6 +136,7 @@ class EvsimConfig:
     """what the market is told (``information=NAME``, `evsim.information`), a class and its parameters."""
     market: MarketConfig = field(default_factory=MarketConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    comms: CommsConfig = field(default_factory=CommsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     experiment: Any = None
     """a study preset (``+experiment=NAME``)."""
@@ -168,7 +170,8 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     """Check the values of a composed config; raise `ConfigError` at the first bad key. Returns
     the config with its scenario typed by its source's schema (`evsim.scenario.base`)."""
     c = OmegaConf.create(cfg) if not isinstance(cfg, DictConfig) else cfg
-    for key, schema in (("market", MarketConfig), ("output", OutputConfig), ("network", NetworkConfig)):
+    for key, schema in (("market", MarketConfig), ("output", OutputConfig), ("network", NetworkConfig),
+                        ("comms", CommsConfig)):
         if isinstance(c.get(key), DictConfig):
             unknown_keys(c[key], schema, f"{key}.")
     typed = {key: typed_node(c[key], schema, f"{key}.") for key, schema in (("market", MarketConfig),

@@ -75,6 +75,7 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         **_solver_metrics(slots, timings),
     }
     summary.update(_node_metrics(nodes))
+    summary.update(_comms_metrics(slots))
     summary.update(counts.amounts_kwh())
     summary["counts"] = counts.counts()
     summary["data_treatments"] = {k: int(v) for k, v in sorted(treatments.items())}
@@ -175,6 +176,25 @@ def _solver_metrics(slots: pd.DataFrame, timings: pd.DataFrame) -> dict[str, Any
         "mechanism_time_s": float(mech_ms.sum() / 1e3),
         "mechanism_time_per_slot_ms_median": float(np.median(mech_ms)) if mech_ms.size else 0.0,
         "mechanism_time_per_slot_ms_max": float(mech_ms.max()) if mech_ms.size else 0.0,
+    }
+
+
+def _comms_metrics(slots: pd.DataFrame) -> dict[str, Any]:
+    """The negotiations in simulated time (``comms.clock=simulated``, `evsim.comms`): the time to
+    clear, the deadlines missed, the slots that fell back, the messages."""
+    if "clear_ms" not in slots:
+        return {}
+    clear_ms = slots["clear_ms"].to_numpy()
+    return {
+        "comms_clear_ms_median": float(np.median(clear_ms)) if clear_ms.size else 0.0,
+        "comms_clear_ms_max": float(clear_ms.max()) if clear_ms.size else 0.0,
+        "comms_deadline_misses": int(np.sum(~slots["deadline_met"].to_numpy())),
+        "comms_fallback_slots": int(np.sum(slots["comms_fallback"].to_numpy() != "")),
+        "comms_exchanges_total": int(slots["exchanges"].sum()),
+        "messages_sent_total": int(slots["messages_sent"].sum()),
+        "messages_lost_total": int(slots["messages_lost"].sum()),
+        "messages_retried_total": int(slots["messages_retried"].sum()),
+        "payload_bytes_total": int(slots["payload_bytes"].sum()),
     }
 
 

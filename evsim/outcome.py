@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
+    from evsim.comms import CommsSlot
     from evsim.market import SlotDecision, SlotProblem
 
 __all__ = ["SlotOutcome"]
@@ -32,6 +33,7 @@ class SlotOutcome:
     wall_s: float  # the mechanism's wall time for the slot, as the world measured it [s]
     n_plugged: int  # EVs plugged in at the slot's start, charging or not
     soc: np.ndarray | None = None  # the EVs' states of charge at the slot's start (battery curves)
+    comms: CommsSlot | None = None  # the negotiation in simulated time (comms.clock=simulated)
 
     @property
     def mean_kw(self) -> np.ndarray:

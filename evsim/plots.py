@@ -243,6 +243,23 @@ def plot_nodes(nodes: pd.DataFrame, slots: pd.DataFrame, most: int = 6) -> Figur
     return fig
 
 
+def plot_comms(slots: pd.DataFrame, deadline_s: float | None = None, ax=None):
+    """Each slot's simulated time to clear (``comms.clock=simulated``, `evsim.comms`) against the
+    deadline, the slots that missed it or fell back marked."""
+    ax = _ax(ax)
+    x, _ = time_axis(slots)
+    clear_s = slots["clear_ms"].to_numpy() / 1e3
+    step_slots(ax, slots, clear_s, color="tab:blue", lw=1.2, label="time to clear")
+    if deadline_s is not None:
+        ax.axhline(deadline_s, color="tab:red", lw=0.9, ls="--", label=f"deadline ({deadline_s:g} s)")
+    fell = slots["comms_fallback"].to_numpy() != ""
+    if fell.any():
+        ax.plot(x[fell], clear_s[fell], "v", color="tab:red", ms=4, ls="none", label="fell back")
+    ax.set_ylabel("simulated time to clear [s]")
+    ax.legend(fontsize=8)
+    return ax
+
+
 def save_figure(fig, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -275,6 +292,12 @@ def save_run_figures(results: Results, fig_dir: Path, title: str = "") -> list[P
         fig = plot_nodes(results.nodes, slots)
         fig.suptitle(f"{title} network: load against each limit".strip())
         out.append(save_figure(fig, fig_dir / "nodes.png"))
+    if "clear_ms" in slots:
+        fig, ax = new_figure()
+        plot_comms(slots, results.summary.get("comms_deadline_s"), ax)
+        format_time_axis(ax, slots)
+        ax.set_title(f"{title} negotiation in simulated time".strip())
+        out.append(save_figure(fig, fig_dir / "comms.png"))
     if len(results.sessions):
         fig, ax = new_figure(figsize=(5, 4.2))
         plot_sessions({results.summary.get("mechanism", "run"): results.sessions}, ax)

@@ -2,7 +2,8 @@
 
 Frames (column names carry units):
 
-- ``slots``: one row per slot (load, storage, grid, price, limits, diagnostics);
+- ``slots``: one row per slot (load, storage, grid, price, limits, diagnostics; with
+  ``comms.clock=simulated`` the negotiation's, `evsim.comms.CommsSlot`);
 - ``sessions``: one row per session (times, request, delivered, unmet, status, payment);
 - ``iterations``: one row per price iteration of an iterative mechanism;
 - ``ev_slots``: one row per (slot, session) with a non-zero setpoint;
@@ -44,7 +45,7 @@ class Recorder:
     """A run's record: one `SlotOutcome` a slot into preallocated arrays, the sessions at the
     end, the counters the world and its information model keep (`RunCounts`); frames on request."""
 
-    def __init__(self, scenario: Scenario, keep_ev_slots: bool = True):
+    def __init__(self, scenario: Scenario, keep_ev_slots: bool = True, comms: bool = False):
         n = scenario.n_slots
         self.sc = scenario
         self.counts = RunCounts()
@@ -68,6 +69,10 @@ class Recorder:
         self.sb = {"converged": np.ones(n, dtype=bool), "fallback": np.zeros(n, dtype=bool),
                    "over_limit": np.zeros(n, dtype=bool)}
         self.status = np.array([""] * n, dtype=object)
+        # the negotiation in simulated time (evsim.comms.CommsSlot), where the run has one
+        self.comms = ({"clear_ms": f(), "exchanges": i(), "messages_sent": i(), "messages_lost": i(),
+                       "messages_retried": i(), "payload_bytes": i(), "deadline_met": np.ones(n, dtype=bool),
+                       "comms_fallback": np.array([""] * n, dtype=object)} if comms else None)
         self._iters: list[pd.DataFrame] = []
         self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
@@ -115,6 +120,13 @@ class Recorder:
         sb["fallback"][k] = d.fallback
         sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
         self.status[k] = d.status
+        if self.comms is not None and o.comms is not None:
+            c = o.comms
+            for name, value in (("clear_ms", c.clear_ms), ("exchanges", c.exchanges),
+                                ("messages_sent", c.messages_sent), ("messages_lost", c.messages_lost),
+                                ("messages_retried", c.messages_retried), ("payload_bytes", c.payload_bytes),
+                                ("deadline_met", c.deadline_met), ("comms_fallback", c.fallback)):
+                self.comms[name][k] = value
         self._record_nodes(o)
         if d.residual_trace_kw is not None and len(d.residual_trace_kw):
             r = np.asarray(d.residual_trace_kw, dtype=float)
@@ -184,6 +196,9 @@ class Recorder:
             for name, arr in src.items():
                 df[name] = arr[:n]
         df["status"] = self.status[:n].astype(str)
+        if self.comms is not None:
+            for name, arr in self.comms.items():
+                df[name] = arr[:n].astype(str) if arr.dtype == object else arr[:n]
         return df
 
     def nodes_frame(self) -> pd.DataFrame:

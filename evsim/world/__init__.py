@@ -18,8 +18,9 @@ At each slot boundary ``k`` the market clock
 2. builds the `SlotProblem` of slot ``k`` from the plugged EVs with energy left to charge, each
    planned as its information model tells (`evsim.information.InformationModel`; by default up to
    the announced departure, corrected by the sessions that ended: `evsim.information`);
-3. calls ``mechanism.clear`` and applies the `SlotDecision` after physical checks (power limits,
-   request, station limit, storage power and state-of-charge limits), counting each clip.
+3. has the comms clear it (`evsim.comms`: ``mechanism.clear`` at once, or the negotiation in
+   simulated time) and applies the `SlotDecision` after physical checks (power limits, request,
+   station limit, storage power and state-of-charge limits), counting each clip.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import numpy as np
 import simpy
 
 from evsim.battery import power_limit_kw
+from evsim.comms import CommsSlot, Instant, SimulatedComms
 from evsim.errors import ProblemError, SolverError
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, marginal_cost
 from evsim.market import Mechanism, SlotDecision, SlotProblem, StorageState
@@ -71,6 +73,7 @@ class _Applied:
     decision: SlotDecision
     problem: SlotProblem
     wall_s: float
+    comms: CommsSlot | None
 
 
 class World:
@@ -78,7 +81,8 @@ class World:
 
     def __init__(self, scenario: Scenario, mechanism: Mechanism, recorder: Recorder, *,
                  information: InformationModel, initial_price_c_per_kwh: float = INITIAL_PRICE_C_PER_KWH,
-                 on_solver_failure: str = "fallback", progress: Callable[[int], None] | None = None):
+                 on_solver_failure: str = "fallback", progress: Callable[[int], None] | None = None,
+                 comms: Instant | SimulatedComms | None = None):
         self.sc = scenario
         self.mechanism = mechanism
         self.rec = recorder
@@ -86,6 +90,7 @@ class World:
         self.information = information
         information.start(scenario)
         self.on_failure = on_solver_failure
+        self.comms = comms if comms is not None else Instant()  # how the market's agents talk (evsim.comms)
         self.progress = progress  # called with k at each slot boundary k = 0..n_slots
         s = scenario.sessions
         n = len(s)
@@ -212,8 +217,9 @@ class World:
     def _clear(self, k: int) -> None:
         problem, rows = self._problem(k)
         t0 = time.perf_counter()
+        talk = None
         try:
-            decision = self.mechanism.clear(problem)
+            decision, talk = self.comms.clear(self.mechanism, problem)
             decision.check_against(problem)
         except (SolverError, ProblemError) as exc:
             if self.on_failure == "stop":
@@ -222,7 +228,8 @@ class World:
             decision = fallback_decision(problem, f"{type(exc).__name__}: {exc}")
         wall = time.perf_counter() - t0
         diag = decision.diagnostics
-        if not diag.converged and not diag.fallback and self.on_failure == "stop":
+        cut = talk is not None and bool(talk.fallback)  # the negotiation's deadline, not a solver's failure
+        if not diag.converged and not diag.fallback and not cut and self.on_failure == "stop":
             raise SolverError(f"mechanism {getattr(self.mechanism, 'name', '?')} did not converge "
                               f"(residual {diag.residual_kw:.3g} kW after {diag.iterations} iterations)",
                               status="not_converged", slot=k, n_ev=problem.n_ev)
@@ -236,7 +243,7 @@ class World:
         self.prev_price = np.asarray(decision.price_c_per_kwh, dtype=float)
         self.prev_node_price = decision.node_price_c_per_kwh
         self._applied = _Applied(p_kw=p, rows=rows, p_s_kw=p_s, price=float(self.prev_price[0]),
-                                 decision=decision, problem=problem, wall_s=wall)
+                                 decision=decision, problem=problem, wall_s=wall, comms=talk)
 
     def _integrate(self, k: int) -> None:
         a = self._applied
@@ -264,7 +271,8 @@ class World:
         self.rec.record(SlotOutcome(k=k, problem=a.problem, decision=a.decision, rows=rows, p_kw=a.p_kw, present=frac,
                                     energy_kwh=energy, load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh,
                                     price_c_per_kwh=price, wall_s=a.wall_s,
-                                    n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start))
+                                    n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start,
+                                    comms=a.comms))
 
     def finish_sessions(self) -> None:
         """Hand the sessions' state to the recorder (at the end, or when the run stops)."""
