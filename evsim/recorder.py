@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
+from evsim.comms.slot import NO_NEGOTIATION, CommsSlot, comms_columns
 from evsim.counts import RunCounts
 from evsim.formulation import marginal_cost, over_limit
 from evsim.metrics import value_slot
@@ -69,10 +70,8 @@ class Recorder:
         self.sb = {"converged": np.ones(n, dtype=bool), "fallback": np.zeros(n, dtype=bool),
                    "over_limit": np.zeros(n, dtype=bool)}
         self.status = np.array([""] * n, dtype=object)
-        # the negotiation in simulated time (evsim.comms.CommsSlot), where the run has one
-        self.comms = ({"clear_ms": f(), "exchanges": i(), "messages_sent": i(), "messages_lost": i(),
-                       "messages_retried": i(), "payload_bytes": i(), "deadline_met": np.ones(n, dtype=bool),
-                       "comms_fallback": np.array([""] * n, dtype=object)} if comms else None)
+        # each slot's negotiation in simulated time (evsim.comms.CommsSlot), where the run has them
+        self.comms: list[CommsSlot] | None = [] if comms else None
         self._iters: list[pd.DataFrame] = []
         self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
@@ -120,13 +119,8 @@ class Recorder:
         sb["fallback"][k] = d.fallback
         sb["over_limit"][k] = bool(over_limit(load_kw, sc.p_l_max_kw))
         self.status[k] = d.status
-        if self.comms is not None and o.comms is not None:
-            c = o.comms
-            for name, value in (("clear_ms", c.clear_ms), ("exchanges", c.exchanges),
-                                ("messages_sent", c.messages_sent), ("messages_lost", c.messages_lost),
-                                ("messages_retried", c.messages_retried), ("payload_bytes", c.payload_bytes),
-                                ("deadline_met", c.deadline_met), ("comms_fallback", c.fallback)):
-                self.comms[name][k] = value
+        if self.comms is not None:  # (a slot whose mechanism failed in the negotiation has none)
+            self.comms.append(o.comms if o.comms is not None else NO_NEGOTIATION)
         self._record_nodes(o)
         if d.residual_trace_kw is not None and len(d.residual_trace_kw):
             r = np.asarray(d.residual_trace_kw, dtype=float)
@@ -197,8 +191,8 @@ class Recorder:
                 df[name] = arr[:n]
         df["status"] = self.status[:n].astype(str)
         if self.comms is not None:
-            for name, arr in self.comms.items():
-                df[name] = arr[:n].astype(str) if arr.dtype == object else arr[:n]
+            for name, values in comms_columns(self.comms[:n]).items():
+                df[name] = values
         return df
 
     def nodes_frame(self) -> pd.DataFrame:

@@ -129,6 +129,22 @@ def test_solver_fault_falls_back_and_is_counted():
     assert slots.loc[3, "load_kw"] <= 15.0 + 1e-9  # the fallback still respects the station limit
 
 
+def test_solver_fault_inside_a_simulated_negotiation_falls_back_and_is_counted():
+    """A mechanism that does not negotiate fails inside its negotiation: the world's fallback, and
+    the slot's negotiation columns say there was none (no time, no messages)."""
+    from omegaconf import OmegaConf
+
+    from evsim.comms import CommsConfig, make_comms
+    comms = make_comms(OmegaConf.structured(CommsConfig(clock="simulated", latency_ms=5.0)), seed=0, slot_min=15)
+    rec = Recorder(_sessions(), comms=True)
+    World(_sessions(), Broken(), rec, on_solver_failure="fallback", information=AnnouncedDepartures(),
+          comms=comms).run()
+    slots = rec.slots_frame()
+    assert slots["fallback"].tolist() == [k == 3 for k in range(12)]
+    assert np.isnan(slots.loc[3, "clear_ms"]) and slots.loc[3, "messages_sent"] == 0
+    assert (slots.drop(index=3)["clear_ms"] > 0).all() and slots["deadline_met"].all()
+
+
 def test_solver_fault_stops_with_a_clear_error():
     with pytest.raises(SolverError, match=r"slot 3"):
         World(_sessions(), Broken(), Recorder(_sessions()), on_solver_failure="stop",

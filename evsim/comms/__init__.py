@@ -30,49 +30,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import simpy
 
 from evsim.comms.config import Clock, CommsConfig, ComputeTime, LatencyModel, OnDeadline, UpdateMode, check
+from evsim.comms.slot import BYTES_PER_FLOAT, CommsSlot
 from evsim.market import Mechanism, Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.negotiation import Heard, Negotiating
 
 __all__ = ["BYTES_PER_FLOAT", "CommsConfig", "CommsSlot", "Instant", "SimulatedComms", "check", "make_comms"]
 
-BYTES_PER_FLOAT = 8  # a message's payload: its floats (the mechanism's count), 8 bytes each, no headers
 _US_PER_MS = 1000.0
 # what a mechanism that does not negotiate exchanges with each EV: its report (request, departure,
 # power limit, efficiency, utility weight), then its setpoint
 _REPORT_FLOATS, _SETPOINT_FLOATS = 5, 1
-
-
-@dataclass(frozen=True, slots=True)
-class CommsSlot:
-    """One slot's negotiation in simulated time.
-
-    Parameters
-    ----------
-    clear_ms : simulated time from the opening to the end of the negotiation (its agreement, the
-        aggregator giving up, or the deadline) [ms]
-    exchanges : exchanges the aggregator started
-    messages_sent, messages_lost, messages_retried : messages sent (every attempt, both ways), lost,
-        and sent again after a timeout
-    payload_bytes : the messages' payload, ``BYTES_PER_FLOAT`` a float
-    deadline_met : the negotiation ended before its deadline
-    fallback : what the world applied instead of an agreed decision: ``""`` (none),
-        ``last_iterate``, ``previous_plan`` or ``nothing`` (no plan to shift: every EV draws 0)
-    """
-
-    clear_ms: float
-    exchanges: int
-    messages_sent: int
-    messages_lost: int
-    messages_retried: int
-    payload_bytes: int
-    deadline_met: bool
-    fallback: str
 
 
 class Instant:
