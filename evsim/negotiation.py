@@ -46,10 +46,13 @@ class Heard:
     ----------
     ev : ``(n_ev,)`` int, in the problem's row order
     dso : the DSO's
+    pending : the oldest broadcast a reply to which is still on its way (the last broadcast + 1
+        where none is): the replies to older ones that are not held will never be needed
     """
 
     ev: np.ndarray
     dso: int
+    pending: int
 
 
 class Negotiation(Protocol):

@@ -140,14 +140,15 @@ def test_the_previous_plan_shifted_by_one_slot():
     assert decision.p_s_kw == first.plan.p_s_kw[1]
 
 
-@pytest.mark.parametrize(("storage", "seed"), [(False, 0), (True, 1)])
-def test_asynchronous_agents_reach_the_centralised_optimum(storage, seed):
-    """Jittered delays, the aggregator stepping on half of the replies: given time, the same
-    welfare as the centralised optimum of the slot."""
+@pytest.mark.parametrize(("storage", "seed", "loss"), [(False, 0, 0.0), (True, 1, 0.0), (False, 0, 0.2),
+                                                      (True, 1, 0.2)])
+def test_asynchronous_agents_reach_the_centralised_optimum(storage, seed, loss):
+    """Jittered delays, the aggregator stepping on half of the replies, a fifth of the messages
+    lost or none: given time, the same welfare as the centralised optimum of the slot."""
     pb = random_slot_problem(np.random.default_rng(seed), 10, 8, storage=storage, station_limit="binding")
     best = objective(pb, Centralised().clear(pb).plan)
     comms = _comms(latency="lognormal", latency_ms=5.0, latency_sigma=0.5, update_mode="asynchronous",
-                   quorum=0.5, timeout_ms=50.0, deadline_s=900.0)
+                   quorum=0.5, timeout_ms=50.0, deadline_s=900.0, loss=loss)
     decision, slot = comms.clear(LagrangianMPC(max_iter=100_000), pb)
     assert decision.diagnostics.converged and slot.deadline_met and slot.fallback == ""
     # stale replies were used: more broadcasts than the synchronous fixed rule's rounds

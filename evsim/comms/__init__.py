@@ -138,28 +138,33 @@ class SimulatedComms:
             yield env.timeout(self._compute_us(time.perf_counter() - t0))
             tally.exchanges += 1
             if not exchange.evs:  # a query to the DSO alone
-                ok, wait = self._round_trips(np.array([self.cfg.dso_compute_ms * _US_PER_MS]), tally)
+                answered, wait = self._round_trips(np.array([self.cfg.dso_compute_ms * _US_PER_MS]), tally)
                 yield env.timeout(wait)
-                if not ok:
+                if not answered.all():
                     tally.unreachable = True
                     return
                 continue
             generation += 1
             compute = self._agents_compute_us(n)
-            if not self.asynchronous or exchange.confirm:
-                ok, wait = self._round_trips(compute, tally)
+            if not self.asynchronous:
+                answered, wait = self._round_trips(compute, tally)
                 yield env.timeout(wait)
-                if not ok:
+                if not answered.all():
                     tally.unreachable = True
                     return
-                heard_ev[:], heard_dso = generation, generation
-                pending.clear()
+            elif exchange.confirm:  # every reply waited for, with retries; those silent keep their latest
+                answered, wait = self._round_trips(compute, tally)
+                yield env.timeout(wait)
+                heard_dso = self._collect(pending, heard_ev, heard_dso, env.now)
+                heard_ev[answered[:n]] = generation
+                heard_dso = generation if answered[n] else heard_dso
             else:
                 arrival = env.now + self._one_way(compute, tally)
                 pending.append((generation, arrival[:n], float(arrival[n])))
                 yield env.timeout(self._quorum_wait(arrival - env.now))
                 heard_dso = self._collect(pending, heard_ev, heard_dso, env.now)
-            reply = Heard(ev=heard_ev.copy(), dso=heard_dso) if self.asynchronous else None
+            pending_from = min((g for g, _, _ in pending), default=generation + 1)
+            reply = Heard(ev=heard_ev.copy(), dso=heard_dso, pending=pending_from) if self.asynchronous else None
 
     def _solve(self, env: simpy.Environment, mechanism: Mechanism, problem: SlotProblem, tally: _Tally):
         """A mechanism that does not negotiate: the EVs' reports in, its solve, the setpoints out."""
@@ -173,9 +178,9 @@ class SimulatedComms:
                 continue
             tally.exchanges += 1
             tally.payload_floats += n * (_REPORT_FLOATS if stage == "reports" else _SETPOINT_FLOATS)
-            ok, wait = self._round_trips(compute, tally)
+            answered, wait = self._round_trips(compute, tally)
             yield env.timeout(wait)
-            if not ok:
+            if not answered.all():
                 tally.unreachable = True
                 return
         tally.done = True
@@ -215,12 +220,11 @@ class SimulatedComms:
         up[down] = self._delivered(int(down.sum()), tally)
         return np.where(up, t, np.inf)
 
-    def _round_trips(self, compute_us: np.ndarray, tally: _Tally) -> tuple[bool, int]:
+    def _round_trips(self, compute_us: np.ndarray, tally: _Tally) -> tuple[np.ndarray, int]:
         """A synchronous exchange: each recipient's message sent, and sent again ``timeout_ms``
         after each attempt that has no reply yet, ``retries`` times at most (a late reply to an
-        earlier attempt counts). Whether every recipient answered, and the time the aggregator
-        waited [us]: for the last reply, or until it gave up (``timeout_ms`` after the last
-        attempt)."""
+        earlier attempt counts). Which recipients answered, and the time the aggregator waited
+        [us]: for the last reply, or until it gave up (``timeout_ms`` after the last attempt)."""
         reply = np.full(compute_us.size, np.inf)
         waiting = np.arange(compute_us.size)
         for attempt in range(int(self.cfg.retries) + 1):
@@ -232,9 +236,8 @@ class SimulatedComms:
                 tally.retried += int(waiting.size)
             reply[waiting] = np.minimum(reply[waiting], sent_at + self._one_way(compute_us[waiting], tally))
         give_up = (int(self.cfg.retries) + 1) * self.timeout_us
-        if np.all(reply <= give_up):
-            return True, math.ceil(float(reply.max(initial=0.0)))
-        return False, math.ceil(give_up)
+        answered = reply <= give_up
+        return answered, math.ceil(float(reply.max(initial=0.0)) if answered.all() else give_up)
 
     def _quorum_wait(self, arrival_us: np.ndarray) -> int:
         """Asynchronous: how long the aggregator waits for a quorum of replies [us], at most

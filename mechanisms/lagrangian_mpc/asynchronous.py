@@ -8,8 +8,9 @@ converges on delayed gradients when its step is small enough for the delays (Ber
 Tsitsiklis, *Parallel and Distributed Computation*, 1989, Section 7.5), where Newton's line search
 needs every agent's answer to the same trial price, which is synchronous mode. Once the held
 replies meet the stopping rule's imbalance, the aggregator broadcasts the prices once more and
-waits for every reply (``Exchange(confirm=True)``): the slot is converged only on that
-consistent round, by the loop's own stopping rule (`PriceLoop.done`).
+waits for every reply (``Exchange(confirm=True)``): the slot is converged only on a consistent
+round, every agent's reply to the same prices, by the loop's own stopping rule
+(`PriceLoop.done`); where some reply is lost even so, it goes on with the replies it holds.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def asynchronous_gradient(loop: PriceLoop, start: np.ndarray, step_size: float):
             loop.changes.append(0.0)
         else:
             loop.changes.append(float(np.abs(y - loop.lam).max()))
-        if heard is None or confirm or _all_heard(heard, generation):
+        if heard is None or _all_heard(heard, generation):
             loop.accept(y, fleet, offer, r, D)  # a consistent round: the stopping rule decides
             if loop.converged:
                 return
@@ -51,8 +52,9 @@ def asynchronous_gradient(loop: PriceLoop, start: np.ndarray, step_size: float):
             # the held replies meet the imbalance: confirm on a round that every agent answers
             confirm = loop.residuals[-1] <= loop.tol_kw
             loop.converged = False
-            oldest = min(int(heard.ev.min(initial=generation)), heard.dso)
-            for g in [g for g in answers if g < oldest]:
+            # the answers still needed: those held, and those whose replies may still arrive
+            held = {int(g) for g in np.unique(heard.ev)} | {heard.dso}
+            for g in [g for g in answers if g < heard.pending and g not in held]:
                 del answers[g]
         if loop.evals >= loop.max_iter:
             return
