@@ -28,7 +28,7 @@ def measure(date: str, mechanism: str = "lagrangian_mpc") -> dict:
                                            "output.figures=false", "output.ev_slots=false"])
         s = run(cfg, "unused", write=False).summary
         out[dt] = {"price_max": s["price_max_c_per_kwh"], "delivered": s["energy_delivered_kwh"],
-                   "paid": 100 * s["paid_by_drivers_eur"] / s["energy_delivered_kwh"]}
+                   "paid": 100 * s["drivers_paid_eur"] / s["energy_delivered_kwh"]}
     return out
 
 

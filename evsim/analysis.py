@@ -33,7 +33,8 @@ __all__ = ["METRICS", "compare", "find_runs", "load_slots", "load_sweep", "main"
 
 _NOT_PARAMETERS = ("counts.", "data_treatments.", "output.", "hydra.", "evsim_")
 METRICS = ("peak_load_kw", "peak_grid_kw", "storage_throughput_kwh", "energy_unmet_kwh", "delivered_fraction",
-           "price_std_c_per_kwh", "price_mean_c_per_kwh", "social_welfare_eur", "slots_over_limit",
+           "price_std_c_per_kwh", "price_mean_c_per_kwh", "social_welfare_eur", "drivers_paid_eur",
+           "congestion_rent_eur", "budget_balance_eur", "drivers_worse_off", "jain_index", "slots_over_limit",
            "node_slots_over_limit", "slots_not_converged", "iterations_median", "mechanism_time_per_slot_ms_median",
            "wall_time_s")
 FIGURES = {"peak_load_kw": "peak load [kW]", "energy_unmet_kwh": "unmet energy [kWh]",

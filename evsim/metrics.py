@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -15,7 +16,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from evsim.outcome import SlotOutcome
     from evsim.scenario import Scenario
 
-__all__ = ["FULLY_CHARGED_KWH", "WALL_TIME_KEYS", "SlotMoney", "summarise", "value_slot"]
+__all__ = ["FULLY_CHARGED_KWH", "REQUEST_BINS_KWH", "WALL_TIME_KEYS", "SlotMoney", "driver_surplus_c", "fairness",
+           "fairness_by", "summarise", "value_slot", "worse_off"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
                   "mechanism_time_per_slot_ms_max")
@@ -24,6 +26,8 @@ FULLY_CHARGED_KWH = 1e-6
 _AT_CAP_REL = 1e-9  # a price within this share below the price cap is at it (slots_at_price_cap)
 # a node's load within this share (and this many kW) below its limit is at it (node_slots_at_limit)
 _AT_LIMIT_REL, _AT_LIMIT_KW = 1e-6, 1e-9
+_ROUNDING_REL = 1e-9  # a driver's surplus below 0 by at most this share of its payment is rounding
+_DECILE = 0.1  # the worst-served share whose part of the unmet energy `fairness` reports
 
 
 def _stat(f, x) -> float:
@@ -38,15 +42,26 @@ def _f(x) -> float:
 
 @dataclass(frozen=True)
 class SlotMoney:
-    """A realised slot in money [c] (docs/formulation.md, "Welfare"): the EVs' utility for the
-    share of the slot each charged, the DSO's cost of the slot's mean net power, the storage's
-    penalty at its state of charge after the slot, and what each EV pays at the slot's price for
-    the energy it drew."""
+    """A realised slot in money [c] (docs/formulation.md, "Welfare"; docs/results.md, "The
+    market's books"): each EV's utility for the share of the slot it charged, the DSO's cost of
+    the slot's mean net power (of which the energy at the exogenous price ``b``), the storage's
+    penalty at its state of charge after the slot and what it earned at the slot's price, what
+    each EV pays for the energy it drew (the energy price, plus the congestion prices of the nodes
+    above it), and each node's congestion rent (its congestion price times its load)."""
 
-    utility_c: float
+    utility_c: np.ndarray  # per EV of the slot's problem
     dso_cost_c: float
+    energy_cost_c: float
     storage_penalty_c: float
-    paid_c: np.ndarray  # per EV of the slot's problem
+    storage_revenue_c: float
+    paid_c: np.ndarray  # per EV: energy and congestion
+    congestion_paid_c: np.ndarray  # per EV: its part of paid_c for congestion
+    congestion_rent_c: np.ndarray  # per node below the root (none without node limits)
+
+    @property
+    def budget_balance_c(self) -> float:
+        """What the drivers paid less what the DSO's supply cost: the market's surplus."""
+        return float(self.paid_c.sum()) - self.dso_cost_c
 
 
 def value_slot(scenario: Scenario, outcome: SlotOutcome) -> SlotMoney:
@@ -55,12 +70,24 @@ def value_slot(scenario: Scenario, outcome: SlotOutcome) -> SlotMoney:
     g = outcome.load_kw - outcome.p_s_kw
     b = float(outcome.problem.b_c_per_kwh[0])
     st = scenario.storage
+    energy_kwh = outcome.mean_kw * dt  # drawn from the station
+    nodes, node_price = outcome.problem.nodes, outcome.decision.node_price_c_per_kwh
+    if nodes is not None and nodes.n_nodes and node_price is not None and outcome.p_kw.size:
+        mu = node_price[:, :1]
+        congestion_paid = energy_kwh * nodes.ev_price(mu)[:, 0]
+        rent = mu[:, 0] * nodes.loads(outcome.mean_kw) * dt
+    else:
+        congestion_paid = np.zeros_like(energy_kwh)
+        rent = np.zeros(nodes.n_nodes if nodes is not None else 0)
     return SlotMoney(
-        utility_c=dt * float(np.sum(utility_rate(outcome.problem.w, outcome.p_kw, outcome.present))),
+        utility_c=dt * utility_rate(outcome.problem.w, outcome.p_kw, outcome.present),
         dso_cost_c=dt * float(dso_cost_rate(scenario.a_c_per_kw2h, g, b)),
+        energy_cost_c=dt * b * g,
         storage_penalty_c=dt * float(storage_penalty_rate(st.rho, outcome.x_kwh, st.x_ref_kwh)) if st is not None
         else 0.0,
-        paid_c=outcome.mean_kw * dt * outcome.price_c_per_kwh)
+        storage_revenue_c=dt * outcome.price_c_per_kwh * outcome.p_s_kw,
+        paid_c=energy_kwh * outcome.price_c_per_kwh + congestion_paid, congestion_paid_c=congestion_paid,
+        congestion_rent_c=rent)
 
 
 def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame, *, dt_h: float,
@@ -73,6 +100,8 @@ def summarise(slots: pd.DataFrame, sessions: pd.DataFrame, timings: pd.DataFrame
         **_price_metrics(slots, sessions, pi_c_per_kwh),
         **_money_metrics(slots, sessions, pi_c_per_kwh, dt_h=dt_h, has_storage=has_storage),
         **_solver_metrics(slots, timings),
+        **_books(slots, sessions),
+        **_fairness_metrics(sessions),
     }
     summary.update(_node_metrics(nodes))
     summary.update(_comms_metrics(slots))
@@ -146,7 +175,6 @@ def _money_metrics(slots: pd.DataFrame, sessions: pd.DataFrame, pi_c_per_kwh: fl
     storage_c = float(slots["storage_penalty_c"].sum())
     unmet_c = pi_c_per_kwh * float(sessions["unmet_kwh"].sum())
     return {
-        "paid_by_drivers_eur": float(sessions["paid_c"].sum()) / 100.0,
         "dso_cost_eur": dso_c / 100.0,
         "storage_throughput_kwh": float(np.sum(np.abs(slots["storage_kw"].to_numpy())) * dt_h) if has_storage else 0.0,
         "storage_soc_min_kwh": _stat(np.nanmin, soc) if has_storage else float("nan"),
@@ -157,6 +185,93 @@ def _money_metrics(slots: pd.DataFrame, sessions: pd.DataFrame, pi_c_per_kwh: fl
         "social_welfare_eur": WelfareParts(utility_c=utility_c, dso_cost_c=dso_c, storage_penalty_c=storage_c,
                                            unmet_penalty_c=unmet_c).welfare_c / 100.0,
     }
+
+
+def driver_surplus_c(sessions: pd.DataFrame, pi_c_per_kwh: float) -> np.ndarray:
+    """Each session's gain over not charging [c] (individual rationality): its utility, plus the
+    unmet energy's value ``pi`` that the energy delivered avoided, minus what it paid. Not charging
+    leaves all of the request unmet and pays nothing."""
+    met = sessions["requested_kwh"].to_numpy(float) - sessions["unmet_kwh"].to_numpy(float)
+    return sessions["utility_c"].to_numpy(float) + pi_c_per_kwh * met - sessions["paid_c"].to_numpy(float)
+
+
+def worse_off(sessions: pd.DataFrame) -> np.ndarray:
+    """The sessions left worse off than by not charging: a surplus below 0 by more than rounding
+    (1e-9 of what they paid, at least 1e-9 c)."""
+    surplus, paid = sessions["surplus_c"].to_numpy(float), sessions["paid_c"].to_numpy(float)
+    return surplus < -_ROUNDING_REL * np.maximum(np.abs(paid), 1.0)
+
+
+def _books(slots: pd.DataFrame, sessions: pd.DataFrame) -> dict[str, Any]:
+    """The market's books [EUR] (docs/results.md): what the drivers paid, the energy at the
+    exogenous price (part of the DSO's cost), the congestion rent, what the storage earned at the
+    market price, the budget balance (drivers' payments less the DSO's cost); and the drivers
+    left worse off than by not charging."""
+    bad = worse_off(sessions) if len(sessions) else np.zeros(0, dtype=bool)
+    return {
+        "drivers_paid_eur": float(sessions["paid_c"].sum()) / 100.0,
+        "energy_cost_eur": float(slots["energy_cost_c"].sum()) / 100.0,
+        "congestion_rent_eur": float(slots["congestion_rent_c"].sum()) / 100.0,
+        "storage_revenue_eur": float(slots["storage_revenue_c"].sum()) / 100.0,
+        "budget_balance_eur": float(slots["budget_balance_c"].sum()) / 100.0,
+        "drivers_worse_off": int(bad.sum()),
+        "drivers_worse_off_share": float(bad.mean()) if bad.size else 0.0,
+    }
+
+
+def _fairness_metrics(sessions: pd.DataFrame) -> dict[str, Any]:
+    """Jain's index of the sessions' delivered / requested and the share of the unmet energy the
+    worst-served tenth bears (`fairness`)."""
+    jain, worst = fairness(sessions)
+    return {"jain_index": jain, "unmet_share_worst_decile": worst}
+
+
+def fairness(sessions: pd.DataFrame) -> tuple[float, float]:
+    """Over the sessions that requested energy: Jain's index of ``x = delivered / requested``,
+    ``(sum x)^2 / (n sum x^2)`` (1: all served alike; 1 as well when none got anything, which is
+    equal too), and the share of all unmet energy borne by the tenth with the lowest ``x`` (at
+    least one session; NaN when nothing is unmet)."""
+    req = sessions["requested_kwh"].to_numpy(float)
+    asked = req > 0
+    if not asked.any():
+        return 1.0, float("nan")
+    x = sessions["delivered_kwh"].to_numpy(float)[asked] / req[asked]
+    sq = float(np.sum(x * x))
+    jain = float(x.sum() ** 2 / (x.size * sq)) if sq > 0 else 1.0
+    unmet = sessions["unmet_kwh"].to_numpy(float)[asked]
+    total = float(unmet.sum())
+    if total <= 0:
+        return jain, float("nan")
+    worst = np.argsort(x, kind="stable")[:max(1, int(np.ceil(_DECILE * x.size)))]
+    return jain, float(unmet[worst].sum() / total)
+
+
+REQUEST_BINS_KWH = (0.0, 5.0, 10.0, 20.0, 40.0, np.inf)  # `fairness_by`'s request sizes
+
+
+def fairness_by(sessions: pd.DataFrame, by: str) -> pd.DataFrame:
+    """The sessions that requested energy in groups, ``by`` ``arrival_hour`` (the hour of the
+    day it arrived, 0-23, from the run's start) or ``request_kwh`` (`REQUEST_BINS_KWH`): each
+    group's sessions, energy requested and delivered, delivered / requested, Jain's index within
+    it, and its share of all unmet energy."""
+    ses = sessions[sessions["requested_kwh"] > 0]
+    if by == "arrival_hour":
+        key = (ses["arrival_min"] // 60 % 24).astype(int).rename("arrival_hour")
+    elif by == "request_kwh":
+        edges = REQUEST_BINS_KWH
+        labels = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">= {lo:g}" for lo, hi in itertools.pairwise(edges)]
+        key = pd.cut(ses["requested_kwh"], edges, right=False, labels=labels).rename("request_kwh")
+    else:
+        raise ValueError(f"by={by!r} is invalid: allowed: arrival_hour, request_kwh")
+    total_unmet = float(ses["unmet_kwh"].sum())
+    rows = []
+    for group, part in ses.groupby(key, sort=True, observed=True):
+        req, got = float(part["requested_kwh"].sum()), float(part["delivered_kwh"].sum())
+        rows.append({by: group, "sessions": len(part), "requested_kwh": req, "delivered_kwh": got,
+                     "delivered_share": got / req, "jain_index": fairness(part)[0],
+                     "unmet_share": float(part["unmet_kwh"].sum()) / total_unmet if total_unmet > 0 else 0.0})
+    return pd.DataFrame(rows, columns=[by, "sessions", "requested_kwh", "delivered_kwh", "delivered_share",
+                                       "jain_index", "unmet_share"])
 
 
 def _solver_metrics(slots: pd.DataFrame, timings: pd.DataFrame) -> dict[str, Any]:

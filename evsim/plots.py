@@ -260,6 +260,26 @@ def plot_comms(slots: pd.DataFrame, deadline_s: float | None = None, ax=None):
     return ax
 
 
+def plot_fairness(sessions: pd.DataFrame):
+    """Who got what they asked for: the share delivered, and each group's share of the unmet
+    energy, by the hour the session arrived and by the size of its request
+    (`evsim.metrics.fairness_by`)."""
+    from evsim.metrics import fairness_by
+    fig, axes = new_figure(1, 2, figsize=(9, 3.6))
+    for ax, by, label in ((axes[0], "arrival_hour", "arrival hour"), (axes[1], "request_kwh", "request [kWh]")):
+        t = fairness_by(sessions, by)
+        x = np.arange(len(t))
+        ax.bar(x - 0.2, 100 * t["delivered_share"], 0.4, color="tab:blue", label="delivered, % of requested")
+        ax.bar(x + 0.2, 100 * t["unmet_share"], 0.4, color="tab:red", label="share of all unmet energy, %")
+        ax.set_xticks(x, [str(v) for v in t[by]], fontsize=7)
+        ax.set_xlabel(label)
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("%")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="outside lower center", ncols=2)
+    return fig
+
+
 def save_figure(fig, path: Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -298,6 +318,10 @@ def save_run_figures(results: Results, fig_dir: Path, title: str = "") -> list[P
         format_time_axis(ax, slots)
         ax.set_title(f"{title} negotiation in simulated time".strip())
         out.append(save_figure(fig, fig_dir / "comms.png"))
+    if len(results.sessions) and (results.sessions["requested_kwh"] > 0).any():
+        fig = plot_fairness(results.sessions)
+        fig.suptitle(f"{title} fairness: Jain's index {results.summary.get('jain_index', float('nan')):.3f}".strip())
+        out.append(save_figure(fig, fig_dir / "fairness.png"))
     if len(results.sessions):
         fig, ax = new_figure(figsize=(5, 4.2))
         plot_sessions({results.summary.get("mechanism", "run"): results.sessions}, ax)

@@ -23,7 +23,7 @@ import pandas as pd
 from evsim.comms.slot import NO_NEGOTIATION, CommsSlot, comms_columns
 from evsim.counts import RunCounts
 from evsim.formulation import marginal_cost, over_limit
-from evsim.metrics import value_slot
+from evsim.metrics import driver_surplus_c, value_slot
 from evsim.outcome import SlotOutcome
 from evsim.status import result_names
 
@@ -64,6 +64,9 @@ class Recorder:
             "b_c_per_kwh": f(), "energy_delivered_kwh": f(), "utility_c": f(), "dso_cost_c": f(),
             "storage_penalty_c": f(), "residual_kw": f(), "wall_s": f(), "mechanism_wall_s": f(),
             "planned_load_kw": f(),
+            # the market's books (evsim.metrics.SlotMoney, docs/results.md)
+            "drivers_paid_c": f(), "energy_cost_c": f(), "congestion_rent_c": f(), "storage_revenue_c": f(),
+            "budget_balance_c": f(),
         }
         self.si = {"n_active": i(), "n_plugged": i(), "horizon_slots": i(), "iterations": i(),
                    "messages": i(), "floats": i()}
@@ -76,10 +79,12 @@ class Recorder:
         self._ev: list[tuple[np.ndarray, ...]] = []
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
+        self.congestion_paid_c = np.zeros(scenario.n_sessions)
+        self.utility_c = np.zeros(scenario.n_sessions)
         site = scenario.site
         self.node_names = ((site.network.root, *site.network.node_names)) if site is not None else ("site",)
         self.node = {name: np.full((len(self.node_names), n), np.nan)
-                     for name in ("load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh")}
+                     for name in ("load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh", "congestion_rent_c")}
         self.slots_recorded = 0  # slots integrated so far (all of them once the run is over)
 
     def record(self, outcome: SlotOutcome) -> None:
@@ -100,10 +105,17 @@ class Recorder:
         s["b_c_per_kwh"][k] = b
         s["energy_delivered_kwh"][k] = float(o.energy_kwh.sum())
         money = value_slot(sc, o)
-        s["utility_c"][k] = money.utility_c
+        s["utility_c"][k] = float(np.sum(money.utility_c))
         s["dso_cost_c"][k] = money.dso_cost_c
         s["storage_penalty_c"][k] = money.storage_penalty_c
+        s["drivers_paid_c"][k] = float(money.paid_c.sum())
+        s["energy_cost_c"][k] = money.energy_cost_c
+        s["congestion_rent_c"][k] = float(money.congestion_rent_c.sum())
+        s["storage_revenue_c"][k] = money.storage_revenue_c
+        s["budget_balance_c"][k] = money.budget_balance_c
         self.paid_c[o.rows] += money.paid_c
+        self.congestion_paid_c[o.rows] += money.congestion_paid_c
+        self.utility_c[o.rows] += money.utility_c
         d = o.decision.diagnostics
         s["residual_kw"][k] = d.residual_kw
         s["mechanism_wall_s"][k] = d.wall_s
@@ -121,7 +133,7 @@ class Recorder:
         self.status[k] = d.status
         if self.comms is not None:  # (a slot whose mechanism failed in the negotiation has none)
             self.comms.append(o.comms if o.comms is not None else NO_NEGOTIATION)
-        self._record_nodes(o)
+        self._record_nodes(o, money.congestion_rent_c)
         if d.residual_trace_kw is not None and len(d.residual_trace_kw):
             r = np.asarray(d.residual_trace_kw, dtype=float)
             dp = (np.asarray(d.price_change_trace, dtype=float) if d.price_change_trace is not None
@@ -136,9 +148,10 @@ class Recorder:
                              o.energy_kwh[nz], np.full(int(nz.sum()), o.price_c_per_kwh), p_kw[nz])
                             + ((o.soc[nz],) if o.soc is not None else ()))
 
-    def _record_nodes(self, o: SlotOutcome) -> None:
+    def _record_nodes(self, o: SlotOutcome, rent_c: np.ndarray) -> None:
         """The root's load, limit and energy price; each node's load of the slot's mean powers and
-        of its setpoints, its limit and its congestion price (where the mechanism has one)."""
+        of its setpoints, its limit, its congestion price (where the mechanism has one) and its
+        congestion rent ``rent_c`` (the root has none: its price is the energy price)."""
         nd, k = self.node, o.k
         nd["load_kw"][0, k], nd["limit_kw"][0, k], nd["price_c_per_kwh"][0, k] = (o.load_kw, self.sc.p_l_max_kw,
                                                                                   o.price_c_per_kwh)
@@ -150,6 +163,7 @@ class Recorder:
             nd["limit_kw"][1:, k] = nodes.limit_kw[:, 0]
             if o.decision.node_price_c_per_kwh is not None:
                 nd["price_c_per_kwh"][1:, k] = o.decision.node_price_c_per_kwh[:, 0]
+                nd["congestion_rent_c"][1:, k] = rent_c
 
     def finish_sessions(self, *, status: np.ndarray, arrival_min: np.ndarray, departure_min: np.ndarray,
                         announced_min: np.ndarray, plug_in_min: np.ndarray, p_max_kw: np.ndarray, eta: np.ndarray,
@@ -165,7 +179,8 @@ class Recorder:
             "p_max_kw": p_max_kw, "eta": eta, "w": w,
             "requested_kwh": requested_kwh, "delivered_kwh": delivered_kwh,
             "unmet_kwh": _unmet(requested_kwh, delivered_kwh),
-            "paid_c": self.paid_c, "status": result_names(status),
+            "paid_c": self.paid_c, "congestion_paid_c": self.congestion_paid_c, "utility_c": self.utility_c,
+            "status": result_names(status),
         })
         if self.sc.site is not None:  # the EVSE each session was placed on (network)
             self.sessions["evse"] = np.asarray(self.sc.site.network.evse_ids, dtype=object)[self.sc.site.evse]
@@ -174,6 +189,8 @@ class Recorder:
             self.sessions["capacity_kwh"] = bat.capacity_kwh
             self.sessions["soc_arrival"] = bat.soc_arrival
             self.sessions["soc_departure"] = soc.copy()
+        # the driver's gain over not charging (individual rationality, evsim.metrics.driver_surplus_c)
+        self.sessions["surplus_c"] = driver_surplus_c(self.sessions, float(self.sc.pi_c_per_kwh))
         self.sessions.index.name = "ev_id"
 
     # ---------------------------------------------------------------- frames

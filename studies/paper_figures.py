@@ -256,7 +256,7 @@ def _real_day_runs(cfg: DictConfig, out: Path, progress: SubRuns) -> dict[str, R
 def _real_day_numbers(r: Results) -> dict:
     s = r.summary
     return {"peak_load_kw": s["peak_load_kw"], "energy_delivered_kwh": s["energy_delivered_kwh"],
-            "energy_unmet_kwh": s["energy_unmet_kwh"], "paid_by_drivers_eur": s["paid_by_drivers_eur"],
+            "energy_unmet_kwh": s["energy_unmet_kwh"], "drivers_paid_eur": s["drivers_paid_eur"],
             "price_mean_c_per_kwh": s["price_mean_c_per_kwh"], "sessions": s["sessions_arrived"],
             "corr_load_day_ahead": float(np.corrcoef(r.slots["load_kw"], r.slots["b_c_per_kwh"])[0, 1])
             if r.slots["load_kw"].std() > 0 else float("nan")}
@@ -279,7 +279,7 @@ def page(n: dict, cfg: DictConfig) -> str:
                         f"{e['price_std_storage']:.2f} |" for e in n["energy_sweep"])
     rd_rows = "\n".join(f"| {m} | {v['sessions']} | {v['peak_load_kw']:.1f} | {v['energy_delivered_kwh']:.1f} | "
                         f"{v['energy_unmet_kwh']:.1f} | {v['price_mean_c_per_kwh']:.2f} | "
-                        f"{v['paid_by_drivers_eur']:.2f} | {v['corr_load_day_ahead']:.2f} |"
+                        f"{v['drivers_paid_eur']:.2f} | {v['corr_load_day_ahead']:.2f} |"
                         for m, v in n["real_day"].items())
     s = cfg.scenario
     tp = float(compose_group("scenario", cfg.experiment.real_day.scenario, []).ev.time_preference_c_per_kwh_h)

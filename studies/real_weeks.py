@@ -55,7 +55,7 @@ def run(cfg: DictConfig, out: Path) -> Results:
                      "sessions": s["sessions_arrived"],
                      "delivered_kwh": s["energy_delivered_kwh"], "peak_kw": s["peak_load_kw"],
                      "slots_over_limit": s["slots_over_limit"],
-                     "paid_c_per_kwh": 100 * s["paid_by_drivers_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
+                     "paid_c_per_kwh": 100 * s["drivers_paid_eur"] / max(s["energy_delivered_kwh"], 1e-12)})
     table = pd.DataFrame(rows)
     ref = table[table["mechanism"] == "offline_optimal"].set_index(["site", "week"])["delivered_kwh"]
     table["pct_of_offline"] = [100 * d / ref.get((si, wk), float("nan"))

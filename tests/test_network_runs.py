@@ -76,7 +76,8 @@ def test_acn_caltech_network_through_the_cli(tmp_path):
                      "output.progress=never", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     nodes = pd.read_parquet(out / "nodes.parquet")
-    assert set(nodes.columns) == {"node", "slot", "load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh"}
+    assert set(nodes.columns) == {"node", "slot", "load_kw", "setpoint_load_kw", "limit_kw", "price_c_per_kwh",
+                                  "congestion_rent_c"}
     assert nodes["node"].nunique() == 9 and _over(nodes).any()
     assert (out / "figures" / "nodes.png").is_file()
 

@@ -120,14 +120,14 @@ def test_slot_length_invariance_on_a_real_day_with_a_binding_limit(compose, tmp_
     assert delivered[5] == pytest.approx(delivered[15], rel=0.03)
     # what drivers pay per kWh on this day (docs/formulation.md gives the range over other days:
     # under congestion the MPC's price flips between the cap and the spreading price)
-    paid = {dt: r.summary["paid_by_drivers_eur"] / r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
+    paid = {dt: r.summary["drivers_paid_eur"] / r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
     assert paid[5] == pytest.approx(paid[15], rel=0.10) and paid[30] == pytest.approx(paid[15], rel=0.15)
 
 
 def test_payments_per_kwh_are_slot_length_invariant_with_full_information(compose, tmp_path):
     """With perfect foresight (offline_optimal) the drivers pay the same per kWh at 5, 15 and 30 min."""
     runs = _dt_runs(compose, tmp_path, "offline_optimal")
-    paid = {dt: r.summary["paid_by_drivers_eur"] / r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
+    paid = {dt: r.summary["drivers_paid_eur"] / r.summary["energy_delivered_kwh"] for dt, r in runs.items()}
     assert paid[5] == pytest.approx(paid[15], rel=0.03) and paid[30] == pytest.approx(paid[15], rel=0.03)
     assert paid[15] * 100 > 30.0  # the limit binds: prices near the cap are part of what drivers pay
 
@@ -187,7 +187,7 @@ def test_welfare_parts_add_up_to_welfare_from_the_frames(compose, tmp_path, stor
     else:
         assert s["storage_penalty_eur"] == 0.0
     paid_c = float((ev["energy_kwh"] / ses.loc[ev["ev_id"], "eta"].to_numpy() * ev["price_c_per_kwh"]).sum())
-    assert s["paid_by_drivers_eur"] == pytest.approx(paid_c / 100, rel=1e-9)
+    assert s["drivers_paid_eur"] == pytest.approx(paid_c / 100, rel=1e-9)
     assert s["social_welfare_eur"] == pytest.approx(
         s["utility_eur"] - s["dso_cost_eur"] - s["storage_penalty_eur"] - s["unmet_penalty_eur"], rel=1e-12)
 
