@@ -57,6 +57,7 @@ docs: $(STAMP)
 	$(PY) -m evsim +experiment=value_of_information experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=capacity_sweep experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=comms_sweep experiment.docs_dir=docs output.progress=never
+	$(PY) -m evsim +experiment=misreport experiment.docs_dir=docs output.progress=never
 
 figures: docs
 

@@ -11,6 +11,7 @@ documentation folder.
 from __future__ import annotations
 
 import copy
+import functools
 import multiprocessing
 import os
 import shutil
@@ -193,13 +194,20 @@ def sub_config(cfg: DictConfig, mechanism: str | None, overrides: dict | None = 
     with open_dict(c):
         c.experiment = None
         if mechanism is not None:
-            c.mechanism = compose_group("mechanism", mechanism)
+            c.mechanism = copy.deepcopy(_mechanism_node(mechanism))
         if scenario is not None:
             c.scenario = scenario
         c.output.figures = False
         for key, value in (overrides or {}).items():
             OmegaConf.update(c, key, value, merge=True)
     return c
+
+
+@functools.cache
+def _mechanism_node(name: str) -> DictConfig:
+    """``mechanism=name`` composed once per study process (a study of hundreds of runs of a few
+    mechanisms would otherwise compose each run's)."""
+    return compose_group("mechanism", name)
 
 
 def mechanism_name(cfg: DictConfig) -> str:

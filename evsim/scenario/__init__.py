@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from evsim.battery import Batteries, battery_of_sessions
-from evsim.errors import ConfigError, DataError
+from evsim.errors import ConfigError, DataError, invalid
 from evsim.evse import Pilot
 from evsim.formulation import DRIVER_PI_C_PER_KWH, scale_dso_cost
 from evsim.market import StorageState
@@ -207,6 +207,7 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
     if len(sessions) == 0:
         raise ConfigError(f"scenario {cfg.name!r}: no session arrives during the run "
                           f"({cfg.duration_h} h); check scenario.date / duration_h")
+    sessions = _report(sessions, cfg.report)
     treatments["sessions_still_plugged_at_end"] = int(np.sum(sessions["departure_min"].to_numpy() > duration_min))
     given = {c: sessions[c].to_numpy(float) for c in ("capacity_kwh", "soc_arrival") if c in sessions.columns}
     located = sessions[["session_id", "station_id"] if "station_id" in sessions.columns else ["session_id"]]
@@ -234,6 +235,26 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
         time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
         start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
     )
+
+
+def _report(sessions: pd.DataFrame, report) -> pd.DataFrame:
+    """The sessions with one driver's report changed (``scenario.report``): its announced departure
+    moved (at least a minute after its arrival), its request scaled."""
+    if report.session is None:
+        return sessions
+    row = int(report.session)
+    if not 0 <= row < len(sessions):
+        raise invalid("scenario.report.session", report.session, f"must be a session's row, 0-{len(sessions) - 1}")
+    shift, factor = float(report.departure_shift_h), float(report.request_factor)
+    if not np.isfinite(shift):
+        raise invalid("scenario.report.departure_shift_h", shift, "must be a finite number [h]")
+    if not (np.isfinite(factor) and factor > 0):
+        raise invalid("scenario.report.request_factor", factor, "must be a finite number > 0")
+    s = sessions.copy()
+    announced = round(float(s.at[row, "announced_departure_min"]) + 60.0 * shift)
+    s.at[row, "announced_departure_min"] = max(announced, int(s.at[row, "arrival_min"]) + 1)
+    s.at[row, "energy_kwh"] = float(s.at[row, "energy_kwh"]) * factor
+    return s
 
 
 def _dso_prices(d, start_hour: float, dt_min: int, n_b: int, treatments: dict) -> np.ndarray:

@@ -200,6 +200,21 @@ class StorageConfig:
 
 
 @dataclass
+class ReportConfig:
+    """One driver's report changed, everything else as it is (``scenario.report.*``; the
+    misreport audit's re-runs, `evsim.studies.misreport`)."""
+
+    session: int | None = None
+    """the session whose report changes, by its row in ``sessions.parquet`` (``ev_id``); null:
+    every driver reports as the data say."""
+    departure_shift_h: float = 0.0
+    """[h]: its announced departure moved by this (kept at least a minute after its arrival);
+    its real departure stays."""
+    request_factor: float = 1.0
+    """> 0: its request times this: what it asks the market for, and what its charger takes."""
+
+
+@dataclass
 class ScenarioConfig:
     """The keys every scenario has, whatever its source."""
 
@@ -227,6 +242,7 @@ class ScenarioConfig:
     evse: EvseConfig = field(default_factory=EvseConfig)
     dso: DsoConfig = field(default_factory=DsoConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
 
 @dataclass

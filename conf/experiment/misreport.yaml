@@ -1,0 +1,21 @@
+# @package _global_
+# An incentive audit (docs/misreport.md): each mechanism on the composed scenario (the paper's)
+# as the data say, and again with one sampled driver's report changed at a time:
+#   python -m evsim +experiment=misreport [scenario=acn_jpl_week experiment.sample=10]
+experiment:
+  _target_: evsim.studies.misreport.run   # studies/misreport.py
+  docs_dir: null                 # null: the run dir only; `make docs` passes docs
+  mechanisms: [lagrangian_mpc, centralised, llf, edf, round_robin]
+  sample: 50                     # sessions audited (all of them where there are fewer)
+  sample_seed: 0                 # draws the sample
+  reports:                       # each a change of one driver's report (scenario.report)
+    - {departure_shift_h: -2, request_factor: 1}
+    - {departure_shift_h: -1, request_factor: 1}
+    - {departure_shift_h: 1, request_factor: 1}
+    - {departure_shift_h: 2, request_factor: 1}
+    - {departure_shift_h: 0, request_factor: 0.5}
+    - {departure_shift_h: 0, request_factor: 1.5}
+  n_jobs: null                   # runs at a time (null: one a core)
+
+output:
+  figures: false
