@@ -58,6 +58,8 @@ docs: $(STAMP)
 	$(PY) -m evsim +experiment=capacity_sweep experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=comms_sweep experiment.docs_dir=docs output.progress=never
 	$(PY) -m evsim +experiment=misreport experiment.docs_dir=docs output.progress=never
+	$(PY) -m evsim +experiment=misreport scenario=acn_jpl_week experiment.sample=10 experiment.page=misreport_acn_week \
+		experiment.docs_dir=docs output.progress=never
 
 figures: docs
 

@@ -4,13 +4,14 @@ Frames (column names carry units):
 
 - ``slots``: one row per slot (load, storage, grid, price, limits, diagnostics; with
   ``comms.clock=simulated`` the negotiation's, `evsim.comms.CommsSlot`);
-- ``sessions``: one row per session (times, request, delivered, unmet, status, payment);
+- ``sessions``: one row per session (times, request, delivered, unmet, status, payment, utility,
+  the surplus over not charging);
 - ``iterations``: one row per price iteration of an iterative mechanism;
 - ``ev_slots``: one row per (slot, session) with a non-zero setpoint;
 - ``nodes``: one row per node of the network and slot (the root first: the station limit, with
-  the energy price; then the nodes below it, with their congestion prices where the mechanism
-  has them, else NaN): the slot's mean load and the load of the setpoints at its start (every EV
-  still there: the highest load of the slot).
+  the energy price; then the nodes below it, with their congestion prices and rents where the
+  mechanism has them, else NaN): the slot's mean load and the load of the setpoints at its start
+  (every EV still there: the highest load of the slot).
 """
 
 from __future__ import annotations
@@ -215,7 +216,8 @@ class Recorder:
     def nodes_frame(self) -> pd.DataFrame:
         """One row per node and slot recorded: ``node``, ``slot``, ``load_kw`` (mean over the slot),
         ``setpoint_load_kw`` (at its start), ``limit_kw``, ``price_c_per_kwh`` (the root's is the
-        energy price; a node's its congestion price)."""
+        energy price; a node's its congestion price), ``congestion_rent_c`` (a node's; NaN for the
+        root)."""
         n, K = self.slots_recorded, len(self.node_names)
         frame = pd.DataFrame({
             "node": pd.Categorical(np.repeat(np.asarray(self.node_names, dtype=object), n), categories=self.node_names),

@@ -52,8 +52,9 @@ def run(cfg: DictConfig, out: Path) -> Results:
          "delta_departure_h": shift, "request_factor": factor,
          "gain_eur": gains(truthful[f"{m}_{TRUTHFUL}"].sessions, lied[_name(m, row, label)].sessions, int(row), pi)}
         for m in mechanisms for row in rows for label, shift, factor in reports], columns=COLUMNS)
-    fig = _figure(table, out / "figures")
-    files = {"misreport.md": page(table, cfg).encode(), "misreport.csv": table.to_csv(index=False).encode()}
+    stem = str(exp.get("page") or "misreport")
+    fig = _figure(table, out / "figures" / f"{stem}.png")
+    files = {f"{stem}.md": page(table, cfg).encode(), f"{stem}.csv": table.to_csv(index=False).encode()}
     return finish(cfg, out, "misreport", summary(table), files, [fig], truthful[f"{mechanisms[0]}_{TRUTHFUL}"],
                   digits=4)
 
@@ -111,7 +112,7 @@ def summary(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _figure(table: pd.DataFrame, out: Path) -> Path:
+def _figure(table: pd.DataFrame, path: Path) -> Path:
     """Each misreport's gain, per mechanism (columns of points, one colour per report)."""
     from evsim.plots import new_figure, save_figure
     fig, ax = new_figure(figsize=(8, 3.6))
@@ -128,7 +129,7 @@ def _figure(table: pd.DataFrame, out: Path) -> Path:
     ax.set_xticks(range(len(mechanisms)), mechanisms)
     ax.set_ylabel("the driver's gain [EUR] (symlog)")
     ax.legend(fontsize=7, ncols=3)
-    return save_figure(fig, out / "misreport.png")
+    return save_figure(fig, path)
 
 
 def page(table: pd.DataFrame, cfg: DictConfig) -> str:
@@ -140,7 +141,8 @@ def page(table: pd.DataFrame, cfg: DictConfig) -> str:
     by = table.assign(profitable=table["gain_eur"] > PROFIT_EUR).groupby(["mechanism", "report"], sort=False)
     detail = [[m, rep, f"{100 * part['profitable'].mean():.0f} %", f"{part['gain_eur'].max():.4f}",
                f"{part['gain_eur'].median():.4f}"] for (m, rep), part in by]
+    stem = str(cfg.experiment.get("page") or "misreport")
     return render("misreport.md", scenario=str(cfg.scenario.name), sessions=int(per["sessions"].max()),
-                  profit_c=100 * PROFIT_EUR, table=markdown_table(head, rows),
+                  profit_c=100 * PROFIT_EUR, table=markdown_table(head, rows), figure=stem,
                   detail=markdown_table(["mechanism", "report", "profitable", "largest gain [EUR]",
                                          "median gain [EUR]"], detail))

@@ -158,10 +158,11 @@ def test_asynchronous_agents_reach_the_centralised_optimum(storage, seed, loss):
 
 
 def test_asynchronous_with_every_reply_in_time_is_the_fixed_rule():
-    pb = random_slot_problem(np.random.default_rng(4), 8, 6, storage=False, station_limit="binding")
+    pb = random_slot_problem(np.random.default_rng(7), 8, 6, storage=False, station_limit="binding")
     comms = _comms(latency_ms=1.0, update_mode="asynchronous", quorum=1.0, timeout_ms=50.0)
     decision, _ = comms.clear(LagrangianMPC(max_iter=10_000), pb)
     fixed = LagrangianMPC(price_rule="fixed", price_floor_c_per_kwh=None, max_iter=10_000).clear(pb)
+    assert fixed.diagnostics.converged and decision.diagnostics.converged
     assert decision.diagnostics.iterations == fixed.diagnostics.iterations
     np.testing.assert_array_equal(decision.price_c_per_kwh, fixed.price_c_per_kwh)
 

@@ -56,11 +56,15 @@ def test_an_uncongested_station_leaves_no_misreport_profitable(tmp_path):
     assert (t.loc[t["request_factor"] == 0.5, "gain_eur"] < -1.0).all()  # 10 kWh short, at 69 c/kWh
 
 
-def test_the_committed_audit_page_is_its_table():
+@pytest.mark.parametrize(("stem", "overrides", "sessions"), [
+    ("misreport", [], 20),  # the paper case: every session
+    ("misreport_acn_week", ["scenario=acn_jpl_week", "experiment.sample=10", "experiment.page=misreport_acn_week"], 10),
+])
+def test_the_committed_audit_pages_are_their_tables(stem, overrides, sessions):
     from evsim.api import compose
     from evsim.studies.misreport import page
     from tests.conftest import ROOT
-    table = pd.read_csv(ROOT / "docs" / "misreport.csv", dtype={"session_id": str})
-    assert page(table, compose(["+experiment=misreport"])) == (ROOT / "docs" / "misreport.md").read_text()
-    # the paper case's audit: 20 sessions (all of them), 6 reports, 5 mechanisms
-    assert len(table) == 20 * 6 * 5 and table.groupby("mechanism")["ev_id"].nunique().eq(20).all()
+    table = pd.read_csv(ROOT / "docs" / f"{stem}.csv", dtype={"session_id": str})
+    assert page(table, compose(["+experiment=misreport", *overrides])) == (ROOT / "docs" / f"{stem}.md").read_text()
+    assert len(table) == sessions * 6 * 5 and table.groupby("mechanism")["ev_id"].nunique().eq(sessions).all()
+    assert (ROOT / "docs" / "figures" / f"{stem}.png").is_file()
