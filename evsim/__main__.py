@@ -70,7 +70,7 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit(1) from None
     if study:
         runs = out / "runs"
-        n = sum(1 for d in runs.iterdir() if d.is_dir()) if runs.is_dir() else 0
+        n = sum(1 for _ in runs.glob("**/summary.json"))  # (a study's Hydra sweeps have their jobs one level down)
         print(f"evsim: study {res.summary.get('experiment', study)}: {n} runs in {runs}; "
               f"its page, numbers and figures in {out}")
         return

@@ -29,8 +29,8 @@ from evsim.errors import ConfigError
 from evsim.information import Revealed
 from evsim.results import Results, atomic_write_bytes
 
-__all__ = ["SubRun", "SubRuns", "compose_group", "finish", "markdown_table", "mechanism_name", "n_jobs", "publish",
-           "render", "revealed", "sub_config", "sub_run", "sub_runs"]
+__all__ = ["SubRun", "SubRuns", "compose_group", "finish", "launch_sweep", "markdown_table", "mechanism_name", "n_jobs",
+           "publish", "render", "revealed", "sub_config", "sub_run", "sub_runs"]
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 _GRACE_S = 60.0  # how long a worker of a study that is gone has to save its run's slots
@@ -122,6 +122,38 @@ def sub_runs(cfg: DictConfig, out: Path, jobs: list[SubRun], progress: SubRuns |
             pool.shutdown(wait=True, cancel_futures=True)
             raise
     return {name: done[name] for name in names}
+
+
+def launch_sweep(out: Path, name: str, params: dict[str, list[str]], launcher: str,
+                 extra: list[str] | None = None) -> list[tuple[DictConfig, Results]]:
+    """A study's runs as one Hydra multirun (``python -m evsim --multirun``) through the Hydra
+    launcher ``launcher`` (``basic``, ``joblib``, ``ray``, ``submitit_local``, ``submitit_slurm``:
+    ``hydra/launcher=NAME``, its plugin installed): the study's command-line overrides (the
+    study's own left out), ``extra``, and the sweep ``params`` (each key's values, Hydra's
+    override syntax), into ``out/runs/<name>``. Each job's composed config and results, in the jobs'
+    order; a failed job stops the study with the sweep's error."""
+    import subprocess
+    import sys
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from evsim.results import load
+    try:
+        task = list(HydraConfig.get().overrides.task)
+    except ValueError:
+        raise ConfigError(f"experiment.launcher={launcher!r} is invalid here: a Hydra launcher needs the study "
+                          "started by python -m evsim; from Python, use experiment.launcher=pool") from None
+    mine = [o for o in task if not o.lstrip("+~").startswith(("experiment", "hydra", "output."))]
+    sweep = out / "runs" / name
+    cmd = [sys.executable, "-m", "evsim", "--multirun", f"hydra/launcher={launcher}", *mine, *(extra or []),
+           "output.figures=false", "output.progress=never", f"hydra.sweep.dir={sweep}",
+           *(f"{k}={','.join(v)}" for k, v in params.items())]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"the study's sweep through hydra/launcher={launcher} failed (exit {res.returncode}): "
+                           + res.stderr.strip()[-1500:])
+    jobs = sorted((d for d in sweep.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
+    return [(OmegaConf.load(d / ".hydra" / "config.yaml"), load(d)) for d in jobs]
 
 
 def _cores() -> int:

@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 
 from evsim.errors import ConfigError
 from evsim.results import Results
-from evsim.studies.common import SubRun, SubRuns, finish, markdown_table, n_jobs, render, sub_runs
+from evsim.studies.common import SubRun, SubRuns, finish, launch_sweep, markdown_table, n_jobs, render, sub_runs
 
 __all__ = ["COLUMNS", "PROFIT_EUR", "gains", "page", "run", "true_value_c"]
 
@@ -34,18 +34,14 @@ def run(cfg: DictConfig, out: Path) -> Results:
     """The truthful runs, then the misreports of the sampled sessions: ``misreport.csv``, the
     figure and the page."""
     exp = cfg.experiment
-    mechanisms, reports, workers = [str(m) for m in exp.mechanisms], _reports(exp), n_jobs(exp.get("n_jobs"))
+    mechanisms, reports = [str(m) for m in exp.mechanisms], _reports(exp)
     if not mechanisms:
         raise ConfigError("experiment.mechanisms=[] is invalid: list at least one mechanism")
-    truthful = sub_runs(cfg, out, [SubRun(f"{m}_{TRUTHFUL}", m, {"output.ev_slots": False}) for m in mechanisms],
-                        SubRuns(cfg, len(mechanisms)), workers)
+    truthful = _batch(cfg, out, TRUTHFUL, mechanisms, [(None, TRUTHFUL, 0.0, 1.0)])
     sessions = truthful[f"{mechanisms[0]}_{TRUTHFUL}"].sessions
     rows = _sample(len(sessions), int(exp.sample), int(exp.sample_seed))
-    jobs = [SubRun(_name(m, row, label), m, {"output.ev_slots": False, "scenario.report.session": int(row),
-                                              "scenario.report.departure_shift_h": shift,
-                                              "scenario.report.request_factor": factor})
-            for m in mechanisms for row in rows for label, shift, factor in reports]
-    lied = sub_runs(cfg, out, jobs, SubRuns(cfg, len(jobs)), workers)
+    lied = _batch(cfg, out, "misreports", mechanisms,
+                  [(int(row), label, shift, factor) for row in rows for label, shift, factor in reports])
     pi = float(cfg.scenario.ev.pi_c_per_kwh)
     table = pd.DataFrame([
         {"mechanism": m, "session_id": str(sessions.at[row, "session_id"]), "ev_id": int(row), "report": label,
@@ -57,6 +53,33 @@ def run(cfg: DictConfig, out: Path) -> Results:
     files = {f"{stem}.md": page(table, cfg).encode(), f"{stem}.csv": table.to_csv(index=False).encode()}
     return finish(cfg, out, "misreport", summary(table), files, [fig], truthful[f"{mechanisms[0]}_{TRUTHFUL}"],
                   digits=4)
+
+
+def _batch(cfg: DictConfig, out: Path, batch: str, mechanisms: list[str],
+           reports: list[tuple[int | None, str, float, float]]) -> dict[str, Results]:
+    """Each mechanism with each report (its session, label, departure shift, request factor), by
+    run name: through evsim's study pool (``experiment.launcher=pool``, ``experiment.n_jobs`` at a
+    time) or as one Hydra multirun through the launcher ``experiment.launcher``."""
+    exp = cfg.experiment
+    launcher = str(exp.get("launcher") or "pool")
+    over = {"output.ev_slots": False}
+    if launcher == "pool":
+        jobs = [SubRun(_name(m, row, label), m, {**over, "scenario.report.session": row,
+                                                 "scenario.report.departure_shift_h": shift,
+                                                 "scenario.report.request_factor": factor})
+                for m in mechanisms for row, label, shift, factor in reports]
+        return sub_runs(cfg, out, jobs, SubRuns(cfg, len(jobs)), n_jobs(exp.get("n_jobs")))
+    as_hydra = [f"{{session:{'null' if row is None else row},departure_shift_h:{shift!r},request_factor:{factor!r}}}"
+                for row, _, shift, factor in reports]
+    done = launch_sweep(out, batch, {"mechanism": mechanisms, "scenario.report": as_hydra}, launcher,
+                        extra=["output.ev_slots=false"])
+    label_of = {(row, shift, factor): label for row, label, shift, factor in reports}
+    named = {}
+    for job_cfg, res in done:
+        r = job_cfg.scenario.report
+        key = (None if r.session is None else int(r.session), float(r.departure_shift_h), float(r.request_factor))
+        named[_name(str(res.summary["mechanism"]), key[0], label_of[key])] = res
+    return named
 
 
 def _reports(exp: DictConfig) -> list[tuple[str, float, float]]:
@@ -75,7 +98,9 @@ def _label(shift_h: float, factor: float) -> str:
     return ", ".join(parts)
 
 
-def _name(mechanism: str, row: int, label: str) -> str:
+def _name(mechanism: str, row: int | None, label: str) -> str:
+    if row is None:
+        return f"{mechanism}_{label}"
     return f"{mechanism}_ev{row}_" + label.replace(" ", "").replace(",", "_").replace("+", "p").replace("-", "m")
 
 

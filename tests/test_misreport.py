@@ -23,14 +23,15 @@ def test_a_drivers_true_value_counts_only_what_it_needed():
     assert gains(truthful, ses, 0, 69.0) == pytest.approx(((50 + 1380 - 400) - (40 + 1380 - 260)) / 100)
 
 
-def _audit(tmp_path, limit_kw: float, mechanisms: str, reports: str) -> pd.DataFrame:
+def _audit(tmp_path, limit_kw: float, mechanisms: str, reports: str, launcher: str = "pool") -> pd.DataFrame:
     from tests.conftest import ROOT
     (tmp_path / "three.csv").write_text(THREE)
-    out = tmp_path / "audit"
+    out = tmp_path / f"audit_{launcher}"
     res = subprocess.run([sys.executable, "-m", "evsim", "+experiment=misreport", "scenario=trace",
                           f"scenario.path={tmp_path / 'three.csv'}", "scenario.duration_h=6",
                           f"scenario.dso.p_l_max_kw={limit_kw}", f"experiment.mechanisms={mechanisms}",
-                          f"experiment.reports={reports}", "experiment.n_jobs=1", f"hydra.run.dir={out}",
+                          f"experiment.reports={reports}", "experiment.n_jobs=1", f"experiment.launcher={launcher}",
+                          f"hydra.run.dir={out}",
                           "output.progress=never"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (out / "misreport.md").is_file() and (out / "figures" / "misreport.png").is_file()
@@ -54,6 +55,15 @@ def test_an_uncongested_station_leaves_no_misreport_profitable(tmp_path):
                "{departure_shift_h:0,request_factor:0.5},{departure_shift_h:0,request_factor:1.5}]")
     assert len(t) == 2 * 3 * 3 and (t["gain_eur"] <= PROFIT_EUR).all()
     assert (t.loc[t["request_factor"] == 0.5, "gain_eur"] < -1.0).all()  # 10 kWh short, at 69 c/kWh
+
+
+@pytest.mark.long
+def test_the_audit_through_hydras_joblib_launcher_is_the_pools(tmp_path):
+    reports = "[{departure_shift_h:-1,request_factor:1},{departure_shift_h:0,request_factor:1.5}]"
+    pool = _audit(tmp_path, 11.0, "[edf,llf]", reports)
+    hydra = _audit(tmp_path, 11.0, "[edf,llf]", reports, launcher="joblib")
+    pd.testing.assert_frame_equal(hydra, pool)
+    assert len(list((tmp_path / "audit_joblib" / "runs").glob("*/*/summary.json"))) == 2 + 2 * 3 * 2
 
 
 @pytest.mark.parametrize(("stem", "overrides", "sessions"), [

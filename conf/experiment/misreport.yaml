@@ -16,7 +16,9 @@ experiment:
     - {departure_shift_h: 2, request_factor: 1}
     - {departure_shift_h: 0, request_factor: 0.5}
     - {departure_shift_h: 0, request_factor: 1.5}
-  n_jobs: null                   # runs at a time (null: one a core)
+  launcher: pool                 # pool: evsim's study pool, n_jobs at a time | a Hydra launcher: basic,
+                                 # joblib, ray, submitit_local, submitit_slurm (its plugin installed)
+  n_jobs: null                   # pool: runs at a time (null: one a core)
 
 output:
   figures: false
