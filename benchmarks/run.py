@@ -168,21 +168,33 @@ def _fmt_slot(r):
             f"{r['rounds']:.0f} rounds, residual {r['residual_kw']:.1e} kW; {c}")
 
 
+# a small process that runs a command and reports its wall time [s] and peak RSS [KiB]: a child
+# forked from the benchmark process itself would report the benchmark's own high-water mark
+# (Linux keeps it across exec: a 400 MB process spawning `python -c pass` reads 407 MB)
+_LAUNCHER = ("import resource, subprocess, sys, time; t0 = time.perf_counter(); "
+             "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL); wall = time.perf_counter() - t0; "
+             "print(wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
+
+
+def measured(cmd: list[str], cwd=None, env=None) -> tuple[float, float]:
+    """Wall time [s] and peak RSS [MB] of the command ``cmd``, run from a small launcher."""
+    proc = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], cwd=cwd, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr[-500:]}")
+    wall, kib = proc.stdout.split()[-2:]
+    return float(wall), int(kib) / 1024.0
+
+
 def full_run(args, repeats):
     """Wall time and peak RSS of ``python -m evsim <args>`` (the whole process)."""
     walls, rss = [], []
     for _ in range(repeats):
         env = dict(os.environ, MPLBACKEND="Agg")
         shutil.rmtree(OUT / "tmp_run", ignore_errors=True)  # evsim never writes over an earlier run
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "evsim", *args, "hydra.run.dir=" + str(OUT / "tmp_run"),
-                                 "output.progress=never"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
-        _, status, usage = os.wait4(proc.pid, 0)
-        walls.append(time.perf_counter() - t0)
-        rss.append(usage.ru_maxrss / 1024.0)
-        if status != 0:
-            raise RuntimeError(f"python -m evsim {' '.join(args)} failed: {proc.stderr.read().decode()[-500:]}")
+        wall, peak = measured([sys.executable, "-m", "evsim", *args, "hydra.run.dir=" + str(OUT / "tmp_run"),
+                               "output.progress=never"], cwd=ROOT, env=env)
+        walls.append(wall)
+        rss.append(peak)
     w = _stats(walls)
     row = {"case": " ".join(["python -m evsim", *args]), "wall_s": w[0], "wall_s_min": w[1], "wall_s_max": w[2],
            "peak_rss_mb": max(rss)}
