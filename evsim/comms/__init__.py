@@ -72,8 +72,7 @@ class _Tally:
     def __init__(self) -> None:
         self.exchanges = self.sent = self.lost = self.retried = 0
         self.payload_floats = 0.0
-        self.done = False  # the aggregator ended the negotiation itself
-        self.unreachable = False  # a recipient stayed silent through every retry
+        self.done = False  # the aggregator ended it itself (not the deadline, nor a recipient silent)
         self.decision: SlotDecision | None = None  # a mechanism that does not negotiate: its decision
 
 
@@ -141,8 +140,7 @@ class SimulatedComms:
                 answered, wait = self._round_trips(np.array([self.cfg.dso_compute_ms * _US_PER_MS]), tally)
                 yield env.timeout(wait)
                 if not answered.all():
-                    tally.unreachable = True
-                    return
+                    return  # a recipient silent through every retry
                 continue
             generation += 1
             compute = self._agents_compute_us(n)
@@ -150,8 +148,7 @@ class SimulatedComms:
                 answered, wait = self._round_trips(compute, tally)
                 yield env.timeout(wait)
                 if not answered.all():
-                    tally.unreachable = True
-                    return
+                    return  # a recipient silent through every retry
             elif exchange.confirm:  # every reply waited for, with retries; those silent keep their latest
                 answered, wait = self._round_trips(compute, tally)
                 yield env.timeout(wait)
@@ -181,8 +178,7 @@ class SimulatedComms:
             answered, wait = self._round_trips(compute, tally)
             yield env.timeout(wait)
             if not answered.all():
-                tally.unreachable = True
-                return
+                return  # a recipient silent through every retry
         tally.done = True
 
     # ------------------------------------------------------------ messages
