@@ -60,6 +60,7 @@ def _stats(xs):
 
 def slot_clearing(sizes, repeats, storage, with_central_max):
     from benchmarks.cold_start import bench_problem
+    from benchmarks.floor import round_and_floor_ms
     from evsim.market import objective
     from evsim.mechanisms.centralised import Centralised
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
@@ -80,9 +81,11 @@ def slot_clearing(sizes, repeats, storage, with_central_max):
                 wc = objective(pb, c.plan)
                 gaps.append(abs(wc - objective(pb, d.plan)) / abs(wc))
         ml = _stats(t_l)
+        round_ms, floor_ms = round_and_floor_ms(bench_problem(0, n, storage))
         row = {"case": f"slot clearing, {n} EVs, H=96{', storage' if storage else ''}", "n_ev": n, "storage": storage,
                "lagrangian_ms": ml[0] * 1e3, "lagrangian_ms_min": ml[1] * 1e3, "lagrangian_ms_max": ml[2] * 1e3,
-               "rounds": float(np.median(rounds)), "residual_kw": float(np.max(resid))}
+               "rounds": float(np.median(rounds)), "residual_kw": float(np.max(resid)),
+               "round_ms": round_ms, "floor_ms": floor_ms, "round_over_floor": round_ms / floor_ms}
         if t_c:
             mc = _stats(t_c)
             row.update(centralised_ms=mc[0] * 1e3, centralised_ms_min=mc[1] * 1e3, centralised_ms_max=mc[2] * 1e3,
@@ -303,14 +306,18 @@ def main(argv=None) -> int:
           "## Targets", "", *lines, "", "## Slot clearing (median [min-max] over seeds)", "",
           "Timed after the compiled root search was loaded (`benchmarks.cold_start.load_compiled_search`: "
           "numba's start-up, once per process, is in the full runs' wall times).", "",
-          "| case | lagrangian [ms] | rounds | residual [kW] | centralised [ms] | ratio | welfare gap |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]
+          "A round: every EV's answer to a price vector (`EvFleet.respond`); its floor: one compiled pass "
+          "over an EVs x slots array of the same shape (`benchmarks.floor`).", "",
+          "| case | lagrangian [ms] | rounds | residual [kW] | round [ms] / floor [ms] | centralised [ms] | ratio "
+          "| welfare gap |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in slot_rows:
         cen = (f"{r['centralised_ms']:.0f} [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}] | "
                f"{r['ratio']:.1f} | {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "- | - | -"
         md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} "
                   f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
-                  f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {cen} |")
+                  f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {r['round_ms']:.2f} / {r['floor_ms']:.3f} "
+                  f"({r['round_over_floor']:.0f}x) | {cen} |")
     md += ["", "## Cold start on the hard families (`python -m benchmarks.cold_start`)", "",
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
