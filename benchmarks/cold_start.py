@@ -10,9 +10,10 @@ Then the rounds of ``make bench``'s random 1,000-EV slot problems from the same 
 
 from __future__ import annotations
 
-from evsim import limit_blas_threads
+from evsim import keep_large_allocations, limit_blas_threads
 
 limit_blas_threads()
+keep_large_allocations()
 
 import argparse
 import time

@@ -10,9 +10,10 @@ cleared by ``newton``, ``bb`` and ``fixed`` (gamma 0.01) with ``max_iter`` 2000 
 
 from __future__ import annotations
 
-from evsim import limit_blas_threads
+from evsim import keep_large_allocations, limit_blas_threads
 
 limit_blas_threads()
+keep_large_allocations()
 
 import argparse
 import time

@@ -13,9 +13,10 @@ median and spread (min-max) over repeats, the targets, and the versions and mach
 
 from __future__ import annotations
 
-from evsim import limit_blas_threads
+from evsim import keep_large_allocations, limit_blas_threads
 
 limit_blas_threads()  # before numpy loads, as `python -m evsim` does
+keep_large_allocations()  # as `python -m evsim` does
 
 import argparse
 import csv

@@ -6,7 +6,7 @@ the same configs, runs and run directories as ``python -m evsim OVERRIDES``.
 
 from evsim._version import __version__
 
-__all__ = ["__version__", "compose", "limit_blas_threads", "run"]
+__all__ = ["__version__", "compose", "keep_large_allocations", "limit_blas_threads", "run"]
 
 
 def __getattr__(name: str):
@@ -15,6 +15,34 @@ def __getattr__(name: str):
         from evsim import api
         return getattr(api, name)
     raise AttributeError(f"module 'evsim' has no attribute {name!r}")
+
+
+def keep_large_allocations() -> None:
+    """Keep the memory of large arrays in the process's heap once freed (glibc's ``mallopt``; a
+    no-op where the C library is another), so that the next one reuses its pages.
+
+    A price round of ``n`` EVs allocates its curves and sensitivities, two ``n x H`` arrays, and
+    frees them a round or two later. glibc hands arrays of more than 32 MB to ``mmap`` and returns
+    them on free, so each round faults in fresh pages: a round of 100,000 EVs x 96 slots
+    (`benchmarks.floor`) took 197-200 ms that way on a 2-core VM, 80-81 ms with its memory kept
+    (10,000 EVs, whose arrays are below the threshold: 9-11 ms either way). Kept in the heap, the
+    memory freed stays with the process (its peak RSS, not more). ``python -m evsim`` and the
+    benchmarks call it; a library user decides for their process.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    mallopt(m_mmap_threshold, 1 << 30)  # arrays up to 1 GiB from the heap ...
+    mallopt(m_trim_threshold, 1 << 31)  # ... and up to 2 GiB freed at its top kept
 
 
 def limit_blas_threads() -> None:

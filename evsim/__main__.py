@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from evsim import limit_blas_threads
+from evsim import keep_large_allocations, limit_blas_threads
 
 limit_blas_threads()  # before numpy loads (see there)
+keep_large_allocations()
 
 import os
 import shutil
