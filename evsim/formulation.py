@@ -45,6 +45,7 @@ __all__ = [
     "over_limit",
     "price_cap",
     "scale_dso_cost",
+    "shifted_horizon",
     "soc_kwh",
     "soc_matrix",
     "stay_slots",
@@ -200,6 +201,18 @@ def horizon_slots(horizon_h: float, dt_min: int) -> int:
     """The number of whole slots of ``dt_min`` minutes in a horizon of ``horizon_h`` hours (>= 1):
     the horizon is a time, so it covers the same hours at any slot length."""
     return max(1, int(round(horizon_h * 60.0, 6)) // int(dt_min))
+
+
+def shifted_horizon(x, length: int, fill: float | None = None) -> np.ndarray:
+    """A horizon's array one slot on (along its last axis): its first entry dropped, unless it is
+    the only one, then cut or padded to ``length`` entries with ``fill`` (None: its last entry).
+    The warm starts shift the last slot's prices so; the comms' fallback its plan."""
+    x = np.asarray(x, dtype=np.float64)
+    rest = x[..., 1:] if x.shape[-1] > 1 else x
+    if rest.shape[-1] >= length:
+        return rest[..., :length].copy()
+    pad = rest[..., -1:] if fill is None else np.full((*rest.shape[:-1], 1), float(fill))
+    return np.concatenate([rest, np.repeat(pad, length - rest.shape[-1], axis=-1)], axis=-1)
 
 
 def time_preference_from_now(time_preference_c_per_kwh_h: float, window, horizon: int, dt_h: float) -> np.ndarray:

@@ -36,6 +36,7 @@ import simpy
 
 from evsim.comms.config import Clock, CommsConfig, ComputeTime, LatencyModel, OnDeadline, UpdateMode, check
 from evsim.comms.slot import BYTES_PER_FLOAT, CommsSlot
+from evsim.formulation import shifted_horizon
 from evsim.market import Mechanism, Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.negotiation import Heard, Negotiating
 
@@ -265,12 +266,11 @@ class SimulatedComms:
         n, H = problem.n_ev, problem.horizon
         last = self._last
         plan = last[1].plan if last is not None else None
-        prices = problem.prev_price_c_per_kwh
-        shifted = np.concatenate([prices[1:], prices[-1:]]) if prices.size > 1 else prices
+        prices = shifted_horizon(problem.prev_price_c_per_kwh, problem.prev_price_c_per_kwh.size)
         diag = SlotDiagnostics(converged=False, status="comms_fallback", note="the previous plan shifted")
         if last is None or plan is None or plan.p_kw.shape[1] < 2:
             diag.note = "no plan to shift: every EV at 0"
-            return SlotDecision(p_kw=np.zeros(n), p_s_kw=0.0, price_c_per_kwh=shifted, diagnostics=diag), "nothing"
+            return SlotDecision(p_kw=np.zeros(n), p_s_kw=0.0, price_c_per_kwh=prices, diagnostics=diag), "nothing"
         ids = last[0].ev_id
         found, row = np.zeros(n, dtype=bool), np.zeros(n, dtype=np.int64)  # each EV's row in the plan
         if ids.size:
@@ -278,17 +278,11 @@ class SimulatedComms:
             pos = np.minimum(np.searchsorted(ids[order], problem.ev_id), ids.size - 1)
             found, row = (ids[order][pos] == problem.ev_id) & problem.arrived, order[pos]
         p = np.zeros((n, H))
-        width = min(plan.p_kw.shape[1] - 1, H)
-        p[found, :width] = plan.p_kw[row[found], 1:1 + width]
-
-        def shift(x: np.ndarray) -> np.ndarray:
-            out = np.zeros(H)
-            out[:min(x.size - 1, H)] = x[1:1 + H]
-            return out
-
+        p[found] = shifted_horizon(plan.p_kw[row[found]], H, fill=0.0)
         u = np.where(found, plan.u_kwh[row] if ids.size else 0.0, problem.e_kwh)
-        kept = Plan(p_kw=p, p_l_kw=shift(plan.p_l_kw), p_s_kw=shift(plan.p_s_kw), u_kwh=u)
-        return SlotDecision(p_kw=p[:, 0], p_s_kw=float(kept.p_s_kw[0]), price_c_per_kwh=shifted, plan=kept,
+        kept = Plan(p_kw=p, p_l_kw=shifted_horizon(plan.p_l_kw, H, 0.0), p_s_kw=shifted_horizon(plan.p_s_kw, H, 0.0),
+                    u_kwh=u)
+        return SlotDecision(p_kw=p[:, 0], p_s_kw=float(kept.p_s_kw[0]), price_c_per_kwh=prices, plan=kept,
                             diagnostics=diag), "previous_plan"
 
 

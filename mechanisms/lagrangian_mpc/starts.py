@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evsim.formulation import marginal_cost
+from evsim.formulation import marginal_cost, shifted_horizon
 from evsim.market import SlotProblem
 
 __all__ = ["node_start_prices", "spread_prices", "spread_start", "warm_start_prices"]
@@ -37,10 +37,7 @@ def warm_start_prices(problem: SlotProblem, mode: str, cold_start: str = "flat")
         return spread_prices(problem)
     if mode == "paper" or prev.size < 2:
         return np.full(H, float(prev[0]))
-    shifted = prev[1:]
-    if shifted.size >= H:
-        return shifted[:H].copy()
-    return np.concatenate([shifted, np.full(H - shifted.size, shifted[-1])])
+    return shifted_horizon(prev, H)
 
 
 def node_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
@@ -56,6 +53,4 @@ def node_start_prices(problem: SlotProblem, mode: str) -> np.ndarray:
         return np.zeros(K * H)
     if mode == "paper":
         return np.repeat(np.maximum(prev[:, 0], 0.0), H)
-    shifted = prev[:, 1:] if prev.shape[1] > 1 else prev
-    out = np.concatenate([shifted, np.repeat(shifted[:, -1:], max(H - shifted.shape[1], 0), axis=1)], axis=1)
-    return np.maximum(out[:, :H], 0.0).ravel()
+    return np.maximum(shifted_horizon(prev, H), 0.0).ravel()
