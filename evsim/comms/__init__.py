@@ -137,15 +137,12 @@ class SimulatedComms:
                 return
             yield env.timeout(self._compute_us(time.perf_counter() - t0))
             tally.exchanges += 1
-            if not exchange.evs:  # a query to the DSO alone
-                answered, wait = self._round_trips(np.array([self.cfg.dso_compute_ms * _US_PER_MS]), tally)
-                yield env.timeout(wait)
-                if not answered.all():
-                    return  # a recipient silent through every retry
-                continue
-            generation += 1
-            compute = self._agents_compute_us(n)
-            if not self.asynchronous:
+            if exchange.evs:
+                generation += 1
+                compute = self._agents_compute_us(n)
+            else:  # a query to the DSO alone
+                compute = np.array([self.cfg.dso_compute_ms * _US_PER_MS])
+            if not (self.asynchronous and exchange.evs):
                 answered, wait = self._round_trips(compute, tally)
                 yield env.timeout(wait)
                 if not answered.all():
