@@ -139,9 +139,7 @@ class SimulatedComms:
             tally.exchanges += 1
             if exchange.evs:
                 generation += 1
-                compute = self._agents_compute_us(n)
-            else:  # a query to the DSO alone
-                compute = np.array([self.cfg.dso_compute_ms * _US_PER_MS])
+            compute = self._agents_compute_us(n if exchange.evs else 0)  # (0 EVs: a query to the DSO alone)
             if not (self.asynchronous and exchange.evs):
                 answered, wait = self._round_trips(compute, tally)
                 yield env.timeout(wait)
@@ -185,8 +183,9 @@ class SimulatedComms:
         return math.ceil(wall_s * 1e6 if self.measured else self.cfg.aggregator_compute_ms * _US_PER_MS)
 
     def _agents_compute_us(self, n: int) -> np.ndarray:
-        """The recipients of a broadcast, the ``n`` EVs then the DSO: each one's compute time [us]
-        (0 when measured: the aggregator's wall time includes their answers)."""
+        """The recipients of an exchange, the ``n`` EVs (0: a query to the DSO alone) then the DSO:
+        each one's compute time [us] (0 when measured: the aggregator's wall time includes their
+        answers)."""
         ev, dso = (0.0, 0.0) if self.measured else (self.cfg.ev_compute_ms, self.cfg.dso_compute_ms)
         return np.concatenate([np.full(n, ev * _US_PER_MS), [dso * _US_PER_MS]])
 
