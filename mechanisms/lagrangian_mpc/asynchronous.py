@@ -19,6 +19,7 @@ import numpy as np
 
 from evsim.agents.dso import DsoResponse
 from evsim.agents.ev import FleetResponse
+from evsim.mechanisms.lagrangian_mpc.gradient import gradient_step
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.negotiation import Exchange, Heard
 
@@ -37,10 +38,7 @@ def asynchronous_gradient(loop: PriceLoop, start: np.ndarray, step_size: float):
         # those answers (and of the earlier ones) the aggregator holds
         fleet, offer, r, D = loop.evaluate(y)
         answers[generation] = fleet, offer
-        if not loop.started:
-            loop.changes.append(0.0)
-        else:
-            loop.changes.append(float(np.abs(y - loop.lam).max()))
+        loop.note_change(y)
         if heard is None or _all_heard(heard, generation):
             loop.accept(y, fleet, offer, r, D)  # a consistent round: the stopping rule decides
             if loop.converged:
@@ -59,7 +57,7 @@ def asynchronous_gradient(loop: PriceLoop, start: np.ndarray, step_size: float):
         if loop.evals >= loop.max_iter:
             return
         if not confirm:
-            y = np.maximum(loop.lam - step_size * loop.r, loop.floor_v)
+            y = gradient_step(loop, step_size)
         generation += 1
 
 

@@ -8,7 +8,7 @@ import numpy as np
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.mechanisms.lagrangian_mpc.newton import SUFFICIENT_DECREASE, backtrack
 
-__all__ = ["fixed_step", "spg"]
+__all__ = ["fixed_step", "gradient_step", "spg"]
 
 _BB_STEP_MIN, _BB_STEP_MAX = 1e-10, 1e10  # the Barzilai-Borwein step's bounds [(c/kWh)/kW]
 
@@ -17,8 +17,13 @@ def fixed_step(loop: PriceLoop, step_size: float):
     """The paper's rule: ``lambda <- max(lambda - step_size * r, floor)`` until the loop stops (a
     generator of the rounds' exchanges, as every price rule)."""
     while not loop.converged and loop.evals < loop.max_iter:
-        new = np.maximum(loop.lam - step_size * loop.r, loop.floor_v)
+        new = gradient_step(loop, step_size)
         loop.accept(new, *(yield from loop.probe(new)), record=False)
+
+
+def gradient_step(loop: PriceLoop, step_size: float) -> np.ndarray:
+    """The paper's projected gradient step from the loop's prices and dual gradient."""
+    return np.maximum(loop.lam - step_size * loop.r, loop.floor_v)
 
 
 def spg(loop: PriceLoop, alpha: float | None, bb_memory: int):

@@ -111,13 +111,17 @@ class PriceLoop:
         yield Exchange()
         fleet, offer, r, D = self.evaluate(lam)
         self.residuals.append(self.residual(lam, r))
-        self.changes.append(float(np.abs(lam - self.lam).max()))
+        self.note_change(lam)
         return fleet, offer, r, D
+
+    def note_change(self, lam: np.ndarray) -> None:
+        """Trace the largest price change from the current prices to ``lam`` (0 for the first)."""
+        self.changes.append(float(np.abs(lam - self.lam).max()) if self.started else 0.0)
 
     def start(self, lam: np.ndarray):
         """The first round, at ``lam`` (a generator, as `probe`)."""
         yield Exchange()
-        self.changes.append(0.0)
+        self.note_change(lam)
         self.accept(lam, *self.evaluate(lam))
 
     @property
