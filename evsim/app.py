@@ -301,7 +301,7 @@ def _world(cfg: DictConfig, out: Path) -> tuple[World, Progress]:
     rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(int(cfg.seed)).spawn(2))
     scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
     mechanism = make_mechanism(cfg.mechanism)
-    comms = make_comms(cfg.comms, int(cfg.seed), scenario.dt_min)
+    comms = make_comms(cfg.comms, int(cfg.seed))
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots), comms=comms.simulated)
     progress = Progress(scenario.n_slots, cfg.output.progress,
                         f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")

@@ -198,6 +198,7 @@ def validate(cfg: DictConfig | dict) -> DictConfig:
     if s.storage.enabled:
         _check_storage(s.storage)
     _check_market(c.market)
+    _check_comms(c.comms, round(s.dt_h * 60))
     _positive("output.checkpoint_s", c.output.checkpoint_s, strict=False)
     for group in PLUGIN_GROUPS:
         node = c.get(group)
@@ -307,6 +308,23 @@ def _check_storage(st) -> None:
 
 def _check_market(m) -> None:
     _positive("market.initial_price_c_per_kwh", m.initial_price_c_per_kwh, strict=False)
+
+
+def _check_comms(c, slot_min: int) -> None:
+    for key in ("latency_ms", "latency_sigma", "ev_compute_ms", "dso_compute_ms", "aggregator_compute_ms"):
+        _positive(f"comms.{key}", c[key], strict=False)
+    _positive("comms.timeout_ms", c.timeout_ms)
+    _positive("comms.deadline_s", c.deadline_s)
+    if c.deadline_s > slot_min * 60:
+        raise invalid("comms.deadline_s", c.deadline_s, f"must be at most the slot's length, {slot_min * 60} s")
+    _positive("comms.loss", c.loss, strict=False)
+    if c.loss > 1:
+        raise invalid("comms.loss", c.loss, "must be in [0, 1]")
+    _positive("comms.quorum", c.quorum)
+    if c.quorum > 1:
+        raise invalid("comms.quorum", c.quorum, "must be in (0, 1]")
+    if not isinstance(c.retries, int) or isinstance(c.retries, bool) or c.retries < 0:
+        raise invalid("comms.retries", c.retries, "must be an integer >= 0")
 
 
 def _mul(a: float, b: float) -> float:

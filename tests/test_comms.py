@@ -34,7 +34,7 @@ def _run(*overrides: str):
 
 def _comms(**keys) -> SimulatedComms:
     cfg = OmegaConf.structured(CommsConfig(clock="simulated", **keys))
-    comms = make_comms(cfg, seed=0, slot_min=15)
+    comms = make_comms(cfg, seed=0)
     assert isinstance(comms, SimulatedComms)
     return comms
 

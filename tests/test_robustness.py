@@ -135,7 +135,7 @@ def test_solver_fault_inside_a_simulated_negotiation_falls_back_and_is_counted()
     from omegaconf import OmegaConf
 
     from evsim.comms import CommsConfig, make_comms
-    comms = make_comms(OmegaConf.structured(CommsConfig(clock="simulated", latency_ms=5.0)), seed=0, slot_min=15)
+    comms = make_comms(OmegaConf.structured(CommsConfig(clock="simulated", latency_ms=5.0)), seed=0)
     rec = Recorder(_sessions(), comms=True)
     World(_sessions(), Broken(), rec, on_solver_failure="fallback", information=AnnouncedDepartures(),
           comms=comms).run()

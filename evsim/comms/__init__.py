@@ -34,13 +34,13 @@ import time
 import numpy as np
 import simpy
 
-from evsim.comms.config import Clock, CommsConfig, ComputeTime, LatencyModel, OnDeadline, UpdateMode, check
+from evsim.comms.config import Clock, CommsConfig, ComputeTime, LatencyModel, OnDeadline, UpdateMode
 from evsim.comms.slot import BYTES_PER_FLOAT, CommsSlot
 from evsim.formulation import shifted_horizon
 from evsim.market import Mechanism, Plan, SlotDecision, SlotDiagnostics, SlotProblem
 from evsim.negotiation import Heard, Negotiating
 
-__all__ = ["BYTES_PER_FLOAT", "CommsConfig", "CommsSlot", "Instant", "SimulatedComms", "check", "make_comms"]
+__all__ = ["BYTES_PER_FLOAT", "CommsConfig", "CommsSlot", "Instant", "SimulatedComms", "make_comms"]
 
 _US_PER_MS = 1000.0
 # what a mechanism that does not negotiate exchanges with each EV: its report (request, departure,
@@ -57,10 +57,9 @@ class Instant:
         return mechanism.clear(problem), None
 
 
-def make_comms(cfg: CommsConfig, seed: int, slot_min: int) -> Instant | SimulatedComms:
-    """The run's comms from its validated ``comms`` node; ``seed``: the run's (the latencies and
-    losses are its third stream, after the scenario's two)."""
-    check(cfg, slot_min)
+def make_comms(cfg: CommsConfig, seed: int) -> Instant | SimulatedComms:
+    """The run's comms from its ``comms`` node, its values checked (`evsim.config.validate`);
+    ``seed``: the run's (the latencies and losses are its third stream, after the scenario's two)."""
     if Clock(cfg.clock) is Clock.instant:
         return Instant()
     rng = np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(3)[2])

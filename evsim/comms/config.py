@@ -1,15 +1,11 @@
-"""The schema of ``comms`` (conf/comms/ has the presets) and its value checks."""
+"""The schema of ``comms`` (conf/comms/ has the presets; `evsim.config.validate` checks its values)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
 
-from evsim.errors import invalid
-
-__all__ = ["Clock", "CommsConfig", "ComputeTime", "LatencyModel", "OnDeadline", "UpdateMode", "check"]
+__all__ = ["Clock", "CommsConfig", "ComputeTime", "LatencyModel", "OnDeadline", "UpdateMode"]
 
 
 class Clock(StrEnum):
@@ -101,27 +97,3 @@ class CommsConfig:
     world's enforcement keeps the station and node limits; a negotiation with no iterate yet takes
     the previous plan); `previous_plan`, the last slot's plan shifted by one slot (an EV not in
     it draws nothing)."""
-
-
-def check(c: Any, slot_min: int) -> None:
-    """Raise `ConfigError` at the first bad value of the ``comms`` node ``c``."""
-    for key in ("latency_ms", "latency_sigma", "ev_compute_ms", "dso_compute_ms", "aggregator_compute_ms"):
-        _number(f"comms.{key}", c[key], lo=0.0)
-    _number("comms.timeout_ms", c.timeout_ms, lo=0.0, strict=True)
-    _number("comms.deadline_s", c.deadline_s, lo=0.0, strict=True)
-    if c.deadline_s > slot_min * 60:
-        raise invalid("comms.deadline_s", c.deadline_s, f"must be at most the slot's length, {slot_min * 60} s")
-    _number("comms.loss", c.loss, lo=0.0)
-    if c.loss > 1:
-        raise invalid("comms.loss", c.loss, "must be in [0, 1]")
-    _number("comms.quorum", c.quorum, lo=0.0, strict=True)
-    if c.quorum > 1:
-        raise invalid("comms.quorum", c.quorum, "must be in (0, 1]")
-    if not isinstance(c.retries, int) or isinstance(c.retries, bool) or c.retries < 0:
-        raise invalid("comms.retries", c.retries, "must be an integer >= 0")
-
-
-def _number(key: str, value: Any, lo: float, strict: bool = False) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (value <= lo if strict else value < lo):
-        raise invalid(key, value, f"must be a finite number {'>' if strict else '>='} {lo:g}")
