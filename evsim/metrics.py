@@ -16,8 +16,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from evsim.outcome import SlotOutcome
     from evsim.scenario import Scenario
 
-__all__ = ["FULLY_CHARGED_KWH", "REQUEST_BINS_KWH", "WALL_TIME_KEYS", "SlotMoney", "driver_surplus_c", "fairness",
-           "fairness_by", "summarise", "value_slot", "worse_off"]
+__all__ = ["FULLY_CHARGED_KWH", "REQUEST_BINS_KWH", "WALL_TIME_KEYS", "SlotMoney", "driver_surplus_c", "driver_value_c",
+           "fairness", "fairness_by", "summarise", "value_slot", "worse_off"]
 
 WALL_TIME_KEYS = ("wall_time_s", "mechanism_time_s", "mechanism_time_per_slot_ms_median",
                   "mechanism_time_per_slot_ms_max")
@@ -192,7 +192,14 @@ def driver_surplus_c(sessions: pd.DataFrame, pi_c_per_kwh: float) -> np.ndarray:
     unmet energy's value ``pi`` that the energy delivered avoided, minus what it paid. Not charging
     leaves all of the request unmet and pays nothing."""
     met = sessions["requested_kwh"].to_numpy(float) - sessions["unmet_kwh"].to_numpy(float)
-    return sessions["utility_c"].to_numpy(float) + pi_c_per_kwh * met - sessions["paid_c"].to_numpy(float)
+    return driver_value_c(sessions["utility_c"].to_numpy(float), met, sessions["paid_c"].to_numpy(float),
+                          pi_c_per_kwh)
+
+
+def driver_value_c(utility_c, met_kwh, paid_c, pi_c_per_kwh: float):
+    """What a driver got, against not charging [c]: the utility of its charging, plus ``pi`` for
+    each kWh of its need that was met, minus what it paid."""
+    return utility_c + pi_c_per_kwh * met_kwh - paid_c
 
 
 def worse_off(sessions: pd.DataFrame) -> np.ndarray:

@@ -20,6 +20,7 @@ import pandas as pd
 from omegaconf import DictConfig
 
 from evsim.errors import ConfigError
+from evsim.metrics import driver_value_c
 from evsim.results import Results
 from evsim.studies.common import SubRun, SubRuns, finish, launch_sweep, markdown_table, n_jobs, render, sub_runs
 
@@ -115,7 +116,7 @@ def true_value_c(sessions: pd.DataFrame, row: int, needed_kwh: float, pi_c_per_k
     """What session ``row`` got in true terms [c]: its utility, plus ``pi`` for each kWh of what it
     really needed that it got, minus what it paid."""
     got = min(float(sessions.at[row, "delivered_kwh"]), needed_kwh)
-    return float(sessions.at[row, "utility_c"]) + pi_c_per_kwh * got - float(sessions.at[row, "paid_c"])
+    return driver_value_c(float(sessions.at[row, "utility_c"]), got, float(sessions.at[row, "paid_c"]), pi_c_per_kwh)
 
 
 def gains(truthful: pd.DataFrame, lied: pd.DataFrame, row: int, pi_c_per_kwh: float) -> float:
