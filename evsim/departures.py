@@ -37,6 +37,8 @@ sessions of a run with no earlier data) it trusts the announcements: ``S = 1`` u
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 __all__ = ["DEPARTURE_RISKS", "DRIVER_PRIOR_SESSIONS", "STAY_BINS_H", "DepartureModel"]
@@ -47,6 +49,16 @@ STAY_BINS_H = (2.0, 4.0, 6.0, 8.0, 10.0)  # edges of the announced-stay bins [h]
 # share of overruns above x is (n_d Fbar_d + 5 Fbar_group) / (n_d + 5) over its n_d ended sessions
 DRIVER_PRIOR_SESSIONS = 5.0
 _REMAINING_GRID_MIN = 24 * 60  # how far [min] a driver's remaining stay is searched
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Index:
+    d: np.ndarray  # every overrun, sorted [min]
+    bins: list[np.ndarray | None]  # each stay bin's, sorted (None: fewer than min_history)
+    driver_d: np.ndarray  # the known drivers' overruns, driver by driver
+    drivers: np.ndarray  # the known drivers, sorted
+    driver_at: np.ndarray  # where each one's overruns start in driver_d
+    driver_n: np.ndarray  # how many each one has
 
 
 class DepartureModel:
@@ -61,7 +73,7 @@ class DepartureModel:
         self._raw_d = d
         self._raw_stay = self._column(announced_stay_min, d.size, "announced_stay_min", np.nan, np.float64)
         self._raw_driver = self._column(driver, d.size, "driver", -1, np.int64)
-        self._index()
+        self._indexed: _Index | None = None  # built when first asked for after the history changed
 
     @staticmethod
     def _column(values, n: int, name: str, missing, dtype) -> np.ndarray:
@@ -70,20 +82,23 @@ class DepartureModel:
             raise ValueError(f"{name} has {out.size} entries for {n} overruns")
         return out
 
-    def _index(self) -> None:
-        """The pooled history sorted, each bin's (None where it holds too few), and the known
-        drivers' overruns side by side (``_drivers`` sorted, ``_driver_d[_driver_at[j]:][:n_j]``)."""
-        self._d = np.sort(self._raw_d)
-        b = self._bin(self._raw_stay)
-        self._bins = []
-        for k in range(self._edges.size + 1):
-            mine = np.sort(self._raw_d[b == k])
-            self._bins.append(mine if mine.size >= self.min_history else None)
-        known = self._raw_driver >= 0
-        order = np.argsort(self._raw_driver[known], kind="stable")
-        self._driver_d = self._raw_d[known][order]
-        self._drivers, self._driver_at, self._driver_n = np.unique(self._raw_driver[known][order],
-                                                                   return_index=True, return_counts=True)
+    @property
+    def _ix(self) -> _Index:
+        """The history indexed: the pooled overruns sorted, each bin's (None where it holds too
+        few), and the known drivers' overruns side by side (``drivers`` sorted,
+        ``driver_d[driver_at[j]:][:driver_n[j]]``)."""
+        if self._indexed is None:
+            b = self._bin(self._raw_stay)
+            bins = []
+            for k in range(self._edges.size + 1):
+                mine = np.sort(self._raw_d[b == k])
+                bins.append(mine if mine.size >= self.min_history else None)
+            known = self._raw_driver >= 0
+            order = np.argsort(self._raw_driver[known], kind="stable")
+            drivers, at, count = np.unique(self._raw_driver[known][order], return_index=True, return_counts=True)
+            self._indexed = _Index(d=np.sort(self._raw_d), bins=bins, driver_d=self._raw_d[known][order],
+                                   drivers=drivers, driver_at=at, driver_n=count)
+        return self._indexed
 
     def _bin(self, stay_min) -> np.ndarray:
         """The bin of each announced stay (-1: unknown)."""
@@ -92,7 +107,7 @@ class DepartureModel:
 
     @property
     def n(self) -> int:
-        return int(self._d.size)
+        return int(self._raw_d.size)
 
     def add(self, overrun_min, announced_stay_min=None, driver=None) -> None:
         """Sessions that have just ended: their overruns (with announced stays and drivers)
@@ -104,23 +119,23 @@ class DepartureModel:
         self._raw_stay = np.concatenate([self._raw_stay, self._column(announced_stay_min, new.size,
                                                                       "announced_stay_min", np.nan, np.float64)])
         self._raw_driver = np.concatenate([self._raw_driver, self._column(driver, new.size, "driver", -1, np.int64)])
-        self._index()
+        self._indexed = None
 
     def trusted(self) -> bool:
-        return self._d.size >= self.min_history
+        return self._raw_d.size >= self.min_history
 
     def _groups(self, stay_min, n: int):
         """(history, rows) pairs covering ``n`` EVs: each bin with enough history, and the pool."""
         b = self._bin(np.full(n, np.nan) if stay_min is None else stay_min)
         own = np.zeros(n, dtype=bool)
-        for k, hist in enumerate(self._bins):
+        for k, hist in enumerate(self._ix.bins):
             rows = np.flatnonzero(b == k)
             if hist is not None and rows.size:
                 own[rows] = True
                 yield hist, rows
         rest = np.flatnonzero(~own)
         if rest.size:
-            yield self._d, rest
+            yield self._ix.d, rest
 
     @staticmethod
     def _fbar(hist: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -128,14 +143,15 @@ class DepartureModel:
         return (hist.size - np.searchsorted(hist, x, side="right")) / hist.size
 
     def _known(self, driver, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """The rows whose driver has ended sessions, and those drivers' places in ``_drivers``."""
-        if driver is None or not self._drivers.size:
+        """The rows whose driver has ended sessions, and those drivers' places in ``drivers`` (`_Index`)."""
+        ix = self._ix
+        if driver is None or not ix.drivers.size:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         drv = np.asarray(driver, dtype=np.int64).ravel()
         if drv.shape != (n,):
             raise ValueError(f"driver has {drv.size} entries for {n} EVs")
-        pos = np.minimum(np.searchsorted(self._drivers, drv), self._drivers.size - 1)
-        rows = np.flatnonzero((drv >= 0) & (self._drivers[pos] == drv))
+        pos = np.minimum(np.searchsorted(ix.drivers, drv), ix.drivers.size - 1)
+        rows = np.flatnonzero((drv >= 0) & (ix.drivers[pos] == drv))
         return rows, pos[rows]
 
     def _own(self, driver, n: int):
@@ -145,10 +161,11 @@ class DepartureModel:
         rows, j = self._known(driver, n)
         if not rows.size:
             return rows, np.zeros((0, 0)), np.zeros((0, 1))
-        count = self._driver_n[j]
+        ix = self._ix
+        count = ix.driver_n[j]
         k = np.arange(count.max())
-        at = self._driver_at[j][:, None] + np.minimum(k[None, :], count[:, None] - 1)
-        return rows, np.where(k[None, :] < count[:, None], self._driver_d[at], np.nan), count[:, None]
+        at = ix.driver_at[j][:, None] + np.minimum(k[None, :], count[:, None] - 1)
+        return rows, np.where(k[None, :] < count[:, None], ix.driver_d[at], np.nan), count[:, None]
 
     def _fbar_of(self, xs: tuple[np.ndarray, ...], stay_min, driver) -> list[np.ndarray]:
         """For each ``x`` of ``xs`` (``(n, m)`` arrays of the same ``n`` EVs), each EV's share of

@@ -116,14 +116,14 @@ class AnnouncedDepartures:
         rel = end_slot - k
         # fixed: paper method 1; latest_departure: method 2, the latest planned end, capped
         H = self.horizon_slots if self.horizon == "fixed" else int(min(max(1, rel.max(initial=1)), self.horizon_slots))
-        window = np.clip(rel, 0, H)
+        window = np.minimum(np.maximum(rel, 0), H)
         frac = np.where(rel <= H, end_fraction, 1.0)  # a horizon cut ends on a whole slot
         # 0 for a plugged-in EV; for one still to come, the slot boundary it joins at
         start = np.maximum(self.join_slot[rows] - k, 0)
         early_value, unmet_weight = self._departure_risk(k, rows, H, window, start)
         return Outlook(horizon=H, window=window, last_fraction=frac, early_value_c_per_kwh=early_value,
                        unmet_weight=unmet_weight, overstay_reestimates=reestimated,
-                       window_start=start if np.any(start > 0) else None)
+                       window_start=start if (start > 0).any() else None)
 
     def arrivals(self, k: int) -> np.ndarray:
         """The sessions still to come planned at slot ``k``: none (`Revealed` with ``arrivals``
@@ -139,7 +139,7 @@ class AnnouncedDepartures:
         end, frac = self.end_slot[rows], self.end_fraction[rows]
         now = k * sc.dt_min
         over = self.announced[rows] <= now
-        if np.any(over):
+        if over.any():
             r = rows[over]
             until = now + np.ceil(self.departures.reestimate(now - self.announced[r], floor_min=sc.dt_min,
                                                              stay_min=self.announced[r] - self.arrival[r],
@@ -177,10 +177,13 @@ class AnnouncedDepartures:
             return None, None
         sc = self.sc
         unmet_weight = None
-        last = np.clip(window - 1, 0, H - 1)
-        value = time_preference_from_now(float(sc.time_preference_c_per_kwh_h), window, H, sc.dt_h)
         here = start == 0
-        if self.departure_risk == "early_value" and self.departures.trusted() and here.any():
+        risk = self.departure_risk == "early_value" and self.departures.trusted() and here.any()
+        if not risk and sc.time_preference_c_per_kwh_h == 0:
+            return None, None  # no term: every entry would be 0
+        value = time_preference_from_now(float(sc.time_preference_c_per_kwh_h), window, H, sc.dt_h)
+        if risk:
+            last = np.clip(window - 1, 0, H - 1)
             now, r = k * sc.dt_min, rows[here]
             s = np.ones((rows.size, H))
             s[here] = self.departures.survival(now - self.announced[r], np.arange(H) * sc.dt_min,

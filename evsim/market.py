@@ -216,7 +216,7 @@ class SlotProblem:
     @property
     def arrived(self) -> np.ndarray:
         """``(n_ev,)`` booleans: the EV is plugged in (it may draw this slot)."""
-        return self.start == 0
+        return np.ones(self.n_ev, dtype=bool) if self.window_start is None else self.window_start == 0
 
     @property
     def mask(self) -> np.ndarray:
@@ -335,14 +335,14 @@ class SlotDecision:
         errors = []
         if self.p_kw.shape != (problem.n_ev,):
             errors.append(f"p_kw has shape {self.p_kw.shape}, expected ({problem.n_ev},)")
-        if not np.all(np.isfinite(self.p_kw)):
+        if not np.isfinite(self.p_kw).all():
             errors.append("p_kw has non-finite entries")
         if not np.isfinite(self.p_s_kw):
             errors.append(f"p_s_kw ({self.p_s_kw}) is not finite")
-        elif np.any(np.abs(self.p_kw[~problem.arrived]) > 1e-9):
+        elif problem.window_start is not None and (np.abs(self.p_kw[~problem.arrived]) > 1e-9).any():
             errors.append(f"p_kw is not 0 for an EV not yet arrived: ev_id "
                           f"{problem.ev_id[~problem.arrived & (np.abs(self.p_kw) > 1e-9)][:5].tolist()}")
-        if self.price_c_per_kwh.size < 1 or not np.all(np.isfinite(self.price_c_per_kwh)):
+        if self.price_c_per_kwh.size < 1 or not np.isfinite(self.price_c_per_kwh).all():
             errors.append("price_c_per_kwh must be a non-empty finite vector")
         npr = self.node_price_c_per_kwh
         if npr is not None and (problem.nodes is None or npr.shape[0] != problem.nodes.n_nodes

@@ -38,8 +38,30 @@ def shape_errors(p: Any) -> list[str]:
     return errors
 
 
+def _values_fine(p: Any) -> bool:
+    """Every check of `value_errors` at once, in few array operations (the problems that pass,
+    as the world's do every slot, take this path alone; NaN fails every comparison)."""
+    H = p.horizon
+    e, p_max, p_min, eta, frac, window = p.e_kwh, p.p_max_kw, p.p_min_kw, p.eta, p.last_fraction, p.window
+    ok = ((e >= 0) & (p_max > 0) & (p_min >= 0) & (p_min <= p_max) & (eta > 0) & (eta <= 1) & (p.w > 0)
+          & (window >= 0) & (window <= H) & (frac > 0) & (frac <= 1)
+          & (p_min * eta * p.dt_h * p.planned_slots <= e * (1 + 1e-12) + 1e-12)
+          & np.isfinite(e) & np.isfinite(p_max) & np.isfinite(p.w)).all()
+    if p.window_start is not None:
+        start = p.window_start
+        ok = ok and bool((((start >= 0) & ((start < window) | (start == 0))) & ((start == 0) | (p_min == 0))).all())
+    ev, uw = p.early_value_c_per_kwh, p.unmet_weight
+    ids = p.ev_id
+    return bool(ok and np.isfinite(p.b_c_per_kwh).all() and (ev is None or np.isfinite(ev).all())
+                and (uw is None or (uw.shape == e.shape and ((uw > 0) & (uw <= 1)).all()))
+                and p.a_c_per_kw2h > 0 and p.pi_c_per_kwh > 0 and (p.p_l_min_kw <= p.p_l_max_kw).all()
+                and (ids.size < 2 or (ids[1:] > ids[:-1]).all() or np.unique(ids).size == ids.size))
+
+
 def value_errors(p: Any) -> list[str]:
     """What is wrong with the problem's values (each EV's named by its ``ev_id``, at most five)."""
+    if _values_fine(p):
+        return []
     errors: list[str] = []
     H, n = p.horizon, p.ev_id.shape[0]
     for name, arr in (("e_kwh", p.e_kwh), ("p_max_kw", p.p_max_kw), ("p_min_kw", p.p_min_kw),

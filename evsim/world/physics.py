@@ -52,7 +52,7 @@ def apply_decision(problem: SlotProblem, decision: SlotDecision, scenario, x_kwh
     over = p > problem.p_max_kw + _TOL_KW
     if neg.any() or over.any():
         counts.setpoints_clipped_to_power_limits += int(neg.sum() + over.sum())
-    p = np.clip(p, 0.0, problem.p_max_kw)
+    p = np.minimum(np.maximum(p, 0.0), problem.p_max_kw)
     limit = sc.p_l_max_kw
     if decision.enforce_station_limit:  # the nodes' limits, then the station's (both only lower p)
         p = fit_to_limits(p, problem.nodes, counts)
