@@ -234,8 +234,21 @@ TARGETS = [
     # are in the network section's table, without a target)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
     ("comms=lan, workplace_day, 1,000 sessions: wall time / comms=ideal's", "comms lan", "ratio", 3.0, "x"),
+    # 1,000 steps a second (benchmarks/gym_steps.py; the prices mode is stated beside it)
+    ("gym env, setpoints, paper case: time per step", "gym env, setpoints, paper case", "step_ms", 1.0, "ms"),
 ]
 _LAN_DAY = ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=lagrangian_mpc"]
+
+
+def _gym_rows(smoke: bool) -> list[dict]:
+    """The environment's step rate, setpoints (the target) and prices; none without gymnasium."""
+    import importlib.util
+    if importlib.util.find_spec("gymnasium") is None:
+        print("gymnasium is not installed: no environment rows", flush=True)
+        return []
+    from benchmarks.gym_steps import measure
+    return [measure("setpoints", 2 if smoke else 20, 1 if smoke else 5),
+            measure("prices", 1 if smoke else 4, 1 if smoke else 3)]
 
 
 def main(argv=None) -> int:
@@ -260,6 +273,8 @@ def main(argv=None) -> int:
     print("== network of limits ==", flush=True)
     net_cold = network_clearing(50 if args.smoke else 1000, 1 if args.smoke else max(reps, 5))
     net_run = None if args.smoke else network_in_run(2500, 1000)
+    print("== the Gymnasium environment ==", flush=True)
+    gym_rows = _gym_rows(args.smoke)
     print("== full runs (whole process) ==", flush=True)
     cases = ([["scenario.duration_h=3", "scenario.arrival_window_h=[0,2]", "scenario.dwell_h=[1,2]"]] if args.smoke else
              [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
@@ -285,7 +300,7 @@ def main(argv=None) -> int:
     exponent = float(np.polyfit(x, y, 1)[0]) if len(pts) >= 2 else float("nan")
     print(f"== scaling: lagrangian_mpc time ~ n^{exponent:.2f} ==")
 
-    by_case = {r["case"]: r for r in slot_rows + run_rows}
+    by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
     by_case["network cold"] = net_cold
@@ -344,6 +359,13 @@ def main(argv=None) -> int:
                  if "peak_active" in r else "- | - | -")
         md.append(f"| `{r['case']}` | {r['wall_s']:.2f} [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}] | "
                   f"{r['peak_rss_mb']:.0f} | {inrun} |")
+    if gym_rows:
+        md += ["", "## The Gymnasium environment (`python -m benchmarks.gym_steps`)", "",
+               "`evsim.gym.env.EvsimEnv` on the paper case with a fixed action: the time of `env.step` (median "
+               "[min-max] over repeats), the reset's apart (a new scenario, its world built).", "",
+               "| action | step [ms] | steps/s | reset [ms] | steps/s with resets |", "| --- | --- | --- | --- | --- |"]
+        md += [f"| {r['action']} | {r['step_ms']:.3f} [{r['step_ms_min']:.3f}-{r['step_ms_max']:.3f}] | "
+               f"{r['steps_per_s']:.0f} | {r['reset_ms']:.1f} | {r['steps_per_s_with_resets']:.0f} |" for r in gym_rows]
     md += ["", f"Scaling: lagrangian_mpc slot-clearing time grows as n^{exponent:.2f} (fit over 10 to "
            f"{max(p[0] for p in pts)} EVs, no storage).", f"Paper case: median {rounds:g} price rounds per slot.", ""]
     text = "\n".join(md)
@@ -351,7 +373,7 @@ def main(argv=None) -> int:
     name = "bench_smoke" if args.smoke else "bench"
     (out / f"{name}.md").write_text(text)
     with open(out / f"{name}.csv", "w", newline="") as fh:
-        all_rows = slot_rows + run_rows + cold_rows + [r for r in (net_cold, net_run) if r is not None]
+        all_rows = slot_rows + run_rows + cold_rows + gym_rows + [r for r in (net_cold, net_run) if r is not None]
         keys = sorted({k for r in all_rows for k in r})
         wr = csv.DictWriter(fh, fieldnames=keys)
         wr.writeheader()

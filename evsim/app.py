@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.comms import make_comms
 from evsim.config import validate
@@ -31,7 +31,7 @@ from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete
 from evsim.scenario import build_scenario
 from evsim.world import World
 
-__all__ = ["make_information", "make_mechanism", "provenance", "run", "run_study"]
+__all__ = ["assemble", "make_information", "make_mechanism", "make_world", "provenance", "run", "run_study"]
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +78,12 @@ def _migrated_target(target: str | None) -> str | None:
 
 def _instantiate(node: DictConfig, key: str):
     """The object that ``<key>._target_`` names, with the node's other keys as arguments; a bad
-    key or value is one `ConfigError`."""
+    key or value is one `ConfigError`, and so is a key left ``???``."""
     target = node.get("_target_")
+    missing = sorted(str(k) for k in OmegaConf.missing_keys(node))
+    if missing:
+        raise ConfigError(f"{missing[0]} is missing: {key}._target_={target!r} needs a value for it "
+                          f"(e.g. {missing[0]}=...)")
     try:
         return instantiate(node, _convert_="all")
     except InstantiationException as exc:
@@ -171,7 +175,7 @@ def _sigterm_raises():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False) -> Results:
+def assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False) -> Results:
     """The run's frames and summary; ``partial``: of the slots recorded so far, with the summary's
     session and energy counts over the sessions that arrived before the last recorded slot ended."""
     slots = recorder.slots_frame()
@@ -201,7 +205,7 @@ def _keep_partial(out: Path, recorder: Recorder, world: World, scenario, mechani
     """Write what was computed up to the interruption, marked incomplete with the reason."""
     try:
         world.finish_sessions()
-        partial = _assemble(recorder, scenario, mechanism, seed, partial=True)
+        partial = assemble(recorder, scenario, mechanism, seed, partial=True)
         partial.summary["incomplete"] = reason
         partial.write(out)
     except Exception as exc:
@@ -225,7 +229,7 @@ class _Checkpoints:
             return
         recorder, scenario, mechanism, seed = self.args
         world.finish_sessions()
-        partial = _assemble(recorder, scenario, mechanism, seed, partial=True)
+        partial = assemble(recorder, scenario, mechanism, seed, partial=True)
         partial.summary["incomplete"] = f"checkpoint at slot {recorder.slots_recorded} of {scenario.n_slots}"
         partial.write(self.out)
         self.written += 1
@@ -271,7 +275,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
             raise RunInterrupted(reason + (f"; the slots before it are kept in {out}" if write else ""),
                                  signal=sig) from None
         raise
-    results = _assemble(recorder, scenario, mechanism, seed)
+    results = assemble(recorder, scenario, mechanism, seed)
     if world.comms.simulated:
         results.summary["comms_deadline_s"] = float(cfg.comms.deadline_s)
     if not write:
@@ -294,21 +298,28 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
 
 
 def _world(cfg: DictConfig, out: Path) -> tuple[World, Progress]:
-    """The validated configuration's world: its scenario, mechanism, information model and
-    recorder, with a progress bar."""
+    """The validated configuration's world with a progress bar."""
+    world = make_world(cfg)
+    world.progress = Progress(world.sc.n_slots, cfg.output.progress,
+                              f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
+    return world, world.progress
+
+
+def make_world(cfg: DictConfig, *, seed: int | None = None, mechanism: Mechanism | None = None) -> World:
+    """The world of a validated configuration (`evsim.config.validate`): its scenario drawn with
+    ``seed`` (default ``cfg.seed``), its mechanism (or ``mechanism``), information model, comms
+    and recorder, not yet started."""
+    seed = int(cfg.seed) if seed is None else int(seed)
     # the scenario's stream is the first child of the run's seed; the second places the sessions
     # on the network's EVSEs (so that a network leaves the sessions as they are)
-    rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(int(cfg.seed)).spawn(2))
+    rng_scenario, rng_place = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     scenario = build_scenario(cfg.scenario, rng_scenario, network=cfg.get("network"), placement_rng=rng_place)
-    mechanism = make_mechanism(cfg.mechanism)
-    comms = make_comms(cfg.comms, int(cfg.seed))
+    mechanism = make_mechanism(cfg.mechanism) if mechanism is None else mechanism
+    comms = make_comms(cfg.comms, seed)
     recorder = Recorder(scenario, keep_ev_slots=bool(cfg.output.ev_slots), comms=comms.simulated)
-    progress = Progress(scenario.n_slots, cfg.output.progress,
-                        f"job {out.name}" if (out.parent / "multirun.yaml").exists() else "")
-    world = World(scenario, mechanism, recorder, information=make_information(cfg.information),
-                  initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
-                  on_solver_failure=cfg.market.on_solver_failure, progress=progress, comms=comms)
-    return world, progress
+    return World(scenario, mechanism, recorder, information=make_information(cfg.information),
+                 initial_price_c_per_kwh=cfg.market.initial_price_c_per_kwh,
+                 on_solver_failure=cfg.market.on_solver_failure, comms=comms)
 
 
 def _write_figures(results: Results, out: Path, title: str) -> None:

@@ -31,13 +31,13 @@ from evsim.status import result_names
 if TYPE_CHECKING:  # pragma: no cover
     from evsim.scenario import Scenario
 
-__all__ = ["Recorder"]
+__all__ = ["Recorder", "unmet_kwh"]
 
 
 _UNMET_NOISE_KWH = 1e-9  # per kWh requested: the solvers' rounding, not energy a driver misses
 
 
-def _unmet(requested: np.ndarray, delivered: np.ndarray) -> np.ndarray:
+def unmet_kwh(requested: np.ndarray, delivered: np.ndarray) -> np.ndarray:
     """Energy not delivered [kWh]; a shortfall within solver rounding (1e-9 of the request) is 0."""
     unmet = np.maximum(requested - delivered, 0.0)
     return np.where(unmet > _UNMET_NOISE_KWH * np.maximum(requested, 1.0), unmet, 0.0)
@@ -106,7 +106,7 @@ class Recorder:
         s["b_c_per_kwh"][k] = b
         s["energy_delivered_kwh"][k] = float(o.energy_kwh.sum())
         money = value_slot(sc, o)
-        s["utility_c"][k] = float(np.sum(money.utility_c))
+        s["utility_c"][k] = float(money.utility_c.sum())
         s["dso_cost_c"][k] = money.dso_cost_c
         s["storage_penalty_c"][k] = money.storage_penalty_c
         s["drivers_paid_c"][k] = float(money.paid_c.sum())
@@ -179,7 +179,7 @@ class Recorder:
             "plug_in_min": plug_in_min,
             "p_max_kw": p_max_kw, "eta": eta, "w": w,
             "requested_kwh": requested_kwh, "delivered_kwh": delivered_kwh,
-            "unmet_kwh": _unmet(requested_kwh, delivered_kwh),
+            "unmet_kwh": unmet_kwh(requested_kwh, delivered_kwh),
             "paid_c": self.paid_c, "congestion_paid_c": self.congestion_paid_c, "utility_c": self.utility_c,
             "status": result_names(status),
         })

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CODE_NAMES", "DEPARTED", "LEFT_QUEUE", "PENDING", "PLUGGED", "QUEUED", "REJECTED", "result_names"]
+__all__ = ["CODE_NAMES", "DEPARTED", "LEFT_QUEUE", "PENDING", "PLUGGED", "QUEUED", "REJECTED", "ended", "result_names"]
 
-# the world's codes, one per session while the run goes on
+# the world's codes, one per session while the run goes on; from DEPARTED on a session has ended
 PENDING, QUEUED, PLUGGED, DEPARTED, REJECTED, LEFT_QUEUE = range(6)
 CODE_NAMES = {PENDING: "pending", QUEUED: "queued", PLUGGED: "plugged", DEPARTED: "departed",
               REJECTED: "rejected", LEFT_QUEUE: "left_queue"}
@@ -16,6 +16,11 @@ CODE_NAMES = {PENDING: "pending", QUEUED: "queued", PLUGGED: "plugged", DEPARTED
 _RESULT_NAMES = np.array([CODE_NAMES[c] for c in range(6)], dtype=object)
 _RESULT_NAMES[DEPARTED] = "served"
 _RESULT_NAMES[PLUGGED] = "plugged_at_end"
+
+
+def ended(codes: np.ndarray) -> np.ndarray:
+    """Booleans: the session has ended (departed, rejected or left the queue)."""
+    return np.asarray(codes) >= DEPARTED
 
 
 def result_names(codes: np.ndarray) -> np.ndarray:

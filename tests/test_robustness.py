@@ -355,7 +355,8 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["seed=abc"], "seed='abc' is invalid: must be an integer"),
     (["scenario.ev.eta=fast"], "scenario.ev.eta='fast' is invalid: must be a number"),
     (["mechanism=lagrangian_mcp"], "mechanism='lagrangian_mcp' is invalid: allowed: centralised, edf, lagrangian_mpc, "
-                                   "llf, offline_optimal, round_robin, uncontrolled (did you mean lagrangian_mpc?)"),
+                                   "llf, offline_optimal, policy, round_robin, uncontrolled "
+                                   "(did you mean lagrangian_mpc?)"),
     (["network=feeder"], "network='feeder' is invalid: allowed: acn_caltech, acn_jpl, feeders, single "
                          "(did you mean feeders?)"),
     (["+experiment=paper_figure"], "(did you mean paper_figures?)"),

@@ -73,6 +73,7 @@ class Scenario:
     history_announced_stay_min: np.ndarray | None = None  # their announced stays [min]; None: unknown
     history_driver: np.ndarray | None = None  # whose they were (as the sessions' driver); None: unknown
     start: pd.Timestamp | None = None
+    start_hour: float = 0.0  # the local time of day the run starts at [h]
     treatments: dict[str, int] = field(default_factory=dict)
     battery: Batteries | None = None  # the sessions' batteries when scenario.ev.battery=taper
     pilot: Pilot | None = None  # what the chargers can set (scenario.evse); None: any power
@@ -233,7 +234,8 @@ def build_scenario(cfg, rng: np.random.Generator, network=None,
         storage=_storage(cfg.storage), pi_c_per_kwh=float(cfg.ev.pi_c_per_kwh),
         history_overrun_min=history, history_announced_stay_min=stays, history_driver=drivers,
         time_preference_c_per_kwh_h=float(cfg.ev.time_preference_c_per_kwh_h),
-        start=start, treatments=treatments, battery=battery, pilot=_pilot(cfg.evse), site=site,
+        start=start, start_hour=float(cfg.start_hour), treatments=treatments, battery=battery,
+        pilot=_pilot(cfg.evse), site=site,
     )
 
 

@@ -21,6 +21,11 @@ At each slot boundary ``k`` the market clock
 3. has the comms clear it (`evsim.comms`: ``mechanism.clear`` at once, or the negotiation in
    simulated time) and applies the `SlotDecision` after physical checks (power limits, request,
    station limit, storage power and state-of-charge limits), counting each clip.
+
+Between 2 and 3 the clock calls ``before_clear(problem)`` where one is set; a SimPy event it
+returns holds the clock at the boundary until it is triggered (an agent outside the world takes
+its turn there: `evsim.gym.env`). ``run`` runs the whole scenario; ``start`` starts its processes
+for a caller that runs the SimPy environment itself.
 """
 
 from __future__ import annotations
@@ -118,6 +123,10 @@ class World:
         self._applied: _Applied | None = None
         # called with (world, k) once slot k has been integrated and recorded (checkpoints)
         self.after_slot: Callable[[World, int], None] | None = None
+        # called with each slot's problem before it is cleared; a SimPy event it returns holds the
+        # market clock at the slot boundary until it is triggered (`evsim.gym`: the agent's turn)
+        self.before_clear: Callable[[SlotProblem], simpy.Event | None] | None = None
+        self.clock: simpy.Process | None = None  # the market clock's process, once `start` made it
 
     # ---------------------------------------------------------------- EV processes
     def _ev(self, i: int):
@@ -160,7 +169,10 @@ class World:
                 self.progress(k)
             if k == sc.n_slots:
                 return
-            self._clear(k)
+            problem, rows = self._problem(k)
+            if self.before_clear is not None and (turn := self.before_clear(problem)) is not None:
+                yield turn
+            self._clear(k, problem, rows)
 
     def _power_limit(self, rows: np.ndarray) -> np.ndarray:
         """What each EV can take at the start of the slot: its charger's power, and with a battery
@@ -182,21 +194,24 @@ class World:
             self._ended.clear()
         # sessions still to come that the information model plans too (a clairvoyant planner's)
         coming = np.asarray(getattr(self.information, "arrivals", _no_arrivals)(k), dtype=np.int64)
-        coming = coming[(self.status[coming] == PENDING) & (self.remaining[coming] > 1e-12)]
-        limit = self._power_limit(coming)
-        if np.any(limit > 0):  # (a battery full on arrival takes nothing, as a plugged-in one)
-            rows, p_max = np.concatenate([rows, coming[limit > 0]]), np.concatenate([p_max, limit[limit > 0]])
+        if coming.size:
+            coming = coming[(self.status[coming] == PENDING) & (self.remaining[coming] > 1e-12)]
+            limit = self._power_limit(coming)
+            if (limit > 0).any():  # (a battery full on arrival takes nothing, as a plugged-in one)
+                rows, p_max = np.concatenate([rows, coming[limit > 0]]), np.concatenate([p_max, limit[limit > 0]])
         told = self.information.plan(k, rows)
         self.rec.counts.overstay_reestimates += told.overstay_reestimates
         H, window, frac = told.horizon, told.window, told.last_fraction
         e = self.remaining[rows]
         eta = self.eta[rows]
-        start = np.zeros(rows.size, dtype=np.int64) if told.window_start is None else told.window_start
         # p_min cannot force more energy than requested: it is lowered where it would (and is 0
         # for an EV still to come)
-        planned = np.where(window > start, window - start - 1 + frac, 1.0)
-        p_min = np.minimum.reduce([self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300), p_max])
-        p_min = np.where(start > 0, 0.0, p_min)
+        start = told.window_start
+        planned = (np.where(window > 0, window - 1 + frac, 1.0) if start is None
+                   else np.where(window > start, window - start - 1 + frac, 1.0))
+        p_min = np.minimum(np.minimum(self.p_min[rows], e / np.maximum(eta * sc.dt_h * planned, 1e-300)), p_max)
+        if start is not None:
+            p_min = np.where(start > 0, 0.0, p_min)
         storage = None
         if sc.storage is not None:
             st = sc.storage
@@ -214,8 +229,7 @@ class World:
         )
         return self.information.revise(problem), rows
 
-    def _clear(self, k: int) -> None:
-        problem, rows = self._problem(k)
+    def _clear(self, k: int, problem: SlotProblem, rows: np.ndarray) -> None:
         t0 = time.perf_counter()
         talk = None
         try:
@@ -271,7 +285,7 @@ class World:
         self.rec.record(SlotOutcome(k=k, problem=a.problem, decision=a.decision, rows=rows, p_kw=a.p_kw, present=frac,
                                     energy_kwh=energy, load_kw=load, p_s_kw=p_s, x_kwh=self.x_kwh,
                                     price_c_per_kwh=price, wall_s=a.wall_s,
-                                    n_plugged=int(np.sum(self.status == PLUGGED)), soc=soc_start,
+                                    n_plugged=int(np.count_nonzero(self.status == PLUGGED)), soc=soc_start,
                                     comms=a.comms))
 
     def finish_sessions(self) -> None:
@@ -282,13 +296,18 @@ class World:
                                  soc=self.soc)
 
     # ---------------------------------------------------------------- run
-    def run(self) -> Recorder:
+    def start(self) -> simpy.Process:
+        """Prepare the mechanism and start the EVs' processes and the market clock (whose
+        process is returned); ``env.run(until=...)`` then runs them."""
         prepare = getattr(self.mechanism, "prepare", None)
         if callable(prepare):
             prepare(self.sc)
         for i in range(len(self.arrival)):
             self.env.process(self._ev(i))
-        clock = self.env.process(self._clock())
-        self.env.run(until=clock)
+        self.clock = self.env.process(self._clock())
+        return self.clock
+
+    def run(self) -> Recorder:
+        self.env.run(until=self.start())
         self.finish_sessions()
         return self.rec
