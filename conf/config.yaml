@@ -2,9 +2,9 @@
 #   python -m evsim mechanism=uncontrolled scenario=workplace_day scenario.n_sessions=1000
 defaults:
   - evsim_schema
-  - scenario: paper
+  - network: single          # the limits below the station's: single | feeders | acn_caltech | acn_jpl | city
+  - scenario: paper          # (after network: a scenario may choose its network, as city does)
   - mechanism: lagrangian_mpc
-  - network: single          # the limits below the station's: single | feeders | acn_caltech | acn_jpl
   - information: announced   # what the market is told of departures and the horizon (conf/information/)
   - comms: ideal             # how the agents talk: ideal (at once) | lan | cellular (conf/comms/, docs/comms.md)
   - _self_

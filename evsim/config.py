@@ -115,11 +115,13 @@ class NetworkConfig:
     source: str | None = None
     """where the topology and its ratings come from (a citation, for the results)."""
     site: str | None = None
-    """a published site's topology (`evsim.network.acn`): `acn_caltech` or `acn_jpl`; null: the
-    tree of ``nodes``."""
+    """a generated site: a published one's topology (`evsim.network.acn`), `acn_caltech` or
+    `acn_jpl`, or `city` (`evsim.network.city`); null: the tree of ``nodes``."""
     site_options: dict[str, float] = field(default_factory=dict)
     """the site's ratings: ``transformer_kw``, ``voltage_v``, ``pod_a`` (Caltech);
-    ``first_transformer_kw``, ``third_fourth_transformer_kw``, ``voltage_v`` (JPL)."""
+    ``first_transformer_kw``, ``third_fourth_transformer_kw``, ``voltage_v`` (JPL); ``districts``,
+    ``stations_per_district``, ``evses_per_station``, ``district_overbooking``,
+    ``station_overbooking`` (city)."""
     nodes: list[NodeConfig] = field(default_factory=list)
     """a tree of nodes under the root (overrides such as ``network.nodes.0.limit_share=0.2``)."""
 

@@ -357,7 +357,7 @@ def test_a_run_directory_is_never_reused(tmp_path):
     (["mechanism=lagrangian_mcp"], "mechanism='lagrangian_mcp' is invalid: allowed: centralised, edf, lagrangian_mpc, "
                                    "llf, offline_optimal, policy, round_robin, uncontrolled "
                                    "(did you mean lagrangian_mpc?)"),
-    (["network=feeder"], "network='feeder' is invalid: allowed: acn_caltech, acn_jpl, feeders, single "
+    (["network=feeder"], "network='feeder' is invalid: allowed: acn_caltech, acn_jpl, city, feeders, single "
                          "(did you mean feeders?)"),
     (["+experiment=paper_figure"], "(did you mean paper_figures?)"),
     (["seed=[1"], "cannot read the override 'seed=[1'"),

@@ -1,10 +1,16 @@
 """The ``network`` config group made a `Network`: a tree of nodes given in the config
-(``network.nodes``), or one of the ACN sites' presets (``network.site``, `evsim.network.acn`)."""
+(``network.nodes``), or a generated site (``network.site``: the ACN sites' presets,
+`evsim.network.acn`; a city, `evsim.network.city`)."""
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable
+from functools import partial
+
 from evsim.errors import ConfigError
 from evsim.network import Network, acn, linear_network
+from evsim.network.city import city
 
 __all__ = ["build_network", "tree_network"]
 
@@ -82,13 +88,20 @@ def build_network(cfg, station_limit_kw: float) -> Network | None:
         return None
     site = cfg.get("site")
     if site:
-        builders = {"acn_caltech": acn.caltech, "acn_jpl": acn.jpl}
+        builders: dict[str, Callable[..., Network]] = {"acn_caltech": acn.caltech, "acn_jpl": acn.jpl,
+                                                       "city": partial(city, station_limit_kw)}
         if site not in builders:
             raise ConfigError(f"network.site={site!r} is invalid: allowed: {', '.join(builders)}, or null with "
                               "network.nodes")
         if cfg.get("nodes"):
             raise ConfigError(f"network.nodes is invalid with network.site={site!r}: give one of them")
-        return builders[site](**dict(cfg.get("site_options") or {}))
+        options = dict(cfg.get("site_options") or {})
+        allowed = [p for p in inspect.signature(builders[site]).parameters if p != "station_limit_kw"]
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise ConfigError(f"network.site_options.{unknown[0]} is invalid for network.site={site!r}: allowed keys: "
+                              f"{', '.join(allowed)}")
+        return builders[site](**options)
     if not cfg.get("nodes"):
         return None
     return tree_network(cfg, station_limit_kw)
