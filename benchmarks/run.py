@@ -219,7 +219,8 @@ def full_run(args, repeats):
 _DAY = "python -m evsim scenario=workplace_day scenario.n_sessions=10000 mechanism="
 TARGETS = [
     ("lagrangian_mpc, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "lagrangian_ms", 20.0, "ms"),
-    ("lagrangian_mpc, 10,000 active EVs, H = 96", "slot clearing, 10000 EVs, H=96", "lagrangian_ms", 200.0, "ms"),
+    ("lagrangian_mpc, 10,000 active EVs, H = 96", "slot clearing, 10000 EVs, H=96", "lagrangian_ms", 100.0, "ms"),
+    ("lagrangian_mpc, 100,000 active EVs, H = 96", "slot clearing, 100000 EVs, H=96", "lagrangian_ms", 1000.0, "ms"),
     ("centralised, 1,000 active EVs, H = 96", "slot clearing, 1000 EVs, H=96", "centralised_ms", 1000.0, "ms"),
     ("python -m evsim (paper, figures)", "python -m evsim", "wall_s", 4.0, "s"),
     ("workplace_day, 10,000 sessions, lagrangian_mpc", _DAY + "lagrangian_mpc", "wall_s", 60.0, "s"),
@@ -234,6 +235,10 @@ TARGETS = [
     # are in the network section's table, without a target)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
     ("comms=lan, workplace_day, 1,000 sessions: wall time / comms=ideal's", "comms lan", "ratio", 3.0, "x"),
+    ("scenario=city, 100,000 sessions, lagrangian_mpc", "python -m evsim scenario=city", "wall_s", 300.0, "s"),
+    ("  peak RSS of the same", "python -m evsim scenario=city", "peak_rss_mb", 4096.0, "MB"),
+    # a run's process before its first slot: evsim's imports and the compiled search (benchmarks/sweep_rate.py)
+    ("evsim's start-up a run (imports, numba), beyond python's own", "evsim start-up", "start_up_s", 1.0, "s"),
     # 1,000 steps a second (benchmarks/gym_steps.py; the prices mode is stated beside it)
     ("gym env, setpoints, paper case: time per step", "gym env, setpoints, paper case", "step_ms", 1.0, "ms"),
 ]
@@ -260,7 +265,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     reps = 1 if args.smoke else args.repeats
-    sizes = [10, 50] if args.smoke else [10, 100, 1000, 10000]
+    sizes = [10, 50] if args.smoke else [10, 100, 1000, 10000, 100000]
     from benchmarks.cold_start import families, load_compiled_search, summary, table
     load_compiled_search()
     print("== slot clearing (random SlotProblems, cold start at 16 c/kWh) ==", flush=True)
@@ -268,11 +273,17 @@ def main(argv=None) -> int:
     slot_rows += slot_clearing([20] if args.smoke else [100, 1000], reps, storage=True,
                                with_central_max=50 if args.smoke else 1000)
     print("== cold-start families ==", flush=True)
-    cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000], 1 if args.smoke else reps)
+    cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000, 100000], 1 if args.smoke else reps)
     cold = summary(cold_rows)
     print("== network of limits ==", flush=True)
     net_cold = network_clearing(50 if args.smoke else 1000, 1 if args.smoke else max(reps, 5))
     net_run = None if args.smoke else network_in_run(2500, 1000)
+    print("== a sweep and the start-up ==", flush=True)
+    from benchmarks.sweep_rate import start_up, sweep
+    start = start_up(1 if args.smoke else 5)
+    sweep_row = sweep(4 if args.smoke else 200)
+    print(f"start-up {start['start_up_s']:.2f} s; {sweep_row['case']}: {sweep_row['wall_s']:.0f} s, "
+          f"{sweep_row['runs_per_min_per_core']:.1f} runs per minute per core", flush=True)
     print("== the Gymnasium environment ==", flush=True)
     gym_rows = _gym_rows(args.smoke)
     print("== full runs (whole process) ==", flush=True)
@@ -280,10 +291,11 @@ def main(argv=None) -> int:
              [[], ["scenario=workplace_day", "scenario.n_sessions=1000", "mechanism=uncontrolled"],
               _LAN_DAY, [*_LAN_DAY, "comms=lan"],
               ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=uncontrolled"],
-              ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=lagrangian_mpc"]])
+              ["scenario=workplace_day", "scenario.n_sessions=10000", "mechanism=lagrangian_mpc"],
+              ["scenario=city"]])
     run_rows = []
     for c in cases:
-        r = full_run(c, 1 if (args.smoke or "scenario.n_sessions=10000" in c) else reps)
+        r = full_run(c, 1 if (args.smoke or "scenario.n_sessions=10000" in c or "scenario=city" in c) else reps)
         run_rows.append(r)
         print(f"{r['case']}: {r['wall_s']:.2f} s [{r['wall_s_min']:.2f}-{r['wall_s_max']:.2f}], "
               f"peak RSS {r['peak_rss_mb']:.0f} MB",
@@ -300,7 +312,7 @@ def main(argv=None) -> int:
     exponent = float(np.polyfit(x, y, 1)[0]) if len(pts) >= 2 else float("nan")
     print(f"== scaling: lagrangian_mpc time ~ n^{exponent:.2f} ==")
 
-    by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows}
+    by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows + [start, sweep_row]}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
     by_case["network cold"] = net_cold
@@ -366,6 +378,13 @@ def main(argv=None) -> int:
                "| action | step [ms] | steps/s | reset [ms] | steps/s with resets |", "| --- | --- | --- | --- | --- |"]
         md += [f"| {r['action']} | {r['step_ms']:.3f} [{r['step_ms_min']:.3f}-{r['step_ms_max']:.3f}] | "
                f"{r['steps_per_s']:.0f} | {r['reset_ms']:.1f} | {r['steps_per_s_with_resets']:.0f} |" for r in gym_rows]
+    md += ["", "## A sweep (`python -m benchmarks.sweep_rate`)", "",
+           f"`python -m evsim --multirun hydra/launcher=joblib seed=range(0,{sweep_row['runs']})` on the paper case "
+           f"(figures off), {sweep_row['jobs']} jobs: {sweep_row['wall_s']:.0f} s, "
+           f"**{sweep_row['runs_per_min_per_core']:.1f} runs per minute per core**, peak RSS "
+           f"{sweep_row['peak_rss_mb']:.0f} MB. A run's process starts in {start['start_up_s']:.2f} s beyond python's "
+           f"own {start['python_s']:.2f} s (evsim's app and lagrangian_mpc imported, the compiled search loaded; "
+           f"median of repeats, {start['ready_s_min']:.2f}-{start['ready_s_max']:.2f} s in all)."]
     md += ["", f"Scaling: lagrangian_mpc slot-clearing time grows as n^{exponent:.2f} (fit over 10 to "
            f"{max(p[0] for p in pts)} EVs, no storage).", f"Paper case: median {rounds:g} price rounds per slot.", ""]
     text = "\n".join(md)
@@ -373,7 +392,8 @@ def main(argv=None) -> int:
     name = "bench_smoke" if args.smoke else "bench"
     (out / f"{name}.md").write_text(text)
     with open(out / f"{name}.csv", "w", newline="") as fh:
-        all_rows = slot_rows + run_rows + cold_rows + gym_rows + [r for r in (net_cold, net_run) if r is not None]
+        all_rows = (slot_rows + run_rows + cold_rows + gym_rows + [start, sweep_row]
+                    + [r for r in (net_cold, net_run) if r is not None])
         keys = sorted({k for r in all_rows for k in r})
         wr = csv.DictWriter(fh, fieldnames=keys)
         wr.writeheader()
