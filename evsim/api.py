@@ -15,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["compose", "default_run_dir", "run"]
+__all__ = ["compose", "default_run_dir", "run", "without_hydra"]
 
 
 def compose(overrides: Sequence[str] = (), *, config_dir: str | Path | None = None) -> DictConfig:
@@ -47,6 +47,16 @@ def compose(overrides: Sequence[str] = (), *, config_dir: str | Path | None = No
         raise error from None
 
 
+def without_hydra(cfg: DictConfig) -> DictConfig:
+    """A copy of a composed config without Hydra's own node (``cfg.hydra``): the config a run
+    takes (`evsim.app.run`), as Hydra hands it to the CLI's task."""
+    task = cfg.copy()
+    if "hydra" in task:
+        with open_dict(task):
+            del task["hydra"]
+    return task
+
+
 def default_run_dir() -> Path:
     """Where a run goes when no directory is given: ``outputs/<date>/<H-M-S-microseconds>``
     below the working directory, as the CLI's default ``hydra.run.dir``."""
@@ -66,9 +76,7 @@ def run(overrides: Sequence[str] = (), *, run_dir: str | Path | None = None, con
     cfg = compose(overrides, config_dir=config_dir)
     out = Path(run_dir) if run_dir is not None else default_run_dir()
     claim_run_dir(out, key="run_dir")
-    task = cfg.copy()
-    with open_dict(task):
-        del task["hydra"]
+    task = without_hydra(cfg)
     hydra_dir = out / ".hydra"
     hydra_dir.mkdir(parents=True, exist_ok=True)
     (hydra_dir / "config.yaml").write_text(OmegaConf.to_yaml(task))

@@ -18,7 +18,14 @@ import numpy as np
 
 from evsim.market import SlotDecision, SlotProblem
 
-__all__ = ["Exchange", "Heard", "Negotiating", "Negotiation", "negotiate_instantly"]
+__all__ = ["Exchange", "Heard", "Negotiating", "Negotiation", "negotiate_instantly", "round_traffic"]
+
+
+def round_traffic(problem: SlotProblem) -> tuple[int, int]:
+    """One market round's messages and floats: the price vector (``H`` floats) to each of the ``n``
+    EVs and to the DSO, and back each EV's curve over its window and the DSO's offer (``H``)."""
+    n, H = problem.n_ev, problem.horizon
+    return 2 * (n + 1), H * (n + 1) + int(problem.window.sum()) + H
 
 
 @dataclass(frozen=True, slots=True)

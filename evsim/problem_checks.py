@@ -38,39 +38,10 @@ def shape_errors(p: Any) -> list[str]:
     return errors
 
 
-def _values_fine(p: Any) -> bool:
-    """Every check of `value_errors` at once, in few array operations (the problems that pass,
-    as the world's do every slot, take this path alone; NaN fails every comparison)."""
+def _ev_checks(p: Any) -> list[tuple[np.ndarray, str]]:
+    """Each per-EV condition of the problem's values (True where it holds) and what it requires."""
     H = p.horizon
-    e, p_max, p_min, eta, frac, window = p.e_kwh, p.p_max_kw, p.p_min_kw, p.eta, p.last_fraction, p.window
-    ok = ((e >= 0) & (p_max > 0) & (p_min >= 0) & (p_min <= p_max) & (eta > 0) & (eta <= 1) & (p.w > 0)
-          & (window >= 0) & (window <= H) & (frac > 0) & (frac <= 1)
-          & (p_min * eta * p.dt_h * p.planned_slots <= e * (1 + 1e-12) + 1e-12)
-          & np.isfinite(e) & np.isfinite(p_max) & np.isfinite(p.w)).all()
-    if p.window_start is not None:
-        start = p.window_start
-        ok = ok and bool((((start >= 0) & ((start < window) | (start == 0))) & ((start == 0) | (p_min == 0))).all())
-    ev, uw = p.early_value_c_per_kwh, p.unmet_weight
-    ids = p.ev_id
-    return bool(ok and np.isfinite(p.b_c_per_kwh).all() and (ev is None or np.isfinite(ev).all())
-                and (uw is None or (uw.shape == e.shape and ((uw > 0) & (uw <= 1)).all()))
-                and p.a_c_per_kw2h > 0 and p.pi_c_per_kwh > 0 and (p.p_l_min_kw <= p.p_l_max_kw).all()
-                and (ids.size < 2 or (ids[1:] > ids[:-1]).all() or np.unique(ids).size == ids.size))
-
-
-def value_errors(p: Any) -> list[str]:
-    """What is wrong with the problem's values (each EV's named by its ``ev_id``, at most five)."""
-    if _values_fine(p):
-        return []
-    errors: list[str] = []
-    H, n = p.horizon, p.ev_id.shape[0]
-    for name, arr in (("e_kwh", p.e_kwh), ("p_max_kw", p.p_max_kw), ("p_min_kw", p.p_min_kw),
-                      ("eta", p.eta), ("w", p.w), ("b_c_per_kwh", p.b_c_per_kwh)):
-        if not np.all(np.isfinite(arr)):
-            errors.append(f"{name} has non-finite entries at rows {np.flatnonzero(~np.isfinite(arr))[:5].tolist()}")
-    if errors:  # the comparisons below would repeat them
-        return errors
-    checks = (
+    checks = [
         (p.e_kwh >= 0, "e_kwh must be >= 0"),
         (p.p_max_kw > 0, "p_max_kw must be > 0"),
         (p.p_min_kw >= 0, "p_min_kw must be >= 0"),
@@ -81,25 +52,42 @@ def value_errors(p: Any) -> list[str]:
         ((p.last_fraction > 0) & (p.last_fraction <= 1), "last_fraction must be in (0, 1]"),
         (p.p_min_kw * p.eta * p.dt_h * p.planned_slots <= p.e_kwh * (1 + 1e-12) + 1e-12,
          "p_min_kw * eta * dt_h * planned_slots must not exceed e_kwh (the request would be infeasible)"),
-        ((p.start >= 0) & ((p.start < p.window) | (p.start == 0)), "window_start must be in [0, window)"),
-        ((p.start == 0) | (p.p_min_kw == 0), "p_min_kw must be 0 for an EV not yet arrived"),
-    )
-    for ok, msg in checks:
-        bad = np.flatnonzero(~ok)
-        if bad.size:
-            errors.append(f"{msg}: ev_id {p.ev_id[bad[:5]].tolist()}")
+    ]
+    if p.window_start is not None:  # (without it every EV is plugged in: start 0)
+        start = p.window_start
+        checks += [((start >= 0) & ((start < p.window) | (start == 0)), "window_start must be in [0, window)"),
+                   ((start == 0) | (p.p_min_kw == 0), "p_min_kw must be 0 for an EV not yet arrived")]
+    return checks
+
+
+def value_errors(p: Any) -> list[str]:
+    """What is wrong with the problem's values (each EV's named by its ``ev_id``, at most five).
+    Each check is one array operation; only a check that fails looks for its rows."""
+    errors: list[str] = []
+    n = p.ev_id.shape[0]
+    for name, arr in (("e_kwh", p.e_kwh), ("p_max_kw", p.p_max_kw), ("p_min_kw", p.p_min_kw),
+                      ("eta", p.eta), ("w", p.w), ("b_c_per_kwh", p.b_c_per_kwh)):
+        finite = np.isfinite(arr)
+        if not finite.all():
+            errors.append(f"{name} has non-finite entries at rows {np.flatnonzero(~finite)[:5].tolist()}")
+    if errors:  # the comparisons below would repeat them
+        return errors
+    for ok, msg in _ev_checks(p):
+        if not ok.all():
+            errors.append(f"{msg}: ev_id {p.ev_id[np.flatnonzero(~ok)[:5]].tolist()}")
     ev = p.early_value_c_per_kwh
-    if ev is not None and not np.all(np.isfinite(ev)):
+    if ev is not None and not np.isfinite(ev).all():
         errors.append("early_value_c_per_kwh must be finite")
     uw = p.unmet_weight
-    if uw is not None and (uw.shape != (n,) or not np.all((uw > 0) & (uw <= 1))):
+    if uw is not None and (uw.shape != (n,) or not ((uw > 0) & (uw <= 1)).all()):
         errors.append(f"unmet_weight must have shape ({n},) and entries in (0, 1]")
     if not p.a_c_per_kw2h > 0:
         errors.append(f"a_c_per_kw2h ({p.a_c_per_kw2h}) must be > 0")
-    if np.any(p.p_l_min_kw > p.p_l_max_kw):
+    if (p.p_l_min_kw > p.p_l_max_kw).any():
         errors.append("p_l_min_kw must be <= p_l_max_kw at every tau")
     if not p.pi_c_per_kwh > 0:
         errors.append(f"pi_c_per_kwh ({p.pi_c_per_kwh}) must be > 0")
-    if np.unique(p.ev_id).size != n:
+    ids = p.ev_id  # (the world's rows are sorted: unique without a sort)
+    if not (n < 2 or (ids[1:] > ids[:-1]).all() or np.unique(ids).size == n):
         errors.append("ev_id must be unique")
     return errors

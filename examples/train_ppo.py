@@ -58,16 +58,12 @@ def evaluate(model, norm, seeds) -> list[float]:
 
 
 def baseline(mechanism: str, seeds) -> list[float]:
-    from omegaconf import open_dict
-
-    from evsim.api import compose
+    from evsim.api import compose, without_hydra
     from evsim.app import run
 
     out = []
     for seed in seeds:
-        cfg = compose([*BASE, f"mechanism={mechanism}", f"seed={seed}"])
-        with open_dict(cfg):
-            del cfg["hydra"]
+        cfg = without_hydra(compose([*BASE, f"mechanism={mechanism}", f"seed={seed}"]))
         out.append(run(cfg, "unused", write=False).summary["social_welfare_eur"])
     return out
 

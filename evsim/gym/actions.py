@@ -32,6 +32,7 @@ from evsim.agents.dso import DsoAgent
 from evsim.agents.ev import EvFleet
 from evsim.errors import ConfigError
 from evsim.market import Mechanism, Plan, SlotDecision, SlotDiagnostics, SlotProblem, marginal_cost
+from evsim.negotiation import round_traffic
 from evsim.scenario import Scenario
 
 __all__ = ["ActionMode", "Actuator", "PriceSlots", "answer_prices"]
@@ -57,12 +58,12 @@ def _choice(enum_cls, value, key: str):
 
 
 def answer_prices(problem: SlotProblem, lam: np.ndarray, *, node_price: np.ndarray | None = None,
-                  rounds: int = 0, floats: int = 0, note: str = "") -> SlotDecision:
+                  before: SlotDiagnostics | None = None) -> SlotDecision:
     """The slot's decision at prices ``lam`` ``(H,)``: every EV's best response (on top of the
     congestion prices ``node_price`` ``(K, H)`` of its nodes, if given) and the DSO's offer and
-    storage plan, one market round; ``rounds`` and ``floats`` of the negotiation that found the
-    prices are added to the round's. The diagnostics' residual is the market's imbalance at
-    these prices, ``max |P_l - sum p|``."""
+    storage plan, one market round; the rounds, messages and floats of the negotiation that found
+    the prices (``before``) are added to the round's, and its note kept. The diagnostics' residual
+    is the market's imbalance at these prices, ``max |P_l - sum p|``."""
     t0 = time.perf_counter()
     n, H = problem.n_ev, problem.horizon
     lam = np.asarray(lam, dtype=np.float64)
@@ -73,10 +74,11 @@ def answer_prices(problem: SlotProblem, lam: np.ndarray, *, node_price: np.ndarr
     offer = DsoAgent(problem).respond(lam)
     residual = float(np.max(np.abs(offer.p_l_kw - fleet.p_kw.sum(axis=0)))) if H else 0.0
     p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
-    window_floats = int(problem.window.sum())
-    diag = SlotDiagnostics(iterations=rounds + 1, residual_kw=residual, converged=True,
-                           wall_s=time.perf_counter() - t0, messages=2 * (n + 1) * (rounds + 1),
-                           floats=floats + H * (n + 1) + window_floats + H, status="ok", note=note)
+    messages, floats = round_traffic(problem)
+    b = before if before is not None else SlotDiagnostics(iterations=0)
+    diag = SlotDiagnostics(iterations=b.iterations + 1, residual_kw=residual, converged=True,
+                           wall_s=time.perf_counter() - t0, messages=b.messages + messages, floats=b.floats + floats,
+                           status="ok", note=b.note)
     plan = Plan(p_kw=fleet.p_kw, p_l_kw=offer.p_l_kw, p_s_kw=offer.p_s_kw, u_kwh=fleet.u_kwh)
     return SlotDecision(p_kw=p0, p_s_kw=float(offer.p_s_kw[0]), price_c_per_kwh=lam, plan=plan, diagnostics=diag,
                         node_price_c_per_kwh=node_price)
@@ -167,10 +169,8 @@ class Actuator:
             if self.market is None:
                 raise RuntimeError("action=price_offset without the mechanism whose prices it shifts")
             base = self.market.clear(problem)
-            d = base.diagnostics
             return answer_prices(problem, np.asarray(base.price_c_per_kwh, dtype=float)[:H] + offset,
-                                 node_price=base.node_price_c_per_kwh, rounds=d.iterations, floats=d.floats,
-                                 note=d.note)
+                                 node_price=base.node_price_c_per_kwh, before=base.diagnostics)
         return self._setpoints(problem, a)
 
     def _setpoints(self, problem: SlotProblem, a: np.ndarray) -> SlotDecision:

@@ -23,12 +23,12 @@ import gymnasium
 import numpy as np
 import simpy
 from gymnasium import spaces
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig
 
 from evsim.app import assemble, make_mechanism, make_world
 from evsim.config import validate
 from evsim.gym.actions import Actuator
-from evsim.gym.observation import EV_COLUMNS, Observer
+from evsim.gym.observation import Observer
 from evsim.gym.policy import Interface
 from evsim.market import SlotDecision, SlotProblem
 from evsim.recorder import unmet_kwh
@@ -83,13 +83,10 @@ class EvsimEnv(gymnasium.Env):
                  config_dir: str | Path | None = None, action: str = "prices", price_slots: str = "full",
                  horizon_h: float | None = None, per_ev: bool = False, max_evs: int | None = None,
                  price_range_c_per_kwh: tuple[float, float] | None = None, max_offset_c_per_kwh: float = 20.0):
-        from evsim.api import compose
+        from evsim.api import compose, without_hydra
 
-        cfg = compose(list(overrides), config_dir=config_dir) if config is None else config.copy()
-        if "hydra" in cfg:
-            with open_dict(cfg):
-                del cfg["hydra"]
-        self.cfg = validate(cfg)
+        self.cfg = validate(without_hydra(compose(list(overrides), config_dir=config_dir) if config is None
+                                          else config))
         if horizon_h is None:
             horizon_h = float(self.cfg.information.get("horizon_h", 24.0))
         self.interface = Interface(action=action, price_slots=price_slots, horizon_h=horizon_h, per_ev=per_ev,
@@ -100,13 +97,11 @@ class EvsimEnv(gymnasium.Env):
         self.seed_default = int(self.cfg.seed)
         # the spaces, from the configured seed's scenario (its sizes do not depend on the seed)
         self.world: World | None = self._world(self.seed_default)
-        self.observer, self.actuator = self.interface.build(self.world.sc, market)
-        market_box = spaces.Box(-np.inf, np.inf, (self.observer.size,), dtype=np.float32)
-        if per_ev:
-            evs_box = spaces.Box(-np.inf, np.inf, (self.observer.max_evs, len(EV_COLUMNS)), dtype=np.float32)
-            self.observation_space = spaces.Dict({"market": market_box, "evs": evs_box})
-        else:
-            self.observation_space = market_box
+        self.observer, self.actuator = self._prepared(self.world.sc)
+        shape = self.observer.shape
+        self.observation_space = (spaces.Box(-np.inf, np.inf, shape, dtype=np.float32) if isinstance(shape, tuple)
+                                  else spaces.Dict({key: spaces.Box(-np.inf, np.inf, part, dtype=np.float32)
+                                                    for key, part in shape.items()}))
         lo, hi = self.actuator.bounds
         self.action_space = spaces.Box(lo, hi, dtype=np.float32)
         self._fresh = True  # the world built for the spaces serves the first episode of the default seed
@@ -119,6 +114,15 @@ class EvsimEnv(gymnasium.Env):
         self._episodes = 0
 
     # ------------------------------------------------------------------ the world
+    def _prepared(self, scenario: Scenario | None = None) -> tuple[Observer, Actuator]:
+        """The agent's observer and actuator (prepared for ``scenario`` first, if given)."""
+        if scenario is not None:
+            self._agent.prepare(scenario)
+        observer, actuator = self._agent.observer, self._agent.actuator
+        if observer is None or actuator is None:
+            raise RuntimeError("the agent's mechanism was not prepared for the episode's scenario")
+        return observer, actuator
+
     def _world(self, seed: int) -> World:
         world = make_world(self.cfg, seed=seed, mechanism=self._agent)
         world.before_clear = self._turn
@@ -164,11 +168,8 @@ class EvsimEnv(gymnasium.Env):
         self._settled = np.zeros(world.sc.n_sessions, dtype=bool)
         self._done = False
         self._agent.action = None
-        world.start()
-        observer, actuator = self._agent.observer, self._agent.actuator
-        if observer is None or actuator is None:
-            raise RuntimeError("the world started without preparing the agent's mechanism")
-        self.observer, self.actuator = observer, actuator
+        world.start()  # (it prepares the agent for this episode's scenario)
+        self.observer, self.actuator = self._prepared()
         self._advance()
         return self._observation(), {"slot": 0, "seed": episode_seed}
 

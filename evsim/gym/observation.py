@@ -70,6 +70,12 @@ class Observer:
         """The length of the market vector."""
         return len(self.names)
 
+    @property
+    def shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
+        """The observation's shape: the market vector's, or with ``per_ev`` each part's."""
+        market = (self.size,)
+        return {"market": market, "evs": (self.max_evs, len(EV_COLUMNS))} if self.per_ev else market
+
     def market(self, problem: SlotProblem) -> np.ndarray:
         """The market vector of slot ``problem.slot`` (float32)."""
         sc, k = self.sc, problem.slot

@@ -25,7 +25,7 @@ import numpy as np
 from evsim.errors import ConfigError
 from evsim.formulation import horizon_slots
 from evsim.gym.actions import ActionMode, Actuator, PriceSlots, _choice
-from evsim.gym.observation import EV_COLUMNS, Observer, max_evs_of
+from evsim.gym.observation import Observer, max_evs_of
 from evsim.market import Mechanism, SlotDecision, SlotProblem
 from evsim.scenario import Scenario
 
@@ -171,13 +171,10 @@ class PolicyMechanism:
         spaces do not match them is a `ConfigError` naming both shapes."""
         self.observer, self.actuator = self.interface.build(scenario, self.market)
         space = getattr(self.policy, "observation_space", None)
-        if space is not None:
-            market = (self.observer.size,)
-            evs = (self.observer.max_evs, len(EV_COLUMNS))
-            want = {"market": market, "evs": evs} if self.observer.per_ev else market
-            if _shape_of(space) != want:
-                raise ConfigError(f"mechanism.policy: the model observes {_shape_of(space)}, this run shows {want} "
-                                  "(the scenario, horizon_h, per_ev or max_evs differ from its training)")
+        if space is not None and _shape_of(space) != self.observer.shape:
+            raise ConfigError(f"mechanism.policy: the model observes {_shape_of(space)}, this run shows "
+                              f"{self.observer.shape} (the scenario, horizon_h, per_ev or max_evs differ from its "
+                              "training)")
         space = getattr(self.policy, "action_space", None)
         if space is not None and tuple(space.shape) != self.actuator.bounds[0].shape:
             raise ConfigError(f"mechanism.policy: the model acts with shape {tuple(space.shape)}, the action "

@@ -96,7 +96,7 @@ def build_network(cfg, station_limit_kw: float) -> Network | None:
         if cfg.get("nodes"):
             raise ConfigError(f"network.nodes is invalid with network.site={site!r}: give one of them")
         options = dict(cfg.get("site_options") or {})
-        allowed = [p for p in inspect.signature(builders[site]).parameters if p != "station_limit_kw"]
+        allowed = list(inspect.signature(builders[site]).parameters)  # (the city's supply is bound already)
         unknown = sorted(set(options) - set(allowed))
         if unknown:
             raise ConfigError(f"network.site_options.{unknown[0]} is invalid for network.site={site!r}: allowed keys: "

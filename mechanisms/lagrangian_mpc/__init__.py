@@ -73,7 +73,7 @@ from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.mechanisms.lagrangian_mpc.newton import newton, price_box
 from evsim.mechanisms.lagrangian_mpc.node_prices import projected_newton
 from evsim.mechanisms.lagrangian_mpc.starts import node_start_prices, spread_prices, spread_start, warm_start_prices
-from evsim.negotiation import negotiate_instantly
+from evsim.negotiation import negotiate_instantly, round_traffic
 from evsim.network import fit_to_limits
 from evsim.solvers.piqp_qp import RETRY_LOOSENING
 
@@ -210,10 +210,11 @@ class SlotNegotiation:
             note = "; ".join(x for x in (note, retried) if x)
         window_floats = int(problem.window.sum())
         cold = spread_start(problem, m.warm_start, m.cold_start)
+        round_messages, round_floats = round_traffic(problem)
         diag = SlotDiagnostics(
             iterations=iters, residual_kw=loop.residuals[-1], converged=bool(loop.converged),
-            wall_s=time.perf_counter() - self.t0, messages=iters * 2 * (n + 1),
-            floats=iters * (H * (n + 1) + window_floats + H + m._extra_floats(problem, window_floats, loop.K)
+            wall_s=time.perf_counter() - self.t0, messages=iters * round_messages,
+            floats=iters * (round_floats + m._extra_floats(problem, window_floats, loop.K)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
             + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # plain Newton steps' DSO Jacobians
