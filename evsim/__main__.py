@@ -22,22 +22,26 @@ from evsim.errors import EvsimError
 from evsim.results import summary_line
 
 
-def _remove_if_empty_run(run_dir: Path) -> None:
-    """A run that failed before writing results leaves no directory behind (only Hydra's files),
-    and only a directory this process claimed: never another run's."""
-    from evsim.results import owns_run_dir
+def _remove_if_empty_run(run_dir: Path, exc: BaseException | None = None) -> None:
+    """A run that stopped before its simulation started leaves no directory behind (only Hydra's
+    files), and only a directory this process claimed: never another run's. A claimed directory
+    that holds more (or a sweep's job) keeps it, its marker saying why the run failed (``exc``)
+    instead of naming this process, so that it does not read as a run still going on."""
+    from evsim.results import mark_incomplete, owns_run_dir
     if not owns_run_dir(run_dir):
         return
     leftovers = {p.name for p in run_dir.iterdir()} - {".hydra", "evsim.log", "__main__.log", "INCOMPLETE"}
     if not leftovers and "multirun" not in run_dir.parts:
         shutil.rmtree(run_dir, ignore_errors=True)
+    elif exc is not None:
+        mark_incomplete(run_dir, f"failed before the run started: {type(exc).__name__}: {exc}")
 
 
 @hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from evsim.app import run, run_study
     from evsim.errors import ConfigError, DataError, RunDirTaken, RunInterrupted
-    from evsim.results import mark_incomplete
+    from evsim.results import INCOMPLETE, mark_incomplete, owns_run_dir
     from evsim.sweeps import STOP_FILE, record_refused, runs_in_this_process
 
     hc = HydraConfig.get()
@@ -65,10 +69,14 @@ def main(cfg: DictConfig) -> None:
             # one failed job must not abort the sweep: it is marked, and evsim.analysis reports it
             mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
             return
-        if isinstance(exc, (ConfigError, DataError)):
-            _remove_if_empty_run(out)
-            raise SystemExit(2) from None
-        raise SystemExit(1) from None
+        _remove_if_empty_run(out, exc)
+        raise SystemExit(2 if isinstance(exc, (ConfigError, DataError)) else 1) from None
+    except Exception as exc:  # not evsim's (a plugin's own error, a bug): its traceback follows
+        if not multirun:
+            _remove_if_empty_run(out, exc)
+        elif owns_run_dir(out) or not (out / INCOMPLETE).exists():  # (a marker the run wrote says more)
+            mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
+        raise
     if study:
         runs = out / "runs"
         n = sum(1 for _ in runs.glob("**/summary.json"))  # (a study's Hydra sweeps have their jobs one level down)

@@ -298,6 +298,35 @@ def test_ctrl_c_before_the_run_started_leaves_no_directory(tmp_path, monkeypatch
     assert not out.exists()
 
 
+@pytest.mark.parametrize("writes", [False, True])
+def test_a_bug_before_the_simulation_leaves_no_stale_claim(tmp_path, monkeypatch, writes):
+    """A run that stops on an error not evsim's (a plugin's own, a bug) before its world runs: its
+    claimed directory does not keep a marker naming this process, which would refuse the next run
+    into it; empty, it is removed, else its marker says what failed."""
+    import evsim.app
+    from evsim.results import run_state
+
+    out = tmp_path / "run"
+
+    def broken(cfg, out_dir):
+        if writes:
+            (Path(out_dir) / "notes.txt").write_text("a plugin's own file")
+        raise RuntimeError("a plugin's own error")
+    with monkeypatch.context() as patch:
+        patch.setattr(evsim.app, "run", broken)
+        res = _cli(f"hydra.run.dir={out}", *TINY)
+    assert res.returncode == 1 and "RuntimeError: a plugin's own error" in res.stderr
+    if writes:
+        assert run_state(out) == "failed"
+        assert (out / "INCOMPLETE").read_text().strip() == (
+            "failed before the run started: RuntimeError: a plugin's own error")
+        return
+    assert not out.exists()
+    again = _cli(f"hydra.run.dir={out}", *TINY)  # the directory is free for the next run
+    assert again.returncode == 0, again.stderr
+    assert run_state(out) == "complete"
+
+
 def test_a_full_disk_is_one_error_and_the_marker_names_it(compose, tmp_path, monkeypatch):
     import errno
 
