@@ -161,6 +161,23 @@ def test_each_free_entry_is_on_its_curve_and_a_short_ev_at_nu_min(seed):
     assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short] * weight[short])
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_fleets_draw_and_price_sensitivity_are_the_sums_of_its_rows(seed):
+    """`FleetResponse.load_kw`, the kernel's sums EV after EV, is numpy's sum of the curves' rows
+    to the last bit, and ``sens_price`` the sum of ``s / f``, with EVs that take no part (nothing
+    to charge) among them, round after round."""
+    rng, pb = _problem(seed)
+    idle = rng.uniform(size=pb.n_ev) < 0.3
+    pb = dataclasses.replace(pb, e_kwh=np.where(idle, 0.0, pb.e_kwh), p_min_kw=np.where(idle, 0.0, pb.p_min_kw))
+    f = _shares(pb)
+    fleet = EvFleet(pb)
+    for _ in range(3):
+        r = fleet.respond(rng.uniform(0.0, 300.0, size=pb.horizon), sensitivities=True)
+        assert np.array_equal(r.load_kw, r.p_kw.sum(axis=0))
+        want = (r.sens / np.where(f > 0, f, 1.0)).sum(axis=0)
+        assert np.allclose(r.sens_price, want, rtol=1e-12, atol=0.0)
+
+
 @pytest.mark.parametrize("n,H,storage,limit", [(5, 8, False, "binding"), (60, 96, True, "tight"),
                                                (120, 96, False, "binding"), (40, 48, False, "loose")])
 def test_decomposition_reaches_the_centralised_optimum(n, H, storage, limit):

@@ -50,6 +50,7 @@ NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w /
 @dataclass(frozen=True, slots=True, eq=False)
 class FleetResponse:
     p_kw: np.ndarray  # (n, H) curves, 0 outside each window
+    load_kw: np.ndarray  # (H,) the fleet's draw, sum_i p_i (as p_kw.sum(axis=0))
     u_kwh: np.ndarray  # (n,) unmet energy
     nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
     value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
@@ -177,7 +178,7 @@ class EvFleet:
         price = lam if row_price is None else lam[None, :] + np.asarray(row_price, dtype=np.float64)[self._idx]
         if k:
             start = self._start(price, nu0, lam0)
-            nu_k, u_k, p_k, s_k, S_k, passes, v_k = self._roots(price, start, value)
+            nu_k, u_k, p_k, s_k, S_k, passes, v_k, load_k, s_sum = self._roots(price, start, value)
             short = u_k > 0
             self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
         sens: np.ndarray | None = None
@@ -186,7 +187,7 @@ class EvFleet:
         sens_energy: np.ndarray | None = None
         groups: np.ndarray | None = None
         if sensitivities:
-            sens_price = self._price_sens(s_k) if k else np.zeros(H)
+            sens_price = self._price_sens(s_k, s_sum) if k else np.zeros(H)
             if self._nodes is not None:  # the same sums per group of the nodes' EVs
                 groups = self._group_sens(s_k) if k else np.zeros((self._nodes.coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
@@ -204,7 +205,8 @@ class EvFleet:
         val = float("nan")
         if value:  # the kernel's sums, plus the unmet energy's term
             val = (float(v_k.sum()) if k else 0.0) - self._pi_rate * float(np.sum(self._uw * u))
-        return FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=val, root_iterations=passes, sens=sens, binding=binding,
+        return FleetResponse(p_kw=p, load_kw=load_k if k else np.zeros(H), u_kwh=u, nu=nu, value=val,
+                             root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
 
     def secant_response(self, response: FleetResponse, price: np.ndarray, half_width: float) -> FleetResponse:
@@ -260,9 +262,10 @@ class EvFleet:
             S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
         return S_k
 
-    def _price_sens(self, s_k: np.ndarray) -> np.ndarray:
-        """The fleet's ``sum_i s_i / f_i`` per slot (``sens_price``; a partial entry sees lambda / f)."""
-        sens_price = s_k.sum(axis=0)
+    def _price_sens(self, s_k: np.ndarray, s_sum: np.ndarray | None = None) -> np.ndarray:
+        """The fleet's ``sum_i s_i / f_i`` per slot (``sens_price``; a partial entry sees lambda / f),
+        from ``s_sum``, the plain sums of ``s_k`` per slot, where the kernel made them."""
+        sens_price = s_k.sum(axis=0) if s_sum is None else s_sum
         if self._part.size:
             np.add.at(sens_price, self._last[self._part],
                       (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
@@ -337,8 +340,8 @@ class EvFleet:
         ``E(nu_min) <= e`` (short: ``u = e - E(nu_min)``) or when its bracket has collapsed to
         machine precision. Returns ``nu``, ``u``, the curves ``p`` and sensitivities ``s``
         (``(1 + p)^2 / w`` on free entries, else 0; both 0 outside the windows), each EV's
-        ``sum(f s)``, the most passes an EV took and, with ``value``, each EV's local objective
-        without the unmet energy's term."""
+        ``sum(f s)``, the most passes an EV took, with ``value`` each EV's local objective
+        without the unmet energy's term, and the sums of ``p`` and of ``s`` per slot."""
         from evsim.agents.ev_kernel import roots
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)

@@ -172,12 +172,16 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
           max_iter, want_value):
     """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
     the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
-    largest number of passes an EV took, and with ``want_value`` each EV's local objective
-    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0)."""
+    largest number of passes an EV took, with ``want_value`` each EV's local objective
+    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0),
+    and the sums over the EVs of ``p`` and of ``s`` per slot, added EV after EV (as numpy sums
+    the rows of an array: the same floats)."""
     k = w.size
     H = lam.shape[1]
-    p = np.zeros((k, H))
-    s = np.zeros((k, H))
+    p = np.empty((k, H))  # each row written once: its window by `_curve`, the rest 0 here
+    s = np.empty((k, H))
+    p_sum = np.zeros(H)
+    s_sum = np.zeros(H)
     out_nu = np.empty(k)
     out_u = np.zeros(k)
     out_S = np.empty(k)
@@ -197,11 +201,18 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
-        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p[i], s[i])
+        p_i, s_i = p[i], s[i]
+        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p_i, s_i)
+        for t in range(n_w, H):
+            p_i[t] = 0.0
+            s_i[t] = 0.0
+        for t in range(H):
+            p_sum[t] += p_i[t]
+            s_sum[t] += s_i[t]
         if want_value:
-            out_v[i] = _objective(L, n_w, wi, f_i, p[i])
+            out_v[i] = _objective(L, n_w, wi, f_i, p_i)
         passes = max(passes, it)
-    return out_nu, out_u, p, s, out_S, passes, out_v
+    return out_nu, out_u, p, s, out_S, passes, out_v, p_sum, s_sum
 
 
 @numba.njit(cache=True, nogil=True)

@@ -72,7 +72,7 @@ def answer_prices(problem: SlotProblem, lam: np.ndarray, *, node_price: np.ndarr
         rows = problem.nodes.ev_price(node_price)
     fleet = EvFleet(problem).respond(lam, row_price=rows)
     offer = DsoAgent(problem).respond(lam)
-    residual = float(np.max(np.abs(offer.p_l_kw - fleet.p_kw.sum(axis=0)))) if H else 0.0
+    residual = float(np.max(np.abs(offer.p_l_kw - fleet.load_kw))) if H else 0.0
     p0 = fleet.p_kw[:, 0].copy() if n else np.zeros(0)
     messages, floats = round_traffic(problem)
     b = before if before is not None else SlotDiagnostics(iterations=0)

@@ -79,7 +79,7 @@ def held_replies(loop: PriceLoop, heard: Heard,
         rows = heard.ev == g
         fleet = answers[int(g)][0]
         p[rows], u[rows], nu[rows] = fleet.p_kw[rows], fleet.u_kwh[rows], fleet.nu[rows]
-    fleet_h = FleetResponse(p_kw=p, u_kwh=u, nu=nu, value=np.nan, root_iterations=0)
+    fleet_h = FleetResponse(p_kw=p, load_kw=p.sum(axis=0), u_kwh=u, nu=nu, value=np.nan, root_iterations=0)
     if heard.dso >= 0:
         offer_h = answers[heard.dso][1]
     else:
@@ -89,7 +89,7 @@ def held_replies(loop: PriceLoop, heard: Heard,
 
 def _gradient(loop: PriceLoop, fleet: FleetResponse, offer: DsoResponse) -> np.ndarray:
     """The dual gradient of the held replies: the imbalance, then the nodes' slacks."""
-    r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
+    r = offer.p_l_kw - fleet.load_kw
     if not loop.K:
         return r
     return np.concatenate([r, (loop.nodes.limit_kw - loop.nodes.loads(fleet.p_kw)).ravel()])

@@ -59,7 +59,7 @@ class PriceLoop:
             return self._evaluate_nodes(lam)
         fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values)
         offer = self.dso.respond(lam)  # the model step needs no DSO Jacobian (`model_direction`)
-        r = offer.p_l_kw - fleet.p_kw.sum(axis=0)
+        r = offer.p_l_kw - fleet.load_kw
         self.evals += 1
         return fleet, offer, r, fleet.value + offer.value
 
@@ -77,7 +77,7 @@ class PriceLoop:
         fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values, row_price=rows)
         offer = self.dso.respond(lam, jacobian=self.sensitivities)
         slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
-        g = np.concatenate([offer.p_l_kw - fleet.p_kw.sum(axis=0), slack.ravel()])
+        g = np.concatenate([offer.p_l_kw - fleet.load_kw, slack.ravel()])
         self.evals += 1
         return fleet, offer, g, fleet.value + offer.value + self._node_term(mu)
 
