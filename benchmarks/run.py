@@ -231,6 +231,13 @@ TARGETS = [
     ("cold start, families of 20-1,000 EVs: max rounds", "cold", "rounds_max", 60.0, "rounds"),
     ("cold start, storage, 200 and 1,000 EVs: time / centralised's (max)", "cold", "storage_ratio_max", 1.0, "x"),
     ("cold start, no storage, loose, 1,000 EVs", "cold", "loose_1000_ms", 50.0, "ms"),
+    # the same 1,000-EV market 100 times over (benchmarks/replicated.py): rounds against the fleet size alone
+    ("cold start, 100,000 EVs (a 1,000-EV market x100), random: max rounds", "random, 1000 EVs x 100",
+     "rounds_max", 20.0, "rounds"),
+    ("  the same, loose family", "loose, 1000 EVs x 100", "rounds_max", 20.0, "rounds"),
+    ("  the same, tight family", "tight, 1000 EVs x 100", "rounds_max", 20.0, "rounds"),
+    ("  the same, loose family with storage", "loose, storage, 1000 EVs x 100", "rounds_max", 20.0, "rounds"),
+    ("  the same, tight family with storage", "tight, storage, 1000 EVs x 100", "rounds_max", 20.0, "rounds"),
     # network=feeders in a run, slots of 1,000 active EVs (the cold random problems with feeders
     # are in the network section's table, without a target)
     ("network=feeders, in-run slots of >= 1,000 EVs: time / single's", "network in-run", "ratio", 2.0, "x"),
@@ -275,6 +282,9 @@ def main(argv=None) -> int:
     print("== cold-start families ==", flush=True)
     cold_rows = families([20] if args.smoke else [20, 200, 1000, 10000, 100000], 1 if args.smoke else reps)
     cold = summary(cold_rows)
+    print("== the same market replicated ==", flush=True)
+    from benchmarks.replicated import replicated_rows, replicated_table
+    rep_rows = (replicated_rows(50, (1, 2), 1) if args.smoke else replicated_rows(1000, (1, 10, 100), 2))
     print("== network of limits ==", flush=True)
     net_cold = network_clearing(50 if args.smoke else 1000, 1 if args.smoke else max(reps, 5))
     net_run = None if args.smoke else network_in_run(2500, 1000)
@@ -312,7 +322,7 @@ def main(argv=None) -> int:
     exponent = float(np.polyfit(x, y, 1)[0]) if len(pts) >= 2 else float("nan")
     print(f"== scaling: lagrangian_mpc time ~ n^{exponent:.2f} ==")
 
-    by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows + [start, sweep_row]}
+    by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows + rep_rows + [start, sweep_row]}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
     by_case["network cold"] = net_cold
@@ -349,6 +359,13 @@ def main(argv=None) -> int:
     md += ["", "## Cold start on the hard families (`python -m benchmarks.cold_start`)", "",
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]
+    md += ["", "## The same market replicated (`python -m benchmarks.replicated`)", "",
+           "Each base problem of 1,000 EVs (the random slot problem above, and the cold-start families) "
+           "replicated k times (`evsim.testing.replicated`: every EV k times, the limits, the storage and the "
+           "DSO's load k times as large; the optimum per copy is the base's), cleared from a cold start: the "
+           "rounds against the fleet size with nothing else changed (median / max over 2 seeds). The random "
+           "problems' own sizes in the slot-clearing table are another market at each size (the DSO's `a` is "
+           "the same at every size, so prices rise with the fleet).", "", *replicated_table(rep_rows)]
     md += ["", "## Network of limits", "",
            "In-run (the target row): `workplace_day` with `network=feeders network.nodes.0.limit_share=0.2` "
            "against `single`, the median over the slots with at least 1,000 active EVs, best of 3 runs each. "
@@ -392,7 +409,7 @@ def main(argv=None) -> int:
     name = "bench_smoke" if args.smoke else "bench"
     (out / f"{name}.md").write_text(text)
     with open(out / f"{name}.csv", "w", newline="") as fh:
-        all_rows = (slot_rows + run_rows + cold_rows + gym_rows + [start, sweep_row]
+        all_rows = (slot_rows + run_rows + cold_rows + rep_rows + gym_rows + [start, sweep_row]
                     + [r for r in (net_cold, net_run) if r is not None])
         keys = sorted({k for r in all_rows for k in r})
         wr = csv.DictWriter(fh, fieldnames=keys)

@@ -10,13 +10,14 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
 from evsim.formulation import INITIAL_PRICE_C_PER_KWH, PAPER_PI_C_PER_KWH, time_preference_from_now
 from evsim.market import SlotDecision, SlotProblem, StorageState
 
-__all__ = ["COLD_START_KINDS", "cold_start_problem", "next_slot", "random_slot_problem", "with_feeders"]
+__all__ = ["COLD_START_KINDS", "cold_start_problem", "next_slot", "random_slot_problem", "replicated", "with_feeders"]
 
 COLD_START_KINDS = ("loose", "tight")
 
@@ -111,6 +112,36 @@ def cold_start_problem(rng: np.random.Generator, n_ev: int, kind: str = "loose",
         w=np.full(n, 10.0), window=window, a_c_per_kw2h=0.06 / scale, b_c_per_kwh=b, p_l_min_kw=np.zeros(H),
         p_l_max_kw=np.full(H, limit), storage=st, pi_c_per_kwh=PAPER_PI_C_PER_KWH,
         prev_price_c_per_kwh=np.array([INITIAL_PRICE_C_PER_KWH]))
+
+
+_PER_EV = ("e_kwh", "p_max_kw", "p_min_kw", "eta", "w", "window", "last_fraction", "early_value_c_per_kwh",
+           "unmet_weight", "window_start")
+
+
+def replicated(problem: SlotProblem, k: int) -> SlotProblem:
+    """The same market ``k`` times over, as one: every EV ``k`` times (``ev_id`` renumbered), the
+    station's limits and the storage's capacity, state and power ``k`` times, the DSO's ``a`` and
+    the storage's ``rho`` over ``k`` (``k`` DSOs each with the same share of the load, ``k``
+    storage units each with the same deviation). Its optimal prices are the problem's, each
+    EV's curve its copy's, the welfare ``k`` times: a fleet-size invariance with nothing else
+    changed. Node limits are refused (a network does not replicate by scaling)."""
+    if int(k) != k or k < 1:
+        raise ValueError(f"k={k!r} is invalid: allowed: a whole number >= 1")
+    if problem.has_nodes:
+        raise ValueError("problem.nodes is invalid for replicated: allowed: a problem without node limits")
+    k = int(k)
+    per_ev: dict[str, Any] = {}
+    for name in _PER_EV:
+        x = getattr(problem, name)
+        if x is not None:
+            per_ev[name] = np.tile(x, (k, 1)) if np.ndim(x) == 2 else np.tile(x, k)
+    st = problem.storage
+    if st is not None:
+        st = dataclasses.replace(st, x_kwh=k * st.x_kwh, x_ref_kwh=k * st.x_ref_kwh, capacity_kwh=k * st.capacity_kwh,
+                                 p_min_kw=k * st.p_min_kw, p_max_kw=k * st.p_max_kw, rho=st.rho / k)
+    return dataclasses.replace(problem, ev_id=np.arange(k * problem.n_ev), a_c_per_kw2h=problem.a_c_per_kw2h / k,
+                               p_l_min_kw=k * problem.p_l_min_kw, p_l_max_kw=k * problem.p_l_max_kw,
+                               g_min_kw=k * problem.g_min_kw, storage=st, **per_ev)
 
 
 def next_slot(problem: SlotProblem, decision: SlotDecision) -> SlotProblem:

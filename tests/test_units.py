@@ -10,7 +10,7 @@ from evsim.market import SlotProblem, objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.mechanisms.uncontrolled import Uncontrolled
-from evsim.testing import random_slot_problem
+from evsim.testing import cold_start_problem, random_slot_problem, replicated
 
 MECHS = [pytest.param(lambda: LagrangianMPC(tol_kw=1e-7), id="lagrangian_newton"),
          pytest.param(lambda: LagrangianMPC(tol_kw=1e-7, price_rule="bb", max_iter=20000), id="lagrangian_bb"),
@@ -158,6 +158,38 @@ def test_fleet_size_invariance_at_1000_and_10000(compose, tmp_path):
     assert abs(small["delivered_fraction"] - large["delivered_fraction"]) <= 0.02
     for n, s in ((1000, small), (10000, large)):
         assert s["delivered_fraction"] >= 0.97 * _workplace(compose, tmp_path, n, "uncontrolled")["delivered_fraction"]
+
+
+@pytest.mark.parametrize("kind", ["loose", "tight", "random"])
+@pytest.mark.parametrize("storage", [False, True])
+def test_the_same_market_ten_times_over_clears_in_the_same_rounds(kind, storage):
+    """A slot problem replicated ten times (`evsim.testing.replicated`: every EV ten times, the
+    limits, the storage and the DSO's load ten times as large) has the same optimum per copy:
+    lagrangian_mpc reaches it in the rounds it takes on the original (one more at most: its
+    stopping rule's imbalance tolerance is in kW, ten times tighter for a ten times larger load),
+    at the welfare per copy the stopping rule guarantees (its dual-gap bound, 1e-7 of welfare,
+    against centralised on the original)."""
+    rng = np.random.default_rng(3)
+    pb = (random_slot_problem(rng, 200, 96, storage=storage, station_limit="binding") if kind == "random"
+          else cold_start_problem(rng, 200, kind, storage=storage))
+    big = replicated(pb, 10)
+    mech = LagrangianMPC()
+    one, ten = mech.clear(pb), mech.clear(big)
+    assert one.diagnostics.converged and ten.diagnostics.converged
+    assert 0 <= ten.diagnostics.iterations - one.diagnostics.iterations <= 1
+    w_one = objective(pb, Centralised().clear(pb).plan)
+    for w in (objective(pb, one.plan), objective(big, ten.plan) / 10):
+        assert abs(w - w_one) <= 2e-7 * abs(w_one)
+
+
+def test_a_replica_needs_a_whole_factor_and_no_node_limits():
+    from evsim.testing import with_feeders
+    pb = random_slot_problem(np.random.default_rng(0), 10, 8, storage=False)
+    for k in (0, 2.5):
+        with pytest.raises(ValueError, match=f"k={k!r} is invalid: allowed: a whole number >= 1"):
+            replicated(pb, k)
+    with pytest.raises(ValueError, match=r"problem\.nodes is invalid"):
+        replicated(with_feeders(pb, np.random.default_rng(1)), 2)
 
 
 @pytest.mark.parametrize("storage", [True, False])
