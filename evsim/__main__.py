@@ -8,8 +8,9 @@ limit_blas_threads()  # before numpy loads (see there)
 keep_large_allocations()
 
 import os
-import shutil
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import hydra
@@ -18,30 +19,15 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
-from evsim.errors import EvsimError
+from evsim.errors import EvsimError, Terminated
 from evsim.results import summary_line
-
-
-def _remove_if_empty_run(run_dir: Path, exc: BaseException | None = None) -> None:
-    """A run that stopped before its simulation started leaves no directory behind (only Hydra's
-    files), and only a directory this process claimed: never another run's. A claimed directory
-    that holds more (or a sweep's job) keeps it, its marker saying why the run failed (``exc``)
-    instead of naming this process, so that it does not read as a run still going on."""
-    from evsim.results import mark_incomplete, owns_run_dir
-    if not owns_run_dir(run_dir):
-        return
-    leftovers = {p.name for p in run_dir.iterdir()} - {".hydra", "evsim.log", "__main__.log", "INCOMPLETE"}
-    if not leftovers and "multirun" not in run_dir.parts:
-        shutil.rmtree(run_dir, ignore_errors=True)
-    elif exc is not None:
-        mark_incomplete(run_dir, f"failed before the run started: {type(exc).__name__}: {exc}")
 
 
 @hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from evsim.app import run, run_study
     from evsim.errors import ConfigError, DataError, RunDirTaken, RunInterrupted
-    from evsim.results import INCOMPLETE, mark_incomplete, owns_run_dir
+    from evsim.results import INCOMPLETE, mark_incomplete, owns_run_dir, release_run_dir
     from evsim.sweeps import STOP_FILE, record_refused, runs_in_this_process
 
     hc = HydraConfig.get()
@@ -69,11 +55,11 @@ def main(cfg: DictConfig) -> None:
             # one failed job must not abort the sweep: it is marked, and evsim.analysis reports it
             mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
             return
-        _remove_if_empty_run(out, exc)
+        release_run_dir(out, f"failed before the run started: {type(exc).__name__}: {exc}")
         raise SystemExit(2 if isinstance(exc, (ConfigError, DataError)) else 1) from None
     except Exception as exc:  # not evsim's (a plugin's own error, a bug): its traceback follows
         if not multirun:
-            _remove_if_empty_run(out, exc)
+            release_run_dir(out, f"failed before the run started: {type(exc).__name__}: {exc}")
         elif owns_run_dir(out) or not (out / INCOMPLETE).exists():  # (a marker the run wrote says more)
             mark_incomplete(out, f"failed: {type(exc).__name__}: {exc}")
         raise
@@ -167,19 +153,24 @@ def cli() -> None:
     if "--help" in argv or "-h" in argv:
         print(_help())
         return
-    _check_run_dir(argv)
-    # Hydra raises its composition errors instead of printing them; evsim says them in one line
-    os.environ["HYDRA_FULL_ERROR"] = "1"
+    # a single run: SIGTERM interrupts it wherever it is, as Ctrl-C does (a sweep's guard handles both)
+    sweep = any(a in ("-m", "--multirun") or a.startswith("hydra.mode=MULTIRUN") for a in argv)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread and not sweep else None
     try:
+        _check_run_dir(argv)
+        # Hydra raises its composition errors instead of printing them; evsim says them in one line
+        os.environ["HYDRA_FULL_ERROR"] = "1"
         main()
-    except KeyboardInterrupt:  # outside the simulation (composing, writing figures)
-        _release_claimed_run_dir(argv)  # a run that had not started leaves no directory
+    except (KeyboardInterrupt, Terminated) as exc:  # outside the simulation (composing, writing figures)
+        sig = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+        _release_claimed_run_dir(argv, f"interrupted before the run started ({sig})")  # no directory left
         print("evsim: interrupted", file=sys.stderr)
-        raise SystemExit(130) from None
+        raise SystemExit(143 if sig == "SIGTERM" else 130) from None
     except Exception as exc:
         error = composition_error(exc, argv)  # (Hydra's missing-config error is an OSError too)
         if error is not None:
-            _release_claimed_run_dir(argv)
+            _release_claimed_run_dir(argv, f"failed before the run started: {error}")
             _die(str(error))
         if not isinstance(exc, OSError):
             raise
@@ -187,15 +178,24 @@ def cli() -> None:
         key = "hydra.sweep.dir" if any(a in ("-m", "--multirun") for a in argv) else "hydra.run.dir"
         where = f" {exc.filename!r}" if exc.filename else ""
         _die(f"cannot write{where}: {exc.strerror or exc}; choose a writable folder with {key}=DIR")
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
-def _release_claimed_run_dir(argv: list[str]) -> None:
-    """The explicit run directory claimed for a run that never started is removed again."""
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _release_claimed_run_dir(argv: list[str], reason: str) -> None:
+    """The explicit run directory claimed for a run that never started is released again
+    (`evsim.results.release_run_dir`, its marker saying ``reason`` if it holds more)."""
+    from evsim.results import release_run_dir
     for arg in argv:
         if arg.startswith("hydra.run.dir="):
             out = Path(arg.partition("=")[2])
             if out.is_dir():
-                _remove_if_empty_run(out)
+                release_run_dir(out, reason)
 
 
 if __name__ == "__main__":

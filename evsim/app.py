@@ -21,13 +21,13 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.comms import make_comms
 from evsim.config import validate
-from evsim.errors import ConfigError, OutputError, RunInterrupted
+from evsim.errors import ConfigError, OutputError, RunInterrupted, Terminated
 from evsim.market import Mechanism
 from evsim.metrics import summarise
 from evsim.outlook import InformationModel
 from evsim.progress import Progress
 from evsim.recorder import Recorder
-from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete
+from evsim.results import INCOMPLETE, Results, claim_run_dir, mark_incomplete, release_run_dir
 from evsim.scenario import build_scenario
 from evsim.world import World
 
@@ -137,36 +137,40 @@ def run_study(cfg: DictConfig, out_dir: str | Path) -> Results:
     return results
 
 
-class _Terminated(BaseException):
-    """SIGTERM, raised where the run is (as Ctrl-C raises KeyboardInterrupt)."""
-
-
 @contextlib.contextmanager
 def _signals_wait():
-    """SIGINT and SIGTERM are held back while the frames computed are written (main thread)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+    """SIGINT and SIGTERM are held back while the frames computed are written (main thread);
+    yields the list of those that arrived meanwhile."""
     got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
     previous = {sig: signal.signal(sig, lambda signum, frame: got.append(signum))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield got
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
+def _signal_name(exc_or_signum) -> str:
+    """The signal an interruption came from: SIGTERM (`Terminated`) or SIGINT (Ctrl-C)."""
+    term = isinstance(exc_or_signum, Terminated) or exc_or_signum == signal.SIGTERM
+    return "SIGTERM" if term else "SIGINT"
+
+
 @contextlib.contextmanager
 def _sigterm_raises():
-    """While the world runs, SIGTERM (``timeout``, ``kill``, a batch scheduler) interrupts it like
-    Ctrl-C, so that what was computed is kept; only in the main thread, where signals arrive."""
+    """SIGTERM (``timeout``, ``kill``, a batch scheduler) interrupts the run like Ctrl-C
+    (`evsim.errors.Terminated`), so that what was computed is kept; only in the main thread,
+    where signals arrive."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
-        raise _Terminated()
+        raise Terminated()
 
     previous = signal.signal(signal.SIGTERM, handler)
     try:
@@ -245,7 +249,10 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     A run that is interrupted (Ctrl-C, SIGTERM) or fails keeps the slots computed so far in its
     directory, with an ``INCOMPLETE`` marker that says why and where (``interrupted at slot k of
     n``); ``evsim.results.load(dir, allow_incomplete=True)`` reads them. An interruption is then
-    raised as `RunInterrupted`, a failure to write as `OutputError`.
+    raised as `RunInterrupted`, a failure to write as `OutputError`. Interrupted before its world
+    runs, a run leaves its directory as it found it (`evsim.results.release_run_dir`); while its
+    results are written, Ctrl-C and SIGTERM wait until they are, and then interrupt it before its
+    figures.
     """
     t_start = time.perf_counter()
     if cfg.get("experiment") is not None and cfg.experiment.get("_target_"):
@@ -254,35 +261,62 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     cfg = validate(cfg)
     seed = int(cfg.seed)
     out = Path(out_dir)
-    world, progress = _world(cfg, out)
-    scenario, mechanism, recorder = world.sc, world.mechanism, world.rec
-    if write:
-        claim_run_dir(out)  # a directory holding a run, or claimed by another process, is refused
-        world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, recorder, scenario, mechanism, seed)
-    try:
-        with _sigterm_raises():
+    with _sigterm_raises():
+        world, progress = _start(cfg, out, seed, write)
+        scenario, mechanism, recorder = world.sc, world.mechanism, world.rec
+        try:
             world.run()
-    except BaseException as exc:
-        where = f"at slot {recorder.slots_recorded} of {scenario.n_slots}"
-        interrupted = isinstance(exc, (KeyboardInterrupt, _Terminated))
-        sig = "SIGTERM" if isinstance(exc, _Terminated) else "SIGINT"
-        reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
-        progress.close()
+        except BaseException as exc:
+            where = f"at slot {recorder.slots_recorded} of {scenario.n_slots}"
+            interrupted = isinstance(exc, (KeyboardInterrupt, Terminated))
+            sig = _signal_name(exc)
+            reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
+            progress.close()
+            if write:
+                with _signals_wait():  # a second Ctrl-C or SIGTERM does not cut the save short
+                    _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)
+            if interrupted:
+                raise RunInterrupted(reason + (f"; the slots before it are kept in {out}" if write else ""),
+                                     signal=sig) from None
+            raise
+        with _signals_wait() as held:  # the results whole, or (on a full disk) marked
+            results = _save(cfg, out, world, seed, t_start, write)
+    if held:
+        raise RunInterrupted(f"interrupted after its results were written ({_signal_name(held[0])}), before its "
+                             f"figures; the results are in {out}", signal=_signal_name(held[0]))
+    if write and cfg.output.figures:
+        _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
+    return results
+
+
+def _start(cfg: DictConfig, out: Path, seed: int, write: bool) -> tuple[World, Progress]:
+    """The run's world, and with ``write`` its directory claimed (a directory holding a run, or
+    claimed by another process, is refused) and its checkpoints set; interrupted meanwhile, the
+    directory is released and `RunInterrupted` raised."""
+    try:
+        world, progress = _world(cfg, out)
         if write:
-            with _signals_wait():  # a second Ctrl-C or SIGTERM does not cut the save short
-                _keep_partial(out, recorder, world, scenario, mechanism, seed, reason)
-        if interrupted:
-            raise RunInterrupted(reason + (f"; the slots before it are kept in {out}" if write else ""),
-                                 signal=sig) from None
-        raise
+            claim_run_dir(out)
+            world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, world.rec, world.sc, world.mechanism, seed)
+    except (KeyboardInterrupt, Terminated) as exc:
+        sig = _signal_name(exc)
+        if write and out.is_dir():
+            release_run_dir(out, f"interrupted before the run started ({sig})")
+        raise RunInterrupted(f"interrupted before the run started ({sig})", signal=sig) from None
+    return world, progress
+
+
+def _save(cfg: DictConfig, out: Path, world: World, seed: int, t_start: float, write: bool) -> Results:
+    """The run's results assembled and, with ``write``, written (the frames first, so that a full
+    disk keeps them rather than the figures; the summary last), the marker removed."""
+    recorder, scenario, mechanism = world.rec, world.sc, world.mechanism
     results = assemble(recorder, scenario, mechanism, seed)
     if world.comms.simulated:
         results.summary["comms_deadline_s"] = float(cfg.comms.deadline_s)
+    results.summary["wall_time_s"] = time.perf_counter() - t_start
     if not write:
-        results.summary["wall_time_s"] = time.perf_counter() - t_start
         return results
-    try:  # the frames first (a full disk keeps them rather than the figures), the summary last
-        results.summary["wall_time_s"] = time.perf_counter() - t_start
+    try:
         results.write(out)
         (out / INCOMPLETE).unlink(missing_ok=True)
     except OSError as exc:
@@ -292,8 +326,6 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         _keep_partial(out, recorder, world, scenario, mechanism, seed,
                       f"failed writing the results: {type(exc).__name__}: {exc}")
         raise
-    if cfg.output.figures:
-        _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
     return results
 
 

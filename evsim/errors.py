@@ -71,3 +71,8 @@ class RunInterrupted(EvsimError):
     def __init__(self, message: str, *, signal: str = "SIGINT"):
         super().__init__(message)
         self.signal = signal
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is, as Ctrl-C raises KeyboardInterrupt (a BaseException
+    too: no ``except Exception`` takes it for an error)."""

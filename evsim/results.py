@@ -22,6 +22,7 @@ import json
 import math
 import os
 import re
+import shutil
 import socket
 import tempfile
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ __all__ = [
     "load",
     "mark_incomplete",
     "owns_run_dir",
+    "release_run_dir",
     "run_state",
     "summary_line",
 ]
@@ -143,6 +145,22 @@ def claim_run_dir(run_dir: Path, key: str = "hydra.run.dir") -> None:
         raise OutputError(f"cannot write the run directory {str(run_dir)!r}: {exc}") from None
     with os.fdopen(fd, "w") as fh:
         fh.write(f"running ({_owner()})\n")
+
+
+def release_run_dir(run_dir: Path, reason: str) -> None:
+    """A run directory this process claimed for a run that stopped before it started: removed when
+    it holds nothing but Hydra's files and is not a sweep's job (the sweep's report lists its
+    jobs), else its marker says ``reason`` instead of naming this process, so that it does not
+    read as a run still going on; another process's directory is never touched."""
+    run_dir = Path(run_dir)
+    if not owns_run_dir(run_dir):
+        return
+    leftovers = {p.name for p in run_dir.iterdir()} - {".hydra", "evsim.log", "__main__.log", INCOMPLETE}
+    sweep_job = "multirun" in run_dir.parts or (run_dir.parent / "multirun.yaml").exists()
+    if not leftovers and not sweep_job:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    else:
+        mark_incomplete(run_dir, reason)
 
 
 _OWNER = re.compile(r"running \(pid (\d+) on host (.+)\)")  # the marker of a claimed run dir

@@ -242,6 +242,52 @@ def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
     assert part.sessions["delivered_kwh"].sum() == pytest.approx(part.slots["energy_delivered_kwh"].sum())
 
 
+def _sigterm_to_self(then):
+    """A stand-in for ``then`` that first sends this process SIGTERM (as ``timeout`` or a batch
+    scheduler would), then carries on with ``then``."""
+    def send(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # the handler runs at the next bytecode: here, or in ``then``
+        return then(*args, **kwargs)
+    return send
+
+
+@pytest.mark.parametrize("where", ["composing", "building the world"])
+def test_sigterm_before_the_run_started_leaves_no_directory(tmp_path, monkeypatch, where):
+    """SIGTERM while Hydra composes or the world is built (the explicit run directory already
+    claimed): exit 143 and no directory with a stale claim to refuse the next run into it."""
+    import evsim.__main__ as entry
+    import evsim.app
+
+    out = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        if where == "composing":
+            patch.setattr(entry, "main", _sigterm_to_self(entry.main))
+        else:
+            patch.setattr(evsim.app, "make_world", _sigterm_to_self(evsim.app.make_world))
+        res = _cli(f"hydra.run.dir={out}", *TINY)
+    assert res.returncode == 143, res.stderr
+    assert res.stderr.strip().splitlines()[-1] in ("evsim: interrupted",
+                                                   "evsim: interrupted before the run started (SIGTERM)")
+    assert not out.exists()
+    assert _cli(f"hydra.run.dir={out}", *TINY).returncode == 0
+
+
+def test_sigterm_while_the_results_are_written_waits_for_them(tmp_path, monkeypatch):
+    """SIGTERM while the frames and summary are written: they are written whole (the directory
+    loads as a complete run), and then the run stops before its figures, exit 143."""
+    from evsim.results import Results
+
+    out = tmp_path / "run"
+    with monkeypatch.context() as patch:
+        patch.setattr(Results, "write", _sigterm_to_self(Results.write))
+        res = evsim_cli(f"hydra.run.dir={out}", *TINY[:-2], "output.figures=true", "output.progress=never")
+    assert res.returncode == 143, res.stderr
+    assert "interrupted after its results were written (SIGTERM), before its figures" in res.stderr
+    done = load(out)
+    assert done.summary["sessions_arrived"] == len(done.sessions) and not (out / "figures").exists()
+
+
 def _as_in_a_terminal():
     """A run started from a terminal gets Ctrl-C; one started in the background of a shell (a
     suite run with ``make test &``) inherits SIGINT ignored, and so would the run under test."""
