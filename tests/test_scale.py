@@ -7,7 +7,7 @@ from evsim.app import run
 from evsim.market import objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-from evsim.testing import random_slot_problem
+from evsim.testing import cold_start_problem, random_slot_problem
 from tests.conftest import assert_energy_physical
 
 pytestmark = pytest.mark.slow
@@ -22,6 +22,18 @@ def test_decomposition_matches_centralised_at_1000_evs(storage):
     w_c, w_l = objective(pb, cen.plan), objective(pb, lag.plan)
     assert abs(w_c - w_l) <= 1e-6 * abs(w_c)
     assert np.allclose(lag.p_kw, cen.p_kw, atol=1e-2)
+
+
+@pytest.mark.parametrize("kind", ["loose", "tight"])
+def test_decomposition_matches_centralised_at_10000_evs(kind):
+    """A cold-start family of 10,000 EVs (tight: the station limit binds, prices near the value of
+    unmet energy) cleared from a cold start: the welfare centralised finds, within 1e-6."""
+    pb = cold_start_problem(np.random.default_rng(0), 10000, kind)
+    lag = LagrangianMPC().clear(pb)
+    cen = Centralised().clear(pb)
+    assert lag.diagnostics.converged
+    w_c, w_l = objective(pb, cen.plan), objective(pb, lag.plan)
+    assert abs(w_c - w_l) <= 1e-6 * abs(w_c)
 
 
 def test_newton_rule_at_10000_evs():
