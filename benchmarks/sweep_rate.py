@@ -5,7 +5,8 @@
   N / wall minutes / the launcher's jobs.
 - The start-up a run's process pays before its first slot: importing evsim's app and
   lagrangian_mpc and loading the compiled root search (numba), less the interpreter's own start
-  (``python -c pass``); medians of repeats.
+  (``python -c pass``); medians of repeats. The process ends as ``python -m evsim`` ends
+  (`evsim.__main__.program`: `gc.freeze`, so that its exit does not trace numba's objects).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ __all__ = ["start_up", "sweep"]
 
 ROOT = Path(__file__).resolve().parent.parent
 _READY = ("import evsim.app, evsim.mechanisms.lagrangian_mpc; "
-          "from benchmarks.cold_start import load_compiled_search; load_compiled_search()")
+          "from benchmarks.cold_start import load_compiled_search; load_compiled_search(); "
+          "import gc; gc.freeze()")
 
 
 def start_up(repeats: int = 5) -> dict:

@@ -7,6 +7,7 @@ from evsim import keep_large_allocations, limit_blas_threads
 limit_blas_threads()  # before numpy loads (see there)
 keep_large_allocations()
 
+import gc
 import os
 import signal
 import sys
@@ -198,5 +199,17 @@ def _release_claimed_run_dir(argv: list[str], reason: str) -> None:
                 release_run_dir(out, reason)
 
 
+def program() -> None:
+    """`cli` as the process's program (``python -m evsim``, the ``evsim`` command). Its last act
+    moves every object to the collector's permanent generation (`gc.freeze`): the interpreter's
+    exit then frees them without first tracing them all for cycles (numba's compiler alone holds
+    about two fifths of a run's objects). Nothing waits on that collection: the results are
+    written and closed before, and the exit handlers (`logging.shutdown`) still run."""
+    try:
+        cli()
+    finally:
+        gc.freeze()
+
+
 if __name__ == "__main__":
-    cli()
+    program()
