@@ -83,6 +83,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=6)
     args = ap.parse_args(argv)
     load_compiled_search()
+    from evsim.mechanisms.centralised import Centralised
+    from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
+    for network in NETWORKS:  # the first clearing of each kind pays one-time costs (imports, first calls)
+        warm = node_problem(10_000, 10, network, storage=True)
+        LagrangianMPC().clear(warm)
+        Centralised().clear(warm)
     print("| case | lagrangian [ms] | centralised [ms] | time ratio (median / max) | lagrangian slower | "
           "rounds (median / max) | welfare gap | converged |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
