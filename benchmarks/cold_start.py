@@ -35,8 +35,9 @@ def bench_problem(seed: int, n: int, storage: bool = False):
 
 def load_compiled_search() -> None:
     """Load the compiled root search (`evsim.agents.ev_kernel`) before anything is timed: numba's
-    import and the cached code take 0.5-1.5 s once per process, which a run pays once (the
-    full-run rows of ``make bench`` include it) and a slot-clearing row should not."""
+    import and the cached code take about 0.3 s once per process on a quiet 2-core machine, which
+    a run pays once (the full-run rows of ``make bench`` include it) and a slot-clearing row
+    should not."""
     from evsim.agents.ev import EvFleet
     from evsim.testing import random_slot_problem
     pb = random_slot_problem(np.random.default_rng(0), 2, 4, storage=False)

@@ -25,7 +25,7 @@ crosses a power limit): one or two passes over the curves per round near the equ
 The root search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) is compiled
 (`evsim.agents.ev_kernel`, numba): EV after EV over its own window only, one pass over memory per
 iteration. A process loads it once, with its first fleet (numba's import and its compiler's
-set-up, then the cached code: about 0.3 s on a 2-core machine).
+set-up, then the cached code: about 0.3 s on a quiet 2-core machine, more on a loaded one).
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ of a result may differ between processors, as numpy's own do.
 
 The compiled code is cached next to this module (numba's ``cache=True``): the first fleet on a new
 install compiles it once (2-7 s on a 2-core machine, quiet to loaded); a process then loads it once
-(about 0.3 s: numba's import and its compiler's set-up, then the cached code).
+(about 0.3 s on a quiet 2-core machine: numba's import and its compiler's set-up, then the cached
+code).
 """
 
 from __future__ import annotations
