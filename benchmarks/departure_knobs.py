@@ -1,8 +1,8 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
-(``python -m benchmarks.departure_knobs``, about two minutes on 2 cores): ``lagrangian_mpc``'s
+(``python -m benchmarks.departure_knobs``, about 20 s on 2 cores): ``lagrangian_mpc``'s
 delivered energy and its share of ``offline_optimal``'s, one row per setting, one column per
-week; with ``--calibrate`` (about three minutes), the grid on other weeks that chose the ACN
-scenarios' ``w`` and time preference; with ``--all-weeks`` (about eight minutes),
+week; with ``--calibrate`` (about a minute), the grid on other weeks that chose the ACN
+scenarios' ``w`` and time preference; with ``--all-weeks`` (about a minute),
 every whole week of the bundled months of both sites.
 docs/departure_results.md shows the three tables.
 """
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="the held-out grid of w and time preference against llf (about a minute)")
     ap.add_argument("--all-weeks", action="store_true",
-                    help="every whole week of the bundled months, both sites (about eight minutes)")
+                    help="every whole week of the bundled months, both sites (about a minute)")
     args = ap.parse_args(argv)
     print(calibration_table() if args.calibrate else all_weeks_table() if args.all_weeks else knob_table())
     return 0

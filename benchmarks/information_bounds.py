@@ -1,6 +1,6 @@
 """What the market would gain from information no online market has, on the JPL weeks where
 ``lagrangian_mpc`` falls below 98 % of ``offline_optimal`` (``python -m benchmarks.information_bounds``,
-about two minutes on 2 cores; docs/departure_results.md shows the table).
+about 25 s on 2 cores; docs/departure_results.md shows the table).
 
 Rows of ``lagrangian_mpc`` (defaults, announced departures) with information taken away or given:
 
