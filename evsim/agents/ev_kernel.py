@@ -22,12 +22,10 @@ _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
 
 
-@numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "nsz", "nnan"})
+@numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "nsz"})
 def _sums(L, n_w, nu, w, lo1, hi1):
     """The sums of one EV's curve at ``nu`` over its effective prices ``L[:n_w]``: of ``1 + p``,
-    and of the free entries' ``w / (L + nu)`` and its square. Vectorised: the sums reassociated,
-    and no NaN among the inputs (``nnan``, without which the clip's ``max`` and ``min`` keep the
-    loop scalar): the prices and the multiplier are finite or infinite, never NaN."""
+    and of the free entries' ``w / (L + nu)`` and its square (reassociated: vectorised)."""
     F = 0.0
     Ff = 0.0
     R2 = 0.0
