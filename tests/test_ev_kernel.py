@@ -5,6 +5,9 @@ balance, the EVs' objective and the curvature formula, computed here from the pr
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -291,3 +294,31 @@ def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
         assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
     assert moved > 0  # some entries at a limit lie within h of their kink
     assert fleet.secant_response(r, price, 0.0) is r
+
+
+_ANSWERS = """
+import sys
+import numpy as np
+from evsim.agents.ev import EvFleet
+from evsim.testing import random_slot_problem
+rng = np.random.default_rng(3)
+fleet = EvFleet(random_slot_problem(rng, 500, 96, storage=False, partial_fraction=0.3, departure_risk=True))
+answers = []
+for _ in range(4):
+    r = fleet.respond(10.0 + rng.normal(0.0, 3.0, 96), sensitivities=True, value=True)
+    answers += [r.p_kw, r.u_kwh, r.sens]
+np.savez(sys.argv[1], *answers)
+"""
+
+
+def test_the_compiled_search_answers_alike_compiled_here_or_loaded_from_its_cache(tmp_path):
+    """The same answers whether the process compiled the kernel or loaded it from numba's cache: a
+    run's files must not depend on a warm cache (vectorised reductions can differ between the two)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    for name in ("compiled", "cached"):
+        subprocess.run([sys.executable, "-c", _ANSWERS, str(tmp_path / f"{name}.npz")], env=env, check=True,
+                       timeout=600)
+    compiled, cached = np.load(tmp_path / "compiled.npz"), np.load(tmp_path / "cached.npz")
+    assert any((tmp_path / "cache").rglob("*.nbi")), "the second process had no cache to load"
+    for key in compiled.files:
+        assert np.array_equal(compiled[key], cached[key]), key
