@@ -1,7 +1,7 @@
 """What each knob of the information model is worth on the JPL weeks of docs/real_weeks.md
 (``python -m benchmarks.departure_knobs``, about 20 s on 2 cores): ``lagrangian_mpc``'s
 delivered energy and its share of ``offline_optimal``'s, one row per setting, one column per
-week; with ``--calibrate`` (about a minute), the grid on other weeks that chose the ACN
+week; with ``--calibrate`` (about half a minute), the grid on other weeks that chose the ACN
 scenarios' ``w`` and time preference; with ``--all-weeks`` (about a minute),
 every whole week of the bundled months of both sites.
 docs/departure_results.md shows the three tables.
