@@ -7,11 +7,10 @@ from evsim import keep_large_allocations, limit_blas_threads
 limit_blas_threads()  # before numpy loads (see there)
 keep_large_allocations()
 
+import contextlib
 import gc
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 
 import hydra
@@ -20,7 +19,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
-from evsim.errors import EvsimError, Terminated
+from evsim.errors import EXIT_CODES, EvsimError, Terminated, signal_name, sigterm_raises
 from evsim.results import summary_line
 
 
@@ -44,7 +43,7 @@ def main(cfg: DictConfig) -> None:
         print(f"evsim: {exc}", file=sys.stderr)
         if multirun and not runs_in_this_process(hc.launcher):
             return  # its marker says so; the sweep stops with its own code (a launcher must not retry it)
-        raise SystemExit(143 if exc.signal == "SIGTERM" else 130) from None
+        raise SystemExit(EXIT_CODES[exc.signal]) from None
     except EvsimError as exc:
         print(f"evsim: error: {exc}", file=sys.stderr)
         if multirun and isinstance(exc, RunDirTaken):
@@ -156,36 +155,28 @@ def cli() -> None:
         return
     # a single run: SIGTERM interrupts it wherever it is, as Ctrl-C does (a sweep's guard handles both)
     sweep = any(a in ("-m", "--multirun") or a.startswith("hydra.mode=MULTIRUN") for a in argv)
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread and not sweep else None
-    try:
-        _check_run_dir(argv)
-        # Hydra raises its composition errors instead of printing them; evsim says them in one line
-        os.environ["HYDRA_FULL_ERROR"] = "1"
-        main()
-    except (KeyboardInterrupt, Terminated) as exc:  # outside the simulation (composing, writing figures)
-        sig = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
-        _release_claimed_run_dir(argv, f"interrupted before the run started ({sig})")  # no directory left
-        print("evsim: interrupted", file=sys.stderr)
-        raise SystemExit(143 if sig == "SIGTERM" else 130) from None
-    except Exception as exc:
-        error = composition_error(exc, argv)  # (Hydra's missing-config error is an OSError too)
-        if error is not None:
-            _release_claimed_run_dir(argv, f"failed before the run started: {error}")
-            _die(str(error))
-        if not isinstance(exc, OSError):
-            raise
-        # Hydra could not make the run or sweep directory, or write its files there
-        key = "hydra.sweep.dir" if any(a in ("-m", "--multirun") for a in argv) else "hydra.run.dir"
-        where = f" {exc.filename!r}" if exc.filename else ""
-        _die(f"cannot write{where}: {exc.strerror or exc}; choose a writable folder with {key}=DIR")
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
+    with contextlib.nullcontext() if sweep else sigterm_raises():
+        try:
+            _check_run_dir(argv)
+            # Hydra raises its composition errors instead of printing them; evsim says them in one line
+            os.environ["HYDRA_FULL_ERROR"] = "1"
+            main()
+        except (KeyboardInterrupt, Terminated) as exc:  # outside the simulation (composing, writing figures)
+            sig = signal_name(exc)
+            _release_claimed_run_dir(argv, f"interrupted before the run started ({sig})")  # no directory left
+            print("evsim: interrupted", file=sys.stderr)
+            raise SystemExit(EXIT_CODES[sig]) from None
+        except Exception as exc:
+            error = composition_error(exc, argv)  # (Hydra's missing-config error is an OSError too)
+            if error is not None:
+                _release_claimed_run_dir(argv, f"failed before the run started: {error}")
+                _die(str(error))
+            if not isinstance(exc, OSError):
+                raise
+            # Hydra could not make the run or sweep directory, or write its files there
+            key = "hydra.sweep.dir" if any(a in ("-m", "--multirun") for a in argv) else "hydra.run.dir"
+            where = f" {exc.filename!r}" if exc.filename else ""
+            _die(f"cannot write{where}: {exc.strerror or exc}; choose a writable folder with {key}=DIR")
 
 
 def _release_claimed_run_dir(argv: list[str], reason: str) -> None:

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from evsim.comms import make_comms
 from evsim.config import validate
-from evsim.errors import ConfigError, OutputError, RunInterrupted, Terminated
+from evsim.errors import ConfigError, OutputError, RunInterrupted, Terminated, signal_name, sigterm_raises
 from evsim.market import Mechanism
 from evsim.metrics import summarise
 from evsim.outlook import InformationModel
@@ -154,31 +154,6 @@ def _signals_wait():
             signal.signal(sig, handler)
 
 
-def _signal_name(exc_or_signum) -> str:
-    """The signal an interruption came from: SIGTERM (`Terminated`) or SIGINT (Ctrl-C)."""
-    term = isinstance(exc_or_signum, Terminated) or exc_or_signum == signal.SIGTERM
-    return "SIGTERM" if term else "SIGINT"
-
-
-@contextlib.contextmanager
-def _sigterm_raises():
-    """SIGTERM (``timeout``, ``kill``, a batch scheduler) interrupts the run like Ctrl-C
-    (`evsim.errors.Terminated`), so that what was computed is kept; only in the main thread,
-    where signals arrive."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Terminated()
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False) -> Results:
     """The run's frames and summary; ``partial``: of the slots recorded so far, with the summary's
     session and energy counts over the sessions that arrived before the last recorded slot ended."""
@@ -261,7 +236,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
     cfg = validate(cfg)
     seed = int(cfg.seed)
     out = Path(out_dir)
-    with _sigterm_raises():
+    with sigterm_raises():
         world, progress = _start(cfg, out, seed, write)
         scenario, mechanism, recorder = world.sc, world.mechanism, world.rec
         try:
@@ -269,7 +244,7 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         except BaseException as exc:
             where = f"at slot {recorder.slots_recorded} of {scenario.n_slots}"
             interrupted = isinstance(exc, (KeyboardInterrupt, Terminated))
-            sig = _signal_name(exc)
+            sig = signal_name(exc)
             reason = (f"interrupted {where} ({sig})" if interrupted else f"failed {where}: {type(exc).__name__}: {exc}")
             progress.close()
             if write:
@@ -282,8 +257,8 @@ def run(cfg: DictConfig, out_dir: str | Path, *, write: bool = True) -> Results:
         with _signals_wait() as held:  # the results whole, or (on a full disk) marked
             results = _save(cfg, out, world, seed, t_start, write)
     if held:
-        raise RunInterrupted(f"interrupted after its results were written ({_signal_name(held[0])}), before its "
-                             f"figures; the results are in {out}", signal=_signal_name(held[0]))
+        raise RunInterrupted(f"interrupted after its results were written ({signal_name(held[0])}), before its "
+                             f"figures; the results are in {out}", signal=signal_name(held[0]))
     if write and cfg.output.figures:
         _write_figures(results, out, f"{scenario.name} / {mechanism.name}")
     return results
@@ -299,7 +274,7 @@ def _start(cfg: DictConfig, out: Path, seed: int, write: bool) -> tuple[World, P
             claim_run_dir(out)
             world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, world.rec, world.sc, world.mechanism, seed)
     except (KeyboardInterrupt, Terminated) as exc:
-        sig = _signal_name(exc)
+        sig = signal_name(exc)
         if write and out.is_dir():
             release_run_dir(out, f"interrupted before the run started ({sig})")
         raise RunInterrupted(f"interrupted before the run started ({sig})", signal=sig) from None

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
+import signal
+import threading
 
 
 class EvsimError(Exception):
@@ -76,3 +79,31 @@ class RunInterrupted(EvsimError):
 class Terminated(BaseException):
     """SIGTERM, raised where the process is, as Ctrl-C raises KeyboardInterrupt (a BaseException
     too: no ``except Exception`` takes it for an error)."""
+
+
+EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}  # the shell's code for a process a signal stopped
+
+
+def signal_name(exc_or_signum) -> str:
+    """The signal an interruption came from: SIGTERM (`Terminated`, or its number) or SIGINT."""
+    term = isinstance(exc_or_signum, Terminated) or exc_or_signum == signal.SIGTERM
+    return "SIGTERM" if term else "SIGINT"
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """SIGTERM (``timeout``, ``kill``, a batch scheduler) raises `Terminated` wherever the process
+    is, as Ctrl-C raises KeyboardInterrupt, so that what was computed can be kept; only in the main
+    thread, where signals arrive. The previous handler comes back at the end."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -35,6 +35,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
+from evsim.errors import EXIT_CODES, signal_name
 from evsim.results import INCOMPLETE, RESULT_FILES, run_owner, run_state
 
 __all__ = [
@@ -168,7 +169,7 @@ class _StopWorkers:
         print(f"evsim: sweep interrupted ({name}): {kept} running job(s) kept their slots in {self.sweep_dir}"
               + (f"; still running after {WAIT_FOR_JOBS_S:g} s: {', '.join(late)}" if late else ""), file=sys.stderr)
         self.restore()
-        code = 143 if signum == signal.SIGTERM else 130
+        code = EXIT_CODES[signal_name(signum)]
         if self.ray:  # ray.get turns any exception raised here into SystemExit(1): stop Ray, then exit
             import ray
             ray.shutdown()
