@@ -44,7 +44,8 @@ def load_compiled_search() -> None:
     EvFleet(pb).respond(np.full(4, 16.0), sensitivities=True)
 
 
-def _clear(mech, problem):
+def timed_clear(mech, problem):
+    """``mech``'s decision on ``problem`` and the seconds it took."""
     t0 = time.perf_counter()
     d = mech.clear(problem)
     return d, time.perf_counter() - t0
@@ -58,15 +59,15 @@ def family(n: int, kind: str, storage: bool, seeds: int, cold_start: str = "flat
     cold_r, cold_t, warm_r, warm_t, cen_t, gaps, conv = [], [], [], [], [], [], True
     for seed in range(seeds):
         pb = cold_start_problem(np.random.default_rng(seed), n, kind, storage=storage)
-        d, t = _clear(LagrangianMPC(cold_start=cold_start), pb)
+        d, t = timed_clear(LagrangianMPC(cold_start=cold_start), pb)
         cold_r.append(d.diagnostics.iterations)
         cold_t.append(t)
         conv &= bool(d.diagnostics.converged)
-        c, t = _clear(Centralised(), pb)
+        c, t = timed_clear(Centralised(), pb)
         cen_t.append(t)
         wc = objective(pb, c.plan)
         gaps.append(abs(wc - objective(pb, d.plan)) / abs(wc))
-        w, t = _clear(LagrangianMPC(), next_slot(pb, d))
+        w, t = timed_clear(LagrangianMPC(), next_slot(pb, d))
         warm_r.append(w.diagnostics.iterations)
         warm_t.append(t)
         conv &= bool(w.diagnostics.converged)

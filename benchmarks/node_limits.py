@@ -15,7 +15,6 @@ limit_blas_threads()
 keep_large_allocations()
 
 import argparse
-import time
 
 import numpy as np
 
@@ -45,22 +44,17 @@ def node_problem(seed: int, n: int, network: str, storage: bool):
     return pb.replace(nodes=nodes)
 
 
-def _timed(mech, pb):
-    t0 = time.perf_counter()
-    d = mech.clear(pb)
-    return d, time.perf_counter() - t0
-
-
 def compare(n: int, network: str, storage: bool, seeds: int) -> dict:
     """The medians over ``seeds`` problems and the count of those ``lagrangian_mpc`` was slower in."""
+    from benchmarks.cold_start import timed_clear
     from evsim.market import objective
     from evsim.mechanisms.centralised import Centralised
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
     lag_s, cen_s, rounds, gaps, converged = [], [], [], [], True
     for seed in range(seeds):
         pb = node_problem(seed, n, network, storage)
-        d, t_l = _timed(LagrangianMPC(), pb)
-        c, t_c = _timed(Centralised(), pb)
+        d, t_l = timed_clear(LagrangianMPC(), pb)
+        c, t_c = timed_clear(Centralised(), pb)
         lag_s.append(t_l)
         cen_s.append(t_c)
         rounds.append(d.diagnostics.iterations)

@@ -18,7 +18,6 @@ limit_blas_threads()
 keep_large_allocations()
 
 import argparse
-import time
 
 import numpy as np
 
@@ -38,6 +37,7 @@ def _base(kind: str, storage: bool, n: int, seed: int):
 def replicated_rows(n: int = 1000, factors=(1, 10, 100), seeds: int = 2) -> list[dict]:
     """One row per base family and factor ``k``: the median and largest rounds over the seeds and
     the median time, for ``n * k`` EVs."""
+    from benchmarks.cold_start import timed_clear
     from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
     from evsim.testing import replicated
     rows = []
@@ -46,9 +46,8 @@ def replicated_rows(n: int = 1000, factors=(1, 10, 100), seeds: int = 2) -> list
             rounds, ms = [], []
             for seed in range(seeds):
                 pb = replicated(_base(kind, storage, n, seed), k)
-                t0 = time.perf_counter()
-                d = LagrangianMPC().clear(pb)
-                ms.append(1e3 * (time.perf_counter() - t0))
+                d, t = timed_clear(LagrangianMPC(), pb)
+                ms.append(1e3 * t)
                 rounds.append(d.diagnostics.iterations)
             rows.append({"case": f"{kind}{', storage' if storage else ''}, {n} EVs x {k}", "family": kind,
                          "storage": storage, "k": k, "n_ev": n * k, "rounds_median": float(np.median(rounds)),
