@@ -22,10 +22,16 @@ _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
 
 
-@numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc", "nsz"})
+@numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
 def _sums(L, n_w, nu, w, lo1, hi1):
     """The sums of one EV's curve at ``nu`` over its effective prices ``L[:n_w]``: of ``1 + p``,
-    and of the free entries' ``w / (L + nu)`` and its square (reassociated: vectorised)."""
+    and of the free entries' ``w / (L + nu)`` and its square (reassociated: vectorised).
+
+    Reassociation alone: with ``nsz`` as well, LLVM folds ``Ff + (r if free else 0.0)`` into a
+    select of the running sum, a reduction its vectoriser does not take, and the whole loop stays
+    scalar (over 100,000 x 96 entries 1.9 ns an entry, 0.36 ns vectorised). No ``nnan``: a kernel
+    compiled with it answered differently compiled in the process and loaded from numba's cache
+    (``tests/test_ev_kernel.py`` checks that the two agree)."""
     F = 0.0
     Ff = 0.0
     R2 = 0.0
