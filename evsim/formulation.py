@@ -147,25 +147,32 @@ def storage_qp_blocks(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_
 
 @dataclass(frozen=True, slots=True, eq=False)
 class StorageQP:
-    """The same objective as `StorageBlocks`, as a QP in ``z = [P_l; P_s; x]`` with the state of
-    charge as variables (every matrix banded: a sparse solve is ``O(H)``; the DSO's response)::
+    """The same objective as `StorageBlocks`, as a QP in ``z = [P_l; P_s; y]`` with the state of
+    charge's deviation from its reference, ``y = x - x_ref``, as variables (every matrix banded: a
+    sparse solve is ``O(H)``; the DSO's response)::
 
-        min  1/2 z' P z + c_l' P_l + c_s' P_s + c_x' x   (+ constants)
-        s.t. A z = b:  x_tau - x_tau-1 + delta dt P_s,tau = 0,  x_-1 = x_0
+        min  1/2 z' P z + c_l' P_l + c_s' P_s   (+ constants)
+        s.t. A z = b:  y_tau - y_tau-1 + delta dt P_s,tau = 0,  y_-1 = x_0 - x_ref
 
     ``P = 2 [[a I, -a I, 0], [-a I, a I, 0], [0, 0, rho I]]`` (``a g^2`` with ``g = P_l - P_s``,
-    ``rho (x - x_ref)^2``), ``c_l = b``, ``c_s = -b``, ``c_x = -2 rho x_ref``."""
+    ``rho y^2``), ``c_l = b``, ``c_s = -b``; ``y``'s bounds are ``[-x_ref, capacity - x_ref]``.
+
+    In ``y``, not ``x``: ``rho x^2`` and ``-2 rho x_ref x`` are each of the order of ``rho
+    capacity^2`` and cancel near the reference, and PIQP's tests are relative to such terms, so a
+    large unit's response in ``x`` was answered to hundreds of kW (a 1,000 MWh unit: 160 kW in a
+    slot at tolerances 1e-11 / 1e-12)."""
 
     P: scipy.sparse.csc_matrix  # (3H, 3H)
     c_l: np.ndarray  # (H,)
     c_s: np.ndarray  # (H,)
-    c_x: np.ndarray  # (H,)
     A: scipy.sparse.csc_matrix  # (H, 3H), the state-of-charge dynamics
     b: np.ndarray  # (H,)
+    y_lo_kwh: float  # the deviation's bounds: -x_ref, capacity - x_ref
+    y_hi_kwh: float
 
 
 def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: float) -> StorageQP:
-    """The DSO's cost and storage penalty as a QP in ``[P_l; P_s; x]`` (`StorageQP`)."""
+    """The DSO's cost and storage penalty as a QP in ``[P_l; P_s; x - x_ref]`` (`StorageQP`)."""
     import scipy.sparse as sp  # here, not at the top: 0.1 s of start-up that runs without storage skip
 
     b = np.asarray(b_c_per_kwh, dtype=np.float64)
@@ -180,8 +187,9 @@ def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: floa
                        (np.concatenate([i, i, i[1:]]), np.concatenate([H + i, 2 * H + i, 2 * H + i[:-1]]))),
                       shape=(H, 3 * H))
     rhs = np.zeros(H)
-    rhs[0] = storage.x_kwh
-    return StorageQP(P=P, c_l=b.copy(), c_s=-b, c_x=np.full(H, -2.0 * storage.rho * storage.x_ref_kwh), A=A, b=rhs)
+    rhs[0] = storage.x_kwh - storage.x_ref_kwh
+    return StorageQP(P=P, c_l=b.copy(), c_s=-b, A=A, b=rhs, y_lo_kwh=-storage.x_ref_kwh,
+                     y_hi_kwh=storage.capacity_kwh - storage.x_ref_kwh)
 
 
 def entry_weights(window, last_fraction, horizon: int, start=None) -> np.ndarray:

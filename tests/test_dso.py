@@ -64,6 +64,30 @@ def test_storage_response_equals_the_other_formulation(seed, export):
         assert r.value == pytest.approx(dso.value(lam, p_l, p_s), rel=1e-9, abs=1e-6)
 
 
+def test_a_large_units_response_meets_its_marginal_cost_and_the_other_formulation():
+    """A city-sized market (the 20-EV problem's DSO and storage 5,000 times as large: a 1,000 MWh
+    unit at half charge under a 300 MW station): where the station draws between its limits the
+    grid power is the marginal cost's, ``P_l - P_s = (lambda - b) / 2a`` (by hand), and the offer
+    is the dense QP's in the other variables, to 0.01 kW (the QP in the state of charge itself,
+    whose penalty's terms of 1e11 cancel, was off the condition by 7,000 kW)."""
+    pb = cold_start_problem(np.random.default_rng(0), 20, "tight", storage=True)
+    k, st = 5000.0, pb.storage
+    big_st = dataclasses.replace(st, capacity_kwh=k * st.capacity_kwh, x_kwh=k * st.x_kwh, x_ref_kwh=k * st.x_ref_kwh,
+                                 p_min_kw=k * st.p_min_kw, p_max_kw=k * st.p_max_kw)
+    big = dataclasses.replace(pb, storage=big_st, a_c_per_kw2h=pb.a_c_per_kw2h / k, p_l_max_kw=k * pb.p_l_max_kw,
+                              g_min_kw=0.0)
+    rng = np.random.default_rng(3)
+    for lam in (big.b_c_per_kwh + rng.uniform(0.0, 8.0, big.horizon), big.b_c_per_kwh + np.linspace(0.5, 9.0, 96)):
+        r = DsoAgent(big).respond(lam)
+        inner = (r.p_l_kw < big.p_l_max_kw - 1e-3) & (r.p_l_kw > 1e-3)
+        assert inner.sum() >= 50
+        grid_kw = (lam - big.b_c_per_kwh) / (2 * big.a_c_per_kw2h)
+        np.testing.assert_allclose((r.p_l_kw - r.p_s_kw)[inner], grid_kw[inner], rtol=0, atol=1e-2)
+        p_l, p_s = _dense_reference(big, lam)
+        np.testing.assert_allclose(r.p_l_kw, p_l, rtol=0, atol=1e-2)
+        np.testing.assert_allclose(r.p_s_kw, p_s, rtol=0, atol=1e-2)
+
+
 @pytest.mark.parametrize("rho", [1.0, 0.05])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_storage_jacobian_matches_finite_differences(seed, rho):

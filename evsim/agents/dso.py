@@ -7,8 +7,9 @@ Given prices ``lambda`` the DSO solves (rate form, `evsim.formulation`; welfare 
          x_tau = x_tau-1 - delta dt P_s,tau,  0 <= x_tau <= capacity
 
 Without storage the problem separates per slot: ``P_l = clip((lambda - b) / 2a, lo, P_l_max)``.
-With storage it is a strictly convex QP, kept in ``[P_l; P_s; x]`` with the state of charge as
-variables (`evsim.formulation.storage_qp`: every matrix banded), set up once per slot with PIQP's
+With storage it is a strictly convex QP, kept in ``[P_l; P_s; x - x_ref]`` with the state of
+charge's deviation from its reference as variables (`evsim.formulation.storage_qp`: every matrix
+banded), set up once per slot with PIQP's
 sparse solver; between price rounds only its linear term changes. Its Jacobian ``dP_l/dlambda``
 comes from the same banded KKT system with the active constraints held (a sparse LU).
 """

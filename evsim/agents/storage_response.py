@@ -1,4 +1,4 @@
-"""The DSO's response with storage: its QP in ``[P_l; P_s; x]`` (`evsim.formulation.storage_qp`,
+"""The DSO's response with storage: its QP in ``[P_l; P_s; x - x_ref]`` (`evsim.formulation.storage_qp`,
 banded) on PIQP's sparse solver, the response's Jacobian from the same KKT system (a sparse LU)
 and the QP of `evsim.agents.dso.DsoAgent.clearing_prices`. `DsoAgent` imports this module only
 for a problem with storage (scipy.sparse costs 0.1 s to import)."""
@@ -39,10 +39,13 @@ class StorageResponse:
                                (np.concatenate([i, i]), np.concatenate([i, H + i]))), shape=(H, 3 * H))
         h_l = np.full(H, problem.g_min_kw) if G is not None else None
         h_u = np.full(H, np.inf) if G is not None else None
-        x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw), np.zeros(H)])
-        x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw), np.full(H, st.capacity_kwh)])
-        self._c_sx = np.concatenate([q.c_s, q.c_x])
-        self._P_coo, self._A_coo, self._G, self._x_l, self._x_u = q.P.tocoo(), q.A.tocoo(), G, x_l, x_u
+        x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw), np.full(H, q.y_lo_kwh)])
+        x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw), np.full(H, q.y_hi_kwh)])
+        # the variables as the bounds' tests of `jacobian` see them: the state of charge, not its deviation
+        self._to_x = np.concatenate([np.zeros(2 * H), np.full(H, st.x_ref_kwh)])
+        self._x_bounds = (x_l + self._to_x, x_u + self._to_x)
+        self._c_sx = np.concatenate([q.c_s, np.zeros(H)])
+        self._P_coo, self._A_coo, self._G = q.P.tocoo(), q.A.tocoo(), G
         self.qp = ParametricQP(QP(P=q.P, c=np.concatenate([q.c_l, self._c_sx]), A=q.A, b=q.b, G=G, h_l=h_l,
                                   h_u=h_u, x_l=x_l, x_u=x_u),
                                eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
@@ -53,7 +56,7 @@ class StorageResponse:
         return np.concatenate([self.problem.b_c_per_kwh - lam, self._c_sx])
 
     def solve(self, lam: np.ndarray) -> np.ndarray:
-        """The QP's solution ``[P_l; P_s; x]`` at prices ``lam``."""
+        """The QP's solution ``[P_l; P_s; x - x_ref]`` at prices ``lam``."""
         pb = self.problem
         res = self.qp.solve(self._linear_term(lam))
         if res.status is not SolverStatus.SOLVED:
@@ -82,7 +85,8 @@ class StorageResponse:
             c_c += [tau, H + tau]
             v_c += [np.ones(tau.size), -np.ones(tau.size)]
             k += tau.size
-        var = np.flatnonzero(at(z, self._x_l) | at(z, self._x_u))
+        x = z + self._to_x
+        var = np.flatnonzero(at(x, self._x_bounds[0]) | at(x, self._x_bounds[1]))
         r_c.append(k + np.arange(var.size))
         c_c.append(var)
         v_c.append(np.ones(var.size))
