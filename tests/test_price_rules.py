@@ -14,6 +14,9 @@ this day (rounds a slot, with the rule / without it):
 The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,000 sessions on
 `network=feeders`: a step that moves no node price (none priced, none overloaded) takes
 `newton`'s line search along a line; slot 3 clears in 2 rounds so, in 173 through the Armijo arc.
+Such a step is `newton`'s model step where the DSO sits at a station limit in a slot it does not
+balance: the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW limit)
+clears in 3 rounds, in 1,564 on the plain step.
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
 (`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 96
 rounds, in 262 on the derivatives alone. On the Caltech garage's network with a 25 kW
@@ -121,6 +124,35 @@ def test_a_flat_slot_jumps_to_the_dsos_marginal_cost():
                    "information=actual_requests")
     assert s["converged"].all()
     assert int(s["iterations"].iloc[[40, 41, 42, 70, 73]].sum()) <= 350  # without the jump: 394
+
+
+def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_step():
+    """The city's first slot (`scenario=city`: 23 EVs under 110 station and district limits,
+    none binding; the flat initial price puts the DSO at its 60 MW limit): with no node priced
+    or overloaded and the DSO at a limit in a slot it does not balance, `node_prices` takes
+    `newton`'s model step, 3 rounds; the plain step crawled along the DSO's kink for 1,564."""
+    from evsim.api import compose
+    from evsim.app import make_world
+    from evsim.config import validate
+    from evsim.market import objective
+    from evsim.mechanisms.centralised import Centralised
+
+    world = make_world(validate(compose(["scenario=city"])))
+    first = []
+
+    def stop_at_the_first_clearing(problem):
+        first.append(problem)
+        raise KeyboardInterrupt
+
+    world.before_clear = stop_at_the_first_clearing
+    with pytest.raises(KeyboardInterrupt):
+        world.run()
+    pb = first[0]
+    assert pb.has_nodes and pb.nodes.n_nodes == 110 and pb.n_ev == 23
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 10
+    best = objective(pb, Centralised().clear(pb).plan)
+    assert abs(objective(pb, d.plan) - best) <= 1e-6 * abs(best)
 
 
 def _tight_storage_slot(seed: int):

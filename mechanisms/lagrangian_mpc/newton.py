@@ -14,7 +14,8 @@ from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.negotiation import Exchange
 
 __all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "backtrack", "damping", "flat_steps",
-           "line_search", "model_direction", "newton", "newton_direction", "plain_direction", "price_box"]
+           "line_search", "model_direction", "model_step", "newton", "newton_direction", "plain_direction", "price_box",
+           "stalled"]
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
@@ -89,19 +90,16 @@ def newton(loop: PriceLoop):
     mu_rel = MU_REL_START  # Levenberg-Marquardt damping, relative to the largest curvature
     t_first = 1.0  # first trial step (FIRST_STEP_GROWTH)
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
-    stalled = False
+    stuck = False
     while not loop.converged and loop.evals < loop.max_iter:
-        d, flat = yield from model_direction(loop, lo, hi, mu_rel, alpha, plain=stalled)
+        d, flat = yield from model_direction(loop, lo, hi, mu_rel, alpha, plain=stuck)
         r_before, lam_before = loop.r, loop.lam
         slope0 = float(loop.r @ d)
         if not slope0 < 0:
             break
         best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
         loop.accept(*best, record=False)  # the line search recorded its points
-        # a model step that moved no price and left the imbalance where it was (the DSO's
-        # clearing solve is only as accurate as its tolerance): the next step is the plain one
-        stalled = (float(np.abs(best[0] - lam_before).max()) <= _STALL_STEP_C_PER_KWH
-                   and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
+        stuck = stalled(loop, lam_before, r_before)  # a model step that moved nothing
         t_first = min(1.0, FIRST_STEP_GROWTH * t)
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
@@ -122,23 +120,43 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     `newton_direction` (and with ``plain``: the last model step did not move the imbalance).
     Returns (as a generator: the DSO queries' exchanges) the step and the flat slots (none for a
     model step)."""
+    if not plain:
+        d = yield from model_step(loop, lo, hi, mu_rel)
+        if d is not None:
+            return d, np.zeros(loop.problem.horizon, dtype=bool)
+    return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
+
+
+def model_step(loop: PriceLoop, lo, hi, mu_rel: float):
+    """`model_direction`'s step on the energy prices (the first H entries of the loop's prices;
+    with node limits, while no node is priced: the EVs answer the energy prices alone), or None
+    where the DSO's solve fails or the step does not descend (a generator: the DSO query's
+    exchange). ``lo``, ``hi``: the energy prices' box."""
     problem, fleet, offer = loop.problem, loop.fleet, loop.offer
     H = problem.horizon
-    if plain:
-        return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
+    lam, r = loop.lam[:H], loop.r[:H]
     M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
     M = 0.5 * (M + M.T)
     scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
     M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
     yield Exchange(evs=False)  # the EVs' load and curvature to the DSO, its clearing prices back
-    x = loop.dso.clearing_prices(loop.lam, offer.p_l_kw - loop.r, M, lo, hi)
-    if x is not None:
-        d = x - loop.lam
-        # near the optimum the DSO's answer is only as accurate as its solver: a step at
-        # right angles to the imbalance is noise
-        if float(loop.r @ d) < -_MODEL_COSINE * float(np.linalg.norm(loop.r) * np.linalg.norm(d)):
-            return d, np.zeros(H, dtype=bool)
-    return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
+    x = loop.dso.clearing_prices(lam, offer.p_l_kw - r, M, lo, hi)
+    if x is None:
+        return None
+    d = x - lam
+    # near the optimum the DSO's answer is only as accurate as its solver: a step at right
+    # angles to the imbalance is noise
+    if float(r @ d) < -_MODEL_COSINE * float(np.linalg.norm(r) * np.linalg.norm(d)):
+        return d
+    return None
+
+
+def stalled(loop: PriceLoop, lam_before: np.ndarray, r_before: np.ndarray) -> bool:
+    """The step just taken moved no price by more than 1e-6 c/kWh and left the largest imbalance
+    above 0.99 of what it was: the DSO's clearing solve is only as accurate as its tolerance, and
+    the next step is the plain one."""
+    return (float(np.abs(loop.lam - lam_before).max()) <= _STALL_STEP_C_PER_KWH
+            and float(np.abs(loop.r).max()) > _STALL * float(np.abs(r_before).max()))
 
 
 def plain_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float, alpha: np.ndarray):

@@ -26,8 +26,10 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
     damping,
     flat_steps,
     line_search,
+    model_step,
     newton_direction,
     price_box,
+    stalled,
 )
 
 __all__ = ["projected_newton"]
@@ -52,7 +54,9 @@ def projected_newton(loop: PriceLoop):
     line. Once a step has had to be cut below half, the EVs' part of the Hessian takes the
     secants at their power limits (the module docstring). A price with no curvature at all gets
     the gradient step of `newton_direction`, ``alpha r``; while its slack keeps its sign, the
-    next one goes 4x as far as the step it took."""
+    next one goes 4x as far as the step it took. While no node is priced or overloaded the step
+    moves the energy prices alone, along `newton`'s line search, and where the DSO sits at a
+    station limit in a slot it does not balance it is `newton`'s model step (`_direction`)."""
     problem = loop.problem
     H = problem.horizon
     lo, hi = node_price_box(loop)
@@ -61,19 +65,22 @@ def projected_newton(loop: PriceLoop):
     alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
     secant = False  # a step had to be cut back: from then on the secants at the EVs' power limits
     half_step = 0.0  # half the last step's largest price change [c/kWh]
+    stuck = False  # the last step moved nothing (`stalled`): the plain step next
     while not loop.converged and loop.evals < loop.max_iter:
         y, g = loop.lam, loop.r
-        d, flat = _active_direction(loop, lo, hi, mu_rel, alpha, half_step if secant else 0.0)
+        energy_only = bool(np.all((y[H:] <= 0) & (g[H:] > 0)))  # no node priced or overloaded
+        d, flat = yield from _direction(loop, lo, hi, mu_rel, alpha, half_step if secant else 0.0,
+                                        model=energy_only and not stuck)
         r_before = g
-        if np.all((y[H:] <= 0) & (g[H:] > 0)):
-            # no node priced or overloaded: the step moves the energy prices only, along a
-            # line, and `newton`'s line search (regula falsi on the slope, steps beyond 1
-            # allowed) takes it as it would without nodes
+        if energy_only:
+            # the step moves the energy prices only, along a line, and `newton`'s line search
+            # (regula falsi on the slope, steps beyond 1 allowed) takes it as it would without nodes
             slope0 = float(g @ d)
             if not slope0 < 0:
                 break
             best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
             loop.accept(*best, record=False)
+            stuck = stalled(loop, y, g)
             half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
             t_first = min(1.0, FIRST_STEP_GROWTH * t)
             mu_rel = damping(mu_rel, t)
@@ -93,6 +100,32 @@ def projected_newton(loop: PriceLoop):
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
+
+
+def _direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray, secant_c_per_kwh: float, model: bool):
+    """The step's direction and its flat prices (a generator: a DSO query's exchange). With
+    ``model`` (no node priced or overloaded: the EVs answer the energy prices alone) and the DSO
+    at a station limit in a slot it does not balance, `newton`'s model step, the DSO's clearing
+    of the EVs' linearised load, which knows the DSO's kinks (from a cold start at the station
+    limit the plain step crawled: 1,564 rounds for 23 EVs under 110 slack nodes); else, or where
+    the model step fails, the plain step of `_active_direction`, which needs no exchange with
+    the DSO beyond its answer."""
+    if model and _dso_at_a_limit(loop):
+        d_energy = yield from model_step(loop, float(lo[0]), float(hi[0]), mu_rel)
+        if d_energy is not None:
+            d = np.zeros(loop.lam.size)
+            d[:loop.problem.horizon] = d_energy
+            return d, np.zeros(loop.lam.size, dtype=bool)
+    return _active_direction(loop, lo, hi, mu_rel, alpha, secant_c_per_kwh)
+
+
+def _dso_at_a_limit(loop: PriceLoop) -> bool:
+    """The DSO's offer at the station's upper or lower limit (within ``tol_kw``) in a slot it
+    does not balance: a kink of the dual on the way, where the plain Newton step overshoots (a
+    balanced slot at a limit, such as one without EVs at no power, is not)."""
+    pb, p_l, tol = loop.problem, loop.offer.p_l_kw, loop.tol_kw
+    at = (p_l >= pb.p_l_max_kw - tol) | (p_l <= pb.p_l_min_kw + tol)
+    return bool(np.any(at & (np.abs(loop.r[:pb.horizon]) > tol)))
 
 
 def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
