@@ -158,8 +158,8 @@ class StorageQP:
     ``rho y^2``), ``c_l = b``, ``c_s = -b``; ``y``'s bounds are ``[-x_ref, capacity - x_ref]``.
 
     In ``y``, not ``x``: ``rho x^2`` and ``-2 rho x_ref x`` are each of the order of ``rho
-    capacity^2`` and cancel near the reference, and PIQP's tests are relative to such terms, so a
-    large unit's response in ``x`` was answered to hundreds of kW (a 1,000 MWh unit: 160 kW in a
+    capacity^2`` and cancel near the reference, and PIQP's tests are relative to such terms: in
+    ``x`` a large unit's response is answered to hundreds of kW (a 1,000 MWh unit: 160 kW in a
     slot at tolerances 1e-11 / 1e-12)."""
 
     P: scipy.sparse.csc_matrix  # (3H, 3H)

@@ -69,7 +69,7 @@ def test_a_large_units_response_meets_its_marginal_cost_and_the_other_formulatio
     unit at half charge under a 300 MW station): where the station draws between its limits the
     grid power is the marginal cost's, ``P_l - P_s = (lambda - b) / 2a`` (by hand), and the offer
     is the dense QP's in the other variables, to 0.01 kW (the QP in the state of charge itself,
-    whose penalty's terms of 1e11 cancel, was off the condition by 7,000 kW)."""
+    whose penalty's terms of 1e11 cancel, is off the condition by 7,000 kW)."""
     pb = cold_start_problem(np.random.default_rng(0), 20, "tight", storage=True)
     k, st = 5000.0, pb.storage
     big_st = dataclasses.replace(st, capacity_kwh=k * st.capacity_kwh, x_kwh=k * st.x_kwh, x_ref_kwh=k * st.x_ref_kwh,

@@ -130,7 +130,7 @@ def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_ste
     """The city's first slot (`scenario=city`: 23 EVs under 110 station and district limits,
     none binding; the flat initial price puts the DSO at its 60 MW limit): with no node priced
     or overloaded and the DSO at a limit in a slot it does not balance, `node_prices` takes
-    `newton`'s model step, 3 rounds; the plain step crawled along the DSO's kink for 1,564."""
+    `newton`'s model step, 3 rounds; the plain step crawls along the DSO's kink for 1,564."""
     from evsim.api import compose
     from evsim.app import make_world
     from evsim.config import validate

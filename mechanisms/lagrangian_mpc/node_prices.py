@@ -107,7 +107,7 @@ def _direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray, secant
     ``model`` (no node priced or overloaded: the EVs answer the energy prices alone) and the DSO
     at a station limit in a slot it does not balance, `newton`'s model step, the DSO's clearing
     of the EVs' linearised load, which knows the DSO's kinks (from a cold start at the station
-    limit the plain step crawled: 1,564 rounds for 23 EVs under 110 slack nodes); else, or where
+    limit the plain step crawls: 1,564 rounds for 23 EVs under 110 slack nodes); else, or where
     the model step fails, the plain step of `_active_direction`, which needs no exchange with
     the DSO beyond its answer."""
     if model and _dso_at_a_limit(loop):
