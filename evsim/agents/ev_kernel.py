@@ -140,13 +140,14 @@ def _root(L, n_w, wi, c_i, e_i, g1, lo1_i, hi1_i, tol_i, lo, hi, nu, guess, f_hi
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _curve(L, n_w, nu, wi, lo1_i, hi1_i, p_i, s_i):
-    """One EV's curve ``p`` and sensitivities ``s`` at ``nu`` into its rows."""
+def _curve(L, n_w, nu, wi, lo1_i, hi1_i, p, s, i):
+    """EV ``i``'s curve and sensitivities at ``nu`` into its rows of ``p`` and ``s`` (indexed, not
+    through row views: a view per EV and round costs its reference counting)."""
     for t in range(n_w):
         r = wi / max(L[t] + nu, _TINY)
         rc = min(max(r, lo1_i), hi1_i)
-        p_i[t] = rc - 1.0
-        s_i[t] = r * r / wi if rc == r else 0.0
+        p[i, t] = rc - 1.0
+        s[i, t] = r * r / wi if rc == r else 0.0
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -208,16 +209,15 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
-        p_i, s_i = p[i], s[i]
-        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p_i, s_i)
+        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p, s, i)
         for t in range(n_w, H):
-            p_i[t] = 0.0
-            s_i[t] = 0.0
+            p[i, t] = 0.0
+            s[i, t] = 0.0
         for t in range(H):
-            p_sum[t] += p_i[t]
-            s_sum[t] += s_i[t]
+            p_sum[t] += p[i, t]
+            s_sum[t] += s[i, t]
         if want_value:
-            out_v[i] = _objective(L, n_w, wi, f_i, p_i)
+            out_v[i] = _objective(L, n_w, wi, f_i, p[i])
         passes = max(passes, it)
     return out_nu, out_u, p, s, out_S, passes, out_v, p_sum, s_sum
 
