@@ -138,16 +138,15 @@ def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_ste
     from evsim.mechanisms.centralised import Centralised
 
     world = make_world(validate(compose(["scenario=city"])))
-    first = []
+    first = world.env.event()
 
-    def stop_at_the_first_clearing(problem):
-        first.append(problem)
-        raise KeyboardInterrupt
+    def hold_at_the_first_clearing(problem):
+        first.succeed(problem)
+        return world.env.event()  # the clock waits for it: never released
 
-    world.before_clear = stop_at_the_first_clearing
-    with pytest.raises(KeyboardInterrupt):
-        world.run()
-    pb = first[0]
+    world.before_clear = hold_at_the_first_clearing
+    world.start()
+    pb = world.env.run(until=first)
     assert pb.has_nodes and pb.nodes.n_nodes == 110 and pb.n_ev == 23
     d = LagrangianMPC().clear(pb)
     assert d.diagnostics.converged and d.diagnostics.iterations <= 10
