@@ -1,14 +1,18 @@
-"""The cold-start families of issue 16 and the rolling-horizon step used to warm-start them."""
+"""The cold-start families of issue 16, the rolling-horizon step used to warm-start them, and the
+price box a cold start searches in."""
 
 import re
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from evsim.market import objective
+from evsim.formulation import price_cap
+from evsim.market import StorageState, objective
 from evsim.mechanisms.centralised import Centralised
-from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
-from evsim.testing import cold_start_problem, next_slot
+from evsim.mechanisms.lagrangian_mpc import LagrangianMPC, price_box
+from evsim.testing import cold_start_problem, next_slot, random_slot_problem
 
 
 @pytest.mark.parametrize("storage", [False, True])
@@ -79,3 +83,89 @@ def test_a_bad_cold_start_is_one_config_error():
     from evsim.errors import ConfigError
     with pytest.raises(ConfigError, match=re.escape("mechanism.cold_start='warm' is invalid: allowed: spread, flat")):
         LagrangianMPC(cold_start="warm")
+
+
+def test_the_price_box_holds_a_price_above_the_evs_caps_by_hand():
+    """Two EVs whose requests are exactly their least power over their windows (3 kW each) under a
+    loose station, with the DSO's cost 100 kW^-2: they draw 3 kW each at any price, so a slot with
+    both costs ``2 * 100 * 6 + 5 = 1,205`` c/kWh, above every EV's cap (at most 1,015). The box's
+    upper end is that marginal cost plus 1, and the slot clears there."""
+    pb = random_slot_problem(np.random.default_rng(3), 2, 6, storage=False)
+    window = np.array([6, 3])
+    p_min = np.full(2, 3.0)
+    pb = pb.replace(window=window, p_min_kw=p_min, e_kwh=pb.eta * pb.dt_h * p_min * window,
+                    a_c_per_kw2h=100.0, b_c_per_kwh=np.full(6, 5.0), last_fraction=np.ones(2))
+    assert np.max(price_cap(pb.pi_c_per_kwh, pb.eta, pb.w)) < 1016.0
+    _, hi = price_box(pb, -np.inf)
+    assert hi == pytest.approx(1206.0)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged
+    np.testing.assert_allclose(d.price_c_per_kwh[:3], 1205.0, rtol=1e-6)  # both EVs
+    np.testing.assert_allclose(d.price_c_per_kwh[3:], 605.0, rtol=1e-6)  # the first alone
+    np.testing.assert_allclose(d.plan.p_kw, [[3.0] * 6, [3.0] * 3 + [0.0] * 3], atol=1e-6)
+
+
+def test_the_price_box_holds_the_price_of_a_storage_charging_at_full_power_by_hand():
+    """One EV held at 3 kW (as above) and the storage empty, 100 kWh below its reference with a
+    penalty of 40 c/(kWh^2 h): in the first two slots it charges at its full 100 kW, and the DSO
+    (6 c/kW^2h) draws 103 kW at ``2 * 6 * 103 + 5 = 1,241`` c/kWh, above the EV's cap (892): the
+    box's upper end counts the storage's power range (2,442 c/kWh)."""
+    pb = random_slot_problem(np.random.default_rng(3), 1, 6, storage=True)
+    window, p_min = np.array([6]), np.full(1, 3.0)
+    storage = StorageState(x_kwh=0.0, x_ref_kwh=100.0, capacity_kwh=200.0, p_min_kw=-100.0, p_max_kw=100.0,
+                           delta=1.0, rho=40.0)
+    pb = pb.replace(window=window, p_min_kw=p_min, e_kwh=pb.eta * pb.dt_h * p_min * window, a_c_per_kw2h=6.0,
+                    b_c_per_kwh=np.full(6, 5.0), last_fraction=np.ones(1), storage=storage)
+    assert np.max(price_cap(pb.pi_c_per_kwh, pb.eta, pb.w)) < 900.0
+    _, hi = price_box(pb, -np.inf)
+    assert hi == pytest.approx(2 * 6.0 * 203.0 + 5.0 + 1.0)
+    d, c = LagrangianMPC().clear(pb), Centralised().clear(pb)
+    assert d.diagnostics.converged
+    np.testing.assert_allclose(c.plan.p_s_kw[:2], -100.0, rtol=1e-6)  # charging at full power
+    np.testing.assert_allclose(d.price_c_per_kwh[:2], 2 * 6.0 * 103.0 + 5.0, rtol=1e-6)
+    np.testing.assert_allclose(d.price_c_per_kwh, c.price_c_per_kwh, rtol=1e-5)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 20), storage=st.booleans(),
+       limit=st.sampled_from(["loose", "binding", "tight"]), a_scale=st.sampled_from([1.0, 10.0, 100.0]),
+       forced=st.floats(0.0, 1.0))
+def test_the_price_box_holds_the_optimal_price_where_the_station_is_between_its_limits(seed, n, storage, limit,
+                                                                                        a_scale, forced):
+    """Where the station draws strictly between its limits the optimal price is unique, the DSO's
+    marginal cost: `centralised`'s price there lies in the box, and `lagrangian_mpc` meets its
+    welfare from a cold start. A share ``forced`` of the EVs has a least power (their request at
+    least what it delivers) and the DSO's cost is up to 100 times the random problem's, so that the
+    optimum prices some slots above every EV's cap (their least power at most half the station
+    limit: the problem stays feasible)."""
+    rng = np.random.default_rng(seed)
+    pb = random_slot_problem(rng, n, 12, storage=storage, station_limit=limit)
+    p_min = np.where(rng.uniform(size=n) < forced, np.minimum(pb.p_max_kw, rng.uniform(0.5, 3.0, size=n)), 0.0)
+    p_min *= min(1.0, 0.5 * float(pb.p_l_max_kw.min()) / max(float(p_min.sum()), 1e-9))  # the station can take it
+    e_floor = pb.eta * pb.dt_h * p_min * (pb.window - 1 + pb.last_fraction)
+    pb = pb.replace(p_min_kw=p_min, e_kwh=np.maximum(pb.e_kwh, e_floor), a_c_per_kw2h=pb.a_c_per_kw2h * a_scale)
+    c = Centralised().clear(pb)
+    lo, hi = price_box(pb, -np.inf)
+    margin = 1e-3 * np.maximum(1.0, pb.p_l_max_kw)
+    between = (c.plan.p_l_kw > pb.p_l_min_kw + margin) & (c.plan.p_l_kw < pb.p_l_max_kw - margin)
+    price = c.price_c_per_kwh[between]
+    tol = 1e-6 * max(1.0, hi - lo)
+    assert np.all((price >= lo - tol) & (price <= hi + tol)), (price.min(initial=0.0), price.max(initial=0.0), lo, hi)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged
+    wc = objective(pb, c.plan)
+    assert objective(pb, d.plan) == pytest.approx(wc, rel=1e-6, abs=1e-6)
+
+
+def test_a_market_short_of_power_clears_in_fewer_rounds_in_the_tighter_box():
+    """1,000 EVs whose DSO costs 100 times the random problem's (6 c/kW^2h): at the EVs' caps it
+    supplies about 85 kW of the thousands they ask for, and the prices settle just below the caps,
+    as at 100,000 EVs on the plain random problem (`benchmarks.run`'s slot clearing). The first
+    model step overshoots to where the DSO would supply the EVs' request; the box's upper end, just
+    above the caps, stops it there. A box up to the station limit's marginal cost: 56 rounds."""
+    pb = random_slot_problem(np.random.default_rng(0), 1000, 96, storage=False)
+    pb = pb.replace(a_c_per_kw2h=pb.a_c_per_kw2h * 100)
+    d, c = LagrangianMPC().clear(pb), Centralised().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 35  # 27
+    wc = objective(pb, c.plan)
+    assert objective(pb, d.plan) == pytest.approx(wc, rel=1e-6)

@@ -52,21 +52,26 @@ _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (
 
 
 def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
-    """A box that contains an optimal price vector. Where the station draws between its limits
-    the price is the DSO's marginal cost ``2 a g + b``, bounded on the range of ``g``; where it
-    is at its upper limit the price is what the EVs bid for the last kW, at most their price
-    cap (`evsim.formulation.price_cap`); at its lower limit any price up to the marginal cost
-    clears the slot. The storage moves ``g``, not the price, so it adds its power range; and
-    where it must discharge through the station (no export) more than the EVs can take, the
-    price falls to what its penalty makes that power worth, at most ``2 rho capacity delta dt
-    H`` per kW below."""
+    """A box that contains an optimal price vector. At a price above every EV's price cap
+    (`evsim.formulation.price_cap`, plus its early value) no EV draws more than its least
+    power, so the station takes at most ``G = max(p_l_min, sum_i p_min_i)`` from the DSO, and
+    the storage moves the DSO's draw ``g`` by at most its power range: where the station draws
+    between its limits the price is the DSO's marginal cost ``2 a g + b``, at most ``2 a (G +
+    storage range) + b`` above the caps; where it is at its upper limit the price is what the
+    EVs bid for the last kW, at most their cap. At its lower limit any price up to the
+    marginal cost clears the slot, bounded on the range of ``g``; and where the storage must
+    discharge through the station (no export) more than the EVs can take, the price falls to
+    what its penalty makes that power worth, at most ``2 rho capacity delta dt H`` per kW below."""
     st = problem.storage
-    g_span = float(np.max(problem.p_l_max_kw)) + (abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0)
+    storage_span = abs(st.p_min_kw) + abs(st.p_max_kw) if st else 0.0
+    g_span = float(np.max(problem.p_l_max_kw)) + storage_span
+    g_priced_out = max(float(np.max(problem.p_l_min_kw)), float(np.sum(problem.p_min_kw))) + storage_span
     ev_max = float(np.max(price_cap(problem.pi_c_per_kwh, problem.eta, problem.w), initial=0.0))
     if problem.early_value_c_per_kwh is not None:  # an EV pays up to its early value more
         ev_max += float(np.max(problem.early_value_c_per_kwh * problem.eta[:, None], initial=0.0))
     pi_eta = problem.pi_c_per_kwh * float(np.max(problem.eta, initial=1.0))
-    hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_span + float(np.max(problem.b_c_per_kwh))) + 1.0
+    b_max = float(np.max(problem.b_c_per_kwh))
+    hi = max(ev_max, 2 * problem.a_c_per_kw2h * g_priced_out + b_max) + 1.0
     dump = 2.0 * st.rho * st.capacity_kwh * st.delta * problem.dt_h * problem.horizon if st else 0.0
     lo = floor if np.isfinite(floor) else (float(np.min(problem.b_c_per_kwh)) - 2 * problem.a_c_per_kw2h * g_span
                                            - pi_eta - dump - 1.0)
