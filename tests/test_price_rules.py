@@ -1,15 +1,10 @@
 """The price loop's special-case rules on the case that needs each (`evsim.mechanisms.lagrangian_mpc`).
 
-A workplace day of 10,000 sessions with the storage unit: its slots 3-6 and 48-50 are where two
-rules of `newton.model_direction` / `newton.newton` decide whether the slot clears. Measured on
-this day (rounds a slot, with the rule / without it):
-
-- the model step's least cosine with -r (`_MODEL_COSINE`): slots 3-6 clear in 1-6 rounds; without
-  it the DSO's clearing step at right angles to the imbalance (solver noise) is taken, and they
-  stop at `max_iter` (2000 rounds) unconverged;
-- the stall rule (`_STALL`, `_STALL_STEP_C_PER_KWH`: a model step that moved no price and left the
-  imbalance where it was is followed by the plain Newton step): slots 48 and 50 clear in 5 rounds;
-  without it in 15.
+The stall rule of `newton.newton` (`_STALL`, `_STALL_STEP_C_PER_KWH`: a model step that moved no
+price and left the imbalance where it was is followed by the plain Newton step): a random slot of
+one EV over 12 slots with the storage unit and a binding station limit (seed 24) clears in 26
+rounds; without it the model steps stay put and the slot stops at `max_iter` (2,000 rounds)
+unconverged. A workplace day of 10,000 sessions with the storage unit clears every slot.
 
 The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,000 sessions on
 `network=feeders`: a step that moves no node price (none priced, none overloaded) takes
@@ -30,14 +25,15 @@ and a tight station limit:
 - the one flat-price rule (`newton.flat_steps`, used by both loops): with feeders, a slot whose
   prices with no curvature keep their first gradient step clears in 1,250 rounds, in 75 with the
   steps adapted;
-- the line search's Illinois rule (an end kept twice has its slope halved): 54 rounds with it, 233
-  without;
-- the first trial step of `newton`, three times the last step kept (at most 1): 137 rounds with
-  it, 500 with every search started at the full step.
+- the line search's Illinois rule (an end kept twice has its slope halved): over twelve such
+  slots (seeds 0-11) 825 rounds with it, 986 without; the worst, 120 with it, 186 without;
+- the first trial step of `newton`, three times the last step kept (at most 1): over the same
+  twelve it saves nothing in all (825 rounds with it, 820 with every search started at the full
+  step), but it bounds the worst: 60 rounds with it, 129 without (seed 3).
 
 The model step's least damping of the EVs' curvature (`_MODEL_DAMPING`, 1e-6 of the largest):
-the cold-start benchmark's tight families (`benchmarks.cold_start`) take at most 58 rounds with
-it, 69 without (a tight slot of 200 EVs: 40 rounds, 52 without), though their median falls
+the cold-start benchmark's tight families (`benchmarks.cold_start`) take at most 45 rounds with
+it, 58 without (a tight slot of 200 EVs: 41 rounds, 57 without), though their median falls
 without it (29 to 24 rounds).
 
 The flat-price rule's growth by the step taken (``4 min(t, 1)``, not 4x whatever the step): on a
@@ -49,12 +45,21 @@ does not descend (the Hessian's active set leaves it ascending after the box cut
 search along it returns nothing at its first trial and the projected gradient's arc is taken (a
 cold start with feeders at 20 % of the fleet's power: 8 rounds; without it the loop stops after
 the first, unconverged).
+
+Without node limits, once a step has had to be cut below half, the model step takes the EVs'
+secants in the slots where they report no curvature (`newton.model_step`): one EV under a 1.5 kW
+station with the storage unit and a DSO 1,000 times as costly (the storage far below its
+reference) jumps from one end of the price box to the other, where the EV draws nothing or its
+full power and the DSO sits at the station limit: it cycles until `max_iter` (2,000 rounds)
+unconverged without them, and clears in 79 rounds with them.
 """
 
 import numpy as np
 import pytest
 
 from evsim.app import run
+from evsim.market import objective
+from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.mechanisms.lagrangian_mpc.newton import flat_steps
 from evsim.testing import cold_start_problem, random_slot_problem, with_feeders
@@ -84,16 +89,10 @@ def test_every_slot_of_the_storage_day_clears(storage_day_slots):
     assert int(s["iterations"].max()) <= 100  # the loop's max_iter is 2000: no slot comes near it
 
 
-@pytest.mark.long
-def test_the_model_steps_least_cosine_clears_the_early_slots(storage_day_slots):
-    rounds = storage_day_slots["iterations"].to_numpy()
-    assert rounds[3:7].max() <= 20, rounds[3:7]  # without the rule: 2000 each, unconverged
-
-
-@pytest.mark.long
-def test_the_stall_rule_takes_the_plain_step(storage_day_slots):
-    rounds = storage_day_slots["iterations"].to_numpy()
-    assert max(rounds[48], rounds[50]) <= 10, rounds[46:52]  # without the rule: 15 each
+def test_the_stall_rule_takes_the_plain_step():
+    pb = random_slot_problem(np.random.default_rng(24), 1, 12, storage=True, station_limit="binding")
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 60  # without the rule: 2,000, unconverged
 
 
 def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
@@ -101,6 +100,14 @@ def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
                       np.random.default_rng(2005), load_share=0.3)
     d = LagrangianMPC().clear(pb)
     assert d.diagnostics.converged and d.diagnostics.iterations <= 170  # on the derivatives: 262
+
+
+def test_slots_with_no_curvature_take_the_evs_secants_in_the_model_step():
+    pb = random_slot_problem(np.random.default_rng(0), 1, 12, storage=True, station_limit="tight")
+    pb = pb.replace(a_c_per_kw2h=pb.a_c_per_kw2h * 1000)
+    d, c = LagrangianMPC().clear(pb), Centralised().clear(pb)
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 120  # on the derivatives: 2,000, unconverged
+    assert objective(pb, d.plan) == pytest.approx(objective(pb, c.plan), rel=1e-6)
 
 
 def test_flat_prices_steps_adapt():
@@ -160,19 +167,19 @@ def _tight_storage_slot(seed: int):
 
 
 def test_the_line_search_halves_the_slope_of_an_end_kept_twice():
-    d = LagrangianMPC().clear(_tight_storage_slot(2))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 120  # without Illinois: 233
+    d = LagrangianMPC().clear(_tight_storage_slot(11))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # without Illinois: 186
 
 
 def test_the_first_trial_step_follows_the_last_one_kept():
-    d = LagrangianMPC().clear(_tight_storage_slot(1))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 300  # from the full step each time: 500
+    d = LagrangianMPC().clear(_tight_storage_slot(3))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 100  # from the full step each time: 129
 
 
 def test_the_model_steps_least_damping_bounds_a_cold_starts_rounds():
     """The cold-start benchmark's tight family (`benchmarks.cold_start`): its worst case of 200 EVs."""
     d = LagrangianMPC().clear(cold_start_problem(np.random.default_rng(2), 200, "tight"))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 46  # damped only as the Newton step: 52
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 46  # damped only as the Newton step: 57
 
 
 def test_flat_steps_grow_by_the_step_taken_not_by_their_size():

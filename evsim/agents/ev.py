@@ -209,7 +209,8 @@ class EvFleet:
                              root_iterations=passes, sens=sens, binding=binding,
                              sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
 
-    def secant_response(self, response: FleetResponse, price: np.ndarray, half_width: float) -> FleetResponse:
+    def secant_response(self, response: FleetResponse, price: np.ndarray, half_width: float,
+                        slots: np.ndarray | None = None) -> FleetResponse:
         """``response`` (one with sensitivities, to the prices ``price``: one vector, or one row per
         EV of the problem) with the sensitivity of each curve entry at a power limit replaced by
         its secant over the prices ``half_width`` [c/kWh, in the entry's ``lambda / f``] either
@@ -219,40 +220,52 @@ class EvFleet:
         ``w (p_max - p_min) / ((1 + p_min)(1 + p_max))`` c/kWh (0.87 c/kWh at ``w = 1``, 0 to
         6.6 kW): a step of the prices of that size moves it. The secant is what it moves over a
         step of ``half_width`` either way (0 for an entry further than that from its kink); one
-        float per entry, as the derivative."""
+        float per entry, as the derivative. ``slots`` (a mask over the horizon): the secants in
+        those slots only, the derivatives elsewhere."""
         k = self._idx.size
-        if not k or not half_width > 0:
+        if not k or not half_width > 0 or (slots is not None and not np.any(slots)):
             return response
         pb = self.problem
         H = pb.horizon
+        cols = np.arange(H) if slots is None else np.flatnonzero(slots)
         rows = np.asarray(price, dtype=np.float64)
         rows = rows[self._idx] if rows.ndim == 2 else rows
-        x = self._entry_prices(rows) + response.nu[self._idx][:, None]
+        x = self._entry_prices(rows, cols) + response.nu[self._idx][:, None]
         # an entry at p_max stays there as the price falls and one at p_min as it rises: the
         # secant needs the curve on one side only, at x + h (p_max) or x - h (p_min)
         at_max = x <= self._w / self._hi1
         z = np.where(at_max, x + half_width, x - half_width)
         with np.errstate(divide="ignore", invalid="ignore"):
             R = np.clip(np.where(z > 0, self._w / np.where(z > 0, z, 1.0), np.inf), self._lo1, self._hi1)
-        s_k = np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width)
-        derivative = _reported(response.sens)[self._idx]
-        s_k = np.where(derivative > 0, derivative, s_k)  # between the limits: the derivative
+        sens = _reported(response.sens)
+        s_k = sens.copy() if self._all else sens[self._idx]  # a copy: the response's own stay as they are
+        derivative = s_k[:, cols]
+        s_k[:, cols] = np.where(derivative > 0, derivative,  # between the limits: the derivative
+                                np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width))
         S_k = self._energy_sens(s_k)
-        sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
-        sens[self._idx], sens_energy[self._idx] = s_k, S_k
+        if self._all:
+            sens, sens_energy = s_k, S_k
+        else:
+            sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
+            sens[self._idx], sens_energy[self._idx] = s_k, S_k
         groups = self._group_sens(s_k) if self._nodes is not None else None
         return replace(response, sens=sens, sens_energy=sens_energy, sens_price=self._price_sens(s_k),
                        sens_price_groups=groups)
 
-    def _entry_prices(self, lam: np.ndarray) -> np.ndarray:
-        """``(k, H)`` each active EV's price per curve entry, ``lambda / f - eta v`` (``lam``: one
-        vector, or one row per active EV), infinite outside its window (where the curve is at
-        ``p_min``): the water-filling curve is ``clip(w / (L + nu) - 1, p_min, p_max)``."""
-        L = (lam if lam.ndim == 2 else lam[None, :]) + self._off
+    def _entry_prices(self, lam: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """``(k, cols.size)`` each active EV's price per curve entry in the slots ``cols``,
+        ``lambda / f - eta v`` (``lam``: one vector, or one row per active EV), infinite outside
+        its window (where the curve is at ``p_min``): the water-filling curve is
+        ``clip(w / (L + nu) - 1, p_min, p_max)``."""
+        L = (lam if lam.ndim == 2 else lam[None, :])[:, cols] + self._off[:, cols]
         if self._part.size:
-            L[self._part, self._last[self._part]] /= self._f_part
+            at = np.full(self.problem.horizon, -1)
+            at[cols] = np.arange(cols.size)
+            j = at[self._last[self._part]]
+            part = j >= 0  # a partial last entry among the slots
+            L[self._part[part], j[part]] /= self._f_part[part]
         if self._early is not None:
-            L -= self._early
+            L -= self._early[:, cols]
         return L
 
     def _energy_sens(self, s_k: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ class PriceLoop:
         self.agents = EvFleet(problem)
         self.sensitivities = price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
-        self.secant_rounds = 0  # node limits: Newton steps on the EVs' secants (`projected_newton`)
+        self.secant_rounds = 0  # steps on the EVs' secants (`newton.model_step`, `node_prices.projected_newton`)
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []

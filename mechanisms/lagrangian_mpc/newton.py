@@ -15,11 +15,10 @@ from evsim.negotiation import Exchange
 
 __all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "backtrack", "damping", "flat_steps",
            "line_search", "model_direction", "model_step", "newton", "newton_direction", "plain_direction", "price_box",
-           "stalled"]
+           "secant_span", "stalled"]
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
-_MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`model_direction`)
 # a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
 # above _STALL of what it was: the next step is the plain Newton step
 _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
@@ -49,6 +48,10 @@ _FLAT_CURVATURE, _CURVATURE_MIN = 1e-9, 1e-12
 # step's bounds (shares of the last trial step) in `backtrack`
 SUFFICIENT_DECREASE, _BACKTRACK_MIN, _BACKTRACK_MAX = 1e-4, 0.1, 0.5
 _MODEL_DAMPING = 1e-6  # least damping of the EVs' curvature in the model step (`model_direction`)
+# the EVs' secants (`secant_span`) span half the last step's largest price change, and at least
+# this share of the previous span: one step cut back to almost nothing does not bring back the
+# derivative's missing curvature, whose step the cut was for
+SECANT_SHRINK = 0.5
 
 
 def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
@@ -87,8 +90,10 @@ def newton(loop: PriceLoop):
     step passes at once. The direction is the DSO's answer to the EVs' linearised load
     (`model_direction`); where that fails, the plain Newton step, in which slots where no
     agent responds to its price (every EV at a power limit, the DSO at a station limit) have
-    no curvature and get the gradient, scaled by the expansion. Prices stay in `price_box`,
-    which contains an optimal price vector.
+    no curvature and get the gradient, scaled by the expansion. Once a step has had to be cut
+    below half, a slot in which every EV's entry sits at a power limit takes the EVs' secants
+    over the last step's span (`secant_span`) in the model. Prices stay in `price_box`, which
+    contains an optimal price vector.
     """
     problem = loop.problem
     lo, hi = price_box(problem, loop.floor)
@@ -96,8 +101,10 @@ def newton(loop: PriceLoop):
     t_first = 1.0  # first trial step (FIRST_STEP_GROWTH)
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
     stuck = False
+    secant, span = False, 0.0  # a step was cut back: the secants in the slots with no curvature
     while not loop.converged and loop.evals < loop.max_iter:
-        d, flat = yield from model_direction(loop, lo, hi, mu_rel, alpha, plain=stuck)
+        d, flat = yield from model_direction(loop, lo, hi, mu_rel, alpha, plain=stuck,
+                                             secant_c_per_kwh=span if secant else 0.0)
         r_before, lam_before = loop.r, loop.lam
         slope0 = float(loop.r @ d)
         if not slope0 < 0:
@@ -105,13 +112,21 @@ def newton(loop: PriceLoop):
         best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
         loop.accept(*best, record=False)  # the line search recorded its points
         stuck = stalled(loop, lam_before, r_before)  # a model step that moved nothing
+        span = secant_span(loop.lam - lam_before, span)
+        secant = secant or t < CUT_BACK
         t_first = min(1.0, FIRST_STEP_GROWTH * t)
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
 
+def secant_span(step: np.ndarray, span: float) -> float:
+    """The half width [c/kWh] of the EVs' secants after a price step ``step``: half its largest
+    price change, at least ``SECANT_SHRINK`` of the last ``span``."""
+    return max(0.5 * float(np.abs(step).max(initial=0.0)), span * SECANT_SHRINK)
+
+
 def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
-                     alpha: np.ndarray, plain: bool = False):
+                     alpha: np.ndarray, plain: bool = False, secant_c_per_kwh: float = 0.0):
     """The step to the prices at which the DSO's offer clears the EVs' load linearised at the
     current prices (`DsoAgent.clearing_prices`): the minimiser over the price box of a model
     of the dual with the DSO's part exact and the EVs' part quadratic (their load ``q`` and
@@ -123,37 +138,43 @@ def model_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     dual's gradient at the current prices, so its step descends the dual; where the DSO's
     solve fails or the step does not descend (rounding near the optimum), the plain step of
     `newton_direction` (and with ``plain``: the last model step did not move the imbalance).
-    Returns (as a generator: the DSO queries' exchanges) the step and the flat slots (none for a
-    model step)."""
+    ``secant_c_per_kwh``: `model_step`'s. Returns (as a generator: the DSO queries' exchanges)
+    the step and the flat slots (none for a model step)."""
     if not plain:
-        d = yield from model_step(loop, lo, hi, mu_rel)
+        d = yield from model_step(loop, lo, hi, mu_rel, secant_c_per_kwh)
         if d is not None:
             return d, np.zeros(loop.problem.horizon, dtype=bool)
     return (yield from plain_direction(loop, lo, hi, mu_rel, alpha))
 
 
-def model_step(loop: PriceLoop, lo, hi, mu_rel: float):
+def model_step(loop: PriceLoop, lo, hi, mu_rel: float, secant_c_per_kwh: float = 0.0):
     """`model_direction`'s step on the energy prices (the first H entries of the loop's prices;
     with node limits, while no node is priced: the EVs answer the energy prices alone), or None
     where the DSO's solve fails or the step does not descend (a generator: the DSO query's
-    exchange). ``lo``, ``hi``: the energy prices' box."""
+    exchange). ``lo``, ``hi``: the energy prices' box. ``secant_c_per_kwh`` > 0: in the slots
+    where the EVs report no curvature (every entry at a power limit, at most ``_FLAT_CURVATURE``
+    of the largest), their secants over that many c/kWh either side
+    (`evsim.agents.ev.EvFleet.secant_response`). With the DSO at a station limit there too the
+    model is flat in such a slot and its step goes to the price box's end; the secant is what
+    the EVs' entries move over a step of the size just taken."""
     problem, fleet, offer = loop.problem, loop.fleet, loop.offer
     H = problem.horizon
     lam, r = loop.lam[:H], loop.r[:H]
+    scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
+    if secant_c_per_kwh > 0:
+        no_curvature = fleet.sens_price <= _FLAT_CURVATURE * scale
+        if no_curvature.any():
+            loop.secant_rounds += 1
+            fleet = loop.agents.secant_response(fleet, lam, secant_c_per_kwh, slots=no_curvature)
     M = loop.agents.add_curvature(np.zeros((H, H)), fleet)
     M = 0.5 * (M + M.T)
-    scale = max(float(fleet.sens_price.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
     M.flat[::H + 1] += max(mu_rel, _MODEL_DAMPING) * scale
     yield Exchange(evs=False)  # the EVs' load and curvature to the DSO, its clearing prices back
     x = loop.dso.clearing_prices(lam, offer.p_l_kw - r, M, lo, hi)
     if x is None:
         return None
     d = x - lam
-    # near the optimum the DSO's answer is only as accurate as its solver: a step at right
-    # angles to the imbalance is noise
-    if float(r @ d) < -_MODEL_COSINE * float(np.linalg.norm(r) * np.linalg.norm(d)):
-        return d
-    return None
+    return d if float(r @ d) < 0 else None
 
 
 def stalled(loop: PriceLoop, lam_before: np.ndarray, r_before: np.ndarray) -> bool:

@@ -29,6 +29,7 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
     model_step,
     newton_direction,
     price_box,
+    secant_span,
     stalled,
 )
 
@@ -36,10 +37,6 @@ __all__ = ["projected_newton"]
 
 _ARMIJO_TRIALS = 40  # evaluations along one arc at most (`_armijo`)
 _DUAL_ROUNDING = 1e-9  # a change of the dual below this share of it is rounding (`_armijo`)
-# the EVs' secants span half the last step's largest price change, and at least this share of the
-# previous span: one step cut back to almost nothing does not bring back the derivative's
-# curvature, whose step the cut was for
-_SECANT_SHRINK = 0.5
 
 
 def projected_newton(loop: PriceLoop):
@@ -81,7 +78,7 @@ def projected_newton(loop: PriceLoop):
             best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
             loop.accept(*best, record=False)
             stuck = stalled(loop, y, g)
-            half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
+            half_step = secant_span(loop.lam - y, half_step)
             t_first = min(1.0, FIRST_STEP_GROWTH * t)
             mu_rel = damping(mu_rel, t)
             continue
@@ -95,7 +92,7 @@ def projected_newton(loop: PriceLoop):
         if accepted is None:
             break
         loop.accept(*accepted, record=False)
-        half_step = max(0.5 * float(np.abs(loop.lam - y).max()), half_step * _SECANT_SHRINK)
+        half_step = secant_span(loop.lam - y, half_step)
         secant = secant or t < CUT_BACK
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
