@@ -1,5 +1,11 @@
 """The price loop's special-case rules on the case that needs each (`evsim.mechanisms.lagrangian_mpc`).
 
+The model step's least cosine with -r (`newton._MODEL_COSINE`): the slot after a cold start of
+the tight family with the storage unit at 100,000 EVs (`benchmarks.cold_start`, a 300 MW
+station), warm-started from the cold slot's prices, clears in 5 rounds; without it the DSO's
+clearing steps at right angles to the imbalance (its solver's noise, about 1e-3 kW: the stopping
+tolerance) are taken and it takes 93 (a scale test, marked slow).
+
 The stall rule of `newton.newton` (`_STALL`, `_STALL_STEP_C_PER_KWH`: a model step that moved no
 price and left the imbalance where it was is followed by the plain Newton step): a random slot of
 one EV over 12 slots with the storage unit and a binding station limit (seed 24) clears in 26
@@ -62,7 +68,7 @@ from evsim.market import objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
 from evsim.mechanisms.lagrangian_mpc.newton import flat_steps
-from evsim.testing import cold_start_problem, random_slot_problem, with_feeders
+from evsim.testing import cold_start_problem, next_slot, random_slot_problem, with_feeders
 
 
 def _day_slots(*overrides: str):
@@ -87,6 +93,14 @@ def test_every_slot_of_the_storage_day_clears(storage_day_slots):
     s = storage_day_slots
     assert len(s) == 96 and s["converged"].all()
     assert int(s["iterations"].max()) <= 100  # the loop's max_iter is 2000: no slot comes near it
+
+
+@pytest.mark.slow
+def test_the_model_steps_least_cosine_clears_the_warm_slot_at_100000_evs():
+    pb = cold_start_problem(np.random.default_rng(0), 100_000, "tight", storage=True)
+    d = LagrangianMPC().clear(pb)
+    w = LagrangianMPC().clear(next_slot(pb, d))
+    assert w.diagnostics.converged and w.diagnostics.iterations <= 20  # without the rule: 93
 
 
 def test_the_stall_rule_takes_the_plain_step():

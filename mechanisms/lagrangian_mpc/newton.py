@@ -19,6 +19,7 @@ __all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "
 
 # the line search along a Newton direction stops once |phi'(t)| <= _LINE_SEARCH_C |phi'(0)|
 _LINE_SEARCH_C = 0.7
+_MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`model_direction`)
 # a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
 # above _STALL of what it was: the next step is the plain Newton step
 _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
@@ -174,7 +175,11 @@ def model_step(loop: PriceLoop, lo, hi, mu_rel: float, secant_c_per_kwh: float =
     if x is None:
         return None
     d = x - lam
-    return d if float(r @ d) < 0 else None
+    # near the optimum the DSO's answer is only as accurate as its solver: a step at right
+    # angles to the imbalance is noise
+    if float(r @ d) < -_MODEL_COSINE * float(np.linalg.norm(r) * np.linalg.norm(d)):
+        return d
+    return None
 
 
 def stalled(loop: PriceLoop, lam_before: np.ndarray, r_before: np.ndarray) -> bool:
