@@ -85,16 +85,23 @@ def test_a_bad_cold_start_is_one_config_error():
         LagrangianMPC(cold_start="warm")
 
 
+def _held_at_least_power(pb, window, **changes):
+    """``pb`` (H = 6) with each EV's window ``window``, a least power of 3 kW and a request of
+    exactly what that power delivers over its full-slot window, the DSO's ``b`` 5 c/kWh, and
+    ``changes``: each EV draws 3 kW over its window at any price."""
+    window = np.asarray(window)
+    p_min = np.full(window.size, 3.0)
+    return pb.replace(window=window, p_min_kw=p_min, e_kwh=pb.eta * pb.dt_h * p_min * window,
+                      b_c_per_kwh=np.full(6, 5.0), last_fraction=np.ones(window.size), **changes)
+
+
 def test_the_price_box_holds_a_price_above_the_evs_caps_by_hand():
     """Two EVs whose requests are exactly their least power over their windows (3 kW each) under a
     loose station, with the DSO's cost 100 kW^-2: they draw 3 kW each at any price, so a slot with
     both costs ``2 * 100 * 6 + 5 = 1,205`` c/kWh, above every EV's cap (at most 1,015). The box's
     upper end is that marginal cost plus 1, and the slot clears there."""
-    pb = random_slot_problem(np.random.default_rng(3), 2, 6, storage=False)
-    window = np.array([6, 3])
-    p_min = np.full(2, 3.0)
-    pb = pb.replace(window=window, p_min_kw=p_min, e_kwh=pb.eta * pb.dt_h * p_min * window,
-                    a_c_per_kw2h=100.0, b_c_per_kwh=np.full(6, 5.0), last_fraction=np.ones(2))
+    pb = _held_at_least_power(random_slot_problem(np.random.default_rng(3), 2, 6, storage=False), [6, 3],
+                              a_c_per_kw2h=100.0)
     assert np.max(price_cap(pb.pi_c_per_kwh, pb.eta, pb.w)) < 1016.0
     _, hi = price_box(pb, -np.inf)
     assert hi == pytest.approx(1206.0)
@@ -110,12 +117,10 @@ def test_the_price_box_holds_the_price_of_a_storage_charging_at_full_power_by_ha
     penalty of 40 c/(kWh^2 h): in the first two slots it charges at its full 100 kW, and the DSO
     (6 c/kW^2h) draws 103 kW at ``2 * 6 * 103 + 5 = 1,241`` c/kWh, above the EV's cap (892): the
     box's upper end counts the storage's power range (2,442 c/kWh)."""
-    pb = random_slot_problem(np.random.default_rng(3), 1, 6, storage=True)
-    window, p_min = np.array([6]), np.full(1, 3.0)
     storage = StorageState(x_kwh=0.0, x_ref_kwh=100.0, capacity_kwh=200.0, p_min_kw=-100.0, p_max_kw=100.0,
                            delta=1.0, rho=40.0)
-    pb = pb.replace(window=window, p_min_kw=p_min, e_kwh=pb.eta * pb.dt_h * p_min * window, a_c_per_kw2h=6.0,
-                    b_c_per_kwh=np.full(6, 5.0), last_fraction=np.ones(1), storage=storage)
+    pb = _held_at_least_power(random_slot_problem(np.random.default_rng(3), 1, 6, storage=True), [6],
+                              a_c_per_kw2h=6.0, storage=storage)
     assert np.max(price_cap(pb.pi_c_per_kwh, pb.eta, pb.w)) < 900.0
     _, hi = price_box(pb, -np.inf)
     assert hi == pytest.approx(2 * 6.0 * 203.0 + 5.0 + 1.0)

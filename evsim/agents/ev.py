@@ -237,8 +237,8 @@ class EvFleet:
         z = np.where(at_max, x + half_width, x - half_width)
         with np.errstate(divide="ignore", invalid="ignore"):
             R = np.clip(np.where(z > 0, self._w / np.where(z > 0, z, 1.0), np.inf), self._lo1, self._hi1)
-        sens = _reported(response.sens)
-        s_k = sens.copy() if self._all else sens[self._idx]  # a copy: the response's own stay as they are
+        reported = _reported(response.sens)
+        s_k = reported.copy() if self._all else reported[self._idx]  # a copy: the response's own stay as they are
         derivative = s_k[:, cols]
         s_k[:, cols] = np.where(derivative > 0, derivative,  # between the limits: the derivative
                                 np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width))
