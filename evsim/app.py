@@ -154,9 +154,12 @@ def _signals_wait():
             signal.signal(sig, handler)
 
 
-def assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False) -> Results:
+def assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: bool = False,
+             checkpoint: bool = False) -> Results:
     """The run's frames and summary; ``partial``: of the slots recorded so far, with the summary's
-    session and energy counts over the sessions that arrived before the last recorded slot ended."""
+    session and energy counts over the sessions that arrived before the last recorded slot ended.
+    Streamed ev_slots rows (`Recorder.stream_ev_slots`) are put on disk: into their file, or, at a
+    ``checkpoint``, into the stream's closed parts, the stream going on."""
     slots = recorder.slots_frame()
     timings = slots[["slot", "wall_s", "mechanism_wall_s"]].copy()
     slots = slots.drop(columns=["wall_s", "mechanism_wall_s"])
@@ -172,7 +175,8 @@ def assemble(recorder: Recorder, scenario, mechanism, seed: int, *, partial: boo
                         treatments=scenario.treatments, nodes=nodes)
     summary = {"mechanism": mechanism.name, "scenario": scenario.name, "seed": seed, **provenance(), **summary}
     return Results(slots=slots, sessions=every_session.reset_index(), iterations=recorder.iterations_frame(),
-                   ev_slots=recorder.ev_slots_frame(), timings=timings, summary=summary, nodes=nodes)
+                   ev_slots=recorder.ev_slots_to_disk(final=not checkpoint) or recorder.ev_slots_frame(),
+                   timings=timings, summary=summary, nodes=nodes)
 
 
 def _mark(out: Path, reason: str) -> None:
@@ -208,7 +212,7 @@ class _Checkpoints:
             return
         recorder, scenario, mechanism, seed = self.args
         world.finish_sessions()
-        partial = assemble(recorder, scenario, mechanism, seed, partial=True)
+        partial = assemble(recorder, scenario, mechanism, seed, partial=True, checkpoint=True)
         partial.summary["incomplete"] = f"checkpoint at slot {recorder.slots_recorded} of {scenario.n_slots}"
         partial.write(self.out)
         self.written += 1
@@ -272,6 +276,7 @@ def _start(cfg: DictConfig, out: Path, seed: int, write: bool) -> tuple[World, P
         world, progress = _world(cfg, out)
         if write:
             claim_run_dir(out)
+            world.rec.stream_ev_slots(out)
             world.after_slot = _Checkpoints(out, cfg.output.checkpoint_s, world.rec, world.sc, world.mechanism, seed)
     except (KeyboardInterrupt, Terminated) as exc:
         sig = signal_name(exc)
@@ -285,13 +290,18 @@ def _save(cfg: DictConfig, out: Path, world: World, seed: int, t_start: float, w
     """The run's results assembled and, with ``write``, written (the frames first, so that a full
     disk keeps them rather than the figures; the summary last), the marker removed."""
     recorder, scenario, mechanism = world.rec, world.sc, world.mechanism
-    results = assemble(recorder, scenario, mechanism, seed)
-    if world.comms.simulated:
-        results.summary["comms_deadline_s"] = float(cfg.comms.deadline_s)
-    results.summary["wall_time_s"] = time.perf_counter() - t_start
-    if not write:
+
+    def assembled() -> Results:
+        results = assemble(recorder, scenario, mechanism, seed)  # (its streamed rows into their file)
+        if world.comms.simulated:
+            results.summary["comms_deadline_s"] = float(cfg.comms.deadline_s)
+        results.summary["wall_time_s"] = time.perf_counter() - t_start
         return results
+
+    if not write:
+        return assembled()
     try:
+        results = assembled()
         results.write(out)
         (out / INCOMPLETE).unlink(missing_ok=True)
     except OSError as exc:

@@ -16,6 +16,7 @@ Frames (column names carry units):
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,6 +28,7 @@ from evsim.formulation import marginal_cost, over_limit
 from evsim.metrics import driver_surplus_c, value_slot
 from evsim.outcome import SlotOutcome
 from evsim.status import result_names
+from evsim.streaming import ParquetStream
 
 if TYPE_CHECKING:  # pragma: no cover
     from evsim.scenario import Scenario
@@ -77,7 +79,9 @@ class Recorder:
         # each slot's negotiation in simulated time (evsim.comms.CommsSlot), where the run has them
         self.comms: list[CommsSlot] | None = [] if comms else None
         self._iters: list[pd.DataFrame] = []
-        self._ev: list[tuple[np.ndarray, ...]] = []
+        self._ev: list[tuple[np.ndarray, ...]] = []  # the ev_slots rows not yet in a frame
+        self._ev_rows = 0
+        self._ev_stream: ParquetStream | None = None  # where they go as the run goes (`stream_ev_slots`)
         self.sessions: pd.DataFrame | None = None
         self.paid_c = np.zeros(scenario.n_sessions)
         self.congestion_paid_c = np.zeros(scenario.n_sessions)
@@ -91,7 +95,7 @@ class Recorder:
     def record(self, outcome: SlotOutcome) -> None:
         """Slot ``outcome.k`` as it happened, and what it was worth (`evsim.metrics.value_slot`)."""
         sc, o = self.sc, outcome
-        k, problem, p_kw, load_kw = o.k, o.problem, o.p_kw, o.load_kw
+        k, problem, load_kw = o.k, o.problem, o.load_kw
         s, si, sb = self.s, self.si, self.sb
         self.slots_recorded = k + 1
         g = load_kw - o.p_s_kw
@@ -143,11 +147,19 @@ class Recorder:
                 "slot": np.full(r.size, k, dtype=np.int64), "iteration": np.arange(1, r.size + 1, dtype=np.int64),
                 "residual_kw": r, "max_price_change_c_per_kwh": dp}))
         if self.keep_ev_slots:
-            mean_kw = o.mean_kw
-            nz = mean_kw > 0
-            self._ev.append((np.full(int(nz.sum()), k, dtype=np.int64), o.rows[nz], mean_kw[nz],
-                             o.energy_kwh[nz], np.full(int(nz.sum()), o.price_c_per_kwh), p_kw[nz])
-                            + ((o.soc[nz],) if o.soc is not None else ()))
+            self._record_ev_slots(o)
+
+    def _record_ev_slots(self, o: SlotOutcome) -> None:
+        """The slot's rows of ev_slots (its EVs with a non-zero mean power); a row group's worth
+        goes to the stream, where the run has one."""
+        mean_kw = o.mean_kw
+        nz = mean_kw > 0
+        n_rows = int(nz.sum())
+        self._ev.append((np.full(n_rows, o.k, dtype=np.int64), o.rows[nz], mean_kw[nz], o.energy_kwh[nz],
+                         np.full(n_rows, o.price_c_per_kwh), o.p_kw[nz]) + ((o.soc[nz],) if o.soc is not None else ()))
+        self._ev_rows += n_rows
+        if self._ev_stream is not None and self._ev_rows >= self._ev_stream.rows_per_group:
+            self._flush_ev_slots()
 
     def _record_nodes(self, o: SlotOutcome, rent_c: np.ndarray) -> None:
         """The root's load, limit and energy price; each node's load of the slot's mean powers and
@@ -234,7 +246,38 @@ class Recorder:
                                  "max_price_change_c_per_kwh": pd.Series([], dtype=float)})
         return pd.concat(self._iters, ignore_index=True)
 
+    # ------------------------------------------------------- ev_slots, streamed
+    def stream_ev_slots(self, run_dir: Path) -> None:
+        """From now on, the ev_slots rows go to ``run_dir/ev_slots.parquet`` as the run goes
+        (`evsim.streaming.ParquetStream`), fewer than a row group of them held in memory."""
+        if not self.keep_ev_slots:
+            return
+        self._ev_stream = ParquetStream(Path(run_dir) / "ev_slots.parquet")
+        self._flush_ev_slots()  # the rows so far (none before the run), and the frame's columns
+
+    def _flush_ev_slots(self) -> None:
+        if self._ev_stream is None:
+            raise RuntimeError("the ev_slots rows are not streamed (Recorder.stream_ev_slots)")
+        self._ev_stream.write(self.ev_slots_frame())
+        self._ev, self._ev_rows = [], 0
+
+    def ev_slots_to_disk(self, *, final: bool) -> Path | None:
+        """A streamed run's ev_slots rows so far on disk: where they can be read from
+        (`evsim.streaming.read_frame`), ``final``: in ``ev_slots.parquet``, the stream ended; else in
+        closed parts (a checkpoint). None when the rows are not streamed (`ev_slots_frame` has them)."""
+        stream = self._ev_stream
+        if stream is None:
+            return None
+        if not stream.finished:
+            self._flush_ev_slots()
+            if final:
+                stream.finish()
+            else:
+                stream.close_part()
+        return stream.path
+
     def ev_slots_frame(self) -> pd.DataFrame:
+        """The ev_slots rows held in memory (all of them when they are not streamed)."""
         battery = self.sc.battery is not None
         if not self._ev:
             cols = {"slot": np.int64, "ev_id": np.int64, "p_kw": float, "energy_kwh": float, "price_c_per_kwh": float,

@@ -27,11 +27,13 @@ import socket
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
+import pyarrow.parquet as pq
 
 from evsim.errors import EvsimError
+from evsim.streaming import parts_dir, read_frame
 
 __all__ = [
     "FRAMES",
@@ -227,14 +229,45 @@ def summary_line(s: dict) -> str:
             f"slots not converged {s['slots_not_converged']}")
 
 
+class _OnDisk:
+    """A frame field that may hold the path of its parquet file instead (`evsim.streaming.read_frame`
+    reads it, on first access): a streamed or loaded frame stays on disk until it is asked for."""
+
+    def __set_name__(self, owner, name):
+        self.name = "_" + name
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            raise AttributeError(self.name)  # (a dataclass field without a default)
+        value = getattr(obj, self.name)
+        if isinstance(value, Path):
+            value = read_frame(value)
+            setattr(obj, self.name, value)
+        return value
+
+    def __set__(self, obj, value):
+        setattr(obj, self.name, value)
+
+
+def _rows(frame: pd.DataFrame | Path) -> int:
+    """A frame's rows, or those of its parquet file (or its stream's closed parts) without reading them."""
+    if not isinstance(frame, Path):
+        return len(frame)
+    files = [frame] if frame.is_file() else sorted(parts_dir(frame).glob("part-*.parquet"))
+    return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+
+
 @dataclass
 class Results:
-    """The frames and summary of one run."""
+    """The frames and summary of one run (``ev_slots``: a frame, or the path of its file, read when asked for)."""
 
     slots: pd.DataFrame
     sessions: pd.DataFrame
     iterations: pd.DataFrame
-    ev_slots: pd.DataFrame
+    if TYPE_CHECKING:
+        ev_slots: pd.DataFrame  # (what the attribute reads; the constructor also takes a Path)
+    else:
+        ev_slots: pd.DataFrame = _OnDisk()
     timings: pd.DataFrame
     summary: dict
     nodes: pd.DataFrame = field(default_factory=pd.DataFrame)
@@ -242,17 +275,25 @@ class Results:
     figures: list[Path] = field(default_factory=list)
 
     def __repr__(self) -> str:
-        frames = ", ".join(f"{name} {len(getattr(self, name))}" for name in FRAMES if name != "timings")
+        frames = ", ".join(f"{name} {_rows(self._held(name))}" for name in FRAMES if name != "timings")
         where = f" in {str(self.run_dir)!r}" if self.run_dir is not None else ""
         head = summary_line(self.summary) if {"mechanism", "peak_load_kw"} <= set(self.summary) else "no summary"
         return f"<Results{where}: {head}; rows: {frames}>"
+
+    def _held(self, name: str) -> pd.DataFrame | Path:
+        """A frame as held, not read: ev_slots may be the path of its file."""
+        return self.__dict__.get("_" + name, self.__dict__.get(name))
 
     def write(self, run_dir: Path) -> None:
         """Write every frame, then ``summary.json`` last (each file atomically)."""
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         for name in FRAMES:
-            _atomic_parquet(getattr(self, name), run_dir / f"{name}.parquet")
+            path = run_dir / f"{name}.parquet"
+            held = self._held(name)
+            if isinstance(held, Path) and held.resolve() == path.resolve():
+                continue  # streamed there (a run's `evsim.recorder.Recorder.stream_ev_slots`)
+            _atomic_parquet(getattr(self, name), path)
         text = json.dumps(_json_safe(self.summary), indent=2, sort_keys=True)
         atomic_write_bytes(run_dir / "summary.json", (text + "\n").encode())
         self.run_dir = run_dir
@@ -270,6 +311,7 @@ def load(run_dir: str | Path, *, allow_incomplete: bool = False) -> Results:
     for name in FRAMES:
         p = run_dir / f"{name}.parquet"
         frames[name] = pd.read_parquet(p) if p.exists() else pd.DataFrame()
+    frames["ev_slots"] = run_dir / "ev_slots.parquet"  # read when asked for (or the closed parts of its stream)
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
     figures = sorted((run_dir / "figures").glob("*.png")) if (run_dir / "figures").is_dir() else []
     return Results(summary=summary, run_dir=run_dir, figures=figures, **frames)

@@ -45,6 +45,18 @@ def compose():
     return make
 
 
+def interrupt_clearing_at(monkeypatch, slot: int) -> None:
+    """``lagrangian_mpc``'s clearing of ``slot`` raises KeyboardInterrupt, as Ctrl-C there would."""
+    import evsim.mechanisms.lagrangian_mpc as lm
+    orig = lm.LagrangianMPC.clear
+
+    def interrupt(self, problem):
+        if problem.slot == slot:
+            raise KeyboardInterrupt
+        return orig(self, problem)
+    monkeypatch.setattr(lm.LagrangianMPC, "clear", interrupt)
+
+
 def repo_state():
     """``git status --porcelain`` of the repository (tracked changes and untracked files that are
     not ignored), or None outside a git checkout: a study or sweep must leave it as it found it."""

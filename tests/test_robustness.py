@@ -25,7 +25,7 @@ from evsim.recorder import Recorder
 from evsim.results import IncompleteRunError, load
 from evsim.testing import random_slot_problem
 from evsim.world import World
-from tests.conftest import ROOT, TINY, assert_energy_physical, evsim_cli
+from tests.conftest import ROOT, TINY, assert_energy_physical, evsim_cli, interrupt_clearing_at
 from tests.kkt import check_primal
 from tests.test_world import make_scenario
 
@@ -204,6 +204,8 @@ def test_killed_run_keeps_its_checkpoint_and_is_told_from_a_live_one(tmp_path):
     kept = load(out, allow_incomplete=True)
     n = len(kept.slots)
     assert 0 < n < 96 and kept.summary["incomplete"] == f"checkpoint at slot {n} of 96"
+    # the ev_slots rows streamed up to the checkpoint are kept in the stream's closed parts
+    assert len(kept.ev_slots) > 0 and kept.ev_slots["slot"].max() == n - 1
     # the partial summary counts the sessions that had arrived by then, not the whole day's
     arrived = kept.sessions["arrival_min"] < n * 15
     assert kept.summary["sessions_arrived"] == int(arrived.sum()) < len(kept.sessions)
@@ -224,14 +226,7 @@ def test_result_files_are_readable_like_their_folders(tmp_path):
 
 
 def test_ctrl_c_marks_the_run(compose, tmp_path, monkeypatch):
-    import evsim.mechanisms.lagrangian_mpc as lm
-    orig = lm.LagrangianMPC.clear
-
-    def interrupt(self, problem):
-        if problem.slot == 5:
-            raise KeyboardInterrupt
-        return orig(self, problem)
-    monkeypatch.setattr(lm.LagrangianMPC, "clear", interrupt)
+    interrupt_clearing_at(monkeypatch, 5)
     with pytest.raises(RunInterrupted, match="interrupted at slot 5 of 48"):
         run(compose("output.figures=false"), tmp_path)
     assert (tmp_path / "INCOMPLETE").read_text().strip() == "interrupted at slot 5 of 48 (SIGINT)"
