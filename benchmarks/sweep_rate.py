@@ -3,10 +3,11 @@
 - The sweep: ``python -m evsim --multirun hydra/launcher=joblib seed=range(N)`` on the paper case
   (figures off), from a small launcher (`benchmarks.run.measured`); runs per minute per core =
   N / wall minutes / the launcher's jobs.
-- The start-up a run's process pays before its first slot: importing evsim's app and
-  lagrangian_mpc and loading the compiled root search (numba), less the interpreter's own start
-  (``python -c pass``); medians of repeats. The process ends as ``python -m evsim`` ends
-  (`evsim.__main__.program`: `gc.freeze`, so that its exit does not trace numba's objects).
+- The start-up a run's process pays before its first slot: importing evsim's CLI, app and
+  lagrangian_mpc as ``python -m evsim`` does (`evsim.imports_uncollected`) and loading the compiled
+  root search (numba), less the interpreter's own start (``python -c pass``); medians of repeats.
+  The process ends as ``python -m evsim`` ends (`evsim.__main__.program`: `gc.freeze`, so that
+  its exit does not trace numba's objects).
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ from pathlib import Path
 __all__ = ["start_up", "sweep"]
 
 ROOT = Path(__file__).resolve().parent.parent
-_READY = ("import evsim.app, evsim.mechanisms.lagrangian_mpc; "
-          "from benchmarks.cold_start import load_compiled_search; load_compiled_search(); "
-          "import gc; gc.freeze()")
+# what ``python -m evsim`` imports before its first slot, as it does (`evsim.imports_uncollected`), then numba's code
+_READY = ("import gc, evsim, evsim.__main__\n"
+          "with evsim.imports_uncollected():\n"
+          "    import evsim.app, evsim.mechanisms.lagrangian_mpc\n"
+          "from benchmarks.cold_start import load_compiled_search; load_compiled_search(); gc.freeze()")
 
 
 def start_up(repeats: int = 5) -> dict:

@@ -4,9 +4,12 @@
 the same configs, runs and run directories as ``python -m evsim OVERRIDES``.
 """
 
+import contextlib
+import gc
+
 from evsim._version import __version__
 
-__all__ = ["__version__", "compose", "keep_large_allocations", "limit_blas_threads", "run"]
+__all__ = ["__version__", "compose", "imports_uncollected", "keep_large_allocations", "limit_blas_threads", "run"]
 
 
 def __getattr__(name: str):
@@ -15,6 +18,29 @@ def __getattr__(name: str):
         from evsim import api
         return getattr(api, name)
     raise AttributeError(f"module 'evsim' has no attribute {name!r}")
+
+
+@contextlib.contextmanager
+def imports_uncollected():
+    """The cyclic garbage collector paused while a program imports its modules, and everything they
+    made then moved to its permanent generation (`gc.freeze`), the collector running again after.
+
+    Imports allocate objects that live as long as the process (modules, functions, classes, the
+    registries of pandas and hydra), and the collector, run every 700 allocations, traced them
+    again and again while they were made, and in every full collection after (numba's cached code
+    loads in the run's first slot: one of them). Uncollected, they cost ``python -m evsim`` about a
+    seventh of its start-up with lagrangian_mpc (`benchmarks.sweep_rate`). The order is the one
+    CPython's documentation gives for `gc.freeze`: disable early, freeze, enable. ``python -m evsim``
+    uses it; a library user decides for their process.
+    """
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if collecting:
+            gc.enable()
 
 
 def keep_large_allocations() -> None:

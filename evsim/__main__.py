@@ -2,33 +2,35 @@
 
 from __future__ import annotations
 
-from evsim import keep_large_allocations, limit_blas_threads
+from evsim import imports_uncollected, keep_large_allocations, limit_blas_threads
 
 limit_blas_threads()  # before numpy loads (see there)
 keep_large_allocations()
 
-import contextlib
-import gc
-import os
-import sys
-from pathlib import Path
+with imports_uncollected():  # (and those of a run, in `main`)
+    import contextlib
+    import gc
+    import os
+    import sys
+    from pathlib import Path
 
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
-from omegaconf import DictConfig
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from omegaconf import DictConfig
 
-import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
-from evsim.errors import EXIT_CODES, EvsimError, Terminated, signal_name, sigterm_raises
-from evsim.results import summary_line
+    import evsim.config  # noqa: F401  (registers the schemas and resolvers before Hydra composes)
+    from evsim.errors import EXIT_CODES, EvsimError, Terminated, signal_name, sigterm_raises
+    from evsim.results import summary_line
 
 
 @hydra.main(version_base="1.3", config_path="pkg://evsim.conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    from evsim.app import run, run_study
-    from evsim.errors import ConfigError, DataError, RunDirTaken, RunInterrupted
-    from evsim.results import INCOMPLETE, mark_incomplete, owns_run_dir, release_run_dir
-    from evsim.sweeps import STOP_FILE, record_refused, runs_in_this_process
+    with imports_uncollected():
+        from evsim.app import run, run_study
+        from evsim.errors import ConfigError, DataError, RunDirTaken, RunInterrupted
+        from evsim.results import INCOMPLETE, mark_incomplete, owns_run_dir, release_run_dir
+        from evsim.sweeps import STOP_FILE, record_refused, runs_in_this_process
 
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)

@@ -538,3 +538,26 @@ def test_a_full_disk_at_the_figures_keeps_the_frames(compose, tmp_path, monkeypa
     with pytest.raises(OutputError, match=r"the results are in .*, but its figures could not be written"):
         run(compose(*TINY[:-2], "output.progress=never"), tmp_path)
     assert len(load(tmp_path).slots) == 16
+
+
+def test_the_cli_collects_garbage_again_once_its_modules_are_imported():
+    """`evsim.imports_uncollected` pauses the collector only while the CLI imports its modules:
+    after ``import evsim.__main__`` (as Hydra's launchers import a job's task) it collects again,
+    and a collector its caller had disabled, or an import that fails, leaves it as it was."""
+    code = ("import gc, evsim\n"
+            "frozen = gc.get_freeze_count()\n"
+            "import evsim.__main__\n"
+            "assert gc.isenabled() and gc.get_freeze_count() > frozen, 'the imports stayed uncollected'\n"
+            "gc.disable()\n"
+            "with evsim.imports_uncollected():\n"
+            "    assert not gc.isenabled()\n"
+            "assert not gc.isenabled(), 'a disabled collector was enabled'\n"
+            "gc.enable()\n"
+            "try:\n"
+            "    with evsim.imports_uncollected():\n"
+            "        import evsim_no_such_module\n"
+            "except ImportError:\n"
+            "    pass\n"
+            "assert gc.isenabled(), 'a failed import left the collector paused'\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
