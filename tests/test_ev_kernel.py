@@ -293,12 +293,14 @@ def test_secants_at_the_power_limits_are_the_curves_own_differences(seed):
         assert np.allclose(sec.sens_energy, (f * sec.sens).sum(axis=1))
         assert np.allclose(sec.sens_price, (sec.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
         # in some slots only: the secants there, the derivatives elsewhere, and the sums of those
-        slots = rng.uniform(size=pb.horizon) < 0.5
-        part = fleet.secant_response(r, price, h, slots=slots)
-        assert np.array_equal(part.sens[:, slots], sec.sens[:, slots])
-        assert np.array_equal(part.sens[:, ~slots], r.sens[:, ~slots])
-        assert np.allclose(part.sens_energy, (f * part.sens).sum(axis=1))
-        assert np.allclose(part.sens_price, (part.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
+        # (and the horizon's last slots alone, which the EVs with shorter windows do not reach)
+        tail = np.arange(pb.horizon) >= pb.horizon - max(2, pb.horizon // 4)
+        for slots in (rng.uniform(size=pb.horizon) < 0.5, tail):
+            part = fleet.secant_response(r, price, h, slots=slots)
+            assert np.array_equal(part.sens[:, slots], sec.sens[:, slots])
+            assert np.array_equal(part.sens[:, ~slots], r.sens[:, ~slots])
+            assert np.allclose(part.sens_energy, (f * part.sens).sum(axis=1))
+            assert np.allclose(part.sens_price, (part.sens / np.where(f > 0, f, 1.0)).sum(axis=0))
     assert moved > 0  # some entries at a limit lie within h of their kink
     assert fleet.secant_response(r, price, 0.0) is r
     assert fleet.secant_response(r, price, 1.0, slots=np.zeros(pb.horizon, dtype=bool)) is r

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from evsim.agents.ev_entries import PartialEntries, limit_secants
 from evsim.formulation import unmet_rate
 from evsim.market import SlotProblem
 
@@ -96,8 +97,8 @@ class EvFleet:
         self._nu_min = -self._pi_rate * self._c * self._uw[idx]  # = -pi eta (times the unmet weight)
         # a partial last slot (f < 1): its entry sees the price lambda / f and counts f of its energy
         frac = problem.last_fraction[idx]
-        self._last, self._part = self._win - 1, np.flatnonzero(frac < 1.0)
-        self._f_part = frac[self._part]
+        part = np.flatnonzero(frac < 1.0)
+        self._partials = PartialEntries(part, self._win[part] - 1, frac[part], idx.size, H)
         # outside its window an entry sees an infinite price (`_entry_prices`)
         self._off = np.where(mask, 0.0, np.inf)
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
@@ -110,7 +111,7 @@ class EvFleet:
         # EV's effective prices and its objective (`ev_kernel.values` takes these alone), then
         # those of its root search
         f_row = np.ones(idx.size)
-        f_row[self._part] = self._f_part
+        f_row[part] = frac[part]
         c64 = np.ascontiguousarray
         self._price_args = (
             c64(self._early) if self._early is not None else np.zeros((1, 1)), self._early is not None,
@@ -225,63 +226,56 @@ class EvFleet:
         k = self._idx.size
         if not k or not half_width > 0 or (slots is not None and not np.any(slots)):
             return response
-        pb = self.problem
-        H = pb.horizon
-        cols = np.arange(H) if slots is None else np.flatnonzero(slots)
+        cols = np.arange(self.problem.horizon) if slots is None else np.flatnonzero(slots)
+        evs = np.flatnonzero(self._win > cols[0])  # the active EVs with an entry there (windows are prefixes)
+        ev_ids = self._idx[evs]
         rows = np.asarray(price, dtype=np.float64)
-        rows = rows[self._idx] if rows.ndim == 2 else rows
-        x = self._entry_prices(rows, cols) + response.nu[self._idx][:, None]
-        # an entry at p_max stays there as the price falls and one at p_min as it rises: the
-        # secant needs the curve on one side only, at x + h (p_max) or x - h (p_min)
-        at_max = x <= self._w / self._hi1
-        z = np.where(at_max, x + half_width, x - half_width)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            R = np.clip(np.where(z > 0, self._w / np.where(z > 0, z, 1.0), np.inf), self._lo1, self._hi1)
+        rows = rows[ev_ids] if rows.ndim == 2 else rows
+        x = self._entry_prices(rows, cols, evs) + response.nu[ev_ids][:, None]
         reported = _reported(response.sens)
-        s_k = reported.copy() if self._all else reported[self._idx]  # a copy: the response's own stay as they are
-        derivative = s_k[:, cols]
-        s_k[:, cols] = np.where(derivative > 0, derivative,  # between the limits: the derivative
-                                np.where(at_max, self._hi1 - R, R - self._lo1) / (2.0 * half_width))
-        S_k = self._energy_sens(s_k)
-        if self._all:
-            sens, sens_energy = s_k, S_k
-        else:
-            sens, sens_energy = np.zeros((pb.n_ev, H)), np.zeros(pb.n_ev)
-            sens[self._idx], sens_energy[self._idx] = s_k, S_k
-        groups = self._group_sens(s_k) if self._nodes is not None else None
-        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=self._price_sens(s_k),
-                       sens_price_groups=groups)
+        at = np.ix_(ev_ids, cols)
+        derivative = reported[at]
+        secant = limit_secants(x, derivative, self._w[evs], self._lo1[evs], self._hi1[evs], half_width)
+        sens = reported.copy()  # (the response's own stay as they are)
+        sens[at] = secant
+        # the sums move by the entries that changed alone (those EVs' entries in ``cols``)
+        change = secant - derivative
+        sens_energy = _reported(response.sens_energy).copy()
+        sens_energy[ev_ids] += self._energy_sens(change, cols, evs)
+        sens_price = _reported(response.sens_price).copy()
+        sens_price[cols] += self._price_sens(change, cols=cols, evs=evs)
+        groups = self._group_sens(sens[self._idx]) if self._nodes is not None else None
+        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=sens_price, sens_price_groups=groups)
 
-    def _entry_prices(self, lam: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """``(k, cols.size)`` each active EV's price per curve entry in the slots ``cols``,
-        ``lambda / f - eta v`` (``lam``: one vector, or one row per active EV), infinite outside
-        its window (where the curve is at ``p_min``): the water-filling curve is
-        ``clip(w / (L + nu) - 1, p_min, p_max)``."""
-        L = (lam if lam.ndim == 2 else lam[None, :])[:, cols] + self._off[:, cols]
-        if self._part.size:
-            at = np.full(self.problem.horizon, -1)
-            at[cols] = np.arange(cols.size)
-            j = at[self._last[self._part]]
-            part = j >= 0  # a partial last entry among the slots
-            L[self._part[part], j[part]] /= self._f_part[part]
+    def _entry_prices(self, lam: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
+        """``(evs.size, cols.size)`` the price per curve entry of the active EVs ``evs`` (positions
+        among them) in the slots ``cols``, ``lambda / f - eta v`` (``lam``: one vector, or one row
+        per EV of ``evs``), infinite outside its window (where the curve is at ``p_min``): the
+        water-filling curve is ``clip(w / (L + nu) - 1, p_min, p_max)``."""
+        at = np.ix_(evs, cols)
+        L = (lam if lam.ndim == 2 else lam[None, :])[:, cols] + self._off[at]
+        rows, j, f = self._partials.among(cols, evs)
+        L[rows, j] /= f
         if self._early is not None:
-            L -= self._early[:, cols]
+            L -= self._early[at]
         return L
 
-    def _energy_sens(self, s_k: np.ndarray) -> np.ndarray:
-        """Each active EV's ``sum_tau f_tau s_tau`` (a partial last entry counts f of its energy)."""
+    def _energy_sens(self, s_k: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
+        """Each active EV's ``sum_tau f_tau s_tau`` (a partial last entry counts f of its energy);
+        ``s_k`` over the slots ``cols`` and the active EVs ``evs``, its sums over those."""
         S_k = s_k.sum(axis=1)
-        if self._part.size:
-            S_k[self._part] -= (1.0 - self._f_part) * s_k[self._part, self._last[self._part]]
+        rows, j, f = self._partials.among(cols, evs)
+        S_k[rows] -= (1.0 - f) * s_k[rows, j]
         return S_k
 
-    def _price_sens(self, s_k: np.ndarray, s_sum: np.ndarray | None = None) -> np.ndarray:
+    def _price_sens(self, s_k: np.ndarray, s_sum: np.ndarray | None = None,
+                    cols: np.ndarray | None = None, evs: np.ndarray | None = None) -> np.ndarray:
         """The fleet's ``sum_i s_i / f_i`` per slot (``sens_price``; a partial entry sees lambda / f),
-        from ``s_sum``, the plain sums of ``s_k`` per slot, where the kernel made them."""
+        from ``s_sum``, the plain sums of ``s_k`` per slot, where the kernel made them; ``s_k`` over
+        the slots ``cols`` and the active EVs ``evs`` only (default: all), the sums in those."""
         sens_price = s_k.sum(axis=0) if s_sum is None else s_sum
-        if self._part.size:
-            np.add.at(sens_price, self._last[self._part],
-                      (1.0 / self._f_part - 1.0) * s_k[self._part, self._last[self._part]])
+        rows, j, f = self._partials.among(cols, evs)
+        np.add.at(sens_price, j, (1.0 / f - 1.0) * s_k[rows, j])
         return sens_price
 
     def add_curvature(self, M: np.ndarray, response: FleetResponse) -> np.ndarray:
@@ -323,9 +317,10 @@ class EvFleet:
     def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
         """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
         sf = s_k
-        if self._part.size:
+        rows, j, f = self._partials.among()
+        if rows.size:
             sf = s_k.copy()
-            sf[self._part, self._last[self._part]] /= self._f_part
+            sf[rows, j] /= f
         return self._node_limits().group_sums(sf, rows=self._idx)
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
