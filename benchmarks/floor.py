@@ -3,7 +3,7 @@
 A round of `lagrangian_mpc` is every EV's answer to a price vector (`evsim.agents.ev.EvFleet.respond`,
 with the sensitivities the Newton rule asks for). Its floor: one compiled pass that reads an array
 of the same EVs x slots shape once (the least a round could cost, bound by memory), on the same
-machine, timed the same way.
+machine, timed the same way. The round is timed on numba's threads and on one.
 """
 
 from __future__ import annotations
@@ -34,14 +34,22 @@ def _median_ms(f, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def round_and_floor_ms(problem, repeats: int = 7) -> tuple[float, float]:
+def round_and_floor_ms(problem, repeats: int = 7) -> tuple[float, float, float]:
     """The median time of a round of ``problem``'s EVs at a flat price, warm-started as in the loop
-    (each answer from the last), and of one pass over an EVs x slots array [ms]."""
+    (each answer from the last), on numba's threads and on one of them (the root search spreads
+    fleets of more than `evsim.agents.ev_kernel.CHUNK_EVS` EVs over the threads), and of one
+    pass over an EVs x slots array on one thread [ms]."""
     from evsim.agents.ev import EvFleet
     fleet = EvFleet(problem)
     lam = np.full(problem.horizon, float(np.atleast_1d(problem.prev_price_c_per_kwh)[0]))
     fleet.respond(lam, sensitivities=True)
     rounds = _median_ms(lambda: fleet.respond(lam, sensitivities=True), repeats)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one_thread = _median_ms(lambda: fleet.respond(lam, sensitivities=True), repeats)
+    finally:
+        numba.set_num_threads(threads)
     a = np.random.default_rng(0).random((problem.n_ev, problem.horizon))
     _one_pass(a)
-    return rounds, _median_ms(lambda: _one_pass(a), repeats)
+    return rounds, one_thread, _median_ms(lambda: _one_pass(a), repeats)

@@ -82,11 +82,12 @@ def slot_clearing(sizes, repeats, storage, with_central_max):
                 wc = objective(pb, c.plan)
                 gaps.append(abs(wc - objective(pb, d.plan)) / abs(wc))
         ml = _stats(t_l)
-        round_ms, floor_ms = round_and_floor_ms(bench_problem(0, n, storage))
+        round_ms, round_1_ms, floor_ms = round_and_floor_ms(bench_problem(0, n, storage))
         row = {"case": f"slot clearing, {n} EVs, H=96{', storage' if storage else ''}", "n_ev": n, "storage": storage,
                "lagrangian_ms": ml[0] * 1e3, "lagrangian_ms_min": ml[1] * 1e3, "lagrangian_ms_max": ml[2] * 1e3,
                "rounds": float(np.median(rounds)), "residual_kw": float(np.max(resid)),
-               "round_ms": round_ms, "floor_ms": floor_ms, "round_over_floor": round_ms / floor_ms}
+               "round_ms": round_ms, "round_one_thread_ms": round_1_ms, "floor_ms": floor_ms,
+               "round_over_floor": round_ms / floor_ms}
         if t_c:
             mc = _stats(t_c)
             row.update(centralised_ms=mc[0] * 1e3, centralised_ms_min=mc[1] * 1e3, centralised_ms_max=mc[2] * 1e3,
@@ -322,6 +323,9 @@ def main(argv=None) -> int:
     exponent = float(np.polyfit(x, y, 1)[0]) if len(pts) >= 2 else float("nan")
     print(f"== scaling: lagrangian_mpc time ~ n^{exponent:.2f} ==")
 
+    import numba
+
+    from evsim.agents.ev_kernel import CHUNK_EVS
     by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows + rep_rows + [start, sweep_row]}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
@@ -345,17 +349,20 @@ def main(argv=None) -> int:
           "Timed after the compiled root search was loaded (`benchmarks.cold_start.load_compiled_search`: "
           "numba's start-up, once per process, is in the full runs' wall times).", "",
           "A round: every EV's answer to a price vector (`EvFleet.respond`); its floor: one compiled pass "
-          "over an EVs x slots array of the same shape (`benchmarks.floor`).", "",
-          "| case | lagrangian [ms] | rounds | residual [kW] | round [ms] / floor [ms] | centralised [ms] | ratio "
-          "| welfare gap |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "over an EVs x slots array of the same shape on one thread (`benchmarks.floor`). The root search "
+          f"spreads fleets of more than {CHUNK_EVS} EVs over numba's threads ({numba.get_num_threads()} here): "
+          "the round on one thread beside it, and the scaling.", "",
+          "| case | lagrangian [ms] | rounds | residual [kW] | round [ms] / floor [ms] | round on 1 thread [ms] "
+          "(scaling) | centralised [ms] | ratio | welfare gap |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in slot_rows:
         cen = (f"{r['centralised_ms']:.0f} [{r['centralised_ms_min']:.0f}-{r['centralised_ms_max']:.0f}] | "
                f"{r['ratio']:.1f} | {r['welfare_gap_rel']:.1e}") if "centralised_ms" in r else "- | - | -"
         md.append(f"| {r['case']} | {r['lagrangian_ms']:.1f} "
                   f"[{r['lagrangian_ms_min']:.1f}-{r['lagrangian_ms_max']:.1f}] | "
                   f"{r['rounds']:.0f} | {r['residual_kw']:.1e} | {r['round_ms']:.2f} / {r['floor_ms']:.3f} "
-                  f"({r['round_over_floor']:.0f}x) | {cen} |")
+                  f"({r['round_over_floor']:.1f}x) | {r['round_one_thread_ms']:.2f} "
+                  f"({r['round_one_thread_ms'] / r['round_ms']:.2f}x) | {cen} |")
     md += ["", "## Cold start on the hard families (`python -m benchmarks.cold_start`)", "",
            "Medians over the seeds; warm = the next slot, started from the cold slot's prices. Every case "
            f"converged: {'yes' if cold['all_converged'] else 'NO'}.", "", *table(cold_rows)]

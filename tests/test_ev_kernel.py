@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 from evsim.agents.ev import EvFleet
+from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel
 from evsim.market import objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
@@ -164,21 +165,62 @@ def test_each_free_entry_is_on_its_curve_and_a_short_ev_at_nu_min(seed):
     assert np.allclose(r.nu[short], -pb.pi_c_per_kwh * pb.eta[short] * weight[short])
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_the_fleets_draw_and_price_sensitivity_are_the_sums_of_its_rows(seed):
-    """`FleetResponse.load_kw`, the kernel's sums EV after EV, is numpy's sum of the curves' rows
-    to the last bit, and ``sens_price`` the sum of ``s / f``, with EVs that take no part (nothing
-    to charge) among them, round after round."""
+def _sum_in_chunks(rows: np.ndarray) -> np.ndarray:
+    """The rows' sum in `roots`'s order: numpy's sum of each ``CHUNK_EVS`` rows (row after row),
+    then those sums in order."""
+    total = np.zeros(rows.shape[1])
+    for first in range(0, rows.shape[0], CHUNK_EVS):
+        total = total + rows[first:first + CHUNK_EVS].sum(axis=0)
+    return total
+
+
+@pytest.mark.parametrize("seed,n_ev", [(0, None), (1, None), (2, None), (3, None), (4, 5 * CHUNK_EVS + 17)])
+def test_the_fleets_draw_and_price_sensitivity_are_the_sums_of_its_rows(seed, n_ev):
+    """`FleetResponse.load_kw`, the kernel's sums, is numpy's sum of the active EVs' curves in
+    chunks of ``CHUNK_EVS`` to the last bit, and ``sens_price`` the sum of ``s / f``, with EVs that
+    take no part (nothing to charge) among them, round after round."""
     rng, pb = _problem(seed)
+    if n_ev is not None:
+        pb = random_slot_problem(rng, n_ev, 96, storage=False, partial_fraction=0.3)
     idle = rng.uniform(size=pb.n_ev) < 0.3
     pb = dataclasses.replace(pb, e_kwh=np.where(idle, 0.0, pb.e_kwh), p_min_kw=np.where(idle, 0.0, pb.p_min_kw))
+    active = (pb.e_kwh > 0) & (pb.window > 0)
     f = _shares(pb)
     fleet = EvFleet(pb)
     for _ in range(3):
         r = fleet.respond(rng.uniform(0.0, 300.0, size=pb.horizon), sensitivities=True)
-        assert np.array_equal(r.load_kw, r.p_kw.sum(axis=0))
+        assert np.array_equal(r.load_kw, _sum_in_chunks(r.p_kw[active]))
+        assert np.allclose(r.load_kw, r.p_kw.sum(axis=0), rtol=1e-12, atol=1e-12)
         want = (r.sens / np.where(f > 0, f, 1.0)).sum(axis=0)
         assert np.allclose(r.sens_price, want, rtol=1e-12, atol=0.0)
+
+
+def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
+    """More than one chunk of EVs: the chunks on numba's threads (`roots_parallel`) or one after
+    another give the same answer to the last bit, round after round (no race between chunks)."""
+    import numba
+    rng = np.random.default_rng(7)
+    pb = random_slot_problem(rng, 7 * CHUNK_EVS + 3, 96, storage=False, partial_fraction=0.3, departure_risk=True)
+    prices = [10.0 + rng.normal(0.0, 3.0, 96) for _ in range(3)]
+    threads = numba.get_num_threads()
+    answers = []
+    try:
+        for n_threads in (1, max(threads, 2)):
+            numba.set_num_threads(min(n_threads, numba.config.NUMBA_NUM_THREADS))
+            fleet = EvFleet(pb)
+            answers.append([fleet.respond(lam, sensitivities=True, value=True) for lam in prices])
+    finally:
+        numba.set_num_threads(threads)
+    for one, many in zip(*answers, strict=True):
+        for field in ("p_kw", "u_kwh", "nu", "sens", "load_kw", "sens_price", "sens_energy"):
+            assert np.array_equal(getattr(one, field), getattr(many, field)), field
+        assert one.value == many.value
+    # the kernels themselves, whatever the machine's cores
+    fleet = EvFleet(pb)
+    args = (np.ascontiguousarray(prices[0][None, :]), False, *fleet._price_args, *fleet._search_args,
+            np.full(fleet._price_args[4].size, np.nan), 200, True)  # no restart value: the search's own guess
+    for a, b in zip(roots(*args), roots_parallel(*args), strict=True):
+        assert np.array_equal(a, b)
 
 
 @pytest.mark.parametrize("n,H,storage,limit", [(5, 8, False, "binding"), (60, 96, True, "tight"),

@@ -350,11 +350,22 @@ class EvFleet:
         (``(1 + p)^2 / w`` on free entries, else 0; both 0 outside the windows), each EV's
         ``sum(f s)``, the most passes an EV took, with ``value`` each EV's local objective
         without the unmet energy's term, and the sums of ``p`` and of ``s`` per slot."""
-        from evsim.agents.ev_kernel import roots
+        from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
-        return roots(prices, rows, *self._price_args, *self._search_args,
-                     np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER, bool(value))
+        # more than one chunk of EVs, from the main thread (numba's fallback threading layer
+        # takes one caller at a time): the chunks on numba's threads, the same answer
+        kernel = roots_parallel if start.size > CHUNK_EVS and _spread_over_cores() else roots
+        return kernel(prices, rows, *self._price_args, *self._search_args,
+                      np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER, bool(value))
+
+
+def _spread_over_cores() -> bool:
+    """The root search may run on numba's threads: more than one, and called from the main thread."""
+    import threading
+
+    import numba
+    return numba.get_num_threads() > 1 and threading.current_thread() is threading.main_thread()
 
 
 def _reported(x: np.ndarray | None) -> np.ndarray:

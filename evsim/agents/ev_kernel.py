@@ -1,5 +1,8 @@
 """The EVs' root search and their rank-one curvature, compiled (numba): EV after EV over its own
 window only, in one pass over memory per iteration (`evsim.agents.ev.EvFleet`, the one caller).
+The root search takes the EVs in chunks of ``CHUNK_EVS``, which `roots_parallel` spreads over
+numba's threads (``NUMBA_NUM_THREADS``, every core by default), with the same answer to the
+last bit as `roots`, which runs them one after another.
 
 ``tests/test_ev_kernel.py`` checks it against the model: a scalar root finder per EV, the EVs'
 KKT conditions, the curvature formula. The sums are reassociated (so vectorised): the last bits
@@ -16,10 +19,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["roots", "subtract_rank_one", "values"]
+__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "subtract_rank_one", "values"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
+CHUNK_EVS = 256  # `roots`'s chunks of EVs (their sums' order, and what a core takes at once)
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
@@ -176,27 +180,14 @@ def values(lam, row_prices, early, has_early, win, part_f, w, p):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
-          max_iter, want_value):
-    """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
-    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
-    largest number of passes an EV took, with ``want_value`` each EV's local objective
-    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0),
-    and the sums over the EVs of ``p`` and of ``s`` per slot, added EV after EV (as numpy sums
-    the rows of an array: the same floats)."""
-    k = w.size
-    H = lam.shape[1]
-    p = np.empty((k, H))  # each row written once: its window by `_curve`, the rest 0 here
-    s = np.empty((k, H))
-    p_sum = np.zeros(H)
-    s_sum = np.zeros(H)
-    out_nu = np.empty(k)
-    out_u = np.zeros(k)
-    out_S = np.empty(k)
-    out_v = np.zeros(k)
+def _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor,
+                    start, max_iter, want_value, out):
+    """`roots` for the EVs of one chunk, into the arrays ``out`` (`_outputs`): the chunk's sums added
+    EV after EV into its row of ``chunk_p`` and ``chunk_s``."""
+    out_nu, out_u, p, s, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
+    k, H = w.size, lam.shape[1]
     L = np.empty(H)
-    passes = 0
-    for i in range(k):
+    for i in range(chunk * CHUNK_EVS, min(k, (chunk + 1) * CHUNK_EVS)):
         n_w = win[i]
         wi, c_i, e_i, f_i, lo1_i, hi1_i = w[i], c[i], e[i], part_f[i], lo1[i], hi1[i]
         lam_min, mean = _effective_prices(lam, i, row_prices, early, has_early, n_w, f_i, L)
@@ -214,12 +205,66 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
             p[i, t] = 0.0
             s[i, t] = 0.0
         for t in range(H):
-            p_sum[t] += p[i, t]
-            s_sum[t] += s[i, t]
+            chunk_p[chunk, t] += p[i, t]
+            chunk_s[chunk, t] += s[i, t]
         if want_value:
             out_v[i] = _objective(L, n_w, wi, f_i, p[i])
-        passes = max(passes, it)
+        chunk_passes[chunk] = max(chunk_passes[chunk], it)
+
+
+@numba.njit(cache=True, nogil=True)
+def _outputs(k, H):
+    """`roots`'s arrays for ``k`` EVs over ``H`` slots, and the number of chunks."""
+    n_chunks = (k + CHUNK_EVS - 1) // CHUNK_EVS
+    # p and s: each row written once, its window by `_curve`, the rest 0
+    out = (np.empty(k), np.zeros(k), np.empty((k, H)), np.empty((k, H)), np.empty(k), np.zeros(k),
+           np.zeros((n_chunks, H)), np.zeros((n_chunks, H)), np.zeros(n_chunks, dtype=np.int64))
+    return out, n_chunks
+
+
+@numba.njit(cache=True, nogil=True)
+def _answer(out):
+    """`roots`'s answer from its arrays: the chunks' sums added in order, their most passes."""
+    out_nu, out_u, p, s, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
+    H = p.shape[1]
+    p_sum = np.zeros(H)
+    s_sum = np.zeros(H)
+    for chunk in range(chunk_p.shape[0]):
+        for t in range(H):
+            p_sum[t] += chunk_p[chunk, t]
+            s_sum[t] += chunk_s[chunk, t]
+    passes = chunk_passes.max() if chunk_passes.size else 0
     return out_nu, out_u, p, s, out_S, passes, out_v, p_sum, s_sum
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
+          max_iter, want_value):
+    """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
+    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
+    largest number of passes an EV took, with ``want_value`` each EV's local objective
+    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0),
+    and the sums over the EVs of ``p`` and of ``s`` per slot.
+
+    The EVs go in chunks of ``CHUNK_EVS``, each chunk's sums added EV after EV and then the
+    chunks' in order: the same floats whether the chunks run one after another (here) or on the
+    cores at once (`roots_parallel`)."""
+    out, n_chunks = _outputs(w.size, lam.shape[1])
+    for chunk in range(n_chunks):
+        _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo,
+                        e_floor, start, max_iter, want_value, out)
+    return _answer(out)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
+def roots_parallel(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
+                   max_iter, want_value):
+    """`roots` with its chunks spread over numba's threads (``NUMBA_NUM_THREADS``): the same answer."""
+    out, n_chunks = _outputs(w.size, lam.shape[1])
+    for chunk in numba.prange(n_chunks):
+        _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo,
+                        e_floor, start, max_iter, want_value, out)
+    return _answer(out)
 
 
 @numba.njit(cache=True, nogil=True)
