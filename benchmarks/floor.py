@@ -37,7 +37,7 @@ def _median_ms(f, repeats: int) -> float:
 def round_and_floor_ms(problem, repeats: int = 7) -> tuple[float, float, float]:
     """The median time of a round of ``problem``'s EVs at a flat price, warm-started as in the loop
     (each answer from the last), on numba's threads and on one of them (the root search spreads
-    fleets of more than `evsim.agents.ev_kernel.CHUNK_EVS` EVs over the threads), and of one
+    fleets of ``evsim.agents.ev._PARALLEL_EVS`` EVs or more over the threads), and of one
     pass over an EVs x slots array on one thread [ms]."""
     from evsim.agents.ev import EvFleet
     fleet = EvFleet(problem)

@@ -325,7 +325,7 @@ def main(argv=None) -> int:
 
     import numba
 
-    from evsim.agents.ev_kernel import CHUNK_EVS
+    from evsim.agents.ev import _PARALLEL_EVS as PARALLEL_EVS
     by_case = {r["case"]: r for r in slot_rows + run_rows + gym_rows + rep_rows + [start, sweep_row]}
     by_case["paper rounds"] = {"rounds": rounds}
     by_case["cold"] = cold
@@ -350,7 +350,7 @@ def main(argv=None) -> int:
           "numba's start-up, once per process, is in the full runs' wall times).", "",
           "A round: every EV's answer to a price vector (`EvFleet.respond`); its floor: one compiled pass "
           "over an EVs x slots array of the same shape on one thread (`benchmarks.floor`). The root search "
-          f"spreads fleets of more than {CHUNK_EVS} EVs over numba's threads ({numba.get_num_threads()} here): "
+          f"spreads fleets of {PARALLEL_EVS:,} EVs or more over numba's threads ({numba.get_num_threads()} here): "
           "the round on one thread beside it, and the scaling.", "",
           "| case | lagrangian [ms] | rounds | residual [kW] | round [ms] / floor [ms] | round on 1 thread [ms] "
           "(scaling) | centralised [ms] | ratio | welfare gap |",

@@ -196,11 +196,14 @@ def test_the_fleets_draw_and_price_sensitivity_are_the_sums_of_its_rows(seed, n_
 
 
 def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
-    """More than one chunk of EVs: the chunks on numba's threads (`roots_parallel`) or one after
-    another give the same answer to the last bit, round after round (no race between chunks)."""
+    """A fleet large enough for numba's threads: the chunks on the threads (`roots_parallel`) or one
+    after another give the same answer to the last bit, round after round (no race between chunks)."""
     import numba
+
+    from evsim.agents.ev import _PARALLEL_EVS
     rng = np.random.default_rng(7)
-    pb = random_slot_problem(rng, 7 * CHUNK_EVS + 3, 96, storage=False, partial_fraction=0.3, departure_risk=True)
+    pb = random_slot_problem(rng, _PARALLEL_EVS + 600, 96, storage=False, partial_fraction=0.3, departure_risk=True)
+    assert np.sum((pb.e_kwh > 0) & (pb.window > 0)) >= _PARALLEL_EVS  # enough active EVs for the threads
     prices = [10.0 + rng.normal(0.0, 3.0, 96) for _ in range(3)]
     threads = numba.get_num_threads()
     answers = []
@@ -354,7 +357,8 @@ import numpy as np
 from evsim.agents.ev import EvFleet
 from evsim.testing import random_slot_problem
 rng = np.random.default_rng(3)
-fleet = EvFleet(random_slot_problem(rng, 500, 96, storage=False, partial_fraction=0.3, departure_risk=True))
+# enough EVs for numba's threads (`evsim.agents.ev._PARALLEL_EVS`): both kernels compiled or loaded
+fleet = EvFleet(random_slot_problem(rng, 5000, 96, storage=False, partial_fraction=0.3, departure_risk=True))
 answers = []
 for _ in range(4):
     r = fleet.respond(10.0 + rng.normal(0.0, 3.0, 96), sensitivities=True, value=True)

@@ -45,6 +45,10 @@ if TYPE_CHECKING:
 __all__ = ["EvFleet", "FleetResponse", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
+# the root search goes on numba's threads from this many active EVs (16 chunks of
+# `evsim.agents.ev_kernel.CHUNK_EVS`): on the 2-core VM two threads took a round 1.6-1.7x as fast
+# at 10,000 and 100,000 EVs, 1.3x at 3,000, and at 1,000 now faster, now slower (0.7-1.7x)
+_PARALLEL_EVS = 4096
 NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
 
 
@@ -350,12 +354,12 @@ class EvFleet:
         (``(1 + p)^2 / w`` on free entries, else 0; both 0 outside the windows), each EV's
         ``sum(f s)``, the most passes an EV took, with ``value`` each EV's local objective
         without the unmet energy's term, and the sums of ``p`` and of ``s`` per slot."""
-        from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel
+        from evsim.agents.ev_kernel import roots, roots_parallel
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
-        # more than one chunk of EVs, from the main thread (numba's fallback threading layer
-        # takes one caller at a time): the chunks on numba's threads, the same answer
-        kernel = roots_parallel if start.size > CHUNK_EVS and _spread_over_cores() else roots
+        # from _PARALLEL_EVS on, from the main thread (numba's fallback threading layer takes one
+        # caller at a time): the chunks on numba's threads, the same answer
+        kernel = roots_parallel if start.size >= _PARALLEL_EVS and _spread_over_cores() else roots
         return kernel(prices, rows, *self._price_args, *self._search_args,
                       np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER, bool(value))
 
