@@ -46,7 +46,7 @@ __all__ = ["EvFleet", "FleetResponse", "fleet_best_response"]
 
 _MAX_ROOT_ITER = 200
 # the root search goes on numba's threads from this many active EVs (16 chunks of
-# `evsim.agents.ev_kernel.CHUNK_EVS`): on the 2-core VM two threads took a round 1.6-1.7x as fast
+# `evsim.agents.ev_kernel.CHUNK_EVS`): on the 2-core VM two threads took a round 1.5-1.8x as fast
 # at 10,000 and 100,000 EVs, 1.3x at 3,000, and at 1,000 now faster, now slower (0.7-1.7x)
 _PARALLEL_EVS = 4096
 NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
