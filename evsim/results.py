@@ -307,11 +307,12 @@ def load(run_dir: str | Path, *, allow_incomplete: bool = False) -> Results:
     if not allow_incomplete and not is_complete(run_dir):
         why = (run_dir / INCOMPLETE).read_text().strip() if (run_dir / INCOMPLETE).exists() else "no summary.json"
         raise IncompleteRunError(f"{run_dir} is an incomplete run ({why})")
-    frames = {}
+    # ev_slots read when asked for (or the closed parts of its stream), the others now
+    frames: dict[str, pd.DataFrame | Path] = {"ev_slots": run_dir / "ev_slots.parquet"}
     for name in FRAMES:
         p = run_dir / f"{name}.parquet"
-        frames[name] = pd.read_parquet(p) if p.exists() else pd.DataFrame()
-    frames["ev_slots"] = run_dir / "ev_slots.parquet"  # read when asked for (or the closed parts of its stream)
+        if name not in frames:
+            frames[name] = pd.read_parquet(p) if p.exists() else pd.DataFrame()
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
     figures = sorted((run_dir / "figures").glob("*.png")) if (run_dir / "figures").is_dir() else []
     return Results(summary=summary, run_dir=run_dir, figures=figures, **frames)

@@ -1,5 +1,7 @@
 """ev_slots streamed to the run directory in row groups as the run goes (`evsim.streaming`)."""
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
@@ -116,10 +118,19 @@ def test_an_interrupted_run_keeps_its_streamed_rows(compose, tmp_path, monkeypat
     assert not list((tmp_path / "cut").rglob("*.open"))
 
 
-def test_results_read_the_ev_slots_when_asked_for(compose, tmp_path):
-    """`load` leaves ev_slots on disk until it is asked for; its repr counts the rows without reading them."""
+def test_results_read_the_ev_slots_when_asked_for(compose, tmp_path, monkeypatch):
+    """`load` leaves ev_slots on disk until it is asked for (it reads the other frames' files alone);
+    its repr counts the rows without reading them."""
     run(compose(*TINY), tmp_path / "r")
+    read, read_parquet = [], pd.read_parquet
+
+    def reading(path, *args, **kwargs):
+        read.append(Path(path).name)
+        return read_parquet(path, *args, **kwargs)
+
+    monkeypatch.setattr(pd, "read_parquet", reading)
     res = load(tmp_path / "r")
+    assert "ev_slots.parquet" not in read and "slots.parquet" in read
     assert "_ev_slots" in vars(res) and not isinstance(vars(res)["_ev_slots"], pd.DataFrame)
     rows = pq.ParquetFile(tmp_path / "r" / "ev_slots.parquet").metadata.num_rows
     assert f"ev_slots {rows}" in repr(res) and not isinstance(vars(res)["_ev_slots"], pd.DataFrame)

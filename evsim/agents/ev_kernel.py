@@ -259,7 +259,9 @@ def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol
 @numba.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
 def roots_parallel(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
                    max_iter, want_value):
-    """`roots` with its chunks spread over numba's threads (``NUMBA_NUM_THREADS``): the same answer."""
+    """`roots` with its chunks spread over numba's threads (``NUMBA_NUM_THREADS``): the same answer.
+    (A function of its own, not `roots` compiled a second time: numba's cache names its entries
+    after the function, and the two compilations would share one.)"""
     out, n_chunks = _outputs(w.size, lam.shape[1])
     for chunk in numba.prange(n_chunks):
         _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo,
