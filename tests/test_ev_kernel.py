@@ -95,7 +95,17 @@ def _check_against_the_model(pb, price: np.ndarray, r) -> None:
     moves = free.any(axis=1) & (u == 0)
     assert np.all(np.abs(r.nu - nu)[moves] <= 1e-7 * np.maximum(1.0, np.abs(nu[moves])))
     f = _shares(pb)
-    assert np.allclose(r.sens[free], ((1.0 + r.p_kw) ** 2 / pb.w[:, None])[free], rtol=1e-12)
+    # the sensitivities: w / (lambda / f - eta v + nu)^2 at the reference's nu on the free entries,
+    # 0 on those clearly at a power limit and outside the windows
+    early = pb.early_value_c_per_kwh if pb.early_value_c_per_kwh is not None else np.zeros_like(f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = price / np.where(f > 0, f, 1.0) - pb.eta[:, None] * early + nu[:, None]
+        unclipped = np.where(q > 0, pb.w[:, None] / q, np.inf)
+    s_ref = np.where(free, unclipped ** 2 / pb.w[:, None], 0.0)
+    assert np.allclose(r.sens[free & moves[:, None]], s_ref[free & moves[:, None]], rtol=1e-6)
+    lo1, hi1 = 1.0 + pb.p_min_kw[:, None], 1.0 + pb.p_max_kw[:, None]
+    at_limit = pb.mask & ((unclipped < lo1 - 1e-6) | (unclipped > hi1 + 1e-6))
+    assert np.all(r.sens[at_limit] == 0.0)
     assert np.all(r.sens[~pb.mask] == 0.0)
     assert np.allclose(r.sens_energy, (f * r.sens).sum(axis=1), rtol=1e-12, atol=1e-15)
     assert np.allclose(r.sens_price, (r.sens / np.where(f > 0, f, 1.0)).sum(axis=0), rtol=1e-12, atol=1e-15)
@@ -253,7 +263,8 @@ def _curvature(r, f: np.ndarray, rows: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("seed", range(8))
 def test_curvature_is_the_formula(seed):
     """`EvFleet.add_curvature` adds the formula's matrix (`_curvature`) onto one that is not
-    symmetric (as the DSO's Jacobian with storage need not be exactly)."""
+    symmetric (as the DSO's Jacobian with storage need not be exactly), whether the sensitivities
+    are made from the curves or given as rows."""
     rng, pb = _problem(seed)
     lam = rng.uniform(0.0, 300.0, size=pb.horizon)
     base = rng.normal(size=(pb.horizon, pb.horizon))
@@ -262,6 +273,8 @@ def test_curvature_is_the_formula(seed):
     got = fleet.add_curvature(base.copy(), r)
     want = base + _curvature(r, _shares(pb), np.arange(pb.n_ev))
     assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+    # from rows of the response's own (as `EvFleet.secant_response` leaves them), not its curves
+    assert np.array_equal(fleet.add_curvature(base.copy(), dataclasses.replace(r, sens_rows=r.sens)), got)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -18,9 +18,10 @@ inside a shrinking bracket (regula falsi where Newton would leave it) until the 
 to ``energy_tol_kwh`` or the bracket collapses to machine precision.
 
 `EvFleet` holds one slot's fleet and answers price vectors round after round; it remembers each
-EV's multiplier and price sensitivity, so that the next round's root search starts from the
-first-order prediction ``nu - s.(lambda_new - lambda) / sum(s)`` (exact while no curve entry
-crosses a power limit): one or two passes over the curves per round near the equilibrium.
+EV's multiplier, so that the next round's root search starts from it less the mean price change
+over the EV's window (exact for an EV whose free entries are equally sensitive): near the
+equilibrium at most two passes over an EV's curve per round. A round writes the curves alone: their
+sensitivities are made from them where the price rule asks (`FleetResponse.sens`).
 
 The root search (and the EVs' rank-one curvature, `EvFleet.add_curvature`) is compiled
 (`evsim.agents.ev_kernel`, numba): EV after EV over its own window only, one pass over memory per
@@ -30,12 +31,13 @@ set-up, then the cached code: about 0.3 s on a quiet 2-core machine, more on a l
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evsim.agents.ev_entries import PartialEntries, limit_secants
+from evsim.agents.fleet_response import FleetResponse
 from evsim.formulation import unmet_rate
 from evsim.market import SlotProblem
 
@@ -50,21 +52,6 @@ _MAX_ROOT_ITER = 200
 # at 10,000 and 100,000 EVs, 1.3x at 3,000, and at 1,000 now faster, now slower (0.7-1.7x)
 _PARALLEL_EVS = 4096
 NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class FleetResponse:
-    p_kw: np.ndarray  # (n, H) curves, 0 outside each window
-    load_kw: np.ndarray  # (H,) the fleet's draw, sum_i p_i (as p_kw.sum(axis=0))
-    u_kwh: np.ndarray  # (n,) unmet energy
-    nu: np.ndarray  # (n,) energy multipliers (+inf for EVs with nothing to charge)
-    value: float  # sum of the EVs' local objectives at their optimum (nan when not asked for)
-    root_iterations: int  # the most passes of the root search an EV took (the output pass excluded)
-    sens: np.ndarray | None = None  # (n, H) (1 + p)^2 / w = -dp/d(lambda / f) at fixed nu, free entries, else 0
-    binding: np.ndarray | None = None  # (n,) energy constraint met exactly (nu free, not at nu_min)
-    sens_price: np.ndarray | None = None  # (H,) sum_i -dp_i/dlambda at fixed nu: sum_i sens_i / f_i
-    sens_energy: np.ndarray | None = None  # (n,) sum_tau f_tau sens_tau (the rank-one term's norm)
-    sens_price_groups: np.ndarray | None = None  # (G, H) sens_price per group of the problem's nodes
 
 
 class EvFleet:
@@ -109,7 +96,7 @@ class EvFleet:
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         # the last answer, for the next warm start
         self._nu: np.ndarray | None = None
-        self._lam = self._s = self._S = np.zeros(0)
+        self._lam = np.zeros(0)
         self._short = np.zeros(0, dtype=bool)  # who fell short in the last answer
         # the kernel's per-EV constants, as contiguous arrays of fixed types: those that make each
         # EV's effective prices and its objective (`ev_kernel.values` takes these alone), then
@@ -125,6 +112,9 @@ class EvFleet:
             c64(self._e, dtype=np.float64), c64(self._tol), c64(self._nu_min, dtype=np.float64),
             c64(self._e_floor, dtype=np.float64))
         self._all_win = c64(window, dtype=np.int64)
+        # every EV's w, 1 + p_min, 1 + p_max: a response's sensitivities are made from its curves
+        self._curve_limits = (c64(problem.w, dtype=np.float64), c64(1.0 + problem.p_min_kw, dtype=np.float64),
+                              c64(1.0 + problem.p_max_kw, dtype=np.float64))
         self._nodes = problem.nodes if problem.has_nodes else None  # the node limits, if any
         # each EV's group for the curvature kernel: all 0 (the station), or the node limits'
         # (a writable int64 copy of their read-only array: numba compiles read-only ones apart)
@@ -139,8 +129,9 @@ class EvFleet:
         return self._w[:, 0] / (self._e / (self._c * win) + 1.0) - _window_mean(lam, win)
 
     def _start(self, lam, nu0, lam0):
-        """Initial multipliers: the caller's (shifted by the window's mean price change), the
-        last answer's first-order prediction, or a guess with every entry free."""
+        """Initial multipliers: the caller's or the last answer's, less the window's mean price
+        change since (the exact move of an EV whose free entries are equally sensitive), or a
+        guess with every entry free; an EV short in the last answer at ``nu_min``."""
         win = self._win
         if nu0 is not None:
             start = np.asarray(nu0, dtype=np.float64)[self._idx]
@@ -149,15 +140,7 @@ class EvFleet:
             return np.where(np.isfinite(start), start, np.nan)
         if self._nu is None:
             return self._free_guess(lam)
-        d = lam - self._lam
-        S = self._S
-        moved = (self._s @ d) if d.ndim == 1 else np.einsum("ij,ij->i", self._s, d)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            start = self._nu - moved / S
-        flat = np.flatnonzero(~(S > 0))  # no free entry: the window's mean price change
-        if flat.size:
-            start[flat] = self._nu[flat] - _window_mean(d if d.ndim == 1 else d[flat], win[flat])
-        return np.where(self._short, self._nu_min, start)
+        return np.where(self._short, self._nu_min, self._nu - _window_mean(lam - self._lam, win))
 
     # -- one answer ----------------------------------------------------------------------------
     def respond(self, lam: np.ndarray, *, sensitivities: bool = False, value: bool = False,
@@ -183,36 +166,37 @@ class EvFleet:
         price = lam if row_price is None else lam[None, :] + np.asarray(row_price, dtype=np.float64)[self._idx]
         if k:
             start = self._start(price, nu0, lam0)
-            nu_k, u_k, p_k, s_k, S_k, passes, v_k, load_k, s_sum = self._roots(price, start, value)
+            nu_k, u_k, p_k, S_k, passes, v_k, load_k, sens_price = self._roots(price, start, value)
             short = u_k > 0
-            self._nu, self._lam, self._s, self._S, self._short = nu_k, price, s_k, S_k, short
-        sens: np.ndarray | None = None
+            self._nu, self._lam, self._short = nu_k, price, short
         binding: np.ndarray | None = None
-        sens_price: np.ndarray | None = None
         sens_energy: np.ndarray | None = None
-        groups: np.ndarray | None = None
-        if sensitivities:
-            sens_price = self._price_sens(s_k, s_sum) if k else np.zeros(H)
-            if self._nodes is not None:  # the same sums per group of the nodes' EVs
-                groups = self._group_sens(s_k) if k else np.zeros((self._nodes.coeff.shape[1], H))
         if k and self._all:  # every EV takes part: the answer is the search's own arrays
             p, nu, u = p_k, nu_k, u_k
             if sensitivities:
-                sens, binding, sens_energy = s_k, ~short, S_k
+                binding, sens_energy = ~short, S_k
         else:
             p, nu, u = np.zeros((n, H)), np.full(n, np.inf), self._u_idle.copy()
             if k:
                 p[self._idx], nu[self._idx], u[self._idx] = p_k, nu_k, u_k
             if sensitivities:
-                sens, binding, sens_energy = np.zeros((n, H)), np.zeros(n, dtype=bool), np.zeros(n)
+                binding, sens_energy = np.zeros(n, dtype=bool), np.zeros(n)
                 if k:
-                    sens[self._idx], binding[self._idx], sens_energy[self._idx] = s_k, ~short, S_k
+                    binding[self._idx], sens_energy[self._idx] = ~short, S_k
+        if not sensitivities:
+            sens_price = None
+        elif not k:
+            sens_price = np.zeros(H)
         val = float("nan")
         if value:  # the kernel's sums, plus the unmet energy's term
             val = (float(v_k.sum()) if k else 0.0) - self._pi_rate * float(np.sum(self._uw * u))
-        return FleetResponse(p_kw=p, load_kw=load_k if k else np.zeros(H), u_kwh=u, nu=nu, value=val,
-                             root_iterations=passes, sens=sens, binding=binding,
-                             sens_price=sens_price, sens_energy=sens_energy, sens_price_groups=groups)
+        response = FleetResponse(p_kw=p, load_kw=load_k if k else np.zeros(H), u_kwh=u, nu=nu, value=val,
+                                 root_iterations=passes, binding=binding, sens_price=sens_price,
+                                 sens_energy=sens_energy, curve_limits=self._curve_limits if sensitivities else None)
+        if sensitivities and self._nodes is not None:  # the same sums per group of the nodes' EVs
+            groups = self._group_sens(_reported(response.sens)) if k else np.zeros((self._nodes.coeff.shape[1], H))
+            response = replace(response, sens_price_groups=groups)
+        return response
 
     def secant_response(self, response: FleetResponse, price: np.ndarray, half_width: float,
                         slots: np.ndarray | None = None) -> FleetResponse:
@@ -236,11 +220,12 @@ class EvFleet:
         rows = np.asarray(price, dtype=np.float64)
         rows = rows[ev_ids] if rows.ndim == 2 else rows
         x = self._entry_prices(rows, cols, evs) + response.nu[ev_ids][:, None]
-        reported = _reported(response.sens)
+        sens = _reported(response.sens)
+        if response.sens_rows is not None:  # (the response's own stay as they are)
+            sens = sens.copy()
         at = np.ix_(ev_ids, cols)
-        derivative = reported[at]
+        derivative = sens[at]
         secant = limit_secants(x, derivative, self._w[evs], self._lo1[evs], self._hi1[evs], half_width)
-        sens = reported.copy()  # (the response's own stay as they are)
         sens[at] = secant
         # the sums move by the entries that changed alone (those EVs' entries in ``cols``)
         change = secant - derivative
@@ -248,8 +233,9 @@ class EvFleet:
         sens_energy[ev_ids] += self._energy_sens(change, cols, evs)
         sens_price = _reported(response.sens_price).copy()
         sens_price[cols] += self._price_sens(change, cols=cols, evs=evs)
-        groups = self._group_sens(sens[self._idx]) if self._nodes is not None else None
-        return replace(response, sens=sens, sens_energy=sens_energy, sens_price=sens_price, sens_price_groups=groups)
+        groups = self._group_sens(sens) if self._nodes is not None else None
+        return replace(response, sens_rows=sens, sens_energy=sens_energy, sens_price=sens_price,
+                       sens_price_groups=groups)
 
     def _entry_prices(self, lam: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
         """``(evs.size, cols.size)`` the price per curve entry of the active EVs ``evs`` (positions
@@ -272,12 +258,10 @@ class EvFleet:
         S_k[rows] -= (1.0 - f) * s_k[rows, j]
         return S_k
 
-    def _price_sens(self, s_k: np.ndarray, s_sum: np.ndarray | None = None,
-                    cols: np.ndarray | None = None, evs: np.ndarray | None = None) -> np.ndarray:
-        """The fleet's ``sum_i s_i / f_i`` per slot (``sens_price``; a partial entry sees lambda / f),
-        from ``s_sum``, the plain sums of ``s_k`` per slot, where the kernel made them; ``s_k`` over
-        the slots ``cols`` and the active EVs ``evs`` only (default: all), the sums in those."""
-        sens_price = s_k.sum(axis=0) if s_sum is None else s_sum
+    def _price_sens(self, s_k: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
+        """The ``sum_i s_i / f_i`` per slot (as ``sens_price``; a partial entry sees lambda / f) of
+        ``s_k``, over the slots ``cols`` and the active EVs ``evs``."""
+        sens_price = s_k.sum(axis=0)
         rows, j, f = self._partials.among(cols, evs)
         np.add.at(sens_price, j, (1.0 / f - 1.0) * s_k[rows, j])
         return sens_price
@@ -310,7 +294,10 @@ class EvFleet:
         S = _reported(response.sens_energy)
         weight = np.where(binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
         part = np.zeros_like(J)  # over each window only
-        subtract_rank_one(part, _reported(response.sens), weight, self._all_win, self._kernel_groups[group is not None])
+        own = response.sens_rows  # else the kernel makes each row's sensitivities from its curve
+        rows = np.ascontiguousarray(response.p_kw if own is None else own, dtype=np.float64)
+        subtract_rank_one(part, rows, own is None, *self._curve_limits, weight, self._all_win,
+                          self._kernel_groups[group is not None])
         J += part
 
     def _node_limits(self) -> NodeLimits:
@@ -318,13 +305,12 @@ class EvFleet:
             raise ValueError("the fleet's problem has no node limits: its answers have no node groups")
         return self._nodes
 
-    def _group_sens(self, s_k: np.ndarray) -> np.ndarray:
-        """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``)."""
-        sf = s_k
+    def _group_sens(self, sens: np.ndarray) -> np.ndarray:
+        """``(G, H)`` per group of the nodes' EVs, ``sum_i s_i / f_i`` (as ``sens_price``) of the
+        sensitivities ``sens`` (a row per EV of the problem)."""
+        sf = sens[self._idx]  # (a copy)
         rows, j, f = self._partials.among()
-        if rows.size:
-            sf = s_k.copy()
-            sf[rows, j] /= f
+        sf[rows, j] /= f
         return self._node_limits().group_sums(sf, rows=self._idx)
 
     def value(self, lam: np.ndarray, p: np.ndarray, u: np.ndarray) -> float:
@@ -350,10 +336,10 @@ class EvFleet:
         is a regula-falsi step with the Illinois modification, one below ``lo`` tries ``nu_min``
         (the EV may be short). An EV is done when its energy is met to its tolerance, when
         ``E(nu_min) <= e`` (short: ``u = e - E(nu_min)``) or when its bracket has collapsed to
-        machine precision. Returns ``nu``, ``u``, the curves ``p`` and sensitivities ``s``
-        (``(1 + p)^2 / w`` on free entries, else 0; both 0 outside the windows), each EV's
-        ``sum(f s)``, the most passes an EV took, with ``value`` each EV's local objective
-        without the unmet energy's term, and the sums of ``p`` and of ``s`` per slot."""
+        machine precision. Returns ``nu``, ``u``, the curves ``p`` (0 outside the windows), each
+        EV's ``sum(f s)`` over its sensitivities ``s`` (``(1 + p)^2 / w`` on free entries, else 0),
+        the most passes an EV took, with ``value`` each EV's local objective without the unmet
+        energy's term, and the sums of ``p`` and of ``s / f`` per slot (``sens_price``)."""
         from evsim.agents.ev_kernel import roots, roots_parallel
         rows = lam.ndim == 2
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)

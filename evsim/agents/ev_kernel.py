@@ -19,11 +19,18 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "subtract_rank_one", "values"]
+__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "sensitivities", "subtract_rank_one", "values"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
 CHUNK_EVS = 256  # `roots`'s chunks of EVs (their sums' order, and what a core takes at once)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _free(x, lo1, hi1):
+    """An entry at ``x = 1 + p`` (unclipped) is free: strictly between its power limits (one exactly
+    at a limit is at it, so that `sensitivities` tells it from the curve alone)."""
+    return (x > lo1) & (x < hi1)
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True, fastmath={"reassoc"})
@@ -43,7 +50,7 @@ def _sums(L, n_w, nu, w, lo1, hi1):
         r = w / max(L[t] + nu, _TINY)
         rc = min(max(r, lo1), hi1)
         F += rc
-        free = rc == r
+        free = _free(r, lo1, hi1)
         Ff += r if free else 0.0
         R2 += r * r if free else 0.0
     return F, Ff, R2
@@ -94,7 +101,7 @@ def _energy_error(L, n_w, nu, wi, lo1_i, hi1_i, g1, c_i, e_i):
         r = wi / max(L[n_w - 1] + nu, _TINY)
         rc = min(max(r, lo1_i), hi1_i)
         F -= g1 * (rc - 1.0)
-        if rc == r:
+        if _free(r, lo1_i, hi1_i):
             Ff -= g1 * r
             R2 -= g1 * r * r
     return c_i * (F - n_w) - e_i, Ff, R2
@@ -144,14 +151,49 @@ def _root(L, n_w, wi, c_i, e_i, g1, lo1_i, hi1_i, tol_i, lo, hi, nu, guess, f_hi
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _curve(L, n_w, nu, wi, lo1_i, hi1_i, p, s, i):
-    """EV ``i``'s curve and sensitivities at ``nu`` into its rows of ``p`` and ``s`` (indexed, not
-    through row views: a view per EV and round costs its reference counting)."""
+def _curve(L, n_w, nu, wi, f_i, lo1_i, hi1_i, p, i, sum_p, sum_s):
+    """EV ``i``'s curve at ``nu`` into its row of ``p`` (indexed, not through a row view: a view per
+    EV and round costs its reference counting; 0 beyond the window), its entries added to
+    ``sum_p`` and their sensitivities to ``sum_s``: ``(1 + p)^2 / w`` on free entries, else 0, a
+    partial last entry's (which sees ``lambda / f``) divided by ``f``."""
     for t in range(n_w):
         r = wi / max(L[t] + nu, _TINY)
         rc = min(max(r, lo1_i), hi1_i)
         p[i, t] = rc - 1.0
-        s[i, t] = r * r / wi if rc == r else 0.0
+        sum_p[t] += rc - 1.0
+        sum_s[t] += _sensitivity(r, wi, lo1_i, hi1_i)
+    if 1.0 - f_i > 0.0:
+        sum_s[n_w - 1] += (1.0 / f_i - 1.0) * _sensitivity(wi / max(L[n_w - 1] + nu, _TINY), wi, lo1_i, hi1_i)
+    for t in range(n_w, p.shape[1]):
+        p[i, t] = 0.0
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _sensitivity(x, w_i, lo1_i, hi1_i):
+    """An entry's ``-dp/d(lambda / f) = x^2 / w`` at ``x = 1 + p``, where it is free (strictly between
+    the power limits ``lo1 - 1`` and ``hi1 - 1``), else 0."""
+    return x * x / w_i if _free(x, lo1_i, hi1_i) else 0.0
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _row_sensitivities(p, i, w_i, lo1_i, hi1_i, n_w, out):
+    """Row ``i``'s sensitivities from its curve into ``out[:n_w]`` (`sensitivities`)."""
+    for t in range(n_w):
+        out[t] = _sensitivity(1.0 + p[i, t], w_i, lo1_i, hi1_i)  # 1 + p: exactly the search's x
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def sensitivities(p, w, lo1, hi1):
+    """The sensitivities ``s = (1 + p)^2 / w = -dp/d(lambda / f)`` of the curves ``p`` (``n x H``)
+    at their free entries, strictly between ``lo1 - 1`` and ``hi1 - 1`` (per row), else 0: the
+    same floats as the search's ``w / (lambda / f + nu)^2`` (an entry exactly at a limit is at it),
+    since ``1 + (x - 1) = x`` exactly for ``1 <= x < 2^53``."""
+    n, H = p.shape
+    s = np.empty((n, H))
+    for i in range(n):
+        for t in range(H):
+            s[i, t] = _sensitivity(1.0 + p[i, t], w[i], lo1[i], hi1[i])
+    return s
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -184,7 +226,7 @@ def _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo
                     start, max_iter, want_value, out):
     """`roots` for the EVs of one chunk, into the arrays ``out`` (`_outputs`): the chunk's sums added
     EV after EV into its row of ``chunk_p`` and ``chunk_s``."""
-    out_nu, out_u, p, s, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
+    out_nu, out_u, p, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
     k, H = w.size, lam.shape[1]
     L = np.empty(H)
     for i in range(chunk * CHUNK_EVS, min(k, (chunk + 1) * CHUNK_EVS)):
@@ -200,13 +242,7 @@ def _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo
         out_nu[i] = nu
         out_u[i] = -err if short else 0.0
         out_S[i] = R2 / wi
-        _curve(L, n_w, nu, wi, lo1_i, hi1_i, p, s, i)
-        for t in range(n_w, H):
-            p[i, t] = 0.0
-            s[i, t] = 0.0
-        for t in range(H):
-            chunk_p[chunk, t] += p[i, t]
-            chunk_s[chunk, t] += s[i, t]
+        _curve(L, n_w, nu, wi, f_i, lo1_i, hi1_i, p, i, chunk_p[chunk], chunk_s[chunk])
         if want_value:
             out_v[i] = _objective(L, n_w, wi, f_i, p[i])
         chunk_passes[chunk] = max(chunk_passes[chunk], it)
@@ -216,8 +252,8 @@ def _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo
 def _outputs(k, H):
     """`roots`'s arrays for ``k`` EVs over ``H`` slots, and the number of chunks."""
     n_chunks = (k + CHUNK_EVS - 1) // CHUNK_EVS
-    # p and s: each row written once, its window by `_curve`, the rest 0
-    out = (np.empty(k), np.zeros(k), np.empty((k, H)), np.empty((k, H)), np.empty(k), np.zeros(k),
+    # p: each row written once, by `_curve`
+    out = (np.empty(k), np.zeros(k), np.empty((k, H)), np.empty(k), np.zeros(k),
            np.zeros((n_chunks, H)), np.zeros((n_chunks, H)), np.zeros(n_chunks, dtype=np.int64))
     return out, n_chunks
 
@@ -225,7 +261,7 @@ def _outputs(k, H):
 @numba.njit(cache=True, nogil=True)
 def _answer(out):
     """`roots`'s answer from its arrays: the chunks' sums added in order, their most passes."""
-    out_nu, out_u, p, s, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
+    out_nu, out_u, p, out_S, out_v, chunk_p, chunk_s, chunk_passes = out
     H = p.shape[1]
     p_sum = np.zeros(H)
     s_sum = np.zeros(H)
@@ -234,17 +270,17 @@ def _answer(out):
             p_sum[t] += chunk_p[chunk, t]
             s_sum[t] += chunk_s[chunk, t]
     passes = chunk_passes.max() if chunk_passes.size else 0
-    return out_nu, out_u, p, s, out_S, passes, out_v, p_sum, s_sum
+    return out_nu, out_u, p, out_S, passes, out_v, p_sum, s_sum
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def roots(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo, e_floor, start,
           max_iter, want_value):
     """Every EV's root of ``E(nu) = e`` (`evsim.agents.ev.EvFleet._roots` says how): returns ``nu``, ``u``,
-    the curves ``p`` and sensitivities ``s`` (0 outside the windows), each EV's ``sum(f s)``, the
-    largest number of passes an EV took, with ``want_value`` each EV's local objective
-    without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v f p`` (else 0),
-    and the sums over the EVs of ``p`` and of ``s`` per slot.
+    the curves ``p`` (0 outside the windows), each EV's ``sum(f s)`` over its sensitivities ``s``
+    (`sensitivities`), the largest number of passes an EV took, with ``want_value`` each EV's
+    local objective without its unmet energy's term, ``sum_tau f w log(1 + p) - lambda p + eta v
+    f p`` (else 0), and the sums over the EVs of ``p`` and of ``s / f`` per slot.
 
     The EVs go in chunks of ``CHUNK_EVS``, each chunk's sums added EV after EV and then the
     chunks' in order: the same floats whether the chunks run one after another (here) or on the
@@ -270,21 +306,29 @@ def roots_parallel(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, 
 
 
 @numba.njit(cache=True, nogil=True)
-def subtract_rank_one(M, s, weight, win, group):
+def subtract_rank_one(M, rows, from_curves, w, lo1, hi1, weight, win, group):
     """``M[g] -= sum_{i in g} weight_i s_i s_i'`` for symmetric ``M[g]`` (``G x H x H``, changed in
-    place; ``group_i``: row ``i``'s ``g``), each row ``s_i`` zero beyond its window ``win_i``:
-    the lower triangles over each window, mirrored at the end."""
+    place; ``group_i``: row ``i``'s ``g``), each row ``s_i`` zero beyond its window ``win_i``: the
+    lower triangles over each window, mirrored at the end. ``rows``: the sensitivities ``s``, or
+    with ``from_curves`` the curves ``p`` they are made from (`sensitivities`, with ``w``, ``lo1``,
+    ``hi1`` per row), one row at a time."""
     n_groups, H = M.shape[0], M.shape[1]
-    for i in range(s.shape[0]):
+    s_i = np.empty(H)
+    for i in range(rows.shape[0]):
         a = weight[i]
         if a == 0.0:
             continue
         g = group[i]
-        for t in range(win[i]):
-            x = a * s[i, t]
+        n_w = win[i]
+        if from_curves:
+            _row_sensitivities(rows, i, w[i], lo1[i], hi1[i], n_w, s_i)
+        else:
+            s_i[:n_w] = rows[i, :n_w]
+        for t in range(n_w):
+            x = a * s_i[t]
             if x != 0.0:
                 for u in range(t + 1):
-                    M[g, t, u] -= x * s[i, u]
+                    M[g, t, u] -= x * s_i[u]
     for g in range(n_groups):
         for t in range(H):
             for u in range(t):

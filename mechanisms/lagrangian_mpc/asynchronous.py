@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from evsim.agents.dso import DsoResponse
-from evsim.agents.ev import FleetResponse
+from evsim.agents.fleet_response import FleetResponse
 from evsim.mechanisms.lagrangian_mpc.gradient import gradient_step
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.negotiation import Exchange, Heard
