@@ -248,13 +248,14 @@ def test_decomposition_reaches_the_centralised_optimum(n, H, storage, limit):
     assert abs(w_c - w_l) <= 1e-6 * abs(w_c) + 1e-3 * pb.horizon * (1.0 + np.abs(cen.price_c_per_kwh).max())
 
 
-def _curvature(r, f: np.ndarray, rows: np.ndarray) -> np.ndarray:
+def _curvature(r, f: np.ndarray, rows: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """``diag(sum_i s_i / f_i) - sum_{i binding} s_i s_i' / sum(f_i s_i)`` over the EVs ``rows``,
-    from the response's sensitivities."""
-    s = r.sens[rows]
+    from the response's sensitivities (within their windows ``mask``, where given)."""
+    sens = r.sens if mask is None else r.sens * mask
+    s = sens[rows]
     M = np.diag((s / np.where(f[rows] > 0, f[rows], 1.0)).sum(axis=0))
     for i, si in zip(rows, s, strict=True):
-        S = float(f[i] @ r.sens[i])
+        S = float(f[i] @ sens[i])
         if r.binding[i] and S > 0:
             M -= np.outer(si, si) / S
     return M
@@ -273,8 +274,22 @@ def test_curvature_is_the_formula(seed):
     got = fleet.add_curvature(base.copy(), r)
     want = base + _curvature(r, _shares(pb), np.arange(pb.n_ev))
     assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
-    # from rows of the response's own (as `EvFleet.secant_response` leaves them), not its curves
-    assert np.array_equal(fleet.add_curvature(base.copy(), dataclasses.replace(r, sens_rows=r.sens)), got)
+    # with entries patched in (as `EvFleet.secant_response` leaves them), not the curves'
+    evs = np.flatnonzero(pb.window > 0)[::2]
+    slots = np.arange(0, pb.horizon, 3)
+    patched = dataclasses.replace(r, sens_patch=(evs, slots, rng.uniform(0.0, 2.0, size=(evs.size, slots.size))))
+    sens = patched.sens
+    assert np.array_equal(sens[np.ix_(evs, slots)], patched.sens_patch[2])
+    others = np.ones(sens.shape, dtype=bool)
+    others[np.ix_(evs, slots)] = False
+    assert np.array_equal(sens[others], r.sens[others])
+    # (the formula from the patched rows: their sums too, as the secant step updates them)
+    f = _shares(pb)
+    patched = dataclasses.replace(patched, sens_price=(sens * pb.mask / np.where(f > 0, f, 1.0)).sum(axis=0),
+                                  sens_energy=(f * sens * pb.mask).sum(axis=1))
+    want = base + _curvature(patched, f, np.arange(pb.n_ev), mask=pb.mask)
+    got = fleet.add_curvature(base.copy(), patched)
+    assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
 
 
 @pytest.mark.parametrize("seed", range(4))

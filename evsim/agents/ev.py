@@ -220,22 +220,24 @@ class EvFleet:
         rows = np.asarray(price, dtype=np.float64)
         rows = rows[ev_ids] if rows.ndim == 2 else rows
         x = self._entry_prices(rows, cols, evs) + response.nu[ev_ids][:, None]
-        sens = _reported(response.sens)
-        if response.sens_rows is not None:  # (the response's own stay as they are)
-            sens = sens.copy()
+        if response.curve_limits is None or response.sens_patch is not None:
+            raise ValueError("secant_response takes a response with sensitivities (sensitivities=True) "
+                             "and no secants yet")
+        from evsim.agents.ev_kernel import sensitivities
         at = np.ix_(ev_ids, cols)
-        derivative = sens[at]
+        derivative = sensitivities(np.ascontiguousarray(response.p_kw[at]),
+                                   *(lim[ev_ids] for lim in self._curve_limits))
         secant = limit_secants(x, derivative, self._w[evs], self._lo1[evs], self._hi1[evs], half_width)
-        sens[at] = secant
         # the sums move by the entries that changed alone (those EVs' entries in ``cols``)
         change = secant - derivative
         sens_energy = _reported(response.sens_energy).copy()
         sens_energy[ev_ids] += self._energy_sens(change, cols, evs)
         sens_price = _reported(response.sens_price).copy()
         sens_price[cols] += self._price_sens(change, cols=cols, evs=evs)
-        groups = self._group_sens(sens) if self._nodes is not None else None
-        return replace(response, sens_rows=sens, sens_energy=sens_energy, sens_price=sens_price,
-                       sens_price_groups=groups)
+        out = replace(response, sens_patch=(ev_ids, cols, secant), sens_energy=sens_energy, sens_price=sens_price)
+        if self._nodes is not None:
+            out = replace(out, sens_price_groups=self._group_sens(_reported(out.sens)))
+        return out
 
     def _entry_prices(self, lam: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
         """``(evs.size, cols.size)`` the price per curve entry of the active EVs ``evs`` (positions
@@ -294,9 +296,14 @@ class EvFleet:
         S = _reported(response.sens_energy)
         weight = np.where(binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
         part = np.zeros_like(J)  # over each window only
-        own = response.sens_rows  # else the kernel makes each row's sensitivities from its curve
-        rows = np.ascontiguousarray(response.p_kw if own is None else own, dtype=np.float64)
-        subtract_rank_one(part, rows, own is None, *self._curve_limits, weight, self._all_win,
+        # the kernel makes each row's sensitivities from its curve, the secants' entries patched in
+        patched = np.full(self.problem.n_ev, -1, dtype=np.int64)
+        evs, slots, values = response.sens_patch or (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                                                      np.zeros((0, 0)))
+        patched[evs] = np.arange(evs.size)
+        subtract_rank_one(part, np.ascontiguousarray(response.p_kw, dtype=np.float64), *self._curve_limits,
+                          patched, np.ascontiguousarray(slots, dtype=np.int64),
+                          np.ascontiguousarray(values, dtype=np.float64), weight, self._all_win,
                           self._kernel_groups[group is not None])
         J += part
 

@@ -306,24 +306,26 @@ def roots_parallel(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, 
 
 
 @numba.njit(cache=True, nogil=True)
-def subtract_rank_one(M, rows, from_curves, w, lo1, hi1, weight, win, group):
+def subtract_rank_one(M, p, w, lo1, hi1, patched, patch_slots, patch_values, weight, win, group):
     """``M[g] -= sum_{i in g} weight_i s_i s_i'`` for symmetric ``M[g]`` (``G x H x H``, changed in
     place; ``group_i``: row ``i``'s ``g``), each row ``s_i`` zero beyond its window ``win_i``: the
-    lower triangles over each window, mirrored at the end. ``rows``: the sensitivities ``s``, or
-    with ``from_curves`` the curves ``p`` they are made from (`sensitivities`, with ``w``, ``lo1``,
-    ``hi1`` per row), one row at a time."""
+    lower triangles over each window, mirrored at the end. The rows ``s_i`` are made from the
+    curves ``p`` (`sensitivities`, with ``w``, ``lo1``, ``hi1`` per row), one at a time; a row
+    with ``patched[i] = k >= 0`` takes ``patch_values[k]`` in the slots ``patch_slots``."""
     n_groups, H = M.shape[0], M.shape[1]
     s_i = np.empty(H)
-    for i in range(rows.shape[0]):
+    for i in range(p.shape[0]):
         a = weight[i]
         if a == 0.0:
             continue
         g = group[i]
         n_w = win[i]
-        if from_curves:
-            _row_sensitivities(rows, i, w[i], lo1[i], hi1[i], n_w, s_i)
-        else:
-            s_i[:n_w] = rows[i, :n_w]
+        _row_sensitivities(p, i, w[i], lo1[i], hi1[i], n_w, s_i)
+        k = patched[i]
+        if k >= 0:
+            for j in range(patch_slots.size):
+                if patch_slots[j] < n_w:
+                    s_i[patch_slots[j]] = patch_values[k, j]
         for t in range(n_w):
             x = a * s_i[t]
             if x != 0.0:

@@ -24,18 +24,23 @@ class FleetResponse:
     sens_energy: np.ndarray | None = None  # (n,) sum_tau f_tau sens_tau (the rank-one term's norm)
     sens_price_groups: np.ndarray | None = None  # (G, H) sens_price per group of the problem's nodes
     # with sensitivities: each EV's w, 1 + p_min and 1 + p_max, from which `sens` is made, and the
-    # sensitivities' own rows where they are not the curves' (`EvFleet.secant_response`)
+    # entries where it is not the curves' (`EvFleet.secant_response`): EVs, slots and their values
     curve_limits: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    sens_rows: np.ndarray | None = None
+    sens_patch: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def sens(self) -> np.ndarray | None:
         """``(n, H)`` ``(1 + p)^2 / w = -dp/d(lambda / f)`` at fixed ``nu`` on the free entries
-        (strictly between the power limits), else 0; None without sensitivities. Made from the
-        curves on each call (`evsim.agents.ev_kernel.sensitivities`: the search's own floats), so
-        a round writes the curves alone; a caller that reads it twice keeps it."""
-        if self.sens_rows is not None or self.curve_limits is None:
-            return self.sens_rows
+        (strictly between the power limits), else 0, with ``sens_patch``'s entries in place of
+        the curves'; None without sensitivities. Made from the curves on each call
+        (`evsim.agents.ev_kernel.sensitivities`: the search's own floats), so a round writes the
+        curves alone; a caller that reads it twice keeps it."""
+        if self.curve_limits is None:
+            return None
         from evsim.agents.ev_kernel import sensitivities
-        return sensitivities(self.p_kw, *self.curve_limits)
+        s = sensitivities(self.p_kw, *self.curve_limits)
+        if self.sens_patch is not None:
+            evs, slots, values = self.sens_patch
+            s[np.ix_(evs, slots)] = values
+        return s
 
