@@ -51,6 +51,7 @@ _MAX_ROOT_ITER = 200
 # `evsim.agents.ev_kernel.CHUNK_EVS`): on the 2-core VM two threads took a round 1.5-1.8x as fast
 # at 10,000 and 100,000 EVs, 1.3x at 3,000, and at 1,000 now faster, now slower (0.7-1.7x)
 _PARALLEL_EVS = 4096
+_NO_PATCH = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 0)))  # `FleetResponse.sens_patch`
 NOT_ARRIVED_C_PER_KWH = 1e9  # an entry's extra price before its EV arrives: w / (lambda + it) < 1, p = 0
 
 
@@ -211,6 +212,8 @@ class EvFleet:
         step of ``half_width`` either way (0 for an entry further than that from its kink); one
         float per entry, as the derivative. ``slots`` (a mask over the horizon): the secants in
         those slots only, the derivatives elsewhere."""
+        if response.curve_limits is None or response.sens_patch is not None:
+            raise ValueError("secant_response takes a response with sensitivities and no secants yet")
         k = self._idx.size
         if not k or not half_width > 0 or (slots is not None and not np.any(slots)):
             return response
@@ -220,9 +223,6 @@ class EvFleet:
         rows = np.asarray(price, dtype=np.float64)
         rows = rows[ev_ids] if rows.ndim == 2 else rows
         x = self._entry_prices(rows, cols, evs) + response.nu[ev_ids][:, None]
-        if response.curve_limits is None or response.sens_patch is not None:
-            raise ValueError("secant_response takes a response with sensitivities (sensitivities=True) "
-                             "and no secants yet")
         from evsim.agents.ev_kernel import sensitivities
         at = np.ix_(ev_ids, cols)
         derivative = sensitivities(np.ascontiguousarray(response.p_kw[at]),
@@ -298,8 +298,7 @@ class EvFleet:
         part = np.zeros_like(J)  # over each window only
         # the kernel makes each row's sensitivities from its curve, the secants' entries patched in
         patched = np.full(self.problem.n_ev, -1, dtype=np.int64)
-        evs, slots, values = response.sens_patch or (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
-                                                      np.zeros((0, 0)))
+        evs, slots, values = response.sens_patch or _NO_PATCH
         patched[evs] = np.arange(evs.size)
         subtract_rank_one(part, np.ascontiguousarray(response.p_kw, dtype=np.float64), *self._curve_limits,
                           patched, np.ascontiguousarray(slots, dtype=np.int64),
