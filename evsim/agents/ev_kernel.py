@@ -156,14 +156,16 @@ def _curve(L, n_w, nu, wi, f_i, lo1_i, hi1_i, p, i, sum_p, sum_s):
     EV and round costs its reference counting; 0 beyond the window), its entries added to
     ``sum_p`` and their sensitivities to ``sum_s``: ``(1 + p)^2 / w`` on free entries, else 0, a
     partial last entry's (which sees ``lambda / f``) divided by ``f``."""
+    s_t = 0.0
     for t in range(n_w):
         r = wi / max(L[t] + nu, _TINY)
         rc = min(max(r, lo1_i), hi1_i)
         p[i, t] = rc - 1.0
         sum_p[t] += rc - 1.0
-        sum_s[t] += _sensitivity(r, wi, lo1_i, hi1_i)
-    if 1.0 - f_i > 0.0:
-        sum_s[n_w - 1] += (1.0 / f_i - 1.0) * _sensitivity(wi / max(L[n_w - 1] + nu, _TINY), wi, lo1_i, hi1_i)
+        s_t = _sensitivity(r, wi, lo1_i, hi1_i)
+        sum_s[t] += s_t
+    if 1.0 - f_i > 0.0:  # (s_t: the last entry's)
+        sum_s[n_w - 1] += (1.0 / f_i - 1.0) * s_t
     for t in range(n_w, p.shape[1]):
         p[i, t] = 0.0
 
