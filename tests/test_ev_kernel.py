@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from scipy.optimize import brentq
 
 from evsim.agents.ev import EvFleet
-from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel
+from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel, values, values_parallel
 from evsim.market import objective
 from evsim.mechanisms.centralised import Centralised
 from evsim.mechanisms.lagrangian_mpc import LagrangianMPC
@@ -234,6 +234,12 @@ def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
             np.full(fleet._price_args[4].size, np.nan), 200, True)  # no restart value: the search's own guess
     for a, b in zip(roots(*args), roots_parallel(*args), strict=True):
         assert np.array_equal(a, b)
+    # and so do the EVs' values from their curves (`EvFleet.value`: one float per EV, summed after)
+    p = np.ascontiguousarray(answers[0][0].p_kw[fleet._idx])
+    value_args = (np.ascontiguousarray(prices[1][None, :]), False, *fleet._price_args, p)
+    assert np.array_equal(values(*value_args), values_parallel(*value_args))
+    assert fleet.value(prices[0], answers[0][0].p_kw, answers[0][0].u_kwh) == pytest.approx(answers[0][0].value,
+                                                                                            rel=1e-12)
 
 
 @pytest.mark.parametrize("n,H,storage,limit", [(5, 8, False, "binding"), (60, 96, True, "tight"),

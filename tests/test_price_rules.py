@@ -4,7 +4,7 @@ The model step's least cosine with -r (`newton._MODEL_COSINE`): the slot after a
 the tight family with the storage unit at 100,000 EVs (`benchmarks.cold_start`, a 300 MW
 station), warm-started from the cold slot's prices, clears in 5 rounds; without it the DSO's
 clearing steps at right angles to the imbalance (its solver's noise, about 1e-3 kW: the stopping
-tolerance) are taken and it takes 93 (a scale test, marked slow).
+tolerance) are taken and it takes 65 (a scale test, marked slow).
 
 The stall rule of `newton.newton` (`_STALL`, `_STALL_STEP_C_PER_KWH`: a model step that moved no
 price and left the imbalance where it was is followed by the plain Newton step): a random slot of
@@ -17,34 +17,37 @@ The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,
 `newton`'s line search along a line; slot 3 clears in 2 rounds so, in 173 through the Armijo arc.
 Such a step is `newton`'s model step where the DSO sits at a station limit in a slot it does not
 balance: the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW limit)
-clears in 3 rounds, in 1,564 on the plain step.
+clears in 3 rounds; on the plain step it stops unconverged at `max_iter` (2,000 rounds).
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
-(`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 96
-rounds, in 262 on the derivatives alone. On the Caltech garage's network with a 25 kW
-transformer (2019-07-02), a flat slot without storage whose price is on the wrong side of the
-DSO's marginal cost jumps to it (`newton_direction`): slots 40-42, 70 and 73 take 310 rounds with
-the jump, 394 without.
+(`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 99
+rounds, in 212 on the derivatives alone. A flat slot without storage whose price is on the wrong
+side of the DSO's marginal cost jumps to it (`newton_direction`): the first problem of
+`benchmarks.node_limits`' tree at 20 EVs (no storage) clears in 72 rounds with the jump, 92
+without. The rule is not a gain everywhere: the same benchmark's first phase-like problem takes
+103 rounds with it, 88 without, and on the Caltech garage's network with a 25 kW transformer
+(2019-07-02) the day takes 2,055 rounds with it, 2,037 without.
 
 And on random slot problems (`evsim.testing`), each of 100 EVs over 48 slots with the storage unit
 and a tight station limit:
 
 - the one flat-price rule (`newton.flat_steps`, used by both loops): with feeders, a slot whose
-  prices with no curvature keep their first gradient step clears in 1,250 rounds, in 75 with the
+  prices with no curvature keep their first gradient step clears in 1,350 rounds, in 61 with the
   steps adapted;
-- the line search's Illinois rule (an end kept twice has its slope halved): over twelve such
-  slots (seeds 0-11) 825 rounds with it, 986 without; the worst, 120 with it, 186 without;
-- the first trial step of `newton`, three times the last step kept (at most 1): over the same
-  twelve it saves nothing in all (825 rounds with it, 820 with every search started at the full
-  step), but it bounds the worst: 60 rounds with it, 129 without (seed 3).
+- the model step's least damping of the EVs' curvature (`_MODEL_DAMPING`, 1e-6 of the largest):
+  over twelve such slots (seeds 0-11) 666 rounds with it, 719 without; seed 10 53 with it, 93
+  without. (On the cold-start benchmark's tight families it is about even: at most 35 rounds
+  with it, 37 without.)
 
-The model step's least damping of the EVs' curvature (`_MODEL_DAMPING`, 1e-6 of the largest):
-the cold-start benchmark's tight families (`benchmarks.cold_start`) take at most 45 rounds with
-it, 58 without (a tight slot of 200 EVs: 41 rounds, 57 without), though their median falls
-without it (29 to 24 rounds).
+The line search's next trial inside a bracket (`newton._kinked_zero`, from the dual's values at
+the bracket's ends as well as its slopes): a cold start of the tight family at 200 EVs (seed 1)
+clears in 26 rounds; with regula falsi's point instead, 105 (over the twelve slots above, 666
+rounds against 1,152). It made two earlier rules of the search redundant, and they went: the
+Illinois rule (an end kept twice had its slope halved) and the first trial step at three times
+the last step kept (every search now starts at the full step).
 
 The flat-price rule's growth by the step taken (``4 min(t, 1)``, not 4x whatever the step): on a
 cold start of 80 EVs with the storage unit, a tight station limit and feeders at 30 % of the
-fleet's power, 124 rounds; 4x the step size stops at 300 rounds unconverged. The two safeguards
+fleet's power, 103 rounds; 4x the step size, 180. The two safeguards
 of the method: a line search against the price box with the slope still negative stops there
 (a station whose least load the fleet cannot take: 2 rounds, 61 without); where the Newton arc
 does not descend (the Hessian's active set leaves it ascending after the box cuts it), Armijo's
@@ -57,7 +60,7 @@ secants in the slots where they report no curvature (`newton.model_step`): one E
 station with the storage unit and a DSO 1,000 times as costly (the storage far below its
 reference) jumps from one end of the price box to the other, where the EV draws nothing or its
 full power and the DSO sits at the station limit: it cycles until `max_iter` (2,000 rounds)
-unconverged without them, and clears in 79 rounds with them.
+unconverged without them, and clears in 43 rounds with them.
 """
 
 import numpy as np
@@ -100,7 +103,7 @@ def test_the_model_steps_least_cosine_clears_the_warm_slot_at_100000_evs():
     pb = cold_start_problem(np.random.default_rng(0), 100_000, "tight", storage=True)
     d = LagrangianMPC().clear(pb)
     w = LagrangianMPC().clear(next_slot(pb, d))
-    assert w.diagnostics.converged and w.diagnostics.iterations <= 20  # without the rule: 93
+    assert w.diagnostics.converged and w.diagnostics.iterations <= 20  # without the rule: 65
 
 
 def test_the_stall_rule_takes_the_plain_step():
@@ -113,14 +116,14 @@ def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
     pb = with_feeders(random_slot_problem(np.random.default_rng(55), 60, 48, storage=True, station_limit="binding"),
                       np.random.default_rng(2005), load_share=0.3)
     d = LagrangianMPC().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 170  # on the derivatives: 262
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # on the derivatives: 212
 
 
 def test_slots_with_no_curvature_take_the_evs_secants_in_the_model_step():
     pb = random_slot_problem(np.random.default_rng(0), 1, 12, storage=True, station_limit="tight")
     pb = pb.replace(a_c_per_kw2h=pb.a_c_per_kw2h * 1000)
     d, c = LagrangianMPC().clear(pb), Centralised().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 120  # on the derivatives: 2,000, unconverged
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 100  # on the derivatives: 2,000, unconverged
     assert objective(pb, d.plan) == pytest.approx(objective(pb, c.plan), rel=1e-6)
 
 
@@ -128,7 +131,7 @@ def test_flat_prices_steps_adapt():
     pb = with_feeders(random_slot_problem(np.random.default_rng(53), 60, 48, storage=True, station_limit="binding"),
                       np.random.default_rng(2003), load_share=0.3)
     d = LagrangianMPC().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # with alpha fixed: 1,250
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # with alpha fixed: 1,350
 
 
 @pytest.mark.long
@@ -138,13 +141,10 @@ def test_a_step_that_moves_no_node_price_takes_the_line_search():
     assert s["iterations"].iloc[3] <= 20  # through the Armijo arc: 173
 
 
-@pytest.mark.long
 def test_a_flat_slot_jumps_to_the_dsos_marginal_cost():
-    s = _day_slots("scenario=acn_caltech", "scenario.date=2019-07-02", "network=acn_caltech",
-                   "network.site_options.transformer_kw=25", "scenario.request=delivered",
-                   "information=actual_requests")
-    assert s["converged"].all()
-    assert int(s["iterations"].iloc[[40, 41, 42, 70, 73]].sum()) <= 350  # without the jump: 394
+    from benchmarks.node_limits import node_problem
+    d = LagrangianMPC().clear(node_problem(0, 20, "tree", storage=False))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 82  # without the jump: 92
 
 
 def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_step():
@@ -180,27 +180,21 @@ def _tight_storage_slot(seed: int):
                                partial_fraction=0.3, departure_risk=seed % 2 == 1)
 
 
-def test_the_line_search_halves_the_slope_of_an_end_kept_twice():
-    d = LagrangianMPC().clear(_tight_storage_slot(11))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # without Illinois: 186
+def test_the_line_search_interpolates_on_the_duals_values_at_the_brackets_ends():
+    d = LagrangianMPC().clear(cold_start_problem(np.random.default_rng(1), 200, "tight"))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 50  # on regula falsi's point: 105
 
 
-def test_the_first_trial_step_follows_the_last_one_kept():
-    d = LagrangianMPC().clear(_tight_storage_slot(3))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 100  # from the full step each time: 129
-
-
-def test_the_model_steps_least_damping_bounds_a_cold_starts_rounds():
-    """The cold-start benchmark's tight family (`benchmarks.cold_start`): its worst case of 200 EVs."""
-    d = LagrangianMPC().clear(cold_start_problem(np.random.default_rng(2), 200, "tight"))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 46  # damped only as the Newton step: 57
+def test_the_model_steps_least_damping_bounds_a_tight_slots_rounds():
+    d = LagrangianMPC().clear(_tight_storage_slot(10))
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 70  # damped only as the Newton step: 93
 
 
 def test_flat_steps_grow_by_the_step_taken_not_by_their_size():
     pb = with_feeders(cold_start_problem(np.random.default_rng(11), 80, "tight", storage=True),
                       np.random.default_rng(1011), load_share=0.3)
     d = LagrangianMPC(max_iter=300).clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # 4x whatever the step: 300, unconverged
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 140  # 4x whatever the step: 180
 
 
 def test_the_line_search_stops_at_the_price_box():

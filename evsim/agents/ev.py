@@ -324,15 +324,16 @@ class EvFleet:
         prices ``lam`` (one vector, or one row per EV of the problem): the kernel's sums
         (`evsim.agents.ev_kernel.values`, as `respond` with ``value`` gives them) and the unmet
         energy's term."""
-        from evsim.agents.ev_kernel import values
+        from evsim.agents.ev_kernel import values, values_parallel
         unmet = self._pi_rate * float(np.sum(self._uw * u))
         if not self._idx.size:
             return -unmet
-        lam = np.asarray(lam, dtype=np.float64)
+        lam, p = np.asarray(lam, dtype=np.float64), np.asarray(p, dtype=np.float64)
         rows = lam.ndim == 2
-        prices = np.ascontiguousarray(lam[self._idx] if rows else lam[None, :])
-        own = np.ascontiguousarray(np.asarray(p, dtype=np.float64)[self._idx])
-        return float(values(prices, rows, *self._price_args, own).sum()) - unmet
+        prices = np.ascontiguousarray((lam if self._all else lam[self._idx]) if rows else lam[None, :])
+        own = np.ascontiguousarray(p if self._all else p[self._idx])  # (every EV active: no copy)
+        kernel = values_parallel if self._idx.size >= _PARALLEL_EVS and _spread_over_cores() else values
+        return float(kernel(prices, rows, *self._price_args, own).sum()) - unmet
 
     def _roots(self, lam, start, value: bool):
         """Safeguarded Newton on ``E(nu) = e`` for every active EV (`evsim.agents.ev_kernel.roots`;

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "sensitivities", "subtract_rank_one", "values"]
+__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "sensitivities", "subtract_rank_one", "values", "values_parallel"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
@@ -204,8 +204,11 @@ def _objective(L, n_w, wi, f_i, p_i):
     ``sum_tau f (w log(1 + p) - L p) = sum_tau f w log(1 + p) - lambda p + eta v f p``."""
     value = 0.0
     for t in range(n_w):
+        p = p_i[t]
+        if p == 0.0:  # an entry at no power adds nothing (and no log)
+            continue
         ft = f_i if t == n_w - 1 else 1.0
-        value += ft * (wi * np.log1p(p_i[t]) - L[t] * p_i[t])
+        value += ft * (wi * np.log1p(p) - L[t] * p)
     return value
 
 
@@ -213,14 +216,30 @@ def _objective(L, n_w, wi, f_i, p_i):
 def values(lam, row_prices, early, has_early, win, part_f, w, p):
     """Each EV's local objective (`_objective`) for its curve ``p`` at the prices ``lam`` (one row,
     or with ``row_prices`` one per EV): the sums `roots` returns with ``want_value``."""
-    k = w.size
-    out = np.zeros(k)
+    out = np.zeros(w.size)
+    for chunk in range((w.size + CHUNK_EVS - 1) // CHUNK_EVS):
+        _chunk_of_values(chunk, lam, row_prices, early, has_early, win, part_f, w, p, out)
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True, parallel=True)
+def values_parallel(lam, row_prices, early, has_early, win, part_f, w, p):
+    """`values` with its chunks of EVs spread over numba's threads: the same answer (one float
+    per EV; a function of its own, as `roots_parallel`)."""
+    out = np.zeros(w.size)
+    for chunk in numba.prange((w.size + CHUNK_EVS - 1) // CHUNK_EVS):
+        _chunk_of_values(chunk, lam, row_prices, early, has_early, win, part_f, w, p, out)
+    return out
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _chunk_of_values(chunk, lam, row_prices, early, has_early, win, part_f, w, p, out):
+    """`values` for the EVs of one chunk of ``CHUNK_EVS``, into ``out``."""
     L = np.empty(lam.shape[1])
-    for i in range(k):
+    for i in range(chunk * CHUNK_EVS, min(w.size, (chunk + 1) * CHUNK_EVS)):
         n_w = win[i]
         _effective_prices(lam, i, row_prices, early, has_early, n_w, part_f[i], L)
         out[i] = _objective(L, n_w, w[i], part_f[i], p[i])
-    return out
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)

@@ -218,7 +218,8 @@ class SlotNegotiation:
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
             + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # plain Newton steps' DSO Jacobians
-            + loop.secant_rounds * n,  # the secants' half width, sent to every EV
+            + loop.secant_rounds * n  # the secants' half width, sent to every EV
+            + loop.value_reports * (n + 1),  # the agents' objective values a line search asked for
             status="converged" if loop.converged else "max_iter", note=note,
             residual_trace_kw=np.asarray(loop.residuals) if m.record_iterations else None,
             price_change_trace=np.asarray(loop.changes) if m.record_iterations else None,

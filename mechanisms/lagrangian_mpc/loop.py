@@ -38,6 +38,8 @@ class PriceLoop:
         self.sensitivities = price_rule == "newton"
         self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
         self.secant_rounds = 0  # steps on the EVs' secants (`newton.model_step`, `node_prices.projected_newton`)
+        # rounds whose answers carried the agents' objective values after all (`newton.line_search`)
+        self.value_reports = 0
         self.evals = 0
         self.residuals: list[float] = []
         self.changes: list[float] = []

@@ -13,7 +13,7 @@ from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.negotiation import Exchange
 
-__all__ = ["CUT_BACK", "FIRST_STEP_GROWTH", "ILLINOIS_SHRINK", "MU_REL_START", "backtrack", "damping", "flat_steps",
+__all__ = ["CUT_BACK", "MU_REL_START", "backtrack", "damping", "flat_steps",
            "line_search", "model_direction", "model_step", "newton", "newton_direction", "plain_direction", "price_box",
            "secant_span", "stalled"]
 
@@ -23,13 +23,12 @@ _MODEL_COSINE = 1e-3  # least cosine between a model step and -r (`model_directi
 # a step that moves no price by more than _STALL_STEP_C_PER_KWH and leaves the largest imbalance
 # above _STALL of what it was: the next step is the plain Newton step
 _STALL, _STALL_STEP_C_PER_KWH = 0.99, 1e-6
-# an end of the line search's bracket kept twice in a row has its slope scaled by this (Illinois)
-ILLINOIS_SHRINK = 0.5
-# a search's first trial step: this times the last step kept, at most the full step
-FIRST_STEP_GROWTH = 3.0
 # the line search: at most this many evaluations; before the bracket has an upper end each
 # trial goes this much further than the last
 _LINE_TRIALS, _BRACKET_GROWTH = 60, 4.0
+# a change of the dual over a bracket within this share of it from a straight slope's is
+# rounding (`_kinked_zero`)
+_KINK_ROUNDING = 1e-9
 # a step the search kept below this share of the full one was cut back (`damping`, the secants)
 CUT_BACK = 0.5
 # the Levenberg-Marquardt damping, relative to the largest curvature: its first value, its bounds,
@@ -85,10 +84,10 @@ def price_box(problem: SlotProblem, floor: float) -> tuple[float, float]:
 def newton(loop: PriceLoop):
     """Projected Newton on the dual, with a line minimisation along the Newton direction.
 
-    The line search uses only the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d) . d``
-    is non-decreasing in t, so the minimiser along d is bracketed by expansion and found by
-    regula falsi (Illinois) until ``|phi'(t)| <= 0.7 |phi'(0)|``. Near the optimum the full
-    step passes at once. The direction is the DSO's answer to the EVs' linearised load
+    The line search keeps a step by the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d)
+    . d`` is non-decreasing in t, so the minimiser along d is bracketed by expansion from the
+    full step and found by interpolation (`_kinked_zero`) until ``|phi'(t)| <= 0.7 |phi'(0)|``.
+    Near the optimum the full step passes at once. The direction is the DSO's answer to the EVs' linearised load
     (`model_direction`); where that fails, the plain Newton step, in which slots where no
     agent responds to its price (every EV at a power limit, the DSO at a station limit) have
     no curvature and get the gradient, scaled by the expansion. Once a step has had to be cut
@@ -99,7 +98,6 @@ def newton(loop: PriceLoop):
     problem = loop.problem
     lo, hi = price_box(problem, loop.floor)
     mu_rel = MU_REL_START  # Levenberg-Marquardt damping, relative to the largest curvature
-    t_first = 1.0  # first trial step (FIRST_STEP_GROWTH)
     alpha = np.full(problem.horizon, 2.0 * problem.a_c_per_kw2h)  # gradient steps of flat slots
     stuck = False
     secant, span = False, 0.0  # a step was cut back: the secants in the slots with no curvature
@@ -110,12 +108,11 @@ def newton(loop: PriceLoop):
         slope0 = float(loop.r @ d)
         if not slope0 < 0:
             break
-        best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
+        best, t = yield from line_search(loop, d, slope0, lo, hi)
         loop.accept(*best, record=False)  # the line search recorded its points
         stuck = stalled(loop, lam_before, r_before)  # a model step that moved nothing
         span = secant_span(loop.lam - lam_before, span)
         secant = secant or t < CUT_BACK
-        t_first = min(1.0, FIRST_STEP_GROWTH * t)
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
         mu_rel = damping(mu_rel, t)
 
@@ -246,15 +243,15 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     return d, flat
 
 
-def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: float,
-                 hi: float):
-    """Minimise the dual along ``d`` (inside the price box) by bracketing and regula falsi on
-    its monotone slope; returns (as a generator) the last point evaluated (prices and
-    responses) and its step."""
+def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, lo: float, hi: float):
+    """Minimise the dual along ``d`` (inside the price box) from the full step, by bracketing
+    and interpolation on its monotone slope; returns (as a generator) the last point evaluated
+    (prices and responses) and its step. Once the minimum is bracketed, the next trial is
+    `_kinked_zero`'s, from the slopes and the dual values at the bracket's ends (which the
+    search asks for only then)."""
     lam = loop.lam
-    t_lo, s_lo = 0.0, slope0
-    t_hi: float | None = None  # no upper end yet (its slope s_hi is set with it)
-    s_hi = 0.0
+    t = 1.0
+    ends = _Bracket(loop, slope0)
     best: tuple = ()
     side = 0  # the end the last evaluation moved (-1 low, +1 high)
     for _ in range(_LINE_TRIALS):
@@ -265,27 +262,95 @@ def line_search(loop: PriceLoop, d: np.ndarray, slope0: float, t: float, lo: flo
         if (abs(slope) <= _LINE_SEARCH_C * abs(slope0) or loop.residuals[-1] <= loop.tol_kw
                 or loop.evals >= loop.max_iter):
             break
-        # Illinois: an end kept twice in a row has its slope halved, so that regula falsi does
-        # not creep towards a kink of phi' from one side (tens of evaluations at tight limits)
-        if slope < 0:
-            t_lo, s_lo = t, slope
-            if side == -1 and t_hi is not None:
-                s_hi *= ILLINOIS_SHRINK
-            side = -1
-            if np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
-                break  # against the price box: no further to go along d
-        else:
-            t_hi, s_hi = t, slope
-            if side == 1:
-                s_lo *= ILLINOIS_SHRINK
-            side = 1
-        if t_hi is None:
+        again = side == (-1 if slope < 0 else 1)  # the same end moves as the last time
+        side = -1 if slope < 0 else 1
+        # the slope of the dual along the path the box makes of the line (a clipped price stays)
+        ends.move(side, t, float(r_t @ np.where(trial == lam + t * d, d, 0.0)), [trial, f_t, o_t, D_t])
+        if side < 0 and np.array_equal(trial, np.clip(lam + 2 * t * d, lo, hi)):
+            break  # against the price box: no further to go along d
+        if ends.t_hi is None:
             t *= _BRACKET_GROWTH
-        else:  # regula falsi on the monotone phi'
-            t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
-            if not (t_lo < t < t_hi):
-                t = 0.5 * (t_lo + t_hi)
+            continue
+        t = ends.next_trial(toward=side if again else 0)
     return best, t
+
+
+class _Bracket:
+    """The ends of `line_search`'s bracket: their steps, the dual's slopes there and the points
+    ``[prices, fleet, offer, D]``, whose dual values are computed when asked (the EVs' values
+    cost a pass over their curves where the round did not report them)."""
+
+    def __init__(self, loop: PriceLoop, slope0: float):
+        self.loop = loop
+        self.t_lo, self.s_lo, self.lo = 0.0, slope0, [loop.lam, loop.fleet, loop.offer, loop.D]
+        self.t_hi: float | None = None
+        self.s_hi, self.hi = 0.0, [loop.lam, loop.fleet, loop.offer, loop.D]  # (set with t_hi)
+
+    def move(self, side: int, t: float, slope: float, point: list) -> None:
+        if side < 0:
+            self.t_lo, self.s_lo, self.lo = t, slope, point
+        else:
+            self.t_hi, self.s_hi, self.hi = t, slope, point
+
+    def _phi(self, point: list) -> float:
+        if not np.isfinite(point[3]):  # every agent's objective at that round's prices (`PriceLoop.value_reports`)
+            self.loop.value_reports += 1
+            point[3] = self.loop.dual(*point[:3])
+        return point[3]
+
+    def next_trial(self, toward: int) -> float:
+        """`_kinked_zero`'s step, where the dual's change says more than rounding; else regula
+        falsi's; the middle of the bracket where either falls outside it."""
+        t_lo, s_lo, s_hi = self.t_lo, self.s_lo, self.s_hi
+        if self.t_hi is None:
+            raise RuntimeError("the bracket has no upper end yet")
+        t_hi = self.t_hi
+        t = None
+        if s_lo < 0 < s_hi:
+            t = _kinked_zero(t_lo, s_lo, self._phi(self.lo), t_hi, s_hi, self._phi(self.hi), toward)
+            if t is None:
+                t = t_lo + (t_hi - t_lo) * (-s_lo) / (s_hi - s_lo)
+        return t if t is not None and t_lo < t < t_hi else 0.5 * (t_lo + t_hi)
+
+
+def _kinked_zero(t_lo: float, s_lo: float, phi_lo: float, t_hi: float, s_hi: float, phi_hi: float,
+                 toward: int = 0) -> float | None:
+    """The next trial step inside a bracket of the dual's minimum along a line, from the slopes
+    ``s_lo < 0 < s_hi`` and the dual values at its ends: the zero of the slope phi' that is
+    constant at one end and straight over the rest, with the integral ``phi_hi - phi_lo`` (one
+    kink; exact for a quadratic phi, where it is regula falsi's point). With the EVs' curves at
+    their power limits up to a price and steep beyond it, phi' is flat and then a wall, along
+    whose flat part regula falsi creeps (on a tight station limit, the first search of a cold
+    start took 10 rounds that way and takes 2 this way). The trial is kept in
+    `_minimum_bounds`; ``toward`` (+1 / -1: the same end moved twice in a row): at least the
+    middle of those bounds, towards the end that did not move. None where the integral is
+    rounding (`_KINK_ROUNDING` of the dual): the caller's regula falsi then."""
+    L, delta = t_hi - t_lo, phi_hi - phi_lo
+    straight = 0.5 * (s_lo + s_hi) * L  # the integral of a straight phi'
+    if not s_lo < 0 < s_hi or abs(delta - straight) <= _KINK_ROUNDING * max(abs(phi_lo), abs(phi_hi), 1.0):
+        return None
+    share = -s_lo / (s_hi - s_lo)  # where a straight phi' crosses 0, as a share of its span
+    if delta < straight:  # flat at s_lo up to the kink, then straight
+        kink = t_lo + min(max((straight - delta) / (0.5 * (s_hi - s_lo)), 0.0), L)
+        t = kink + (t_hi - kink) * share
+    else:  # straight up to the kink, then flat at s_hi
+        t = t_lo + min(max((delta - s_hi * L) / (0.5 * (s_lo - s_hi)), 0.0), L) * share
+    lo_t, hi_t = _minimum_bounds(t_lo, s_lo, t_hi, s_hi, delta)
+    if not lo_t < hi_t:
+        return t
+    t = min(max(t, lo_t), hi_t)
+    middle = 0.5 * (lo_t + hi_t)
+    return max(t, middle) if toward < 0 else min(t, middle) if toward > 0 else t
+
+
+def _minimum_bounds(t_lo: float, s_lo: float, t_hi: float, s_hi: float, delta: float) -> tuple[float, float]:
+    """Where the minimum of a convex phi lies within the bracket ``[t_lo, t_hi]``, given its slopes
+    ``s_lo < 0 < s_hi`` at the ends and its change ``delta`` over it: phi' is at least ``s_lo``
+    before the minimum and at most ``s_hi`` after it, so the minimum lies beyond ``t_lo + delta /
+    s_lo`` where phi fell, and short of ``t_hi - delta / s_hi`` where it rose."""
+    lo_t = t_lo + delta / s_lo if delta < 0 else t_lo
+    hi_t = t_hi - delta / s_hi if delta > 0 else t_hi
+    return max(lo_t, t_lo), min(hi_t, t_hi)
 
 
 def flat_steps(alpha: np.ndarray, flat: np.ndarray, same: np.ndarray, t: float, lo, hi) -> np.ndarray:

@@ -19,7 +19,6 @@ from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 from evsim.mechanisms.lagrangian_mpc.newton import (
     CUT_BACK,
-    FIRST_STEP_GROWTH,
     MU_REL_START,
     SUFFICIENT_DECREASE,
     backtrack,
@@ -58,7 +57,6 @@ def projected_newton(loop: PriceLoop):
     H = problem.horizon
     lo, hi = node_price_box(loop)
     mu_rel = MU_REL_START
-    t_first = 1.0
     alpha = np.full(loop.lam.size, 2.0 * problem.a_c_per_kw2h)
     secant = False  # a step had to be cut back: from then on the secants at the EVs' power limits
     half_step = 0.0  # half the last step's largest price change [c/kWh]
@@ -71,15 +69,14 @@ def projected_newton(loop: PriceLoop):
         r_before = g
         if energy_only:
             # the step moves the energy prices only, along a line, and `newton`'s line search
-            # (regula falsi on the slope, steps beyond 1 allowed) takes it as it would without nodes
+            # (from the full step, steps beyond 1 allowed) takes it as it would without nodes
             slope0 = float(g @ d)
             if not slope0 < 0:
                 break
-            best, t = yield from line_search(loop, d, slope0, t_first, lo, hi)
+            best, t = yield from line_search(loop, d, slope0, lo, hi)
             loop.accept(*best, record=False)
             stuck = stalled(loop, y, g)
             half_step = secant_span(loop.lam - y, half_step)
-            t_first = min(1.0, FIRST_STEP_GROWTH * t)
             mu_rel = damping(mu_rel, t)
             continue
         D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
