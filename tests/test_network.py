@@ -272,6 +272,53 @@ def test_nodes_that_never_bind_change_nothing():
     assert np.all(d1.node_price_c_per_kwh == 0)
 
 
+def _limits(coeff, limit_kw):
+    coeff = np.asarray(coeff, dtype=float)
+    return NodeLimits(names=tuple(f"n{k}" for k in range(coeff.shape[0])), coeff=coeff,
+                      group=np.arange(coeff.shape[1]), limit_kw=np.asarray(limit_kw, dtype=float))
+
+
+def test_a_transformer_rated_above_its_feeders_is_implied_by_them():
+    tree = [[1, 1], [1, 0], [0, 1]]
+    implied = _limits(tree, [[100.0, 50.0], [30.0, 30.0], [40.0, 40.0]]).implied()
+    assert implied.tolist() == [[True, False], [False, False], [False, False]]  # 100 >= 70, 50 < 70
+    at_the_sum = _limits(tree, [[70.0], [30.0], [40.0]])
+    assert at_the_sum.implied()[0, 0] and not at_the_sum.implied(margin_kw=1e-3)[0, 0]
+    # a feeder's limit cannot follow from a node that covers only part of its EVs
+    assert not _limits([[1, 1], [1, 0]], [[100.0], [10.0]]).implied().any()
+    # phase-like rows: no row inside another
+    assert not _limits([[1, 0, 1], [1, 1, 0], [0, 1, 1]], [[1e3], [1e3], [1e3]]).implied().any()
+    # a coefficient above what the nodes inside carry (a line that carries a group twice)
+    assert not _limits([[2, 1], [1, 0], [0, 1]], [[100.0], [30.0], [40.0]]).implied().any()
+
+
+def test_a_deeper_tree_compares_each_node_with_the_largest_nodes_inside_it():
+    # root over two panels, the first panel over two leaves (groups 0, 1), the second over groups 2, 3
+    coeff = [[1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 1, 1], [1, 0, 0, 0], [0, 1, 0, 0]]
+    limits = [[90.0], [50.0], [35.0], [20.0], [20.0]]
+    implied = _limits(coeff, limits).implied()[:, 0]
+    # the root against its panels (50 + 35 <= 90), not against panels and leaves together; the
+    # first panel against its leaves (40 <= 50); the second has no node inside it
+    assert implied.tolist() == [True, True, False, False, False]
+
+
+def test_an_implied_node_holds_in_the_optimum_without_it():
+    """Independent of the rule: the optimum with the implied transformer's limit dropped keeps
+    its load within that limit in every slot."""
+    from benchmarks.node_limits import node_problem
+    pb = node_problem(0, 20, "tree", storage=False)
+    implied = pb.nodes.implied(margin_kw=1e-3)
+    assert implied[0].all() and not implied[1:].any()  # the transformer, rated above its feeders
+    rest = NodeLimits(names=pb.nodes.names[1:], coeff=pb.nodes.coeff[1:], group=pb.nodes.group,
+                      limit_kw=pb.nodes.limit_kw[1:])
+    plan = Centralised().clear(pb.replace(nodes=rest)).plan
+    assert np.all(pb.nodes.loads(plan.p_kw)[0] <= pb.nodes.limit_kw[0] + 1e-6)
+    d = LagrangianMPC().clear(pb)
+    assert d.diagnostics.converged and np.all(d.node_price_c_per_kwh[0] == 0)
+    best = objective(pb, Centralised().clear(pb).plan)
+    assert abs(objective(pb, d.plan) - best) <= 1e-6 * abs(best)
+
+
 # ------------------------------------------------------------------------------------- baselines
 def _greedy_reference(need, order, A, L):
     """The sorted rule one EV at a time: each takes what every row it is on leaves it."""

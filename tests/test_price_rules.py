@@ -17,15 +17,13 @@ The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,
 `newton`'s line search along a line; slot 3 clears in 2 rounds so, in 173 through the Armijo arc.
 Such a step is `newton`'s model step where the DSO sits at a station limit in a slot it does not
 balance: the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW limit)
-clears in 3 rounds; on the plain step it stops unconverged at `max_iter` (2,000 rounds).
+clears in 3 rounds, in 270 on the plain step.
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
 (`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 99
-rounds, in 212 on the derivatives alone. A flat slot without storage whose price is on the wrong
-side of the DSO's marginal cost jumps to it (`newton_direction`): the first problem of
-`benchmarks.node_limits`' tree at 20 EVs (no storage) clears in 72 rounds with the jump, 92
-without. The rule is not a gain everywhere: the same benchmark's first phase-like problem takes
-103 rounds with it, 88 without, and on the Caltech garage's network with a 25 kW transformer
-(2019-07-02) the day takes 2,055 rounds with it, 2,037 without.
+rounds, in 212 on the derivatives alone. A node whose limit follows from those of the nodes
+inside it keeps its price at 0 (`node_prices.node_price_box`, `evsim.network.NodeLimits.implied`):
+the first problem of `benchmarks.node_limits`' tree at 20 EVs, whose transformer is rated above
+its two feeders, clears in 32 rounds; with the transformer's price free, in 72.
 
 And on random slot problems (`evsim.testing`), each of 100 EVs over 48 slots with the storage unit
 and a tight station limit:
@@ -141,17 +139,17 @@ def test_a_step_that_moves_no_node_price_takes_the_line_search():
     assert s["iterations"].iloc[3] <= 20  # through the Armijo arc: 173
 
 
-def test_a_flat_slot_jumps_to_the_dsos_marginal_cost():
+def test_a_node_implied_by_the_nodes_inside_it_keeps_its_price_at_zero():
     from benchmarks.node_limits import node_problem
     d = LagrangianMPC().clear(node_problem(0, 20, "tree", storage=False))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 82  # without the jump: 92
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 50  # with its price free: 72
 
 
 def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_step():
     """The city's first slot (`scenario=city`: 23 EVs under 110 station and district limits,
     none binding; the flat initial price puts the DSO at its 60 MW limit): with no node priced
     or overloaded and the DSO at a limit in a slot it does not balance, `node_prices` takes
-    `newton`'s model step, 3 rounds; the plain step crawls along the DSO's kink for 1,564."""
+    `newton`'s model step, 3 rounds; the plain step crawls along the DSO's kink for 270."""
     from evsim.api import compose
     from evsim.app import make_world
     from evsim.config import validate

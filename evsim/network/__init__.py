@@ -202,6 +202,27 @@ class NodeLimits:
         ``(K, H)`` of the nodes that carry it, each times its coefficient."""
         return (self.coeff.T @ mu)[self.group]
 
+    def implied(self, margin_kw: float = 0.0) -> np.ndarray:
+        """``(K, H)`` True where a node's limit follows from those of the nodes inside it: the
+        largest nodes whose groups are all among its own (``inside``) carry at least its
+        coefficient on each group, and their limits add up to at most its own less ``margin_kw``
+        each. The EVs draw no less than 0, so its load is at most theirs: it cannot bind (a
+        transformer over two feeders rated above their sum)."""
+        K = self.n_nodes
+        on = self.coeff > 0
+        outside = on.astype(np.int64) @ (~on).T.astype(np.int64)  # [j, k]: j's groups outside k's
+        within = outside == 0
+        within[np.arange(K), np.arange(K)] = False
+        within &= np.asarray(on.any(axis=1))[:, None]  # (a node over no group is inside none)
+        strictly = within & ~within.T  # j strictly inside k (an equal pair is inside each other)
+        out = np.zeros(self.limit_kw.shape, dtype=bool)
+        for k in range(K):  # K nodes (a handful to a few hundred), each a vector operation
+            inside = np.flatnonzero(within[:, k])
+            largest = inside[~strictly[np.ix_(inside, inside)].any(axis=1)]  # inside no other of them
+            if largest.size and np.all(self.coeff[largest].sum(axis=0) >= self.coeff[k]):
+                out[k] = self.limit_kw[k] >= self.limit_kw[largest].sum(axis=0) + margin_kw * largest.size
+        return out
+
     def subset(self, rows: np.ndarray) -> NodeLimits:
         return NodeLimits(names=self.names, coeff=self.coeff, group=self.group[rows], limit_kw=self.limit_kw,
                           prev_price_c_per_kwh=self.prev_price_c_per_kwh)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evsim.formulation import marginal_cost, price_cap
+from evsim.formulation import price_cap
 from evsim.market import SlotProblem
 from evsim.mechanisms.lagrangian_mpc.hessian import hessian_parts
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
@@ -204,8 +204,7 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     flat ones (none on slots held at the price box; ``to_bound``: entries that go to their
     bound); and which slots were flat. ``parts``: the Hessian's (`hessian_parts`), when the
     caller has them."""
-    problem, lam, r, offer = loop.problem, loop.lam, loop.r, loop.offer
-    H = problem.horizon
+    problem, lam, r = loop.problem, loop.lam, loop.r
     diag, block = parts if parts is not None else hessian_parts(loop)
     scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
     held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
@@ -232,14 +231,6 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
         except np.linalg.LinAlgError:
             d[idx] = -rhs[idx] / np.maximum(diag[idx], _CURVATURE_MIN * scale)
     d[flat] = -alpha[flat] * r[flat]
-    if problem.storage is None:
-        # a flat slot whose price is on the wrong side of the DSO's marginal cost (the DSO
-        # sits at a station limit because of it) jumps to that marginal cost, where the DSO
-        # starts to respond; exact for the closed-form DSO, so only without storage
-        mc = marginal_cost(problem.a_c_per_kw2h, offer.p_l_kw, problem.b_c_per_kwh)
-        lam_e, r_e, d_e = lam[:H], r[:H], d[:H]
-        jump = flat[:H] & (((r_e < 0) & (lam_e < mc)) | ((r_e > 0) & (lam_e > mc)))
-        d_e[jump] = mc[jump] - lam_e[jump]
     return d, flat
 
 

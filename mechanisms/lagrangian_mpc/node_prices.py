@@ -101,7 +101,7 @@ def _direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray, secant
     ``model`` (no node priced or overloaded: the EVs answer the energy prices alone) and the DSO
     at a station limit in a slot it does not balance, `newton`'s model step, the DSO's clearing
     of the EVs' linearised load, which knows the DSO's kinks (from a cold start at the station
-    limit the plain step crawls: 1,564 rounds for 23 EVs under 110 slack nodes); else, or where
+    limit the plain step crawls: 270 rounds for 23 EVs under 110 slack nodes); else, or where
     the model step fails, the plain step of `_active_direction`, which needs no exchange with
     the DSO beyond its answer."""
     if model and _dso_at_a_limit(loop):
@@ -128,7 +128,10 @@ def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
     k pays ``c_k mu_k`` of its price, at most its price cap); 0 for a node that carries every
     EV with coefficient 1 and is no tighter than the station, which is the station limit again
     (its price and the energy price would be perfect substitutes: a flat dual along
-    ``lambda + t, mu - t``)."""
+    ``lambda + t, mu - t``), and 0 where a node's limit follows from those of the nodes inside
+    it (`evsim.network.NodeLimits.implied`: it cannot bind, and its price would trade against
+    theirs along a flat dual; the 20-EV tree of `benchmarks.node_limits` whose transformer is
+    rated above its two feeders takes 72 rounds with that price free, 32 with it at 0)."""
     problem = loop.problem
     H, KH = problem.horizon, loop.K * problem.horizon
     lo_e, hi_e = price_box(problem, loop.floor)
@@ -137,6 +140,7 @@ def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
     span = np.where(np.isfinite(c_min), (hi_e - lo_e) / np.where(np.isfinite(c_min), c_min, 1.0), 0.0)
     every = np.all(loop.nodes.row_coeff == 1.0, axis=1) if problem.n_ev else np.ones(loop.K, dtype=bool)
     same = every[:, None] & (loop.nodes.limit_kw >= problem.p_l_max_kw[None, :])
+    same |= loop.nodes.implied(loop.tol_kw)
     lo = np.concatenate([np.full(H, lo_e), np.zeros(KH)])
     hi = np.concatenate([np.full(H, hi_e), np.where(same, 0.0, span[:, None]).ravel()])
     return lo, hi
