@@ -332,7 +332,7 @@ class EvFleet:
         rows = lam.ndim == 2
         prices = np.ascontiguousarray((lam if self._all else lam[self._idx]) if rows else lam[None, :])
         own = np.ascontiguousarray(p if self._all else p[self._idx])  # (every EV active: no copy)
-        kernel = values_parallel if self._idx.size >= _PARALLEL_EVS and _spread_over_cores() else values
+        kernel = values_parallel if _spread_over_cores(self._idx.size) else values
         return float(kernel(prices, rows, *self._price_args, own).sum()) - unmet
 
     def _roots(self, lam, start, value: bool):
@@ -352,17 +352,19 @@ class EvFleet:
         prices = np.ascontiguousarray(lam if rows else lam[None, :], dtype=np.float64)
         # from _PARALLEL_EVS on, from the main thread (numba's fallback threading layer takes one
         # caller at a time): the chunks on numba's threads, the same answer
-        kernel = roots_parallel if start.size >= _PARALLEL_EVS and _spread_over_cores() else roots
+        kernel = roots_parallel if _spread_over_cores(start.size) else roots
         return kernel(prices, rows, *self._price_args, *self._search_args,
                       np.ascontiguousarray(start, dtype=np.float64), _MAX_ROOT_ITER, bool(value))
 
 
-def _spread_over_cores() -> bool:
-    """The root search may run on numba's threads: more than one, and called from the main thread."""
+def _spread_over_cores(n_active: int) -> bool:
+    """A kernel over ``n_active`` EVs may run on numba's threads: at least ``_PARALLEL_EVS`` of them,
+    more than one thread, and called from the main thread."""
     import threading
 
     import numba
-    return numba.get_num_threads() > 1 and threading.current_thread() is threading.main_thread()
+    return (n_active >= _PARALLEL_EVS and numba.get_num_threads() > 1
+            and threading.current_thread() is threading.main_thread())
 
 
 def _reported(x: np.ndarray | None) -> np.ndarray:

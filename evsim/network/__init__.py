@@ -209,19 +209,15 @@ class NodeLimits:
         each. The EVs draw no less than 0, so its load is at most theirs: it cannot bind (a
         transformer over two feeders rated above their sum)."""
         K = self.n_nodes
-        on = self.coeff > 0
-        outside = on.astype(np.int64) @ (~on).T.astype(np.int64)  # [j, k]: j's groups outside k's
-        within = outside == 0
+        on = (self.coeff > 0).astype(np.float64)  # (0 / 1 products: exact in floats, and BLAS's)
+        within = (on @ (1.0 - on).T) == 0  # [j, k]: j's groups all among k's
         within[np.arange(K), np.arange(K)] = False
-        within &= np.asarray(on.any(axis=1))[:, None]  # (a node over no group is inside none)
-        strictly = within & ~within.T  # j strictly inside k (an equal pair is inside each other)
-        out = np.zeros(self.limit_kw.shape, dtype=bool)
-        for k in range(K):  # K nodes (a handful to a few hundred), each a vector operation
-            inside = np.flatnonzero(within[:, k])
-            largest = inside[~strictly[np.ix_(inside, inside)].any(axis=1)]  # inside no other of them
-            if largest.size and np.all(self.coeff[largest].sum(axis=0) >= self.coeff[k]):
-                out[k] = self.limit_kw[k] >= self.limit_kw[largest].sum(axis=0) + margin_kw * largest.size
-        return out
+        within &= (on.sum(axis=1) > 0)[:, None]  # (a node over no group is inside none)
+        strictly = (within & ~within.T).astype(np.float64)  # j strictly inside k (an equal pair is inside each other)
+        largest = (within & ((strictly @ within) == 0)).astype(np.float64)  # inside no other of them
+        covered = largest.any(axis=0) & np.all(largest.T @ self.coeff >= self.coeff, axis=1)
+        room = largest.T @ self.limit_kw + margin_kw * largest.sum(axis=0)[:, None]
+        return covered[:, None] & (self.limit_kw >= room)
 
     def subset(self, rows: np.ndarray) -> NodeLimits:
         return NodeLimits(names=self.names, coeff=self.coeff, group=self.group[rows], limit_kw=self.limit_kw,

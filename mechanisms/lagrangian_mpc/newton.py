@@ -87,8 +87,8 @@ def newton(loop: PriceLoop):
     The line search keeps a step by the imbalance (the dual gradient): ``phi'(t) = r(lambda + t d)
     . d`` is non-decreasing in t, so the minimiser along d is bracketed by expansion from the
     full step and found by interpolation (`_kinked_zero`) until ``|phi'(t)| <= 0.7 |phi'(0)|``.
-    Near the optimum the full step passes at once. The direction is the DSO's answer to the EVs' linearised load
-    (`model_direction`); where that fails, the plain Newton step, in which slots where no
+    Near the optimum the full step passes at once. The direction is the DSO's answer to the EVs'
+    linearised load (`model_direction`); where that fails, the plain Newton step, in which slots where no
     agent responds to its price (every EV at a power limit, the DSO at a station limit) have
     no curvature and get the gradient, scaled by the expansion. Once a step has had to be cut
     below half, a slot in which every EV's entry sits at a power limit takes the EVs' secants
@@ -318,7 +318,7 @@ def _kinked_zero(t_lo: float, s_lo: float, phi_lo: float, t_hi: float, s_hi: flo
     rounding (`_KINK_ROUNDING` of the dual): the caller's regula falsi then."""
     L, delta = t_hi - t_lo, phi_hi - phi_lo
     straight = 0.5 * (s_lo + s_hi) * L  # the integral of a straight phi'
-    if not s_lo < 0 < s_hi or abs(delta - straight) <= _KINK_ROUNDING * max(abs(phi_lo), abs(phi_hi), 1.0):
+    if abs(delta - straight) <= _KINK_ROUNDING * max(abs(phi_lo), abs(phi_hi), 1.0):
         return None
     share = -s_lo / (s_hi - s_lo)  # where a straight phi' crosses 0, as a share of its span
     if delta < straight:  # flat at s_lo up to the kink, then straight
