@@ -20,10 +20,10 @@ balance: the city's first slot (23 EVs under 110 slack nodes, a cold start at th
 clears in 3 rounds, in 270 on the plain step.
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
 (`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 99
-rounds, in 212 on the derivatives alone. A node whose limit follows from those of the nodes
+rounds, in 207 on the derivatives alone. A node whose limit follows from those of the nodes
 inside it keeps its price at 0 (`node_prices.node_price_box`, `evsim.network.NodeLimits.implied`):
 the first problem of `benchmarks.node_limits`' tree at 20 EVs, whose transformer is rated above
-its two feeders, clears in 32 rounds; with the transformer's price free, in 72.
+its two feeders, clears in 32 rounds; with the transformer's price free, in 92.
 
 And on random slot problems (`evsim.testing`), each of 100 EVs over 48 slots with the storage unit
 and a tight station limit:
@@ -114,7 +114,7 @@ def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
     pb = with_feeders(random_slot_problem(np.random.default_rng(55), 60, 48, storage=True, station_limit="binding"),
                       np.random.default_rng(2005), load_share=0.3)
     d = LagrangianMPC().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # on the derivatives: 212
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # on the derivatives: 207
 
 
 def test_slots_with_no_curvature_take_the_evs_secants_in_the_model_step():
@@ -142,7 +142,7 @@ def test_a_step_that_moves_no_node_price_takes_the_line_search():
 def test_a_node_implied_by_the_nodes_inside_it_keeps_its_price_at_zero():
     from benchmarks.node_limits import node_problem
     d = LagrangianMPC().clear(node_problem(0, 20, "tree", storage=False))
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 50  # with its price free: 72
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 50  # with its price free: 92
 
 
 def test_a_cold_start_at_the_station_limit_under_slack_nodes_takes_the_model_step():

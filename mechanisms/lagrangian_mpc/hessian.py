@@ -1,13 +1,28 @@
 """The dual Hessian from the agents' reports: the DSO's Jacobian and the EVs' price
-sensitivities, with node limits per group of EVs with equal node coefficients."""
+sensitivities, with node limits per group of EVs with equal node coefficients, and the Newton
+system's solve on that Hessian's structure (`NodeHessian.solve`)."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
 from evsim.mechanisms.lagrangian_mpc.loop import PriceLoop
 
-__all__ = ["NodeHessian", "dso_jacobian", "hessian", "hessian_parts"]
+__all__ = ["HessianParts", "NodeHessian", "dso_jacobian", "hessian", "hessian_parts"]
+
+
+class HessianParts(NamedTuple):
+    """The dual Hessian as the Newton step uses it: its diagonal, a function of (rows[, columns])
+    that gives a block of it, and a function of (rows, right-hand side, shift) that solves the
+    system on those rows, ``(Hess[rows, rows] + shift I) x = rhs``, or answers None where the dense
+    solve on ``block(rows)`` is the cheaper one (None: always dense)."""
+
+    diag: np.ndarray
+    block: Callable[..., np.ndarray]
+    solve: Callable[[np.ndarray, np.ndarray, float], np.ndarray | None] | None = None
 
 
 def hessian(loop: PriceLoop) -> np.ndarray:
@@ -16,18 +31,18 @@ def hessian(loop: PriceLoop) -> np.ndarray:
     return loop.agents.add_curvature(dso_jacobian(loop.offer), loop.fleet)
 
 
-def hessian_parts(loop: PriceLoop, secant_c_per_kwh: float = 0.0):
-    """The dual Hessian at the loop's point as its diagonal and a function of (rows[, columns])
-    that gives a block of it (`NodeHessian` with node limits, with the secants at the EVs'
-    power limits for ``secant_c_per_kwh`` > 0; `hessian` without node limits)."""
+def hessian_parts(loop: PriceLoop, secant_c_per_kwh: float = 0.0) -> HessianParts:
+    """The dual Hessian at the loop's point (`HessianParts`): `NodeHessian` with node limits, with
+    the secants at the EVs' power limits for ``secant_c_per_kwh`` > 0; `hessian` without node
+    limits (``H x H``, solved dense)."""
     if loop.K:
-        return NodeHessian(loop, dso_jacobian(loop.offer), secant_c_per_kwh).parts()
+        return NodeHessian(loop, secant_c_per_kwh).parts()
     Hm = hessian(loop)
     Hm = 0.5 * (Hm + Hm.T)
 
     def block(idx, cols=None):
         return Hm[np.ix_(idx, idx if cols is None else cols)]
-    return np.diag(Hm), block
+    return HessianParts(np.diag(Hm), block)
 
 
 def dso_jacobian(offer) -> np.ndarray:
@@ -39,21 +54,25 @@ class NodeHessian:
     """The dual Hessian in ``(lambda, mu)`` from the agents' reports, per group of EVs with equal
     node coefficients ``C_g = [1; c_g]``: ``sum_g C_g C_g' (x) J_g`` plus the DSO's Jacobian on
     the energy block, with ``J_g = diag(sum_{i in g} s_i / f_i) - sum_{i in g, binding} s_i s_i' /
-    S_i`` (`hessian` for one group). `parts` gives its diagonal and a function
-    that assembles the block of chosen entries (never the whole ``(1+K)H`` square)."""
+    S_i`` (`hessian` for one group). `parts` gives its diagonal, a function that assembles the
+    block of chosen entries (never the whole ``(1+K)H`` square) and `solve`."""
 
-    def __init__(self, loop: PriceLoop, dso_jacobian: np.ndarray, secant_c_per_kwh: float = 0.0):
+    def __init__(self, loop: PriceLoop, secant_c_per_kwh: float = 0.0):
         fleet, nodes = loop.fleet, loop.nodes
         H = loop.problem.horizon
         G = nodes.coeff.shape[1]
-        self.H, self.dso = H, dso_jacobian
+        self.H, self.group = H, nodes.group
+        jac = loop.offer.jacobian
+        self.dso_diagonal = jac.ndim == 1  # without storage the DSO's slots are independent
+        self.dso = dso_jacobian(loop.offer)
         self.C = np.vstack([np.ones(G), nodes.coeff])  # (1 + K, G)
         if secant_c_per_kwh > 0:  # the secants at the EVs' power limits (`projected_newton`)
             loop.secant_rounds += 1
             fleet = loop.agents.secant_response(fleet, loop.ev_prices(loop.lam), secant_c_per_kwh)
+        self.fleet = fleet
         self.J = loop.agents.group_curvature(fleet)
 
-    def parts(self):
+    def parts(self) -> HessianParts:
         H, C, J = self.H, self.C, self.J
         diag = ((C * C) @ J[:, np.arange(H), np.arange(H)]).ravel()
         diag[:H] += np.diag(self.dso)
@@ -70,4 +89,72 @@ class NodeHessian:
                 M[np.ix_(e0, f0)] += self.dso[np.ix_(t[e0], u[f0])]
             return 0.5 * (M + M.T) if square else M
 
-        return diag, block
+        return HessianParts(diag, block, self.solve)
+
+    def solve(self, idx: np.ndarray, rhs: np.ndarray, shift: float) -> np.ndarray | None:
+        """``(Hess[idx, idx] + shift I)^-1 rhs`` from the Hessian's structure, or None where the
+        dense solve is cheaper (many binding EVs) or this one fails.
+
+        Without the binding EVs' rank-one terms the Hessian couples the prices of one slot alone
+        (the ``1 + K`` of ``C diag(sum s / f) C'``), except for the DSO's Jacobian with storage,
+        a dense energy block: ``B``, solved slot by slot with the energy prices' Schur complement
+        (diagonal without storage, ``H x H`` with it). The rank-one terms ``sum_i u_i u_i'``, ``u_i
+        = C_{g_i} (x) s_i / sqrt(S_i)`` over the ``m`` binding EVs, come back by Woodbury's
+        identity: ``(B - U U')^-1 = B^-1 + B^-1 U (I - U' B^-1 U)^-1 U' B^-1``. A row not in
+        ``idx`` is a unit row of ``B`` and a zero row of ``U``, so that the system on ``idx`` is
+        solved exactly. Cost ``H (1+K)^3 + m^2 (1+K) H + m^3`` (and ``H^3`` with storage) against
+        the dense ``|idx|^3 / 3``: 0.8 against 2.6 ms a system on the 20-EV phase lines of
+        `benchmarks.node_limits` (seed 0)."""
+        fleet, H = self.fleet, self.H
+        A = self.C.shape[0]
+        binding = np.flatnonzero(fleet.binding & (fleet.sens_energy > 0))
+        m = binding.size
+        cost = H * A ** 3 + m * m * A * H + m ** 3 + (0 if self.dso_diagonal else H ** 3)
+        if not cost < idx.size ** 3 / 3.0:
+            return None
+        keep = np.zeros(A * H, dtype=bool)
+        keep[idx] = True
+        keep = keep.reshape(A, H)
+        s = fleet.sens[binding] / np.sqrt(fleet.sens_energy[binding])[:, None]  # (m, H)
+        U = self.C[:, self.group[binding]][:, None, :] * s.T[None, :, :] * keep[:, :, None]  # (A, H, m)
+        x = np.zeros((A, H))
+        x.flat[idx] = rhs
+        try:
+            Z = self._solve_slots(keep, shift, np.concatenate([x[:, :, None], U], axis=2))
+            x, Y = Z[:, :, 0].ravel(), Z[:, :, 1:].reshape(A * H, m)
+            if m:
+                Uf = U.reshape(A * H, m)
+                x = x + Y @ np.linalg.solve(np.eye(m) - Uf.T @ Y, Uf.T @ x)
+        except np.linalg.LinAlgError:
+            return None
+        out = x[idx]
+        return out if np.all(np.isfinite(out)) else None
+
+    def _solve_slots(self, keep: np.ndarray, shift: float, X: np.ndarray) -> np.ndarray:
+        """``B^-1 X`` for `solve`'s ``B`` (rows not kept: unit rows), ``X``: ``(1+K, H, c)``. Per slot
+        the node prices are eliminated (``(K x K)`` solves) and the energy prices solved on
+        their Schur complement."""
+        H, C = self.H, self.C
+        A = C.shape[0]
+        P = np.einsum("ag,bg,gt->tab", C, C, self.fleet.sens_price_groups)  # (H, A, A)
+        P[:, 0, 0] += np.diag(self.dso)
+        P[:, np.arange(A), np.arange(A)] += shift
+        kt = keep.T  # (H, A)
+        P *= kt[:, :, None] & kt[:, None, :]
+        t_out, a_out = np.nonzero(~kt)
+        P[t_out, a_out, a_out] = 1.0
+        Pnn = P[:, 1:, 1:]
+        p0n = P[:, 1:, 0]  # (H, K)
+        W = np.linalg.solve(Pnn, np.concatenate([p0n[:, :, None], X[1:].transpose(1, 0, 2)], axis=2))  # (H, K, 1+c)
+        schur = P[:, 0, 0] - np.einsum("tk,tk->t", p0n, W[:, :, 0])
+        energy = X[0] - np.einsum("tk,tkc->tc", p0n, W[:, :, 1:])  # (H, c)
+        if self.dso_diagonal:
+            x0 = energy / schur[:, None]
+        else:
+            off = 0.5 * (self.dso + self.dso.T)
+            off[np.diag_indices(H)] = 0.0
+            off *= kt[:, 0][:, None] & kt[:, 0][None, :]
+            off[np.diag_indices(H)] = schur
+            x0 = np.linalg.solve(off, energy)
+        xn = W[:, :, 1:] - W[:, :, :1] * x0[:, None, :]  # (H, K, c)
+        return np.concatenate([x0[None], xn.transpose(1, 0, 2)], axis=0)

@@ -205,7 +205,7 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
     bound); and which slots were flat. ``parts``: the Hessian's (`hessian_parts`), when the
     caller has them."""
     problem, lam, r = loop.problem, loop.lam, loop.r
-    diag, block = parts if parts is not None else hessian_parts(loop)
+    diag, block, solve = parts if parts is not None else hessian_parts(loop)
     scale = max(float(diag.max(initial=0.0)), 1.0 / (2.0 * problem.a_c_per_kw2h))
     held = ((lam <= lo) & (r > 0)) | ((lam >= hi) & (r < 0))
     if to_bound is not None:
@@ -225,11 +225,14 @@ def newton_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float,
             rhs[rest] += block(rest, tb) @ d[tb]
     if np.any(curved):
         idx = np.flatnonzero(curved)
-        sub = block(idx) + mu_rel * scale * np.eye(idx.size)
-        try:
-            d[idx] = -np.linalg.solve(sub, rhs[idx])
-        except np.linalg.LinAlgError:
-            d[idx] = -rhs[idx] / np.maximum(diag[idx], _CURVATURE_MIN * scale)
+        x = solve(idx, rhs[idx], mu_rel * scale) if solve is not None else None
+        if x is not None:
+            d[idx] = -x
+        else:
+            try:
+                d[idx] = -np.linalg.solve(block(idx) + mu_rel * scale * np.eye(idx.size), rhs[idx])
+            except np.linalg.LinAlgError:
+                d[idx] = -rhs[idx] / np.maximum(diag[idx], _CURVATURE_MIN * scale)
     d[flat] = -alpha[flat] * r[flat]
     return d, flat
 

@@ -131,7 +131,7 @@ def node_price_box(loop: PriceLoop) -> tuple[np.ndarray, np.ndarray]:
     ``lambda + t, mu - t``), and 0 where a node's limit follows from those of the nodes inside
     it (`evsim.network.NodeLimits.implied`: it cannot bind, and its price would trade against
     theirs along a flat dual; the 20-EV tree of `benchmarks.node_limits` whose transformer is
-    rated above its two feeders takes 72 rounds with that price free, 32 with it at 0)."""
+    rated above its two feeders takes 92 rounds with that price free, 32 with it at 0)."""
     problem = loop.problem
     H, KH = problem.horizon, loop.K * problem.horizon
     lo_e, hi_e = price_box(problem, loop.floor)
