@@ -34,14 +34,20 @@ def bench_problem(seed: int, n: int, storage: bool = False):
 
 
 def load_compiled_search() -> None:
-    """Load the compiled root search (`evsim.agents.ev_kernel`) before anything is timed: numba's
-    import and the cached code take about 0.3 s once per process on a quiet 2-core machine, which
-    a run pays once (the full-run rows of ``make bench`` include it) and a slot-clearing row
-    should not."""
-    from evsim.agents.ev import EvFleet
+    """Load the EVs' compiled kernels (`evsim.agents.ev_kernel`) before anything is timed: the root
+    search, the curvature and the values, one after another and on numba's threads (a fleet of
+    `evsim.agents.ev._PARALLEL_EVS` EVs). numba's import and the cached code take 0.6-1.3 s once
+    per process on the 2-core machine, by the hour, which a run pays once (the full-run rows of
+    ``make bench`` include it) and a slot-clearing row should not."""
+    from evsim.agents.ev import _PARALLEL_EVS, EvFleet
     from evsim.testing import random_slot_problem
-    pb = random_slot_problem(np.random.default_rng(0), 2, 4, storage=False)
-    EvFleet(pb).respond(np.full(4, 16.0), sensitivities=True)
+    for n in (2, _PARALLEL_EVS):
+        pb = random_slot_problem(np.random.default_rng(0), n, 4, storage=False)
+        fleet = EvFleet(pb)
+        lam = np.full(4, 16.0)
+        r = fleet.respond(lam, sensitivities=True)
+        fleet.add_curvature(np.zeros((4, 4)), r)
+        fleet.value(lam, r.p_kw, r.u_kwh)
 
 
 def timed_clear(mech, problem):

@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 
+from evsim.agents.curvature_kernel import rank_one_parts, subtract_rank_one, subtract_rank_one_parallel
 from evsim.agents.ev import EvFleet
 from evsim.agents.ev_kernel import CHUNK_EVS, roots, roots_parallel, values, values_parallel
 from evsim.market import objective
@@ -207,7 +208,8 @@ def test_the_fleets_draw_and_price_sensitivity_are_the_sums_of_its_rows(seed, n_
 
 def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
     """A fleet large enough for numba's threads: the chunks on the threads (`roots_parallel`) or one
-    after another give the same answer to the last bit, round after round (no race between chunks)."""
+    after another give the same answer to the last bit, round after round (no race between chunks);
+    so do the runs of the curvature's rank-one terms (`subtract_rank_one_parallel`)."""
     import numba
 
     from evsim.agents.ev import _PARALLEL_EVS
@@ -216,18 +218,26 @@ def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
     assert np.sum((pb.e_kwh > 0) & (pb.window > 0)) >= _PARALLEL_EVS  # enough active EVs for the threads
     prices = [10.0 + rng.normal(0.0, 3.0, 96) for _ in range(3)]
     threads = numba.get_num_threads()
-    answers = []
+    answers, curvatures = [], []
     try:
         for n_threads in (1, max(threads, 2)):
             numba.set_num_threads(min(n_threads, numba.config.NUMBA_NUM_THREADS))
             fleet = EvFleet(pb)
             answers.append([fleet.respond(lam, sensitivities=True, value=True) for lam in prices])
+            curvatures.append([fleet.add_curvature(np.zeros((96, 96)), r) for r in answers[-1]])
     finally:
         numba.set_num_threads(threads)
     for one, many in zip(*answers, strict=True):
         for field in ("p_kw", "u_kwh", "nu", "sens", "load_kw", "sens_price", "sens_energy"):
             assert np.array_equal(getattr(one, field), getattr(many, field)), field
         assert one.value == many.value
+    # the curvature's rank-one terms in runs of rows (`rank_one_parts`), on the threads or not: alike,
+    # and the formula's to rounding
+    f = _shares(pb)
+    for one, many, r in zip(*curvatures, answers[0], strict=True):
+        assert np.array_equal(one, many)
+        want = _curvature(r, f, np.arange(pb.n_ev), mask=pb.mask)
+        assert np.abs(one - want).max() <= 1e-12 * np.abs(want).max()
     # the kernels themselves, whatever the machine's cores
     fleet = EvFleet(pb)
     args = (np.ascontiguousarray(prices[0][None, :]), False, *fleet._price_args, *fleet._search_args,
@@ -238,6 +248,17 @@ def test_the_search_answers_alike_on_one_thread_and_on_the_cores():
     p = np.ascontiguousarray(answers[0][0].p_kw[fleet._idx])
     value_args = (np.ascontiguousarray(prices[1][None, :]), False, *fleet._price_args, p)
     assert np.array_equal(values(*value_args), values_parallel(*value_args))
+    r = answers[0][0]
+    S = r.sens_energy
+    weight = np.where(r.binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
+    rank_args = (np.ascontiguousarray(r.p_kw), *fleet._curve_limits, np.full(pb.n_ev, -1, dtype=np.int64),
+                 np.zeros(0, dtype=np.int64), np.zeros((0, 0)), weight, fleet._all_win, fleet._kernel_groups[0])
+    parts = rank_one_parts(pb.n_ev, 1)
+    assert parts > 1
+    serial, spread = np.zeros((1, 96, 96)), np.zeros((1, 96, 96))
+    subtract_rank_one(serial, *rank_args, parts)
+    subtract_rank_one_parallel(spread, *rank_args, parts)
+    assert np.array_equal(serial, spread)
     assert fleet.value(prices[0], answers[0][0].p_kw, answers[0][0].u_kwh) == pytest.approx(answers[0][0].value,
                                                                                             rel=1e-12)
 

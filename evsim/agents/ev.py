@@ -292,7 +292,7 @@ class EvFleet:
         binding = _reported(response.binding)
         if not np.any(binding):
             return
-        from evsim.agents.ev_kernel import subtract_rank_one
+        from evsim.agents.curvature_kernel import subtract_rank_ones
         S = _reported(response.sens_energy)
         weight = np.where(binding & (S > 0), 1.0 / np.where(S > 0, S, 1.0), 0.0)
         part = np.zeros_like(J)  # over each window only
@@ -300,10 +300,10 @@ class EvFleet:
         patched = np.full(self.problem.n_ev, -1, dtype=np.int64)
         evs, slots, values = response.sens_patch or _NO_PATCH
         patched[evs] = np.arange(evs.size)
-        subtract_rank_one(part, np.ascontiguousarray(response.p_kw, dtype=np.float64), *self._curve_limits,
-                          patched, np.ascontiguousarray(slots, dtype=np.int64),
-                          np.ascontiguousarray(values, dtype=np.float64), weight, self._all_win,
-                          self._kernel_groups[group is not None])
+        subtract_rank_ones(part, np.ascontiguousarray(response.p_kw, dtype=np.float64), *self._curve_limits,
+                           patched, np.ascontiguousarray(slots, dtype=np.int64),
+                           np.ascontiguousarray(values, dtype=np.float64), weight, self._all_win,
+                           self._kernel_groups[group is not None], _spread_over_cores(self._idx.size))
         J += part
 
     def _node_limits(self) -> NodeLimits:

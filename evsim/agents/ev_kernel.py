@@ -1,5 +1,6 @@
-"""The EVs' root search and their rank-one curvature, compiled (numba): EV after EV over its own
-window only, in one pass over memory per iteration (`evsim.agents.ev.EvFleet`, the one caller).
+"""The EVs' root search, their sensitivities and values, compiled (numba): EV after EV over its own
+window only, in one pass over memory per iteration (`evsim.agents.ev.EvFleet`, the one caller;
+the curvature's rank-one terms are in `evsim.agents.curvature_kernel`).
 The root search takes the EVs in chunks of ``CHUNK_EVS``, which `roots_parallel` spreads over
 numba's threads (``NUMBA_NUM_THREADS``, every core by default), with the same answer to the
 last bit as `roots`, which runs them one after another.
@@ -19,7 +20,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "sensitivities", "subtract_rank_one", "values", "values_parallel"]
+__all__ = ["CHUNK_EVS", "roots", "roots_parallel", "row_sensitivities", "sensitivities", "values", "values_parallel"]
 
 _EPS4 = 4.0 * np.finfo(np.float64).eps
 _TINY = 1e-100  # lambda + nu <= 0: unlimited power wanted, clipped to p_max
@@ -178,7 +179,7 @@ def _sensitivity(x, w_i, lo1_i, hi1_i):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _row_sensitivities(p, i, w_i, lo1_i, hi1_i, n_w, out):
+def row_sensitivities(p, i, w_i, lo1_i, hi1_i, n_w, out):
     """Row ``i``'s sensitivities from its curve into ``out[:n_w]`` (`sensitivities`)."""
     for t in range(n_w):
         out[t] = _sensitivity(1.0 + p[i, t], w_i, lo1_i, hi1_i)  # 1 + p: exactly the search's x
@@ -324,35 +325,3 @@ def roots_parallel(lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, 
         _chunk_of_roots(chunk, lam, row_prices, early, has_early, win, part_f, w, lo1, hi1, c, e, tol, nu_lo,
                         e_floor, start, max_iter, want_value, out)
     return _answer(out)
-
-
-@numba.njit(cache=True, nogil=True)
-def subtract_rank_one(M, p, w, lo1, hi1, patched, patch_slots, patch_values, weight, win, group):
-    """``M[g] -= sum_{i in g} weight_i s_i s_i'`` for symmetric ``M[g]`` (``G x H x H``, changed in
-    place; ``group_i``: row ``i``'s ``g``), each row ``s_i`` zero beyond its window ``win_i``: the
-    lower triangles over each window, mirrored at the end. The rows ``s_i`` are made from the
-    curves ``p`` (`sensitivities`, with ``w``, ``lo1``, ``hi1`` per row), one at a time; a row
-    with ``patched[i] = k >= 0`` takes ``patch_values[k]`` in the slots ``patch_slots``."""
-    n_groups, H = M.shape[0], M.shape[1]
-    s_i = np.empty(H)
-    for i in range(p.shape[0]):
-        a = weight[i]
-        if a == 0.0:
-            continue
-        g = group[i]
-        n_w = win[i]
-        _row_sensitivities(p, i, w[i], lo1[i], hi1[i], n_w, s_i)
-        k = patched[i]
-        if k >= 0:
-            for j in range(patch_slots.size):
-                if patch_slots[j] < n_w:
-                    s_i[patch_slots[j]] = patch_values[k, j]
-        for t in range(n_w):
-            x = a * s_i[t]
-            if x != 0.0:
-                for u in range(t + 1):
-                    M[g, t, u] -= x * s_i[u]
-    for g in range(n_groups):
-        for t in range(H):
-            for u in range(t):
-                M[g, u, t] = M[g, t, u]
