@@ -33,15 +33,16 @@ def bench_problem(seed: int, n: int, storage: bool = False):
     return random_slot_problem(np.random.default_rng(seed), n, 96, storage=storage)
 
 
-def load_compiled_search() -> None:
+def load_compiled_search(threaded: bool = True) -> None:
     """Load the EVs' compiled kernels (`evsim.agents.ev_kernel`) before anything is timed: the root
-    search, the curvature and the values, one after another and on numba's threads (a fleet of
-    `evsim.agents.ev._PARALLEL_EVS` EVs). numba's import and the cached code take 0.6-1.3 s once
-    per process on the 2-core machine, by the hour, which a run pays once (the full-run rows of
-    ``make bench`` include it) and a slot-clearing row should not."""
+    search, the curvature and the values, one after another and, with ``threaded``, on numba's
+    threads (a fleet of `evsim.agents.ev._PARALLEL_EVS` EVs, as large slots use them; a small
+    run never does). numba's import and the cached code take 0.6-1.3 s once per process on the
+    2-core machine, by the hour, which a run pays once (the full-run rows of ``make bench``
+    include it) and a slot-clearing row should not."""
     from evsim.agents.ev import _PARALLEL_EVS, EvFleet
     from evsim.testing import random_slot_problem
-    for n in (2, _PARALLEL_EVS):
+    for n in (2, _PARALLEL_EVS) if threaded else (2,):
         pb = random_slot_problem(np.random.default_rng(0), n, 4, storage=False)
         fleet = EvFleet(pb)
         lam = np.full(4, 16.0)

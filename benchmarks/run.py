@@ -408,7 +408,9 @@ def main(argv=None) -> int:
            f"**{sweep_row['runs_per_min_per_core']:.1f} runs per minute per core**, peak RSS "
            f"{sweep_row['peak_rss_mb']:.0f} MB. A run's process starts in {start['start_up_s']:.2f} s beyond python's "
            f"own {start['python_s']:.2f} s (evsim's app and lagrangian_mpc imported, the compiled search loaded; "
-           f"median of repeats, {start['ready_s_min']:.2f}-{start['ready_s_max']:.2f} s in all)."]
+           f"median of repeats, {start['ready_s_min']:.2f}-{start['ready_s_max']:.2f} s in all), of which its "
+           f"dependencies' own imports and numba's start-up take {start['dependencies_s']:.2f} s (the same packages "
+           f"imported and one cached numba function of one line loaded, `benchmarks.sweep_rate`)."]
     md += ["", f"Scaling: lagrangian_mpc slot-clearing time grows as n^{exponent:.2f} (fit over 10 to "
            f"{max(p[0] for p in pts)} EVs, no storage).", f"Paper case: median {rounds:g} price rounds per slot.", ""]
     text = "\n".join(md)
