@@ -37,8 +37,8 @@ def load_compiled_search(threaded: bool = True) -> None:
     """Load the EVs' compiled kernels (`evsim.agents.ev_kernel`) before anything is timed: the root
     search, the curvature and the values, one after another and, with ``threaded``, on numba's
     threads (a fleet of `evsim.agents.ev._PARALLEL_EVS` EVs, as large slots use them; a small
-    run never does). numba's import and the cached code take 0.6-1.3 s once per process on the
-    2-core machine, by the hour, which a run pays once (the full-run rows of ``make bench``
+    run never does). numba's import and the cached code take 1.0-1.2 s once per process in a slow
+    hour of the 2-core machine, which a run pays once (the full-run rows of ``make bench``
     include it) and a slot-clearing row should not."""
     from evsim.agents.ev import _PARALLEL_EVS, EvFleet
     from evsim.testing import random_slot_problem

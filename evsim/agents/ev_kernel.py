@@ -11,8 +11,8 @@ of a result may differ between processors, as numpy's own do.
 
 The compiled code is cached next to this module (numba's ``cache=True``): the first fleet on a new
 install compiles it once (2-7 s on a 2-core machine, quiet to loaded); a process then loads it once
-(about 0.3 s on a quiet 2-core machine: numba's import and its compiler's set-up, then the cached
-code).
+(numba's import and its compiler's set-up, then the cached code: 1.0-1.4 s in a slow hour of a
+2-core machine, `benchmarks.sweep_rate`'s dependency floor).
 """
 
 from __future__ import annotations
