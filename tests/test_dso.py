@@ -104,6 +104,29 @@ def test_storage_jacobian_matches_finite_differences(seed, rho):
     assert np.abs(J - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
 
 
+def test_the_jacobian_asked_for_after_the_answer_is_the_answers_own():
+    """`DsoAgent.jacobian` on an answer given without it: the Jacobian at that answer's QP solution,
+    the answer unchanged (no second solve), as asking for it with an answer at the same prices,
+    and finite differences agree; without storage an answer must carry it."""
+    pb = _storage_problem(2)
+    dso, H = DsoAgent(pb), pb.horizon
+    lam = pb.b_c_per_kwh + np.random.default_rng(2).uniform(0.0, 40.0, H)
+    with_it = dso.respond(lam, jacobian=True)
+    answer = dso.respond(lam)  # (warm-started from the first: equal to the solver's precision)
+    later = dso.jacobian(answer)
+    assert np.array_equal(later.p_l_kw, answer.p_l_kw) and later.value == answer.value
+    assert np.abs(later.jacobian - with_it.jacobian).max() <= 1e-8 * np.abs(with_it.jacobian).max()
+    eps = 1e-4
+    e = np.zeros(H)
+    e[3] = eps
+    fd = (dso.respond(lam + e).p_l_kw - dso.respond(lam - e).p_l_kw) / (2 * eps)
+    assert np.abs(later.jacobian[:, 3] - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
+    plain = DsoAgent(pb.replace(storage=None))
+    assert plain.jacobian(plain.respond(lam, jacobian=True)).jacobian is not None
+    with pytest.raises(ValueError, match="no QP solution"):
+        plain.jacobian(plain.respond(lam))
+
+
 def test_model_step_lands_on_the_marginal_cost_of_a_load_that_does_not_respond():
     """One slot, one EV that takes its full 5 kW at any price it may pay (no curvature); the DSO
     at its limit at the start. The clearing price is the DSO's marginal cost at 5 kW, 2 a 5 + b,

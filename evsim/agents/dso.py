@@ -16,7 +16,7 @@ comes from the same banded KKT system with the active constraints held (a sparse
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,6 +45,7 @@ class DsoResponse:
     p_s_kw: np.ndarray  # (H,)
     value: float  # the DSO's local objective at its optimum
     jacobian: np.ndarray | None = None  # dP_l/dlambda, (H,) diagonal or (H, H), when asked for
+    qp_solution: np.ndarray | None = None  # with storage: the QP's [P_l; P_s; x - x_ref] (`DsoAgent.jacobian`)
 
 
 class DsoAgent:
@@ -80,7 +81,20 @@ class DsoAgent:
             p_l, p_s = z[:H].copy(), z[H:2 * H].copy()
             if jacobian:
                 jac = self._storage.jacobian(z)
+            return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac, qp_solution=z)
         return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac)
+
+    def jacobian(self, offer: DsoResponse) -> DsoResponse:
+        """``offer`` (one of this agent's answers) with its Jacobian, asked for after the answer: with
+        storage from the QP's solution the answer kept (no second solve), the same floats as
+        ``respond(lam, jacobian=True)``; without storage ``offer`` must carry it already (it
+        costs nothing to send with every answer)."""
+        if offer.jacobian is not None:
+            return offer
+        if self._storage is None or offer.qp_solution is None:
+            raise ValueError("DsoAgent.jacobian: the offer has no QP solution to take the Jacobian at "
+                             "(without storage ask respond(lam, jacobian=True))")
+        return replace(offer, jacobian=self._storage.jacobian(offer.qp_solution))
 
     def _closed_form(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Without storage: the offer ``P_l = clip((lambda - b) / 2a, lo, P_l_max)`` (marginal cost

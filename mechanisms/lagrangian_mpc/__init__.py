@@ -144,7 +144,8 @@ class LagrangianMPC:
     def _extra_floats(self, problem: SlotProblem, window_floats: int, K: int) -> int:
         """Floats sent per round beyond prices and curves: the agents' objective values (bb);
         the EVs' sensitivities and binding flags (newton), and with node limits the DSO's
-        Jacobian (plus its marginal cost without storage) and the agents' objective values
+        Jacobian without storage (plus its marginal cost; with storage it is asked for at the
+        accepted points, counted apart) and the agents' objective values
         (which the Armijo search compares), without them the EVs' load and curvature to the DSO
         (``H + H(H+1)/2``) and its clearing prices back (``H``)."""
         n, H = problem.n_ev, problem.horizon
@@ -152,7 +153,9 @@ class LagrangianMPC:
             return n + 1
         if self.price_rule == "newton":
             if K:
-                return window_floats + n + (H * H if problem.storage is not None else 2 * H) + n + 1
+                # the DSO's Jacobian with every answer without storage (its diagonal, and its
+                # marginal cost); with storage only when asked for (``dso_jacobians`` below)
+                return window_floats + n + (0 if problem.storage is not None else 2 * H) + n + 1
             return window_floats + n + 2 * H + H * (H + 1) // 2
         return 0
 
@@ -217,7 +220,7 @@ class SlotNegotiation:
             floats=iters * (round_floats + m._extra_floats(problem, window_floats, loop.K)
                             + 2 * loop.K * H)  # node limits: their prices out, their loads back
             + (4 * n if cold else 0)  # a cold start's reports: request, window, power limit, efficiency
-            + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # plain Newton steps' DSO Jacobians
+            + loop.dso_jacobians * (H * H if problem.storage is not None else H)  # DSO Jacobians asked for apart
             + loop.secant_rounds * n  # the secants' half width, sent to every EV
             + loop.value_reports * (n + 1),  # the agents' objective values a line search asked for
             status="converged" if loop.converged else "max_iter", note=note,

@@ -36,7 +36,7 @@ class PriceLoop:
         self.dso = DsoAgent(problem)
         self.agents = EvFleet(problem)
         self.sensitivities = price_rule == "newton"
-        self.dso_jacobians = 0  # DSO Jacobians asked for by plain Newton steps (station only)
+        self.dso_jacobians = 0  # DSO Jacobians asked for apart (plain Newton steps; node limits with storage)
         self.secant_rounds = 0  # steps on the EVs' secants (`newton.model_step`, `node_prices.projected_newton`)
         # rounds whose answers carried the agents' objective values after all (`newton.line_search`)
         self.value_reports = 0
@@ -77,7 +77,8 @@ class PriceLoop:
         # no node priced: every EV sees the energy price alone (the one-vector water-filling)
         rows = nodes.ev_price(mu) if mu.any() else None
         fleet = self.agents.respond(lam, sensitivities=self.sensitivities, value=self.values, row_price=rows)
-        offer = self.dso.respond(lam, jacobian=self.sensitivities)
+        # with storage the DSO's Jacobian is asked for at the accepted points alone (`node_prices`)
+        offer = self.dso.respond(lam, jacobian=self.sensitivities and self.problem.storage is None)
         slack = nodes.limit_kw - nodes.loads(fleet.p_kw)
         g = np.concatenate([offer.p_l_kw - fleet.load_kw, slack.ravel()])
         self.evals += 1

@@ -31,6 +31,7 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
     secant_span,
     stalled,
 )
+from evsim.negotiation import Exchange
 
 __all__ = ["projected_newton"]
 
@@ -103,13 +104,18 @@ def _direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray, secant
     of the EVs' linearised load, which knows the DSO's kinks (from a cold start at the station
     limit the plain step crawls: 270 rounds for 23 EVs under 110 slack nodes); else, or where
     the model step fails, the plain step of `_active_direction`, which needs no exchange with
-    the DSO beyond its answer."""
+    the DSO beyond its answer, with storage beyond its Jacobian at the current point (asked for
+    here, once a step: a probe the Armijo search rejects needs none)."""
     if model and _dso_at_a_limit(loop):
         d_energy = yield from model_step(loop, float(lo[0]), float(hi[0]), mu_rel)
         if d_energy is not None:
             d = np.zeros(loop.lam.size)
             d[:loop.problem.horizon] = d_energy
             return d, np.zeros(loop.lam.size, dtype=bool)
+    if loop.offer.jacobian is None:  # with storage: the DSO's Jacobian at the accepted point, asked now
+        yield Exchange(evs=False)
+        loop.offer = loop.dso.jacobian(loop.offer)
+        loop.dso_jacobians += 1
     return _active_direction(loop, lo, hi, mu_rel, alpha, secant_c_per_kwh)
 
 
