@@ -64,6 +64,13 @@ def _add_parts(M, partial):
             for t in range(H):
                 for u in range(t + 1):
                     M[g, t, u] += partial[k, g, t, u]
+    _mirror(M)
+
+
+@numba.njit(cache=True, nogil=True)
+def _mirror(M):
+    """Each ``M[g]``'s lower triangle copied onto its upper one."""
+    n_groups, H = M.shape[0], M.shape[1]
     for g in range(n_groups):
         for t in range(H):
             for u in range(t):
@@ -83,7 +90,7 @@ def subtract_rank_one(M, p, w, lo1, hi1, patched, patch_slots, patch_values, wei
     n = p.shape[0]
     if parts <= 1:
         _rank_one_rows(M, 0, n, p, w, lo1, hi1, patched, patch_slots, patch_values, weight, win, group)
-        _add_parts(M, np.zeros((0, M.shape[0], M.shape[1], M.shape[2])))
+        _mirror(M)
         return
     partial = np.zeros((parts, M.shape[0], M.shape[1], M.shape[2]))
     for k in range(parts):

@@ -69,7 +69,7 @@ class DsoAgent:
         (diagonal ``1/2a`` on unclipped slots without storage; from the QP's active set with it)."""
         pb = self.problem
         lam = np.asarray(lam, dtype=np.float64)
-        jac = None
+        jac = z = None
         if self._storage is None:
             p_l, slope = self._closed_form(lam)
             p_s = np.zeros_like(p_l)
@@ -81,8 +81,7 @@ class DsoAgent:
             p_l, p_s = z[:H].copy(), z[H:2 * H].copy()
             if jacobian:
                 jac = self._storage.jacobian(z)
-            return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac, qp_solution=z)
-        return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac)
+        return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac, qp_solution=z)
 
     def jacobian(self, offer: DsoResponse) -> DsoResponse:
         """``offer`` (one of this agent's answers) with its Jacobian, asked for after the answer: with

@@ -5,6 +5,7 @@ system's solve on that Hessian's structure (`NodeHessian.solve`)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -105,18 +106,16 @@ class NodeHessian:
         solved exactly. Cost ``H (1+K)^3 + m^2 (1+K) H + m^3`` (and ``H^3`` with storage) against
         the dense ``|idx|^3 / 3``: 0.8 against 2.6 ms a system on the 20-EV phase lines of
         `benchmarks.node_limits` (seed 0)."""
-        fleet, H = self.fleet, self.H
+        H = self.H
         A = self.C.shape[0]
-        binding = np.flatnonzero(fleet.binding & (fleet.sens_energy > 0))
-        m = binding.size
+        m = self._binding.size
         cost = H * A ** 3 + m * m * A * H + m ** 3 + (0 if self.dso_diagonal else H ** 3)
         if not cost < idx.size ** 3 / 3.0:
             return None
         keep = np.zeros(A * H, dtype=bool)
         keep[idx] = True
         keep = keep.reshape(A, H)
-        s = fleet.sens[binding] / np.sqrt(fleet.sens_energy[binding])[:, None]  # (m, H)
-        U = self.C[:, self.group[binding]][:, None, :] * s.T[None, :, :] * keep[:, :, None]  # (A, H, m)
+        U = self._rank_one_factors * keep[:, :, None]  # (A, H, m)
         x = np.zeros((A, H))
         x.flat[idx] = rhs
         try:
@@ -130,14 +129,42 @@ class NodeHessian:
         out = x[idx]
         return out if np.all(np.isfinite(out)) else None
 
+    @cached_property
+    def _binding(self) -> np.ndarray:
+        """The binding EVs with a rank-one term (`solve`'s ``m``)."""
+        return np.flatnonzero(self.fleet.binding & (self.fleet.sens_energy > 0))
+
+    @cached_property
+    def _rank_one_factors(self) -> np.ndarray:
+        """``(1+K, H, m)``: ``u_i = C_{g_i} (x) s_i / sqrt(S_i)`` of the binding EVs (`solve`), made
+        once for the re-solves of one direction."""
+        fleet, b = self.fleet, self._binding
+        s = fleet.sens[b] / np.sqrt(fleet.sens_energy[b])[:, None]  # (m, H)
+        return self.C[:, self.group[b]][:, None, :] * s.T[None, :, :]
+
+    @cached_property
+    def _slot_blocks(self) -> np.ndarray:
+        """``(H, 1+K, 1+K)``: `solve`'s ``B`` per slot before its shift (the DSO's diagonal in the
+        energy entry)."""
+        C = self.C
+        P = np.einsum("ag,bg,gt->tab", C, C, self.fleet.sens_price_groups)
+        P[:, 0, 0] += np.diag(self.dso)
+        return P
+
+    @cached_property
+    def _dso_off_diagonal(self) -> np.ndarray:
+        """The DSO's symmetrised Jacobian with a zero diagonal (with storage: `_solve_slots`)."""
+        off = 0.5 * (self.dso + self.dso.T)
+        off[np.diag_indices(self.H)] = 0.0
+        return off
+
     def _solve_slots(self, keep: np.ndarray, shift: float, X: np.ndarray) -> np.ndarray:
         """``B^-1 X`` for `solve`'s ``B`` (rows not kept: unit rows), ``X``: ``(1+K, H, c)``. Per slot
         the node prices are eliminated (``(K x K)`` solves) and the energy prices solved on
         their Schur complement."""
-        H, C = self.H, self.C
-        A = C.shape[0]
-        P = np.einsum("ag,bg,gt->tab", C, C, self.fleet.sens_price_groups)  # (H, A, A)
-        P[:, 0, 0] += np.diag(self.dso)
+        H = self.H
+        A = self.C.shape[0]
+        P = self._slot_blocks.copy()
         P[:, np.arange(A), np.arange(A)] += shift
         kt = keep.T  # (H, A)
         P *= kt[:, :, None] & kt[:, None, :]
@@ -151,9 +178,7 @@ class NodeHessian:
         if self.dso_diagonal:
             x0 = energy / schur[:, None]
         else:
-            off = 0.5 * (self.dso + self.dso.T)
-            off[np.diag_indices(H)] = 0.0
-            off *= kt[:, 0][:, None] & kt[:, 0][None, :]
+            off = self._dso_off_diagonal * (kt[:, 0][:, None] & kt[:, 0][None, :])
             off[np.diag_indices(H)] = schur
             x0 = np.linalg.solve(off, energy)
         xn = W[:, :, 1:] - W[:, :, :1] * x0[:, None, :]  # (H, K, c)
