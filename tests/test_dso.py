@@ -121,10 +121,25 @@ def test_the_jacobian_asked_for_after_the_answer_is_the_answers_own():
     e[3] = eps
     fd = (dso.respond(lam + e).p_l_kw - dso.respond(lam - e).p_l_kw) / (2 * eps)
     assert np.abs(later.jacobian[:, 3] - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
-    plain = DsoAgent(pb.replace(storage=None))
-    assert plain.jacobian(plain.respond(lam, jacobian=True)).jacobian is not None
     with pytest.raises(ValueError, match="no QP solution"):
-        plain.jacobian(plain.respond(lam))
+        dso.jacobian(dataclasses.replace(answer, qp_solution=None))
+
+
+def test_the_jacobian_without_storage_is_the_slope_at_the_answer():
+    """Without storage `DsoAgent.jacobian` gives ``1/2a`` where the answer lies inside its bounds and
+    0 where it is clipped: the same floats as asking with the answer, on prices that clip some
+    slots at each bound, and the finite difference of the closed form."""
+    pb = _storage_problem(3).replace(storage=None)
+    dso, H = DsoAgent(pb), pb.horizon
+    rng = np.random.default_rng(3)
+    lam = pb.b_c_per_kwh + rng.uniform(-20.0, 2.0 * pb.a_c_per_kw2h * pb.p_l_max_kw + 20.0, H)
+    later = dso.jacobian(dso.respond(lam))
+    assert np.array_equal(later.jacobian, dso.respond(lam, jacobian=True).jacobian)
+    eps = 1e-6
+    fd = (dso.respond(lam + eps).p_l_kw - dso.respond(lam - eps).p_l_kw) / (2 * eps)
+    assert np.abs(later.jacobian - fd).max() <= 1e-6 / pb.a_c_per_kw2h
+    inside = later.jacobian > 0
+    assert inside.any() and not inside.all()
 
 
 def test_model_step_lands_on_the_marginal_cost_of_a_load_that_does_not_respond():

@@ -84,24 +84,31 @@ class DsoAgent:
         return DsoResponse(p_l_kw=p_l, p_s_kw=p_s, value=self.value(lam, p_l, p_s), jacobian=jac, qp_solution=z)
 
     def jacobian(self, offer: DsoResponse) -> DsoResponse:
-        """``offer`` (one of this agent's answers) with its Jacobian, asked for after the answer: with
-        storage from the QP's solution the answer kept (no second solve), the same floats as
-        ``respond(lam, jacobian=True)``; without storage ``offer`` must carry it already (it
-        costs nothing to send with every answer)."""
+        """``offer`` (one of this agent's answers) with its Jacobian, asked for after the answer:
+        with storage from the QP's solution the answer kept (no second solve); without storage the
+        slope of the clipped line at the answer (``1/2a`` where ``P_l`` lies inside its bounds).
+        The same floats as ``respond(lam, jacobian=True)`` at the answer's own solution."""
         if offer.jacobian is not None:
             return offer
-        if self._storage is None or offer.qp_solution is None:
+        if self._storage is None:
+            return replace(offer, jacobian=self._slope(offer.p_l_kw))
+        if offer.qp_solution is None:
             raise ValueError("DsoAgent.jacobian: the offer has no QP solution to take the Jacobian at "
-                             "(without storage ask respond(lam, jacobian=True))")
+                             "(it is not an answer of this agent's storage QP)")
         return replace(offer, jacobian=self._storage.jacobian(offer.qp_solution))
+
+    def _slope(self, p_l_kw: np.ndarray) -> np.ndarray:
+        """Without storage: ``dP_l/dlambda`` of the clipped line at ``P_l`` (``1/2a`` strictly inside
+        ``(lo, P_l_max)``, else 0)."""
+        pb = self.problem
+        return np.where((p_l_kw > self.lo) & (p_l_kw < pb.p_l_max_kw), 1.0 / (2.0 * pb.a_c_per_kw2h), 0.0)
 
     def _closed_form(self, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Without storage: the offer ``P_l = clip((lambda - b) / 2a, lo, P_l_max)`` (marginal cost
-        = price) and its slope ``dP_l/dlambda`` (``1/2a`` where unclipped, else 0)."""
+        = price) and its slope ``dP_l/dlambda`` (`_slope`)."""
         pb = self.problem
-        raw = (lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h)
-        slope = np.where((raw > self.lo) & (raw < pb.p_l_max_kw), 1.0 / (2.0 * pb.a_c_per_kw2h), 0.0)
-        return np.clip(raw, self.lo, pb.p_l_max_kw), slope
+        p_l = np.clip((lam - pb.b_c_per_kwh) / (2.0 * pb.a_c_per_kw2h), self.lo, pb.p_l_max_kw)
+        return p_l, self._slope(p_l)
 
     def clearing_prices(self, lam: np.ndarray, load_kw: np.ndarray, curvature: np.ndarray, lo: float,
                         hi: float) -> np.ndarray | None:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from evsim.agents.dso import DsoAgent
+from evsim.agents.dso import DsoAgent, DsoResponse
 from evsim.agents.ev import EvFleet
+from evsim.agents.fleet_response import FleetResponse
 from evsim.market import SlotProblem
 from evsim.negotiation import Exchange
 
@@ -26,6 +27,13 @@ class PriceLoop:
     The prices are one vector ``y``: the energy prices (H) and, with node limits, the K nodes'
     congestion prices after them (``lam`` and ``r`` hold the whole vector and its dual gradient:
     the imbalance, then the nodes' slacks)."""
+
+    # the iterate, from the first round on (`start`, `accept`, `started`)
+    lam: np.ndarray
+    fleet: FleetResponse
+    offer: DsoResponse
+    r: np.ndarray
+    D: float
 
     def __init__(self, problem: SlotProblem, floor: float, *, price_rule: str, tol_kw: float, gap_tol_rel: float,
                  max_iter: int):
@@ -116,6 +124,16 @@ class PriceLoop:
         self.residuals.append(self.residual(lam, r))
         self.note_change(lam)
         return fleet, offer, r, D
+
+    def ask_dso_jacobian(self):
+        """The DSO's Jacobian at the accepted point, where its answer does not carry it already (a
+        generator: the exchange with the DSO alone; `evsim.agents.dso.DsoAgent.jacobian`, no
+        second solve). The Newton step asks at the point it starts from, so that a probe the
+        line search rejects needs none."""
+        if self.offer.jacobian is None:
+            yield Exchange(evs=False)
+            self.offer = self.dso.jacobian(self.offer)
+            self.dso_jacobians += 1
 
     def note_change(self, lam: np.ndarray) -> None:
         """Trace the largest price change from the current prices to ``lam`` (0 for the first)."""

@@ -190,10 +190,7 @@ def stalled(loop: PriceLoop, lam_before: np.ndarray, r_before: np.ndarray) -> bo
 def plain_direction(loop: PriceLoop, lo: float, hi: float, mu_rel: float, alpha: np.ndarray):
     """The plain Newton step of `newton_direction`, the DSO's Jacobian asked for first (a generator:
     that query's exchange)."""
-    if loop.offer.jacobian is None:
-        yield Exchange(evs=False)
-        loop.offer = loop.dso.respond(loop.lam, jacobian=True)
-        loop.dso_jacobians += 1
+    yield from loop.ask_dso_jacobian()
     return newton_direction(loop, lo, hi, mu_rel, alpha)
 
 

@@ -31,7 +31,6 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
     secant_span,
     stalled,
 )
-from evsim.negotiation import Exchange
 
 __all__ = ["projected_newton"]
 
@@ -112,10 +111,7 @@ def _direction(loop: PriceLoop, lo, hi, mu_rel: float, alpha: np.ndarray, secant
             d = np.zeros(loop.lam.size)
             d[:loop.problem.horizon] = d_energy
             return d, np.zeros(loop.lam.size, dtype=bool)
-    if loop.offer.jacobian is None:  # with storage: the DSO's Jacobian at the accepted point, asked now
-        yield Exchange(evs=False)
-        loop.offer = loop.dso.jacobian(loop.offer)
-        loop.dso_jacobians += 1
+    yield from loop.ask_dso_jacobian()  # with storage: not in the answers (`PriceLoop._evaluate_nodes`)
     return _active_direction(loop, lo, hi, mu_rel, alpha, secant_c_per_kwh)
 
 
