@@ -90,3 +90,30 @@ def test_many_binding_evs_take_the_dense_solve(monkeypatch):
     h, idx, rhs, shift = seen[-1]
     assert int(np.sum(h.fleet.binding)) ** 3 > idx.size ** 3 / 3
     assert h.solve(idx, rhs, shift) is None
+
+
+def test_slot_elimination_against_each_slots_own_solve():
+    """`eliminate_node_prices` on random symmetric positive definite slot blocks, rows left out at
+    random: each slot's node block solved by numpy on its own, its Schur complement and energy
+    right-hand side from that solve; a slot whose node block is singular is reported (False)."""
+    from evsim.mechanisms.lagrangian_mpc.slot_kernel import eliminate_node_prices
+    rng = np.random.default_rng(11)
+    H, A, c = 30, 4, 5
+    G = rng.normal(size=(H, A, A))
+    P = np.einsum("tab,tcb->tac", G, G) + 0.1 * np.eye(A)
+    keep = rng.random((A, H)) < 0.8
+    X = rng.normal(size=(A, H, c)) * keep[:, :, None]
+    shift = 0.3
+    W, schur, energy = np.empty((H, A - 1, 1 + c)), np.empty(H), np.empty((H, c))
+    assert eliminate_node_prices(P, shift, keep, X, W, schur, energy)
+    for t in range(H):
+        Q = P[t] + shift * np.eye(A)
+        Q[~keep[:, t], :] = 0.0
+        Q[:, ~keep[:, t]] = 0.0
+        Q[~keep[:, t], ~keep[:, t]] = 1.0
+        want = np.linalg.solve(Q[1:, 1:], np.column_stack([Q[1:, 0], X[1:, t, :]]))
+        assert np.allclose(W[t], want, rtol=1e-12, atol=1e-12)
+        assert np.isclose(schur[t], Q[0, 0] - Q[1:, 0] @ want[:, 0], rtol=1e-12)
+        assert np.allclose(energy[t], X[0, t] - Q[1:, 0] @ want[:, 1:], rtol=1e-12, atol=1e-12)
+    P[7, 1:, 1:] = 0.0  # a slot without curvature in its node prices, all kept, no shift
+    assert not eliminate_node_prices(P, 0.0, np.ones((A, H), dtype=bool), X, W, schur, energy)

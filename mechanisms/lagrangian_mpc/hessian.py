@@ -104,8 +104,9 @@ class NodeHessian:
         identity: ``(B - U U')^-1 = B^-1 + B^-1 U (I - U' B^-1 U)^-1 U' B^-1``. A row not in
         ``idx`` is a unit row of ``B`` and a zero row of ``U``, so that the system on ``idx`` is
         solved exactly. Cost ``H (1+K)^3 + m^2 (1+K) H + m^3`` (and ``H^3`` with storage) against
-        the dense ``|idx|^3 / 3``: 0.8 against 2.6 ms a system on the 20-EV phase lines of
-        `benchmarks.node_limits` (seed 0)."""
+        the dense ``|idx|^3 / 3``: 0.6 against 2.4 ms a system (the dense one's block assembled and
+        solved) on the 20-EV phase lines of `benchmarks.node_limits` (seed 0). The slots' node
+        prices are eliminated by a compiled kernel (`slot_kernel.eliminate_node_prices`)."""
         H = self.H
         A = self.C.shape[0]
         m = self._binding.size
@@ -160,21 +161,16 @@ class NodeHessian:
 
     def _solve_slots(self, keep: np.ndarray, shift: float, X: np.ndarray) -> np.ndarray:
         """``B^-1 X`` for `solve`'s ``B`` (rows not kept: unit rows), ``X``: ``(1+K, H, c)``. Per slot
-        the node prices are eliminated (``(K x K)`` solves) and the energy prices solved on
-        their Schur complement."""
+        the node prices are eliminated (``(K x K)`` solves, `slot_kernel.eliminate_node_prices`)
+        and the energy prices solved on their Schur complement."""
+        from evsim.mechanisms.lagrangian_mpc.slot_kernel import eliminate_node_prices
         H = self.H
-        A = self.C.shape[0]
-        P = self._slot_blocks.copy()
-        P[:, np.arange(A), np.arange(A)] += shift
-        kt = keep.T  # (H, A)
-        P *= kt[:, :, None] & kt[:, None, :]
-        t_out, a_out = np.nonzero(~kt)
-        P[t_out, a_out, a_out] = 1.0
-        Pnn = P[:, 1:, 1:]
-        p0n = P[:, 1:, 0]  # (H, K)
-        W = np.linalg.solve(Pnn, np.concatenate([p0n[:, :, None], X[1:].transpose(1, 0, 2)], axis=2))  # (H, K, 1+c)
-        schur = P[:, 0, 0] - np.einsum("tk,tk->t", p0n, W[:, :, 0])
-        energy = X[0] - np.einsum("tk,tkc->tc", p0n, W[:, :, 1:])  # (H, c)
+        A, c = self.C.shape[0], X.shape[2]
+        W = np.empty((H, A - 1, 1 + c))
+        schur, energy = np.empty(H), np.empty((H, c))
+        if not eliminate_node_prices(self._slot_blocks, float(shift), keep, np.ascontiguousarray(X), W, schur, energy):
+            raise np.linalg.LinAlgError("a slot's node block is singular")
+        kt = keep.T
         if self.dso_diagonal:
             x0 = energy / schur[:, None]
         else:
