@@ -12,12 +12,10 @@ one EV over 12 slots with the storage unit and a binding station limit (seed 24)
 rounds; without it the model steps stay put and the slot stops at `max_iter` (2,000 rounds)
 unconverged. A workplace day of 10,000 sessions with the storage unit clears every slot.
 
-The node limits' loop (`node_prices.projected_newton`) on a workplace day of 10,000 sessions on
-`network=feeders`: a step that moves no node price (none priced, none overloaded) takes
-`newton`'s line search along a line; slot 3 clears in 2 rounds so, in 173 through the Armijo arc.
-Such a step is `newton`'s model step where the DSO sits at a station limit in a slot it does not
-balance: the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW limit)
-clears in 3 rounds, in 270 on the plain step.
+The node limits' loop (`node_prices.projected_newton`): while no node is priced or overloaded and
+the DSO sits at a station limit in a slot it does not balance, the step is `newton`'s model step:
+the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW limit) clears in 3
+rounds, in 270 on the plain step.
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
 (`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 99
 rounds, in 207 on the derivatives alone. A node whose limit follows from those of the nodes
@@ -130,13 +128,6 @@ def test_flat_prices_steps_adapt():
                       np.random.default_rng(2003), load_share=0.3)
     d = LagrangianMPC().clear(pb)
     assert d.diagnostics.converged and d.diagnostics.iterations <= 200  # with alpha fixed: 1,350
-
-
-@pytest.mark.long
-def test_a_step_that_moves_no_node_price_takes_the_line_search():
-    s = _day_slots("scenario=workplace_day", "scenario.n_sessions=10000", "network=feeders")
-    assert s["converged"].all()
-    assert s["iterations"].iloc[3] <= 20  # through the Armijo arc: 173
 
 
 def test_a_node_implied_by_the_nodes_inside_it_keeps_its_price_at_zero():

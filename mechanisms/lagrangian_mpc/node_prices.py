@@ -24,7 +24,6 @@ from evsim.mechanisms.lagrangian_mpc.newton import (
     backtrack,
     damping,
     flat_steps,
-    line_search,
     model_step,
     newton_direction,
     price_box,
@@ -50,9 +49,9 @@ def projected_newton(loop: PriceLoop):
     line. Once a step has had to be cut below half, the EVs' part of the Hessian takes the
     secants at their power limits (the module docstring). A price with no curvature at all gets
     the gradient step of `newton_direction`, ``alpha r``; while its slack keeps its sign, the
-    next one goes 4x as far as the step it took. While no node is priced or overloaded the step
-    moves the energy prices alone, along `newton`'s line search, and where the DSO sits at a
-    station limit in a slot it does not balance it is `newton`'s model step (`_direction`)."""
+    next one goes 4x as far as the step it took. While no node is priced or overloaded and the
+    DSO sits at a station limit in a slot it does not balance, the step is `newton`'s model step
+    (`_direction`), which moves the energy prices alone."""
     problem = loop.problem
     H = problem.horizon
     lo, hi = node_price_box(loop)
@@ -67,18 +66,6 @@ def projected_newton(loop: PriceLoop):
         d, flat = yield from _direction(loop, lo, hi, mu_rel, alpha, half_step if secant else 0.0,
                                         model=energy_only and not stuck)
         r_before = g
-        if energy_only:
-            # the step moves the energy prices only, along a line, and `newton`'s line search
-            # (from the full step, steps beyond 1 allowed) takes it as it would without nodes
-            slope0 = float(g @ d)
-            if not slope0 < 0:
-                break
-            best, t = yield from line_search(loop, d, slope0, lo, hi)
-            loop.accept(*best, record=False)
-            stuck = stalled(loop, y, g)
-            half_step = secant_span(loop.lam - y, half_step)
-            mu_rel = damping(mu_rel, t)
-            continue
         D = loop.dual(y, loop.fleet, loop.offer)  # the dual values only where Armijo needs them
         accepted, t = yield from _armijo(loop, d, D, lo, hi)
         if accepted is None:
@@ -89,6 +76,7 @@ def projected_newton(loop: PriceLoop):
         if accepted is None:
             break
         loop.accept(*accepted, record=False)
+        stuck = stalled(loop, y, g)
         half_step = secant_span(loop.lam - y, half_step)
         secant = secant or t < CUT_BACK
         alpha = flat_steps(alpha, flat, np.sign(loop.r) == np.sign(r_before), t, lo, hi)
