@@ -1,7 +1,8 @@
 """`NodeHessian.solve`'s per-slot elimination of the node prices, compiled (numba): one slot's
-``(1 + K) x (1 + K)`` block at a time in small work arrays, where numpy's batched solve pays a
-LAPACK call per slot and a temporary array per step (`evsim.mechanisms.lagrangian_mpc.hessian`, the one
-caller; ``tests/test_node_hessian.py`` checks the solve against the dense one)."""
+``(1 + K) x (1 + K)`` block at a time in small work arrays, where numpy's batched solve paid a
+LAPACK call per slot and a temporary array per step. `evsim.mechanisms.lagrangian_mpc.hessian`
+is the one caller; ``tests/test_node_hessian.py`` checks the kernel against each slot's own
+solve and the structured solve against the dense one."""
 
 from __future__ import annotations
 
