@@ -72,12 +72,11 @@ class EvFleet:
         self._u_idle = np.where((e > 0) & (window == 0), e, 0.0)
         idx = np.flatnonzero(active)
         self._idx, self._all = idx, idx.size == n
-        mask = problem.mask[idx]
         p_min = problem.p_min_kw[idx]
         self._w = problem.w[idx][:, None]
         # energy now is worth more than at the window's end: a per-entry price discount eta * v
         ev = problem.early_value_c_per_kwh
-        self._early = None if ev is None else np.where(mask, ev[idx], 0.0) * problem.eta[idx][:, None]
+        self._early = None if ev is None else np.where(problem.mask[idx], ev[idx], 0.0) * problem.eta[idx][:, None]
         if (window_start := problem.window_start) is not None:  # not arrived: the prefix it runs over costs more
             self._early = np.where(np.arange(H) < window_start[idx][:, None], -NOT_ARRIVED_C_PER_KWH,
                                    0.0 if self._early is None else self._early)
@@ -91,8 +90,7 @@ class EvFleet:
         frac = problem.last_fraction[idx]
         part = np.flatnonzero(frac < 1.0)
         self._partials = PartialEntries(part, self._win[part] - 1, frac[part], idx.size, H)
-        # outside its window an entry sees an infinite price (`_entry_prices`)
-        self._off = np.where(mask, 0.0, np.inf)
+        self._first = problem.start[idx]  # before it and from the window's end: infinite prices (`_entry_prices`)
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         # the last answer, for the next warm start
@@ -245,11 +243,12 @@ class EvFleet:
         per EV of ``evs``), infinite outside its window (where the curve is at ``p_min``): the
         water-filling curve is ``clip(w / (L + nu) - 1, p_min, p_max)``."""
         at = np.ix_(evs, cols)
-        L = (lam if lam.ndim == 2 else lam[None, :])[:, cols] + self._off[at]
+        L = np.broadcast_to((lam if lam.ndim == 2 else lam[None, :])[:, cols], (evs.size, cols.size)) + 0.0  # copy
         rows, j, f = self._partials.among(cols, evs)
         L[rows, j] /= f
         if self._early is not None:
             L -= self._early[at]
+        L[(cols[None, :] >= self._win[evs][:, None]) | (cols[None, :] < self._first[evs][:, None])] = np.inf
         return L
 
     def _energy_sens(self, s_k: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:
