@@ -41,6 +41,7 @@ __all__ = [
     "early_value_rate",
     "entry_weights",
     "horizon_slots",
+    "in_window",
     "marginal_cost",
     "over_limit",
     "price_cap",
@@ -192,14 +193,20 @@ def storage_qp(storage, a_c_per_kw2h: float, b_c_per_kwh: np.ndarray, dt_h: floa
                      y_hi_kwh=storage.capacity_kwh - storage.x_ref_kwh)
 
 
+def in_window(start, end, slots) -> np.ndarray:
+    """``(n, len(slots))`` booleans: the slot ``slots[j]`` lies in row ``i``'s window, ``start_i <=
+    tau < end_i``."""
+    tau = np.asarray(slots)[None, :]
+    return (tau >= np.asarray(start)[:, None]) & (tau < np.asarray(end)[:, None])
+
+
 def entry_weights(window, last_fraction, horizon: int, start=None) -> np.ndarray:
     """``(n, H)`` share of each slot an EV is planned to be plugged in: 1 inside its window
     (``start <= tau < window``; ``start`` None: 0), its ``last_fraction`` in the window's last
     slot, 0 outside."""
     window = np.asarray(window, dtype=np.int64)
     start = np.zeros_like(window) if start is None else np.asarray(start, dtype=np.int64)
-    tau = np.arange(horizon)[None, :]
-    wt = ((tau >= start[:, None]) & (tau < window[:, None])).astype(np.float64)
+    wt = in_window(start, window, np.arange(horizon)).astype(np.float64)
     rows = np.flatnonzero(window > start)  # those with a window
     wt[rows, window[rows] - 1] = np.asarray(last_fraction, dtype=np.float64)[rows]
     return wt

@@ -26,7 +26,7 @@ import numpy as np
 
 from evsim.departures import DEPARTURE_RISKS, STAY_BINS_H, DepartureModel
 from evsim.errors import invalid
-from evsim.formulation import horizon_slots, stay_slots, time_preference_from_now
+from evsim.formulation import horizon_slots, in_window, stay_slots, time_preference_from_now
 from evsim.market import SlotProblem
 from evsim.outlook import InformationModel, Outlook
 from evsim.scenario import Scenario
@@ -192,8 +192,7 @@ class AnnouncedDepartures:
             value += np.maximum(float(sc.pi_c_per_kwh) * (s - s_last[:, None]), 0.0)
             if np.any(s_last < 1.0):
                 unmet_weight = s_last
-        tau = np.arange(H)[None, :]
-        value *= (tau < window[:, None]) & (tau >= start[:, None])
+        value *= in_window(start, window, np.arange(H))
         return (value if np.any(value != 0) else None), unmet_weight
 
     def revise(self, problem: SlotProblem) -> SlotProblem:

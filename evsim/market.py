@@ -221,8 +221,7 @@ class SlotProblem:
     @property
     def mask(self) -> np.ndarray:
         """``(n_ev, H)`` booleans: EV i may draw at tau (``start_i <= tau < window_i``)."""
-        tau = np.arange(self.horizon)[None, :]
-        return (tau >= self.start[:, None]) & (tau < self.window[:, None])
+        return formulation.in_window(self.start, self.window, np.arange(self.horizon))
 
     @property
     def weights(self) -> np.ndarray:

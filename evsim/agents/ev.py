@@ -38,7 +38,7 @@ import numpy as np
 
 from evsim.agents.ev_entries import PartialEntries, limit_secants
 from evsim.agents.fleet_response import FleetResponse
-from evsim.formulation import unmet_rate
+from evsim.formulation import in_window, unmet_rate
 from evsim.market import SlotProblem
 
 if TYPE_CHECKING:
@@ -90,7 +90,7 @@ class EvFleet:
         frac = problem.last_fraction[idx]
         part = np.flatnonzero(frac < 1.0)
         self._partials = PartialEntries(part, self._win[part] - 1, frac[part], idx.size, H)
-        self._first = problem.start[idx]  # before it and from the window's end: infinite prices (`_entry_prices`)
+        self._first = problem.start[idx]  # outside [first, window): infinite prices (`_entry_prices`)
         self._e_floor = self._c * p_min * np.where(frac < 1.0, self._win - 1 + frac, self._win)  # at p_min (<= e)
         self._tol = np.minimum(energy_tol_kwh * np.maximum(1.0, self._e), 5e-10)
         # the last answer, for the next warm start
@@ -248,7 +248,7 @@ class EvFleet:
         L[rows, j] /= f
         if self._early is not None:
             L -= self._early[at]
-        L[(cols[None, :] >= self._win[evs][:, None]) | (cols[None, :] < self._first[evs][:, None])] = np.inf
+        L[~in_window(self._first[evs], self._win[evs], cols)] = np.inf
         return L
 
     def _energy_sens(self, s_k: np.ndarray, cols: np.ndarray, evs: np.ndarray) -> np.ndarray:

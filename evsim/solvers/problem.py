@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evsim.formulation import entry_weights, unmet_rate, welfare_parts
+from evsim.formulation import entry_weights, in_window, unmet_rate, welfare_parts
 from evsim.market import SlotProblem, StorageState
 from evsim.network import NodeLimits
 
@@ -66,8 +66,7 @@ class WelfareProblem:
 
     @property
     def mask(self) -> np.ndarray:
-        tau = np.arange(self.horizon)[None, :]
-        return (tau >= self.start[:, None]) & (tau < self.end[:, None])
+        return in_window(self.start, self.end, np.arange(self.horizon))
 
     @property
     def weights(self) -> np.ndarray:

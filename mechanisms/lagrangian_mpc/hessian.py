@@ -170,11 +170,10 @@ class NodeHessian:
         schur, energy = np.empty(H), np.empty((H, c))
         if not eliminate_node_prices(self._slot_blocks, float(shift), keep, np.ascontiguousarray(X), W, schur, energy):
             raise np.linalg.LinAlgError("a slot's node block is singular")
-        kt = keep.T
         if self.dso_diagonal:
             x0 = energy / schur[:, None]
         else:
-            off = self._dso_off_diagonal * (kt[:, 0][:, None] & kt[:, 0][None, :])
+            off = self._dso_off_diagonal * (keep[0][:, None] & keep[0][None, :])
             off[np.diag_indices(H)] = schur
             x0 = np.linalg.solve(off, energy)
         xn = W[:, :, 1:] - W[:, :, :1] * x0[:, None, :]  # (H, K, c)
