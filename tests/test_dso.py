@@ -88,6 +88,83 @@ def test_a_large_units_response_meets_its_marginal_cost_and_the_other_formulatio
         np.testing.assert_allclose(r.p_s_kw, p_s, rtol=0, atol=1e-2)
 
 
+def test_the_banded_solve_is_a_dense_solve_of_the_same_system():
+    """The compiled solve on LAPACK's banded LU against numpy's dense solve, with small diagonals
+    (so that the LU pivots) and several right-hand sides."""
+    from scipy.linalg import lapack
+
+    from evsim.agents.storage_kkt import _lu_solve
+    rng = np.random.default_rng(0)
+    n, kl, ku = 40, 3, 3
+    dense = np.zeros((n, n))
+    for k in range(-kl, ku + 1):
+        dense += np.diag(rng.standard_normal(n - abs(k)), k)
+    dense[np.arange(0, n, 3), np.arange(0, n, 3)] = 1e-9
+    ab = np.zeros((2 * kl + ku + 1, n))
+    for j in range(n):
+        for i in range(max(0, j - ku), min(n, j + kl + 1)):
+            ab[kl + ku + i - j, j] = dense[i, j]
+    lu, piv, info = lapack.dgbtrf(ab, kl, ku)
+    assert info == 0 and np.any(piv != np.arange(n))
+    rhs = rng.standard_normal((n, 5))
+    x = rhs.copy()
+    _lu_solve(lu, piv, kl, ku, x)
+    np.testing.assert_allclose(x, np.linalg.solve(dense, rhs), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("export", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_active_set_answer_is_the_qps_solution_or_none(seed, export):
+    """The active-set search (`evsim.agents.storage_kkt.StorageKKT.answer`) from nothing held, and
+    from a wrong set (every storage power held at its upper bound): where it answers, the answer
+    is the dense QP's in the other variables (`_dense_reference`); from nothing held it answers
+    prices that rise evenly over the horizon (the search may also end on a singular set, or not
+    in time: PIQP answers then), and from the wrong set a search of one step does not take it."""
+    from evsim.agents import storage_kkt
+    pb = _storage_problem(seed, export)
+    kkt, H = DsoAgent(pb)._storage.kkt, pb.horizon
+    none_held = storage_kkt.ActiveSet(lower=np.zeros(3 * H, dtype=bool), upper=np.zeros(3 * H, dtype=bool),
+                                      g=np.zeros(H, dtype=bool))
+    upper = np.zeros(3 * H, dtype=bool)
+    upper[H:2 * H] = True
+    wrong = dataclasses.replace(none_held, upper=upper)
+    rng = np.random.default_rng(20 + seed)
+    answered = []
+    for lam in (pb.b_c_per_kwh + rng.uniform(0.0, 30.0, H), pb.b_c_per_kwh + np.linspace(0.0, 12.0, H)):
+        p_l, p_s = _dense_reference(pb, lam)
+        for start in (none_held, wrong):
+            z = kkt.answer(lam, start)
+            answered.append(z is not None)
+            if z is not None:
+                np.testing.assert_allclose(z[:H], p_l, atol=1e-6)
+                np.testing.assert_allclose(z[H:2 * H], p_s, atol=1e-6)
+    assert answered[2]  # the station loaded partly, from nothing held
+    one_step = storage_kkt._SEARCH_STEPS
+    try:
+        storage_kkt._SEARCH_STEPS = 1
+        assert kkt.answer(pb.b_c_per_kwh + np.linspace(0.0, 12.0, H), wrong) is None
+    finally:
+        storage_kkt._SEARCH_STEPS = one_step
+
+
+def test_prices_near_the_last_answer_are_answered_without_piqp(monkeypatch):
+    """After PIQP's first answer of a slot, prices near it are answered on its active set, checked
+    against the KKT conditions (no PIQP solve), and equal a fresh PIQP solve of the same QP."""
+    pb = _storage_problem(1)
+    dso, H = DsoAgent(pb), pb.horizon
+    rng = np.random.default_rng(4)
+    lam = pb.b_c_per_kwh + rng.uniform(0.0, 30.0, H)
+    dso.respond(lam)
+    solves = []
+    real = dso._storage.qp.solve
+    monkeypatch.setattr(dso._storage.qp, "solve", lambda *a: solves.append(1) or real(*a))
+    near = lam + rng.uniform(-1e-3, 1e-3, H)
+    z = dso.respond(near).qp_solution
+    assert not solves
+    fresh = DsoAgent(pb).respond(near).qp_solution  # (a new agent's first answer: PIQP's)
+    np.testing.assert_allclose(z, fresh, atol=1e-6)
+
+
 @pytest.mark.parametrize("rho", [1.0, 0.05])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_storage_jacobian_matches_finite_differences(seed, rho):

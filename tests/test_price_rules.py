@@ -2,15 +2,17 @@
 
 The model step's least cosine with -r (`newton._MODEL_COSINE`): the slot after a cold start of
 the tight family with the storage unit at 100,000 EVs (`benchmarks.cold_start`, a 300 MW
-station), warm-started from the cold slot's prices, clears in 5 rounds; without it the DSO's
-clearing steps at right angles to the imbalance (its solver's noise, about 1e-3 kW: the stopping
-tolerance) are taken and it takes 65 (a scale test, marked slow).
+station), warm-started from the cold slot's prices, clears in 4 rounds; without it the DSO's
+clearing steps at right angles to the imbalance (its solver's noise) are taken and it takes 7
+(a scale test, marked slow). A workplace day of 10,000 sessions with the storage unit clears
+every slot.
 
 The stall rule of `newton.newton` (`_STALL`, `_STALL_STEP_C_PER_KWH`: a model step that moved no
-price and left the imbalance where it was is followed by the plain Newton step): a random slot of
-one EV over 12 slots with the storage unit and a binding station limit (seed 24) clears in 26
-rounds; without it the model steps stay put and the slot stops at `max_iter` (2,000 rounds)
-unconverged. A workplace day of 10,000 sessions with the storage unit clears every slot.
+price and left the imbalance where it was is followed by the plain Newton step) has no real case
+left: a slot of one EV with the storage unit under a binding station limit (seed 24) took 2,000
+rounds without it while the storage DSO answered at PIQP's tolerance, and takes 5 either way
+now that the DSO answers on its active set (`evsim.agents.storage_kkt`). It stays as a
+safeguard: tests/test_dso.py's DSO whose clearing prices move by 1e-9 c/kWh needs it.
 
 The node limits' loop (`node_prices.projected_newton`): while no node is priced or overloaded and
 the DSO sits at a station limit in a slot it does not balance, the step is `newton`'s model step:
@@ -18,7 +20,7 @@ the city's first slot (23 EVs under 110 slack nodes, a cold start at the 60 MW l
 rounds, in 270 on the plain step.
 Once a step has had to be cut below half, the EVs' entries at a power limit report their secants
 (`node_prices`' module docstring): a random slot with feeders and the storage unit clears in 99
-rounds, in 207 on the derivatives alone. A node whose limit follows from those of the nodes
+rounds, in 217 on the derivatives alone. A node whose limit follows from those of the nodes
 inside it keeps its price at 0 (`node_prices.node_price_box`, `evsim.network.NodeLimits.implied`):
 the first problem of `benchmarks.node_limits`' tree at 20 EVs, whose transformer is rated above
 its two feeders, clears in 32 rounds; with the transformer's price free, in 92.
@@ -30,20 +32,20 @@ and a tight station limit:
   prices with no curvature keep their first gradient step clears in 1,350 rounds, in 61 with the
   steps adapted;
 - the model step's least damping of the EVs' curvature (`_MODEL_DAMPING`, 1e-6 of the largest):
-  over twelve such slots (seeds 0-11) 666 rounds with it, 719 without; seed 10 53 with it, 93
+  over twelve such slots (seeds 0-11) 690 rounds with it, 710 without; seed 10 53 with it, 93
   without. (On the cold-start benchmark's tight families it is about even: at most 35 rounds
   with it, 37 without.)
 
 The line search's next trial inside a bracket (`newton._kinked_zero`, from the dual's values at
 the bracket's ends as well as its slopes): a cold start of the tight family at 200 EVs (seed 1)
-clears in 26 rounds; with regula falsi's point instead, 105 (over the twelve slots above, 666
-rounds against 1,152). It made two earlier rules of the search redundant, and they went: the
+clears in 26 rounds; with regula falsi's point instead, 105 (over the twelve slots above, 690
+rounds against 1,132). It made two earlier rules of the search redundant, and they went: the
 Illinois rule (an end kept twice had its slope halved) and the first trial step at three times
 the last step kept (every search now starts at the full step).
 
 The flat-price rule's growth by the step taken (``4 min(t, 1)``, not 4x whatever the step): on a
 cold start of 80 EVs with the storage unit, a tight station limit and feeders at 30 % of the
-fleet's power, 103 rounds; 4x the step size, 180. The two safeguards
+fleet's power, 147 rounds; 4x the step size, 370. The two safeguards
 of the method: a line search against the price box with the slope still negative stops there
 (a station whose least load the fleet cannot take: 2 rounds, 61 without); where the Newton arc
 does not descend (the Hessian's active set leaves it ascending after the box cuts it), Armijo's
@@ -99,20 +101,14 @@ def test_the_model_steps_least_cosine_clears_the_warm_slot_at_100000_evs():
     pb = cold_start_problem(np.random.default_rng(0), 100_000, "tight", storage=True)
     d = LagrangianMPC().clear(pb)
     w = LagrangianMPC().clear(next_slot(pb, d))
-    assert w.diagnostics.converged and w.diagnostics.iterations <= 20  # without the rule: 65
-
-
-def test_the_stall_rule_takes_the_plain_step():
-    pb = random_slot_problem(np.random.default_rng(24), 1, 12, storage=True, station_limit="binding")
-    d = LagrangianMPC().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 60  # without the rule: 2,000, unconverged
+    assert w.diagnostics.converged and w.diagnostics.iterations <= 5  # without the rule: 7
 
 
 def test_entries_at_a_power_limit_take_their_secants_once_a_step_is_cut():
     pb = with_feeders(random_slot_problem(np.random.default_rng(55), 60, 48, storage=True, station_limit="binding"),
                       np.random.default_rng(2005), load_share=0.3)
     d = LagrangianMPC().clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # on the derivatives: 207
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 150  # on the derivatives: 217
 
 
 def test_slots_with_no_curvature_take_the_evs_secants_in_the_model_step():
@@ -183,7 +179,7 @@ def test_flat_steps_grow_by_the_step_taken_not_by_their_size():
     pb = with_feeders(cold_start_problem(np.random.default_rng(11), 80, "tight", storage=True),
                       np.random.default_rng(1011), load_share=0.3)
     d = LagrangianMPC(max_iter=300).clear(pb)
-    assert d.diagnostics.converged and d.diagnostics.iterations <= 140  # 4x whatever the step: 180
+    assert d.diagnostics.converged and d.diagnostics.iterations <= 250  # 4x whatever the step: 370
 
 
 def test_the_line_search_stops_at_the_price_box():

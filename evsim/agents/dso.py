@@ -9,9 +9,11 @@ Given prices ``lambda`` the DSO solves (rate form, `evsim.formulation`; welfare 
 Without storage the problem separates per slot: ``P_l = clip((lambda - b) / 2a, lo, P_l_max)``.
 With storage it is a strictly convex QP, kept in ``[P_l; P_s; x - x_ref]`` with the state of
 charge's deviation from its reference as variables (`evsim.formulation.storage_qp`: every matrix
-banded), set up once per slot with PIQP's
-sparse solver; between price rounds only its linear term changes. Its Jacobian ``dP_l/dlambda``
-comes from the same banded KKT system with the active constraints held (a sparse LU).
+banded). A slot's first answer is PIQP's (its sparse solver, set up once per slot); the later
+ones solve the KKT system of the last answer's active set and check the KKT conditions, moving
+the active set by what breaks them (`evsim.agents.storage_kkt`), with PIQP where that does not
+end. Its Jacobian ``dP_l/dlambda`` comes from the same banded KKT system with the active
+constraints held.
 """
 
 from __future__ import annotations

@@ -1,15 +1,16 @@
 """The DSO's response with storage: its QP in ``[P_l; P_s; x - x_ref]`` (`evsim.formulation.storage_qp`,
-banded) on PIQP's sparse solver, the response's Jacobian from the same KKT system (a sparse LU)
-and the QP of `evsim.agents.dso.DsoAgent.clearing_prices`. `DsoAgent` imports this module only
-for a problem with storage (scipy.sparse costs 0.1 s to import)."""
+banded), answered on the last answer's active set (`evsim.agents.storage_kkt`) or by PIQP's
+sparse solver, the response's Jacobian from the same banded KKT system, and the QP of
+`evsim.agents.dso.DsoAgent.clearing_prices`. `DsoAgent` imports this module only for a problem
+with storage (scipy.sparse costs 0.1 s to import)."""
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
+from evsim.agents.storage_kkt import ActiveSet, StorageKKT
 from evsim.errors import SolverError
 from evsim.formulation import storage_qp
 from evsim.market import SlotProblem
@@ -41,70 +42,44 @@ class StorageResponse:
         h_u = np.full(H, np.inf) if G is not None else None
         x_l = np.concatenate([problem.p_l_min_kw, np.full(H, st.p_min_kw), np.full(H, q.y_lo_kwh)])
         x_u = np.concatenate([problem.p_l_max_kw, np.full(H, st.p_max_kw), np.full(H, q.y_hi_kwh)])
-        # the variables as the bounds' tests of `jacobian` see them: the state of charge, not its deviation
-        self._to_x = np.concatenate([np.zeros(2 * H), np.full(H, st.x_ref_kwh)])
-        self._x_bounds = (x_l + self._to_x, x_u + self._to_x)
         self._c_sx = np.concatenate([q.c_s, np.zeros(H)])
-        self._P_coo, self._A_coo, self._G = q.P.tocoo(), q.A.tocoo(), G
         self.qp = ParametricQP(QP(P=q.P, c=np.concatenate([q.c_l, self._c_sx]), A=q.A, b=q.b, G=G, h_l=h_l,
                                   h_u=h_u, x_l=x_l, x_u=x_u),
                                eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
         self._clearing: _ClearingQP | None = None  # `clearing_prices`'s QP, built on first use
+        self.kkt = StorageKKT(H, problem.a_c_per_kw2h, st.rho, st.delta * problem.dt_h, problem.b_c_per_kwh,
+                              float(q.b[0]), problem.g_min_kw, x_l, x_u, st.x_ref_kwh)
+        # where the active-set search starts: the last answer's set (before the first, PIQP answers:
+        # a search from nothing held takes 4-6 sets, 1.6-2.4 ms, where PIQP takes 1)
+        self._start: ActiveSet | None = None
 
     def _linear_term(self, lam: np.ndarray) -> np.ndarray:
         """The storage QP's linear term at prices ``lam`` (only its ``P_l`` part moves)."""
         return np.concatenate([self.problem.b_c_per_kwh - lam, self._c_sx])
 
     def solve(self, lam: np.ndarray) -> np.ndarray:
-        """The QP's solution ``[P_l; P_s; x - x_ref]`` at prices ``lam``."""
+        """The QP's solution ``[P_l; P_s; x - x_ref]`` at prices ``lam``: by active sets from the last
+        answer's (`evsim.agents.storage_kkt.StorageKKT.answer`, checked against the KKT
+        conditions); by PIQP for the slot's first answer and where the search finds none."""
+        z = self.kkt.answer(lam, self._start) if self._start is not None else None
+        if z is not None:
+            self._start = self.kkt.active
+            return z
         pb = self.problem
         res = self.qp.solve(self._linear_term(lam))
         if res.status is not SolverStatus.SOLVED:
             raise SolverError("PIQP did not solve the DSO + storage best response",
                               status=res.status.value, slot=pb.slot, n_ev=pb.n_ev)
+        self._start = self.kkt.active_set(res.x)
         return res.x
 
-    def jacobian(self, z: np.ndarray, tol: float = 1e-7) -> np.ndarray:
-        """``dP_l/dlambda`` of the QP solution with its active constraints held fixed: solve
-        ``[P C'; C 0] [X; Y] = [E; 0]`` with ``E = d(-c)/dlambda = [I; 0; 0]`` and ``C`` the
-        dynamics, the active ``g`` rows and the variables at a bound (banded: a sparse LU)."""
-        H = self.problem.horizon
-
-        def at(v, bound):
-            return np.isfinite(bound) & (np.abs(v - bound) <= tol * (1.0 + np.abs(np.where(np.isfinite(bound),
-                                                                                            bound, 0.0))))
-
-        n = 3 * H
-        # the constraint rows held, as (row, column, value) triplets: dynamics, g rows, bounds
-        r_c, c_c, v_c = [self._A_coo.row], [self._A_coo.col], [self._A_coo.data]
-        k = H
-        if self._G is not None:
-            tau = np.flatnonzero(at(z[:H] - z[H:2 * H], np.full(H, self.problem.g_min_kw)))
-            rows = k + np.arange(tau.size)
-            r_c += [rows, rows]
-            c_c += [tau, H + tau]
-            v_c += [np.ones(tau.size), -np.ones(tau.size)]
-            k += tau.size
-        x = z + self._to_x
-        var = np.flatnonzero(at(x, self._x_bounds[0]) | at(x, self._x_bounds[1]))
-        r_c.append(k + np.arange(var.size))
-        c_c.append(var)
-        v_c.append(np.ones(var.size))
-        k += var.size
-        row, col, val = np.concatenate(r_c), np.concatenate(c_c), np.concatenate(v_c)
-        P = self._P_coo
-        K = sp.csc_matrix((np.concatenate([P.data, val, val]),
-                           (np.concatenate([P.row, n + row, col]), np.concatenate([P.col, col, n + row]))),
-                          shape=(n + k, n + k))
-        rhs = np.zeros((n + k, H))
-        rhs[:H] = np.eye(H)
-        try:
-            X = spla.splu(K).solve(rhs)
-            if not np.all(np.isfinite(X)):
-                raise RuntimeError("singular KKT system")
-        except RuntimeError:  # degenerate active set (dependent rows): least squares
-            X = np.linalg.lstsq(K.toarray(), rhs, rcond=None)[0]
-        return X[:H]
+    def jacobian(self, z: np.ndarray) -> np.ndarray:
+        """``dP_l/dlambda`` of the QP solution ``z`` with its active constraints held fixed (the
+        bounds and ``g`` rows within 1e-7 of their scale): the banded KKT system's
+        (`evsim.agents.storage_kkt.StorageKKT.jacobian`); least squares where it is singular (a
+        degenerate active set: dependent rows)."""
+        self.kkt.factor(self.kkt.active_set(z))
+        return self.kkt.jacobian()
 
     def clearing_prices(self, lam, load, M, lo, hi) -> np.ndarray | None:
         """`DsoAgent.clearing_prices` with storage (the QP in its docstring)."""
