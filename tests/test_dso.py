@@ -147,6 +147,27 @@ def test_the_active_set_answer_is_the_qps_solution_or_none(seed, export):
         storage_kkt._SEARCH_STEPS = one_step
 
 
+def test_a_degenerate_active_set_takes_least_squares_and_the_same_jacobian():
+    """Holding a slot's ``g`` row where both its variables are held already makes the KKT system
+    singular (the row's equation is left with no unknown): the set is not factorised, and the
+    Jacobian by least squares is the one of the same set without that row (the same constraints)."""
+    from evsim.agents import storage_kkt
+    pb = _storage_problem(0)
+    kkt, H = DsoAgent(pb)._storage.kkt, pb.horizon
+    lower = np.zeros(3 * H, dtype=bool)
+    lower[[0, H]] = True  # P_l and P_s of the first slot held
+    plain = storage_kkt.ActiveSet(lower=lower, upper=np.zeros(3 * H, dtype=bool), g=np.zeros(H, dtype=bool))
+    g = np.zeros(H, dtype=bool)
+    g[0] = True
+    degenerate = dataclasses.replace(plain, g=g)
+    assert kkt.factor(plain)
+    want = kkt.jacobian()
+    assert not kkt.factor(degenerate)
+    got = kkt.jacobian()
+    assert np.abs(want).max() > 0 and np.all(want[0] == 0) and np.all(want[:, 0] == 0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9 * np.abs(want).max())
+
+
 def test_prices_near_the_last_answer_are_answered_without_piqp(monkeypatch):
     """After PIQP's first answer of a slot, prices near it are answered on its active set, checked
     against the KKT conditions (no PIQP solve), and equal a fresh PIQP solve of the same QP."""

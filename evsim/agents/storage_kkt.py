@@ -35,6 +35,7 @@ _NU, _PL, _PS, _Y, _GAMMA = range(_SLOT)
 _BAND = 3  # the farthest two unknowns of one equation lie apart (either side of the diagonal)
 _SEARCH_STEPS = 6  # active sets tried by `StorageKKT.answer` before it gives up
 _KKT_TOL = 1e-9  # a bound or a multiplier's sign violated by less than this share of its scale is rounding
+_SINGULAR = 1e-13  # a pivot below this share of the largest: the system is singular (dependent equations)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -138,8 +139,10 @@ class StorageKKT:
         ab.flat[self._ab_at[keep]] = v[keep]
         ab[2 * _BAND, held] = 1.0
         lu, piv, info = lapack.dgbtrf(ab, _BAND, _BAND)
-        self._lu, self._piv = (lu, piv) if info == 0 else (None, None)
-        return info == 0
+        pivots = np.abs(lu[2 * _BAND])  # U's diagonal: one at rounding's level of the largest is 0
+        regular = info == 0 and pivots.min() > _SINGULAR * pivots.max()
+        self._lu, self._piv = (lu, piv) if regular else (None, None)
+        return regular
 
     def _solve(self, rhs: np.ndarray) -> np.ndarray:
         x = np.array(rhs, dtype=np.float64, order="C", ndmin=2).reshape(self.n, -1)
