@@ -114,7 +114,7 @@ def test_the_banded_solve_is_a_dense_solve_of_the_same_system():
 
 @pytest.mark.parametrize("export", [False, True])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_the_active_set_answer_is_the_qps_solution_or_none(seed, export):
+def test_the_active_set_answer_is_the_qps_solution_or_none(seed, export, monkeypatch):
     """The active-set search (`evsim.agents.storage_kkt.StorageKKT.answer`) from nothing held, and
     from a wrong set (every storage power held at its upper bound): where it answers, the answer
     is the dense QP's in the other variables (`_dense_reference`); from nothing held it answers
@@ -139,12 +139,8 @@ def test_the_active_set_answer_is_the_qps_solution_or_none(seed, export):
                 np.testing.assert_allclose(z[:H], p_l, atol=1e-6)
                 np.testing.assert_allclose(z[H:2 * H], p_s, atol=1e-6)
     assert answered[2]  # the station loaded partly, from nothing held
-    one_step = storage_kkt._SEARCH_STEPS
-    try:
-        storage_kkt._SEARCH_STEPS = 1
-        assert kkt.answer(pb.b_c_per_kwh + np.linspace(0.0, 12.0, H), wrong) is None
-    finally:
-        storage_kkt._SEARCH_STEPS = one_step
+    monkeypatch.setattr(storage_kkt, "_SEARCH_STEPS", 1)
+    assert kkt.answer(pb.b_c_per_kwh + np.linspace(0.0, 12.0, H), wrong) is None
 
 
 def test_a_degenerate_active_set_takes_least_squares_and_the_same_jacobian():

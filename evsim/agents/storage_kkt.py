@@ -23,10 +23,14 @@ it holds, or gives up (the caller then asks PIQP)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 from scipy.linalg import lapack
+
+if TYPE_CHECKING:  # pragma: no cover
+    from evsim.formulation import StorageQP
 
 __all__ = ["ActiveSet", "StorageKKT"]
 
@@ -53,54 +57,37 @@ class ActiveSet:
 
 
 class StorageKKT:
-    """The KKT systems of one slot's storage QP: ``z_lo <= z <= z_hi`` its bounds in ``[P_l; P_s;
-    y]``, ``b0`` the dynamics' first right-hand side (``x_0 - x_ref``), ``x_ref`` the reference
-    that the bounds' tests add back to ``y`` (`active_set`)."""
+    """The KKT systems of one slot's storage QP ``qp`` (`evsim.formulation.StorageQP`: its ``P``,
+    ``A``, linear terms and dynamics' right-hand side, set in the slot order above), with ``g =
+    P_l - P_s >= g_min_kw``, ``z_lo <= z <= z_hi`` its bounds in ``[P_l; P_s; y]`` and ``x_ref``
+    the reference that the bounds' tests add back to ``y`` (`active_set`)."""
 
-    def __init__(self, H: int, a_c_per_kw2h: float, rho: float, delta_dt_h: float, b_c_per_kwh: np.ndarray, b0: float,
-                 g_min_kw: float, z_lo: np.ndarray, z_hi: np.ndarray, x_ref_kwh: float):
+    def __init__(self, qp: StorageQP, g_min_kw: float, z_lo: np.ndarray, z_hi: np.ndarray, x_ref_kwh: float):
+        H = qp.c_l.size
         self.H, self.n = H, _SLOT * H
-        self.b = np.asarray(b_c_per_kwh, dtype=np.float64)
+        self.b = qp.c_l  # the DSO's linear cost b [c/kWh]: P_l's linear term is b - lambda
         self.g_min = float(g_min_kw)
         self.z_lo, self.z_hi = z_lo, z_hi
         self._to_x = np.concatenate([np.zeros(2 * H), np.full(H, x_ref_kwh)])
-        t = np.arange(H)
-        u = _SLOT * t
-        # the equations' left-hand sides with nothing held: (row, column, value) triplets
-        rows, cols, vals = [], [], []
-
-        def put(r, c, v):
-            rows.append(r)
-            cols.append(c)
-            vals.append(np.broadcast_to(np.asarray(v, dtype=np.float64), r.shape))
-
-        a, delta_dt = a_c_per_kw2h, delta_dt_h
-        put(u + _NU, u + _PS, delta_dt)
-        put(u + _NU, u + _Y, 1.0)
-        put(u[1:] + _NU, u[:-1] + _Y, -1.0)
-        put(u + _PL, u + _PL, 2.0 * a)
-        put(u + _PL, u + _PS, -2.0 * a)
-        put(u + _PL, u + _GAMMA, -1.0)
-        put(u + _PS, u + _PS, 2.0 * a)
-        put(u + _PS, u + _PL, -2.0 * a)
-        put(u + _PS, u + _NU, delta_dt)
-        put(u + _PS, u + _GAMMA, 1.0)
-        put(u + _Y, u + _Y, 2.0 * rho)
-        put(u + _Y, u + _NU, 1.0)
-        put(u[:-1] + _Y, u[1:] + _NU, -1.0)
-        put(u + _GAMMA, u + _PS, 1.0)
-        put(u + _GAMMA, u + _PL, -1.0)
+        self._u = u = _SLOT * np.arange(H)  # each slot's first unknown
+        self._z_at = np.concatenate([u + _PL, u + _PS, u + _Y])  # the QP's variables among the unknowns
+        # the equations' left-hand sides with nothing held, as (row, column, value) triplets: P and
+        # A' in the variables' rows, A in the dynamics', and g's row with its multiplier (-G', -G)
+        P, A = qp.P.tocoo(), qp.A.tocoo()
+        one = np.ones(H)
+        rows = [self._z_at[P.row], self._z_at[A.col], u[A.row] + _NU, u + _PL, u + _PS, u + _GAMMA, u + _GAMMA]
+        cols = [self._z_at[P.col], u[A.row] + _NU, self._z_at[A.col], u + _GAMMA, u + _GAMMA, u + _PL, u + _PS]
+        vals = [P.data, A.data, A.data, -one, one, -one, one]
         self._rows: np.ndarray = np.concatenate(rows).astype(np.int64)
         self._cols: np.ndarray = np.concatenate(cols).astype(np.int64)
         self._vals: np.ndarray = np.concatenate(vals)
-        # the right-hand sides but the prices' part (lambda on the P_l rows)
+        if np.abs(self._rows - self._cols).max() > _BAND:
+            raise RuntimeError(f"the storage QP's KKT system is not banded within {_BAND} in slot order")
+        # the right-hand sides but the prices' part (lambda on the P_l rows): -c, the dynamics' b, -g_min
         self._rhs = np.zeros(self.n)
-        self._rhs[_NU] = b0
-        self._rhs[u + _PL] = -self.b
-        self._rhs[u + _PS] = self.b
+        self._rhs[self._z_at[:2 * H]] = -np.concatenate([qp.c_l, qp.c_s])
+        self._rhs[u + _NU] = qp.b
         self._rhs[u + _GAMMA] = -self.g_min if np.isfinite(self.g_min) else 0.0
-        # the QP's variables [P_l; P_s; y] among the unknowns
-        self._z_at = np.concatenate([u + _PL, u + _PS, u + _Y])
         self.active: ActiveSet | None = None  # the factorised system's
         self._lu = self._piv = None
         self._held_value = np.zeros(self.n)  # the held unknowns' values (bounds, zero multipliers)
@@ -112,18 +99,23 @@ class StorageKKT:
         self._tol_z = _KKT_TOL * (1.0 + np.abs(self._to_x + finite[0]) + np.abs(self._to_x + finite[1]))
         self._tol_g = _KKT_TOL * (1.0 + abs(self.g_min))
 
+    def _rhs_at(self, lam: np.ndarray) -> np.ndarray:
+        """The right-hand sides with nothing held at prices ``lam``."""
+        rhs = self._rhs.copy()
+        rhs[self._u + _PL] += lam
+        return rhs
+
     # ---------------------------------------------------------------- one active set
     def factor(self, active: ActiveSet) -> bool:
         """Set up and factorise the system of ``active`` (a no-op where it is the one set up);
         False where it is singular (dependent equations: a degenerate active set)."""
         if active.same(self.active):
             return self._lu is not None
-        H, n = self.H, self.n
+        n, u = self.n, self._u
         held = np.zeros(n, dtype=bool)
         value = np.zeros(n)
         held[self._z_at] = active.lower | active.upper
         value[self._z_at] = np.where(active.lower, self.z_lo, np.where(active.upper, self.z_hi, 0.0))
-        u = _SLOT * np.arange(H)
         held[u + _GAMMA] = ~active.g
         # dynamics left without a free variable: their multiplier is held at 0
         dyn_free = ~held[u + _PS] | ~held[u + _Y]
@@ -151,11 +143,7 @@ class StorageKKT:
 
     def solution(self, lam: np.ndarray) -> np.ndarray:
         """The factorised active set's unknowns at prices ``lam`` (all ``5H``, in slot order)."""
-        H = self.H
-        rhs = self._rhs.copy()
-        u = _SLOT * np.arange(H)
-        rhs[u + _PL] += lam
-        rhs -= self._moved
+        rhs = self._rhs_at(lam) - self._moved
         rhs[~self._free] = self._held_value[~self._free]
         return self._solve(rhs)
 
@@ -164,7 +152,7 @@ class StorageKKT:
         ``P_l`` held at a bound); least squares where its system is singular (a degenerate active
         set: dependent equations)."""
         H = self.H
-        pl = _SLOT * np.arange(H) + _PL
+        pl = self._u + _PL
         free = self._free[pl]
         rhs = np.zeros((self.n, int(free.sum())))
         rhs[pl[free], np.arange(rhs.shape[1])] = 1.0
@@ -221,14 +209,11 @@ class StorageKKT:
         `_KKT_TOL` of their scales: feasible, every held bound's and ``g`` row's multiplier of the
         right sign. Where not, the next active set: the bounds and rows ``x`` breaks held, those
         with a wrong-signed multiplier released (None: dynamics that no free variable can meet)."""
-        H = self.H
-        u = _SLOT * np.arange(H)
+        H, u = self.H, self._u
         z, tol_p = self.z(x), self._tol_z
         tol_d = _KKT_TOL * (1.0 + float(np.max(np.abs(lam - self.b))))
         # each equation with nothing held: the dynamics' residuals, the Lagrangian's gradient on z
-        rhs = self._rhs.copy()
-        rhs[u + _PL] += lam
-        residual = np.bincount(self._rows, weights=self._vals * x[self._cols], minlength=self.n) - rhs
+        residual = np.bincount(self._rows, weights=self._vals * x[self._cols], minlength=self.n) - self._rhs_at(lam)
         if np.any(np.abs(residual[u + _NU]) > tol_p[2 * H:]):
             return False, None
         grad = residual[self._z_at]

@@ -47,8 +47,7 @@ class StorageResponse:
                                   h_u=h_u, x_l=x_l, x_u=x_u),
                                eps_abs=eps_abs, eps_rel=eps_rel, assume_feasible=True)
         self._clearing: _ClearingQP | None = None  # `clearing_prices`'s QP, built on first use
-        self.kkt = StorageKKT(H, problem.a_c_per_kw2h, st.rho, st.delta * problem.dt_h, problem.b_c_per_kwh,
-                              float(q.b[0]), problem.g_min_kw, x_l, x_u, st.x_ref_kwh)
+        self.kkt = StorageKKT(q, problem.g_min_kw, x_l, x_u, st.x_ref_kwh)
         # where the active-set search starts: the last answer's set (before the first, PIQP answers:
         # a search from nothing held takes 4-6 sets, 1.6-2.4 ms, where PIQP takes 1)
         self._start: ActiveSet | None = None
